@@ -1,0 +1,220 @@
+"""The ``dacm`` command: one subcommand per service, ``up`` for all of them."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import time
+from typing import Any
+
+from services.common.config import ConfigError, Settings, load_settings
+
+
+def _common(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("common")
+    g.add_argument("--config", help="TOML configuration file (also DACM_CONFIG)")
+    g.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="zenoh router endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    g.add_argument("--prefix", help="zenoh key prefix (default dacm)")
+    g.add_argument("--metrics-port", type=int, help="serve Prometheus /metrics on this port")
+    g.add_argument("--log-level", help="DEBUG, INFO, WARNING, ERROR")
+    g.add_argument("--log-json", action="store_true", default=None, help="JSON log lines")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    common = argparse.ArgumentParser(add_help=False)
+    _common(common)
+    p = argparse.ArgumentParser(prog="dacm", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("router", parents=[common], help="embedded zenoh router")
+    r.add_argument("--listen", action="append", metavar="ENDPOINT")
+    r.add_argument("--peer", action="append", metavar="ENDPOINT", help="another router to link to")
+
+    i = sub.add_parser("ingest", parents=[common], help="station feeds in, observations out")
+    i.add_argument("--udp-host")
+    i.add_argument("--udp-port", type=int)
+
+    t = sub.add_parser("tracker", parents=[common], help="Kalman twins per region")
+    t.add_argument("--regions", help="comma-separated region tiles, or * for all")
+
+    sub.add_parser("deconflict", parents=[common], help="DACM for every registered drone")
+
+    lk = sub.add_parser("link", parents=[common], help="MAVLink agent of one drone")
+    lk.add_argument("--drone", required=True)
+    lk.add_argument("--mavlink", required=True, help="udpout:HOST:PORT, udpin:..., tcp:..., /dev/tty...")
+    lk.add_argument("--key", help="the drone's command key (hex), instead of the master secret")
+
+    a = sub.add_parser("api", parents=[common], help="REST api with sqlite")
+    a.add_argument("--host")
+    a.add_argument("--port", type=int)
+    a.add_argument("--db", help="sqlite file")
+
+    sim = sub.add_parser("sim", help="simulated vehicles and stations").add_subparsers(
+        dest="sim_command", required=True)
+    v = sim.add_parser("vehicle", parents=[common], help="a MAVLink 2 simulated multirotor")
+    v.add_argument("--mavlink", required=True, help="e.g. udpin:127.0.0.1:14561")
+    v.add_argument("--system-id", type=int, default=1)
+    v.add_argument("--lat", type=float, default=47.40)
+    v.add_argument("--lon", type=float, default=8.50)
+    v.add_argument("--alt", type=float, default=600.0, help="metres W84")
+    v.add_argument("--route", default="", help="lat,lon,alt;lat,lon,alt;... (mission items 1..N)")
+    v.add_argument("--speed", type=float, default=10.0, help="cruise speed m/s in AUTO")
+    v.add_argument("--max-speed", type=float, default=15.0)
+    v.add_argument("--loop", action="store_true", help="restart the mission at its end")
+    v.add_argument("--feed", help="HOST:PORT of ingest to report into, as an EC device")
+    v.add_argument("--transponder", default="", help="EC transponder id reported to the grid")
+    v.add_argument("--start-at", type=float, help="epoch at which to arm and fly the mission")
+    v.add_argument("--start-in", type=float, help="seconds from now to arm and fly the mission")
+
+    f = sim.add_parser("feed", parents=[common], help="station records: intruders, replays")
+    f.add_argument("--ingest", default="127.0.0.1:30010", help="HOST:PORT of the ingest UDP port")
+    f.add_argument("--intruder", action="append", default=[],
+                   help="ID,lat,lon,alt_m,track_deg,speed_ms,t_ref_epoch[,callsign[,receiver]]")
+    f.add_argument("--replay", nargs="?", const="bundled",
+                   help="recorded trajectory file (CSV or CSV.gz); no value: the bundled extract")
+    f.add_argument("--speedup", type=float, default=1.0)
+    f.add_argument("--rate", type=float, default=2.0, help="intruder report rate, Hz")
+    f.add_argument("--duration", type=float, help="stop after this many seconds")
+    f.add_argument("--window", help="START,END epoch when intruders report")
+
+    u = sub.add_parser("up", parents=[common], help="everything on this machine")
+    u.add_argument("--demo", action="store_true", help="add simulated drones and traffic")
+    u.add_argument("--duration", type=float, help="stop after this many seconds")
+    u.add_argument("--metrics-base", type=int, default=9100,
+                   help="service i serves /metrics on base+i (0: none)")
+
+    ad = sub.add_parser("admin", parents=[common], help="operators and keys").add_subparsers(
+        dest="admin_command", required=True)
+    co = ad.add_parser("create-operator", parents=[common], help="print a new operator's API key")
+    co.add_argument("name")
+    co.add_argument("--role", choices=["operator", "traffic", "admin"], default="operator")
+    co.add_argument("--db", help="sqlite file")
+    return p
+
+
+def settings_from(args: argparse.Namespace) -> Settings:
+    over: dict[str, Any] = {
+        "zenoh.connect": getattr(args, "connect", None),
+        "zenoh.prefix": getattr(args, "prefix", None),
+        "metrics.port": getattr(args, "metrics_port", None),
+        "log.level": getattr(args, "log_level", None),
+        "log.as_json": getattr(args, "log_json", None),
+    }
+    cmd = args.command
+    if cmd == "router":
+        over["router.listen"] = args.listen
+        over["router.connect"] = args.peer
+    elif cmd == "ingest":
+        over["ingest.udp_host"] = args.udp_host
+        over["ingest.udp_port"] = args.udp_port
+    elif cmd == "tracker" and args.regions:
+        over["tracker.regions"] = [r.strip() for r in args.regions.split(",") if r.strip()]
+    elif cmd == "api":
+        over["api.host"] = args.host
+        over["api.port"] = args.port
+        over["api.db_path"] = args.db
+    elif cmd == "admin":
+        over["api.db_path"] = args.db
+    return load_settings(getattr(args, "config", None), over)
+
+
+def _hostport(text: str) -> tuple[str, int]:
+    host, _, port = text.rpartition(":")
+    return host or "127.0.0.1", int(port)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        settings = settings_from(args)
+    except ConfigError as exc:
+        print(f"dacm: {exc}", file=sys.stderr)
+        return 2
+    cmd = args.command
+    if cmd == "up":
+        from services.supervisor import run_up
+
+        return run_up(settings, args)
+    if cmd == "admin":
+        from api.store import Store
+
+        op, key = Store(settings.api.db_path).create_operator(args.name, args.role)
+        print(json.dumps({"operator_id": op.id, "name": op.name, "role": op.role, "api_key": key}))
+        return 0
+    if cmd == "api":
+        from services.common.runtime import start_service
+
+        start_service("api", settings)
+        from api.app import run
+
+        run(settings)
+        return 0
+
+    from services.common.runtime import start_service
+
+    name = cmd if cmd != "sim" else f"sim-{args.sim_command}"
+    stop = start_service(name, settings)
+    if cmd == "router":
+        from services.router.service import run
+
+        run(settings, stop)
+    elif cmd == "ingest":
+        from services.ingest.service import run
+
+        run(settings, stop)
+    elif cmd == "tracker":
+        from services.tracker.service import run
+
+        run(settings, stop)
+    elif cmd == "deconflict":
+        from services.deconflict.service import run
+
+        run(settings, stop)
+    elif cmd == "link":
+        from services.drone_link.agent import LinkAgent
+
+        key = bytes.fromhex(args.key) if args.key else None
+        if key is None and not settings.security.command_secret:
+            print("dacm link: give --key or set DACM_SECURITY__COMMAND_SECRET", file=sys.stderr)
+            return 2
+        LinkAgent(settings, args.drone, args.mavlink, key).run(stop)
+    elif cmd == "sim" and args.sim_command == "vehicle":
+        return _vehicle(args, stop)
+    elif cmd == "sim" and args.sim_command == "feed":
+        return _feed(args, stop)
+    return 0
+
+
+def _vehicle(args: argparse.Namespace, stop: threading.Event) -> int:
+    from services.sim.kinematics import VehicleModel, VehicleState
+    from services.sim.scenario import parse_route
+    from services.sim.vehicle import Autopilot, VehicleSim
+
+    start_at = args.start_at
+    if args.start_in is not None:
+        start_at = time.time() + args.start_in
+    ap = Autopilot(VehicleState(args.lat, args.lon, args.alt),
+                   VehicleModel(max_speed_ms=args.max_speed), parse_route(args.route),
+                   cruise_ms=args.speed, loop=args.loop)
+    feed = _hostport(args.feed) if args.feed else None
+    VehicleSim(args.mavlink, ap, args.system_id, feed, args.transponder, start_at).run(stop)
+    return 0
+
+
+def _feed(args: argparse.Namespace, stop: threading.Event) -> int:
+    from services.sim.feed import read_recording, run_feed
+    from services.sim.intruders import Intruder
+
+    intruders = [Intruder.parse(s) for s in args.intruder]
+    recording = read_recording(None if args.replay == "bundled" else args.replay) if args.replay else []
+    window = tuple(float(x) for x in args.window.split(",")) if args.window else None
+    run_feed(_hostport(args.ingest), intruders, recording, stop, args.rate, args.duration,
+             args.speedup, window)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Shared home of the DACM grid services: config, schemas, keys, geodesy, zenoh session."""

@@ -1,0 +1,37 @@
+"""End-to-end authentication of drone commands.
+
+Each drone has its own key, derived from the deployment's master secret with
+HMAC-SHA256, so a leaked drone key exposes one drone only. The tag covers
+every field of the command except the tag itself, in the fixed field order of
+the schema.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+
+import msgspec
+
+from services.common.schemas import Command, encode
+
+
+def drone_key(master_secret: str, drone_id: str) -> bytes:
+    if not master_secret:
+        raise ValueError("security.command_secret is empty: commands cannot be authenticated")
+    return hmac.new(master_secret.encode(), b"dacm-command-key:" + drone_id.encode(),
+                    hashlib.sha256).digest()
+
+
+def _body(command: Command) -> bytes:
+    return encode(msgspec.structs.replace(command, tag=""))
+
+
+def sign(command: Command, key: bytes) -> Command:
+    tag = hmac.new(key, _body(command), hashlib.sha256).hexdigest()
+    return msgspec.structs.replace(command, tag=tag)
+
+
+def verify(command: Command, key: bytes) -> bool:
+    expected = hmac.new(key, _body(command), hashlib.sha256).hexdigest()
+    return hmac.compare_digest(expected, command.tag)

@@ -1,0 +1,222 @@
+"""Configuration: one TOML file, then ``DACM_*`` environment variables, then flags.
+
+Every field has a default that runs the whole system on one machine, so no file
+is needed at all. Environment variables name a field by its path with double
+underscores: ``DACM_ZENOH__CONNECT='["tcp/10.0.0.1:7447"]'`` or
+``DACM_DECONFLICT__EMERGENCY_DISTANCE_M=20``. Values are read as JSON when they
+parse as JSON, else as plain strings.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+ENV_PREFIX = "DACM_"
+CONFIG_ENV = "DACM_CONFIG"
+
+
+class Section(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class ZenohConfig(Section):
+    mode: Literal["client", "peer"] = "client"
+    connect: list[str] = ["tcp/127.0.0.1:7447"]
+    listen: list[str] = []
+    prefix: str = "dacm"
+    lease_ms: int | None = None
+    """Transport lease; lower it for faster detection of frozen peers."""
+
+
+class RouterConfig(Section):
+    listen: list[str] = ["tcp/127.0.0.1:7447"]
+    connect: list[str] = []
+    """Other routers to link to (a mesh across sites)."""
+
+
+class GridConfig(Section):
+    tile_deg: float = Field(1.0, gt=0, le=90)
+    """Region tiles are tile_deg x tile_deg degrees of latitude and longitude."""
+
+
+class StationConfig(Section):
+    id: str = Field(pattern=r"^[A-Za-z0-9_.-]{1,64}$")
+    source: str = "127.0.0.1"
+    """IP address that the station's datagrams come from."""
+    lat: float | None = None
+    lon: float | None = None
+    range_m: float = 100_000.0
+
+
+class IngestConfig(Section):
+    udp_host: str = "127.0.0.1"
+    udp_port: int = Field(30010, ge=0, le=65535)
+    stations: list[StationConfig] = [StationConfig(id="local", source="127.0.0.1")]
+    duplicate_window_s: float = Field(0.5, ge=0)
+    """Reports of one transponder closer in time than this are one time step."""
+    max_age_s: float = Field(30.0, gt=0)
+    """Reports older than this on arrival are stale and dropped."""
+    max_future_s: float = Field(5.0, ge=0)
+    batch_interval_s: float = Field(0.1, gt=0)
+
+
+class TrackerConfig(Section):
+    regions: list[str] = ["*"]
+    """Region tiles this shard owns; ``*`` means every region."""
+    publish_hz: float = Field(5.0, gt=0)
+    timeout_s: float = Field(20.0, gt=0)
+    """A twin with no measurement for this long is removed."""
+    accel_noise: dict[str, float] = {
+        "adsb": 3.0, "mlat": 3.0, "ec": 2.0, "telemetry": 2.0, "other": 4.0,
+    }
+    """White-noise acceleration standard deviation (m/s^2) per source kind."""
+    ec_error_m: dict[str, float] = {
+        "adsb": 15.0, "mlat": 50.0, "ec": 8.0, "telemetry": 1.5, "other": 30.0,
+    }
+    dop_horizontal: float = 1.0
+    dop_vertical: float = 1.5
+    velocity_sigma_ms: dict[str, float] = {
+        "adsb": 2.0, "mlat": 5.0, "ec": 1.5, "telemetry": 0.3, "other": 5.0,
+    }
+
+
+class DeconflictConfig(Section):
+    cycle_hz: float = Field(5.0, gt=0)
+    t_imminent_s: float = Field(2.5, gt=0)
+    t_probable_s: float = Field(5.0, gt=0)
+    emergency_distance_m: float = Field(15.0, ge=0)
+    moi_radius_m: float = Field(32_186.9, gt=0)
+    """Map of interest: 20 statute miles."""
+    response_time_s: float = Field(2.0, ge=0)
+    """Positions are predicted this far ahead (data delay + processing + actuation)."""
+    clear_hold_s: float = Field(1.5, ge=0)
+    """Risk must stay gone this long before a state steps down (hysteresis)."""
+    command_ttl_s: float = Field(5.0, gt=0)
+    min_move_m: float = Field(15.0, ge=0)
+    """Floor under the Alg. 5 move distance so that a shallow overlap still separates."""
+    arrive_tolerance_m: float = Field(8.0, gt=0)
+    twin_max_age_s: float = Field(10.0, gt=0)
+
+
+class ApiConfig(Section):
+    host: str = "127.0.0.1"
+    port: int = Field(8080, ge=0, le=65535)
+    db_path: str = "var/dacm.sqlite3"
+
+
+class LinkConfig(Section):
+    system_id: int = Field(255, ge=1, le=255)
+    component_id: int = Field(190, ge=0, le=255)
+    heartbeat_hz: float = Field(1.0, gt=0)
+    telemetry_hz: float = Field(5.0, gt=0)
+    ack_timeout_s: float = Field(0.6, gt=0)
+    retries: int = Field(3, ge=0)
+    link_timeout_s: float = Field(3.0, gt=0)
+
+
+class SecurityConfig(Section):
+    command_secret: str = ""
+    """Master secret from which each drone's command key is derived (HMAC-SHA256)."""
+
+
+class MetricsConfig(Section):
+    port: int = Field(0, ge=0, le=65535)
+    """Prometheus /metrics port of this process; 0 turns the endpoint off."""
+    host: str = "127.0.0.1"
+
+
+class LogConfig(Section):
+    level: str = "INFO"
+    as_json: bool = False
+
+
+class Settings(Section):
+    zenoh: ZenohConfig = ZenohConfig()
+    router: RouterConfig = RouterConfig()
+    grid: GridConfig = GridConfig()
+    ingest: IngestConfig = IngestConfig()
+    tracker: TrackerConfig = TrackerConfig()
+    deconflict: DeconflictConfig = DeconflictConfig()
+    api: ApiConfig = ApiConfig()
+    link: LinkConfig = LinkConfig()
+    security: SecurityConfig = SecurityConfig()
+    metrics: MetricsConfig = MetricsConfig()
+    log: LogConfig = LogConfig()
+
+
+class ConfigError(ValueError):
+    """The configuration is invalid; the message names the field."""
+
+
+def _parse_env_value(raw: str) -> Any:
+    try:
+        return json.loads(raw)
+    except ValueError:
+        return raw
+
+
+def _set_path(tree: dict[str, Any], path: list[str], value: Any) -> None:
+    node = tree
+    for part in path[:-1]:
+        node = node.setdefault(part, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"{'.'.join(path)}: {part} is not a section")
+    node[path[-1]] = value
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def env_overrides(environ: dict[str, str]) -> dict[str, Any]:
+    """The ``DACM_SECTION__FIELD`` variables of an environment, as a nested dict."""
+    tree: dict[str, Any] = {}
+    for name, raw in environ.items():
+        if not name.startswith(ENV_PREFIX) or name == CONFIG_ENV or "__" not in name:
+            continue
+        path = [p.lower() for p in name[len(ENV_PREFIX):].split("__")]
+        _set_path(tree, path, _parse_env_value(raw))
+    return tree
+
+
+def load_settings(
+    path: str | Path | None = None,
+    overrides: dict[str, Any] | None = None,
+    environ: dict[str, str] | None = None,
+) -> Settings:
+    """File, then environment, then ``overrides`` (dotted keys from flags)."""
+    environ = dict(os.environ) if environ is None else environ
+    path = path or environ.get(CONFIG_ENV)
+    tree: dict[str, Any] = {}
+    if path:
+        try:
+            tree = tomllib.loads(Path(path).read_text())
+        except FileNotFoundError as exc:
+            raise ConfigError(f"config file not found: {path}") from exc
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"config file {path}: {exc}") from exc
+    tree = _merge(tree, env_overrides(environ))
+    flag_tree: dict[str, Any] = {}
+    for dotted, value in (overrides or {}).items():
+        if value is not None:
+            _set_path(flag_tree, dotted.split("."), value)
+    tree = _merge(tree, flag_tree)
+    try:
+        return Settings.model_validate(tree)
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"{'.'.join(str(p) for p in err['loc'])}: {err['msg']}" for err in exc.errors()
+        )
+        raise ConfigError(f"invalid configuration: {problems}") from exc

@@ -1,0 +1,129 @@
+"""Geodesy on a sphere of radius 6378.137 km (the paper's), vectorised with numpy.
+
+Every function accepts floats or numpy arrays (broadcasting), degrees for
+angles and metres for lengths.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+EARTH_RADIUS_M = 6_378_137.0
+FT = 0.3048
+KT = 1852.0 / 3600.0
+FPM = FT / 60.0
+
+
+def haversine_m(lat1: ArrayLike, lon1: ArrayLike, lat2: ArrayLike, lon2: ArrayLike) -> np.ndarray:
+    """Great-circle ground distance (the paper's formula with its square root mended)."""
+    p1, p2 = np.radians(lat1), np.radians(lat2)
+    dlat = p2 - p1
+    dlon = np.radians(np.asarray(lon2) - np.asarray(lon1))
+    a = np.sin(dlat / 2) ** 2 + np.cos(p1) * np.cos(p2) * np.sin(dlon / 2) ** 2
+    return 2 * EARTH_RADIUS_M * np.arcsin(np.sqrt(np.clip(a, 0.0, 1.0)))
+
+
+def direct_distance_m(ground_m: ArrayLike, alt1_m: ArrayLike, alt2_m: ArrayLike) -> np.ndarray:
+    """Slant distance from ground distance and the two altitudes."""
+    return np.hypot(ground_m, np.asarray(alt1_m) - np.asarray(alt2_m))
+
+
+def destination(lat: ArrayLike, lon: ArrayLike, bearing_deg: ArrayLike, distance_m: ArrayLike
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Great-circle forward formula: the point ``distance_m`` from (lat, lon) on ``bearing``."""
+    p1, l1 = np.radians(lat), np.radians(lon)
+    theta = np.radians(bearing_deg)
+    delta = np.asarray(distance_m, dtype=float) / EARTH_RADIUS_M
+    p2 = np.arcsin(np.sin(p1) * np.cos(delta) + np.cos(p1) * np.sin(delta) * np.cos(theta))
+    l2 = l1 + np.arctan2(np.sin(theta) * np.sin(delta) * np.cos(p1),
+                         np.cos(delta) - np.sin(p1) * np.sin(p2))
+    lon2 = (np.degrees(l2) + 540.0) % 360.0 - 180.0
+    return np.degrees(p2), lon2
+
+
+def initial_bearing_deg(lat1: ArrayLike, lon1: ArrayLike, lat2: ArrayLike, lon2: ArrayLike
+                        ) -> np.ndarray:
+    """Bearing from point 1 towards point 2, 0..360 degrees clockwise from north."""
+    p1, p2 = np.radians(lat1), np.radians(lat2)
+    dlon = np.radians(np.asarray(lon2) - np.asarray(lon1))
+    y = np.sin(dlon) * np.cos(p2)
+    x = np.cos(p1) * np.sin(p2) - np.sin(p1) * np.cos(p2) * np.cos(dlon)
+    return np.degrees(np.arctan2(y, x)) % 360.0
+
+
+def wrap_deg(angle: ArrayLike) -> np.ndarray:
+    """An angle in 0..360."""
+    return np.mod(angle, 360.0)
+
+
+def to_enu(lat: ArrayLike, lon: ArrayLike, alt: ArrayLike,
+           lat0: float, lon0: float, alt0: float = 0.0) -> np.ndarray:
+    """Local east-north-up metres around (lat0, lon0, alt0), ``[..., 3]``.
+
+    A tangent-plane approximation: exact enough inside a map of interest
+    (tens of km), and invertible by :func:`from_enu`.
+    """
+    e = np.radians(np.asarray(lon) - lon0) * EARTH_RADIUS_M * math.cos(math.radians(lat0))
+    n = np.radians(np.asarray(lat) - lat0) * EARTH_RADIUS_M
+    u = np.asarray(alt, dtype=float) - alt0
+    return np.stack(np.broadcast_arrays(e, n, u), axis=-1)
+
+
+def from_enu(enu: ArrayLike, lat0: float, lon0: float, alt0: float = 0.0
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Inverse of :func:`to_enu`: (lat, lon, alt)."""
+    enu = np.asarray(enu, dtype=float)
+    lat = lat0 + np.degrees(enu[..., 1] / EARTH_RADIUS_M)
+    lon = lon0 + np.degrees(enu[..., 0] / (EARTH_RADIUS_M * math.cos(math.radians(lat0))))
+    return lat, lon, enu[..., 2] + alt0
+
+
+def velocity_enu(ground_speed: ArrayLike, track_deg: ArrayLike, vertical_speed: ArrayLike = 0.0
+                 ) -> np.ndarray:
+    """East, north, up velocity from speed over ground and track."""
+    t = np.radians(track_deg)
+    gs = np.asarray(ground_speed, dtype=float)
+    return np.stack(np.broadcast_arrays(gs * np.sin(t), gs * np.cos(t), vertical_speed), axis=-1)
+
+
+def speed_track(ve: ArrayLike, vn: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+    """Ground speed and track (0..360) from east and north velocity."""
+    return np.hypot(ve, vn), np.degrees(np.arctan2(ve, vn)) % 360.0
+
+
+def _tile_label(value: float, positive: str, negative: str, width: int) -> str:
+    sign = positive if value >= 0 else negative
+    whole = abs(value)
+    if float(whole).is_integer():
+        return f"{sign}{int(whole):0{width}d}"
+    text = f"{whole:.6f}".rstrip("0").rstrip(".")
+    head, _, tail = text.partition(".")
+    return f"{sign}{int(head):0{width}d}p{tail}"
+
+
+def region_of(lat: float, lon: float, tile_deg: float = 1.0) -> str:
+    """Name of the grid tile holding a point, from its south-west corner: ``n46e008``."""
+    lat0 = math.floor(lat / tile_deg) * tile_deg
+    lon0 = math.floor(((lon + 180.0) % 360.0 - 180.0) / tile_deg) * tile_deg
+    lat0 = round(lat0, 6)
+    lon0 = round(lon0, 6)
+    return _tile_label(lat0, "n", "s", 2) + _tile_label(lon0, "e", "w", 3)
+
+
+def regions_within(lat: float, lon: float, radius_m: float, tile_deg: float = 1.0) -> set[str]:
+    """Every tile that a circle of ``radius_m`` around a point touches (a superset)."""
+    dlat = math.degrees(radius_m / EARTH_RADIUS_M)
+    coslat = max(math.cos(math.radians(min(abs(lat) + dlat, 89.9))), 1e-6)
+    dlon = min(math.degrees(radius_m / (EARTH_RADIUS_M * coslat)), 180.0)
+    out = set()
+    steps_lat = int(math.ceil(2 * dlat / tile_deg)) + 1
+    steps_lon = int(math.ceil(2 * dlon / tile_deg)) + 1
+    for i in range(steps_lat + 1):
+        la = max(-89.999999, min(89.999999, lat - dlat + i * tile_deg))
+        for j in range(steps_lon + 1):
+            lo = lon - dlon + j * tile_deg
+            out.add(region_of(la, min(lo, lon + dlon), tile_deg))
+    return out

@@ -1,0 +1,70 @@
+"""Every zenoh key expression of the system, in one place.
+
+Region and ids are single key chunks, so ``*`` matches exactly one of them.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+_CHUNK = re.compile(r"^[A-Za-z0-9_.:-]{1,96}$")
+
+
+def check_chunk(value: str) -> str:
+    """Refuse ids that would break the key space (``/``, ``*``, ``$``, empty)."""
+    if not _CHUNK.match(value):
+        raise ValueError(f"not a valid key chunk: {value!r}")
+    return value
+
+
+@dataclass(frozen=True)
+class Keys:
+    prefix: str = "dacm"
+
+    def feed(self, station: str = "*") -> str:
+        return f"{self.prefix}/feed/{station}"
+
+    def obs(self, region: str = "*") -> str:
+        return f"{self.prefix}/obs/{region}"
+
+    def telemetry(self, drone: str = "*") -> str:
+        return f"{self.prefix}/telemetry/{drone}"
+
+    def twin(self, region: str = "*") -> str:
+        return f"{self.prefix}/twin/{region}"
+
+    def twin_snapshot(self, region: str = "*") -> str:
+        return f"{self.prefix}/twin/{region}/snapshot"
+
+    def zones(self, region: str = "*", track: str = "*") -> str:
+        return f"{self.prefix}/zones/{region}/{track}"
+
+    def alert(self, region: str = "*", drone: str = "*") -> str:
+        return f"{self.prefix}/alert/{region}/{drone}"
+
+    def cmd(self, drone: str = "*") -> str:
+        return f"{self.prefix}/cmd/{drone}"
+
+    def cmd_ack(self, drone: str = "*") -> str:
+        return f"{self.prefix}/cmd_ack/{drone}"
+
+    def link(self, drone: str = "*") -> str:
+        return f"{self.prefix}/link/{drone}"
+
+    def registry(self, kind: str = "*", ident: str = "*") -> str:
+        return f"{self.prefix}/registry/{kind}/{ident}"
+
+    def registry_all(self) -> str:
+        return f"{self.prefix}/registry/**"
+
+    def alive(self, service: str = "*", instance: str = "*") -> str:
+        return f"{self.prefix}/alive/{service}/{instance}"
+
+    def last_chunk(self, key: str) -> str:
+        return key.rsplit("/", 1)[-1]
+
+    def chunk(self, key: str, index: int) -> str:
+        """The ``index``-th chunk after the prefix (0 is the kind: obs, twin, ...)."""
+        parts = key[len(self.prefix) + 1:].split("/")
+        return parts[index]

@@ -1,0 +1,213 @@
+"""Message schemas of every zenoh payload, and their one encoding.
+
+JSON through msgspec: typed, validated on decode, readable from any language
+and fast (a few microseconds per record). Every message carries the schema
+version ``v`` and its source time ``t`` in epoch seconds (UTC); units are SI
+(metres, m/s) with degrees for lat, lon, heading and track.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, TypeVar
+
+import msgspec
+
+SCHEMA_VERSION = 1
+
+SourceKind = Literal["adsb", "mlat", "ec", "telemetry", "other"]
+Level = Literal["clear", "advisory", "probable", "imminent", "returning"]
+CommandType = Literal["reposition", "resume", "hold"]
+AckResult = Literal[
+    "accepted", "denied", "failed", "timeout", "link_down",
+    "bad_tag", "expired", "replayed", "unsupported",
+]
+
+
+class Message(msgspec.Struct, kw_only=True, omit_defaults=False):
+    v: int = SCHEMA_VERSION
+
+
+class Observation(Message, kw_only=True):
+    """One merged position report of one transponder at one time step."""
+
+    t: float
+    id: str
+    source: SourceKind
+    lat: float
+    lon: float
+    alt_m: float
+    gs_ms: float
+    track_deg: float
+    vs_ms: float = 0.0
+    callsign: str = ""
+    stations: list[str] = []
+    rx_t: float = 0.0
+    """Arrival at ingest; ``rx_t - t`` is the delay D_t."""
+
+
+class ObsBatch(Message, kw_only=True):
+    t: float
+    region: str
+    obs: list[Observation]
+
+
+class Telemetry(Message, kw_only=True):
+    """A registered drone's own position from its autopilot."""
+
+    t: float
+    drone: str
+    lat: float
+    lon: float
+    alt_m: float
+    ve: float
+    vn: float
+    vu: float
+    heading_deg: float = 0.0
+    relative_alt_m: float = 0.0
+    mode: str = ""
+    armed: bool = False
+
+
+class Twin(Message, kw_only=True):
+    """The filtered state of one track, valid at ``t``."""
+
+    t: float
+    id: str
+    lat: float
+    lon: float
+    alt_m: float
+    ve: float
+    vn: float
+    vu: float
+    sigma_h_m: float
+    sigma_v_m: float
+    t_meas: float
+    source: SourceKind
+    region: str
+    callsign: str = ""
+    drone: str | None = None
+    updates: int = 0
+
+
+class TwinBatch(Message, kw_only=True):
+    t: float
+    region: str
+    twins: list[Twin]
+
+
+class Waypoint(msgspec.Struct, kw_only=True):
+    lat: float
+    lon: float
+    alt_m: float
+
+
+class DroneInfo(Message, kw_only=True):
+    """What the services need to know of a registered drone (no secrets)."""
+
+    id: str
+    operator: str
+    transponder: str
+    model: Literal["multirotor", "fixed_wing"] = "multirotor"
+    max_speed_ms: float = 15.0
+    climb_ms: float = 3.0
+    descent_ms: float = 2.0
+    diversion_deg: float = 60.0
+    turn_rate_dps: float = 90.0
+    control: Literal["PC", "FA"] = "FA"
+    mission: Literal["ground", "air"] = "air"
+    t: float = 0.0
+
+
+class FlightInfo(Message, kw_only=True):
+    id: str
+    drone: str
+    operator: str
+    state: Literal["Accepted", "Activated", "Nonconforming", "Contingent", "Ended"] = "Activated"
+    route: list[Waypoint] = []
+    speed_ms: float = 10.0
+    t: float = 0.0
+
+
+class Alert(Message, kw_only=True):
+    """A change of a protected drone's risk state, with its reason."""
+
+    t: float
+    id: str
+    drone: str
+    region: str
+    level: Level
+    previous: Level
+    other: str = ""
+    p_c: float = 0.0
+    distance_m: float = 0.0
+    reason: str = ""
+
+
+class Zone(Message, kw_only=True):
+    t: float
+    drone: str
+    track: str
+    ictd_m: float
+    pctd_m: float
+    risk: Literal["none", "PcRz", "IcRz"]
+    p_c: float
+    distance_m: float
+
+
+class Command(Message, kw_only=True):
+    """A command to one drone, authenticated with an HMAC tag over all other fields."""
+
+    id: str
+    drone: str
+    seq: int
+    t: float
+    expires: float
+    type: CommandType
+    lat: float = 0.0
+    lon: float = 0.0
+    alt_m: float = 0.0
+    speed_ms: float = 0.0
+    waypoint: int = -1
+    """Route index (0-based) to resume at; the autopilot's mission item is ``waypoint + 1``."""
+    reason: str = ""
+    tag: str = ""
+
+
+class CommandAck(Message, kw_only=True):
+    t: float
+    id: str
+    drone: str
+    result: AckResult
+    detail: str = ""
+    attempts: int = 0
+
+
+class LinkState(Message, kw_only=True):
+    t: float
+    drone: str
+    connected: bool
+    heartbeat_age_s: float
+    mode: str = ""
+    armed: bool = False
+    autopilot: str = ""
+
+
+M = TypeVar("M")
+
+_encoder = msgspec.json.Encoder()
+_decoders: dict[type, msgspec.json.Decoder] = {}
+
+
+def encode(message: msgspec.Struct) -> bytes:
+    return _encoder.encode(message)
+
+
+def decode(data: bytes | memoryview, kind: type[M]) -> M:
+    """Decode and validate; raises :class:`msgspec.ValidationError` naming the field."""
+    decoder = _decoders.get(kind)
+    if decoder is None:
+        decoder = _decoders[kind] = msgspec.json.Decoder(kind)
+    return decoder.decode(data)
+
+
+DecodeError = msgspec.DecodeError

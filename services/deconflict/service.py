@@ -1,0 +1,163 @@
+"""``dacm deconflict``: twins and registry in; alerts, zones and signed commands out."""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+import uuid
+
+from prometheus_client import Counter, Histogram
+
+from services.common.auth import drone_key, sign
+from services.common.config import Settings
+from services.common.keys import Keys
+from services.common.logs import log
+from services.common.registry import RegistryView
+from services.common.runtime import instance_id
+from services.common.schemas import (
+    Alert,
+    Command,
+    CommandAck,
+    DecodeError,
+    Twin,
+    TwinBatch,
+    Zone,
+    decode,
+    encode,
+)
+from services.common.session import open_session, to_queue
+from services.deconflict.policy import RISK_NAMES, DroneState, Response, Transition, step
+
+logger = logging.getLogger("dacm.deconflict")
+
+CYCLE = Histogram("dacm_deconflict_cycle_seconds", "Time of one deconfliction cycle",
+                  buckets=(0.001, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0))
+ALERTS = Counter("dacm_deconflict_alerts_total", "Alerts published", ["level"])
+COMMANDS = Counter("dacm_deconflict_commands_total", "Commands published", ["type"])
+ERRORS = Counter("dacm_deconflict_errors_total", "Drone cycles that raised")
+ACKS = Counter("dacm_deconflict_acks_total", "Command results received", ["result"])
+
+
+class Deconflict:
+    def __init__(self, settings: Settings) -> None:
+        if not settings.security.command_secret:
+            raise SystemExit("deconflict: security.command_secret is not set "
+                             "(DACM_SECURITY__COMMAND_SECRET); commands must be authenticated")
+        self.settings = settings
+        self.keys = Keys(settings.zenoh.prefix)
+        self.batches: dict[str, TwinBatch] = {}
+        self.states: dict[str, DroneState] = {}
+        self.inbox: queue.Queue = queue.Queue()
+
+    def handle(self, key: str, payload: bytes) -> None:
+        kind = self.keys.chunk(key, 0)
+        try:
+            if kind == "twin":
+                batch = decode(payload, TwinBatch)
+                self.batches[batch.region] = batch
+            elif kind == "cmd_ack":
+                ack = decode(payload, CommandAck)
+                ACKS.labels(ack.result).inc()
+                log(logger, logging.INFO, "command result", drone=ack.drone, id=ack.id,
+                    result=ack.result, detail=ack.detail)
+        except DecodeError as err:
+            log(logger, logging.WARNING, "malformed message", key=key, error=str(err)[:200])
+
+    def twins(self, now: float) -> list[Twin]:
+        max_age = self.settings.deconflict.twin_max_age_s
+        return [tw for b in self.batches.values() for tw in b.twins if now - tw.t_meas <= max_age]
+
+    def cycle(self, registry: RegistryView, now: float
+              ) -> list[tuple[str, bytes]]:
+        """One pass over every registered drone; returns the (key, payload) puts to make."""
+        cfg = self.settings.deconflict
+        twins = self.twins(now)
+        puts: list[tuple[str, bytes]] = []
+        for drone_id, drone in registry.drones.items():
+            me = next((tw for tw in twins if tw.drone == drone_id), None)
+            if me is None:
+                continue
+            others = [tw for tw in twins if tw.drone != drone_id and tw.id != drone.transponder]
+            state = self.states.get(drone_id, DroneState(since=now))
+            flight = registry.active_flight(drone_id)
+            try:
+                state, transitions, responses = step(state, me, others, drone, flight, cfg, now)
+            except Exception:  # one drone's failure must not leave the others unprotected
+                ERRORS.inc()
+                logger.exception("deconfliction failed for one drone", extra={"fields": {"drone": drone_id}})
+                continue
+            self.states[drone_id] = state
+            for pair in state.pairs:
+                if pair.risk:
+                    zone = Zone(t=now, drone=drone_id, track=pair.other, ictd_m=pair.other_ictd,
+                                pctd_m=pair.other_pctd, risk=RISK_NAMES[pair.risk], p_c=pair.p_c,
+                                distance_m=pair.distance_m)
+                    puts.append((self.keys.zones(me.region, pair.other), encode(zone)))
+            for tr in transitions:
+                puts.append(self._alert(drone_id, me.region, tr, now))
+            for resp in responses:
+                puts.append(self._command(drone_id, resp, now))
+        return puts
+
+    def _alert(self, drone: str, region: str, tr: Transition, now: float) -> tuple[str, bytes]:
+        alert = Alert(t=now, id=uuid.uuid4().hex, drone=drone, region=region, level=tr.level,
+                      previous=tr.previous, other=tr.other, p_c=tr.p_c, distance_m=tr.distance_m,
+                      reason=tr.reason)
+        ALERTS.labels(tr.level).inc()
+        log(logger, logging.INFO, "alert", drone=drone, level=tr.level, previous=tr.previous,
+            other=tr.other, p_c=round(tr.p_c, 3), distance_m=round(tr.distance_m, 1), reason=tr.reason)
+        return self.keys.alert(region, drone), encode(alert)
+
+    def _command(self, drone: str, resp: Response, now: float) -> tuple[str, bytes]:
+        cmd = Command(id=uuid.uuid4().hex, drone=drone, seq=time.time_ns() // 1000, t=now,
+                      expires=now + self.settings.deconflict.command_ttl_s, type=resp.type,
+                      lat=resp.lat, lon=resp.lon, alt_m=resp.alt_m, speed_ms=resp.speed_ms,
+                      waypoint=resp.waypoint, reason=resp.reason)
+        cmd = sign(cmd, drone_key(self.settings.security.command_secret, drone))
+        COMMANDS.labels(resp.type).inc()
+        log(logger, logging.INFO, "command", drone=drone, type=resp.type, id=cmd.id,
+            lat=round(resp.lat, 6), lon=round(resp.lon, 6), alt_m=round(resp.alt_m, 1),
+            waypoint=resp.waypoint, reason=resp.reason)
+        return self.keys.cmd(drone), encode(cmd)
+
+    def run(self, stop: threading.Event) -> None:
+        period = 1.0 / self.settings.deconflict.cycle_hz
+        with open_session(self.settings.zenoh) as session:
+            subs = [session.declare_subscriber(self.keys.twin(), to_queue(self.inbox)),
+                    session.declare_subscriber(self.keys.cmd_ack(), to_queue(self.inbox))]
+            registry = RegistryView(self.keys)
+            registry.start(session)
+            token = session.liveliness().declare_token(self.keys.alive("deconflict", instance_id()))
+            log(logger, logging.INFO, "deconflict running", drones=len(registry.drones))
+            next_cycle = time.time()
+            try:
+                while not stop.is_set():
+                    while True:
+                        timeout = next_cycle - time.time()
+                        if timeout <= 0:
+                            break
+                        try:
+                            key, payload, _ = self.inbox.get(timeout=min(timeout, 0.05))
+                        except queue.Empty:
+                            if stop.is_set():
+                                break
+                            continue
+                        self.handle(key, payload)
+                    registry.poll()
+                    started = time.perf_counter()
+                    now = time.time()
+                    for key, payload in self.cycle(registry, now):
+                        session.put(key, payload)
+                    CYCLE.observe(time.perf_counter() - started)
+                    next_cycle = max(next_cycle + period, time.time())
+            finally:
+                token.undeclare()
+                registry.close()
+                for s in subs:
+                    s.undeclare()
+
+
+def run(settings: Settings, stop: threading.Event) -> None:
+    Deconflict(settings).run(stop)

@@ -1,0 +1,112 @@
+"""Parse the paper's ATOM-GRID station record into an :class:`Observation`.
+
+``time, transponder, receiver, lat, lon, altitude_ft, heading_deg, speed_kt, callsign``
+with an optional tenth field, the vertical rate in ft/min. Feet and knots
+become metres and m/s here, at the edge.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+
+from services.common.geodesy import FPM, FT, KT
+from services.common.schemas import Observation, SourceKind
+
+RECEIVER_KINDS: dict[str, SourceKind] = {
+    "ADB": "adsb", "ADS": "adsb", "ADSB": "adsb",
+    "MLT": "mlat", "MLAT": "mlat",
+    "FLR": "ec", "FLM": "ec", "PAW": "ec", "OGN": "ec", "EC": "ec", "FAN": "ec", "RID": "ec",
+}
+
+_TRANSPONDER = re.compile(r"^[A-Za-z0-9_.:-]{1,24}$")
+_CALLSIGN = re.compile(r"^[A-Za-z0-9 _.-]{0,16}$")
+MAX_LINE = 512
+MIN_ALT_FT = -2_000.0
+MAX_ALT_FT = 100_000.0
+MAX_SPEED_KT = 2_000.0
+
+
+class RecordError(ValueError):
+    """A record that cannot be used; ``reason`` is the metric label it is counted under."""
+
+    def __init__(self, reason: str, detail: str = "") -> None:
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+
+
+def _number(text: str, reason: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise RecordError(reason, f"not a number: {text[:32]!r}") from None
+    if not math.isfinite(value):
+        raise RecordError(reason, "not finite")
+    return value
+
+
+def parse_record(line: str, station: str, rx_t: float) -> Observation:
+    """One record; raises :class:`RecordError` with the reason it is rejected."""
+    if len(line) > MAX_LINE:
+        raise RecordError("too_long")
+    fields = [f.strip() for f in line.split(",")]
+    if len(fields) not in (9, 10):
+        raise RecordError("field_count", str(len(fields)))
+    t = _number(fields[0], "time")
+    if t <= 0:
+        raise RecordError("time", "not positive")
+    ident = fields[1].upper()
+    if not _TRANSPONDER.match(ident):
+        raise RecordError("transponder")
+    receiver = fields[2].upper()
+    if not receiver or len(receiver) > 8 or not receiver.isalnum():
+        raise RecordError("receiver")
+    lat = _number(fields[3], "latitude")
+    if not -90.0 <= lat <= 90.0:
+        raise RecordError("latitude", "out of range")
+    lon = _number(fields[4], "longitude")
+    if not -180.0 <= lon <= 180.0:
+        raise RecordError("longitude", "out of range")
+    alt_ft = _number(fields[5], "altitude")
+    if not MIN_ALT_FT <= alt_ft <= MAX_ALT_FT:
+        raise RecordError("altitude", "out of range")
+    heading = _number(fields[6], "heading")
+    if not 0.0 <= heading <= 360.0:
+        raise RecordError("heading", "out of range")
+    speed = _number(fields[7], "speed")
+    if not 0.0 <= speed <= MAX_SPEED_KT:
+        raise RecordError("speed", "out of range")
+    callsign = fields[8]
+    if not _CALLSIGN.match(callsign):
+        raise RecordError("callsign")
+    vrate = _number(fields[9], "vertical_rate") if len(fields) == 10 and fields[9] else 0.0
+    if abs(vrate) > 50_000:
+        raise RecordError("vertical_rate", "out of range")
+    return Observation(
+        t=t, id=ident, source=RECEIVER_KINDS.get(receiver, "other"),
+        lat=lat, lon=lon, alt_m=alt_ft * FT, gs_ms=speed * KT, track_deg=heading % 360.0,
+        vs_ms=vrate * FPM, callsign=callsign, stations=[station], rx_t=rx_t,
+    )
+
+
+def split_datagram(data: bytes) -> list[str]:
+    """The records of one datagram: newline separated, blank lines skipped.
+
+    Raises :class:`RecordError` ``encoding`` for bytes that are not UTF-8 text.
+    """
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise RecordError("encoding") from None
+    return [line for line in text.replace("\r", "\n").split("\n") if line.strip()]
+
+
+def format_record(t: float, transponder: str, receiver: str, lat: float, lon: float,
+                  alt_ft: float, heading_deg: float, speed_kt: float, callsign: str,
+                  vrate_fpm: float | None = None) -> str:
+    """The inverse of :func:`parse_record`, used by simulated stations."""
+    line = (f"{t:.3f}, {transponder}, {receiver}, {lat:.7f}, {lon:.7f}, {alt_ft:.1f}, "
+            f"{heading_deg % 360.0:.1f}, {speed_kt:.1f}, {callsign}")
+    if vrate_fpm is not None:
+        line += f", {vrate_fpm:.0f}"
+    return line

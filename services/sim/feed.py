@@ -1,0 +1,139 @@
+"""``dacm sim feed``: a simulated station sending ATOM-GRID records over UDP.
+
+Two sources, mixable: scripted intruders (straight flights) and a replay of a
+recorded trajectory file (the format of the shared data: epoch, icao24,
+callsign, lat, lon, alt_ft, gs_kt, track_deg, vrate_fpm), shifted so that its
+first record happens at the replay's start.
+"""
+
+from __future__ import annotations
+
+import csv
+import gzip
+import io
+import logging
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+from services.common.geodesy import FT, KT
+from services.common.logs import log
+from services.ingest.parse import format_record
+from services.sim.intruders import Intruder
+
+logger = logging.getLogger("dacm.sim.feed")
+
+MAX_DATAGRAM = 8000
+BUNDLED_TRAFFIC = "switzerland-2018-08-01-0900-20min.csv.gz"
+
+
+@dataclass(frozen=True)
+class RecordedPoint:
+    t: float
+    icao24: str
+    callsign: str
+    lat: float
+    lon: float
+    alt_ft: float
+    gs_kt: float
+    track_deg: float
+    vrate_fpm: float
+
+
+def open_recording(path: str | None) -> io.TextIOBase:
+    """A recording file, or the extract bundled with the package when ``path`` is None."""
+    if path is None:
+        data = (resources.files("services.sim") / "data" / BUNDLED_TRAFFIC).read_bytes()
+        return io.TextIOWrapper(gzip.GzipFile(fileobj=io.BytesIO(data)), encoding="utf-8")
+    p = Path(path)
+    return gzip.open(p, "rt", encoding="utf-8") if p.suffix == ".gz" else p.open(encoding="utf-8")
+
+
+def read_recording(path: str | None) -> list[RecordedPoint]:
+    """Rows with every field present, sorted by time (rows with gaps are skipped)."""
+    out = []
+    with open_recording(path) as f:
+        for row in csv.DictReader(f):
+            try:
+                out.append(RecordedPoint(float(row["epoch"]), row["icao24"].upper(),
+                                         (row["callsign"] or "").strip(), float(row["lat"]),
+                                         float(row["lon"]), float(row["alt_ft"]), float(row["gs_kt"]),
+                                         float(row["track_deg"]), float(row["vrate_fpm"] or 0)))
+            except (KeyError, ValueError):
+                continue
+    out.sort(key=lambda p: p.t)
+    return out
+
+
+def replay_lines(points: list[RecordedPoint], t_start: float, speedup: float = 1.0
+                 ) -> Iterator[tuple[float, str]]:
+    """(send time, record) of each recorded point, shifted to start at ``t_start``."""
+    if not points:
+        return
+    t0 = points[0].t
+    for p in points:
+        t = t_start + (p.t - t0) / speedup
+        yield t, format_record(t, p.icao24, "ADB", p.lat, p.lon, p.alt_ft, p.track_deg,
+                               p.gs_kt, p.callsign, p.vrate_fpm)
+
+
+def intruder_line(intruder: Intruder, t: float) -> str:
+    lat, lon, alt = intruder.position(t)
+    return format_record(t, intruder.id, intruder.receiver, lat, lon, alt / FT, intruder.track_deg,
+                         intruder.speed_ms / KT, intruder.callsign, intruder.vs_ms / FT * 60.0)
+
+
+def pack(lines: list[str]) -> Iterator[bytes]:
+    """Records into datagrams of at most MAX_DATAGRAM bytes, newline separated."""
+    buf: list[str] = []
+    size = 0
+    for line in lines:
+        if buf and size + len(line) + 1 > MAX_DATAGRAM:
+            yield "\n".join(buf).encode()
+            buf, size = [], 0
+        buf.append(line)
+        size += len(line) + 1
+    if buf:
+        yield "\n".join(buf).encode()
+
+
+def run_feed(target: tuple[str, int], intruders: list[Intruder], recording: list[RecordedPoint],
+             stop: threading.Event, rate_hz: float = 2.0, duration_s: float | None = None,
+             speedup: float = 1.0, t_window: tuple[float, float] | None = None) -> int:
+    """Send until stopped (or ``duration_s``); returns the number of records sent.
+
+    Intruders report only inside ``t_window`` (epoch seconds) when it is given.
+    """
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    start = time.time()
+    replay = replay_lines(recording, start, speedup)
+    pending = next(replay, None)
+    sent = 0
+    period = 1.0 / rate_hz
+    next_tick = start
+    log(logger, logging.INFO, "feed running", target=f"{target[0]}:{target[1]}",
+        intruders=len(intruders), recorded=len(recording))
+    try:
+        while not stop.is_set():
+            now = time.time()
+            if duration_s is not None and now - start >= duration_s:
+                break
+            lines = []
+            if now >= next_tick:
+                if t_window is None or t_window[0] <= now <= t_window[1]:
+                    lines += [intruder_line(i, now) for i in intruders]
+                next_tick += period
+            while pending is not None and pending[0] <= now:
+                lines.append(pending[1])
+                pending = next(replay, None)
+            for datagram in pack(lines):
+                sock.sendto(datagram, target)
+            sent += len(lines)
+            stop.wait(max(0.0, min(next_tick, pending[0] if pending else next_tick) - time.time()))
+    finally:
+        sock.close()
+    return sent
