@@ -78,7 +78,8 @@ class DroneState:
     """The drone's course when the manoeuvre began: every repeat diverts from it, so
     that repeated manoeuvres keep to one side instead of turning the drone in circles."""
     resume_waypoint: int = -1
-    returning_to_start: bool = False
+    return_target: Waypoint | None = None
+    """Where the drone is sent before its mission resumes (start point or rejoin point)."""
     pairs: list[Pair] = field(default_factory=list)
 
 
@@ -125,19 +126,38 @@ def assess(me: Twin, others: list[Twin], cfg: DeconflictConfig, now: float) -> l
                  float(me_pctd), float(o_ictd[i]), float(o_pctd[i])) for i, o in enumerate(sel)]
 
 
+def _route_enu(route: list[Waypoint], lat0: float, lon0: float) -> np.ndarray:
+    return to_enu(np.array([w.lat for w in route]), np.array([w.lon for w in route]),
+                  np.array([w.alt_m for w in route]), lat0, lon0)
+
+
 def nearest_route_index(route: list[Waypoint], lat: float, lon: float) -> int:
     """Index of the end of the route segment nearest to a point: the next point ahead."""
+    return rejoin_point(route, lat, lon)[1]
+
+
+def rejoin_point(route: list[Waypoint], lat: float, lon: float) -> tuple[Waypoint, int]:
+    """The nearest point of the route ahead, and the index of the waypoint after it.
+
+    The point is the projection on the nearest segment moved ahead along the
+    route by the drone's distance from it (a 45 degree rejoin), never past the
+    segment's end.
+    """
     if len(route) < 2:
-        return 0 if route else -1
-    lat0, lon0 = route[0].lat, route[0].lon
-    pts = to_enu(np.array([w.lat for w in route]), np.array([w.lon for w in route]), 0.0, lat0, lon0)[:, :2]
-    p = to_enu(lat, lon, 0.0, lat0, lon0)[:2]
+        return route[0], 0
+    pts = _route_enu(route, lat, lon)
     a, b = pts[:-1], pts[1:]
     ab = b - a
-    frac = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-9), 0, 1)
-    dist = np.linalg.norm(a + ab * frac[:, None] - p, axis=1)
+    length2 = np.maximum(np.einsum("ij,ij->i", ab[:, :2], ab[:, :2]), 1e-9)
+    frac = np.clip(np.einsum("ij,ij->i", -a[:, :2], ab[:, :2]) / length2, 0, 1)
+    foot = a + ab * frac[:, None]
+    dist = np.linalg.norm(foot[:, :2], axis=1)
     seg = int(np.argmin(dist))
-    return seg + 1
+    length = math.sqrt(length2[seg])
+    frac_ahead = min(1.0, frac[seg] + dist[seg] / length)
+    point = a[seg] + ab[seg] * frac_ahead
+    plat, plon, palt = from_enu(point, lat, lon, 0.0)
+    return Waypoint(lat=float(plat), lon=float(plon), alt_m=float(palt)), seg + 1
 
 
 def _heading(tw: Twin) -> float:
@@ -207,17 +227,15 @@ def step(state: DroneState, me: Twin, others: list[Twin], drone: DroneInfo,
             else:
                 go("clear", "PcRz over")
     elif state.level == "returning":
-        if state.returning_to_start and state.manoeuvre_start is not None:
-            start = state.manoeuvre_start
-            if haversine_m(me_kin.lat, me_kin.lon, start.lat, start.lon) <= cfg.arrive_tolerance_m:
-                responses.append(Response("resume", waypoint=state.resume_waypoint,
-                                          reason="back at manoeuvre start"))
-                state.returning_to_start = False
-                _end_manoeuvre(state)
-                go("clear", "back at manoeuvre start, route resumed", None)
-        else:
+        tgt = state.return_target
+        if tgt is None or (
+            haversine_m(me_kin.lat, me_kin.lon, tgt.lat, tgt.lon) <= cfg.arrive_tolerance_m
+            and abs(me_kin.alt_m - tgt.alt_m) <= cfg.arrive_tolerance_m
+        ):
+            responses.append(Response("resume", waypoint=state.resume_waypoint,
+                                      reason="back on the route: mission resumed"))
             _end_manoeuvre(state)
-            go("clear", "route resumed", None)
+            go("clear", "back on the route, mission resumed", None)
     elif probable and state.level == "clear":
         go("probable", f"PcRz with {worst.other}" if worst else "PcRz")
     return state, transitions, responses
@@ -225,6 +243,7 @@ def step(state: DroneState, me: Twin, others: list[Twin], drone: DroneInfo,
 
 def _end_manoeuvre(state: DroneState) -> None:
     state.manoeuvre_start = None
+    state.return_target = None
     state.reference_heading = None
     state.resume_waypoint = -1
 
@@ -243,17 +262,19 @@ def _start_return(state: DroneState, drone: DroneInfo, flight: FlightInfo | None
         go("clear", "risk over, holding (no route)", None)
         return
     if drone.mission == "ground" and state.manoeuvre_start is not None:
-        start = state.manoeuvre_start
-        responses.append(Response("reposition", start.lat, start.lon, start.alt_m, drone.max_speed_ms,
-                                  reason="risk over: back to the manoeuvre start"))
-        state.returning_to_start = True
-        go("returning", "risk over, returning to the manoeuvre start", None)
-        return
-    # Air-based: the nearest route point ahead, never one already passed before the manoeuvre.
-    index = max(nearest_route_index(flight.route, here.lat, here.lon), state.resume_waypoint)
-    responses.append(Response("resume", waypoint=index, reason="risk over: resume route ahead"))
-    state.returning_to_start = False
-    go("returning", f"risk over, resuming route at waypoint {index}", None)
+        target = state.manoeuvre_start
+        why = "the manoeuvre start"
+    else:
+        # Air-based: the nearest route point ahead, never behind the waypoint it was flying to.
+        target, index = rejoin_point(flight.route, here.lat, here.lon)
+        if index < state.resume_waypoint:
+            target, index = flight.route[state.resume_waypoint], state.resume_waypoint
+        state.resume_waypoint = index
+        why = f"the route ahead (before waypoint {index})"
+    responses.append(Response("reposition", target.lat, target.lon, target.alt_m,
+                              drone.max_speed_ms, reason=f"risk over: back to {why}"))
+    state.return_target = target
+    go("returning", f"risk over, returning to {why}", None)
 
 
 __all__ = ["DroneState", "Pair", "Response", "Transition", "assess", "step", "RISK_NAMES"]

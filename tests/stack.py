@@ -1,0 +1,113 @@
+"""Real processes for tests: a zenoh router and the services, on ephemeral ports."""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import zenoh
+
+from services.common.config import ZenohConfig
+from services.common.session import open_session, to_queue
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Stack:
+    """Starts ``dacm`` subcommands as separate processes; stops them all at the end."""
+
+    def __init__(self, workdir: Path, secret: str = "test-secret-0123456789") -> None:
+        self.workdir = workdir
+        self.router_port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.router_port}"
+        self.udp_port = free_port(socket.SOCK_DGRAM)
+        self.api_port = free_port()
+        self.db = workdir / "dacm.sqlite3"
+        self.secret = secret
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.env = dict(os.environ)
+        self.env.update({
+            "DACM_ZENOH__CONNECT": json.dumps([self.endpoint]),
+            "DACM_ROUTER__LISTEN": json.dumps([self.endpoint]),
+            "DACM_SECURITY__COMMAND_SECRET": secret,
+            "DACM_INGEST__UDP_PORT": str(self.udp_port),
+            "DACM_API__PORT": str(self.api_port),
+            "DACM_API__DB_PATH": str(self.db),
+            "PYTHONUNBUFFERED": "1",
+        })
+        self.sessions: list[zenoh.Session] = []
+
+    def start(self, name: str, *args: str, env: dict[str, str] | None = None) -> subprocess.Popen:
+        log = open(self.workdir / f"{name}.log", "w")  # noqa: SIM115 - closed with the process
+        proc = subprocess.Popen([sys.executable, "-m", "services.cli", *args], cwd=ROOT,
+                                env={**self.env, **(env or {})}, stdout=log,
+                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        self.procs[name] = proc
+        return proc
+
+    def run(self, *args: str) -> str:
+        out = subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=ROOT, env=self.env,
+                             capture_output=True, text=True, timeout=60, check=True)
+        return out.stdout
+
+    def log(self, name: str) -> str:
+        return (self.workdir / f"{name}.log").read_text()
+
+    def session(self) -> zenoh.Session:
+        s = open_session(ZenohConfig(connect=[self.endpoint]))
+        self.sessions.append(s)
+        return s
+
+    def subscribe(self, session: zenoh.Session, key: str) -> tuple[queue.Queue, object]:
+        q: queue.Queue = queue.Queue()
+        return q, session.declare_subscriber(key, to_queue(q))
+
+    def wait_api(self, timeout_s: float = 30.0) -> None:
+        deadline = time.time() + timeout_s
+        while time.time() < deadline:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{self.api_port}/v1/health", timeout=1):
+                    return
+            except OSError:
+                time.sleep(0.2)
+        raise TimeoutError("api did not come up:\n" + self.log("api"))
+
+    def stop(self, name: str, sig: int = signal.SIGTERM, timeout_s: float = 10.0) -> int:
+        proc = self.procs.pop(name)
+        if proc.poll() is None:
+            proc.send_signal(sig)
+            try:
+                proc.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+                raise AssertionError(f"{name} did not stop on {sig}") from None
+        return proc.returncode
+
+    def close(self) -> None:
+        for s in self.sessions:
+            s.close()
+        for name in [n for n in self.procs if n != "router"] + (["router"] if "router" in self.procs else []):
+            proc = self.procs[name]
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+                try:
+                    proc.wait(timeout=8)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+        self.procs.clear()

@@ -1,0 +1,139 @@
+"""End to end over real processes: REST registration, UDP station records, zenoh,
+MAVLink over UDP. A head-on intruder is avoided only when deconflict runs."""
+
+from __future__ import annotations
+
+import json
+import math
+import queue
+import time
+
+import httpx
+import pytest
+
+from services.common.geodesy import haversine_m
+from services.common.keys import Keys
+from services.common.schemas import Alert, Command, CommandAck, LinkState, Telemetry, decode
+from services.sim.scenario import head_on, route_arg
+from tests.stack import Stack, free_port
+
+EMERGENCY_M = 15.0  # the default deconflict.emergency_distance_m
+ENCOUNTER_S = 28.0
+TAKEOFF_DELAY_S = 8.0
+
+
+def drain(q: queue.Queue) -> list[tuple[str, bytes]]:
+    out = []
+    while True:
+        try:
+            key, payload, _ = q.get_nowait()
+        except queue.Empty:
+            return out
+        out.append((key, payload))
+
+
+def fly_encounter(stack: Stack, with_deconflict: bool) -> dict:
+    keys = Keys()
+    stack.start("router", "router")
+    stack.start("ingest", "ingest")
+    stack.start("tracker", "tracker")
+    if with_deconflict:
+        stack.start("deconflict", "deconflict")
+    stack.start("api", "api")
+    stack.wait_api()
+    api_key = json.loads(stack.run("admin", "create-operator", "e2e-operator"))["api_key"]
+    http = httpx.Client(base_url=f"http://127.0.0.1:{stack.api_port}",
+                        headers={"Authorization": f"Bearer {api_key}"}, timeout=10)
+
+    t0 = time.time() + TAKEOFF_DELAY_S
+    sc = head_on(t0, encounter_s=ENCOUNTER_S)
+    drone = "e2e-drone"
+    r = http.post("/v1/drones", json={"id": drone, "transponder": "EC0001", "mission": "air",
+                                       "control": "FA", "max_speed_ms": 15, "climb_ms": 3,
+                                       "descent_ms": 2, "diversion_deg": 60})
+    assert r.status_code == 201, r.text
+    r = http.post("/v1/flights", json={
+        "drone_id": drone, "speed_ms": sc.cruise_ms, "state": "Activated",
+        "route": [{"lat": a, "lon": b, "alt_m": c} for a, b, c in sc.route]})
+    assert r.status_code == 201, r.text
+
+    session = stack.session()
+    subs = {name: stack.subscribe(session, key) for name, key in {
+        "alert": keys.alert("*", drone), "cmd": keys.cmd(drone), "ack": keys.cmd_ack(drone),
+        "tel": keys.telemetry(drone), "link": keys.link(drone)}.items()}
+
+    mav_port = free_port(__import__("socket").SOCK_DGRAM)
+    lat, lon, alt = sc.start
+    stack.start("vehicle", "sim", "vehicle", "--mavlink", f"udpin:127.0.0.1:{mav_port}",
+                "--lat", str(lat), "--lon", str(lon), "--alt", str(alt),
+                "--route", route_arg(sc.route), "--speed", str(sc.cruise_ms),
+                "--feed", f"127.0.0.1:{stack.udp_port}", "--transponder", "EC0001",
+                "--start-at", str(t0))
+    stack.start("link", "link", "--drone", drone, "--mavlink", f"udpout:127.0.0.1:{mav_port}")
+    stack.start("feed", "sim", "feed", "--ingest", f"127.0.0.1:{stack.udp_port}",
+                "--intruder", sc.intruder.spec(), "--rate", "2")
+
+    telemetry: list[Telemetry] = []
+    events: dict[str, list] = {"alert": [], "cmd": [], "ack": [], "link": []}
+    kinds = {"alert": Alert, "cmd": Command, "ack": CommandAck, "link": LinkState}
+    end = sc.t_cpa + 30.0
+    while time.time() < end:
+        time.sleep(0.2)
+        for _key, payload in drain(subs["tel"][0]):
+            telemetry.append(decode(payload, Telemetry))
+        for name, kind in kinds.items():
+            events[name] += [decode(p, kind) for _k, p in drain(subs[name][0])]
+    for _q, sub in subs.values():
+        sub.undeclare()
+    for name in list(stack.procs):
+        assert stack.procs[name].poll() is None, f"{name} died:\n{stack.log(name)}"
+
+    def separation(tel: Telemetry) -> float:
+        ilat, ilon, ialt = sc.intruder.position(tel.t)
+        return math.hypot(float(haversine_m(tel.lat, tel.lon, ilat, ilon)), tel.alt_m - ialt)
+
+    flying = [t for t in telemetry if t0 < t.t]
+    assert len(flying) > 100, f"too little telemetry: {len(flying)}"
+    return {"scenario": sc, "telemetry": flying, "min_sep": min(separation(t) for t in flying),
+            **events}
+
+
+@pytest.mark.timeout(180)
+def test_head_on_is_avoided_and_drone_returns_to_route(stack: Stack) -> None:
+    out = fly_encounter(stack, with_deconflict=True)
+    sc = out["scenario"]
+    levels = [a.level for a in out["alert"]]
+    assert "imminent" in levels, levels
+    imminent = next(a for a in out["alert"] if a.level == "imminent")
+    assert imminent.other == sc.intruder.id and imminent.p_c > 0.5
+    repositions = [c for c in out["cmd"] if c.type == "reposition"]
+    assert repositions, "no avoidance command"
+    accepted = {a.id for a in out["ack"] if a.result == "accepted"}
+    assert repositions[0].id in accepted, out["ack"]
+    # The vehicle executed it: it left its straight eastbound track, in GUIDED.
+    guided = [t for t in out["telemetry"] if t.mode == "GUIDED"]
+    assert guided, "vehicle never flew GUIDED"
+    assert out["min_sep"] > EMERGENCY_M, f"closest approach {out['min_sep']:.1f} m"
+    # And went back to its route: a resume accepted, AUTO again, and on to the last waypoint.
+    resumes = [c for c in out["cmd"] if c.type == "resume"]
+    assert resumes and resumes[-1].id in accepted, out["cmd"]
+    after = [t for t in out["telemetry"] if t.t > resumes[-1].t + 1.0]
+    assert after and all(t.mode == "AUTO" for t in after[-10:])
+    # Back on the route line (the route runs due east), flying along it towards its end.
+    (a_lat, a_lon, a_alt), (b_lat, b_lon, _) = sc.route
+    last = out["telemetry"][-1]
+    cross_track = float(haversine_m(last.lat, a_lon, a_lat, a_lon))
+    assert cross_track < 3.0 and abs(last.alt_m - a_alt) < 3.0, (cross_track, last)
+    assert abs(last.heading_deg - 90.0) < 10.0 and math.hypot(last.ve, last.vn) > 5.0, last
+    assert float(haversine_m(last.lat, last.lon, b_lat, b_lon)) < float(
+        haversine_m(sc.intruder.lat, sc.intruder.lon, b_lat, b_lon))
+    print(f"closest approach with deconflict: {out['min_sep']:.1f} m")
+    assert any(s.connected for s in out["link"])
+
+
+@pytest.mark.timeout(180)
+def test_without_deconflict_the_same_encounter_comes_closer(stack: Stack) -> None:
+    out = fly_encounter(stack, with_deconflict=False)
+    assert not out["cmd"] and not out["alert"]
+    assert out["min_sep"] < EMERGENCY_M, f"closest approach {out['min_sep']:.1f} m"
+    print(f"closest approach without deconflict: {out['min_sep']:.1f} m")
