@@ -118,12 +118,9 @@ def regions_within(lat: float, lon: float, radius_m: float, tile_deg: float = 1.
     dlat = math.degrees(radius_m / EARTH_RADIUS_M)
     coslat = max(math.cos(math.radians(min(abs(lat) + dlat, 89.9))), 1e-6)
     dlon = min(math.degrees(radius_m / (EARTH_RADIUS_M * coslat)), 180.0)
-    out = set()
-    steps_lat = int(math.ceil(2 * dlat / tile_deg)) + 1
-    steps_lon = int(math.ceil(2 * dlon / tile_deg)) + 1
-    for i in range(steps_lat + 1):
-        la = max(-89.999999, min(89.999999, lat - dlat + i * tile_deg))
-        for j in range(steps_lon + 1):
-            lo = lon - dlon + j * tile_deg
-            out.add(region_of(la, min(lo, lon + dlon), tile_deg))
-    return out
+    lat_lo = math.floor(max(lat - dlat, -90.0) / tile_deg)
+    lat_hi = math.floor(min(lat + dlat, 89.999999) / tile_deg)
+    lon_lo = math.floor((lon - dlon) / tile_deg)
+    lon_hi = math.floor((lon + dlon) / tile_deg)
+    return {region_of(i * tile_deg, j * tile_deg, tile_deg)
+            for i in range(lat_lo, lat_hi + 1) for j in range(lon_lo, lon_hi + 1)}

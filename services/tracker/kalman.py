@@ -4,6 +4,10 @@ State ``[e, ve, n, vn, u, vu]`` (ordered by dimension, as filterpy's
 ``Q_discrete_white_noise(..., order_by_dim=True)`` expects); the measurement
 is position and velocity ``[e, n, u, ve, vn, vu]``. ``R`` comes from the
 source's EC error times the dilution of precision (ALGORITHM.md section 2).
+
+Plain numpy on purpose: filterpy's ``KalmanFilter`` is the reference model
+and the tests' oracle (equal to 1e-9), and these same formulas are what a
+batched form over many twins vectorises.
 """
 
 from __future__ import annotations
@@ -12,12 +16,12 @@ from dataclasses import dataclass
 
 import numpy as np
 from filterpy.common import Q_discrete_white_noise
-from filterpy.kalman import KalmanFilter
 
 # Rows of the state picked by each measurement component.
 H = np.zeros((6, 6))
 for _row, _col in enumerate((0, 2, 4, 1, 3, 5)):
     H[_row, _col] = 1.0
+_I6 = np.eye(6)
 
 
 @dataclass(frozen=True)
@@ -35,8 +39,7 @@ class Noise:
 
 
 def transition(dt: float) -> np.ndarray:
-    block = np.array([[1.0, dt], [0.0, 1.0]])
-    return np.kron(np.eye(3), block)
+    return np.kron(np.eye(3), np.array([[1.0, dt], [0.0, 1.0]]))
 
 
 def process_noise(dt: float, accel_ms2: float) -> np.ndarray:
@@ -44,29 +47,34 @@ def process_noise(dt: float, accel_ms2: float) -> np.ndarray:
                                   order_by_dim=True)
 
 
-def new_filter(z: np.ndarray, noise: Noise) -> KalmanFilter:
-    """Initial state from the first measurement: ``x = H^-1 z``, ``P = H^-1 R H^-T``."""
-    kf = KalmanFilter(dim_x=6, dim_z=6)
-    kf.H = H.copy()
-    R = noise.R()
-    kf.x = H.T @ np.asarray(z, dtype=float)
-    kf.P = H.T @ R @ H
-    kf.R = R
-    return kf
+def initial(z: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: N803
+    """From the first measurement: ``x = H^-1 z``, ``P = H^-1 R H^-T`` (H is a permutation)."""
+    return H.T @ np.asarray(z, dtype=float), H.T @ R @ H
 
 
-def predict_update(kf: KalmanFilter, z: np.ndarray, dt: float, noise: Noise) -> None:
-    """Advance by ``dt`` seconds, then fuse the measurement ``z``."""
-    if dt > 0:
-        kf.F = transition(dt)
-        kf.Q = process_noise(dt, noise.accel_ms2)
-        kf.predict()
-    kf.update(np.asarray(z, dtype=float), R=noise.R())
-
-
-def predicted(kf: KalmanFilter, dt: float, accel_ms2: float) -> tuple[np.ndarray, np.ndarray]:
-    """State and covariance ``dt`` ahead, leaving the filter untouched."""
+def predict(x: np.ndarray, P: np.ndarray, dt: float, accel_ms2: float  # noqa: N803
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """State and covariance ``dt`` seconds later."""
     if dt <= 0:
-        return kf.x.copy(), kf.P.copy()
+        return x.copy(), P.copy()
     F = transition(dt)
-    return F @ kf.x, F @ kf.P @ F.T + process_noise(dt, accel_ms2)
+    return F @ x, F @ P @ F.T + process_noise(dt, accel_ms2)
+
+
+def update(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray  # noqa: N803
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """Fuse a measurement (Joseph form of the covariance, as filterpy does)."""
+    y = np.asarray(z, dtype=float) - H @ x
+    PHT = P @ H.T
+    S = H @ PHT + R
+    K = PHT @ np.linalg.inv(S)
+    x = x + K @ y
+    I_KH = _I6 - K @ H
+    return x, I_KH @ P @ I_KH.T + K @ R @ K.T
+
+
+def predict_update(x: np.ndarray, P: np.ndarray, z: np.ndarray, dt: float, noise: Noise  # noqa: N803
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Advance by ``dt`` seconds, then fuse the measurement ``z``."""
+    x, P = predict(x, P, dt, noise.accel_ms2)
+    return update(x, P, z, noise.R())

@@ -6,12 +6,11 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 
 from services.common.config import TrackerConfig
 from services.common.geodesy import from_enu, region_of, to_enu, velocity_enu
 from services.common.schemas import Observation, Telemetry, Twin
-from services.tracker.kalman import Noise, new_filter, predict_update, predicted
+from services.tracker.kalman import Noise, initial, predict, predict_update
 
 RECENTRE_M = 20_000.0
 """Past this distance from its frame origin a twin's frame is moved under it."""
@@ -37,7 +36,8 @@ def noise_table(cfg: TrackerConfig) -> dict[str, Noise]:
 @dataclass
 class TwinState:
     id: str
-    kf: KalmanFilter
+    x: np.ndarray
+    P: np.ndarray
     origin: tuple[float, float, float]
     t: float
     source: str
@@ -78,7 +78,8 @@ class TwinTable:
         if twin is None:
             origin = (lat, lon, alt)
             z = np.concatenate([[0.0, 0.0, 0.0], vel])
-            twin = TwinState(ident, new_filter(z, noise), origin, t, source, callsign,
+            x, P = initial(z, noise.R())
+            twin = TwinState(ident, x, P, origin, t, source, callsign,
                              self.drone_of_transponder.get(ident))
             self.twins[ident] = twin
             return True
@@ -88,7 +89,7 @@ class TwinTable:
         if math.hypot(pos[0], pos[1]) > RECENTRE_M:
             self._recentre(twin)
             pos = to_enu(lat, lon, alt, *twin.origin)
-        predict_update(twin.kf, np.concatenate([pos, vel]), t - twin.t, noise)
+        twin.x, twin.P = predict_update(twin.x, twin.P, np.concatenate([pos, vel]), t - twin.t, noise)
         twin.t = t
         twin.updates += 1
         twin.source = source if source == "telemetry" or twin.source != "telemetry" else twin.source
@@ -97,10 +98,10 @@ class TwinTable:
         return True
 
     def _recentre(self, twin: TwinState) -> None:
-        x = twin.kf.x
+        x = twin.x
         lat, lon, alt = from_enu(np.array([x[0], x[2], x[4]]), *twin.origin)
         twin.origin = (float(lat), float(lon), float(alt))
-        twin.kf.x = np.array([0.0, x[1], 0.0, x[3], 0.0, x[5]])
+        twin.x = np.array([0.0, x[1], 0.0, x[3], 0.0, x[5]])
 
     def observe(self, obs: Observation) -> bool:
         """Fuse a grid observation; False when it is older than the twin."""
@@ -124,7 +125,7 @@ class TwinTable:
 
     def twin_at(self, twin: TwinState, now: float) -> Twin:
         """The twin predicted to ``now`` (delay compensation for consumers)."""
-        x, P = predicted(twin.kf, now - twin.t, self.noise[twin.source].accel_ms2)
+        x, P = predict(twin.x, twin.P, now - twin.t, self.noise[twin.source].accel_ms2)
         lat, lon, alt = from_enu(np.array([x[0], x[2], x[4]]), *twin.origin)
         lat, lon, alt = float(lat), float(lon), float(alt)
         return Twin(

@@ -1,0 +1,145 @@
+"""The protected drone's state machine: alerts, manoeuvres, waiting and return."""
+
+from __future__ import annotations
+
+import pytest
+
+from services.common.config import DeconflictConfig
+from services.common.geodesy import destination, haversine_m
+from services.common.schemas import DroneInfo, FlightInfo, Twin, Waypoint
+from services.deconflict.policy import DroneState, assess, rejoin_point, step
+
+CFG = DeconflictConfig(response_time_s=0.0, clear_hold_s=1.0)
+ROUTE = [Waypoint(lat=47.4, lon=8.5, alt_m=600.0),
+         Waypoint(lat=47.4, lon=float(destination(47.4, 8.5, 90, 2000)[1]), alt_m=600.0)]
+
+
+def twin(ident: str, lat: float, lon: float, ve: float, t: float = 0.0, alt: float = 600.0,
+         drone: str | None = None, sigma: float = 0.0) -> Twin:
+    return Twin(t=t, id=ident, lat=lat, lon=lon, alt_m=alt, ve=ve, vn=0.0, vu=0.0, sigma_h_m=sigma,
+                sigma_v_m=sigma, t_meas=t, source="adsb", region="n47e008", drone=drone)
+
+
+def drone(**kw) -> DroneInfo:
+    return DroneInfo(**{"id": "d1", "operator": "op", "transponder": "EC1", **kw})
+
+
+FLIGHT = FlightInfo(id="f1", drone="d1", operator="op", route=ROUTE)
+
+
+def at(distance_east: float) -> tuple[float, float]:
+    lat, lon = destination(47.4, 8.5, 90.0, distance_east)
+    return float(lat), float(lon)
+
+
+def test_assess_bands_with_uncertainty_growth_and_moi() -> None:
+    me = twin("EC1", *at(0), ve=10.0, drone="d1")  # ICTD 25, PCTD 50
+    near = twin("X", *at(60), ve=-20.0)  # ICTD 50: sum 75 -> IcRz
+    mid = twin("Y", *at(120), ve=-20.0)  # PCTD sum 150 -> PcRz
+    far = twin("Z", *at(5000), ve=-20.0)
+    out_of_moi = twin("W", *at(40_000), ve=-20.0)
+    pairs = {p.other: p for p in assess(me, [near, mid, far, out_of_moi], CFG, 0.0)}
+    assert pairs["X"].risk == 2 and pairs["X"].p_c > 0.5
+    assert pairs["Y"].risk == 1 and 0 < pairs["Y"].p_c < 0.5
+    assert pairs["Z"].risk == 0 and "W" not in pairs
+    grown = assess(me, [twin("Y", *at(160), ve=-20.0, sigma=10.0)], CFG, 0.0)[0]
+    assert grown.risk == 1  # 160 m is outside 150 m, but inside once grown by 2*(0+10) m
+
+
+def test_lookahead_raises_risk_before_the_zones_meet() -> None:
+    me = twin("EC1", *at(0), ve=10.0, drone="d1")
+    other = twin("X", *at(200), ve=-20.0)
+    assert assess(me, [other], CFG, 0.0)[0].risk == 0
+    # Closing at 30 m/s: 2 s ahead they are 140 m apart (PcRz), 5 s ahead 50 m (IcRz).
+    assert assess(me, [other], DeconflictConfig(response_time_s=2.0), 0.0)[0].risk == 1
+    assert assess(me, [other], DeconflictConfig(response_time_s=5.0), 0.0)[0].risk == 2
+
+
+def run_encounter(info: DroneInfo, flight: FlightInfo | None):
+    """A head-on pass: the intruder approaches, passes and leaves."""
+    state = DroneState()
+    log = []
+    for k in range(0, 200):
+        t = k * 0.2
+        me = twin("EC1", *at(10.0 * t), ve=10.0, t=t, drone="d1")
+        other = twin("X", *at(600 - 20.0 * t), ve=-20.0, t=t, alt=610.0)
+        state, transitions, responses = step(state, me, [other], info, flight, CFG, t)
+        log += [(t, "alert", tr) for tr in transitions] + [(t, "cmd", r) for r in responses]
+        if state.level == "returning" and state.return_target is not None:
+            # the drone reaches its return target
+            break
+    return state, log
+
+
+def test_fa_air_mission_full_cycle() -> None:
+    state, log = run_encounter(drone(mission="air", control="FA"), FLIGHT)
+    levels = [e.level for _t, kind, e in log if kind == "alert"]
+    assert levels[:3] == ["probable", "imminent", "probable"]
+    assert levels[-1] == "returning"
+    repos = [e for _t, kind, e in log if kind == "cmd" and e.type == "reposition"]
+    assert len(repos) >= 2, "manoeuvre repeated while IcRz lasts"
+    assert all(r.alt_m < 600.0 for r in repos[:-1])  # below the intruder at 610 m -> descend
+    # The return goes to the nearest route point ahead, on the route line.
+    back = repos[-1]
+    assert "route ahead" in back.reason
+    assert abs(back.lat - 47.4) < 1e-6 and back.alt_m == pytest.approx(600.0)
+
+
+def test_returning_resumes_the_mission_on_arrival() -> None:
+    info = drone(mission="air")
+    state, _ = run_encounter(info, FLIGHT)
+    tgt = state.return_target
+    me = twin("EC1", tgt.lat, tgt.lon, ve=10.0, t=100.0, alt=tgt.alt_m, drone="d1")
+    state, transitions, responses = step(state, me, [], info, FLIGHT, CFG, 100.0)
+    assert [r.type for r in responses] == ["resume"] and responses[0].waypoint == 1
+    assert transitions[-1].level == "clear" and state.manoeuvre_start is None
+
+
+def test_ground_mission_returns_to_the_manoeuvre_start() -> None:
+    state, log = run_encounter(drone(mission="ground"), FLIGHT)
+    back = [e for _t, kind, e in log if kind == "cmd"][-1]
+    assert back.type == "reposition" and "manoeuvre start" in back.reason
+    start = state.manoeuvre_start
+    assert (back.lat, back.lon) == (start.lat, start.lon)
+
+
+def test_pilot_controlled_drone_gets_control_back() -> None:
+    _state, log = run_encounter(drone(control="PC"), FLIGHT)
+    cmds = [e for _t, kind, e in log if kind == "cmd"]
+    assert cmds[-1].type == "hold" and "pilot" in cmds[-1].reason
+    assert any(e.type == "reposition" for e in cmds)  # IcRz: autonomous manoeuvre
+
+
+def test_no_route_means_hold_after_the_risk() -> None:
+    _state, log = run_encounter(drone(), None)
+    assert [e for _t, kind, e in log if kind == "cmd"][-1].type == "hold"
+
+
+def test_probable_only_is_an_alert_without_command_and_clears_with_hysteresis() -> None:
+    info = drone()
+    state = DroneState()
+    me = twin("EC1", *at(0), ve=10.0, drone="d1")
+    other = twin("X", *at(120), ve=-20.0)
+    state, tr, resp = step(state, me, [other], info, FLIGHT, CFG, 0.0)
+    assert [t.level for t in tr] == ["probable"] and not resp
+    gone = twin("X", *at(5000), ve=-20.0)
+    state, tr, _ = step(state, me, [gone], info, FLIGHT, CFG, 0.5)
+    assert not tr, "hysteresis: no flapping back to clear at once"
+    state, tr, resp = step(state, me, [gone], info, FLIGHT, CFG, 1.6)
+    assert [t.level for t in tr] == ["clear"] and not resp
+
+
+def test_repeated_manoeuvres_keep_to_one_side() -> None:
+    _state, log = run_encounter(drone(mission="air"), FLIGHT)
+    repos = [e for _t, kind, e in log if kind == "cmd" and e.type == "reposition"][:-1]
+    assert all(r.lat < 47.4 for r in repos)  # heading 90 + 60 = 150: always south of the track
+
+
+def test_rejoin_point_is_ahead_on_the_route() -> None:
+    lat, lon = destination(47.4, 8.5, 90.0, 500.0)
+    off_lat, off_lon = destination(lat, lon, 180.0, 50.0)
+    point, index = rejoin_point(ROUTE, float(off_lat), float(off_lon))
+    assert index == 1
+    assert abs(point.lat - 47.4) < 1e-6
+    ahead = float(haversine_m(47.4, 8.5, point.lat, point.lon))
+    assert ahead == pytest.approx(550.0, abs=1.0)
