@@ -9,7 +9,15 @@ from filterpy.kalman import KalmanFilter
 from services.common.config import TrackerConfig
 from services.common.geodesy import destination, haversine_m
 from services.common.schemas import Observation
-from services.tracker.kalman import H, Noise, initial, predict, predict_update, process_noise, transition
+from services.tracker.kalman import (
+    H,
+    Noise,
+    initial,
+    predict,
+    predict_update,
+    process_noise,
+    transition,
+)
 from services.tracker.twins import TwinTable
 
 NOISE = Noise(sigma_h_m=15.0, sigma_v_m=22.5, sigma_vel_ms=2.0, accel_ms2=3.0)

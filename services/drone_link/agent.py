@@ -47,6 +47,9 @@ class InFlight:
     steps: list[Step]
     index: int = 0
     attempts: int = 0
+    """Sends of the current step (its confirmation field counts them)."""
+    sends: int = 0
+    """Sends of all steps, reported with the result."""
     sent_at: float = 0.0
 
 
@@ -164,12 +167,13 @@ class LinkAgent:
             conn.mav.command_long_send(self.target_system, self.target_component, step.command,
                                        confirmation, *p)
         fl.attempts += 1
+        fl.sends += 1
         fl.sent_at = now
 
     def finish(self, session, result: str, detail: str, now: float) -> None:
         fl = self.inflight
         self.inflight = None
-        self.publish_ack(session, fl.cmd, result, detail, fl.attempts, now)
+        self.publish_ack(session, fl.cmd, result, detail, fl.sends, now)
 
     def publish_ack(self, session, cmd: Command, result: str, detail: str, attempts: int,
                     now: float) -> None:
