@@ -85,6 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--duration", type=float, help="stop after this many seconds")
     u.add_argument("--metrics-base", type=int, default=9100,
                    help="service i serves /metrics on base+i (0: none)")
+    u.add_argument("--mavlink-base", type=int, default=14561,
+                   help="demo: simulated vehicle i listens for MAVLink on UDP base+i")
 
     ad = sub.add_parser("admin", parents=[common], help="operators and keys").add_subparsers(
         dest="admin_command", required=True)

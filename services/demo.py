@@ -18,15 +18,15 @@ ENCOUNTER_S = 45.0
 
 
 def start_demo(sup: Supervisor, settings: Settings, env: dict[str, str], api_url: str,
-               common: list[str]) -> None:
+               common: list[str], mavlink_base: int = 14561) -> None:
     _op, key = Store(settings.api.db_path).create_operator(f"demo-{int(time.time())}")
     t0 = time.time() + 8.0  # let the links connect before the drones take off
     ingest = f"{settings.ingest.udp_host}:{settings.ingest.udp_port}"
     drones = []
     scenario = head_on(t0, encounter_s=ENCOUNTER_S)
-    drones.append(("demo-1", "DEMO01", scenario.route, scenario.cruise_ms, 14561))
+    drones.append(("demo-1", "DEMO01", scenario.route, scenario.cruise_ms, mavlink_base))
     far = head_on(t0, lat=47.42, lon=8.52, encounter_s=ENCOUNTER_S, intruder_id="UNUSED")
-    drones.append(("demo-2", "DEMO02", far.route, far.cruise_ms, 14562))
+    drones.append(("demo-2", "DEMO02", far.route, far.cruise_ms, mavlink_base + 1))
     suffix = int(time.time()) % 100000
     for name, transponder, route, cruise, port in drones:
         drone_id = f"{name}-{suffix}"

@@ -171,7 +171,7 @@ def run_up(settings: Settings, args: argparse.Namespace) -> int:
             wait_http(f"{api_url}/v1/health")
             from services.demo import start_demo
 
-            start_demo(sup, settings, env, api_url, common)
+            start_demo(sup, settings, env, api_url, common, args.mavlink_base)
         log(logger, logging.INFO, "system up", api=api_url, demo=bool(args.demo))
         deadline = time.time() + args.duration if args.duration else None
         while not stop.is_set():

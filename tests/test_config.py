@@ -52,3 +52,12 @@ def test_missing_and_broken_files_are_clear(tmp_path) -> None:
     bad.write_text("[deconflict\n")
     with pytest.raises(ConfigError, match="bad.toml"):
         load_settings(bad, environ={})
+
+
+def test_the_example_file_lists_the_defaults() -> None:
+    from pathlib import Path
+
+    from services.common.config import Settings
+
+    example = Path(__file__).resolve().parents[1] / "deploy" / "dacm.example.toml"
+    assert load_settings(example, environ={}) == Settings()
