@@ -7,6 +7,7 @@ from typing import Annotated
 
 from fastapi import Depends, FastAPI, HTTPException, Query, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from prometheus_client import Counter, make_asgi_app
 
 from api.bridge import Bridge
 from api.models import (
@@ -30,6 +31,7 @@ FLIGHT_TRANSITIONS: dict[str, set[str]] = {
 }
 
 bearer = HTTPBearer(auto_error=False)
+REQUESTS = Counter("dacm_api_requests_total", "REST requests", ["method", "status"])
 
 
 def current_operator(request: Request,
@@ -67,6 +69,13 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
                   description="Drone operators register drones and flights; DACM protects them.")
     app.state.store = store
     app.state.bridge = bridge
+    app.mount("/metrics", make_asgi_app())
+
+    @app.middleware("http")
+    async def count_requests(request: Request, call_next):
+        response = await call_next(request)
+        REQUESTS.labels(request.method, str(response.status_code)).inc()
+        return response
 
     @app.get("/v1/health", tags=["ops"])
     def health() -> dict:

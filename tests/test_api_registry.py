@@ -98,6 +98,8 @@ def test_bad_bodies_get_422_naming_the_field(api) -> None:
     assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "route", 0, "lat"]
     r = alice.post("/v1/drones", content=b"{not json", headers={"Content-Type": "application/json"})
     assert r.status_code == 422
+    metrics = httpx.get(f"http://127.0.0.1:{_stack.api_port}/metrics/").text
+    assert 'dacm_api_requests_total{method="POST",status="422"} 5.0' in metrics
     # Duplicates are conflicts, not crashes.
     assert alice.post("/v1/drones", json=DRONE).status_code == 409
 

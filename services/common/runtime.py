@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import logging
 import os
+import queue
 import signal
 import socket
 import threading
+import time
 import uuid
+from collections.abc import Callable
 
 from prometheus_client import start_http_server
 
@@ -41,3 +44,21 @@ def start_service(name: str, settings: Settings) -> threading.Event:
     log(logger, logging.INFO, "service starting", service=name, pid=os.getpid(),
         metrics_port=settings.metrics.port, connect=",".join(settings.zenoh.connect))
     return stop_event()
+
+
+def handle_until(inbox: queue.Queue, deadline: float, handle: Callable[[str, bytes], None],
+                 stop: threading.Event) -> None:
+    """Hand queued (key, payload, kind) messages to ``handle`` until ``deadline`` (epoch s).
+
+    The loop of every service that works in cycles: messages are handled as
+    they come, the cycle's own work runs at the deadline.
+    """
+    while not stop.is_set():
+        timeout = deadline - time.time()
+        if timeout <= 0:
+            return
+        try:
+            key, payload, _kind = inbox.get(timeout=min(timeout, 0.05))
+        except queue.Empty:
+            continue
+        handle(key, payload)

@@ -15,7 +15,7 @@ from services.common.config import Settings
 from services.common.keys import Keys
 from services.common.logs import log
 from services.common.registry import RegistryView
-from services.common.runtime import instance_id
+from services.common.runtime import handle_until, instance_id
 from services.common.schemas import (
     Alert,
     Command,
@@ -134,17 +134,7 @@ class Deconflict:
             next_cycle = time.time()
             try:
                 while not stop.is_set():
-                    while True:
-                        timeout = next_cycle - time.time()
-                        if timeout <= 0:
-                            break
-                        try:
-                            key, payload, _ = self.inbox.get(timeout=min(timeout, 0.05))
-                        except queue.Empty:
-                            if stop.is_set():
-                                break
-                            continue
-                        self.handle(key, payload)
+                    handle_until(self.inbox, next_cycle, self.handle, stop)
                     registry.poll()
                     started = time.perf_counter()
                     now = time.time()

@@ -14,7 +14,7 @@ from services.common.config import Settings
 from services.common.keys import Keys
 from services.common.logs import log
 from services.common.registry import RegistryView
-from services.common.runtime import instance_id
+from services.common.runtime import handle_until, instance_id
 from services.common.schemas import DecodeError, ObsBatch, Telemetry, TwinBatch, decode, encode
 from services.common.session import open_session, to_queue
 from services.tracker.twins import TwinTable
@@ -95,18 +95,7 @@ class Tracker:
                 while not stop.is_set():
                     if registry.poll():
                         self.sync_registry(registry)
-                    deadline = next_publish
-                    while True:
-                        timeout = deadline - time.time()
-                        if timeout <= 0:
-                            break
-                        try:
-                            key, payload, _kind = self.inbox.get(timeout=min(timeout, 0.05))
-                        except queue.Empty:
-                            if stop.is_set():
-                                break
-                            continue
-                        self.handle(key, payload)
+                    handle_until(self.inbox, next_publish, self.handle, stop)
                     now = time.time()
                     while not self.queries.empty():
                         self.answer(self.queries.get_nowait(), now)
