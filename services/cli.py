@@ -39,6 +39,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     t = sub.add_parser("tracker", parents=[common], help="Kalman twins per region")
     t.add_argument("--regions", help="comma-separated region tiles, or * for all")
+    t.add_argument("--shard", help="k/n: own the regions whose name hashes to k modulo n")
+    t.add_argument("--group", help="active/standby group name (default: from regions or shard)")
 
     sub.add_parser("deconflict", parents=[common], help="DACM for every registered drone")
 
@@ -112,8 +114,11 @@ def settings_from(args: argparse.Namespace) -> Settings:
     elif cmd == "ingest":
         over["ingest.udp_host"] = args.udp_host
         over["ingest.udp_port"] = args.udp_port
-    elif cmd == "tracker" and args.regions:
-        over["tracker.regions"] = [r.strip() for r in args.regions.split(",") if r.strip()]
+    elif cmd == "tracker":
+        if args.regions:
+            over["tracker.regions"] = [r.strip() for r in args.regions.split(",") if r.strip()]
+        over["tracker.shard"] = args.shard
+        over["tracker.group"] = args.group
     elif cmd == "api":
         over["api.host"] = args.host
         over["api.port"] = args.port

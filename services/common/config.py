@@ -70,8 +70,17 @@ class TrackerConfig(Section):
     regions: list[str] = ["*"]
     """Region tiles this shard owns; ``*`` means every region."""
     publish_hz: float = Field(5.0, gt=0)
+    shard: str = Field("", pattern=r"^(\d+/\d+)?$")
+    """``k/n``: own the regions whose name hashes to k modulo n (instead of ``regions``)."""
+    group: str = ""
+    """Shards with one group name are active and standbys of the same regions;
+    default: derived from ``regions`` or ``shard``."""
     timeout_s: float = Field(20.0, gt=0)
     """A twin with no measurement for this long is removed."""
+    coast_s: float = Field(3.0, gt=0)
+    """A twin with no measurement for this long is marked coasting."""
+    telemetry_fresh_s: float = Field(2.0, gt=0)
+    """While a drone's own telemetry is this fresh, grid reports of it only measure the offset."""
     accel_noise: dict[str, float] = {
         "adsb": 3.0, "mlat": 3.0, "ec": 2.0, "telemetry": 2.0, "other": 4.0,
     }

@@ -60,24 +60,25 @@ def wrap_deg(angle: ArrayLike) -> np.ndarray:
 
 
 def to_enu(lat: ArrayLike, lon: ArrayLike, alt: ArrayLike,
-           lat0: float, lon0: float, alt0: float = 0.0) -> np.ndarray:
+           lat0: ArrayLike, lon0: ArrayLike, alt0: ArrayLike = 0.0) -> np.ndarray:
     """Local east-north-up metres around (lat0, lon0, alt0), ``[..., 3]``.
 
     A tangent-plane approximation: exact enough inside a map of interest
-    (tens of km), and invertible by :func:`from_enu`.
+    (tens of km), and invertible by :func:`from_enu`. The origin may be an
+    array too (one origin per point).
     """
-    e = np.radians(np.asarray(lon) - lon0) * EARTH_RADIUS_M * math.cos(math.radians(lat0))
+    e = np.radians(np.asarray(lon) - lon0) * EARTH_RADIUS_M * np.cos(np.radians(lat0))
     n = np.radians(np.asarray(lat) - lat0) * EARTH_RADIUS_M
     u = np.asarray(alt, dtype=float) - alt0
     return np.stack(np.broadcast_arrays(e, n, u), axis=-1)
 
 
-def from_enu(enu: ArrayLike, lat0: float, lon0: float, alt0: float = 0.0
+def from_enu(enu: ArrayLike, lat0: ArrayLike, lon0: ArrayLike, alt0: ArrayLike = 0.0
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Inverse of :func:`to_enu`: (lat, lon, alt)."""
     enu = np.asarray(enu, dtype=float)
     lat = lat0 + np.degrees(enu[..., 1] / EARTH_RADIUS_M)
-    lon = lon0 + np.degrees(enu[..., 0] / (EARTH_RADIUS_M * math.cos(math.radians(lat0))))
+    lon = lon0 + np.degrees(enu[..., 0] / (EARTH_RADIUS_M * np.cos(np.radians(lat0))))
     return lat, lon, enu[..., 2] + alt0
 
 

@@ -37,6 +37,15 @@ class Keys:
     def twin_snapshot(self, region: str = "*") -> str:
         return f"{self.prefix}/twin/{region}/snapshot"
 
+    def handoff(self, region: str = "*") -> str:
+        return f"{self.prefix}/handoff/{region}"
+
+    def sync(self, drone: str = "*") -> str:
+        return f"{self.prefix}/sync/{drone}"
+
+    def shard(self, group: str = "*", instance: str = "*") -> str:
+        return f"{self.prefix}/shard/{group}/{instance}"
+
     def zones(self, region: str = "*", track: str = "*") -> str:
         return f"{self.prefix}/zones/{region}/{track}"
 

@@ -43,6 +43,8 @@ class Observation(Message, kw_only=True):
     stations: list[str] = []
     rx_t: float = 0.0
     """Arrival at ingest; ``rx_t - t`` is the delay D_t."""
+    accuracy_m: float = 0.0
+    """95% horizontal position bound when the source gives one (ADS-B NACp EPU); 0: unknown."""
 
 
 class ObsBatch(Message, kw_only=True):
@@ -87,12 +89,50 @@ class Twin(Message, kw_only=True):
     callsign: str = ""
     drone: str | None = None
     updates: int = 0
+    coasting: bool = False
+    """No measurement for longer than the coast time: the twin is a prediction only."""
 
 
 class TwinBatch(Message, kw_only=True):
     t: float
     region: str
     twins: list[Twin]
+
+
+class TwinHandoff(Message, kw_only=True):
+    """A twin's whole filter state, passed to the shard that owns the region it entered."""
+
+    t: float
+    id: str
+    region: str
+    origin: list[float]
+    x: list[float]
+    """(axis, [position, velocity]) flattened: e, ve, n, vn, u, vu."""
+    P: list[float]
+    """Per axis the block's pp, pv, vv, flattened (9 numbers)."""
+    source: SourceKind
+    callsign: str = ""
+    drone: str | None = None
+    updates: int = 0
+    sender: str = ""
+
+
+class SyncOffset(Message, kw_only=True):
+    """Where the grid sees a registered drone, relative to its own telemetry (the paper's
+    synchronisation): grid minus telemetry at the grid report's time."""
+
+    t: float
+    drone: str
+    transponder: str
+    east_m: float
+    north_m: float
+    up_m: float
+    horizontal_m: float
+    smoothed_east_m: float
+    smoothed_north_m: float
+    smoothed_up_m: float
+    grid_delay_s: float
+    samples: int
 
 
 class Waypoint(msgspec.Struct, kw_only=True):

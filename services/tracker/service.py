@@ -1,8 +1,17 @@
-"""``dacm tracker``: observations and telemetry in, twins out per region, snapshot queryable."""
+"""``dacm tracker``: observations and telemetry in, twins out per region, snapshot queryable.
+
+Shards own regions (``--regions`` or ``--shard k/n``). Shards of one group own
+the same regions: all of them keep their twins warm from the same feed, and
+the one whose liveliness token is oldest publishes. When it goes, the next
+takes over at its next publish cycle, with every twin already in hand. A twin
+that flies out of the shard's regions is handed to the owner of the region
+it entered, filter state and all.
+"""
 
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import threading
 import time
@@ -11,56 +20,111 @@ import zenoh
 from prometheus_client import Counter, Gauge
 
 from services.common.config import Settings
+from services.common.geodesy import region_of
 from services.common.keys import Keys
 from services.common.logs import log
 from services.common.registry import RegistryView
-from services.common.runtime import handle_until, instance_id
-from services.common.schemas import DecodeError, ObsBatch, Telemetry, TwinBatch, decode, encode
-from services.common.session import open_session, to_queue
+from services.common.runtime import handle_until
+from services.common.schemas import (
+    DecodeError,
+    ObsBatch,
+    Telemetry,
+    TwinBatch,
+    TwinHandoff,
+    decode,
+    encode,
+)
+from services.common.session import is_delete, open_session, to_queue
+from services.tracker.shards import Election, Ownership
 from services.tracker.twins import TwinTable
 
 logger = logging.getLogger("dacm.tracker")
 
-UPDATES = Counter("dacm_tracker_updates_total", "Measurements fused", ["source"])
+UPDATES = Counter("dacm_tracker_updates_total", "Measurements fused")
 REJECTED = Counter("dacm_tracker_rejected_total", "Messages not fused", ["reason"])
 TWINS = Gauge("dacm_tracker_twins", "Twins held by this shard")
+ACTIVE = Gauge("dacm_tracker_active", "1 when this shard is its group's active publisher")
+HANDOFFS = Counter("dacm_tracker_handoffs_total", "Twins handed over at region borders",
+                   ["direction"])
 
 
 class Tracker:
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
+        cfg = settings.tracker
         self.keys = Keys(settings.zenoh.prefix)
-        self.table = TwinTable(settings.tracker, settings.grid.tile_deg)
-        self.regions = settings.tracker.regions
+        self.table = TwinTable(cfg, settings.grid.tile_deg)
+        self.own = Ownership.from_config(cfg)
+        self.group = self.own.group(cfg)
+        self.instance = f"{time.time_ns():020d}-{os.getpid()}"
+        self.election = Election(self.instance)
         self.inbox: queue.Queue = queue.Queue()
         self.queries: queue.Queue = queue.Queue()
-
-    def owns(self, region: str) -> bool:
-        return "*" in self.regions or region in self.regions
+        self.members: queue.Queue = queue.Queue()
+        self.was_active = False
 
     def handle(self, key: str, payload: bytes) -> None:
         kind = self.keys.chunk(key, 0)
         try:
             if kind == "obs":
-                batch = decode(payload, ObsBatch)
-                for obs in batch.obs:
-                    if self.table.observe(obs):
-                        UPDATES.labels(obs.source).inc()
-                    else:
-                        REJECTED.labels("older_than_twin").inc()
+                obs_batch = decode(payload, ObsBatch)
+                if not self.own.owns(obs_batch.region):
+                    return
+                before = self.table.rejected
+                UPDATES.inc(self.table.observe_batch(obs_batch.obs))
+                REJECTED.labels("older_than_twin").inc(self.table.rejected - before)
             elif kind == "telemetry":
                 tel = decode(payload, Telemetry)
+                ident = self.table.transponder_of_drone.get(tel.drone, f"drone:{tel.drone}")
+                if ident not in self.table.index and not self.own.owns(
+                        region_of(tel.lat, tel.lon, self.settings.grid.tile_deg)):
+                    return
                 if self.table.observe_telemetry(tel):
-                    UPDATES.labels("telemetry").inc()
+                    UPDATES.inc()
                 else:
                     REJECTED.labels("older_than_twin").inc()
+            elif kind == "handoff":
+                h = decode(payload, TwinHandoff)
+                if self.own.owns(h.region) and h.sender != self.group and self.table.adopt(h):
+                    HANDOFFS.labels("in").inc()
         except (DecodeError, ValueError) as err:
             REJECTED.labels("malformed").inc()
             log(logger, logging.WARNING, "malformed message", key=key, error=str(err)[:200])
 
-    def batches(self, now: float) -> dict[str, TwinBatch]:
-        return {region: TwinBatch(t=now, region=region, twins=twins)
-                for region, twins in self.table.snapshot(now).items() if self.owns(region)}
+    def on_member(self, key: str, deleted: bool) -> None:
+        member = self.keys.last_chunk(key)
+        if deleted:
+            self.election.leave(member)
+        elif member != self.instance:
+            self.election.join(member)
+
+    def cycle(self, now: float) -> list[tuple[str, bytes]]:
+        """Twins of owned regions to publish; twins that left, handed off. (key, payload) puts."""
+        active = self.election.active
+        if active != self.was_active:
+            log(logger, logging.INFO, "became active" if active else "standing by",
+                group=self.group, instance=self.instance, twins=len(self.table))
+            self.was_active = active
+        ACTIVE.set(1 if active else 0)
+        puts = []
+        self.table.expire(now)
+        for region, twins in self.table.snapshot(now).items():
+            if self.own.owns(region):
+                if active:
+                    puts.append((self.keys.twin(region), encode(TwinBatch(t=now, region=region, twins=twins))))
+                continue
+            for tw in twins:
+                if active:
+                    h = self.table.export(tw.id, region, sender=self.group)
+                    puts.append((self.keys.handoff(region), encode(h)))
+                    HANDOFFS.labels("out").inc()
+                self.table.remove(tw.id)
+        if active:
+            for drone, offset in self.table.offsets.items():
+                puts.append((self.keys.sync(drone), encode(offset)))
+        self.table.offsets.clear()
+        TWINS.set(len(self.table))
+        return puts
 
     def sync_registry(self, registry: RegistryView) -> None:
         for drone_id, drone in registry.drones.items():
@@ -70,42 +134,49 @@ class Tracker:
                 self.table.forget_drone(drone_id)
 
     def answer(self, query: zenoh.Query, now: float) -> None:
-        for region, batch in self.batches(now).items():
+        if not self.election.active:
+            return
+        for region, twins in self.table.snapshot(now).items():
             key = self.keys.twin_snapshot(region)
-            if zenoh.KeyExpr(key).intersects(query.key_expr):
-                query.reply(key, encode(batch))
+            if self.own.owns(region) and zenoh.KeyExpr(key).intersects(query.key_expr):
+                query.reply(key, encode(TwinBatch(t=now, region=region, twins=twins)))
 
     def run(self, stop: threading.Event) -> None:
-        cfg = self.settings.tracker
-        period = 1.0 / cfg.publish_hz
+        period = 1.0 / self.settings.tracker.publish_hz
+        chunks = self.own.subscriptions()
         with open_session(self.settings.zenoh) as session:
-            subs = [session.declare_subscriber(self.keys.obs(r), to_queue(self.inbox))
-                    for r in (["*"] if "*" in self.regions else self.regions)]
+            subs = [session.declare_subscriber(self.keys.obs(r), to_queue(self.inbox)) for r in chunks]
+            subs += [session.declare_subscriber(self.keys.handoff(r), to_queue(self.inbox)) for r in chunks]
             subs.append(session.declare_subscriber(self.keys.telemetry(), to_queue(self.inbox)))
             queryables = [session.declare_queryable(self.keys.twin_snapshot(r), self.queries.put_nowait)
-                          for r in (["*"] if "*" in self.regions else self.regions)]
+                          for r in chunks]
             registry = RegistryView(self.keys)
             registry.start(session)
             self.sync_registry(registry)
-            token = session.liveliness().declare_token(
-                self.keys.alive("tracker", instance_id()))
-            log(logger, logging.INFO, "tracker running", regions=",".join(self.regions))
+            members = session.liveliness().declare_subscriber(
+                self.keys.shard(self.group, "*"), to_queue(self.members), history=True)
+            token = session.liveliness().declare_token(self.keys.shard(self.group, self.instance))
+            alive = session.liveliness().declare_token(self.keys.alive("tracker", self.instance))
+            log(logger, logging.INFO, "tracker running", group=self.group, instance=self.instance,
+                regions=",".join(sorted(self.own.regions)) or self.settings.tracker.shard)
             next_publish = time.time()
             try:
                 while not stop.is_set():
                     if registry.poll():
                         self.sync_registry(registry)
                     handle_until(self.inbox, next_publish, self.handle, stop)
+                    while not self.members.empty():
+                        key, _payload, kind = self.members.get_nowait()
+                        self.on_member(key, is_delete(kind))
                     now = time.time()
                     while not self.queries.empty():
                         self.answer(self.queries.get_nowait(), now)
-                    self.table.expire(now)
-                    for region, batch in self.batches(now).items():
-                        session.put(self.keys.twin(region), encode(batch))
-                    TWINS.set(len(self.table.twins))
+                    for key, payload in self.cycle(now):
+                        session.put(key, payload)
                     next_publish = max(next_publish + period, now)
             finally:
-                token.undeclare()
+                for held in (alive, token, members):
+                    held.undeclare()
                 registry.close()
                 for q in queryables:
                     q.undeclare()

@@ -1,23 +1,46 @@
-"""The digital twins of a tracker shard: a pure table, time passed in by the caller."""
+"""The digital twins of a tracker shard: arrays of filter states, time passed in.
+
+Every twin's state lives in a row of a few numpy arrays, so a batch of
+observations is fused with one vectorised predict-and-update
+(:mod:`services.tracker.batch`). Each twin filters in its own local
+east-north-up frame, moved under it when it has flown far from its origin.
+"""
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from services.common.config import TrackerConfig
 from services.common.geodesy import from_enu, region_of, to_enu, velocity_enu
-from services.common.schemas import Observation, Telemetry, Twin
-from services.tracker.kalman import Noise, initial, predict, predict_update
+from services.common.schemas import Observation, SyncOffset, Telemetry, Twin, TwinHandoff
+from services.tracker import batch
 
 RECENTRE_M = 20_000.0
 """Past this distance from its frame origin a twin's frame is moved under it."""
+KINDS = ("adsb", "mlat", "ec", "telemetry", "other")
+RECENT = 8
+"""Measurements kept per twin, replayed onto a handed-off state that arrives late."""
+EPU_TO_SIGMA = 1.0 / 2.4477
+"""A 95% horizontal bound (ADS-B NACp EPU) to one standard deviation per axis."""
+OFFSET_SMOOTHING = 0.2
+
+
+@dataclass(frozen=True)
+class Noise:
+    """Measurement and process noise of one source kind."""
+
+    sigma_h_m: float
+    sigma_v_m: float
+    sigma_vel_ms: float
+    accel_ms2: float
 
 
 def noise_table(cfg: TrackerConfig) -> dict[str, Noise]:
-    """Measurement and process noise per source kind; unknown kinds take ``other``."""
+    """Noise per source kind: EC error times DoP (ALGORITHM.md section 2); unknown kinds take ``other``."""
 
     def pick(table: dict[str, float], kind: str) -> float:
         return table.get(kind, table["other"])
@@ -29,117 +52,338 @@ def noise_table(cfg: TrackerConfig) -> dict[str, Noise]:
             sigma_vel_ms=pick(cfg.velocity_sigma_ms, kind),
             accel_ms2=pick(cfg.accel_noise, kind),
         )
-        for kind in ("adsb", "mlat", "ec", "telemetry", "other")
+        for kind in KINDS
     }
 
 
 @dataclass
-class TwinState:
-    id: str
-    x: np.ndarray
-    P: np.ndarray
-    origin: tuple[float, float, float]
-    t: float
-    source: str
-    callsign: str = ""
-    drone: str | None = None
-    updates: int = 1
+class Measurements:
+    """A batch of position (and velocity) measurements, one per twin, as arrays."""
+
+    ids: list[str]
+    t: np.ndarray
+    lat: np.ndarray
+    lon: np.ndarray
+    alt: np.ndarray
+    vel: np.ndarray  # (n, 3) east, north, up
+    has_vel: np.ndarray
+    sigma_h: np.ndarray
+    sigma_v: np.ndarray
+    sigma_vel: np.ndarray
+    accel: np.ndarray
+    source: list[str]
+    callsign: list[str]
 
 
 @dataclass
 class TwinTable:
     cfg: TrackerConfig
     tile_deg: float = 1.0
-    twins: dict[str, TwinState] = field(default_factory=dict)
+    capacity: int = 1024
+    index: dict[str, int] = field(default_factory=dict)
     drone_of_transponder: dict[str, str] = field(default_factory=dict)
     transponder_of_drone: dict[str, str] = field(default_factory=dict)
+    offsets: dict[str, SyncOffset] = field(default_factory=dict)
+    """The newest grid-versus-telemetry offset of each registered drone."""
+    rejected: int = 0
 
     def __post_init__(self) -> None:
         self.noise = noise_table(self.cfg)
+        c = self.capacity
+        self.x = np.zeros((c, 3, 2))
+        self.P = np.zeros((c, 3, 3))
+        self.t = np.zeros(c)
+        self.first_t = np.zeros(c)
+        self.origin = np.zeros((c, 3))
+        self.accel = np.zeros(c)
+        self.updates = np.zeros(c, dtype=np.int64)
+        self.live = np.zeros(c, dtype=bool)
+        self.ids: list[str | None] = [None] * c
+        self.source: list[str] = [""] * c
+        self.callsign: list[str] = [""] * c
+        self.drone: list[str | None] = [None] * c
+        self.recent: list[deque | None] = [None] * c
+        self.free: list[int] = list(range(c - 1, -1, -1))
+        self.telemetry_seen: dict[str, deque] = {}
 
+    # -- rows ----------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def _grow(self) -> None:
+        old = self.capacity
+        new = old * 2
+        for name in ("x", "P", "t", "first_t", "origin", "accel", "updates", "live"):
+            arr = getattr(self, name)
+            grown = np.zeros((new,) + arr.shape[1:], dtype=arr.dtype)
+            grown[:old] = arr
+            setattr(self, name, grown)
+        for name in ("ids", "source", "callsign", "drone", "recent"):
+            getattr(self, name).extend([None if name in ("ids", "drone", "recent") else ""] * old)
+        self.free.extend(range(new - 1, old - 1, -1))
+        self.capacity = new
+
+    def _allocate(self, ident: str) -> int:
+        if not self.free:
+            self._grow()
+        row = self.free.pop()
+        self.index[ident] = row
+        self.ids[row] = ident
+        self.live[row] = True
+        self.updates[row] = 0
+        self.recent[row] = deque(maxlen=RECENT)
+        self.drone[row] = self.drone_of_transponder.get(ident)
+        return row
+
+    def remove(self, ident: str) -> None:
+        row = self.index.pop(ident)
+        self.live[row] = False
+        self.ids[row] = None
+        self.recent[row] = None
+        self.free.append(row)
+
+    # -- registry --------------------------------------------------------------------------
     def register_drone(self, drone: str, transponder: str) -> None:
         old = self.transponder_of_drone.pop(drone, None)
         if old:
             self.drone_of_transponder.pop(old, None)
         self.drone_of_transponder[transponder] = drone
         self.transponder_of_drone[drone] = transponder
-        if transponder in self.twins:
-            self.twins[transponder].drone = drone
+        if transponder in self.index:
+            self.drone[self.index[transponder]] = drone
 
     def forget_drone(self, drone: str) -> None:
         transponder = self.transponder_of_drone.pop(drone, None)
         if transponder:
             self.drone_of_transponder.pop(transponder, None)
 
-    def _measure(self, ident: str, t: float, lat: float, lon: float, alt: float,
-                 vel: np.ndarray, source: str, callsign: str) -> bool:
-        noise = self.noise[source]
-        twin = self.twins.get(ident)
-        if twin is None:
-            origin = (lat, lon, alt)
-            z = np.concatenate([[0.0, 0.0, 0.0], vel])
-            x, P = initial(z, noise.R())
-            twin = TwinState(ident, x, P, origin, t, source, callsign,
-                             self.drone_of_transponder.get(ident))
-            self.twins[ident] = twin
-            return True
-        if t <= twin.t:
-            return False  # older than what the twin already holds
-        pos = to_enu(lat, lon, alt, *twin.origin)
-        if math.hypot(pos[0], pos[1]) > RECENTRE_M:
-            self._recentre(twin)
-            pos = to_enu(lat, lon, alt, *twin.origin)
-        twin.x, twin.P = predict_update(twin.x, twin.P, np.concatenate([pos, vel]), t - twin.t, noise)
-        twin.t = t
-        twin.updates += 1
-        twin.source = source if source == "telemetry" or twin.source != "telemetry" else twin.source
-        if callsign:
-            twin.callsign = callsign
-        return True
-
-    def _recentre(self, twin: TwinState) -> None:
-        x = twin.x
-        lat, lon, alt = from_enu(np.array([x[0], x[2], x[4]]), *twin.origin)
-        twin.origin = (float(lat), float(lon), float(alt))
-        twin.x = np.array([0.0, x[1], 0.0, x[3], 0.0, x[5]])
+    # -- measurements ----------------------------------------------------------------------
+    def measurements(self, obs: list[Observation]) -> Measurements:
+        n = len(obs)
+        noise = [self.noise.get(o.source, self.noise["other"]) for o in obs]
+        sigma_h = np.array([o.accuracy_m * EPU_TO_SIGMA if o.accuracy_m > 0 else nz.sigma_h_m
+                            for o, nz in zip(obs, noise, strict=True)])
+        return Measurements(
+            ids=[o.id for o in obs],
+            t=np.array([o.t for o in obs], dtype=float),
+            lat=np.array([o.lat for o in obs]), lon=np.array([o.lon for o in obs]),
+            alt=np.array([o.alt_m for o in obs]),
+            vel=velocity_enu(np.array([o.gs_ms for o in obs]), np.array([o.track_deg for o in obs]),
+                             np.array([o.vs_ms for o in obs])).reshape(n, 3),
+            has_vel=np.array([o.source != "mlat" for o in obs], dtype=bool),
+            sigma_h=sigma_h, sigma_v=np.array([nz.sigma_v_m for nz in noise]),
+            sigma_vel=np.array([nz.sigma_vel_ms for nz in noise]),
+            accel=np.array([nz.accel_ms2 for nz in noise]),
+            source=[o.source for o in obs], callsign=[o.callsign for o in obs])
 
     def observe(self, obs: Observation) -> bool:
-        """Fuse a grid observation; False when it is older than the twin."""
-        vel = velocity_enu(obs.gs_ms, obs.track_deg, obs.vs_ms)
-        return self._measure(obs.id, obs.t, obs.lat, obs.lon, obs.alt_m, vel, obs.source,
-                             obs.callsign)
+        """Fuse one grid observation; False when it was not fused."""
+        return self.observe_batch([obs]) == 1
+
+    def observe_batch(self, obs: list[Observation]) -> int:
+        """Fuse a batch of grid observations; returns how many were fused."""
+        fused = 0
+        grid: list[Observation] = []
+        for o in obs:
+            drone = self.drone_of_transponder.get(o.id)
+            if drone is not None and self._telemetry_fresh(drone, o.t):
+                self._measure_offset(drone, o)
+            else:
+                grid.append(o)
+        # One measurement per twin per vectorised pass; later reports of the same twin next.
+        rounds: list[list[Observation]] = []
+        seen: dict[str, int] = {}
+        for o in sorted(grid, key=lambda o: o.t):
+            k = seen.get(o.id, 0)
+            seen[o.id] = k + 1
+            if k == len(rounds):
+                rounds.append([])
+            rounds[k].append(o)
+        for group in rounds:
+            fused += self.fuse(self.measurements(group))
+        return fused
 
     def observe_telemetry(self, tel: Telemetry) -> bool:
-        """Fuse a drone's own telemetry into the same twin as its EC transponder."""
+        """Fuse a drone's own telemetry into the twin of its EC transponder."""
         ident = self.transponder_of_drone.get(tel.drone, f"drone:{tel.drone}")
-        ok = self._measure(ident, tel.t, tel.lat, tel.lon, tel.alt_m,
-                           np.array([tel.ve, tel.vn, tel.vu]), "telemetry", "")
-        self.twins[ident].drone = tel.drone
+        hist = self.telemetry_seen.setdefault(tel.drone, deque(maxlen=64))
+        hist.append((tel.t, tel.lat, tel.lon, tel.alt_m))
+        nz = self.noise["telemetry"]
+        m = Measurements(ids=[ident], t=np.array([tel.t]), lat=np.array([tel.lat]),
+                         lon=np.array([tel.lon]), alt=np.array([tel.alt_m]),
+                         vel=np.array([[tel.ve, tel.vn, tel.vu]]), has_vel=np.array([True]),
+                         sigma_h=np.array([nz.sigma_h_m]), sigma_v=np.array([nz.sigma_v_m]),
+                         sigma_vel=np.array([nz.sigma_vel_ms]), accel=np.array([nz.accel_ms2]),
+                         source=["telemetry"], callsign=[""])
+        ok = self.fuse(m) == 1
+        self.drone[self.index[ident]] = tel.drone
         return ok
 
+    def _telemetry_fresh(self, drone: str, t: float) -> bool:
+        hist = self.telemetry_seen.get(drone)
+        return bool(hist) and abs(t - hist[-1][0]) <= self.cfg.telemetry_fresh_s
+
+    def _measure_offset(self, drone: str, o: Observation) -> None:
+        hist = list(self.telemetry_seen[drone])
+        times = np.array([h[0] for h in hist])
+        if o.t < times[0] or len(hist) < 2:
+            return
+        lat = float(np.interp(o.t, times, [h[1] for h in hist]))
+        lon = float(np.interp(o.t, times, [h[2] for h in hist]))
+        alt = float(np.interp(o.t, times, [h[3] for h in hist]))
+        e, n, u = to_enu(o.lat, o.lon, o.alt_m, lat, lon, alt)
+        prev = self.offsets.get(drone)
+        a = OFFSET_SMOOTHING
+        smooth = ((e, n, u) if prev is None else
+                  (prev.smoothed_east_m + a * (e - prev.smoothed_east_m),
+                   prev.smoothed_north_m + a * (n - prev.smoothed_north_m),
+                   prev.smoothed_up_m + a * (u - prev.smoothed_up_m)))
+        self.offsets[drone] = SyncOffset(
+            t=o.t, drone=drone, transponder=o.id, east_m=float(e), north_m=float(n), up_m=float(u),
+            horizontal_m=float(math.hypot(e, n)), smoothed_east_m=float(smooth[0]),
+            smoothed_north_m=float(smooth[1]), smoothed_up_m=float(smooth[2]),
+            grid_delay_s=o.rx_t - o.t if o.rx_t else 0.0,
+            samples=(prev.samples + 1) if prev else 1)
+
+    def fuse(self, m: Measurements) -> int:
+        """One vectorised pass: new twins start, known ones predict and update."""
+        rows = np.empty(len(m.ids), dtype=np.int64)
+        new = np.zeros(len(m.ids), dtype=bool)
+        for i, ident in enumerate(m.ids):
+            row = self.index.get(ident)
+            if row is None:
+                row = self._allocate(ident)
+                new[i] = True
+            rows[i] = row
+        old = ~new
+        fresh = new | (m.t > self.t[rows])
+        self.rejected += int((~fresh).sum())
+        if new.any():
+            r = rows[new]
+            self.origin[r] = np.stack([m.lat[new], m.lon[new], m.alt[new]], axis=1)
+            self.first_t[r] = m.t[new]
+        upd = old & fresh
+        if upd.any():
+            r = rows[upd]
+            far = np.hypot(self.x[r, 0, 0], self.x[r, 1, 0]) > RECENTRE_M
+            if far.any():
+                self._recentre(r[far])
+        z = np.zeros((len(m.ids), 3, 2))
+        z[:, :, 0] = to_enu(m.lat, m.lon, m.alt, self.origin[rows, 0], self.origin[rows, 1],
+                            self.origin[rows, 2])
+        z[:, :, 1] = m.vel
+        r_pos = np.stack([m.sigma_h ** 2, m.sigma_h ** 2, m.sigma_v ** 2], axis=1)
+        r_vel = np.repeat((m.sigma_vel ** 2)[:, None], 3, axis=1)
+        if new.any():
+            x0, p0 = batch.initial(z[new], r_pos[new], r_vel[new], m.has_vel[new])
+            self.x[rows[new]], self.P[rows[new]] = x0, p0
+        if upd.any():
+            r = rows[upd]
+            x, P = batch.predict(self.x[r], self.P[r], m.t[upd] - self.t[r], m.accel[upd])
+            self.x[r], self.P[r] = batch.update(x, P, z[upd], r_pos[upd], r_vel[upd], m.has_vel[upd])
+        ok = rows[fresh]
+        self.t[ok] = m.t[fresh]
+        self.accel[ok] = m.accel[fresh]
+        self.updates[ok] += 1
+        for i in np.flatnonzero(fresh):
+            row = rows[i]
+            src = m.source[i]
+            if src == "telemetry" or self.source[row] != "telemetry" or new[i]:
+                self.source[row] = src
+            if m.callsign[i]:
+                self.callsign[row] = m.callsign[i]
+            self.recent[row].append((float(m.t[i]), float(m.lat[i]), float(m.lon[i]),
+                                     float(m.alt[i]), m.vel[i].copy(), bool(m.has_vel[i]),
+                                     float(m.sigma_h[i]), float(m.sigma_v[i]),
+                                     float(m.sigma_vel[i]), float(m.accel[i]), src))
+        return int(fresh.sum())
+
+    def _recentre(self, rows: np.ndarray) -> None:
+        lat, lon, alt = from_enu(self.x[rows, :, 0], self.origin[rows, 0], self.origin[rows, 1],
+                                 self.origin[rows, 2])
+        self.origin[rows] = np.stack([lat, lon, alt], axis=1)
+        self.x[rows, :, 0] = 0.0
+
+    # -- output ----------------------------------------------------------------------------
     def expire(self, now: float) -> list[str]:
-        gone = [k for k, tw in self.twins.items() if now - tw.t > self.cfg.timeout_s]
-        for k in gone:
-            del self.twins[k]
+        rows = np.flatnonzero(self.live & (now - self.t > self.cfg.timeout_s))
+        gone = [self.ids[r] for r in rows]
+        for ident in gone:
+            self.remove(ident)
         return gone
 
-    def twin_at(self, twin: TwinState, now: float) -> Twin:
-        """The twin predicted to ``now`` (delay compensation for consumers)."""
-        x, P = predict(twin.x, twin.P, now - twin.t, self.noise[twin.source].accel_ms2)
-        lat, lon, alt = from_enu(np.array([x[0], x[2], x[4]]), *twin.origin)
-        lat, lon, alt = float(lat), float(lon), float(alt)
-        return Twin(
-            t=now, id=twin.id, lat=lat, lon=lon, alt_m=alt,
-            ve=float(x[1]), vn=float(x[3]), vu=float(x[5]),
-            sigma_h_m=float(math.sqrt(max(P[0, 0], P[2, 2]))), sigma_v_m=float(math.sqrt(P[4, 4])),
-            t_meas=twin.t, source=twin.source, region=region_of(lat, lon, self.tile_deg),
-            callsign=twin.callsign, drone=twin.drone, updates=twin.updates,
-        )
+    def _predicted(self, rows: np.ndarray, now: float):
+        x, P = batch.predict(self.x[rows], self.P[rows], now - self.t[rows], self.accel[rows])
+        lat, lon, alt = from_enu(x[:, :, 0], self.origin[rows, 0], self.origin[rows, 1],
+                                 self.origin[rows, 2])
+        return x, P, lat, lon, alt
 
     def snapshot(self, now: float) -> dict[str, list[Twin]]:
         """Every twin predicted to ``now``, grouped by its current region."""
+        rows = np.flatnonzero(self.live)
         out: dict[str, list[Twin]] = {}
-        for twin in self.twins.values():
-            tw = self.twin_at(twin, now)
-            out.setdefault(tw.region, []).append(tw)
+        if not len(rows):
+            return out
+        x, P, lat, lon, alt = self._predicted(rows, now)
+        sig_h = np.sqrt(np.maximum(P[:, 0, 0], P[:, 1, 0]))
+        sig_v = np.sqrt(P[:, 2, 0])
+        coast = now - self.t[rows] > self.cfg.coast_s
+        for k, row in enumerate(rows):
+            la, lo = float(lat[k]), float(lon[k])
+            region = region_of(la, lo, self.tile_deg)
+            out.setdefault(region, []).append(Twin(
+                t=now, id=self.ids[row], lat=la, lon=lo, alt_m=float(alt[k]),
+                ve=float(x[k, 0, 1]), vn=float(x[k, 1, 1]), vu=float(x[k, 2, 1]),
+                sigma_h_m=float(sig_h[k]), sigma_v_m=float(sig_v[k]), t_meas=float(self.t[row]),
+                source=self.source[row], region=region, callsign=self.callsign[row],
+                drone=self.drone[row], updates=int(self.updates[row]), coasting=bool(coast[k])))
         return out
+
+    def twin(self, ident: str, now: float) -> Twin:
+        for twins in self.snapshot(now).values():
+            for tw in twins:
+                if tw.id == ident:
+                    return tw
+        raise KeyError(ident)
+
+    # -- handoff ---------------------------------------------------------------------------
+    def export(self, ident: str, region: str, sender: str = "") -> TwinHandoff:
+        row = self.index[ident]
+        return TwinHandoff(t=float(self.t[row]), id=ident, region=region,
+                           origin=self.origin[row].tolist(), x=self.x[row].reshape(6).tolist(),
+                           P=self.P[row].reshape(9).tolist(), source=self.source[row],
+                           callsign=self.callsign[row], drone=self.drone[row],
+                           updates=int(self.updates[row]), sender=sender)
+
+    def adopt(self, h: TwinHandoff) -> bool:
+        """Take a twin's state from the shard it leaves.
+
+        A twin this shard already started cold from the first reports in its
+        region gets the handed-off state, with those reports replayed onto it;
+        a twin that already holds a better (older-started) state keeps it.
+        """
+        row = self.index.get(h.id)
+        replay = []
+        if row is not None:
+            if self.first_t[row] <= h.t <= self.t[row]:
+                return False  # ours was tracking it before, and is as new: keep it
+            replay = [r for r in self.recent[row] if r[0] > h.t]
+        else:
+            row = self._allocate(h.id)
+        self.x[row] = np.array(h.x).reshape(3, 2)
+        self.P[row] = np.array(h.P).reshape(3, 3)
+        self.origin[row] = h.origin
+        self.t[row] = h.t
+        self.first_t[row] = h.t
+        self.updates[row] = h.updates
+        self.source[row] = h.source
+        self.callsign[row] = h.callsign or self.callsign[row]
+        self.drone[row] = h.drone or self.drone[row]
+        self.accel[row] = self.noise.get(h.source, self.noise["other"]).accel_ms2
+        self.recent[row] = deque(maxlen=RECENT)
+        for t, lat, lon, alt, vel, has_vel, sh, sv, svel, acc, src in replay:
+            self.fuse(Measurements([h.id], np.array([t]), np.array([lat]), np.array([lon]),
+                                   np.array([alt]), vel[None, :], np.array([has_vel]),
+                                   np.array([sh]), np.array([sv]), np.array([svel]),
+                                   np.array([acc]), [src], [""]))
+        return True
