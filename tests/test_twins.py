@@ -71,7 +71,7 @@ def test_telemetry_fuses_into_the_transponders_twin_and_grid_reports_give_the_of
     # Telemetry gone stale: grid reports fuse into the twin again.
     late = obs(110.0, "EC0001", float(g_lat), float(g_lon), alt=500.0, gs=0.0, trk=0.0, source="ec")
     assert table.observe_batch([late]) == 1
-    assert table.source[table.index["EC0001"]] == "telemetry"  # the finest source seen
+    assert table.twin("EC0001", 110.0).source == "telemetry"  # the finest source seen
 
 
 def test_coasting_then_removal() -> None:

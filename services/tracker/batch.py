@@ -58,17 +58,23 @@ def update(x: np.ndarray, P: np.ndarray, z: np.ndarray, r_pos: np.ndarray,  # no
     k01 = pp * i01 + pv * i11
     k10 = pv * i00 + vv * i01
     k11 = pv * i01 + vv * i11
-    # Position only: S = pp + r, K = [pp, pv] / S.
-    sp = pp + r_pos
-    k00 = np.where(full, k00, pp / sp)
-    k10 = np.where(full, k10, pv / sp)
-    k01 = np.where(full, k01, 0.0)
-    k11 = np.where(full, k11, 0.0)
-    rv = np.where(full, r_vel, 0.0)
-
-    out_x = np.empty_like(x)
-    out_x[..., 0] = x[..., 0] + k00 * yp + k01 * np.where(full, yv, 0.0)
-    out_x[..., 1] = x[..., 1] + k10 * yp + k11 * np.where(full, yv, 0.0)
+    if has_vel.all():
+        rv = r_vel
+        out_x = np.empty_like(x)
+        out_x[..., 0] = x[..., 0] + k00 * yp + k01 * yv
+        out_x[..., 1] = x[..., 1] + k10 * yp + k11 * yv
+    else:
+        # Position only: S = pp + r, K = [pp, pv] / S.
+        sp = pp + r_pos
+        k00 = np.where(full, k00, pp / sp)
+        k10 = np.where(full, k10, pv / sp)
+        k01 = np.where(full, k01, 0.0)
+        k11 = np.where(full, k11, 0.0)
+        rv = np.where(full, r_vel, 0.0)
+        yv = np.where(full, yv, 0.0)
+        out_x = np.empty_like(x)
+        out_x[..., 0] = x[..., 0] + k00 * yp + k01 * yv
+        out_x[..., 1] = x[..., 1] + k10 * yp + k11 * yv
 
     # Joseph form, as filterpy: P' = (I - K H) P (I - K H)^T + K R K^T.
     a00, a01, a10, a11 = 1.0 - k00, -k01, -k10, 1.0 - k11

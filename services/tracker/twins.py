@@ -22,8 +22,13 @@ from services.tracker import batch
 RECENTRE_M = 20_000.0
 """Past this distance from its frame origin a twin's frame is moved under it."""
 KINDS = ("adsb", "mlat", "ec", "telemetry", "other")
-RECENT = 8
-"""Measurements kept per twin, replayed onto a handed-off state that arrives late."""
+KIND_CODE = {k: i for i, k in enumerate(KINDS)}
+TELEMETRY = KIND_CODE["telemetry"]
+RECENT = 4
+"""Measurements kept per twin (a ring), replayed onto a handed-off state that arrives late."""
+CALLSIGN_EVERY = 16
+RECENT_FIELDS = 13
+"""t, lat, lon, alt, ve, vn, vu, has_vel, sigma_h, sigma_v, sigma_vel, accel, source."""
 EPU_TO_SIGMA = 1.0 / 2.4477
 """A 95% horizontal bound (ADS-B NACp EPU) to one standard deviation per axis."""
 OFFSET_SMOOTHING = 0.2
@@ -71,7 +76,8 @@ class Measurements:
     sigma_v: np.ndarray
     sigma_vel: np.ndarray
     accel: np.ndarray
-    source: list[str]
+    source: np.ndarray
+    """Source kind codes (index into KINDS)."""
     callsign: list[str]
 
 
@@ -99,10 +105,10 @@ class TwinTable:
         self.updates = np.zeros(c, dtype=np.int64)
         self.live = np.zeros(c, dtype=bool)
         self.ids: list[str | None] = [None] * c
-        self.source: list[str] = [""] * c
+        self.source = np.full(c, KIND_CODE["other"], dtype=np.int8)
         self.callsign: list[str] = [""] * c
         self.drone: list[str | None] = [None] * c
-        self.recent: list[deque | None] = [None] * c
+        self.recent = np.zeros((c, RECENT, RECENT_FIELDS))
         self.free: list[int] = list(range(c - 1, -1, -1))
         self.telemetry_seen: dict[str, deque] = {}
 
@@ -113,13 +119,14 @@ class TwinTable:
     def _grow(self) -> None:
         old = self.capacity
         new = old * 2
-        for name in ("x", "P", "t", "first_t", "origin", "accel", "updates", "live"):
+        for name in ("x", "P", "t", "first_t", "origin", "accel", "updates", "live", "source",
+                     "recent"):
             arr = getattr(self, name)
             grown = np.zeros((new,) + arr.shape[1:], dtype=arr.dtype)
             grown[:old] = arr
             setattr(self, name, grown)
-        for name in ("ids", "source", "callsign", "drone", "recent"):
-            getattr(self, name).extend([None if name in ("ids", "drone", "recent") else ""] * old)
+        for name in ("ids", "callsign", "drone"):
+            getattr(self, name).extend([None if name in ("ids", "drone") else ""] * old)
         self.free.extend(range(new - 1, old - 1, -1))
         self.capacity = new
 
@@ -131,7 +138,7 @@ class TwinTable:
         self.ids[row] = ident
         self.live[row] = True
         self.updates[row] = 0
-        self.recent[row] = deque(maxlen=RECENT)
+        self.recent[row] = 0.0
         self.drone[row] = self.drone_of_transponder.get(ident)
         return row
 
@@ -139,7 +146,6 @@ class TwinTable:
         row = self.index.pop(ident)
         self.live[row] = False
         self.ids[row] = None
-        self.recent[row] = None
         self.free.append(row)
 
     # -- registry --------------------------------------------------------------------------
@@ -174,7 +180,8 @@ class TwinTable:
             sigma_h=sigma_h, sigma_v=np.array([nz.sigma_v_m for nz in noise]),
             sigma_vel=np.array([nz.sigma_vel_ms for nz in noise]),
             accel=np.array([nz.accel_ms2 for nz in noise]),
-            source=[o.source for o in obs], callsign=[o.callsign for o in obs])
+            source=np.array([KIND_CODE.get(o.source, KIND_CODE["other"]) for o in obs], dtype=np.int8),
+            callsign=[o.callsign for o in obs])
 
     def observe(self, obs: Observation) -> bool:
         """Fuse one grid observation; False when it was not fused."""
@@ -214,7 +221,7 @@ class TwinTable:
                          vel=np.array([[tel.ve, tel.vn, tel.vu]]), has_vel=np.array([True]),
                          sigma_h=np.array([nz.sigma_h_m]), sigma_v=np.array([nz.sigma_v_m]),
                          sigma_vel=np.array([nz.sigma_vel_ms]), accel=np.array([nz.accel_ms2]),
-                         source=["telemetry"], callsign=[""])
+                         source=np.array([TELEMETRY], dtype=np.int8), callsign=[""])
         ok = self.fuse(m) == 1
         self.drone[self.index[ident]] = tel.drone
         return ok
@@ -247,17 +254,15 @@ class TwinTable:
 
     def fuse(self, m: Measurements) -> int:
         """One vectorised pass: new twins start, known ones predict and update."""
-        rows = np.empty(len(m.ids), dtype=np.int64)
-        new = np.zeros(len(m.ids), dtype=bool)
-        for i, ident in enumerate(m.ids):
-            row = self.index.get(ident)
-            if row is None:
-                row = self._allocate(ident)
-                new[i] = True
-            rows[i] = row
+        n = len(m.ids)
+        index = self.index
+        rows = np.fromiter((index.get(i, -1) for i in m.ids), dtype=np.int64, count=n)
+        new = rows < 0
+        for i in np.flatnonzero(new):
+            rows[i] = self._allocate(m.ids[i])
         old = ~new
         fresh = new | (m.t > self.t[rows])
-        self.rejected += int((~fresh).sum())
+        self.rejected += int(n - fresh.sum())
         if new.any():
             r = rows[new]
             self.origin[r] = np.stack([m.lat[new], m.lon[new], m.alt[new]], axis=1)
@@ -268,16 +273,20 @@ class TwinTable:
             far = np.hypot(self.x[r, 0, 0], self.x[r, 1, 0]) > RECENTRE_M
             if far.any():
                 self._recentre(r[far])
-        z = np.zeros((len(m.ids), 3, 2))
+        z = np.empty((n, 3, 2))
         z[:, :, 0] = to_enu(m.lat, m.lon, m.alt, self.origin[rows, 0], self.origin[rows, 1],
                             self.origin[rows, 2])
         z[:, :, 1] = m.vel
-        r_pos = np.stack([m.sigma_h ** 2, m.sigma_h ** 2, m.sigma_v ** 2], axis=1)
-        r_vel = np.repeat((m.sigma_vel ** 2)[:, None], 3, axis=1)
+        h2, v2 = m.sigma_h * m.sigma_h, m.sigma_v * m.sigma_v
+        r_pos = np.stack([h2, h2, v2], axis=1)
+        r_vel = np.repeat((m.sigma_vel * m.sigma_vel)[:, None], 3, axis=1)
         if new.any():
             x0, p0 = batch.initial(z[new], r_pos[new], r_vel[new], m.has_vel[new])
             self.x[rows[new]], self.P[rows[new]] = x0, p0
-        if upd.any():
+        if upd.all():  # the steady state: no masks to copy through
+            x, P = batch.predict(self.x[rows], self.P[rows], m.t - self.t[rows], m.accel)
+            self.x[rows], self.P[rows] = batch.update(x, P, z, r_pos, r_vel, m.has_vel)
+        elif upd.any():
             r = rows[upd]
             x, P = batch.predict(self.x[r], self.P[r], m.t[upd] - self.t[r], m.accel[upd])
             self.x[r], self.P[r] = batch.update(x, P, z[upd], r_pos[upd], r_vel[upd], m.has_vel[upd])
@@ -285,17 +294,26 @@ class TwinTable:
         self.t[ok] = m.t[fresh]
         self.accel[ok] = m.accel[fresh]
         self.updates[ok] += 1
-        for i in np.flatnonzero(fresh):
-            row = rows[i]
-            src = m.source[i]
-            if src == "telemetry" or self.source[row] != "telemetry" or new[i]:
-                self.source[row] = src
-            if m.callsign[i]:
-                self.callsign[row] = m.callsign[i]
-            self.recent[row].append((float(m.t[i]), float(m.lat[i]), float(m.lon[i]),
-                                     float(m.alt[i]), m.vel[i].copy(), bool(m.has_vel[i]),
-                                     float(m.sigma_h[i]), float(m.sigma_v[i]),
-                                     float(m.sigma_vel[i]), float(m.accel[i]), src))
+        # The finest source seen sticks: telemetry is not replaced by a grid report.
+        cur = self.source[ok]
+        src = m.source[fresh]
+        self.source[ok] = np.where((src == TELEMETRY) | (cur != TELEMETRY) | new[fresh], src, cur)
+        # Callsigns: set when a twin has none yet, refreshed every CALLSIGN_EVERY updates.
+        due = np.flatnonzero(fresh & ((self.updates[rows] % CALLSIGN_EVERY == 1) | new))
+        callsign = self.callsign
+        for i in due.tolist():
+            cs = m.callsign[i]
+            if cs:
+                callsign[rows[i]] = cs
+        # Young twins keep their last raw measurements, for replay onto a handed-off state
+        # that arrives after this shard started them cold at a region border.
+        young = fresh & (self.updates[rows] <= RECENT)
+        if young.any():
+            y = rows[young]
+            self.recent[y, (self.updates[y] - 1) % RECENT] = np.column_stack([
+                m.t[young], m.lat[young], m.lon[young], m.alt[young], m.vel[young],
+                m.has_vel[young], m.sigma_h[young], m.sigma_v[young], m.sigma_vel[young],
+                m.accel[young], m.source[young]])
         return int(fresh.sum())
 
     def _recentre(self, rows: np.ndarray) -> None:
@@ -335,7 +353,7 @@ class TwinTable:
                 t=now, id=self.ids[row], lat=la, lon=lo, alt_m=float(alt[k]),
                 ve=float(x[k, 0, 1]), vn=float(x[k, 1, 1]), vu=float(x[k, 2, 1]),
                 sigma_h_m=float(sig_h[k]), sigma_v_m=float(sig_v[k]), t_meas=float(self.t[row]),
-                source=self.source[row], region=region, callsign=self.callsign[row],
+                source=KINDS[self.source[row]], region=region, callsign=self.callsign[row],
                 drone=self.drone[row], updates=int(self.updates[row]), coasting=bool(coast[k])))
         return out
 
@@ -351,7 +369,7 @@ class TwinTable:
         row = self.index[ident]
         return TwinHandoff(t=float(self.t[row]), id=ident, region=region,
                            origin=self.origin[row].tolist(), x=self.x[row].reshape(6).tolist(),
-                           P=self.P[row].reshape(9).tolist(), source=self.source[row],
+                           P=self.P[row].reshape(9).tolist(), source=KINDS[self.source[row]],
                            callsign=self.callsign[row], drone=self.drone[row],
                            updates=int(self.updates[row]), sender=sender)
 
@@ -363,11 +381,13 @@ class TwinTable:
         a twin that already holds a better (older-started) state keeps it.
         """
         row = self.index.get(h.id)
-        replay = []
+        replay = np.zeros((0, RECENT_FIELDS))
         if row is not None:
             if self.first_t[row] <= h.t <= self.t[row]:
                 return False  # ours was tracking it before, and is as new: keep it
-            replay = [r for r in self.recent[row] if r[0] > h.t]
+            held = self.recent[row][: min(int(self.updates[row]), RECENT)]
+            replay = held[np.argsort(held[:, 0])]
+            replay = replay[replay[:, 0] > h.t]
         else:
             row = self._allocate(h.id)
         self.x[row] = np.array(h.x).reshape(3, 2)
@@ -376,14 +396,12 @@ class TwinTable:
         self.t[row] = h.t
         self.first_t[row] = h.t
         self.updates[row] = h.updates
-        self.source[row] = h.source
+        self.source[row] = KIND_CODE.get(h.source, KIND_CODE["other"])
         self.callsign[row] = h.callsign or self.callsign[row]
         self.drone[row] = h.drone or self.drone[row]
         self.accel[row] = self.noise.get(h.source, self.noise["other"]).accel_ms2
-        self.recent[row] = deque(maxlen=RECENT)
-        for t, lat, lon, alt, vel, has_vel, sh, sv, svel, acc, src in replay:
-            self.fuse(Measurements([h.id], np.array([t]), np.array([lat]), np.array([lon]),
-                                   np.array([alt]), vel[None, :], np.array([has_vel]),
-                                   np.array([sh]), np.array([sv]), np.array([svel]),
-                                   np.array([acc]), [src], [""]))
+        for r in replay:
+            self.fuse(Measurements([h.id], r[0:1], r[1:2], r[2:3], r[3:4], r[None, 4:7],
+                                   r[7:8].astype(bool), r[8:9], r[9:10], r[10:11], r[11:12],
+                                   r[12:13].astype(np.int8), [""]))
         return True

@@ -1,0 +1,101 @@
+"""Twin updates per second for one tracker shard, batched, against filterpy one track at a time.
+
+Prints the rates of the batched filter core (arrays in, arrays out), of the
+shard's whole table path (ids, frames, filter, bookkeeping), and of filterpy's
+``KalmanFilter`` stepping one track at a time (the baseline, same run), the
+memory per twin, and on its last line the table path's speed-up over filterpy.
+
+    python bench/tracker.py [TWINS] [ROUNDS]
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+import tracemalloc
+
+import numpy as np
+from filterpy.common import Q_discrete_white_noise
+from filterpy.kalman import KalmanFilter
+
+from services.common.config import TrackerConfig
+from services.tracker import batch
+from services.tracker.twins import Measurements, TwinTable
+
+WARM_UP = 6
+
+
+def measurements(n: int, t: float, rng: np.random.Generator, ids: list[str]) -> Measurements:
+    return Measurements(
+        ids=ids, t=np.full(n, t), lat=47.0 + rng.uniform(0, 1, n), lon=8.0 + rng.uniform(0, 1, n),
+        alt=rng.uniform(100, 12_000, n), vel=rng.normal(0, 100, (n, 3)),
+        has_vel=np.ones(n, dtype=bool), sigma_h=np.full(n, 15.0), sigma_v=np.full(n, 22.5),
+        sigma_vel=np.full(n, 2.0), accel=np.full(n, 3.0), source=np.zeros(n, dtype=np.int8),
+        callsign=["SWR1"] * n)
+
+
+def filterpy_rate(steps: int) -> float:
+    kf = KalmanFilter(dim_x=6, dim_z=6)
+    kf.H = np.eye(6)
+    kf.R = np.diag([225.0, 2.0, 225.0, 2.0, 506.0, 2.0])
+    kf.P *= 100.0
+    z = np.zeros(6)
+    start = time.perf_counter()
+    for k in range(steps):
+        dt = 1.0 + (k % 3) * 0.1
+        kf.F = np.kron(np.eye(3), np.array([[1.0, dt], [0.0, 1.0]]))
+        kf.Q = Q_discrete_white_noise(dim=2, dt=dt, var=9.0, block_size=3, order_by_dim=True)
+        kf.predict()
+        kf.update(z)
+    return steps / (time.perf_counter() - start)
+
+
+def core_rate(n: int, rounds: int, rng: np.random.Generator) -> float:
+    x = rng.normal(size=(n, 3, 2))
+    P = np.tile(np.array([225.0, 0.0, 4.0]), (n, 3, 1))
+    z = rng.normal(size=(n, 3, 2))
+    r_pos = np.full((n, 3), 225.0)
+    r_vel = np.full((n, 3), 4.0)
+    has_vel = np.ones(n, dtype=bool)
+    dt = np.full(n, 1.0)
+    accel = np.full(n, 3.0)
+    start = time.perf_counter()
+    for _ in range(rounds):
+        x, P = batch.predict(x, P, dt, accel)
+        x, P = batch.update(x, P, z, r_pos, r_vel, has_vel)
+    return n * rounds / (time.perf_counter() - start)
+
+
+def table_rate(n: int, rounds: int, rng: np.random.Generator) -> tuple[float, float]:
+    ids = [f"{i:06X}" for i in range(n)]
+    tracemalloc.start()
+    table = TwinTable(TrackerConfig(), capacity=n)
+    table.fuse(measurements(n, 0.0, rng, ids))
+    _cur, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    for k in range(WARM_UP):  # steady state: twins tracked for a while
+        table.fuse(measurements(n, float(k + 1), rng, ids))
+    batches = [measurements(n, float(WARM_UP + k + 1), rng, ids) for k in range(rounds)]
+    start = time.perf_counter()
+    for m in batches:
+        table.fuse(m)
+    return n * rounds / (time.perf_counter() - start), peak / n
+
+
+def main() -> None:
+    n = int(sys.argv[1]) if len(sys.argv) > 1 else 100_000
+    rounds = int(sys.argv[2]) if len(sys.argv) > 2 else 10
+    rng = np.random.default_rng(0)
+    base = filterpy_rate(3000)
+    core = core_rate(n, rounds, rng)
+    table, per_twin = table_rate(n, rounds, rng)
+    print(f"twins: {n}, rounds: {rounds}")
+    print(f"filterpy one track at a time: {base:,.0f} updates/s")
+    print(f"batched filter core: {core:,.0f} updates/s ({core / base:.0f}x filterpy)")
+    print(f"shard table path (ids, frames, filter, bookkeeping): {table:,.0f} updates/s")
+    print(f"memory per twin (table, first fill): {per_twin:,.0f} bytes")
+    print(f"speed-up table path / filterpy: {table / base:.0f}x")
+
+
+if __name__ == "__main__":
+    main()
