@@ -90,8 +90,9 @@ class TrackerConfig(Section):
     }
     dop_horizontal: float = 1.0
     dop_vertical: float = 1.5
-    velocity_sigma_ms: dict[str, float] = {
-        "adsb": 2.0, "mlat": 5.0, "ec": 1.5, "telemetry": 0.3, "other": 5.0,
+    velocity_sigma_ms: dict[str, float] = {  # ADS-B: reported ground speed against displacement,
+        # median 4.8 m/s apart in the recorded OpenSky traffic
+        "adsb": 5.0, "mlat": 5.0, "ec": 1.5, "telemetry": 0.3, "other": 5.0,
     }
 
 

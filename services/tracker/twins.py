@@ -27,6 +27,9 @@ TELEMETRY = KIND_CODE["telemetry"]
 RECENT = 4
 """Measurements kept per twin (a ring), replayed onto a handed-off state that arrives late."""
 CALLSIGN_EVERY = 16
+MANOEUVRE_NIS = 16.27
+"""Chi-square, 3 degrees of freedom, 99.9%: a position innovation past it is a manoeuvre."""
+MANOEUVRE_GAIN = 5.0
 RECENT_FIELDS = 13
 """t, lat, lon, alt, ve, vn, vu, has_vel, sigma_h, sigma_v, sigma_vel, accel, source."""
 EPU_TO_SIGMA = 1.0 / 2.4477
@@ -284,12 +287,13 @@ class TwinTable:
             x0, p0 = batch.initial(z[new], r_pos[new], r_vel[new], m.has_vel[new])
             self.x[rows[new]], self.P[rows[new]] = x0, p0
         if upd.all():  # the steady state: no masks to copy through
-            x, P = batch.predict(self.x[rows], self.P[rows], m.t - self.t[rows], m.accel)
-            self.x[rows], self.P[rows] = batch.update(x, P, z, r_pos, r_vel, m.has_vel)
+            self.x[rows], self.P[rows] = self._step(self.x[rows], self.P[rows], m.t - self.t[rows],
+                                                    m.accel, z, r_pos, r_vel, m.has_vel)
         elif upd.any():
             r = rows[upd]
-            x, P = batch.predict(self.x[r], self.P[r], m.t[upd] - self.t[r], m.accel[upd])
-            self.x[r], self.P[r] = batch.update(x, P, z[upd], r_pos[upd], r_vel[upd], m.has_vel[upd])
+            self.x[r], self.P[r] = self._step(self.x[r], self.P[r], m.t[upd] - self.t[r],
+                                              m.accel[upd], z[upd], r_pos[upd], r_vel[upd],
+                                              m.has_vel[upd])
         ok = rows[fresh]
         self.t[ok] = m.t[fresh]
         self.accel[ok] = m.accel[fresh]
@@ -315,6 +319,20 @@ class TwinTable:
                 m.has_vel[young], m.sigma_h[young], m.sigma_v[young], m.sigma_vel[young],
                 m.accel[young], m.source[young]])
         return int(fresh.sum())
+
+    def _step(self, x, P, dt, accel, z, r_pos, r_vel, has_vel):  # noqa: N803
+        """Predict and update; a twin whose position innovation is implausible for its
+        process noise is manoeuvring, and is predicted again with MANOEUVRE_GAIN times the
+        acceleration noise (an adaptive-Q step: a constant-velocity model otherwise lags
+        every turn)."""
+        xp, Pp = batch.predict(x, P, dt, accel)
+        innov = z[..., 0] - xp[..., 0]
+        nis = np.sum(innov * innov / (Pp[..., 0] + r_pos), axis=1)
+        turning = nis > MANOEUVRE_NIS
+        if turning.any():
+            xt, Pt = batch.predict(x[turning], P[turning], dt[turning], accel[turning] * MANOEUVRE_GAIN)
+            xp[turning], Pp[turning] = xt, Pt
+        return batch.update(xp, Pp, z, r_pos, r_vel, has_vel)
 
     def _recentre(self, rows: np.ndarray) -> None:
         lat, lon, alt = from_enu(self.x[rows, :, 0], self.origin[rows, 0], self.origin[rows, 1],
