@@ -26,11 +26,20 @@ WARM_UP = 6
 
 
 def measurements(n: int, t: float, rng: np.random.Generator, ids: list[str]) -> Measurements:
+    """Reports of n aircraft flying straight at 80-250 m/s, with 15 m position noise."""
+    seed = np.random.default_rng(1)  # the same fleet every call
+    lat0 = 47.0 + seed.uniform(0, 1, n)
+    lon0 = 8.0 + seed.uniform(0, 1, n)
+    speed = seed.uniform(80, 250, n)
+    track = np.radians(seed.uniform(0, 360, n))
+    ve, vn = speed * np.sin(track), speed * np.cos(track)
+    lat = lat0 + np.degrees((vn * t + rng.normal(0, 15, n)) / 6_378_137.0)
+    lon = lon0 + np.degrees((ve * t + rng.normal(0, 15, n)) / (6_378_137.0 * np.cos(np.radians(lat0))))
     return Measurements(
-        ids=ids, t=np.full(n, t), lat=47.0 + rng.uniform(0, 1, n), lon=8.0 + rng.uniform(0, 1, n),
-        alt=rng.uniform(100, 12_000, n), vel=rng.normal(0, 100, (n, 3)),
+        ids=ids, t=np.full(n, t), lat=lat, lon=lon, alt=np.full(n, 10_000.0) + rng.normal(0, 20, n),
+        vel=np.stack([ve, vn, np.zeros(n)], axis=1) + rng.normal(0, 2, (n, 3)),
         has_vel=np.ones(n, dtype=bool), sigma_h=np.full(n, 15.0), sigma_v=np.full(n, 22.5),
-        sigma_vel=np.full(n, 2.0), accel=np.full(n, 3.0), source=np.zeros(n, dtype=np.int8),
+        sigma_vel=np.full(n, 5.0), accel=np.full(n, 3.0), source=np.zeros(n, dtype=np.int8),
         callsign=["SWR1"] * n)
 
 
