@@ -13,7 +13,15 @@ import pytest
 
 from services.common.geodesy import haversine_m
 from services.common.keys import Keys
-from services.common.schemas import Alert, Command, CommandAck, LinkState, Telemetry, decode
+from services.common.schemas import (
+    Alert,
+    Command,
+    CommandAck,
+    LinkState,
+    SyncOffset,
+    Telemetry,
+    decode,
+)
 from services.sim.scenario import head_on, route_arg
 from tests.stack import Stack, free_port
 
@@ -60,7 +68,7 @@ def fly_encounter(stack: Stack, with_deconflict: bool) -> dict:
     session = stack.session()
     subs = {name: stack.subscribe(session, key) for name, key in {
         "alert": keys.alert("*", drone), "cmd": keys.cmd(drone), "ack": keys.cmd_ack(drone),
-        "tel": keys.telemetry(drone), "link": keys.link(drone)}.items()}
+        "tel": keys.telemetry(drone), "link": keys.link(drone), "sync": keys.sync(drone)}.items()}
 
     mav_port = free_port(__import__("socket").SOCK_DGRAM)
     lat, lon, alt = sc.start
@@ -74,8 +82,9 @@ def fly_encounter(stack: Stack, with_deconflict: bool) -> dict:
                 "--intruder", sc.intruder.spec(), "--rate", "2")
 
     telemetry: list[Telemetry] = []
-    events: dict[str, list] = {"alert": [], "cmd": [], "ack": [], "link": []}
-    kinds = {"alert": Alert, "cmd": Command, "ack": CommandAck, "link": LinkState}
+    events: dict[str, list] = {"alert": [], "cmd": [], "ack": [], "link": [], "sync": []}
+    kinds = {"alert": Alert, "cmd": Command, "ack": CommandAck, "link": LinkState,
+             "sync": SyncOffset}
     end = sc.t_cpa + 30.0
     while time.time() < end:
         time.sleep(0.2)
@@ -129,6 +138,11 @@ def test_head_on_is_avoided_and_drone_returns_to_route(stack: Stack) -> None:
         haversine_m(sc.intruder.lat, sc.intruder.lon, b_lat, b_lon))
     print(f"closest approach with deconflict: {out['min_sep']:.1f} m")
     assert any(s.connected for s in out["link"])
+    # The grid's view of the drone (its EC device) against its own telemetry: the
+    # paper's synchronisation, published by the tracker. Both are the true position here.
+    assert len(out["sync"]) > 10
+    assert all(s.transponder == "EC0001" for s in out["sync"])
+    assert sorted(s.horizontal_m for s in out["sync"])[len(out["sync"]) // 2] < 5.0
 
 
 @pytest.mark.timeout(180)

@@ -48,6 +48,11 @@ HANDOFFS = Counter("dacm_tracker_handoffs_total", "Twins handed over at region b
                    ["direction"])
 
 
+HANDOFF_WAIT_S = 1.0
+"""A twin born near a tile edge waits this long for the handoff of its filter state
+before it is published (publish period plus delivery, with margin)."""
+
+
 class Tracker:
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
@@ -108,10 +113,13 @@ class Tracker:
         ACTIVE.set(1 if active else 0)
         puts = []
         self.table.expire(now)
+        wait = 0.0 if self.own.everything else HANDOFF_WAIT_S
+        held = self.table.provisional(now, wait) if wait else set()
         for region, twins in self.table.snapshot(now).items():
             if self.own.owns(region):
                 if active:
-                    puts.append((self.keys.twin(region), encode(TwinBatch(t=now, region=region, twins=twins))))
+                    shown = [tw for tw in twins if tw.id not in held] if held else twins
+                    puts.append((self.keys.twin(region), encode(TwinBatch(t=now, region=region, twins=shown))))
                 continue
             for tw in twins:
                 if active:

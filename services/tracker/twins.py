@@ -375,6 +375,22 @@ class TwinTable:
                 drone=self.drone[row], updates=int(self.updates[row]), coasting=bool(coast[k])))
         return out
 
+    def provisional(self, now: float, wait_s: float) -> set[str]:
+        """Twins born here less than ``wait_s`` ago near a tile edge: maybe the far side of a
+        handoff still on its way, so not published yet (they must not appear cold)."""
+        rows = np.flatnonzero(self.live & (now - self.first_t < wait_s))
+        if not len(rows):
+            return set()
+        _x, _P, lat, lon, _alt = self._predicted(rows, now)
+        tile = self.tile_deg
+        speed = np.hypot(self.x[rows, 0, 1], self.x[rows, 1, 1])
+        margin = np.maximum(1_000.0, speed * 2 * wait_s)
+        to_lat = np.minimum(lat - np.floor(lat / tile) * tile, np.ceil(lat / tile) * tile - lat)
+        to_lon = np.minimum(lon - np.floor(lon / tile) * tile, np.ceil(lon / tile) * tile - lon)
+        edge_m = np.minimum(np.radians(to_lat) * 6_378_137.0,
+                            np.radians(to_lon) * 6_378_137.0 * np.cos(np.radians(lat)))
+        return {self.ids[r] for r in rows[edge_m < margin]}
+
     def twin(self, ident: str, now: float) -> Twin:
         for twins in self.snapshot(now).values():
             for tw in twins:

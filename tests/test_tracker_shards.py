@@ -1,0 +1,143 @@
+"""Tracker shards as real processes: failover under load, and handoff at a region border."""
+
+from __future__ import annotations
+
+import queue
+import signal
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from services.common.geodesy import KT, destination
+from services.common.keys import Keys
+from services.common.schemas import TwinBatch, decode
+from services.ingest.parse import format_record
+from tests.stack import Stack
+
+
+class Fleet(threading.Thread):
+    """Straight-flying aircraft reported over UDP at 1 Hz (bounded: stops with the test)."""
+
+    def __init__(self, port: int, n: int, lat0: float, lon0: float, spread_deg: float,
+                 speed_ms: float = 150.0, track: float | None = None, seconds: float = 60.0) -> None:
+        super().__init__(daemon=True)
+        rng = np.random.default_rng(2)
+        self.port = port
+        self.start_lat = lat0 + rng.uniform(0, spread_deg, n)
+        self.start_lon = lon0 + rng.uniform(0, spread_deg, n)
+        self.tracks = np.full(n, track) if track is not None else rng.uniform(0, 360, n)
+        self.speed = speed_ms
+        self.ids = [f"F{i:05X}" for i in range(n)]
+        self.stop = threading.Event()
+        self.seconds = seconds
+        self.sent = 0
+
+    def run(self) -> None:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        t0 = time.time()
+        while not self.stop.is_set() and time.time() - t0 < self.seconds:
+            now = time.time()
+            lat, lon = destination(self.start_lat, self.start_lon, self.tracks, self.speed * (now - t0))
+            lines = [format_record(now, ident, "ADB", la, lo, 20000, tr, self.speed / KT, ident)
+                     for ident, la, lo, tr in zip(self.ids, lat, lon, self.tracks, strict=True)]
+            for i in range(0, len(lines), 50):
+                sock.sendto("\n".join(lines[i:i + 50]).encode(), ("127.0.0.1", self.port))
+            self.sent += len(lines)
+            self.stop.wait(max(0.0, 1.0 - (time.time() - now)))
+        sock.close()
+
+
+def subscribe_timed(session, key: str) -> tuple[queue.Queue, object]:
+    """Twin batches with their arrival time."""
+    q: queue.Queue = queue.Queue()
+    sub = session.declare_subscriber(
+        key, lambda sample: q.put_nowait((time.time(), sample.payload.to_bytes())))
+    return q, sub
+
+
+def batches(q: queue.Queue) -> list[tuple[float, TwinBatch]]:
+    out = []
+    while True:
+        try:
+            arrived, payload = q.get_nowait()
+        except queue.Empty:
+            return out
+        out.append((arrived, decode(payload, TwinBatch)))
+
+
+@pytest.mark.timeout(120)
+def test_standby_takes_over_within_2s_of_a_sigkill_under_load(stack: Stack) -> None:
+    stack.start("router", "router")
+    stack.start("ingest", "ingest")
+    stack.start("active", "tracker", "--regions", "n47e008")
+    time.sleep(1.0)
+    stack.start("standby", "tracker", "--regions", "n47e008")
+    session = stack.session()
+    q, sub = subscribe_timed(session, Keys().twin("n47e008"))
+    fleet = Fleet(stack.udp_port, 2000, 47.3, 8.3, 0.4, seconds=40)
+    fleet.start()
+    try:
+        deadline = time.time() + 20
+        while time.time() < deadline and "became active" not in stack.log("active"):
+            time.sleep(0.2)
+        time.sleep(6.0)
+        before = batches(q)
+        assert before, "no twins before the kill"
+        last_ids = {tw.id: tw.updates for tw in before[-1][1].twins}
+        assert len(last_ids) == 2000
+        assert "became active" not in stack.log("standby")  # a standby until the kill
+        t_kill = time.time()
+        stack.stop("active", signal.SIGKILL)
+        time.sleep(5.0)
+        after = batches(q)
+    finally:
+        fleet.stop.set()
+        fleet.join()
+        sub.undeclare()
+    assert after, "no twins after the kill"
+    first_after = after[0][0]
+    gap = first_after - max(before[-1][0], t_kill)
+    print(f"\nfailover gap after SIGKILL: {gap:.3f} s; {len(last_ids)} twins; "
+          f"{fleet.sent} reports sent")
+    assert gap < 2.0
+    gaps = np.diff([t for t, _ in after])
+    assert gaps.max() < 1.0  # and they keep flowing at the publish rate
+    twins_after = {tw.id: tw.updates for tw in after[-1][1].twins}
+    assert set(twins_after) >= set(last_ids)  # no track lost
+    assert all(twins_after[i] >= n for i, n in last_ids.items())  # none restarted cold
+    assert "became active" in stack.log("standby")
+
+
+@pytest.mark.timeout(90)
+def test_a_twin_crossing_into_another_shards_region_keeps_its_state(stack: Stack) -> None:
+    stack.start("router", "router")
+    stack.start("ingest", "ingest")
+    stack.start("west", "tracker", "--regions", "n47e008")
+    stack.start("east", "tracker", "--regions", "n47e009")
+    session = stack.session()
+    west_q, s1 = subscribe_timed(session, Keys().twin("n47e008"))
+    east_q, s2 = subscribe_timed(session, Keys().twin("n47e009"))
+    time.sleep(1.5)
+    # Eastbound at 300 m/s, 2.4 km west of 9 E: it crosses after ~8 s.
+    lat, lon = destination(47.5, 9.0, 270.0, 2400.0)
+    fleet = Fleet(stack.udp_port, 1, float(lat), float(lon), 0.0, speed_ms=300.0, track=90.0,
+                  seconds=16)
+    fleet.start()
+    fleet.join()
+    time.sleep(0.5)
+    west = [b for _t, b in batches(west_q) if b.twins]
+    east = [b for _t, b in batches(east_q) if b.twins]
+    s1.undeclare()
+    s2.undeclare()
+    assert west and east
+    last_west = west[-1].twins[0]
+    first_east = east[0].twins[0]
+    print("\nwest updates:", [b.twins[0].updates for b in west][-5:],
+          "east updates:", [b.twins[0].updates for b in east][:8])
+    assert last_west.id == first_east.id == "F00000"
+    assert first_east.updates > last_west.updates >= 5  # continued, not restarted
+    assert first_east.sigma_h_m < 10.0
+    assert abs(first_east.ve - 300.0) < 5.0
