@@ -48,6 +48,10 @@ def build_parser() -> argparse.ArgumentParser:
     lk.add_argument("--drone", required=True)
     lk.add_argument("--mavlink", required=True, help="udpout:HOST:PORT, udpin:..., tcp:..., /dev/tty...")
     lk.add_argument("--key", help="the drone's command key (hex), instead of the master secret")
+    lk.add_argument("--signing-key", help="MAVLink 2 signing key towards the autopilot (64 hex digits)")
+    lk.add_argument("--system-id", type=int, help="our MAVLink system id (default 255)")
+    lk.add_argument("--component-id", type=int, help="our MAVLink component id (default 190)")
+    lk.add_argument("--upload-route", help="lat,lon,alt;... uploaded as the mission when the link comes up")
 
     a = sub.add_parser("api", parents=[common], help="REST api with sqlite")
     a.add_argument("--host")
@@ -70,6 +74,12 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--transponder", default="", help="EC transponder id reported to the grid")
     v.add_argument("--start-at", type=float, help="epoch at which to arm and fly the mission")
     v.add_argument("--start-in", type=float, help="seconds from now to arm and fly the mission")
+    v.add_argument("--autopilot", choices=["ardupilot", "px4"], default="ardupilot",
+                   help="whose MAVLink conventions to follow")
+    v.add_argument("--fixed-wing", action="store_true", help="fixed-wing kinematics (ArduPlane modes)")
+    v.add_argument("--prearm", type=float, default=0.0,
+                   help="seconds after start during which arming is refused")
+    v.add_argument("--signing-key", help="MAVLink 2 signing key (64 hex digits)")
 
     f = sim.add_parser("feed", parents=[common], help="station records: intruders, replays")
     f.add_argument("--ingest", default="127.0.0.1:30010", help="HOST:PORT of the ingest UDP port")
@@ -125,6 +135,9 @@ def settings_from(args: argparse.Namespace) -> Settings:
         over["api.db_path"] = args.db
     elif cmd == "admin":
         over["api.db_path"] = args.db
+    elif cmd == "link":
+        over["link.system_id"] = args.system_id
+        over["link.component_id"] = args.component_id
     return load_settings(getattr(args, "config", None), over)
 
 
@@ -187,7 +200,11 @@ def main(argv: list[str] | None = None) -> int:
         if key is None and not settings.security.command_secret:
             print("dacm link: give --key or set DACM_SECURITY__COMMAND_SECRET", file=sys.stderr)
             return 2
-        LinkAgent(settings, args.drone, args.mavlink, key).run(stop)
+        from services.common.routes import parse_route
+
+        signing = bytes.fromhex(args.signing_key) if args.signing_key else None
+        route = parse_route(args.upload_route) if args.upload_route else None
+        LinkAgent(settings, args.drone, args.mavlink, key, signing, route).run(stop)
     elif cmd == "sim" and args.sim_command == "vehicle":
         return _vehicle(args, stop)
     elif cmd == "sim" and args.sim_command == "feed":
@@ -196,18 +213,23 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _vehicle(args: argparse.Namespace, stop: threading.Event) -> int:
+    from services.common.autopilots import ARDUCOPTER, ARDUPLANE, PX4
+    from services.common.routes import parse_route
     from services.sim.kinematics import VehicleModel, VehicleState
-    from services.sim.scenario import parse_route
-    from services.sim.vehicle import Autopilot, VehicleSim
+    from services.sim.vehicle import FlightLogic, VehicleSim
 
     start_at = args.start_at
     if args.start_in is not None:
         start_at = time.time() + args.start_in
-    ap = Autopilot(VehicleState(args.lat, args.lon, args.alt),
-                   VehicleModel(max_speed_ms=args.max_speed), parse_route(args.route),
-                   cruise_ms=args.speed, loop=args.loop)
+    family = PX4 if args.autopilot == "px4" else (ARDUPLANE if args.fixed_wing else ARDUCOPTER)
+    model = VehicleModel.fixed_wing() if args.fixed_wing else VehicleModel(max_speed_ms=args.max_speed)
+    logic = FlightLogic(VehicleState(args.lat, args.lon, args.alt), model, parse_route(args.route),
+                        family=family, cruise_ms=args.speed, loop=args.loop,
+                        prearm_until=time.time() + args.prearm)
     feed = _hostport(args.feed) if args.feed else None
-    VehicleSim(args.mavlink, ap, args.system_id, feed, args.transponder, start_at).run(stop)
+    key = bytes.fromhex(args.signing_key) if args.signing_key else None
+    VehicleSim(args.mavlink, logic, args.system_id, feed, args.transponder, start_at,
+               signing_key=key).run(stop)
     return 0
 
 

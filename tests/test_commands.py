@@ -8,10 +8,11 @@ import msgspec
 import pytest
 
 from services.common.auth import drone_key, sign, verify
-from services.common.mavlink import COPTER_MODES, mavlink
+from services.common.autopilots import ARDUCOPTER, ARDUPLANE, PX4
+from services.common.mavlink import mavlink
 from services.common.schemas import Command
 from services.drone_link.agent import CommandGate
-from services.drone_link.translate import steps_for
+from services.drone_link.translate import plan_for
 
 KEY = drone_key("master-secret", "d1")
 
@@ -52,22 +53,59 @@ def test_gate_refuses_forged_expired_and_replayed() -> None:
 
 
 def test_reposition_is_a_command_int_do_reposition_switching_to_guided() -> None:
-    (step,) = steps_for(cmd())
+    plan = plan_for(cmd(), ARDUCOPTER)
+    (step,) = plan.steps
     assert step.command == mavlink.MAV_CMD_DO_REPOSITION and step.as_int
     speed, flags, _, yaw, x, y, z = step.params
     assert speed == 12.0 and flags == mavlink.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
     assert math.isnan(yaw) and (x, y, z) == (474000000, 85000000, 610.0)
     assert step.frame == mavlink.MAV_FRAME_GLOBAL_INT
+    assert plan.expect_mode == "GUIDED"
+    assert plan_for(cmd(), PX4).expect_mode == "HOLD"  # PX4 flies a reposition in Hold
+    with pytest.raises(ValueError):
+        plan_for(cmd(lat=95.0), ARDUCOPTER)
 
 
 def test_resume_jumps_to_the_mission_item_then_auto() -> None:
-    jump, mode = steps_for(cmd(type="resume", waypoint=2))
+    plan = plan_for(cmd(type="resume", waypoint=2), ARDUCOPTER)
+    jump, mode = plan.steps
     assert jump.command == mavlink.MAV_CMD_DO_SET_MISSION_CURRENT and jump.params[0] == 3
-    assert mode.command == mavlink.MAV_CMD_DO_SET_MODE and mode.params[1] == COPTER_MODES["AUTO"]
+    assert mode.command == mavlink.MAV_CMD_DO_SET_MODE and mode.params[1] == 3  # AUTO
+    assert plan.expect_mode == "AUTO" and plan.expect_item == 3
+    px4 = plan_for(cmd(type="resume", waypoint=2), PX4)
+    assert px4.steps[0].params[0] == 2  # no home item on PX4
+    assert px4.steps[1].params[1:3] == (4, 4)  # main AUTO, sub MISSION
     with pytest.raises(ValueError):
-        steps_for(cmd(type="resume", waypoint=-1))
+        plan_for(cmd(type="resume", waypoint=-1), ARDUCOPTER)
 
 
-def test_hold_is_loiter() -> None:
-    (step,) = steps_for(cmd(type="hold"))
-    assert step.params[1] == COPTER_MODES["LOITER"]
+def test_hold_by_family() -> None:
+    assert plan_for(cmd(type="hold"), ARDUCOPTER).steps[0].params[1] == 5  # LOITER
+    assert plan_for(cmd(type="hold"), ARDUPLANE).steps[0].params[1] == 12  # Plane LOITER
+    assert plan_for(cmd(type="hold"), PX4).steps[0].params[1:3] == (4, 3)  # AUTO.LOITER
+
+
+def test_altitude_speed_rtl_and_arm() -> None:
+    from services.common.schemas import Telemetry
+
+    here = Telemetry(t=1, drone="d1", lat=47.1, lon=8.2, alt_m=600, ve=0, vn=0, vu=0)
+    with pytest.raises(ValueError, match="telemetry"):
+        plan_for(cmd(type="altitude", alt_m=650), ARDUCOPTER)
+    (alt,) = plan_for(cmd(type="altitude", alt_m=650), ARDUCOPTER, here).steps
+    assert alt.command == mavlink.MAV_CMD_DO_REPOSITION and alt.params[4:] == (471000000, 82000000, 650)
+    (speed,) = plan_for(cmd(type="speed", speed_ms=7.5), ARDUCOPTER).steps
+    assert speed.command == mavlink.MAV_CMD_DO_CHANGE_SPEED and speed.params[:2] == (1, 7.5)
+    with pytest.raises(ValueError, match="positive"):
+        plan_for(cmd(type="speed", speed_ms=0.0), ARDUCOPTER)
+    rtl = plan_for(cmd(type="rtl"), ARDUCOPTER)
+    assert rtl.steps[0].command == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH and rtl.expect_mode == "RTL"
+    arm = plan_for(cmd(type="arm"), ARDUCOPTER)
+    assert arm.steps[0].retry_rejected and arm.expect_armed is True
+
+
+def test_families_round_trip_their_mode_numbers() -> None:
+    for family in (ARDUCOPTER, ARDUPLANE, PX4):
+        for name, value in family.modes.items():
+            assert family.mode_name(value) == name
+            _, p2, p3 = family.set_mode_params(name)
+            assert family.mode_from_params(p2, p3) == value

@@ -12,7 +12,7 @@ import pytest
 
 from services.common.auth import drone_key, sign
 from services.common.keys import Keys
-from services.common.mavlink import COPTER_MODES, connect, mavlink
+from services.common.mavlink import connect, mavlink
 from services.common.schemas import Command, CommandAck, LinkState, Telemetry, decode, encode
 from tests.stack import Stack, free_port
 
@@ -67,7 +67,7 @@ def test_telemetry_and_link_state(linked) -> None:
     t = next_of(tel, Telemetry, 5.0)
     assert (t.lat, t.lon, t.alt_m) == (pytest.approx(47.4), pytest.approx(8.5), pytest.approx(600.0))
     state = next_of(link, LinkState, 3.0)
-    assert state.connected and state.autopilot == "ardupilot" and state.mode == "STABILIZE"
+    assert state.connected and state.autopilot == "arducopter" and state.mode == "STABILIZE"
     assert 0 <= state.heartbeat_age_s < 1.5
     # The stream was asked for (ArduPilot sends nothing until then) at >= 2 Hz.
     first = next_of(tel, Telemetry).t
@@ -133,7 +133,6 @@ def test_resume_jumps_into_the_mission(linked) -> None:
     put(session, good)
     assert next_of(acks, CommandAck, where=lambda a: a.id == good.id).result == "accepted"
     assert next_of(link, LinkState, 3.0, where=lambda s: s.mode == "AUTO").mode == "AUTO"
-    assert COPTER_MODES["AUTO"] == 3
 
 
 def test_link_loss_is_reported_and_recovers(linked) -> None:

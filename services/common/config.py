@@ -128,6 +128,11 @@ class LinkConfig(Section):
     ack_timeout_s: float = Field(0.6, gt=0)
     retries: int = Field(3, ge=0)
     link_timeout_s: float = Field(3.0, gt=0)
+    effect_timeout_s: float = Field(3.0, gt=0)
+    """An acknowledged command whose effect no heartbeat shows by then is reported failed."""
+    arm_window_s: float = Field(45.0, gt=0)
+    """Arming is retried while pre-arm checks refuse it, for this long."""
+    arm_retry_s: float = Field(2.0, gt=0)
 
 
 class SecurityConfig(Section):

@@ -1,4 +1,4 @@
-"""MAVLink 2 through pymavlink, and the ArduPilot conventions both sides share.
+"""MAVLink 2 through pymavlink (the autopilot families are in ``autopilots.py``).
 
 Import pymavlink only through this module: MAVLink 2 must be chosen before
 pymavlink is first imported.
@@ -6,6 +6,7 @@ pymavlink is first imported.
 
 from __future__ import annotations
 
+import contextlib
 import os
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -13,11 +14,6 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 mavlink = mavutil.mavlink
-
-COPTER_MODES: dict[str, int] = {
-    "STABILIZE": 0, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "BRAKE": 17,
-}
-COPTER_MODE_NAMES = {v: k for k, v in COPTER_MODES.items()}
 
 GCS_SYSTEM_ID = 255
 GCS_COMPONENT_ID = mavlink.MAV_COMP_ID_MISSIONPLANNER
@@ -33,6 +29,18 @@ RESULT_NAMES = {
 
 
 def connect(uri: str, system_id: int, component_id: int) -> mavutil.mavfile:
-    """A MAVLink 2 connection (``udpin:``, ``udpout:``, ``tcp:``, ``tcpin:``, a serial device)."""
+    """A MAVLink 2 connection (``udpin:``, ``udpout:``, ``tcp:``, ``tcpin:``, a serial device).
+
+    One connection attempt and no sleeping inside pymavlink: a TCP or serial link
+    that fails raises OSError, and the caller retries on its own schedule without
+    blocking its loop.
+    """
     return mavutil.mavlink_connection(uri, source_system=system_id, source_component=component_id,
-                                      dialect="ardupilotmega", autoreconnect=True)
+                                      dialect="ardupilotmega", autoreconnect=True, retries=0,
+                                      reconnect_delay=0.1)
+
+
+def close_quietly(conn: mavutil.mavfile) -> None:
+    # pymavlink's TCP close fails once its port is gone.
+    with contextlib.suppress(OSError, AttributeError):
+        conn.close()

@@ -16,11 +16,13 @@ SCHEMA_VERSION = 1
 
 SourceKind = Literal["adsb", "mlat", "ec", "telemetry", "other"]
 Level = Literal["clear", "advisory", "probable", "imminent", "returning"]
-CommandType = Literal["reposition", "resume", "hold"]
+CommandType = Literal["reposition", "altitude", "speed", "hold", "resume", "rtl", "arm"]
 AckResult = Literal[
     "accepted", "denied", "failed", "timeout", "link_down",
-    "bad_tag", "expired", "replayed", "unsupported",
+    "bad_tag", "expired", "replayed", "unsupported", "superseded",
 ]
+AlertLevel = Literal["clear", "advisory", "probable", "imminent", "returning",
+                     "link_lost", "link_restored"]
 
 
 class Message(msgspec.Struct, kw_only=True, omit_defaults=False):
@@ -68,6 +70,10 @@ class Telemetry(Message, kw_only=True):
     relative_alt_m: float = 0.0
     mode: str = ""
     armed: bool = False
+    battery_v: float = 0.0
+    battery_pct: float = -1.0
+    """-1: unknown."""
+    mission_item: int = -1
 
 
 class Twin(Message, kw_only=True):
@@ -175,8 +181,8 @@ class Alert(Message, kw_only=True):
     id: str
     drone: str
     region: str
-    level: Level
-    previous: Level
+    level: AlertLevel
+    previous: AlertLevel
     other: str = ""
     p_c: float = 0.0
     distance_m: float = 0.0

@@ -1,10 +1,15 @@
 """``dacm link``: one drone's MAVLink agent.
 
-Verifies each command's tag, expiry and sequence, turns it into MAVLink steps,
-sends each until the autopilot's COMMAND_ACK (retransmitting with the
-confirmation field counted up), and publishes the result, the drone's
-telemetry from GLOBAL_POSITION_INT and the link state. It never reports a
-success that the autopilot did not acknowledge.
+Verifies each command's tag, expiry and sequence, turns it into MAVLink steps
+by the autopilot family's conventions (read from its HEARTBEAT), sends each
+until the autopilot's COMMAND_ACK (retransmitting with the confirmation field
+counted up, retrying arming while pre-arm checks refuse it), then checks the
+effect (the mode in the next HEARTBEAT, the mission item in MISSION_CURRENT)
+before it publishes success. It never reports a success that the autopilot
+did not acknowledge. It publishes the drone's telemetry (GLOBAL_POSITION_INT,
+SYS_STATUS, MISSION_CURRENT), the link state every heartbeat period, and an
+alert when the link is lost or comes back; MAVLink 2 signing when a key is
+given.
 """
 
 from __future__ import annotations
@@ -13,17 +18,21 @@ import logging
 import queue
 import threading
 import time
+import uuid
 from collections import deque
 from dataclasses import dataclass
 
-from prometheus_client import Counter
+from prometheus_client import Counter, Histogram
 
 from services.common.auth import drone_key, verify
+from services.common.autopilots import ARDUCOPTER, Autopilot, from_heartbeat
 from services.common.config import Settings
+from services.common.geodesy import region_of
 from services.common.keys import Keys
 from services.common.logs import log
-from services.common.mavlink import COPTER_MODE_NAMES, RESULT_NAMES, connect, mavlink
+from services.common.mavlink import RESULT_NAMES, close_quietly, connect, mavlink
 from services.common.schemas import (
+    Alert,
     Command,
     CommandAck,
     DecodeError,
@@ -33,24 +42,32 @@ from services.common.schemas import (
     encode,
 )
 from services.common.session import open_session, to_queue
-from services.drone_link.translate import Step, steps_for
+from services.drone_link.translate import Plan, plan_for
 
 logger = logging.getLogger("dacm.link")
 
 RESULTS = Counter("dacm_link_command_results_total", "Command results", ["result"])
 TELEMETRY = Counter("dacm_link_telemetry_total", "Telemetry messages published")
+ROUND_TRIP = Histogram("dacm_link_command_seconds", "Command receipt to result",
+                       buckets=(0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.0, 5.0))
+RECONNECT_S = 1.0
+MOTION = {"reposition", "altitude", "hold", "resume", "rtl"}
+"""Commands that say where the drone goes: a newer one supersedes an older one."""
 
 
 @dataclass
 class InFlight:
     cmd: Command
-    steps: list[Step]
+    plan: Plan
+    received: float
     index: int = 0
     attempts: int = 0
     """Sends of the current step (its confirmation field counts them)."""
     sends: int = 0
     """Sends of all steps, reported with the result."""
     sent_at: float = 0.0
+    first_sent: float = 0.0
+    acked_at: float = 0.0
 
 
 class CommandGate:
@@ -74,23 +91,34 @@ class CommandGate:
 
 
 class LinkAgent:
-    def __init__(self, settings: Settings, drone: str, uri: str, key: bytes | None = None) -> None:
+    def __init__(self, settings: Settings, drone: str, uri: str, key: bytes | None = None,
+                 signing_key: bytes | None = None,
+                 route: list[tuple[float, float, float]] | None = None) -> None:
         self.settings = settings
         self.cfg = settings.link
         self.drone = drone
         self.uri = uri
         self.keys = Keys(settings.zenoh.prefix)
         self.gate = CommandGate(drone, key or drone_key(settings.security.command_secret, drone))
+        self.signing_key = signing_key
+        self.route = route
         self.inbox: queue.Queue = queue.Queue()
-        self.pending: deque[Command] = deque()
+        self.pending: deque[tuple[Command, float]] = deque()
         self.inflight: InFlight | None = None
+        self.verifying: list[InFlight] = []
+        self.family: Autopilot = ARDUCOPTER
         self.target_system = 0
         self.target_component = 0
         self.last_heartbeat = 0.0
         self.mode = ""
         self.armed = False
-        self.autopilot = ""
+        self.mission_item = -1
+        self.mission_item_t = 0.0
+        self.battery_v = 0.0
+        self.battery_pct = -1.0
+        self.here: Telemetry | None = None
         self.connected = False
+        self.ever_connected = False
 
     # -- MAVLink side ------------------------------------------------------------------
     def on_mavlink(self, conn, msg, session, now: float) -> None:
@@ -105,49 +133,117 @@ class LinkAgent:
             # pymavlink leaves target_component at 0; set it from the heartbeat.
             self.target_component = msg.get_srcComponent()
             self.last_heartbeat = now
-            self.mode = COPTER_MODE_NAMES.get(msg.custom_mode, str(msg.custom_mode))
+            self.family = from_heartbeat(msg.autopilot, msg.type)
+            self.mode = self.family.mode_name(msg.custom_mode)
             self.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-            self.autopilot = {mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot",
-                              mavlink.MAV_AUTOPILOT_PX4: "px4"}.get(msg.autopilot, str(msg.autopilot))
             if not self.connected:
                 self.connected = True
-                log(logger, logging.INFO, "link up", drone=self.drone, autopilot=self.autopilot,
+                log(logger, logging.INFO, "link up", drone=self.drone, autopilot=self.family.name,
                     system=self.target_system)
+                if self.ever_connected:
+                    self.link_alert(session, "link_restored", "link_lost", now)
+                self.ever_connected = True
                 self.request_streams(conn)
-        elif kind == "GLOBAL_POSITION_INT" and msg.get_srcSystem() == self.target_system:
+                if self.route:
+                    self.upload_route(conn)
+            self.check_effects(session, now)
+        elif msg.get_srcSystem() != self.target_system:
+            return
+        elif kind == "GLOBAL_POSITION_INT":
             tel = Telemetry(t=now, drone=self.drone, lat=msg.lat / 1e7, lon=msg.lon / 1e7,
                             alt_m=msg.alt / 1000.0, ve=msg.vy / 100.0, vn=msg.vx / 100.0,
                             vu=-msg.vz / 100.0,
                             heading_deg=(msg.hdg / 100.0) if msg.hdg != 65535 else 0.0,
-                            relative_alt_m=msg.relative_alt / 1000.0, mode=self.mode, armed=self.armed)
+                            relative_alt_m=msg.relative_alt / 1000.0, mode=self.mode,
+                            armed=self.armed, battery_v=self.battery_v,
+                            battery_pct=self.battery_pct, mission_item=self.mission_item)
+            self.here = tel
             session.put(self.keys.telemetry(self.drone), encode(tel))
             TELEMETRY.inc()
+        elif kind == "SYS_STATUS":
+            self.battery_v = msg.voltage_battery / 1000.0 if msg.voltage_battery != 65535 else 0.0
+            self.battery_pct = float(msg.battery_remaining)
+        elif kind == "MISSION_CURRENT":
+            self.mission_item = int(msg.seq)
+            self.mission_item_t = now
+            self.check_effects(session, now)
         elif kind == "COMMAND_ACK" and self.inflight is not None:
-            step = self.inflight.steps[self.inflight.index]
-            if msg.command != step.command:
+            self.on_ack(conn, msg, session, now)
+
+    def on_ack(self, conn, msg, session, now: float) -> None:
+        fl = self.inflight
+        step = fl.plan.steps[fl.index]
+        if msg.command != step.command:
+            return
+        if msg.result == mavlink.MAV_RESULT_IN_PROGRESS:
+            fl.sent_at = now
+            return
+        if msg.result == mavlink.MAV_RESULT_ACCEPTED:
+            fl.index += 1
+            fl.attempts = 0
+            if fl.index < len(fl.plan.steps):
+                self.send_step(conn, now)
                 return
-            if msg.result == mavlink.MAV_RESULT_IN_PROGRESS:
-                self.inflight.sent_at = now
-                return
-            if msg.result == mavlink.MAV_RESULT_ACCEPTED:
-                self.inflight.index += 1
-                self.inflight.attempts = 0
-                if self.inflight.index >= len(self.inflight.steps):
-                    self.finish(session, "accepted", "", now)
-                else:
-                    self.send_step(conn, now)
-                return
-            name = RESULT_NAMES.get(msg.result, str(msg.result))
-            result = "unsupported" if name == "unsupported" else ("denied" if name in (
-                "denied", "temporarily_rejected") else "failed")
-            self.finish(session, result, f"{self.mav_name(step.command)}: {name}", now)
+            fl.acked_at = now
+            self.inflight = None
+            plan = fl.plan
+            if plan.expect_mode is None and plan.expect_item is None and plan.expect_armed is None:
+                self.publish_ack(session, fl, "accepted", "", now)
+            else:
+                self.verifying.append(fl)
+            return
+        name = RESULT_NAMES.get(msg.result, str(msg.result))
+        if step.retry_rejected and name in ("temporarily_rejected", "failed") and \
+                now - fl.first_sent < self.cfg.arm_window_s:
+            fl.sent_at = now - self.cfg.ack_timeout_s + self.cfg.arm_retry_s  # resend after a pause
+            fl.attempts = 0
+            return
+        result = "unsupported" if name == "unsupported" else (
+            "denied" if name in ("denied", "temporarily_rejected") else "failed")
+        self.inflight = None
+        self.publish_ack(session, fl, result, f"{self.mav_name(step.command)}: {name}", now)
+
+    def check_effects(self, session, now: float) -> None:
+        """Resolve acknowledged commands whose effect a heartbeat (or MISSION_CURRENT) shows."""
+        still = []
+        for fl in self.verifying:
+            plan = fl.plan
+            seen = self.last_heartbeat > fl.acked_at
+            mode_ok = plan.expect_mode is None or self.mode == plan.expect_mode
+            armed_ok = plan.expect_armed is None or self.armed == plan.expect_armed
+            item_ok = plan.expect_item is None or (
+                self.mission_item == plan.expect_item and self.mission_item_t > fl.acked_at)
+            if seen and mode_ok and armed_ok and item_ok:
+                self.publish_ack(session, fl, "accepted", "", now)
+            elif now - fl.acked_at > self.cfg.effect_timeout_s:
+                wanted = ", ".join(f"{k}={v}" for k, v in (("mode", plan.expect_mode),
+                                                           ("mission_item", plan.expect_item),
+                                                           ("armed", plan.expect_armed)) if v is not None)
+                self.publish_ack(session, fl, "failed",
+                                 f"acknowledged, but not in effect: wanted {wanted}, autopilot shows "
+                                 f"mode={self.mode} mission_item={self.mission_item} armed={self.armed}", now)
+            else:
+                still.append(fl)
+        self.verifying = still
 
     def request_streams(self, conn) -> None:
-        interval_us = 1e6 / self.cfg.telemetry_hz
-        for msg_id in (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_MISSION_CURRENT):
+        """ArduPilot streams nothing on a new link until asked."""
+        fast = 1e6 / self.cfg.telemetry_hz
+        for msg_id, interval in ((mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, fast),
+                                 (mavlink.MAVLINK_MSG_ID_MISSION_CURRENT, fast),
+                                 (mavlink.MAVLINK_MSG_ID_SYS_STATUS, 1e6)):
             conn.mav.command_long_send(self.target_system, self.target_component,
                                        mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                                       msg_id, interval_us, 0, 0, 0, 0, 0)
+                                       msg_id, interval, 0, 0, 0, 0, 0)
+
+    def upload_route(self, conn) -> None:
+        from services.drone_link.mission import MissionError, upload
+
+        try:
+            upload(conn, self.target_system, self.target_component, self.route, self.family)
+            log(logger, logging.INFO, "mission uploaded", drone=self.drone, points=len(self.route))
+        except MissionError as err:
+            log(logger, logging.ERROR, "mission upload failed", drone=self.drone, error=str(err))
 
     @staticmethod
     def mav_name(command: int) -> str:
@@ -156,7 +252,7 @@ class LinkAgent:
 
     def send_step(self, conn, now: float) -> None:
         fl = self.inflight
-        step = fl.steps[fl.index]
+        step = fl.plan.steps[fl.index]
         p = step.params
         confirmation = min(fl.attempts, 255)
         if step.as_int:
@@ -166,23 +262,32 @@ class LinkAgent:
         else:
             conn.mav.command_long_send(self.target_system, self.target_component, step.command,
                                        confirmation, *p)
+        if not fl.sends:
+            fl.first_sent = now
         fl.attempts += 1
         fl.sends += 1
         fl.sent_at = now
 
-    def finish(self, session, result: str, detail: str, now: float) -> None:
-        fl = self.inflight
-        self.inflight = None
-        self.publish_ack(session, fl.cmd, result, detail, fl.sends, now)
-
-    def publish_ack(self, session, cmd: Command, result: str, detail: str, attempts: int,
-                    now: float) -> None:
+    def publish_ack(self, session, fl: InFlight | Command, result: str, detail: str, now: float) -> None:
+        cmd = fl.cmd if isinstance(fl, InFlight) else fl
+        attempts = fl.sends if isinstance(fl, InFlight) else 0
         ack = CommandAck(t=now, id=cmd.id, drone=self.drone, result=result, detail=detail,
                          attempts=attempts)
         session.put(self.keys.cmd_ack(self.drone), encode(ack))
         RESULTS.labels(result).inc()
+        if isinstance(fl, InFlight):
+            ROUND_TRIP.observe(now - fl.received)
         log(logger, logging.INFO if result == "accepted" else logging.WARNING, "command result",
             drone=self.drone, id=cmd.id, type=cmd.type, result=result, detail=detail)
+
+    def link_alert(self, session, level: str, previous: str, now: float) -> None:
+        region = region_of(self.here.lat, self.here.lon, self.settings.grid.tile_deg) if self.here else "unknown"
+        age = now - self.last_heartbeat if self.last_heartbeat else -1.0
+        alert = Alert(t=now, id=uuid.uuid4().hex, drone=self.drone, region=region, level=level,
+                      previous=previous, reason=f"MAVLink heartbeat age {age:.1f} s")
+        session.put(self.keys.alert(region, self.drone), encode(alert))
+        log(logger, logging.WARNING if level == "link_lost" else logging.INFO, "alert",
+            drone=self.drone, level=level, reason=alert.reason)
 
     # -- zenoh side --------------------------------------------------------------------
     def on_command(self, payload: bytes, session, now: float) -> None:
@@ -194,73 +299,124 @@ class LinkAgent:
             return
         refusal = self.gate.check(cmd, now)
         if refusal:
-            self.publish_ack(session, cmd, refusal, "refused by the link agent", 0, now)
+            self.publish_ack(session, cmd, refusal, "refused by the link agent", now)
             return
-        self.pending.append(cmd)
+        if cmd.type in MOTION:
+            # A newer motion command supersedes queued ones, and confirms that older
+            # acknowledged ones are past (their effect is no longer expected).
+            kept = deque()
+            for old, received in self.pending:
+                if old.type in MOTION:
+                    self.publish_ack(session, old, "superseded", f"superseded by {cmd.id}", now)
+                else:
+                    kept.append((old, received))
+            self.pending = kept
+            for fl in [f for f in self.verifying if f.cmd.type in MOTION]:
+                self.verifying.remove(fl)
+                self.publish_ack(session, fl, "accepted",
+                                 f"acknowledged; superseded by {cmd.id} before its effect was seen", now)
+        self.pending.append((cmd, now))
 
     def tick(self, conn, session, now: float) -> None:
-        """Start the next command, retransmit or time out the one in flight."""
+        """Start the next command, retransmit or time out the one in flight, link state."""
+        was = self.connected
         self.connected = self.connected and now - self.last_heartbeat <= self.cfg.link_timeout_s
+        if was and not self.connected:
+            log(logger, logging.WARNING, "link lost", drone=self.drone)
+            self.link_alert(session, "link_lost", "link_restored", now)
+        self.check_effects(session, now)
         fl = self.inflight
         if fl is not None and now - fl.sent_at >= self.cfg.ack_timeout_s:
-            if not self.connected:
-                self.finish(session, "link_down", "no heartbeat from the autopilot", now)
+            if not self.connected or conn is None:
+                self.inflight = None
+                self.publish_ack(session, fl, "link_down", "no heartbeat from the autopilot", now)
             elif fl.attempts > self.cfg.retries:
-                self.finish(session, "timeout",
-                            f"no COMMAND_ACK for {self.mav_name(fl.steps[fl.index].command)}", now)
+                self.inflight = None
+                self.publish_ack(session, fl, "timeout",
+                                 f"no COMMAND_ACK for {self.mav_name(fl.plan.steps[fl.index].command)}", now)
             else:
                 self.send_step(conn, now)
         while self.inflight is None and self.pending:
-            cmd = self.pending.popleft()
+            cmd, received = self.pending.popleft()
             if now > cmd.expires:
-                self.publish_ack(session, cmd, "expired", "expired while queued", 0, now)
+                self.publish_ack(session, cmd, "expired", "expired while queued", now)
                 continue
-            if not self.connected:
-                self.publish_ack(session, cmd, "link_down", "no heartbeat from the autopilot", 0, now)
+            if not self.connected or conn is None:
+                self.publish_ack(session, cmd, "link_down", "no heartbeat from the autopilot", now)
                 continue
             try:
-                steps = steps_for(cmd)
+                plan = plan_for(cmd, self.family, self.here)
             except ValueError as err:
-                self.publish_ack(session, cmd, "unsupported", str(err), 0, now)
+                self.publish_ack(session, cmd, "unsupported", str(err), now)
                 continue
-            self.inflight = InFlight(cmd, steps)
+            self.inflight = InFlight(cmd, plan, received)
             self.send_step(conn, now)
 
-    def run(self, stop: threading.Event) -> None:
+    def open_mavlink(self):
         conn = connect(self.uri, self.cfg.system_id, self.cfg.component_id)
+        if self.signing_key:
+            conn.setup_signing(self.signing_key, sign_outgoing=True,
+                               allow_unsigned_callback=lambda _mav, msg_id:
+                               msg_id == mavlink.MAVLINK_MSG_ID_RADIO_STATUS)
+        return conn
+
+    def run(self, stop: threading.Event) -> None:
+        conn = None
+        next_connect = 0.0
         with open_session(self.settings.zenoh) as session:
             sub = session.declare_subscriber(self.keys.cmd(self.drone), to_queue(self.inbox))
             token = session.liveliness().declare_token(self.keys.alive("link", self.drone))
-            log(logger, logging.INFO, "link agent running", drone=self.drone, mavlink=self.uri)
+            log(logger, logging.INFO, "link agent running", drone=self.drone, mavlink=self.uri,
+                signing=bool(self.signing_key))
             next_hb = 0.0
             try:
                 while not stop.is_set():
                     now = time.time()
-                    if now >= next_hb:
-                        conn.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID,
-                                                0, 0, mavlink.MAV_STATE_ACTIVE)
-                        state = LinkState(t=now, drone=self.drone, connected=self.connected,
-                                          heartbeat_age_s=now - self.last_heartbeat if self.last_heartbeat else -1.0,
-                                          mode=self.mode, armed=self.armed, autopilot=self.autopilot)
-                        session.put(self.keys.link(self.drone), encode(state))
-                        next_hb = now + 1.0 / self.cfg.heartbeat_hz
-                    msg = conn.recv_match(blocking=True, timeout=0.02)
-                    while msg is not None:
-                        if msg.get_type() != "BAD_DATA":
-                            self.on_mavlink(conn, msg, session, time.time())
-                        msg = conn.recv_match(blocking=False)
-                    while True:
+                    if conn is None and now >= next_connect:
                         try:
-                            _key, payload, _ = self.inbox.get_nowait()
-                        except queue.Empty:
-                            break
-                        self.on_command(payload, session, time.time())
-                    self.tick(conn, session, time.time())
+                            conn = self.open_mavlink()
+                        except OSError as err:
+                            next_connect = now + RECONNECT_S
+                            log(logger, logging.WARNING, "MAVLink connection failed; retrying",
+                                drone=self.drone, error=str(err))
+                    try:
+                        if now >= next_hb:
+                            if conn is not None:
+                                conn.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID,
+                                                        0, 0, mavlink.MAV_STATE_ACTIVE)
+                            self.publish_state(session, now)
+                            next_hb = now + 1.0 / self.cfg.heartbeat_hz
+                        if conn is not None:
+                            msg = conn.recv_match(blocking=True, timeout=0.01)
+                            while msg is not None:
+                                if msg.get_type() != "BAD_DATA":
+                                    self.on_mavlink(conn, msg, session, time.time())
+                                msg = conn.recv_match(blocking=False)
+                        else:
+                            stop.wait(0.01)
+                        while True:
+                            try:
+                                _key, payload, _ = self.inbox.get_nowait()
+                            except queue.Empty:
+                                break
+                            self.on_command(payload, session, time.time())
+                        self.tick(conn, session, time.time())
+                    except OSError as err:
+                        log(logger, logging.WARNING, "MAVLink connection lost; reconnecting",
+                            drone=self.drone, error=str(err))
+                        if conn is not None:
+                            close_quietly(conn)
+                        conn = None
+                        next_connect = time.time() + RECONNECT_S
             finally:
                 token.undeclare()
                 sub.undeclare()
-                conn.close()
+                if conn is not None:
+                    close_quietly(conn)
 
-
-def run(settings: Settings, drone: str, uri: str, stop: threading.Event) -> None:
-    LinkAgent(settings, drone, uri).run(stop)
+    def publish_state(self, session, now: float) -> None:
+        state = LinkState(t=now, drone=self.drone, connected=self.connected,
+                          heartbeat_age_s=now - self.last_heartbeat if self.last_heartbeat else -1.0,
+                          mode=self.mode, armed=self.armed,
+                          autopilot=self.family.name if self.ever_connected else "")
+        session.put(self.keys.link(self.drone), encode(state))

@@ -10,8 +10,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from services.common.geodesy import destination
+from services.common.routes import parse_route, route_arg
 from services.sim.intruders import Intruder
 from services.sim.kinematics import VehicleModel, VehicleState, fly_route
+
+__all__ = ["HeadOn", "head_on", "parse_route", "route_arg"]
 
 
 @dataclass(frozen=True)
@@ -37,16 +40,3 @@ def head_on(t0: float, lat: float = 47.40, lon: float = 8.50, alt_m: float = 600
     intruder = Intruder(intruder_id, at.lat, at.lon, at.alt_m, 270.0, intruder_ms, t0 + encounter_s,
                         callsign="INTRUDR", receiver="ADB")
     return HeadOn((lat, lon, alt_m), route, cruise_ms, model, intruder, t0, t0 + encounter_s)
-
-
-def route_arg(route: list[tuple[float, float, float]]) -> str:
-    return ";".join(f"{a:.7f},{b:.7f},{c:.2f}" for a, b, c in route)
-
-
-def parse_route(text: str) -> list[tuple[float, float, float]]:
-    out = []
-    for part in text.split(";"):
-        if part.strip():
-            lat, lon, alt = (float(x) for x in part.split(","))
-            out.append((lat, lon, alt))
-    return out

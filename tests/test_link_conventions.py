@@ -1,0 +1,267 @@
+"""Every command through the link agent to simulated ArduCopter, ArduPlane and PX4
+autopilots over real MAVLink 2 (UDP and TCP): lifecycle, effects, signing, missions."""
+
+from __future__ import annotations
+
+import math
+import queue
+import signal
+import socket
+import threading
+import time
+import uuid
+
+import pytest
+
+from services.common.auth import drone_key, sign
+from services.common.geodesy import haversine_m
+from services.common.keys import Keys
+from services.common.mavlink import connect, mavlink
+from services.common.schemas import Alert, Command, CommandAck, LinkState, Telemetry, decode, encode
+from tests.stack import Stack, free_port
+
+DRONE = "v7"
+ROUTE = "47.4,8.5,600;47.4,8.503,600;47.402,8.503,610"
+
+
+class Rig:
+    """A simulated autopilot, the link agent and zenoh subscriptions to what it publishes."""
+
+    def __init__(self, stack: Stack, vehicle: list[str] = (), link: list[str] = (),
+                 transport: str = "udp", start_vehicle: bool = True) -> None:
+        self.stack = stack
+        self.seq = int(time.time() * 1000)
+        kind = socket.SOCK_DGRAM if transport == "udp" else socket.SOCK_STREAM
+        self.port = free_port(kind)
+        self.vehicle_uri = (f"udpin:127.0.0.1:{self.port}" if transport == "udp"
+                            else f"tcpin:127.0.0.1:{self.port}")
+        link_uri = (f"udpout:127.0.0.1:{self.port}" if transport == "udp"
+                    else f"tcp:127.0.0.1:{self.port}")
+        self.vehicle_args = list(vehicle)
+        stack.start("router", "router")
+        if start_vehicle:
+            self.start_vehicle()
+        stack.start("link", "link", "--drone", DRONE, "--mavlink", link_uri, *link)
+        keys = Keys()
+        self.session = stack.session()
+        self.acks, s1 = stack.subscribe(self.session, keys.cmd_ack(DRONE))
+        self.tel, s2 = stack.subscribe(self.session, keys.telemetry(DRONE))
+        self.link, s3 = stack.subscribe(self.session, keys.link(DRONE))
+        self.alerts, s4 = stack.subscribe(self.session, keys.alert("*", DRONE))
+        self.subs = [s1, s2, s3, s4]
+
+    def start_vehicle(self) -> None:
+        self.stack.start("vehicle", "sim", "vehicle", "--mavlink", self.vehicle_uri, "--lat", "47.4",
+                         "--lon", "8.5", "--alt", "600", "--route", ROUTE, *self.vehicle_args)
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+
+    def wait_connected(self, timeout: float = 15.0) -> LinkState:
+        return next_of(self.link, LinkState, timeout, where=lambda s: s.connected)
+
+    def send(self, type_: str, key: bytes | None = None, **kw) -> Command:
+        self.seq += 1
+        now = time.time()
+        cmd = Command(**{"id": uuid.uuid4().hex, "drone": DRONE, "seq": self.seq, "t": now,
+                         "expires": now + 60, "type": type_, **kw})
+        cmd = sign(cmd, key or drone_key(self.stack.secret, DRONE))
+        self.session.put(Keys().cmd(DRONE), encode(cmd))
+        return cmd
+
+    def result(self, cmd: Command, timeout: float = 10.0) -> CommandAck:
+        return next_of(self.acks, CommandAck, timeout, where=lambda a: a.id == cmd.id)
+
+    def telemetry(self, timeout: float = 10.0, where=lambda t: True) -> Telemetry:
+        return next_of(self.tel, Telemetry, timeout, where)
+
+
+def next_of(q: queue.Queue, kind, timeout: float = 5.0, where=lambda m: True):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        try:
+            _k, payload, _ = q.get(timeout=max(0.01, deadline - time.time()))
+        except queue.Empty:
+            break
+        msg = decode(payload, kind)
+        if where(msg):
+            return msg
+    raise AssertionError(f"no matching {kind.__name__} in {timeout} s")
+
+
+@pytest.fixture
+def rig_factory(stack: Stack):
+    rigs = []
+
+    def make(**kw) -> Rig:
+        rig = Rig(stack, **kw)
+        rigs.append(rig)
+        return rig
+
+    yield make
+    for rig in rigs:
+        rig.close()
+
+
+@pytest.mark.timeout(120)
+def test_every_command_on_arducopter(rig_factory) -> None:
+    rig = rig_factory(vehicle=["--prearm", "4"])
+    assert rig.wait_connected().autopilot == "arducopter"
+    t0 = time.time()
+    arm = rig.send("arm")
+    ack = rig.result(arm, 20)
+    assert ack.result == "accepted" and ack.attempts >= 2, ack  # refused by pre-arm, retried
+    assert time.time() - t0 >= 3.0
+    r = rig.result(rig.send("reposition", lat=47.4004, lon=8.5, alt_m=605.0, speed_ms=6.0))
+    assert r.result == "accepted"
+    rig.telemetry(20, lambda t: t.mode == "GUIDED" and abs(t.lat - 47.4004) < 2e-5)
+    assert rig.result(rig.send("altitude", alt_m=620.0)).result == "accepted"
+    rig.telemetry(20, lambda t: abs(t.alt_m - 620.0) < 0.5)
+    assert rig.result(rig.send("speed", speed_ms=4.0)).result == "accepted"
+    refused = rig.result(rig.send("speed", speed_ms=0.0))
+    assert refused.result == "unsupported" and "hold" in refused.detail
+    assert rig.result(rig.send("hold")).result == "accepted"
+    rig.telemetry(5, lambda t: t.mode == "LOITER")
+    resume = rig.result(rig.send("resume", waypoint=1))
+    assert resume.result == "accepted", resume
+    tel = rig.telemetry(5, lambda t: t.mode == "AUTO" and t.mission_item == 2)
+    assert tel.battery_pct >= 0 and tel.battery_v > 13
+    assert rig.result(rig.send("rtl")).result == "accepted"
+    rig.telemetry(5, lambda t: t.mode == "RTL")
+
+
+@pytest.mark.timeout(90)
+def test_mission_upload_then_resume_at_a_waypoint(rig_factory) -> None:
+    route = "47.41,8.5,600;47.41,8.51,600;47.42,8.51,620"
+    rig = rig_factory(link=["--upload-route", route])
+    rig.wait_connected()
+    deadline = time.time() + 10
+    while "mission uploaded" not in rig.stack.log("link") and time.time() < deadline:
+        time.sleep(0.1)
+    assert "mission uploaded" in rig.stack.log("link")
+    assert rig.result(rig.send("arm")).result == "accepted"
+    assert rig.result(rig.send("resume", waypoint=2)).result == "accepted"
+    # It flies towards the uploaded third point, not the vehicle's own route.
+    first = rig.telemetry(5, lambda t: t.mode == "AUTO" and t.mission_item == 3)
+    later = rig.telemetry(15, lambda t: t.t > first.t + 5)
+    d0 = float(haversine_m(first.lat, first.lon, 47.42, 8.51))
+    d1 = float(haversine_m(later.lat, later.lon, 47.42, 8.51))
+    assert d1 < d0 - 30
+    bad = rig.result(rig.send("resume", waypoint=7))
+    assert bad.result == "denied" and "SET_MISSION_CURRENT" in bad.detail
+
+
+@pytest.mark.timeout(90)
+def test_px4_conventions(rig_factory) -> None:
+    rig = rig_factory(vehicle=["--autopilot", "px4"])
+    assert rig.wait_connected().autopilot == "px4"
+    assert rig.result(rig.send("arm")).result == "accepted"
+    r = rig.result(rig.send("reposition", lat=47.4003, lon=8.5, alt_m=602.0))
+    assert r.result == "accepted"
+    rig.telemetry(20, lambda t: t.mode == "HOLD" and abs(t.lat - 47.4003) < 2e-5)
+    assert rig.result(rig.send("resume", waypoint=0)).result == "accepted"
+    rig.telemetry(5, lambda t: t.mode == "MISSION" and t.mission_item == 0)
+    assert rig.result(rig.send("hold")).result == "accepted"
+    assert rig.result(rig.send("rtl")).result == "accepted"
+    rig.telemetry(5, lambda t: t.mode == "RTL")
+
+
+@pytest.mark.timeout(90)
+def test_fixed_wing_circles_its_target_and_never_stalls(rig_factory) -> None:
+    rig = rig_factory(vehicle=["--fixed-wing", "--speed", "18"])
+    assert rig.wait_connected().autopilot == "arduplane"
+    assert rig.result(rig.send("arm")).result == "accepted"
+    assert rig.result(rig.send("reposition", lat=47.401, lon=8.5, alt_m=620.0)).result == "accepted"
+    samples = []
+    deadline = time.time() + 25
+    while time.time() < deadline:
+        samples.append(rig.telemetry(2))
+    assert all(t.mode == "GUIDED" for t in samples[-5:])
+    speeds = [math.hypot(t.ve, t.vn) for t in samples[3:]]
+    assert min(speeds) > 11.0  # at or above its minimum speed
+    dists = [float(haversine_m(t.lat, t.lon, 47.401, 8.5)) for t in samples[-20:]]
+    assert max(dists) < 150.0 and min(dists) > 20.0  # it circles, it cannot hover
+
+
+@pytest.mark.timeout(90)
+def test_signing_on_both_sides(rig_factory, stack: Stack) -> None:
+    key = "ab" * 32
+    rig = rig_factory(vehicle=["--signing-key", key], link=["--signing-key", key])
+    rig.wait_connected()
+    assert rig.result(rig.send("arm")).result == "accepted"
+    assert rig.result(rig.send("hold")).result == "accepted"
+
+
+@pytest.mark.timeout(90)
+@pytest.mark.parametrize("link_key", [None, "cd" * 32])
+def test_unsigned_or_wrongly_signed_commands_do_not_reach_a_signing_autopilot(
+        rig_factory, link_key: str | None) -> None:
+    rig = rig_factory(vehicle=["--signing-key", "ab" * 32],
+                      link=["--signing-key", link_key] if link_key else [])
+    if link_key is None:
+        rig.wait_connected()  # it hears the signed heartbeats...
+        r = rig.result(rig.send("arm"), 15)
+        assert r.result == "timeout"  # ...but its unsigned commands are dropped
+    else:
+        with pytest.raises(AssertionError):
+            rig.wait_connected(5)  # bad signatures both ways: never connected
+        assert rig.result(rig.send("arm"), 15).result == "link_down"
+
+
+@pytest.mark.timeout(60)
+def test_an_ack_without_effect_is_not_success(rig_factory, stack: Stack) -> None:
+    """An autopilot that acknowledges everything but never changes mode."""
+    rig = rig_factory(start_vehicle=False)
+    liar = connect(rig.vehicle_uri, 1, 1)
+    done = threading.Event()
+
+    def autopilot() -> None:
+        last = 0.0
+        while not done.is_set():
+            if time.time() - last > 0.5:
+                liar.mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                        mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | 128, 0, 0)
+                last = time.time()
+            msg = liar.recv_match(blocking=True, timeout=0.1)
+            if msg is not None and msg.get_type() in ("COMMAND_LONG", "COMMAND_INT"):
+                liar.mav.command_ack_send(msg.command, mavlink.MAV_RESULT_ACCEPTED)
+
+    thread = threading.Thread(target=autopilot, daemon=True)
+    thread.start()
+    try:
+        rig.wait_connected()
+        r = rig.result(rig.send("hold"), 10)
+    finally:
+        done.set()
+        thread.join()
+        liar.close()
+    assert r.result == "failed" and "not in effect" in r.detail and "LOITER" in r.detail
+
+
+@pytest.mark.timeout(90)
+def test_link_loss_alert_within_3s_and_recovery_over_tcp(rig_factory, stack: Stack) -> None:
+    rig = rig_factory(transport="tcp")
+    rig.wait_connected()
+    rig.telemetry(5)
+    stack.stop("vehicle", signal.SIGKILL)
+    t_kill = time.time()
+    lost = next_of(rig.alerts, Alert, 6.0, where=lambda a: a.level == "link_lost")
+    assert lost.t - t_kill < 3.5 and lost.region == "n47e008"
+    rig.start_vehicle()
+    back = next_of(rig.alerts, Alert, 20.0, where=lambda a: a.level == "link_restored")
+    assert back.t > lost.t
+    rig.wait_connected(5)
+    assert rig.result(rig.send("arm")).result == "accepted"
+
+
+@pytest.mark.timeout(60)
+def test_a_newer_motion_command_supersedes_a_queued_one(rig_factory) -> None:
+    rig = rig_factory()
+    rig.wait_connected()
+    assert rig.result(rig.send("arm")).result == "accepted"
+    cmds = [rig.send("reposition", lat=47.4 + 0.0001 * i, lon=8.5, alt_m=600.0) for i in range(1, 6)]
+    results = [rig.result(c) for c in cmds]
+    assert results[-1].result == "accepted" and results[-1].detail == ""
+    assert {r.result for r in results[:-1]} <= {"accepted", "superseded"}
+    assert any(r.result == "superseded" or "superseded" in r.detail for r in results[:-1])
