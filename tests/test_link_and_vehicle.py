@@ -28,6 +28,7 @@ def command(stack: Stack, seq: int, **kw) -> Command:
 
 
 def next_of(q: queue.Queue, kind, timeout: float = 5.0, where=lambda m: True):
+    """The next matching message; command results skip the interim ``acknowledged``."""
     deadline = time.time() + timeout
     while time.time() < deadline:
         try:
@@ -35,6 +36,8 @@ def next_of(q: queue.Queue, kind, timeout: float = 5.0, where=lambda m: True):
         except queue.Empty:
             break
         msg = decode(payload, kind)
+        if kind is CommandAck and msg.result == "acknowledged":
+            continue
         if where(msg):
             return msg
     raise AssertionError(f"no {kind.__name__} in {timeout} s")

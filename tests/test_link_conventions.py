@@ -70,8 +70,10 @@ class Rig:
         self.session.put(Keys().cmd(DRONE), encode(cmd))
         return cmd
 
-    def result(self, cmd: Command, timeout: float = 10.0) -> CommandAck:
-        return next_of(self.acks, CommandAck, timeout, where=lambda a: a.id == cmd.id)
+    def result(self, cmd: Command, timeout: float = 10.0, final: bool = True) -> CommandAck:
+        """The command's result (by default the final one, past ``acknowledged``)."""
+        return next_of(self.acks, CommandAck, timeout,
+                       where=lambda a: a.id == cmd.id and (a.result != "acknowledged" or not final))
 
     def telemetry(self, timeout: float = 10.0, where=lambda t: True) -> Telemetry:
         return next_of(self.tel, Telemetry, timeout, where)
@@ -126,6 +128,10 @@ def test_every_command_on_arducopter(rig_factory) -> None:
     resume = rig.result(rig.send("resume", waypoint=1))
     assert resume.result == "accepted", resume
     tel = rig.telemetry(5, lambda t: t.mode == "AUTO" and t.mission_item == 2)
+    interim = rig.send("hold")
+    first = rig.result(interim, final=False)
+    assert first.result == "acknowledged"  # acked, effect not yet seen: not a success yet
+    assert rig.result(interim).result == "accepted"
     assert tel.battery_pct >= 0 and tel.battery_v > 13
     assert rig.result(rig.send("rtl")).result == "accepted"
     rig.telemetry(5, lambda t: t.mode == "RTL")
@@ -176,12 +182,12 @@ def test_fixed_wing_circles_its_target_and_never_stalls(rig_factory) -> None:
     samples = []
     deadline = time.time() + 25
     while time.time() < deadline:
-        samples.append(rig.telemetry(2))
-    assert all(t.mode == "GUIDED" for t in samples[-5:])
+        samples.append(rig.telemetry(5))
+    assert all(t.mode == "GUIDED" for t in samples[-5:]), [t.mode for t in samples[-5:]]
     speeds = [math.hypot(t.ve, t.vn) for t in samples[3:]]
-    assert min(speeds) > 11.0  # at or above its minimum speed
+    assert min(speeds) > 11.0, speeds  # at or above its minimum speed
     dists = [float(haversine_m(t.lat, t.lon, 47.401, 8.5)) for t in samples[-20:]]
-    assert max(dists) < 150.0 and min(dists) > 20.0  # it circles, it cannot hover
+    assert max(dists) < 150.0 and min(dists) > 20.0, dists  # it circles, it cannot hover
 
 
 @pytest.mark.timeout(90)

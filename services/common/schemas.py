@@ -19,8 +19,9 @@ Level = Literal["clear", "advisory", "probable", "imminent", "returning"]
 CommandType = Literal["reposition", "altitude", "speed", "hold", "resume", "rtl", "arm"]
 AckResult = Literal[
     "accepted", "denied", "failed", "timeout", "link_down",
-    "bad_tag", "expired", "replayed", "unsupported", "superseded",
+    "bad_tag", "expired", "replayed", "unsupported", "superseded", "acknowledged",
 ]
+"""``acknowledged``: the autopilot acked, the effect check is still open (not final)."""
 AlertLevel = Literal["clear", "advisory", "probable", "imminent", "returning",
                      "link_lost", "link_restored"]
 

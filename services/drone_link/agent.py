@@ -14,8 +14,11 @@ given.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import queue
+import select
+import socket
 import threading
 import time
 import uuid
@@ -51,6 +54,8 @@ TELEMETRY = Counter("dacm_link_telemetry_total", "Telemetry messages published")
 ROUND_TRIP = Histogram("dacm_link_command_seconds", "Command receipt to result",
                        buckets=(0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.0, 5.0))
 RECONNECT_S = 1.0
+LOOP_S = 0.02
+"""Longest sleep of the loop; MAVLink data and commands wake it at once."""
 MOTION = {"reposition", "altitude", "hold", "resume", "rtl"}
 """Commands that say where the drone goes: a newer one supersedes an older one."""
 
@@ -190,6 +195,8 @@ class LinkAgent:
             if plan.expect_mode is None and plan.expect_item is None and plan.expect_armed is None:
                 self.publish_ack(session, fl, "accepted", "", now)
             else:
+                self.publish_ack(session, fl, "acknowledged", "autopilot acked; checking the effect",
+                                 now, final=False)
                 self.verifying.append(fl)
             return
         name = RESULT_NAMES.get(msg.result, str(msg.result))
@@ -268,14 +275,15 @@ class LinkAgent:
         fl.sends += 1
         fl.sent_at = now
 
-    def publish_ack(self, session, fl: InFlight | Command, result: str, detail: str, now: float) -> None:
+    def publish_ack(self, session, fl: InFlight | Command, result: str, detail: str, now: float,
+                    final: bool = True) -> None:
         cmd = fl.cmd if isinstance(fl, InFlight) else fl
         attempts = fl.sends if isinstance(fl, InFlight) else 0
         ack = CommandAck(t=now, id=cmd.id, drone=self.drone, result=result, detail=detail,
                          attempts=attempts)
         session.put(self.keys.cmd_ack(self.drone), encode(ack))
         RESULTS.labels(result).inc()
-        if isinstance(fl, InFlight):
+        if isinstance(fl, InFlight) and final:
             ROUND_TRIP.observe(now - fl.received)
         log(logger, logging.INFO if result == "accepted" else logging.WARNING, "command result",
             drone=self.drone, id=cmd.id, type=cmd.type, result=result, detail=detail)
@@ -364,7 +372,17 @@ class LinkAgent:
         conn = None
         next_connect = 0.0
         with open_session(self.settings.zenoh) as session:
-            sub = session.declare_subscriber(self.keys.cmd(self.drone), to_queue(self.inbox))
+            wake_r, wake_w = socket.socketpair()
+            wake_r.setblocking(False)
+            wake_w.setblocking(False)
+            enqueue = to_queue(self.inbox)
+
+            def on_sample(sample) -> None:
+                enqueue(sample)
+                with contextlib.suppress(BlockingIOError):
+                    wake_w.send(b"!")  # wake the loop: commands go out at once
+
+            sub = session.declare_subscriber(self.keys.cmd(self.drone), on_sample)
             token = session.liveliness().declare_token(self.keys.alive("link", self.drone))
             log(logger, logging.INFO, "link agent running", drone=self.drone, mavlink=self.uri,
                 signing=bool(self.signing_key))
@@ -386,14 +404,17 @@ class LinkAgent:
                                                         0, 0, mavlink.MAV_STATE_ACTIVE)
                             self.publish_state(session, now)
                             next_hb = now + 1.0 / self.cfg.heartbeat_hz
+                        fds = [wake_r] + ([conn.fd] if conn is not None and conn.fd is not None
+                                          and conn.fd >= 0 else [])
+                        select.select(fds, [], [], LOOP_S)
+                        with contextlib.suppress(BlockingIOError):
+                            wake_r.recv(4096)
                         if conn is not None:
-                            msg = conn.recv_match(blocking=True, timeout=0.01)
+                            msg = conn.recv_match(blocking=False)
                             while msg is not None:
                                 if msg.get_type() != "BAD_DATA":
                                     self.on_mavlink(conn, msg, session, time.time())
                                 msg = conn.recv_match(blocking=False)
-                        else:
-                            stop.wait(0.01)
                         while True:
                             try:
                                 _key, payload, _ = self.inbox.get_nowait()
@@ -411,6 +432,8 @@ class LinkAgent:
             finally:
                 token.undeclare()
                 sub.undeclare()
+                wake_r.close()
+                wake_w.close()
                 if conn is not None:
                     close_quietly(conn)
 

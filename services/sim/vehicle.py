@@ -15,8 +15,10 @@ follows.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
+import select
 import socket
 import threading
 import time
@@ -355,7 +357,14 @@ class VehicleSim:
                 if sock is not None and now >= next_feed:
                     self.report_to_grid(sock, now)
                     next_feed = now + 1.0
-                stop.wait(max(0.0, period - (time.time() - now)))
+                # Sleep until the next step, or until a message arrives (answer at once).
+                remaining = max(0.0, period - (time.time() - now))
+                fd = getattr(conn, "fd", None)
+                if fd is not None and fd >= 0:
+                    with contextlib.suppress(OSError, ValueError):
+                        select.select([fd], [], [], remaining)
+                else:
+                    stop.wait(remaining)
         finally:
             close_quietly(conn)
             if sock:
