@@ -95,6 +95,10 @@ def test_reposition_denied_while_disarmed_then_flown_when_armed(linked) -> None:
     gcs.mav.command_long_send(1, 1, mavlink.MAV_CMD_DO_REPOSITION, 0, -1, 1, 0, 0, 47.4, 8.5, 600)
     assert gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=5).result == \
         mavlink.MAV_RESULT_UNSUPPORTED
+    # DO_CHANGE_SPEED with speed 0 is DENIED, as on ArduCopter.
+    gcs.mav.command_long_send(1, 1, mavlink.MAV_CMD_DO_CHANGE_SPEED, 0, 1, 0, -1, 0, 0, 0, 0)
+    assert gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=5).result == \
+        mavlink.MAV_RESULT_DENIED
     gcs.close()
     cmd = command(stack, 2)
     put(session, cmd)
@@ -143,7 +147,7 @@ def test_link_loss_is_reported_and_recovers(linked) -> None:
     stack.stop("vehicle", signal.SIGKILL)
     t_kill = time.time()
     down = next_of(link, LinkState, 6.0, where=lambda s: not s.connected)
-    assert down.t - t_kill < 4.5  # link timeout 3 s + one state period
+    assert down.t - t_kill < 3.6  # link timeout 2.5 s + one state period
     cmd = command(stack, 30, type="hold")
     put(session, cmd)
     assert next_of(acks, CommandAck, where=lambda a: a.id == cmd.id).result == "link_down"

@@ -180,9 +180,12 @@ def test_fixed_wing_circles_its_target_and_never_stalls(rig_factory) -> None:
     assert rig.result(rig.send("arm")).result == "accepted"
     assert rig.result(rig.send("reposition", lat=47.401, lon=8.5, alt_m=620.0)).result == "accepted"
     samples = []
-    deadline = time.time() + 25
+    since = time.time()
+    deadline = since + 25
     while time.time() < deadline:
-        samples.append(rig.telemetry(5))
+        t = rig.telemetry(5)
+        if t.t > since:  # not what was queued before the reposition
+            samples.append(t)
     assert all(t.mode == "GUIDED" for t in samples[-5:]), [t.mode for t in samples[-5:]]
     speeds = [math.hypot(t.ve, t.vn) for t in samples[3:]]
     assert min(speeds) > 11.0, speeds  # at or above its minimum speed
@@ -253,7 +256,7 @@ def test_link_loss_alert_within_3s_and_recovery_over_tcp(rig_factory, stack: Sta
     stack.stop("vehicle", signal.SIGKILL)
     t_kill = time.time()
     lost = next_of(rig.alerts, Alert, 6.0, where=lambda a: a.level == "link_lost")
-    assert lost.t - t_kill < 3.5 and lost.region == "n47e008"
+    assert lost.t - t_kill < 3.0 and lost.region == "n47e008"  # raised within 3 s
     rig.start_vehicle()
     back = next_of(rig.alerts, Alert, 20.0, where=lambda a: a.level == "link_restored")
     assert back.t > lost.t

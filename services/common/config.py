@@ -127,7 +127,8 @@ class LinkConfig(Section):
     telemetry_hz: float = Field(5.0, gt=0)
     ack_timeout_s: float = Field(0.6, gt=0)
     retries: int = Field(3, ge=0)
-    link_timeout_s: float = Field(3.0, gt=0)
+    link_timeout_s: float = Field(2.5, gt=0)
+    """No autopilot heartbeat (1 Hz) for this long: the link is down and an alert is raised."""
     effect_timeout_s: float = Field(3.0, gt=0)
     """An acknowledged command whose effect no heartbeat shows by then is reported failed."""
     arm_window_s: float = Field(45.0, gt=0)
