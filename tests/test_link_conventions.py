@@ -51,6 +51,7 @@ class Rig:
         self.subs = [s1, s2, s3, s4]
 
     def start_vehicle(self) -> None:
+        self.vehicle_started = time.time()
         self.stack.start("vehicle", "sim", "vehicle", "--mavlink", self.vehicle_uri, "--lat", "47.4",
                          "--lon", "8.5", "--alt", "600", "--route", ROUTE, *self.vehicle_args)
 
@@ -110,11 +111,10 @@ def rig_factory(stack: Stack):
 def test_every_command_on_arducopter(rig_factory) -> None:
     rig = rig_factory(vehicle=["--prearm", "4"])
     assert rig.wait_connected().autopilot == "arducopter"
-    t0 = time.time()
     arm = rig.send("arm")
     ack = rig.result(arm, 20)
     assert ack.result == "accepted" and ack.attempts >= 2, ack  # refused by pre-arm, retried
-    assert time.time() - t0 >= 3.0
+    assert ack.t >= rig.vehicle_started + 4.0  # and armed only once the pre-arm time was over
     r = rig.result(rig.send("reposition", lat=47.4004, lon=8.5, alt_m=605.0, speed_ms=6.0))
     assert r.result == "accepted"
     rig.telemetry(20, lambda t: t.mode == "GUIDED" and abs(t.lat - 47.4004) < 2e-5)

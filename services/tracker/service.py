@@ -48,6 +48,9 @@ HANDOFFS = Counter("dacm_tracker_handoffs_total", "Twins handed over at region b
                    ["direction"])
 
 
+ELECTION_GRACE_S = 1.0
+"""A shard that has just started stands by this long: the liveliness history of the
+group's other members reaches it first, so it does not publish beside the active one."""
 HANDOFF_WAIT_S = 1.0
 """A twin born near a tile edge waits this long for the handoff of its filter state
 before it is published (publish period plus delivery, with margin)."""
@@ -67,6 +70,7 @@ class Tracker:
         self.queries: queue.Queue = queue.Queue()
         self.members: queue.Queue = queue.Queue()
         self.was_active = False
+        self.started = time.time()
 
     def handle(self, key: str, payload: bytes) -> None:
         kind = self.keys.chunk(key, 0)
@@ -105,7 +109,7 @@ class Tracker:
 
     def cycle(self, now: float) -> list[tuple[str, bytes]]:
         """Twins of owned regions to publish; twins that left, handed off. (key, payload) puts."""
-        active = self.election.active
+        active = self.election.active and now - self.started >= ELECTION_GRACE_S
         if active != self.was_active:
             log(logger, logging.INFO, "became active" if active else "standing by",
                 group=self.group, instance=self.instance, twins=len(self.table))
@@ -142,7 +146,7 @@ class Tracker:
                 self.table.forget_drone(drone_id)
 
     def answer(self, query: zenoh.Query, now: float) -> None:
-        if not self.election.active:
+        if not self.was_active:
             return
         for region, twins in self.table.snapshot(now).items():
             key = self.keys.twin_snapshot(region)
@@ -163,6 +167,7 @@ class Tracker:
             self.sync_registry(registry)
             members = session.liveliness().declare_subscriber(
                 self.keys.shard(self.group, "*"), to_queue(self.members), history=True)
+            self.started = time.time()  # the election grace runs from here
             token = session.liveliness().declare_token(self.keys.shard(self.group, self.instance))
             alive = session.liveliness().declare_token(self.keys.alive("tracker", self.instance))
             log(logger, logging.INFO, "tracker running", group=self.group, instance=self.instance,
