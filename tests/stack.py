@@ -21,6 +21,22 @@ from services.common.session import open_session, to_queue
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def next_of(q: queue.Queue, kind, timeout: float = 5.0, where=lambda m: True):
+    """The next message from a ``to_queue`` queue, decoded as ``kind``, that ``where`` accepts."""
+    from services.common.schemas import decode
+
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        try:
+            _k, payload, _ = q.get(timeout=max(0.01, deadline - time.time()))
+        except queue.Empty:
+            break
+        msg = decode(payload, kind)
+        if where(msg):
+            return msg
+    raise AssertionError(f"no matching {kind.__name__} in {timeout} s")
+
+
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
     with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))

@@ -13,8 +13,9 @@ import pytest
 from services.common.auth import drone_key, sign
 from services.common.keys import Keys
 from services.common.mavlink import connect, mavlink
-from services.common.schemas import Command, CommandAck, LinkState, Telemetry, decode, encode
+from services.common.schemas import Command, CommandAck, LinkState, Telemetry, encode
 from tests.stack import Stack, free_port
+from tests.stack import next_of as stack_next_of
 
 DRONE = "v1"
 
@@ -28,19 +29,10 @@ def command(stack: Stack, seq: int, **kw) -> Command:
 
 
 def next_of(q: queue.Queue, kind, timeout: float = 5.0, where=lambda m: True):
-    """The next matching message; command results skip the interim ``acknowledged``."""
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        try:
-            _k, payload, _ = q.get(timeout=max(0.01, deadline - time.time()))
-        except queue.Empty:
-            break
-        msg = decode(payload, kind)
-        if kind is CommandAck and msg.result == "acknowledged":
-            continue
-        if where(msg):
-            return msg
-    raise AssertionError(f"no {kind.__name__} in {timeout} s")
+    """Command results skip the interim ``acknowledged``: these tests want the final one."""
+    if kind is CommandAck:
+        return stack_next_of(q, kind, timeout, lambda m: m.result != "acknowledged" and where(m))
+    return stack_next_of(q, kind, timeout, where)
 
 
 @pytest.fixture

@@ -4,7 +4,6 @@ autopilots over real MAVLink 2 (UDP and TCP): lifecycle, effects, signing, missi
 from __future__ import annotations
 
 import math
-import queue
 import signal
 import socket
 import threading
@@ -17,8 +16,8 @@ from services.common.auth import drone_key, sign
 from services.common.geodesy import haversine_m
 from services.common.keys import Keys
 from services.common.mavlink import connect, mavlink
-from services.common.schemas import Alert, Command, CommandAck, LinkState, Telemetry, decode, encode
-from tests.stack import Stack, free_port
+from services.common.schemas import Alert, Command, CommandAck, LinkState, Telemetry, encode
+from tests.stack import Stack, free_port, next_of
 
 DRONE = "v7"
 ROUTE = "47.4,8.5,600;47.4,8.503,600;47.402,8.503,610"
@@ -78,19 +77,6 @@ class Rig:
 
     def telemetry(self, timeout: float = 10.0, where=lambda t: True) -> Telemetry:
         return next_of(self.tel, Telemetry, timeout, where)
-
-
-def next_of(q: queue.Queue, kind, timeout: float = 5.0, where=lambda m: True):
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        try:
-            _k, payload, _ = q.get(timeout=max(0.01, deadline - time.time()))
-        except queue.Empty:
-            break
-        msg = decode(payload, kind)
-        if where(msg):
-            return msg
-    raise AssertionError(f"no matching {kind.__name__} in {timeout} s")
 
 
 @pytest.fixture

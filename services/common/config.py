@@ -47,11 +47,22 @@ class GridConfig(Section):
 
 class StationConfig(Section):
     id: str = Field(pattern=r"^[A-Za-z0-9_.-]{1,64}$")
+    format: Literal["atom", "sbs", "json", "zenoh"] = "atom"
+    """atom: ATOM-GRID records (UDP or TCP); sbs: SBS-1 BaseStation CSV (TCP); json:
+    readsb/dump1090 aircraft.json (``url``); zenoh: records on ``dacm/feed/{id}``."""
     source: str = "127.0.0.1"
-    """IP address that the station's datagrams come from."""
+    """IP address the station's datagrams or connections come from ("" : any, with a credential)."""
+    credential: str = ""
+    """A token a TCP station sends as its first line, ``AUTH <token>``, instead of a known address."""
+    connect: str = ""
+    """sbs: HOST:PORT of the station's own port-30003 server, which ingest connects to."""
+    url: str = ""
+    """json: http(s)://.../aircraft.json polled, or a file path read, every ``poll_s``."""
+    poll_s: float = Field(1.0, gt=0)
     lat: float | None = None
     lon: float | None = None
-    range_m: float = 100_000.0
+    range_m: float = 0.0
+    """Reports farther than this from the station are implausible (0: no check)."""
 
 
 class IngestConfig(Section):
@@ -64,6 +75,14 @@ class IngestConfig(Section):
     """Reports older than this on arrival are stale and dropped."""
     max_future_s: float = Field(5.0, ge=0)
     batch_interval_s: float = Field(0.1, gt=0)
+    tcp_port: int = Field(0, ge=0, le=65535)
+    """Port where TCP stations (ATOM-GRID or SBS lines) connect to ingest; 0: none."""
+    tcp_host: str = "127.0.0.1"
+    quarantine_ratio: float = Field(0.2, gt=0, le=1)
+    quarantine_min: int = Field(20, ge=1)
+    quarantine_s: float = Field(300.0, gt=0)
+    station_queue: int = Field(20_000, ge=1)
+    """Records queued per station before its own excess is dropped (flow control)."""
 
 
 class TrackerConfig(Section):

@@ -25,6 +25,9 @@ class Keys:
     def feed(self, station: str = "*") -> str:
         return f"{self.prefix}/feed/{station}"
 
+    def ingest_status(self) -> str:
+        return f"{self.prefix}/status/ingest"
+
     def obs(self, region: str = "*") -> str:
         return f"{self.prefix}/obs/{region}"
 

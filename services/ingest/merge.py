@@ -8,8 +8,11 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass, field
 
-from services.common.geodesy import region_of
+from services.common.geodesy import haversine_m, region_of
 from services.common.schemas import Observation
+
+SOURCE_RANK = {"adsb": 0, "telemetry": 0, "mlat": 1, "ec": 2, "other": 3}
+"""ADS-B over MLAT over the others, when two kinds of source are fresh."""
 
 
 @dataclass
@@ -18,12 +21,26 @@ class MergeSettings:
     max_age_s: float = 30.0
     max_future_s: float = 5.0
     tile_deg: float = 1.0
+    priority_window_s: float = 3.0
+    """A lower-priority source is dropped while a higher one reported within this."""
+    speed_factor: float = 1.5
+    speed_margin_ms: float = 60.0
+    """Implied speed between two reports may exceed the reported one by factor and margin."""
+    max_vertical_ms: float = 120.0
+    """Implied vertical speed past this is an altitude jump."""
+    min_check_s: float = 0.5
+    """Reports closer in time than this are not checked for implied speed (position noise)."""
 
 
 @dataclass
 class _Last:
     t: float
     obs: Observation
+    implausible: int = 0
+    """Reports refused in a row against this one; past RESET_AFTER the last one was the bad one."""
+
+
+RESET_AFTER = 3
 
 
 @dataclass
@@ -36,13 +53,22 @@ class Merger:
     dropped: Counter = field(default_factory=Counter)
     accepted: int = 0
 
-    def offer(self, obs: Observation, now: float) -> str:
-        """Merge one report; returns ``accepted`` or the reason it was dropped."""
+    def offer(self, obs: Observation, now: float, station_at: tuple[float, float] | None = None,
+              station_range_m: float = 0.0) -> str:
+        """Merge one report; returns ``accepted`` or the reason it was dropped.
+
+        Reasons starting ``implausible`` or ``out_of_range`` count against the
+        station that sent the report (its health, and quarantine).
+        """
         s = self.settings
         if now - obs.t > s.max_age_s:
             return self._drop("stale")
         if obs.t - now > s.max_future_s:
             return self._drop("future")
+        if station_at is not None and station_range_m > 0:
+            reach = float(haversine_m(station_at[0], station_at[1], obs.lat, obs.lon))
+            if reach > station_range_m:
+                return self._drop("out_of_range")
         prev = self.last.get(obs.id)
         if prev is not None:
             if abs(obs.t - prev.t) < s.duplicate_window_s:
@@ -52,6 +78,19 @@ class Merger:
                 return self._drop("duplicate")
             if obs.t < prev.t:
                 return self._drop("out_of_order")
+            dt = obs.t - prev.t
+            rank, prev_rank = SOURCE_RANK.get(obs.source, 3), SOURCE_RANK.get(prev.obs.source, 3)
+            if rank > prev_rank and dt < s.priority_window_s:
+                return self._drop("lower_priority")
+            if dt >= s.min_check_s and prev.implausible < RESET_AFTER:
+                ground = float(haversine_m(prev.obs.lat, prev.obs.lon, obs.lat, obs.lon))
+                allowed = max(obs.gs_ms, prev.obs.gs_ms) * s.speed_factor + s.speed_margin_ms
+                if ground / dt > allowed:
+                    prev.implausible += 1
+                    return self._drop("implausible_speed")
+                if abs(obs.alt_m - prev.obs.alt_m) / dt > s.max_vertical_ms:
+                    prev.implausible += 1
+                    return self._drop("implausible_altitude")
         self.last[obs.id] = _Last(obs.t, obs)
         self.pending.setdefault(region_of(obs.lat, obs.lon, s.tile_deg), []).append(obs)
         self.accepted += 1

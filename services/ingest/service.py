@@ -1,100 +1,316 @@
-"""``dacm ingest``: UDP station records in, merged observations out per region."""
+"""``dacm ingest``: station feeds in, merged observations out per region.
+
+Readers, one thread each, only receive: UDP datagrams and TCP streams of
+ATOM-GRID records, SBS-1 BaseStation streams (as a client of a station's
+port 30003 or as the server stations connect to), readsb/dump1090
+aircraft.json polled over HTTP or read from a file, and records published on
+``dacm/feed/{station}``. Each hands what it got to its station's bounded
+queue; the main loop drains the queues round robin, parses, merges and
+publishes batches per region. Every dropped record is counted by reason.
+"""
 
 from __future__ import annotations
 
+import json
 import logging
 import socket
 import threading
 import time
+import urllib.request
+from pathlib import Path
 
+import zenoh
 from prometheus_client import Counter, Gauge
 
-from services.common.config import Settings
+from services.common.config import Settings, StationConfig
 from services.common.keys import Keys
 from services.common.logs import log
 from services.common.runtime import instance_id
 from services.common.schemas import ObsBatch, encode
 from services.common.session import open_session
+from services.ingest.aircraft_json import parse_document
 from services.ingest.merge import Merger, MergeSettings
-from services.ingest.parse import RecordError, parse_record, split_datagram
+from services.ingest.parse import MAX_LINE, RecordError, parse_record, split_datagram
+from services.ingest.sbs import SbsDecoder
+from services.ingest.stations import Stations
 
 logger = logging.getLogger("dacm.ingest")
 
 RECORDS = Counter("dacm_ingest_records_total", "Station records received", ["station"])
 DROPPED = Counter("dacm_ingest_dropped_total", "Records dropped, by reason", ["reason"])
 PUBLISHED = Counter("dacm_ingest_published_total", "Observations published")
-DELAY = Gauge("dacm_ingest_station_delay_seconds", "Last delay D_t per station", ["station"])
+DELAY = Gauge("dacm_ingest_station_delay_seconds", "Estimated delay D_t per station", ["station"])
 LAST_SEEN = Gauge("dacm_ingest_station_last_seen_seconds", "Epoch of the last record", ["station"])
+RATE = Gauge("dacm_ingest_station_rate_hz", "Records per second per station", ["station"])
+QUARANTINED = Gauge("dacm_ingest_station_quarantined", "1 while a station is quarantined", ["station"])
+DRAIN_BUDGET = 5000
+MAX_TCP_LINE = 4096
 
 
 class Ingest:
-    """The shell: reads datagrams, hands records to the merge core, publishes batches."""
-
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
         cfg = settings.ingest
         self.keys = Keys(settings.zenoh.prefix)
-        self.by_source = {s.source: s.id for s in cfg.stations}
+        self.stations = Stations(cfg.stations, cfg.quarantine_ratio, cfg.quarantine_min,
+                                 cfg.quarantine_s, cfg.station_queue)
         self.merger = Merger(MergeSettings(cfg.duplicate_window_s, cfg.max_age_s,
                                            cfg.max_future_s, settings.grid.tile_deg))
+        self.sbs = {c.id: SbsDecoder(c.id) for c in cfg.stations if c.format == "sbs"}
+        self.lock = threading.Lock()
+        self.threads: list[threading.Thread] = []
+        self.udp_port = 0
+        self.tcp_port = 0
+
+    # -- intake (reader threads) ---------------------------------------------------------
+    def drop(self, reason: str, n: int = 1) -> None:
+        DROPPED.labels(reason).inc(n)
+
+    def take(self, station: StationConfig, kind: str, items: list, now: float) -> None:
+        with self.lock:
+            over = self.stations.enqueue(station.id, [(kind, item, now) for item in items], now)
+        RECORDS.labels(station.id).inc(len(items))
+        if over:
+            self.drop("flow_control", over)
 
     def handle_datagram(self, data: bytes, source_ip: str, now: float) -> None:
-        station = self.by_source.get(source_ip)
+        station = self.stations.by_address(source_ip, "atom")
         if station is None:
-            DROPPED.labels("unknown_source").inc()
+            self.drop("unknown_source")
             return
         try:
             lines = split_datagram(data)
         except RecordError as err:
-            DROPPED.labels(err.reason).inc()
+            self.drop(err.reason)
             return
-        for line in lines:
-            RECORDS.labels(station).inc()
+        self.take(station, "atom", lines, now)
+
+    def handle_feed(self, key: str, payload: bytes, now: float) -> None:
+        station = self.stations.by_feed_key(self.keys.last_chunk(key))
+        if station is None:
+            self.drop("unknown_source")
+            return
+        try:
+            lines = split_datagram(payload)
+        except RecordError as err:
+            self.drop(err.reason)
+            return
+        self.take(station, "atom", lines, now)
+
+    def read_stream(self, sock: socket.socket, station: StationConfig | None, peer_ip: str,
+                    stop: threading.Event) -> None:
+        """One TCP stream of lines; a station unknown by address authenticates first."""
+        sock.settimeout(0.5)
+        buf = b""
+        first = True
+        try:
+            while not stop.is_set():
+                try:
+                    chunk = sock.recv(65536)
+                except TimeoutError:
+                    continue
+                if not chunk:
+                    return
+                buf += chunk
+                *lines, buf = buf.split(b"\n")
+                if len(buf) > MAX_TCP_LINE:
+                    self.drop("too_long")
+                    buf = b""
+                texts = []
+                for raw in lines:
+                    try:
+                        text = raw.decode("utf-8").strip("\r")
+                    except UnicodeDecodeError:
+                        self.drop("encoding")
+                        continue
+                    if not text.strip():
+                        continue
+                    if first:
+                        first = False
+                        if text.startswith("AUTH "):
+                            # A credential names the station, whatever the address.
+                            token = text[5:].strip()
+                            station = (self.stations.by_credential(token, "atom")
+                                       or self.stations.by_credential(token, "sbs"))
+                            if station is None:
+                                self.drop("bad_credential")
+                                return
+                            continue
+                    if station is None:
+                        self.drop("unknown_source")
+                        return
+                    texts.append(text)
+                if texts:
+                    self.take(station, station.format, texts, time.time())
+        except OSError:
+            return
+        finally:
+            sock.close()
+
+    def serve_tcp(self, server: socket.socket, stop: threading.Event) -> None:
+        server.settimeout(0.5)
+        while not stop.is_set():
             try:
-                obs = parse_record(line, station, now)
-            except RecordError as err:
-                DROPPED.labels(err.reason).inc()
+                conn, (ip, _port) = server.accept()
+            except TimeoutError:
                 continue
-            DELAY.labels(station).set(now - obs.t)
-            LAST_SEEN.labels(station).set(now)
-            outcome = self.merger.offer(obs, now)
-            if outcome != "accepted":
-                DROPPED.labels(outcome).inc()
+            except OSError:
+                return
+            station = self.stations.by_address(ip, "atom") or self.stations.by_address(ip, "sbs")
+            self.spawn(self.read_stream, conn, station, ip, stop)
+
+    def sbs_client(self, station: StationConfig, stop: threading.Event) -> None:
+        host, _, port = station.connect.rpartition(":")
+        while not stop.is_set():
+            try:
+                sock = socket.create_connection((host, int(port)), timeout=2.0)
+            except OSError as err:
+                log(logger, logging.WARNING, "station connection failed", station=station.id,
+                    error=str(err))
+                stop.wait(2.0)
+                continue
+            log(logger, logging.INFO, "station connected", station=station.id, address=station.connect)
+            self.read_stream(sock, station, host, stop)
+            stop.wait(1.0)
+
+    def poll_json(self, station: StationConfig, stop: threading.Event) -> None:
+        while not stop.is_set():
+            try:
+                if station.url.startswith(("http://", "https://")):
+                    with urllib.request.urlopen(station.url, timeout=5) as resp:
+                        data = resp.read(16 << 20)
+                else:
+                    data = Path(station.url).read_bytes()
+                self.take(station, "json", [data], time.time())
+            except OSError as err:
+                self.drop("unreachable")
+                log(logger, logging.WARNING, "aircraft.json unreachable", station=station.id,
+                    error=str(err))
+            stop.wait(station.poll_s)
+
+    def spawn(self, target, *args) -> None:
+        t = threading.Thread(target=target, args=args, daemon=True)
+        t.start()
+        self.threads.append(t)
+
+    # -- merge (main loop) ---------------------------------------------------------------
+    def process(self, now: float) -> int:
+        with self.lock:
+            items = self.stations.drain(DRAIN_BUDGET)
+        for station_id, (kind, payload, rx_t) in items:
+            if self.stations.quarantined(station_id, now):
+                self.drop("quarantined")
+                continue
+            try:
+                if kind == "atom":
+                    observations = [parse_record(payload, station_id, rx_t)]
+                elif kind == "sbs":
+                    obs = self.sbs[station_id].feed(payload, rx_t)
+                    observations = [obs] if obs is not None else []
+                else:
+                    observations, skipped = parse_document(payload, station_id, rx_t)
+                    for reason in skipped:
+                        self.drop(reason)
+            except RecordError as err:
+                self.drop(err.reason)
+                continue
+            cfg = self.stations.by_id[station_id]
+            at = (cfg.lat, cfg.lon) if cfg.lat is not None and cfg.lon is not None else None
+            for obs in observations:
+                outcome = self.merger.offer(obs, now, at, cfg.range_m)
+                self.stations.judged(station_id, outcome, rx_t - obs.t, now)
+                if outcome != "accepted":
+                    self.drop(outcome)
+        return len(items)
+
+    def flush(self, session, now: float) -> None:
+        for region, batch in self.merger.take_batches().items():
+            for i in range(0, len(batch), 1000):
+                part = batch[i:i + 1000]
+                session.put(self.keys.obs(region), encode(ObsBatch(t=now, region=region, obs=part)))
+                PUBLISHED.inc(len(part))
+        self.merger.expire(now)
+        for st in self.stations.status(now):
+            DELAY.labels(st["id"]).set(st["delay_s"])
+            LAST_SEEN.labels(st["id"]).set(st["last_seen"])
+            RATE.labels(st["id"]).set(st["rate_hz"])
+            QUARANTINED.labels(st["id"]).set(1 if st["quarantined"] else 0)
+
+    def status(self, now: float) -> bytes:
+        with self.lock:
+            stations = self.stations.status(now)
+        return json.dumps({"t": now, "stations": stations,
+                           "dropped": dict(self.merger.dropped)}).encode()
 
     def run(self, stop: threading.Event, ready: threading.Event | None = None) -> None:
         cfg = self.settings.ingest
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
-        sock.bind((cfg.udp_host, cfg.udp_port))
-        sock.settimeout(min(cfg.batch_interval_s, 0.05))
-        log(logger, logging.INFO, "ingest listening", udp=f"{cfg.udp_host}:{sock.getsockname()[1]}",
-            stations=len(cfg.stations))
+        udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        udp.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
+        udp.bind((cfg.udp_host, cfg.udp_port))
+        udp.settimeout(0.2)
+        self.udp_port = udp.getsockname()[1]
+        tcp = None
+        if cfg.tcp_port:
+            tcp = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            tcp.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            tcp.bind((cfg.tcp_host, cfg.tcp_port))
+            tcp.listen(64)
+            self.tcp_port = tcp.getsockname()[1]
+        log(logger, logging.INFO, "ingest listening", udp=f"{cfg.udp_host}:{self.udp_port}",
+            tcp=f"{cfg.tcp_host}:{self.tcp_port}" if tcp else "", stations=len(cfg.stations))
         with open_session(self.settings.zenoh) as session:
             token = session.liveliness().declare_token(self.keys.alive("ingest", instance_id()))
+            feed = session.declare_subscriber(
+                self.keys.feed("*"), lambda s: self.handle_feed(str(s.key_expr), s.payload.to_bytes(), time.time()))
+            status_q: list[zenoh.Query] = []
+            status = session.declare_queryable(self.keys.ingest_status(), status_q.append)
+            self.spawn(self.read_udp, udp, stop)
+            if tcp is not None:
+                self.spawn(self.serve_tcp, tcp, stop)
+            for station in cfg.stations:
+                if station.format == "sbs" and station.connect:
+                    self.spawn(self.sbs_client, station, stop)
+                if station.format == "json" and station.url:
+                    self.spawn(self.poll_json, station, stop)
             if ready:
                 ready.set()
             next_flush = time.time() + cfg.batch_interval_s
             try:
                 while not stop.is_set():
-                    try:
-                        data, (ip, _port) = sock.recvfrom(65535)
-                        self.handle_datagram(data, ip, time.time())
-                    except TimeoutError:
-                        pass
                     now = time.time()
+                    if not self.process(now):
+                        stop.wait(min(0.01, max(0.0, next_flush - now)))
+                    now = time.time()
+                    while status_q:
+                        query = status_q.pop()
+                        query.reply(self.keys.ingest_status(), self.status(now))
                     if now >= next_flush:
                         self.flush(session, now)
                         next_flush = now + cfg.batch_interval_s
             finally:
+                stop.set()
+                status.undeclare()
+                feed.undeclare()
                 token.undeclare()
-                sock.close()
+                udp.close()
+                if tcp is not None:
+                    tcp.close()
+                for t in self.threads:
+                    t.join(timeout=2)
 
-    def flush(self, session, now: float) -> None:
-        for region, batch in self.merger.take_batches().items():
-            session.put(self.keys.obs(region), encode(ObsBatch(t=now, region=region, obs=batch)))
-            PUBLISHED.inc(len(batch))
-        self.merger.expire(now)
+    def read_udp(self, sock: socket.socket, stop: threading.Event) -> None:
+        while not stop.is_set():
+            try:
+                data, (ip, _port) = sock.recvfrom(65535)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            self.handle_datagram(data, ip, time.time())
 
 
 def run(settings: Settings, stop: threading.Event) -> None:
     Ingest(settings).run(stop)
+
+
+__all__ = ["Ingest", "run", "MAX_LINE"]

@@ -1,0 +1,138 @@
+"""Who may send, how each station is doing, and fair intake (pure, time passed in).
+
+A station is known by its source address (UDP, TCP) or by its feed key (zenoh),
+or proves itself with a credential on a TCP stream. Its health: message rate,
+last seen, estimated delay D_t, implausible reports. A station sending too
+many implausible positions is quarantined for a while (as readsb does with
+bad receivers): its reports are dropped, counted, and it shows in the status.
+Intake is one bounded queue per station, drained round robin, so a flooding
+station fills and overflows only its own queue.
+"""
+
+from __future__ import annotations
+
+import hmac
+from collections import deque
+from dataclasses import dataclass, field
+
+from services.common.config import StationConfig
+
+RATE_SMOOTHING_S = 10.0
+
+
+@dataclass
+class Health:
+    id: str
+    records: int = 0
+    accepted: int = 0
+    implausible: int = 0
+    dropped_flow: int = 0
+    rate_hz: float = 0.0
+    last_seen: float = 0.0
+    delay_s: float = 0.0
+    quarantined_until: float = 0.0
+    quarantines: int = 0
+    recent: deque = field(default_factory=lambda: deque(maxlen=100))
+    """1 for each recent implausible report, 0 for each plausible one."""
+
+    def seen(self, n: int, now: float) -> None:
+        if self.last_seen:
+            dt = max(now - self.last_seen, 1e-3)
+            a = min(1.0, dt / RATE_SMOOTHING_S)
+            self.rate_hz += a * (n / dt - self.rate_hz)
+        self.last_seen = now
+        self.records += n
+
+    def status(self, now: float) -> dict:
+        return {"id": self.id, "records": self.records, "accepted": self.accepted,
+                "implausible": self.implausible, "dropped_flow": self.dropped_flow,
+                "rate_hz": round(self.rate_hz, 2), "last_seen": self.last_seen,
+                "age_s": round(now - self.last_seen, 2) if self.last_seen else None,
+                "delay_s": round(self.delay_s, 3), "quarantined": now < self.quarantined_until,
+                "quarantined_until": self.quarantined_until, "quarantines": self.quarantines}
+
+
+@dataclass
+class Stations:
+    configs: list[StationConfig]
+    quarantine_ratio: float = 0.2
+    quarantine_min: int = 20
+    quarantine_s: float = 300.0
+    queue_limit: int = 20_000
+    health: dict[str, Health] = field(default_factory=dict)
+    queues: dict[str, deque] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.by_id = {c.id: c for c in self.configs}
+        self.by_source = {c.source: c for c in self.configs if c.source}
+        for c in self.configs:
+            self.health[c.id] = Health(c.id)
+            self.queues[c.id] = deque()
+
+    # -- who -----------------------------------------------------------------------------
+    def by_address(self, ip: str, kind: str) -> StationConfig | None:
+        """The station that a datagram or connection from ``ip`` in format ``kind`` belongs to."""
+        c = self.by_source.get(ip)
+        return c if c is not None and c.format == kind else None
+
+    def by_credential(self, token: str, kind: str) -> StationConfig | None:
+        for c in self.configs:
+            if c.credential and c.format == kind and hmac.compare_digest(c.credential, token):
+                return c
+        return None
+
+    def by_feed_key(self, station: str) -> StationConfig | None:
+        c = self.by_id.get(station)
+        return c if c is not None and c.format == "zenoh" else None
+
+    # -- intake --------------------------------------------------------------------------
+    def enqueue(self, station: str, items: list, now: float) -> int:
+        """Queue a station's records; returns how many overflowed its queue (dropped)."""
+        q = self.queues[station]
+        h = self.health[station]
+        h.seen(len(items), now)
+        room = self.queue_limit - len(q)
+        q.extend(items[:max(room, 0)])
+        over = max(len(items) - max(room, 0), 0)
+        h.dropped_flow += over
+        return over
+
+    def drain(self, budget: int) -> list[tuple[str, object]]:
+        """Up to ``budget`` queued records, round robin over the stations."""
+        out: list[tuple[str, object]] = []
+        active = [s for s, q in self.queues.items() if q]
+        while active and len(out) < budget:
+            share = max(1, (budget - len(out)) // len(active))
+            still = []
+            for s in active:
+                q = self.queues[s]
+                for _ in range(min(share, len(q))):
+                    out.append((s, q.popleft()))
+                if q:
+                    still.append(s)
+            active = still
+        return out
+
+    # -- health --------------------------------------------------------------------------
+    def quarantined(self, station: str, now: float) -> bool:
+        return now < self.health[station].quarantined_until
+
+    def judged(self, station: str, outcome: str, delay_s: float, now: float) -> None:
+        """Record the merge's verdict on one of the station's reports."""
+        h = self.health[station]
+        bad = outcome.startswith("implausible") or outcome == "out_of_range"
+        h.recent.append(1 if bad else 0)
+        if bad:
+            h.implausible += 1
+        elif outcome in ("accepted", "duplicate"):
+            h.accepted += outcome == "accepted"
+            h.delay_s += 0.05 * (delay_s - h.delay_s) if h.accepted > 1 else delay_s - h.delay_s
+        if (len(h.recent) >= self.quarantine_min
+                and sum(h.recent) / len(h.recent) > self.quarantine_ratio
+                and now >= h.quarantined_until):
+            h.quarantined_until = now + self.quarantine_s
+            h.quarantines += 1
+            h.recent.clear()
+
+    def status(self, now: float) -> list[dict]:
+        return [h.status(now) for h in self.health.values()]

@@ -1,0 +1,141 @@
+"""The merge's plausibility and priority rules, station health, quarantine and fair intake,
+and a replay of real traffic as four overlapping virtual stations."""
+
+from __future__ import annotations
+
+import random
+from collections import defaultdict
+
+import pytest
+
+from services.common.config import StationConfig
+from services.common.geodesy import destination, haversine_m
+from services.common.schemas import Observation
+from services.ingest.merge import RESET_AFTER, Merger, MergeSettings
+from services.ingest.parse import format_record, parse_record
+from services.ingest.stations import Stations
+from services.sim.feed import read_recording
+
+
+def obs(t: float, lat: float, lon: float, alt: float = 3000.0, gs: float = 100.0,
+        source: str = "adsb", ident: str = "A1", station: str = "s1") -> Observation:
+    return Observation(t=t, id=ident, source=source, lat=lat, lon=lon, alt_m=alt, gs_ms=gs,
+                       track_deg=90.0, stations=[station], rx_t=t)
+
+
+def test_implied_speed_and_altitude_jumps_are_implausible() -> None:
+    m = Merger(MergeSettings())
+    assert m.offer(obs(100.0, 47.0, 8.0), 100.0) == "accepted"
+    lat, lon = destination(47.0, 8.0, 90.0, 150.0)  # 150 m in 1 s at 100 m/s: fine
+    assert m.offer(obs(101.0, float(lat), float(lon)), 101.0) == "accepted"
+    far = destination(47.0, 8.0, 90.0, 5000.0)  # 4.85 km in 1 s: no
+    assert m.offer(obs(102.0, *map(float, far)), 102.0) == "implausible_speed"
+    lat2, lon2 = destination(float(lat), float(lon), 90.0, 200.0)
+    assert m.offer(obs(103.0, float(lat2), float(lon2), alt=3000.0 + 600.0), 103.0) == "implausible_altitude"
+    assert m.offer(obs(104.0, float(lat2), float(lon2)), 104.0) == "accepted"
+
+
+def test_a_track_recovers_after_repeated_refusals() -> None:
+    """If the accepted report was the bad one, the track moves on after RESET_AFTER refusals."""
+    m = Merger(MergeSettings())
+    m.offer(obs(100.0, 10.0, 10.0), 100.0)  # a wild first report
+    for k in range(RESET_AFTER):
+        assert m.offer(obs(101.0 + k, 47.0, 8.0), 101.0 + k) == "implausible_speed"
+    assert m.offer(obs(105.0, 47.0, 8.0), 105.0) == "accepted"
+
+
+def test_source_priority_adsb_over_mlat_over_others() -> None:
+    m = Merger(MergeSettings(priority_window_s=3.0))
+    assert m.offer(obs(100.0, 47.0, 8.0, source="adsb"), 100.0) == "accepted"
+    assert m.offer(obs(101.0, 47.0, 8.001, source="mlat"), 101.0) == "lower_priority"
+    assert m.offer(obs(102.0, 47.0, 8.002, source="other"), 102.0) == "lower_priority"
+    assert m.offer(obs(104.5, 47.0, 8.004, source="mlat"), 104.5) == "accepted"  # ADS-B gone stale
+    assert m.offer(obs(105.5, 47.0, 8.005, source="adsb"), 105.5) == "accepted"  # better always wins
+
+
+def test_reports_beyond_a_stations_range_are_implausible() -> None:
+    m = Merger(MergeSettings())
+    assert m.offer(obs(100.0, 47.0, 8.0), 100.0, (47.0, 8.0), 50_000) == "accepted"
+    assert m.offer(obs(100.0, 48.0, 8.0, ident="B"), 100.0, (47.0, 8.0), 50_000) == "out_of_range"
+
+
+def stations(**kw) -> Stations:
+    return Stations([StationConfig(id="a", source="10.0.0.1"), StationConfig(id="b", source="10.0.0.2"),
+                     StationConfig(id="c", source="", credential="s3cret", format="sbs")], **kw)
+
+
+def test_a_flooding_station_overflows_only_its_own_queue() -> None:
+    st = stations(queue_limit=100)
+    assert st.enqueue("a", list(range(10_000)), 1.0) == 9_900
+    assert st.enqueue("b", list(range(50)), 1.0) == 0
+    taken = st.drain(60)
+    per = defaultdict(int)
+    for s, _ in taken:
+        per[s] += 1
+    assert per["b"] == 30 and per["a"] == 30  # round robin, not first come
+    rest = st.drain(1000)
+    assert sum(1 for s, _ in rest if s == "b") == 20
+    assert st.health["a"].dropped_flow == 9_900 and st.health["b"].dropped_flow == 0
+
+
+def test_station_lookup_by_address_and_credential() -> None:
+    st = stations()
+    assert st.by_address("10.0.0.1", "atom").id == "a"
+    assert st.by_address("10.0.0.1", "sbs") is None and st.by_address("10.9.9.9", "atom") is None
+    assert st.by_credential("s3cret", "sbs").id == "c"
+    assert st.by_credential("wrong", "sbs") is None and st.by_credential("s3cret", "atom") is None
+
+
+def test_too_many_implausible_reports_quarantine_a_station() -> None:
+    st = stations(quarantine_ratio=0.2, quarantine_min=20, quarantine_s=60.0)
+    for k in range(15):
+        st.judged("a", "accepted", 1.0, float(k))
+    assert not st.quarantined("a", 15.0)
+    for k in range(5):
+        st.judged("a", "implausible_speed", 1.0, 15.0 + k)
+    assert st.quarantined("a", 20.0) and not st.quarantined("a", 80.0)
+    status = {s["id"]: s for s in st.status(20.0)}
+    assert status["a"]["quarantined"] and status["a"]["implausible"] == 5
+    assert status["a"]["delay_s"] == pytest.approx(1.0) and not status["b"]["quarantined"]
+
+
+def test_replay_as_four_overlapping_stations_gives_one_track_per_aircraft() -> None:
+    """The bundled real traffic heard by four overlapping stations with drops, jitter and
+    duplicates: one track per aircraft, one observation per time step, positions exact."""
+    rng = random.Random(7)
+    points = read_recording(None)
+    sites = [(47.8, 7.3), (47.8, 9.2), (46.4, 7.3), (46.4, 9.2)]
+    reach_m = 160_000.0
+    arrivals = []
+    heard_by = defaultdict(set)
+    for p in points:
+        for k, (slat, slon) in enumerate(sites):
+            if float(haversine_m(slat, slon, p.lat, p.lon)) > reach_m or rng.random() < 0.1:
+                continue  # out of range, or dropped
+            line = format_record(p.t, p.icao24, "ADB", p.lat, p.lon, p.alt_ft, p.track_deg, p.gs_kt,
+                                 p.callsign or "NONE", p.vrate_fpm)
+            for _copy in range(2 if rng.random() < 0.1 else 1):  # duplicates
+                arrivals.append((p.t + rng.uniform(0.2, 1.5), f"st{k}", line))
+            heard_by[(p.icao24, p.t)].add(k)
+    arrivals.sort()
+    m = Merger(MergeSettings(duplicate_window_s=0.5, max_age_s=30.0))
+    out = defaultdict(list)
+    for rx_t, station, line in arrivals:
+        o = parse_record(line, station, rx_t)
+        if m.offer(o, rx_t) == "accepted":
+            out[o.id].append(o)
+    truth = {(p.icao24, p.t): p for p in points}
+    heard_ids = {ident for ident, _t in heard_by}
+    assert set(out) == heard_ids and len(out) >= 30  # exactly one track per aircraft heard
+    steps = 0
+    for ident, track in out.items():
+        times = [o.t for o in track]
+        assert times == sorted(times) and len(times) == len(set(times))  # no duplicate steps
+        for o in track:
+            p = truth[(ident, o.t)]
+            assert float(haversine_m(o.lat, o.lon, p.lat, p.lon)) < 0.05  # within 5 cm
+        steps += len(track)
+    # Every heard time step once, but for what the plausibility checks refuse in the recording.
+    refused = sum(v for k, v in m.dropped.items() if k.startswith("implausible"))
+    assert steps + refused >= len(heard_by) and refused <= 0.01 * len(heard_by), dict(m.dropped)
+    assert m.dropped["duplicate"] > 1000
