@@ -90,3 +90,10 @@ def test_regions_within_covers_the_circle() -> None:
     tiles = regions_within(46.99, 7.99, 5_000)
     assert {"n46e007", "n46e008", "n47e007", "n47e008"} <= tiles
     assert regions_within(46.5, 8.5, 1_000) == {"n46e008"}
+
+
+def test_scalar_haversine_equals_the_vectorised_one() -> None:
+    from services.common.geodesy import haversine_scalar_m
+
+    for args in [(47.0, 8.0, 47.1, 8.2), (0, 0, 0, 90), (-33.9, 151.2, 51.5, -0.1), (10, 20, 10, 20)]:
+        assert haversine_scalar_m(*args) == pytest.approx(float(haversine_m(*args)), rel=1e-12, abs=1e-9)

@@ -186,3 +186,38 @@ def test_a_flooding_station_does_not_starve_the_others(feeds) -> None:
     good.close()
     assert sum(1 for i in seen if i.startswith("C")) == 10  # every one of the good station's
     assert stack.procs["ingest"].poll() is None
+
+
+@pytest.mark.timeout(120)
+def test_100k_fuzz_lines_per_stream_format_never_crash_the_service(feeds) -> None:
+    """The fuzz generator's lines through the running service: ATOM-GRID over UDP and
+    SBS-1 over TCP, 100,000 each; every one is counted (published or dropped)."""
+    import random
+
+    from tests.test_feed_formats import FUZZ_LINES, junk_line
+
+    stack, session, q, _sbs_server, tcp_port, _json_file = feeds
+    rng = random.Random(5)
+    atom_good = format_record(time.time(), "4CA2D6", "ADB", 47.1, 8.4, 36000, 275, 420, "RYR12AB")
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    lines = [junk_line(rng, atom_good) for _ in range(FUZZ_LINES)]
+    for i in range(0, FUZZ_LINES, 50):
+        udp.sendto("\n".join(lines[i:i + 50]).encode("utf-8", "surrogatepass"),
+                   ("127.0.0.1", stack.udp_port))
+        if i % 5000 == 0:
+            time.sleep(0.05)
+    udp.close()
+    sbs_good = "MSG,3,1,1,4CA2D6,1,2024/05/01,12:00:01.000,2024/05/01,12:00:01.000,X,36000,,,47.1,8.4,,,0,0,0,0"
+    sbs = socket.create_connection(("127.0.0.1", tcp_port))
+    sbs.sendall(b"AUTH sbs-token\n")
+    payload = "\n".join(junk_line(rng, sbs_good).replace("\n", " ") for _ in range(FUZZ_LINES))
+    sbs.sendall(payload.encode("utf-8", "surrogatepass") + b"\n")
+    time.sleep(3.0)
+    sbs.close()
+    time.sleep(2.0)
+    assert stack.procs["ingest"].poll() is None, stack.log("ingest")
+    status = json.loads(get_all(session, Keys().ingest_status(), 5.0)[0][1])
+    by_id = {s["id"]: s for s in status["stations"]}
+    assert by_id["sbs-in"]["records"] >= FUZZ_LINES * 0.99
+    # Datagrams that are not UTF-8 text are dropped whole (reason "encoding").
+    assert by_id["udp1"]["records"] > FUZZ_LINES * 0.5

@@ -59,6 +59,9 @@ class StationConfig(Section):
     url: str = ""
     """json: http(s)://.../aircraft.json polled, or a file path read, every ``poll_s``."""
     poll_s: float = Field(1.0, gt=0)
+    delay_s: float = Field(0.0, ge=0)
+    """Delay compensation for records without a time of their own (SBS lines with empty
+    time fields): their time is the arrival minus this D_t."""
     lat: float | None = None
     lon: float | None = None
     range_m: float = 0.0

@@ -26,6 +26,14 @@ def haversine_m(lat1: ArrayLike, lon1: ArrayLike, lat2: ArrayLike, lon2: ArrayLi
     return 2 * EARTH_RADIUS_M * np.arcsin(np.sqrt(np.clip(a, 0.0, 1.0)))
 
 
+def haversine_scalar_m(lat1: float, lon1: float, lat2: float, lon2: float) -> float:
+    """:func:`haversine_m` for plain floats, with ``math`` (10x faster per call than numpy)."""
+    p1, p2 = math.radians(lat1), math.radians(lat2)
+    a = (math.sin((p2 - p1) / 2) ** 2
+         + math.cos(p1) * math.cos(p2) * math.sin(math.radians(lon2 - lon1) / 2) ** 2)
+    return 2 * EARTH_RADIUS_M * math.asin(math.sqrt(min(max(a, 0.0), 1.0)))
+
+
 def direct_distance_m(ground_m: ArrayLike, alt1_m: ArrayLike, alt2_m: ArrayLike) -> np.ndarray:
     """Slant distance from ground distance and the two altitudes."""
     return np.hypot(ground_m, np.asarray(alt1_m) - np.asarray(alt2_m))

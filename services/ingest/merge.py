@@ -8,7 +8,7 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass, field
 
-from services.common.geodesy import haversine_m, region_of
+from services.common.geodesy import haversine_scalar_m, region_of
 from services.common.schemas import Observation
 
 SOURCE_RANK = {"adsb": 0, "telemetry": 0, "mlat": 1, "ec": 2, "other": 3}
@@ -66,7 +66,7 @@ class Merger:
         if obs.t - now > s.max_future_s:
             return self._drop("future")
         if station_at is not None and station_range_m > 0:
-            reach = float(haversine_m(station_at[0], station_at[1], obs.lat, obs.lon))
+            reach = haversine_scalar_m(station_at[0], station_at[1], obs.lat, obs.lon)
             if reach > station_range_m:
                 return self._drop("out_of_range")
         prev = self.last.get(obs.id)
@@ -83,7 +83,7 @@ class Merger:
             if rank > prev_rank and dt < s.priority_window_s:
                 return self._drop("lower_priority")
             if dt >= s.min_check_s and prev.implausible < RESET_AFTER:
-                ground = float(haversine_m(prev.obs.lat, prev.obs.lon, obs.lat, obs.lon))
+                ground = haversine_scalar_m(prev.obs.lat, prev.obs.lon, obs.lat, obs.lon)
                 allowed = max(obs.gs_ms, prev.obs.gs_ms) * s.speed_factor + s.speed_margin_ms
                 if ground / dt > allowed:
                     prev.implausible += 1
@@ -95,6 +95,20 @@ class Merger:
         self.pending.setdefault(region_of(obs.lat, obs.lon, s.tile_deg), []).append(obs)
         self.accepted += 1
         return "accepted"
+
+    def duplicate(self, ident: str, t: float, station: str) -> bool:
+        """The cheap check before a full parse: a report of a time step already merged.
+
+        Most of a grid's input is the same report from several stations; this
+        lets them go for the price of two fields.
+        """
+        prev = self.last.get(ident)
+        if prev is None or abs(t - prev.t) >= self.settings.duplicate_window_s:
+            return False
+        if station not in prev.obs.stations:
+            prev.obs.stations.append(station)
+        self.dropped["duplicate"] += 1
+        return True
 
     def _drop(self, reason: str) -> str:
         self.dropped[reason] += 1

@@ -43,7 +43,8 @@ DELAY = Gauge("dacm_ingest_station_delay_seconds", "Estimated delay D_t per stat
 LAST_SEEN = Gauge("dacm_ingest_station_last_seen_seconds", "Epoch of the last record", ["station"])
 RATE = Gauge("dacm_ingest_station_rate_hz", "Records per second per station", ["station"])
 QUARANTINED = Gauge("dacm_ingest_station_quarantined", "1 while a station is quarantined", ["station"])
-DRAIN_BUDGET = 5000
+DRAIN_BUDGET = 200
+"""Queue entries (datagrams, reads) taken per pass, round robin over the stations."""
 MAX_TCP_LINE = 4096
 
 
@@ -67,8 +68,9 @@ class Ingest:
         DROPPED.labels(reason).inc(n)
 
     def take(self, station: StationConfig, kind: str, items: list, now: float) -> None:
+        """Queue one datagram's (or read's) records for the station, as one entry."""
         with self.lock:
-            over = self.stations.enqueue(station.id, [(kind, item, now) for item in items], now)
+            over = self.stations.enqueue(station.id, [(kind, items, now)], now, len(items))
         RECORDS.labels(station.id).inc(len(items))
         if over:
             self.drop("flow_control", over)
@@ -196,32 +198,55 @@ class Ingest:
     # -- merge (main loop) ---------------------------------------------------------------
     def process(self, now: float) -> int:
         with self.lock:
-            items = self.stations.drain(DRAIN_BUDGET)
-        for station_id, (kind, payload, rx_t) in items:
-            if self.stations.quarantined(station_id, now):
-                self.drop("quarantined")
+            entries = self.stations.drain(DRAIN_BUDGET)
+        n = 0
+        merger, stations = self.merger, self.stations
+        dropped: dict[str, int] = {}
+
+        def drop(reason: str, count: int = 1) -> None:
+            dropped[reason] = dropped.get(reason, 0) + count
+
+        for station_id, (kind, items, rx_t) in entries:
+            n += len(items)
+            if stations.quarantined(station_id, now):
+                drop("quarantined", len(items))
                 continue
-            try:
-                if kind == "atom":
-                    observations = [parse_record(payload, station_id, rx_t)]
-                elif kind == "sbs":
-                    obs = self.sbs[station_id].feed(payload, rx_t)
-                    observations = [obs] if obs is not None else []
-                else:
-                    observations, skipped = parse_document(payload, station_id, rx_t)
-                    for reason in skipped:
-                        self.drop(reason)
-            except RecordError as err:
-                self.drop(err.reason)
-                continue
-            cfg = self.stations.by_id[station_id]
+            cfg = stations.by_id[station_id]
             at = (cfg.lat, cfg.lon) if cfg.lat is not None and cfg.lon is not None else None
-            for obs in observations:
-                outcome = self.merger.offer(obs, now, at, cfg.range_m)
-                self.stations.judged(station_id, outcome, rx_t - obs.t, now)
-                if outcome != "accepted":
-                    self.drop(outcome)
-        return len(items)
+            for payload in items:
+                try:
+                    if kind == "atom":
+                        # Cheap duplicate check on the first two fields before the full parse.
+                        head = payload.split(",", 2)
+                        if len(head) == 3:
+                            try:
+                                if merger.duplicate(head[1].strip().upper(), float(head[0]), station_id):
+                                    stations.judged(station_id, "duplicate", 0.0, now)
+                                    drop("duplicate")
+                                    continue
+                            except ValueError:
+                                pass
+                        observations = [parse_record(payload, station_id, rx_t)]
+                    elif kind == "sbs":
+                        obs = self.sbs[station_id].feed(payload, rx_t)
+                        if obs is not None and obs.t == rx_t and cfg.delay_s:
+                            obs.t = rx_t - cfg.delay_s  # untimed: compensate the known delay
+                        observations = [obs] if obs is not None else []
+                    else:
+                        observations, skipped = parse_document(payload, station_id, rx_t)
+                        for reason in skipped:
+                            drop(reason)
+                except RecordError as err:
+                    drop(err.reason)
+                    continue
+                for obs in observations:
+                    outcome = merger.offer(obs, now, at, cfg.range_m)
+                    stations.judged(station_id, outcome, rx_t - obs.t, now)
+                    if outcome != "accepted":
+                        drop(outcome)
+        for reason, count in dropped.items():  # one metric update per reason and pass
+            self.drop(reason, count)
+        return n
 
     def flush(self, session, now: float) -> None:
         for region, batch in self.merger.take_batches().items():

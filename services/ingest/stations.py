@@ -34,6 +34,7 @@ class Health:
     quarantines: int = 0
     recent: deque = field(default_factory=lambda: deque(maxlen=100))
     """1 for each recent implausible report, 0 for each plausible one."""
+    recent_bad: int = 0
 
     def seen(self, n: int, now: float) -> None:
         if self.last_seen:
@@ -65,9 +66,11 @@ class Stations:
     def __post_init__(self) -> None:
         self.by_id = {c.id: c for c in self.configs}
         self.by_source = {c.source: c for c in self.configs if c.source}
+        self.queued: dict[str, int] = {}
         for c in self.configs:
             self.health[c.id] = Health(c.id)
             self.queues[c.id] = deque()
+            self.queued[c.id] = 0
 
     # -- who -----------------------------------------------------------------------------
     def by_address(self, ip: str, kind: str) -> StationConfig | None:
@@ -86,14 +89,21 @@ class Stations:
         return c if c is not None and c.format == "zenoh" else None
 
     # -- intake --------------------------------------------------------------------------
-    def enqueue(self, station: str, items: list, now: float) -> int:
-        """Queue a station's records; returns how many overflowed its queue (dropped)."""
+    def enqueue(self, station: str, items: list, now: float, records: int | None = None) -> int:
+        """Queue a station's entries; returns how many records overflowed its queue (dropped).
+
+        ``records``: how many records the entries hold (default: one each); the
+        queue limit counts records.
+        """
         q = self.queues[station]
         h = self.health[station]
-        h.seen(len(items), now)
-        room = self.queue_limit - len(q)
-        q.extend(items[:max(room, 0)])
-        over = max(len(items) - max(room, 0), 0)
+        per = (records or len(items)) / max(len(items), 1)
+        h.seen(records or len(items), now)
+        room = int((self.queue_limit - self.queued[station]) // per) if per else len(items)
+        take = items[:max(room, 0)]
+        q.extend(take)
+        self.queued[station] += int(len(take) * per)
+        over = int((len(items) - len(take)) * per)
         h.dropped_flow += over
         return over
 
@@ -107,7 +117,9 @@ class Stations:
             for s in active:
                 q = self.queues[s]
                 for _ in range(min(share, len(q))):
-                    out.append((s, q.popleft()))
+                    entry = q.popleft()
+                    out.append((s, entry))
+                    self.queued[s] -= _records(entry)
                 if q:
                     still.append(s)
             active = still
@@ -121,18 +133,29 @@ class Stations:
         """Record the merge's verdict on one of the station's reports."""
         h = self.health[station]
         bad = outcome.startswith("implausible") or outcome == "out_of_range"
+        if len(h.recent) == h.recent.maxlen:
+            h.recent_bad -= h.recent[0]
         h.recent.append(1 if bad else 0)
         if bad:
             h.implausible += 1
-        elif outcome in ("accepted", "duplicate"):
-            h.accepted += outcome == "accepted"
+            h.recent_bad += 1
+        elif outcome == "accepted":
+            h.accepted += 1
             h.delay_s += 0.05 * (delay_s - h.delay_s) if h.accepted > 1 else delay_s - h.delay_s
-        if (len(h.recent) >= self.quarantine_min
-                and sum(h.recent) / len(h.recent) > self.quarantine_ratio
+        if (bad and len(h.recent) >= self.quarantine_min
+                and h.recent_bad / len(h.recent) > self.quarantine_ratio
                 and now >= h.quarantined_until):
             h.quarantined_until = now + self.quarantine_s
             h.quarantines += 1
             h.recent.clear()
+            h.recent_bad = 0
 
     def status(self, now: float) -> list[dict]:
         return [h.status(now) for h in self.health.values()]
+
+
+def _records(entry: object) -> int:
+    """Records in a queue entry: ``(kind, [records], t)`` holds several."""
+    if isinstance(entry, tuple) and len(entry) == 3 and isinstance(entry[1], list):
+        return len(entry[1])
+    return 1
