@@ -48,6 +48,7 @@ class Rig:
         self.link, s3 = stack.subscribe(self.session, keys.link(DRONE))
         self.alerts, s4 = stack.subscribe(self.session, keys.alert("*", DRONE))
         self.subs = [s1, s2, s3, s4]
+        self.seen_acks: list[CommandAck] = []
 
     def start_vehicle(self) -> None:
         self.vehicle_started = time.time()
@@ -71,9 +72,25 @@ class Rig:
         return cmd
 
     def result(self, cmd: Command, timeout: float = 10.0, final: bool = True) -> CommandAck:
-        """The command's result (by default the final one, past ``acknowledged``)."""
-        return next_of(self.acks, CommandAck, timeout,
-                       where=lambda a: a.id == cmd.id and (a.result != "acknowledged" or not final))
+        """The command's result (by default the final one, past ``acknowledged``).
+
+        Results of other commands seen on the way are kept for their own turn.
+        """
+        def wanted(a: CommandAck) -> bool:
+            return a.id == cmd.id and (a.result != "acknowledged" or not final)
+
+        deadline = time.time() + timeout
+        while True:
+            for i, a in enumerate(self.seen_acks):
+                if wanted(a):
+                    return self.seen_acks.pop(i)
+            left = deadline - time.time()
+            if left <= 0:
+                raise AssertionError(f"no result for {cmd.type} {cmd.id} in {timeout} s")
+            try:
+                self.seen_acks.append(next_of(self.acks, CommandAck, left))
+            except AssertionError:
+                continue
 
     def telemetry(self, timeout: float = 10.0, where=lambda t: True) -> Telemetry:
         return next_of(self.tel, Telemetry, timeout, where)
