@@ -35,7 +35,8 @@ class RecordError(ValueError):
         self.reason = reason
 
 
-def _number(text: str, reason: str) -> float:
+def number(text: str, reason: str) -> float:
+    """A finite float, or :class:`RecordError` with ``reason``."""
     try:
         value = float(text)
     except ValueError:
@@ -52,7 +53,7 @@ def parse_record(line: str, station: str, rx_t: float) -> Observation:
     fields = [f.strip() for f in line.split(",")]
     if len(fields) not in (9, 10):
         raise RecordError("field_count", str(len(fields)))
-    t = _number(fields[0], "time")
+    t = number(fields[0], "time")
     if t <= 0:
         raise RecordError("time", "not positive")
     ident = fields[1].upper()
@@ -61,25 +62,25 @@ def parse_record(line: str, station: str, rx_t: float) -> Observation:
     receiver = fields[2].upper()
     if not receiver or len(receiver) > 8 or not receiver.isalnum():
         raise RecordError("receiver")
-    lat = _number(fields[3], "latitude")
+    lat = number(fields[3], "latitude")
     if not -90.0 <= lat <= 90.0:
         raise RecordError("latitude", "out of range")
-    lon = _number(fields[4], "longitude")
+    lon = number(fields[4], "longitude")
     if not -180.0 <= lon <= 180.0:
         raise RecordError("longitude", "out of range")
-    alt_ft = _number(fields[5], "altitude")
+    alt_ft = number(fields[5], "altitude")
     if not MIN_ALT_FT <= alt_ft <= MAX_ALT_FT:
         raise RecordError("altitude", "out of range")
-    heading = _number(fields[6], "heading")
+    heading = number(fields[6], "heading")
     if not 0.0 <= heading <= 360.0:
         raise RecordError("heading", "out of range")
-    speed = _number(fields[7], "speed")
+    speed = number(fields[7], "speed")
     if not 0.0 <= speed <= MAX_SPEED_KT:
         raise RecordError("speed", "out of range")
     callsign = fields[8]
     if not _CALLSIGN.match(callsign):
         raise RecordError("callsign")
-    vrate = _number(fields[9], "vertical_rate") if len(fields) == 10 and fields[9] else 0.0
+    vrate = number(fields[9], "vertical_rate") if len(fields) == 10 and fields[9] else 0.0
     if abs(vrate) > 50_000:
         raise RecordError("vertical_rate", "out of range")
     return Observation(

@@ -10,24 +10,13 @@ last callsign and velocity and emits an observation for each position.
 from __future__ import annotations
 
 import calendar
-import math
 from dataclasses import dataclass, field
 
 from services.common.geodesy import FPM, FT, KT
 from services.common.schemas import Observation
-from services.ingest.parse import MAX_LINE, RecordError
+from services.ingest.parse import MAX_LINE, RecordError, number
 
 _HEX = set("0123456789ABCDEF")
-
-
-def _float(text: str, reason: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise RecordError(reason, f"not a number: {text[:32]!r}") from None
-    if not math.isfinite(value):
-        raise RecordError(reason, "not finite")
-    return value
 
 
 def _epoch(date: str, clock: str) -> float:
@@ -80,9 +69,9 @@ class SbsDecoder:
         if len(f) > 10 and f[10]:
             ac.callsign = f[10][:16]
         if kind == "4" and len(f) >= 17:
-            ac.gs_ms = _float(f[12], "speed") * KT
-            ac.track_deg = _float(f[13], "heading") % 360.0
-            ac.vs_ms = _float(f[16], "vertical_rate") * FPM if f[16] else 0.0
+            ac.gs_ms = number(f[12], "speed") * KT
+            ac.track_deg = number(f[13], "heading") % 360.0
+            ac.vs_ms = number(f[16], "vertical_rate") * FPM if f[16] else 0.0
             if not 0 <= ac.gs_ms <= 2000 * KT:
                 raise RecordError("speed", "out of range")
             ac.has_velocity = True
@@ -91,19 +80,19 @@ class SbsDecoder:
             return None
         if not f[14] or not f[15]:
             raise RecordError("latitude", "no position")
-        lat = _float(f[14], "latitude")
-        lon = _float(f[15], "longitude")
+        lat = number(f[14], "latitude")
+        lon = number(f[15], "longitude")
         if not -90 <= lat <= 90:
             raise RecordError("latitude", "out of range")
         if not -180 <= lon <= 180:
             raise RecordError("longitude", "out of range")
-        alt_ft = _float(f[11], "altitude") if f[11] else 0.0
+        alt_ft = number(f[11], "altitude") if f[11] else 0.0
         if not -2000 <= alt_ft <= 100_000:
             raise RecordError("altitude", "out of range")
         t = _epoch(f[6], f[7]) if f[6] and f[7] else rx_t
         if kind == "2" and len(f) > 13 and f[12] and f[13]:  # surface position with movement
-            ac.gs_ms = _float(f[12], "speed") * KT
-            ac.track_deg = _float(f[13], "heading") % 360.0
+            ac.gs_ms = number(f[12], "speed") * KT
+            ac.track_deg = number(f[13], "heading") % 360.0
             ac.has_velocity = True
         return Observation(t=t, id=ident, source="adsb", lat=lat, lon=lon, alt_m=alt_ft * FT,
                            gs_ms=ac.gs_ms, track_deg=ac.track_deg, vs_ms=ac.vs_ms,

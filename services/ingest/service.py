@@ -75,8 +75,8 @@ class Ingest:
         if over:
             self.drop("flow_control", over)
 
-    def handle_datagram(self, data: bytes, source_ip: str, now: float) -> None:
-        station = self.stations.by_address(source_ip, "atom")
+    def take_records(self, station: StationConfig | None, data: bytes, now: float) -> None:
+        """ATOM-GRID records of one datagram or feed sample, from a known station only."""
         if station is None:
             self.drop("unknown_source")
             return
@@ -87,17 +87,11 @@ class Ingest:
             return
         self.take(station, "atom", lines, now)
 
+    def handle_datagram(self, data: bytes, source_ip: str, now: float) -> None:
+        self.take_records(self.stations.by_address(source_ip, "atom"), data, now)
+
     def handle_feed(self, key: str, payload: bytes, now: float) -> None:
-        station = self.stations.by_feed_key(self.keys.last_chunk(key))
-        if station is None:
-            self.drop("unknown_source")
-            return
-        try:
-            lines = split_datagram(payload)
-        except RecordError as err:
-            self.drop(err.reason)
-            return
-        self.take(station, "atom", lines, now)
+        self.take_records(self.stations.by_feed_key(self.keys.last_chunk(key)), payload, now)
 
     def read_stream(self, sock: socket.socket, station: StationConfig | None, peer_ip: str,
                     stop: threading.Event) -> None:
