@@ -19,6 +19,7 @@ from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 
 from services.common.config import TrackerConfig
+from services.common.geodesy import EARTH_RADIUS_M
 from services.tracker import batch
 from services.tracker.twins import Measurements, TwinTable
 
@@ -33,8 +34,8 @@ def measurements(n: int, t: float, rng: np.random.Generator, ids: list[str]) -> 
     speed = seed.uniform(80, 250, n)
     track = np.radians(seed.uniform(0, 360, n))
     ve, vn = speed * np.sin(track), speed * np.cos(track)
-    lat = lat0 + np.degrees((vn * t + rng.normal(0, 15, n)) / 6_378_137.0)
-    lon = lon0 + np.degrees((ve * t + rng.normal(0, 15, n)) / (6_378_137.0 * np.cos(np.radians(lat0))))
+    lat = lat0 + np.degrees((vn * t + rng.normal(0, 15, n)) / EARTH_RADIUS_M)
+    lon = lon0 + np.degrees((ve * t + rng.normal(0, 15, n)) / (EARTH_RADIUS_M * np.cos(np.radians(lat0))))
     return Measurements(
         ids=ids, t=np.full(n, t), lat=lat, lon=lon, alt=np.full(n, 10_000.0) + rng.normal(0, 20, n),
         vel=np.stack([ve, vn, np.zeros(n)], axis=1) + rng.normal(0, 2, (n, 3)),

@@ -9,7 +9,8 @@ import time
 from api.store import Store
 from services.common.config import Settings
 from services.common.logs import log
-from services.sim.scenario import head_on, route_arg
+from services.common.routes import route_arg
+from services.sim.scenario import head_on
 from services.supervisor import Supervisor, dacm, rest
 
 logger = logging.getLogger("dacm.demo")

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import queue
+import socket
 import time
 
 import httpx
@@ -13,6 +14,7 @@ import pytest
 
 from services.common.geodesy import haversine_m
 from services.common.keys import Keys
+from services.common.routes import route_arg
 from services.common.schemas import (
     Alert,
     Command,
@@ -22,7 +24,7 @@ from services.common.schemas import (
     Telemetry,
     decode,
 )
-from services.sim.scenario import head_on, route_arg
+from services.sim.scenario import head_on
 from tests.stack import Stack, free_port
 
 EMERGENCY_M = 15.0  # the default deconflict.emergency_distance_m
@@ -70,7 +72,7 @@ def fly_encounter(stack: Stack, with_deconflict: bool) -> dict:
         "alert": keys.alert("*", drone), "cmd": keys.cmd(drone), "ack": keys.cmd_ack(drone),
         "tel": keys.telemetry(drone), "link": keys.link(drone), "sync": keys.sync(drone)}.items()}
 
-    mav_port = free_port(__import__("socket").SOCK_DGRAM)
+    mav_port = free_port(socket.SOCK_DGRAM)
     lat, lon, alt = sc.start
     stack.start("vehicle", "sim", "vehicle", "--mavlink", f"udpin:127.0.0.1:{mav_port}",
                 "--lat", str(lat), "--lon", str(lon), "--alt", str(alt),

@@ -7,6 +7,8 @@ import socket
 import time
 import urllib.request
 
+import pytest
+
 from services.common.keys import Keys
 from services.common.schemas import ObsBatch, TwinBatch, decode
 from services.common.session import get_all
@@ -68,7 +70,7 @@ def test_ingest_survives_bad_input_counts_it_and_publishes_good_records(stack: S
         got[batch.region] = batch
     assert set(got) == {"n47e008", "n46e007"}
     assert [o.id for o in got["n47e008"].obs] == ["4B1A2F"]
-    assert got["n47e008"].obs[0].alt_m == __import__("pytest").approx(914.4)
+    assert got["n47e008"].obs[0].alt_m == pytest.approx(914.4)
     assert stack.procs["ingest"].poll() is None, stack.log("ingest")
     m = metrics(mport)
     dropped = {k: v for k, v in m.items() if k.startswith("dacm_ingest_dropped_total")}

@@ -15,9 +15,6 @@ from pymavlink import mavutil  # noqa: E402
 
 mavlink = mavutil.mavlink
 
-GCS_SYSTEM_ID = 255
-GCS_COMPONENT_ID = mavlink.MAV_COMP_ID_MISSIONPLANNER
-
 RESULT_NAMES = {
     mavlink.MAV_RESULT_ACCEPTED: "accepted",
     mavlink.MAV_RESULT_TEMPORARILY_REJECTED: "temporarily_rejected",

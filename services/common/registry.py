@@ -54,9 +54,10 @@ class RegistryView:
             kind, ident = self.keys.chunk(key, 1), self.keys.chunk(key, 2)
         except IndexError:
             return False
-        table: dict = {"drone": self.drones, "flight": self.flights}.get(kind, {})
-        if kind not in ("drone", "flight"):
+        tables: dict[str, dict] = {"drone": self.drones, "flight": self.flights}
+        if kind not in tables:
             return False
+        table = tables[kind]
         if deleted:
             return table.pop(ident, None) is not None
         try:

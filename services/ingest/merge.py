@@ -34,10 +34,13 @@ class MergeSettings:
 
 @dataclass
 class _Last:
-    t: float
     obs: Observation
     implausible: int = 0
     """Reports refused in a row against this one; past RESET_AFTER the last one was the bad one."""
+
+    @property
+    def t(self) -> float:
+        return self.obs.t
 
 
 RESET_AFTER = 3
@@ -91,7 +94,7 @@ class Merger:
                 if abs(obs.alt_m - prev.obs.alt_m) / dt > s.max_vertical_ms:
                     prev.implausible += 1
                     return self._drop("implausible_altitude")
-        self.last[obs.id] = _Last(obs.t, obs)
+        self.last[obs.id] = _Last(obs)
         self.pending.setdefault(region_of(obs.lat, obs.lon, s.tile_deg), []).append(obs)
         self.accepted += 1
         return "accepted"

@@ -30,7 +30,7 @@ from services.common.schemas import ObsBatch, encode
 from services.common.session import open_session
 from services.ingest.aircraft_json import parse_document
 from services.ingest.merge import Merger, MergeSettings
-from services.ingest.parse import MAX_LINE, RecordError, parse_record, split_datagram
+from services.ingest.parse import RecordError, parse_record, split_datagram
 from services.ingest.sbs import SbsDecoder
 from services.ingest.stations import Stations
 
@@ -331,5 +331,3 @@ class Ingest:
 def run(settings: Settings, stop: threading.Event) -> None:
     Ingest(settings).run(stop)
 
-
-__all__ = ["Ingest", "run", "MAX_LINE"]

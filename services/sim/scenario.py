@@ -10,11 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from services.common.geodesy import destination
-from services.common.routes import parse_route, route_arg
 from services.sim.intruders import Intruder
 from services.sim.kinematics import VehicleModel, VehicleState, fly_route
-
-__all__ = ["HeadOn", "head_on", "parse_route", "route_arg"]
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from services.common.config import TrackerConfig
-from services.common.geodesy import from_enu, region_of, to_enu, velocity_enu
+from services.common.geodesy import EARTH_RADIUS_M, from_enu, region_of, to_enu, velocity_enu
 from services.common.schemas import Observation, SyncOffset, Telemetry, Twin, TwinHandoff
 from services.tracker import batch
 
@@ -354,25 +354,31 @@ class TwinTable:
                                  self.origin[rows, 2])
         return x, P, lat, lon, alt
 
-    def snapshot(self, now: float) -> dict[str, list[Twin]]:
-        """Every twin predicted to ``now``, grouped by its current region."""
-        rows = np.flatnonzero(self.live)
-        out: dict[str, list[Twin]] = {}
+    def _twins(self, rows: np.ndarray, now: float) -> list[Twin]:
+        """The twins of these rows predicted to ``now``."""
         if not len(rows):
-            return out
+            return []
         x, P, lat, lon, alt = self._predicted(rows, now)
         sig_h = np.sqrt(np.maximum(P[:, 0, 0], P[:, 1, 0]))
         sig_v = np.sqrt(P[:, 2, 0])
         coast = now - self.t[rows] > self.cfg.coast_s
+        out = []
         for k, row in enumerate(rows):
             la, lo = float(lat[k]), float(lon[k])
-            region = region_of(la, lo, self.tile_deg)
-            out.setdefault(region, []).append(Twin(
+            out.append(Twin(
                 t=now, id=self.ids[row], lat=la, lon=lo, alt_m=float(alt[k]),
                 ve=float(x[k, 0, 1]), vn=float(x[k, 1, 1]), vu=float(x[k, 2, 1]),
                 sigma_h_m=float(sig_h[k]), sigma_v_m=float(sig_v[k]), t_meas=float(self.t[row]),
-                source=KINDS[self.source[row]], region=region, callsign=self.callsign[row],
-                drone=self.drone[row], updates=int(self.updates[row]), coasting=bool(coast[k])))
+                source=KINDS[self.source[row]], region=region_of(la, lo, self.tile_deg),
+                callsign=self.callsign[row], drone=self.drone[row],
+                updates=int(self.updates[row]), coasting=bool(coast[k])))
+        return out
+
+    def snapshot(self, now: float) -> dict[str, list[Twin]]:
+        """Every twin predicted to ``now``, grouped by its current region."""
+        out: dict[str, list[Twin]] = {}
+        for tw in self._twins(np.flatnonzero(self.live), now):
+            out.setdefault(tw.region, []).append(tw)
         return out
 
     def provisional(self, now: float, wait_s: float) -> set[str]:
@@ -387,16 +393,13 @@ class TwinTable:
         margin = np.maximum(1_000.0, speed * 2 * wait_s)
         to_lat = np.minimum(lat - np.floor(lat / tile) * tile, np.ceil(lat / tile) * tile - lat)
         to_lon = np.minimum(lon - np.floor(lon / tile) * tile, np.ceil(lon / tile) * tile - lon)
-        edge_m = np.minimum(np.radians(to_lat) * 6_378_137.0,
-                            np.radians(to_lon) * 6_378_137.0 * np.cos(np.radians(lat)))
+        edge_m = np.minimum(np.radians(to_lat) * EARTH_RADIUS_M,
+                            np.radians(to_lon) * EARTH_RADIUS_M * np.cos(np.radians(lat)))
         return {self.ids[r] for r in rows[edge_m < margin]}
 
     def twin(self, ident: str, now: float) -> Twin:
-        for twins in self.snapshot(now).values():
-            for tw in twins:
-                if tw.id == ident:
-                    return tw
-        raise KeyError(ident)
+        """One twin predicted to ``now``; KeyError for an unknown one."""
+        return self._twins(np.array([self.index[ident]]), now)[0]
 
     # -- handoff ---------------------------------------------------------------------------
     def export(self, ident: str, region: str, sender: str = "") -> TwinHandoff:
