@@ -1,180 +1,417 @@
-"""``dacm api``: REST for operators (FastAPI), sqlite behind it, the registry on zenoh."""
+"""``dacm api``: REST for drone operators and the traffic operator (FastAPI).
+
+Routes under ``/v1``; who may call each is in its OpenAPI description (from
+:mod:`api.access`). The InterUSS ``flight_planning`` interface is mounted from
+:mod:`api.flight_planning`. Handlers only move data: checks live in the store
+and in :mod:`api.extents`.
+"""
 
 from __future__ import annotations
 
+import asyncio
+import time
 from contextlib import asynccontextmanager
-from typing import Annotated
+from typing import Annotated, Any
 
-from fastapi import Depends, FastAPI, HTTPException, Query, Request, status
-from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
-from prometheus_client import Counter, make_asgi_app
+from fastapi import FastAPI, HTTPException, Query, Request, Response
+from fastapi.responses import StreamingResponse
+from prometheus_client import Counter, Histogram, make_asgi_app
 
+from api import flight_planning
+from api.access import (
+    AdminOnly,
+    Anyone,
+    OperatorOrAdmin,
+    TokenVerifier,
+    TrafficOrAdmin,
+    document_access,
+)
 from api.bridge import Bridge
+from api.events import Broadcaster, Event
+from api.extents import corridor
 from api.models import (
-    DroneCreated,
+    AlertAckIn,
+    ConflictProblem,
     DroneIn,
     DroneOut,
+    DroneSecrets,
+    DroneUpdate,
     FlightIn,
     FlightOut,
+    FlightPlan,
+    FlightState,
     FlightStateIn,
+    GeofenceIn,
+    GeofenceOut,
+    OperatorCreated,
+    OperatorIn,
+    OperatorOut,
+    Problem,
+    Volume4D,
 )
-from api.store import Conflict, NotFound, Operator, Store
+from api.store import Conflict, NotFound, Operator, Plan, Store, StrategicConflict
 from services.common.auth import drone_key
 from services.common.config import Settings
+from services.common.geodesy import regions_in_bbox
 
-FLIGHT_TRANSITIONS: dict[str, set[str]] = {
-    "Accepted": {"Activated", "Ended"},
-    "Activated": {"Nonconforming", "Contingent", "Ended"},
-    "Nonconforming": {"Activated", "Contingent", "Ended"},
-    "Contingent": {"Ended"},
-    "Ended": set(),
-}
+REQUESTS = Counter("dacm_api_requests_total", "REST requests", ["method", "route", "status"])
+LATENCY = Histogram("dacm_api_request_seconds", "REST request latency", ["method", "route"],
+                    buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5))
+STRATEGIC = Counter("dacm_api_strategic_total", "strategic checks of submitted flights", ["result"])
 
-bearer = HTTPBearer(auto_error=False)
-REQUESTS = Counter("dacm_api_requests_total", "REST requests", ["method", "status"])
-
-
-def current_operator(request: Request,
-                     creds: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]
-                     ) -> Operator:
-    """The caller, from a bearer API key; 401 without a valid one."""
-    if creds is None or creds.scheme.lower() != "bearer":
-        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "missing bearer API key",
-                            headers={"WWW-Authenticate": "Bearer"})
-    op = request.app.state.store.authenticate(creds.credentials)
-    if op is None:
-        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "invalid API key",
-                            headers={"WWW-Authenticate": "Bearer"})
-    return op
-
-
-Caller = Annotated[Operator, Depends(current_operator)]
+AUTH = {401: {"model": Problem, "description": "no valid API key"},
+        403: {"model": Problem, "description": "the caller's role may not call this"}}
+MISSING = {404: {"model": Problem, "description": "no such thing visible to the caller"}}
+CONFLICT = {409: {"model": ConflictProblem, "description": "conflict; the ids of what conflicts"}}
+EVENT_KINDS = ("alert", "cmd", "cmd_ack", "drone", "flight", "geofence")
 
 
 def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
-    store = Store(settings.api.db_path)
-    bridge = Bridge(settings, store)
+    store = Store(settings.api.database())
+    broadcaster = Broadcaster(settings.api.stream_buffer)
+    bridge = Bridge(settings, store, broadcaster)
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI):
+        broadcaster.bind(asyncio.get_running_loop())
         if with_bridge:
-            bridge.start()
+            await asyncio.to_thread(bridge.start)
         try:
             yield
         finally:
             if with_bridge:
-                bridge.close()
+                await asyncio.to_thread(bridge.close)
 
-    app = FastAPI(title="DACM grid service", version="0.1.0", lifespan=lifespan,
-                  description="Drone operators register drones and flights; DACM protects them.")
+    app = FastAPI(title="DACM grid service", version="0.2.0", lifespan=lifespan,
+                  description="Drone operators register drones and flights; DACM protects them. "
+                              "Authenticate with `Authorization: Bearer <API key>`.")
     app.state.store = store
     app.state.bridge = bridge
+    app.state.broadcaster = broadcaster
+    app.state.settings = settings
+    app.state.fp_verifier = TokenVerifier.from_file(settings.api.fp_public_key, settings.api.fp_audience)
     app.mount("/metrics", make_asgi_app())
 
     @app.middleware("http")
-    async def count_requests(request: Request, call_next):
+    async def measure(request: Request, call_next):
+        start = time.perf_counter()
         response = await call_next(request)
-        REQUESTS.labels(request.method, str(response.status_code)).inc()
+        route = request.scope.get("route")
+        name = getattr(route, "path", "other")
+        LATENCY.labels(request.method, name).observe(time.perf_counter() - start)
+        REQUESTS.labels(request.method, name, str(response.status_code)).inc()
         return response
 
+    # -- ops ---------------------------------------------------------------------------
     @app.get("/v1/health", tags=["ops"])
     def health() -> dict:
-        """Anyone: liveness of the api and its store."""
-        store.conn().execute("SELECT 1")
-        return {"status": "ok", "zenoh": bridge.session is not None}
+        """Liveness of the api and its store."""
+        store.ping()
+        return {"status": "ok", "store": store.db.dialect, "zenoh": bridge.session is not None}
 
-    @app.post("/v1/drones", status_code=201, response_model=DroneCreated, tags=["drones"])
-    def create_drone(body: DroneIn, caller: Caller) -> dict:
-        """Operators and admins: register a drone owned by the caller."""
-        if caller.role == "traffic":
-            raise HTTPException(403, "traffic operators do not own drones")
+    @app.get("/v1/me", response_model=OperatorOut, responses=AUTH, tags=["operators"])
+    def me(caller: Anyone) -> Operator:
+        """The caller's own identity and role."""
+        return caller
+
+    @app.post("/v1/operators", status_code=201, response_model=OperatorCreated, responses=AUTH,
+              tags=["operators"])
+    def create_operator(body: OperatorIn, _caller: AdminOnly) -> dict:
+        """A new operator and its API key (shown once)."""
+        op, key = store.create_operator(body.name, body.role)
+        return {**vars(op), "api_key": key}
+
+    @app.get("/v1/operators", response_model=list[OperatorOut], responses=AUTH, tags=["operators"])
+    def list_operators(_caller: AdminOnly) -> list[Operator]:
+        return store.list_operators()
+
+    @app.post("/v1/operators/{operator_id}/key", response_model=OperatorCreated,
+              responses={**AUTH, **MISSING}, tags=["operators"])
+    def rotate_key(operator_id: str, _caller: AdminOnly) -> dict:
+        """A new API key for the operator; the old one stops working at once."""
+        try:
+            key = store.rotate_key(operator_id)
+        except NotFound as exc:
+            raise HTTPException(404, f"no operator {operator_id}") from exc
+        op = next(o for o in store.list_operators() if o.id == operator_id)
+        return {**vars(op), "api_key": key}
+
+    # -- drones ------------------------------------------------------------------------
+    @app.post("/v1/drones", status_code=201, response_model=DroneSecrets,
+              responses={**AUTH, **MISSING, **CONFLICT}, tags=["drones"])
+    def create_drone(body: DroneIn, caller: OperatorOrAdmin) -> dict:
+        """Register a drone owned by the caller (admins may name the owner). The answer
+        carries the drone's command-authentication and MAVLink signing keys."""
         try:
             row = store.create_drone(caller, body.model_dump())
+        except NotFound as exc:
+            raise HTTPException(404, f"no operator {exc}") from exc
         except Conflict as exc:
-            raise HTTPException(409, str(exc)) from exc
+            raise HTTPException(409, {"message": str(exc)}) from exc
         bridge.publish_drone(row)
-        return {**row, "command_key": _command_key(settings, row["id"])}
+        return _secrets(settings, row)
 
-    @app.get("/v1/drones", response_model=list[DroneOut], tags=["drones"])
-    def list_drones(caller: Caller) -> list[dict]:
+    @app.get("/v1/drones", response_model=list[DroneOut], responses=AUTH, tags=["drones"])
+    def list_drones(caller: Anyone) -> list[dict]:
         """Operators: their own drones; traffic operators and admins: all."""
         return store.list_drones(caller)
 
-    @app.get("/v1/drones/{drone_id}", response_model=DroneOut, tags=["drones"])
-    def get_drone(drone_id: str, caller: Caller) -> dict:
+    @app.get("/v1/drones/{drone_id}", response_model=DroneOut, responses={**AUTH, **MISSING},
+             tags=["drones"])
+    def get_drone(drone_id: str, caller: Anyone) -> dict:
         """The owner, traffic operators and admins."""
+        return _found(lambda: store.get_drone(drone_id, caller), "drone", drone_id)
+
+    @app.get("/v1/drones/{drone_id}/keys", response_model=DroneSecrets, responses={**AUTH, **MISSING},
+             tags=["drones"])
+    def drone_keys(drone_id: str, caller: OperatorOrAdmin) -> dict:
+        """The owner and admins: the drone's command and signing keys, for its link agent."""
+        row = _found(lambda: store.get_drone(drone_id, caller, secrets_too=True), "drone", drone_id)
+        if row["operator_id"] != caller.id and caller.role != "admin":
+            raise HTTPException(404, f"no drone {drone_id}")
+        return _secrets(settings, row)
+
+    @app.patch("/v1/drones/{drone_id}", response_model=DroneOut,
+               responses={**AUTH, **MISSING, **CONFLICT}, tags=["drones"])
+    def update_drone(drone_id: str, body: DroneUpdate, caller: OperatorOrAdmin) -> dict:
+        """The owner and admins: change the fields given."""
         try:
-            return store.get_drone(drone_id, caller)
+            row = store.update_drone(drone_id, caller, body.model_dump(exclude_unset=True))
         except NotFound as exc:
             raise HTTPException(404, f"no drone {drone_id}") from exc
-
-    @app.delete("/v1/drones/{drone_id}", status_code=204, tags=["drones"])
-    def delete_drone(drone_id: str, caller: Caller) -> None:
-        """The owner and admins."""
-        try:
-            store.delete_drone(drone_id, caller)
-        except NotFound as exc:
-            raise HTTPException(404, f"no drone {drone_id}") from exc
-        bridge.delete_drone(drone_id)
-
-    @app.post("/v1/flights", status_code=201, response_model=FlightOut, tags=["flights"])
-    def create_flight(body: FlightIn, caller: Caller) -> dict:
-        """The drone's owner: submit a flight along route waypoints."""
-        try:
-            row = store.create_flight(caller, body.drone_id, [w.model_dump() for w in body.route],
-                                      body.speed_ms, body.state)
-        except NotFound as exc:
-            raise HTTPException(404, f"no drone {body.drone_id}") from exc
-        bridge.publish_flight(row)
+        except Conflict as exc:
+            raise HTTPException(409, {"message": str(exc)}) from exc
+        bridge.publish_drone(row)
         return row
 
-    @app.get("/v1/flights", response_model=list[FlightOut], tags=["flights"])
-    def list_flights(caller: Caller) -> list[dict]:
+    @app.delete("/v1/drones/{drone_id}", status_code=204, responses={**AUTH, **MISSING}, tags=["drones"])
+    def delete_drone(drone_id: str, caller: OperatorOrAdmin) -> Response:
+        """The owner and admins: the drone and its flights go."""
+        flights = _found(lambda: store.delete_drone(drone_id, caller), "drone", drone_id)
+        bridge.delete_drone(drone_id, flights)
+        return Response(status_code=204)
+
+    # -- flights -----------------------------------------------------------------------
+    @app.post("/v1/flights", status_code=201, response_model=FlightOut,
+              responses={**AUTH, **MISSING, **CONFLICT}, tags=["flights"])
+    def create_flight(body: FlightIn, caller: OperatorOrAdmin) -> dict:
+        """The drone's owner: submit a flight. Strategic deconfliction runs first: volumes
+        that meet an accepted flight of equal or higher priority, or a geofence, get 409
+        with their ids (as ASTM F3548)."""
+        return _plan(store, bridge, caller, body.drone_id, body, body.state, None)
+
+    @app.get("/v1/flights", response_model=list[FlightOut], responses=AUTH, tags=["flights"])
+    def list_flights(caller: Anyone, state: FlightState | None = None, drone: str | None = None,
+                     limit: Annotated[int, Query(ge=1, le=10_000)] = 1000,
+                     offset: Annotated[int, Query(ge=0)] = 0) -> list[dict]:
         """Operators: their own flights; traffic operators and admins: all."""
-        return store.list_flights(caller)
+        return store.list_flights(caller, state, drone, limit, offset)
 
-    @app.get("/v1/flights/{flight_id}", response_model=FlightOut, tags=["flights"])
-    def get_flight(flight_id: str, caller: Caller) -> dict:
-        try:
-            return store.get_flight(flight_id, caller)
-        except NotFound as exc:
-            raise HTTPException(404, f"no flight {flight_id}") from exc
+    @app.get("/v1/flights/{flight_id}", response_model=FlightOut, responses={**AUTH, **MISSING},
+             tags=["flights"])
+    def get_flight(flight_id: str, caller: Anyone) -> dict:
+        """The owner, traffic operators and admins."""
+        return _found(lambda: store.get_flight(flight_id, caller), "flight", flight_id)
 
-    @app.put("/v1/flights/{flight_id}/state", response_model=FlightOut, tags=["flights"])
-    def set_flight_state(flight_id: str, body: FlightStateIn, caller: Caller) -> dict:
+    @app.put("/v1/flights/{flight_id}", response_model=FlightOut,
+             responses={**AUTH, **MISSING, **CONFLICT}, tags=["flights"])
+    def replan_flight(flight_id: str, body: FlightPlan, caller: OperatorOrAdmin) -> dict:
+        """The owner: replace a live flight's route and volumes, checked again."""
+        flight = _found(lambda: store.get_flight(flight_id, caller), "flight", flight_id)
+        if flight["operator_id"] != caller.id and caller.role != "admin":
+            raise HTTPException(404, f"no flight {flight_id}")
+        return _plan(store, bridge, caller, flight["drone_id"], body, flight["state"], flight_id)
+
+    @app.put("/v1/flights/{flight_id}/state", response_model=FlightOut,
+             responses={**AUTH, **MISSING, **CONFLICT}, tags=["flights"])
+    def set_flight_state(flight_id: str, body: FlightStateIn, caller: OperatorOrAdmin) -> dict:
         """The owner: Accepted -> Activated -> (Nonconforming | Contingent) -> Ended."""
         try:
-            row = store.set_flight_state(flight_id, caller, body.state, FLIGHT_TRANSITIONS)
+            row = store.set_flight_state(flight_id, caller, body.state)
         except NotFound as exc:
             raise HTTPException(404, f"no flight {flight_id}") from exc
         except Conflict as exc:
-            raise HTTPException(409, str(exc)) from exc
+            raise HTTPException(409, {"message": str(exc)}) from exc
         bridge.publish_flight(row)
         return row
 
-    @app.get("/v1/alerts", tags=["events"])
-    def list_alerts(caller: Caller, limit: Annotated[int, Query(ge=1, le=1000)] = 100) -> list[dict]:
-        """Alerts of the caller's drones (all drones for traffic operators and admins)."""
-        return _events(store, caller, "alert", limit)
+    # -- geofences ---------------------------------------------------------------------
+    @app.get("/v1/geofences", response_model=list[GeofenceOut], responses=AUTH, tags=["geofences"])
+    def list_geofences(_caller: Anyone) -> list[dict]:
+        """Every geofence (operators must know where they may not fly)."""
+        return store.list_geofences()
 
-    @app.get("/v1/commands", tags=["events"])
-    def list_commands(caller: Caller, limit: Annotated[int, Query(ge=1, le=1000)] = 100) -> list[dict]:
-        """Commands sent to the caller's drones, and their results."""
-        return _events(store, caller, "cmd", limit) + _events(store, caller, "cmd_ack", limit)
+    @app.get("/v1/geofences/{fence_id}", response_model=GeofenceOut, responses={**AUTH, **MISSING},
+             tags=["geofences"])
+    def get_geofence(fence_id: str, _caller: Anyone) -> dict:
+        return _found(lambda: store.get_geofence(fence_id), "geofence", fence_id)
 
+    @app.post("/v1/geofences", status_code=201, responses=AUTH, tags=["geofences"])
+    def create_geofence(body: GeofenceIn, caller: TrafficOrAdmin) -> dict:
+        """A no-fly volume. Live flights it overlaps are listed and their operators notified."""
+        extents = _extents(body.volumes, "volumes")
+        row, affected = store.create_geofence(caller, body.name, body.reason, extents,
+                                              [v.model_dump(mode="json", exclude_none=True)
+                                               for v in body.volumes])
+        bridge.publish_geofence(row, extents)
+        return {"geofence": GeofenceOut(**row).model_dump(mode="json"), "affected_flights": affected}
+
+    @app.delete("/v1/geofences/{fence_id}", status_code=204, responses={**AUTH, **MISSING},
+                tags=["geofences"])
+    def delete_geofence(fence_id: str, caller: TrafficOrAdmin) -> Response:
+        _found(lambda: store.delete_geofence(fence_id, caller), "geofence", fence_id)
+        bridge.delete_geofence(fence_id)
+        return Response(status_code=204)
+
+    # -- alerts, commands, audit -------------------------------------------------------
+    @app.get("/v1/alerts", responses=AUTH, tags=["events"])
+    def list_alerts(caller: Anyone, drone: str | None = None, level: str | None = None,
+                    since: float = 0.0, until: float | None = None, unacknowledged: bool = False,
+                    limit: Annotated[int, Query(ge=1, le=1000)] = 100) -> list[dict]:
+        """Alerts of the caller's drones (all drones for traffic operators and admins), newest first,
+        each with its acknowledgement if any."""
+        rows = store.audit(["alert"], _scope(store, caller), limit if not (level or unacknowledged) else 10_000,
+                           since, until, drone)
+        acks = store.alert_acks([str(r["body"].get("id", "")) for r in rows])
+        out = []
+        for r in rows:
+            body = r["body"]
+            if level and body.get("level") != level:
+                continue
+            ack = acks.get(str(body.get("id", "")))
+            if unacknowledged and ack:
+                continue
+            out.append({"seq": r["seq"], **body, "acknowledged": ack})
+            if len(out) >= limit:
+                break
+        return out
+
+    @app.post("/v1/alerts/{alert_id}/ack", responses={**AUTH, **MISSING}, tags=["events"])
+    def ack_alert(alert_id: str, body: AlertAckIn, caller: TrafficOrAdmin) -> dict:
+        """The traffic operator acknowledges an alert (the first acknowledgement stands)."""
+        return _found(lambda: store.ack_alert(alert_id, caller, body.note), "alert", alert_id)
+
+    @app.get("/v1/commands", responses=AUTH, tags=["events"])
+    def list_commands(caller: Anyone, drone: str | None = None, since: float = 0.0,
+                      until: float | None = None,
+                      limit: Annotated[int, Query(ge=1, le=1000)] = 100) -> list[dict]:
+        """Commands sent to the caller's drones, newest first, each with its acknowledgements."""
+        scope = _scope(store, caller)
+        cmds = store.audit(["cmd"], scope, limit, since, until, drone)
+        acks = store.audit(["cmd_ack"], scope, 20 * limit, since, None, drone)
+        by_id: dict[str, list[dict]] = {}
+        for a in reversed(acks):
+            by_id.setdefault(str(a["body"].get("id")), []).append(a["body"])
+        out = []
+        for c in cmds:
+            got = by_id.get(str(c["body"].get("id")), [])
+            out.append({"seq": c["seq"], **c["body"], "acks": got,
+                        "result": got[-1]["result"] if got else None})
+        return out
+
+    @app.get("/v1/audit", responses=AUTH, tags=["events"])
+    def audit(_caller: AdminOnly, kind: Annotated[list[str] | None, Query()] = None, since: float = 0.0,
+              limit: Annotated[int, Query(ge=1, le=1000)] = 100) -> list[dict]:
+        """Admins: the append-only log (alerts, commands, acknowledgements, changes)."""
+        kinds = kind or ["alert", "cmd", "cmd_ack", "alert_ack", "change"]
+        return [{"seq": r["seq"], "t": r["t"], "kind": r["kind"], "drone": r["drone"], "body": r["body"]}
+                for r in store.audit(kinds, None, limit, since)]
+
+    @app.get("/v1/events", responses=AUTH, tags=["events"],
+             response_class=StreamingResponse)
+    async def events(caller: Anyone, kind: Annotated[list[str] | None, Query()] = None) -> StreamingResponse:
+        """Server-sent events, scoped to the caller: alerts, commands, acknowledgements and
+        registry changes (drones, flights, geofences) as they happen."""
+        kinds = set(kind or EVENT_KINDS)
+        unknown = kinds - set(EVENT_KINDS)
+        if unknown:
+            raise HTTPException(422, f"kind: unknown {sorted(unknown)}; known: {list(EVENT_KINDS)}")
+        everything = caller.role in ("traffic", "admin")
+
+        def wants(event: Event) -> bool:
+            return event.kind in kinds and (everything or event.operator in ("", caller.id))
+
+        return StreamingResponse(broadcaster.stream(wants), media_type="text/event-stream",
+                                 headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
+
+    @app.get("/v1/traffic", responses=AUTH, tags=["traffic"])
+    def traffic(_caller: Anyone,
+                lat_lo: Annotated[float, Query(ge=-90, le=90)], lon_lo: Annotated[float, Query(ge=-180, le=180)],
+                lat_hi: Annotated[float, Query(ge=-90, le=90)], lon_hi: Annotated[float, Query(ge=-180, le=180)]
+                ) -> dict:
+        """The tracker's twins inside a bounding box, from its snapshot queryables."""
+        if lat_lo >= lat_hi or lon_lo >= lon_hi:
+            raise HTTPException(422, "lat_lo/lon_lo must be below lat_hi/lon_hi")
+        side = settings.api.traffic_max_deg
+        if lat_hi - lat_lo > side or lon_hi - lon_lo > side:
+            raise HTTPException(422, f"lat_hi/lon_hi: the box may span at most {side} degrees a side")
+        regions = regions_in_bbox(lat_lo, lon_lo, lat_hi, lon_hi, settings.grid.tile_deg)
+        tracks = [t for t in bridge.traffic(regions)
+                  if lat_lo <= t["lat"] <= lat_hi and lon_lo <= t["lon"] <= lon_hi]
+        return {"t": time.time(), "regions": regions, "tracks": tracks}
+
+    app.include_router(flight_planning.router)
+    document_access(app.routes)
     return app
 
 
-def _events(store: Store, caller: Operator, kind: str, limit: int) -> list[dict]:
-    drones = None if caller.role in ("traffic", "admin") else [d["id"] for d in store.list_drones(caller)]
-    return [{"seq": r["seq"], "t": r["t"], "kind": r["kind"], **r["body"]}
-            for r in store.audit(kind, drones, limit)]
+def _found(fn, what: str, ident: str) -> Any:
+    try:
+        return fn()
+    except NotFound as exc:
+        raise HTTPException(404, f"no {what} {ident}") from exc
 
 
-def _command_key(settings: Settings, drone_id: str) -> str:
-    if not settings.security.command_secret:
-        return ""
-    return drone_key(settings.security.command_secret, drone_id).hex()
+def _scope(store: Store, caller: Operator) -> list[str] | None:
+    """The drones whose events the caller may see; None: all."""
+    return None if caller.role in ("traffic", "admin") else [d["id"] for d in store.list_drones(caller)]
+
+
+def _secrets(settings: Settings, row: dict) -> dict:
+    key = drone_key(settings.security.command_secret, row["id"]).hex() if settings.security.command_secret else ""
+    return {**row, "command_key": key, "signing_key": row.get("signing_key", "")}
+
+
+def _extents(volumes: list[Volume4D], field: str, now: float | None = None) -> list:
+    now = time.time() if now is None else now
+    for i, v in enumerate(volumes):
+        bad = v.unsupported()
+        if bad:
+            raise HTTPException(422, f"{field}[{i}].{bad}: only W84 altitudes are supported")
+    return [v.extent(now) for v in volumes]
+
+
+def plan_of(body: FlightPlan, state: str, origin: str = "v1") -> Plan:
+    """The store's plan of a submitted flight: its volumes, or a corridor along its route."""
+    now = time.time()
+    route = [w.model_dump() for w in body.route]
+    if body.volumes:
+        extents = _extents(body.volumes, "volumes", now)
+        volumes = [v.model_dump(mode="json", exclude_none=True) for v in body.volumes]
+    else:
+        start = body.time_start.value.timestamp() if body.time_start else now
+        extents = corridor([(w["lat"], w["lon"], w["alt_m"]) for w in route], body.speed_ms, start)
+        volumes = [Volume4D.of(e).model_dump(mode="json", exclude_none=True) for e in extents]
+    return Plan(route=route, extents=extents, speed_ms=body.speed_ms, priority=body.priority,
+                state=state, origin=origin, volumes=volumes)
+
+
+def _plan(store: Store, bridge: Bridge, caller: Operator, drone_id: str, body: FlightPlan,
+          state: str, flight_id: str | None) -> dict:
+    plan = plan_of(body, state)
+    try:
+        row, overlaps = store.plan_flight(caller, drone_id, plan, flight_id)
+    except StrategicConflict as exc:
+        STRATEGIC.labels("conflict").inc()
+        raise HTTPException(409, {"message": str(exc), "conflicting_flights": exc.flights,
+                                  "conflicting_geofences": exc.geofences}) from exc
+    except NotFound as exc:
+        raise HTTPException(404, f"no drone {drone_id}") from exc
+    except Conflict as exc:
+        raise HTTPException(409, {"message": str(exc)}) from exc
+    STRATEGIC.labels("accepted").inc()
+    bridge.publish_flight(row)
+    return {**row, "overlaps": overlaps}
 
 
 def run(settings: Settings) -> None:
@@ -182,4 +419,3 @@ def run(settings: Settings) -> None:
 
     uvicorn.run(create_app(settings), host=settings.api.host, port=settings.api.port,
                 log_level=settings.log.level.lower(), access_log=False)
-

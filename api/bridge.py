@@ -1,4 +1,6 @@
-"""The api's zenoh side: registry changes out, registry snapshot queryable, audit in."""
+"""The api's zenoh side: registry changes out, registry snapshot queryable,
+alerts, commands and acknowledgements into the audit log and the live stream,
+and traffic snapshots from the tracker's queryables."""
 
 from __future__ import annotations
 
@@ -9,15 +11,26 @@ import threading
 
 import zenoh
 
+from api.events import Broadcaster, Event
 from api.store import Store
 from services.common.config import Settings
 from services.common.keys import Keys
 from services.common.logs import log
 from services.common.runtime import instance_id
-from services.common.schemas import DroneInfo, FlightInfo, Waypoint, encode
-from services.common.session import open_session, to_queue
+from services.common.schemas import (
+    DroneInfo,
+    Extent,
+    FlightInfo,
+    GeofenceInfo,
+    TwinBatch,
+    Waypoint,
+    decode,
+    encode,
+)
+from services.common.session import get_all, is_delete, open_session, to_queue
 
 logger = logging.getLogger("dacm.api.bridge")
+AUDITED = ("alert", "cmd", "cmd_ack")
 
 
 def drone_info(row: dict) -> DroneInfo:
@@ -34,10 +47,23 @@ def flight_info(row: dict) -> FlightInfo:
                       speed_ms=row["speed_ms"], t=row["updated"])
 
 
+def geofence_info(row: dict, extents: list[Extent]) -> GeofenceInfo:
+    return GeofenceInfo(id=row["id"], name=row["name"], reason=row["reason"], extents=extents,
+                        t=row["updated"])
+
+
+def digest(kind: str, body: dict) -> str:
+    """The identity of an audited event, so several api instances write it once."""
+    if kind == "cmd_ack":
+        return f"cmd_ack:{body.get('id')}:{body.get('result')}:{body.get('attempts')}:{body.get('t')}"
+    return f"{kind}:{body.get('id')}"
+
+
 class Bridge:
-    def __init__(self, settings: Settings, store: Store) -> None:
+    def __init__(self, settings: Settings, store: Store, broadcaster: Broadcaster) -> None:
         self.settings = settings
         self.store = store
+        self.broadcaster = broadcaster
         self.keys = Keys(settings.zenoh.prefix)
         self.session: zenoh.Session | None = None
         self.stop = threading.Event()
@@ -45,6 +71,7 @@ class Bridge:
         self.queries: queue.Queue = queue.Queue()
         self.threads: list[threading.Thread] = []
         self.declared: list = []
+        self.owners: dict[str, str] = {}
 
     def start(self) -> None:
         self.session = open_session(self.settings.zenoh)
@@ -54,9 +81,10 @@ class Bridge:
             s.declare_subscriber(self.keys.alert(), to_queue(self.events)),
             s.declare_subscriber(self.keys.cmd(), to_queue(self.events)),
             s.declare_subscriber(self.keys.cmd_ack(), to_queue(self.events)),
+            s.declare_subscriber(self.keys.registry_all(), to_queue(self.events)),
         ]
         self.declared.append(s.liveliness().declare_token(self.keys.alive("api", instance_id())))
-        for target in (self._serve_queries, self._write_audit):
+        for target in (self._serve_queries, self._handle_events):
             t = threading.Thread(target=target, daemon=True)
             t.start()
             self.threads.append(t)
@@ -71,18 +99,45 @@ class Bridge:
             self.session.close()
             self.session = None
 
+    # -- registry out ----------------------------------------------------------------
     def publish_drone(self, row: dict) -> None:
         if self.session:
             self.session.put(self.keys.registry("drone", row["id"]), encode(drone_info(row)))
 
-    def delete_drone(self, drone_id: str) -> None:
+    def delete_drone(self, drone_id: str, flights: list[str] = ()) -> None:
         if self.session:
+            for flight_id in flights:
+                self.session.delete(self.keys.registry("flight", flight_id))
             self.session.delete(self.keys.registry("drone", drone_id))
 
     def publish_flight(self, row: dict) -> None:
         if self.session:
             self.session.put(self.keys.registry("flight", row["id"]), encode(flight_info(row)))
 
+    def publish_geofence(self, row: dict, extents: list[Extent]) -> None:
+        if self.session:
+            self.session.put(self.keys.registry("geofence", row["id"]), encode(geofence_info(row, extents)))
+
+    def delete_geofence(self, fence_id: str) -> None:
+        if self.session:
+            self.session.delete(self.keys.registry("geofence", fence_id))
+
+    # -- traffic ---------------------------------------------------------------------
+    def traffic(self, regions: list[str], timeout_s: float = 2.0) -> list[dict]:
+        """The tracker's current twins in these regions (its snapshot queryables)."""
+        if self.session is None:
+            return []
+        out = []
+        for region in regions:
+            for _key, payload in get_all(self.session, self.keys.twin_snapshot(region), timeout_s):
+                try:
+                    batch = decode(payload, TwinBatch)
+                except Exception:  # a bad reply is skipped, not fatal
+                    continue
+                out.extend(json.loads(encode(t)) for t in batch.twins)
+        return out
+
+    # -- registry queries and events in ----------------------------------------------
     def _serve_queries(self) -> None:
         while not self.stop.is_set():
             try:
@@ -90,20 +145,30 @@ class Bridge:
             except queue.Empty:
                 continue
             try:
-                for row in self.store.list_drones():
-                    key = self.keys.registry("drone", row["id"])
+                for key, payload in self._registry_entries():
                     if zenoh.KeyExpr(key).intersects(query.key_expr):
-                        query.reply(key, encode(drone_info(row)))
-                for row in self.store.list_flights():
-                    key = self.keys.registry("flight", row["id"])
-                    if zenoh.KeyExpr(key).intersects(query.key_expr):
-                        query.reply(key, encode(flight_info(row)))
+                        query.reply(key, payload)
             except Exception as exc:  # a bad query must not stop the bridge
                 log(logger, logging.ERROR, "registry query failed", error=str(exc))
             finally:
                 del query
 
-    def _write_audit(self) -> None:
+    def _registry_entries(self):
+        for row in self.store.list_drones():
+            yield self.keys.registry("drone", row["id"]), encode(drone_info(row))
+        for row in self.store.list_flights(limit=1_000_000):
+            if row["state"] != "Ended":
+                yield self.keys.registry("flight", row["id"]), encode(flight_info(row))
+        for row in self.store.list_geofences():
+            extents = self.store.geofence_extents(row["id"])
+            yield self.keys.registry("geofence", row["id"]), encode(geofence_info(row, extents))
+
+    def owner(self, drone: str) -> str:
+        if drone and drone not in self.owners:
+            self.owners[drone] = self.store.drone_owner(drone) or ""
+        return self.owners.get(drone, "")
+
+    def _handle_events(self) -> None:
         while not self.stop.is_set():
             try:
                 first = self.events.get(timeout=0.2)
@@ -116,13 +181,38 @@ class Bridge:
                 except queue.Empty:
                     break
             entries = []
-            for key, payload, _ in batch:
-                kind = self.keys.chunk(key, 0)
+            for key, payload, kind in batch:
+                topic = self.keys.chunk(key, 0)
+                if topic == "registry":
+                    self._registry_event(key, payload, kind)
+                    continue
                 try:
                     body = json.loads(payload)
                 except ValueError:
                     continue
-                entries.append((float(body.get("t", 0.0)), kind, str(body.get("drone", "")),
-                                json.dumps(body)))
+                drone = str(body.get("drone", ""))
+                entries.append((float(body.get("t", 0.0)), topic, drone, json.dumps(body), digest(topic, body)))
+                self.broadcaster.publish(Event(topic, body, drone, self.owner(drone)))
             if entries:
-                self.store.append_audit(entries)
+                try:
+                    self.store.append_audit(entries)
+                except Exception as exc:  # the store is down: say so, keep the stream going
+                    log(logger, logging.ERROR, "audit write failed", error=str(exc), entries=len(entries))
+
+    def _registry_event(self, key: str, payload: bytes, kind) -> None:
+        entity, ident = self.keys.chunk(key, 1), self.keys.chunk(key, 2)
+        if is_delete(kind):
+            body = {"id": ident, "deleted": True}
+            operator = self.owners.get(ident, "") if entity == "drone" else ""
+            self.broadcaster.publish(Event(entity, body, ident if entity == "drone" else "",
+                                           operator or ("" if entity == "geofence" else "?")))
+            return
+        try:
+            body = json.loads(payload)
+        except ValueError:
+            return
+        operator = str(body.get("operator", ""))
+        if entity == "drone":
+            self.owners[ident] = operator
+        drone = ident if entity == "drone" else str(body.get("drone", ""))
+        self.broadcaster.publish(Event(entity, body, drone, operator))

@@ -56,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
     a = sub.add_parser("api", parents=[common], help="REST api with sqlite")
     a.add_argument("--host")
     a.add_argument("--port", type=int)
-    a.add_argument("--db", help="sqlite file")
+    a.add_argument("--db", help="sqlite file, or postgresql://... URL")
 
     sim = sub.add_parser("sim", help="simulated vehicles and stations").add_subparsers(
         dest="sim_command", required=True)
@@ -105,7 +105,12 @@ def build_parser() -> argparse.ArgumentParser:
     co = ad.add_parser("create-operator", parents=[common], help="print a new operator's API key")
     co.add_argument("name")
     co.add_argument("--role", choices=["operator", "traffic", "admin"], default="operator")
-    co.add_argument("--db", help="sqlite file")
+    co.add_argument("--db", help="sqlite file, or postgresql://... URL")
+    rk = ad.add_parser("rotate-key", parents=[common], help="print a new API key; the old one stops")
+    rk.add_argument("operator_id")
+    rk.add_argument("--db", help="sqlite file, or postgresql://... URL")
+    lo = ad.add_parser("list-operators", parents=[common], help="operators and their roles (no keys)")
+    lo.add_argument("--db", help="sqlite file, or postgresql://... URL")
     return p
 
 
@@ -132,9 +137,11 @@ def settings_from(args: argparse.Namespace) -> Settings:
     elif cmd == "api":
         over["api.host"] = args.host
         over["api.port"] = args.port
-        over["api.db_path"] = args.db
+        if args.db:
+            over["api.db_url" if args.db.startswith("postgres") else "api.db_path"] = args.db
     elif cmd == "admin":
-        over["api.db_path"] = args.db
+        if args.db:
+            over["api.db_url" if args.db.startswith("postgres") else "api.db_path"] = args.db
     elif cmd == "link":
         over["link.system_id"] = args.system_id
         over["link.component_id"] = args.component_id
@@ -159,10 +166,21 @@ def main(argv: list[str] | None = None) -> int:
 
         return run_up(settings, args)
     if cmd == "admin":
-        from api.store import Store
+        from api.store import NotFound, Store
 
-        op, key = Store(settings.api.db_path).create_operator(args.name, args.role)
-        print(json.dumps({"operator_id": op.id, "name": op.name, "role": op.role, "api_key": key}))
+        store = Store(settings.api.database())
+        if args.admin_command == "create-operator":
+            op, key = store.create_operator(args.name, args.role)
+            print(json.dumps({"operator_id": op.id, "name": op.name, "role": op.role, "api_key": key}))
+        elif args.admin_command == "rotate-key":
+            try:
+                key = store.rotate_key(args.operator_id)
+            except NotFound:
+                print(f"dacm: no operator {args.operator_id}", file=sys.stderr)
+                return 2
+            print(json.dumps({"operator_id": args.operator_id, "api_key": key}))
+        else:
+            print(json.dumps([vars(op) for op in store.list_operators()]))
         return 0
     if cmd == "api":
         from services.common.runtime import start_service

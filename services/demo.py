@@ -20,7 +20,7 @@ ENCOUNTER_S = 45.0
 
 def start_demo(sup: Supervisor, settings: Settings, env: dict[str, str], api_url: str,
                common: list[str], mavlink_base: int = 14561) -> None:
-    _op, key = Store(settings.api.db_path).create_operator(f"demo-{int(time.time())}")
+    _op, key = Store(settings.api.database()).create_operator(f"demo-{int(time.time())}")
     t0 = time.time() + 8.0  # let the links connect before the drones take off
     ingest = f"{settings.ingest.udp_host}:{settings.ingest.udp_port}"
     drones = []

@@ -53,6 +53,7 @@ class Stack:
         self.udp_port = free_port(socket.SOCK_DGRAM)
         self.api_port = free_port()
         self.db = workdir / "dacm.sqlite3"
+        self.db_url = str(self.db)
         self.secret = secret
         self.procs: dict[str, subprocess.Popen] = {}
         self.env = dict(os.environ)
@@ -66,6 +67,16 @@ class Stack:
             "PYTHONUNBUFFERED": "1",
         })
         self.sessions: list[zenoh.Session] = []
+
+    def use_db(self, db: str) -> None:
+        """Point the api and ``dacm admin`` at a sqlite file or a PostgreSQL URL."""
+        if db.startswith("postgres"):
+            self.env["DACM_API__DB_URL"] = db
+        else:
+            self.db = Path(db)
+            self.env["DACM_API__DB_PATH"] = db
+            self.env.pop("DACM_API__DB_URL", None)
+        self.db_url = db
 
     def start(self, name: str, *args: str, env: dict[str, str] | None = None) -> subprocess.Popen:
         log = open(self.workdir / f"{name}.log", "w")  # noqa: SIM115 - closed with the process

@@ -140,6 +140,19 @@ class ApiConfig(Section):
     host: str = "127.0.0.1"
     port: int = Field(8080, ge=0, le=65535)
     db_path: str = "var/dacm.sqlite3"
+    db_url: str = ""
+    """``postgresql://...`` to use PostgreSQL (several api instances) instead of ``db_path``."""
+    fp_public_key: str = ""
+    """PEM file of the RS256 public key that signs flight_planning tokens; empty turns that interface off."""
+    fp_audience: str = ""
+    """The ``aud`` flight_planning tokens must carry (this api's host name); empty accepts any."""
+    traffic_max_deg: float = Field(4.0, gt=0)
+    """Largest side of a traffic snapshot's bounding box, degrees."""
+    stream_buffer: int = Field(1000, ge=10)
+    """Events kept for one slow stream client before the oldest are dropped (and counted)."""
+
+    def database(self) -> str:
+        return self.db_url or self.db_path
 
 
 class LinkConfig(Section):

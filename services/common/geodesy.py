@@ -133,3 +133,12 @@ def regions_within(lat: float, lon: float, radius_m: float, tile_deg: float = 1.
     lon_hi = math.floor((lon + dlon) / tile_deg)
     return {region_of(i * tile_deg, j * tile_deg, tile_deg)
             for i in range(lat_lo, lat_hi + 1) for j in range(lon_lo, lon_hi + 1)}
+
+
+def regions_in_bbox(lat_lo: float, lon_lo: float, lat_hi: float, lon_hi: float,
+                    tile_deg: float = 1.0) -> list[str]:
+    """Every tile a latitude/longitude box touches, south-west first."""
+    i_lo, i_hi = math.floor(lat_lo / tile_deg), math.floor(min(lat_hi, 89.999999) / tile_deg)
+    j_lo, j_hi = math.floor(lon_lo / tile_deg), math.floor(lon_hi / tile_deg)
+    return [region_of(i * tile_deg, j * tile_deg, tile_deg)
+            for i in range(i_lo, i_hi + 1) for j in range(j_lo, j_hi + 1)]

@@ -8,9 +8,12 @@ version ``v`` and its source time ``t`` in epoch seconds (UTC); units are SI
 
 from __future__ import annotations
 
+import math
 from typing import Literal, TypeVar
 
 import msgspec
+
+from services.common.geodesy import EARTH_RADIUS_M
 
 SCHEMA_VERSION = 1
 
@@ -172,6 +175,43 @@ class FlightInfo(Message, kw_only=True):
     state: Literal["Accepted", "Activated", "Nonconforming", "Contingent", "Ended"] = "Activated"
     route: list[Waypoint] = []
     speed_ms: float = 10.0
+    t: float = 0.0
+
+
+class Extent(msgspec.Struct, frozen=True, kw_only=True):
+    """A 4D volume as plain data: an extruded polygon (lat, lon vertices) or circle over a time span.
+
+    The reduced form of an ASTM F3548 Volume4D, for strategic checks and for
+    the services that must keep drones out of geofences.
+    """
+
+    t0: float
+    t1: float
+    alt_lo: float
+    alt_hi: float
+    polygon: tuple[tuple[float, float], ...] = ()
+    center: tuple[float, float] | None = None
+    radius_m: float = 0.0
+
+    def bbox(self) -> tuple[float, float, float, float]:
+        """(lat_lo, lon_lo, lat_hi, lon_hi), a superset of the shape."""
+        if self.center is not None:
+            lat, lon = self.center
+            dlat = math.degrees(self.radius_m / EARTH_RADIUS_M)
+            dlon = math.degrees(self.radius_m / (EARTH_RADIUS_M * max(math.cos(math.radians(lat)), 1e-6)))
+            return lat - dlat, lon - dlon, lat + dlat, lon + dlon
+        lats = [p[0] for p in self.polygon]
+        lons = [p[1] for p in self.polygon]
+        return min(lats), min(lons), max(lats), max(lons)
+
+
+class GeofenceInfo(Message, kw_only=True):
+    """A no-fly volume set by the traffic operator."""
+
+    id: str
+    name: str
+    extents: list[Extent]
+    reason: str = ""
     t: float = 0.0
 
 

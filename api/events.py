@@ -1,0 +1,94 @@
+"""The live event stream: events from zenoh fanned out to server-sent-event clients.
+
+The bridge's zenoh callbacks hand events to :meth:`Broadcaster.publish` from
+their own threads; each client has a bounded asyncio queue on the server's
+loop, filled with ``call_soon_threadsafe``. A client too slow to keep up loses
+its oldest events, which are counted (``dacm_api_stream_dropped_total``) and
+announced to it in a ``dropped`` event, never silently.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import threading
+from collections.abc import AsyncIterator, Callable
+from dataclasses import dataclass, field
+
+from prometheus_client import Counter, Gauge
+
+DROPPED = Counter("dacm_api_stream_dropped_total", "stream events dropped for slow clients")
+CLIENTS = Gauge("dacm_api_stream_clients", "connected stream clients")
+KEEPALIVE_S = 15.0
+
+
+@dataclass
+class Event:
+    kind: str
+    body: dict
+    drone: str = ""
+    operator: str = ""
+    """Owner of what the event is about; empty: every caller may see it."""
+
+
+@dataclass
+class _Client:
+    queue: asyncio.Queue
+    wants: Callable[[Event], bool]
+    dropped: int = 0
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+
+class Broadcaster:
+    def __init__(self, buffer: int = 1000) -> None:
+        self.buffer = buffer
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self.clients: set[_Client] = set()
+        self.seq = 0
+        self._lock = threading.Lock()
+
+    def bind(self, loop: asyncio.AbstractEventLoop) -> None:
+        self.loop = loop
+
+    def publish(self, event: Event) -> None:
+        """Thread-safe: from any thread."""
+        loop = self.loop
+        if loop is None or not self.clients:
+            return
+        with self._lock:
+            self.seq += 1
+            seq = self.seq
+        with contextlib.suppress(RuntimeError):  # the loop closed at shutdown
+            loop.call_soon_threadsafe(self._deliver, seq, event)
+
+    def _deliver(self, seq: int, event: Event) -> None:
+        for client in list(self.clients):
+            if not client.wants(event):
+                continue
+            if client.queue.full():
+                client.queue.get_nowait()
+                client.dropped += 1
+                DROPPED.inc()
+            client.queue.put_nowait((seq, event))
+
+    async def stream(self, wants: Callable[[Event], bool]) -> AsyncIterator[str]:
+        """Server-sent events for one client, with keep-alive comments."""
+        client = _Client(asyncio.Queue(self.buffer), wants)
+        self.clients.add(client)
+        CLIENTS.inc()
+        try:
+            yield ": connected\n\n"
+            while True:
+                try:
+                    seq, event = await asyncio.wait_for(client.queue.get(), KEEPALIVE_S)
+                except TimeoutError:
+                    yield ": keep-alive\n\n"
+                    continue
+                if client.dropped:
+                    yield f"event: dropped\ndata: {json.dumps({'count': client.dropped})}\n\n"
+                    client.dropped = 0
+                yield f"id: {seq}\nevent: {event.kind}\ndata: {json.dumps(event.body)}\n\n"
+        finally:
+            self.clients.discard(client)
+            CLIENTS.dec()
