@@ -207,7 +207,8 @@ def _upsert(store: Store, request: Request, operator: Operator, drone_id: str, f
     try:
         row, overlaps = store.plan_flight(operator, drone_id, plan, flight_plan_id,
                                           hypothetical=body.execution_style == "Hypothetical",
-                                          force=body.execution_style == "InReality")
+                                          force=body.execution_style == "InReality"
+                                          or state in ("Nonconforming", "Contingent"))
     except StrategicConflict as exc:
         return _answer("Rejected", current, str(exc))
     except Conflict as exc:

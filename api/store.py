@@ -25,8 +25,9 @@ from services.common.schemas import decode, encode
 
 KEY_PREFIX = "dacm_"
 LIVE_STATES = ("Accepted", "Activated", "Nonconforming", "Contingent")
+# ASTM F3548 operational intent states.
 FLIGHT_TRANSITIONS: dict[str, set[str]] = {
-    "Accepted": {"Activated", "Ended"},
+    "Accepted": {"Activated", "Nonconforming", "Ended"},
     "Activated": {"Nonconforming", "Contingent", "Ended"},
     "Nonconforming": {"Activated", "Contingent", "Ended"},
     "Contingent": {"Ended"},

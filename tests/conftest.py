@@ -66,6 +66,8 @@ class Api:
     traffic: httpx.Client
     admin: httpx.Client
     ids: dict[str, str]
+    fp_private_key: str = ""
+    """PEM of the RS256 key the api trusts for flight_planning tokens (audience ``localhost``)."""
 
     def client(self, key: str | None) -> httpx.Client:
         return client(self.stack, key)
@@ -81,6 +83,7 @@ def api(stack: Stack, db: str):
     """A router and an api process over ``db``, with operators alice and bob, a traffic
     operator and an admin."""
     stack.use_db(db)
+    private_pem = _fp_keys(stack)
     stack.start("router", "router")
     stack.start("api", "api")
     stack.wait_api()
@@ -88,6 +91,21 @@ def api(stack: Stack, db: str):
             for name, role in (("alice", "operator"), ("bob", "operator"), ("tower", "traffic"),
                                ("root", "admin"))}
     clients = [client(stack, made[n]["api_key"]) for n in ("alice", "bob", "tower", "root")]
-    yield Api(stack, *clients, ids={n: m["operator_id"] for n, m in made.items()})
+    yield Api(stack, *clients, ids={n: m["operator_id"] for n, m in made.items()}, fp_private_key=private_pem)
     for c in clients:
         c.close()
+
+
+def _fp_keys(stack: Stack) -> str:
+    """An RS256 key pair for the flight_planning interface: the api gets the public half."""
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric import rsa
+
+    key = rsa.generate_private_key(public_exponent=65537, key_size=2048)
+    public = stack.workdir / "fp_public.pem"
+    public.write_bytes(key.public_key().public_bytes(serialization.Encoding.PEM,
+                                                     serialization.PublicFormat.SubjectPublicKeyInfo))
+    stack.env["DACM_API__FP_PUBLIC_KEY"] = str(public)
+    stack.env["DACM_API__FP_AUDIENCE"] = "localhost"
+    return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                             serialization.NoEncryption()).decode()
