@@ -14,7 +14,7 @@ import contextlib
 import json
 import threading
 from collections.abc import AsyncIterator, Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from prometheus_client import Counter, Gauge
 
@@ -32,12 +32,11 @@ class Event:
     """Owner of what the event is about; empty: every caller may see it."""
 
 
-@dataclass
+@dataclass(eq=False)
 class _Client:
     queue: asyncio.Queue
     wants: Callable[[Event], bool]
     dropped: int = 0
-    lock: threading.Lock = field(default_factory=threading.Lock)
 
 
 class Broadcaster:
