@@ -9,11 +9,13 @@ and in :mod:`api.extents`.
 from __future__ import annotations
 
 import asyncio
+import threading
 import time
 from contextlib import asynccontextmanager
 from typing import Annotated, Any
 
 from fastapi import FastAPI, HTTPException, Query, Request, Response
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import StreamingResponse
 from prometheus_client import Counter, Histogram, make_asgi_app
 
@@ -74,15 +76,19 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
     @asynccontextmanager
     async def lifespan(_app: FastAPI):
         broadcaster.bind(asyncio.get_running_loop())
+        # REST serves at once; zenoh joins when its router answers (health says when).
+        starter = threading.Thread(target=bridge.start, daemon=True, name="bridge-start")
         if with_bridge:
-            await asyncio.to_thread(bridge.start)
+            starter.start()
         try:
             yield
         finally:
             if with_bridge:
+                await asyncio.to_thread(starter.join, 5.0)
                 await asyncio.to_thread(bridge.close)
 
     app = FastAPI(title="DACM grid service", version="0.2.0", lifespan=lifespan,
+                  responses={400: {"model": Problem, "description": "the body is not JSON"}},
                   description="Drone operators register drones and flights; DACM protects them. "
                               "Authenticate with `Authorization: Bearer <API key>`.")
     app.state.store = store
@@ -325,7 +331,7 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
         kinds = set(kind or EVENT_KINDS)
         unknown = kinds - set(EVENT_KINDS)
         if unknown:
-            raise HTTPException(422, f"kind: unknown {sorted(unknown)}; known: {list(EVENT_KINDS)}")
+            raise invalid(["query", "kind"], f"unknown {sorted(unknown)}; known: {list(EVENT_KINDS)}")
         everything = caller.role in ("traffic", "admin")
 
         def wants(event: Event) -> bool:
@@ -341,10 +347,12 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
                 ) -> dict:
         """The tracker's twins inside a bounding box, from its snapshot queryables."""
         if lat_lo >= lat_hi or lon_lo >= lon_hi:
-            raise HTTPException(422, "lat_lo/lon_lo must be below lat_hi/lon_hi")
+            raise invalid(["query", "lat_hi" if lat_lo >= lat_hi else "lon_hi"],
+                          "must be above lat_lo / lon_lo")
         side = settings.api.traffic_max_deg
         if lat_hi - lat_lo > side or lon_hi - lon_lo > side:
-            raise HTTPException(422, f"lat_hi/lon_hi: the box may span at most {side} degrees a side")
+            raise invalid(["query", "lat_hi" if lat_hi - lat_lo > side else "lon_hi"],
+                          f"the box may span at most {side} degrees a side")
         regions = regions_in_bbox(lat_lo, lon_lo, lat_hi, lon_hi, settings.grid.tile_deg)
         tracks = [t for t in bridge.traffic(regions)
                   if lat_lo <= t["lat"] <= lat_hi and lon_lo <= t["lon"] <= lon_hi]
@@ -353,6 +361,11 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
     app.include_router(flight_planning.router)
     document_access(app.routes)
     return app
+
+
+def invalid(loc: list, msg: str) -> RequestValidationError:
+    """A 422 shaped like FastAPI's own validation errors, naming the field."""
+    return RequestValidationError([{"type": "value_error", "loc": tuple(loc), "msg": msg, "input": None}])
 
 
 def _found(fn, what: str, ident: str) -> Any:
@@ -377,7 +390,7 @@ def _extents(volumes: list[Volume4D], field: str, now: float | None = None) -> l
     for i, v in enumerate(volumes):
         bad = v.unsupported()
         if bad:
-            raise HTTPException(422, f"{field}[{i}].{bad}: only W84 altitudes are supported")
+            raise invalid(["body", field, i, *bad.split(".")], "only W84 altitudes are supported")
     return [v.extent(now) for v in volumes]
 
 

@@ -74,8 +74,11 @@ class Bridge:
         self.owners: dict[str, str] = {}
 
     def start(self) -> None:
-        self.session = open_session(self.settings.zenoh)
-        s = self.session
+        """Opens the session (blocking until a router answers), then serves."""
+        s = open_session(self.settings.zenoh)
+        if self.stop.is_set():
+            s.close()
+            return
         self.declared = [
             s.declare_queryable(self.keys.registry_all(), self.queries.put_nowait),
             s.declare_subscriber(self.keys.alert(), to_queue(self.events)),
@@ -84,6 +87,7 @@ class Bridge:
             s.declare_subscriber(self.keys.registry_all(), to_queue(self.events)),
         ]
         self.declared.append(s.liveliness().declare_token(self.keys.alive("api", instance_id())))
+        self.session = s
         for target in (self._serve_queries, self._handle_events):
             t = threading.Thread(target=target, daemon=True)
             t.start()

@@ -37,7 +37,8 @@ API_VERSION = "v0.6.0"
 FLIGHT_PLAN_ID = r"^[0-9a-fA-F]{8}\-[0-9a-fA-F]{4}\-4[0-9a-fA-F]{3}\-[8-b][0-9a-fA-F]{3}\-[0-9a-fA-F]{12}$"
 
 FP_AUTH = {401: {"model": Problem, "description": "no valid access token"},
-           403: {"model": Problem, "description": "the token has no flight_planning scope"}}
+           403: {"model": Problem, "description": "the token has no flight_planning scope"},
+           404: {"model": Problem, "description": "the interface is not configured here (or no such plan)"}}
 
 UsageState = Literal["Planned", "InUse", "Closed"]
 UasState = Literal["Nominal", "OffNominal", "Contingent", "NotSpecified"]
@@ -225,7 +226,7 @@ def _answer(result: str, status_: str, notes: str) -> dict:
 
 
 @router.delete("/flight_plans/{flight_plan_id}", response_model=DeleteFlightPlanResponse,
-               responses={**FP_AUTH, 404: {"model": Problem, "description": "no such flight plan"}})
+               responses=FP_AUTH)
 def delete_flight_plan(flight_plan_id: PlanId, request: Request, client: Client) -> dict:
     """The test director removes a flight plan that is no longer needed."""
     store: Store = request.app.state.store

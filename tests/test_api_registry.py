@@ -70,7 +70,8 @@ def test_bad_bodies_get_422_naming_the_field(api) -> None:
     bad_volume = {"volume": {"outline_circle": {"center": {"lat": 1, "lng": 2}, "radius": {"value": 5}},
                              "altitude_lower": {"value": 10, "reference": "SFC", "units": "M"}}}
     r = alice.post("/v1/flights", json={"drone_id": "d-1", "volumes": [bad_volume]})
-    assert r.status_code == 422 and "volumes[0].volume.altitude_lower.reference" in r.json()["detail"]
+    assert r.status_code == 422
+    assert r.json()["detail"][0]["loc"] == ["body", "volumes", 0, "volume", "altitude_lower", "reference"]
     r = alice.patch("/v1/drones/d-1", json={"climb_ms": 0})
     assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "climb_ms"]
     metrics = httpx.get(f"http://127.0.0.1:{api.stack.api_port}/metrics/").text

@@ -104,6 +104,6 @@ def test_traffic_snapshot_by_bounding_box(api: Api) -> None:
     both = api.traffic.get("/v1/traffic", params={"lat_lo": 46, "lon_lo": 7, "lat_hi": 48, "lon_hi": 9}).json()
     assert sorted(t["id"] for t in both["tracks"]) == ["4B1A2F", "4B1A30"]
     r = api.traffic.get("/v1/traffic", params={"lat_lo": 40, "lon_lo": 0, "lat_hi": 50, "lon_hi": 9})
-    assert r.status_code == 422 and "lat_hi/lon_hi" in r.json()["detail"]
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query", "lat_hi"]
     r = api.traffic.get("/v1/traffic", params={"lat_lo": 47, "lon_lo": 8, "lat_hi": 46, "lon_hi": 9})
     assert r.status_code == 422
