@@ -14,7 +14,7 @@ import time
 from contextlib import asynccontextmanager
 from typing import Annotated, Any
 
-from fastapi import FastAPI, HTTPException, Query, Request, Response
+from fastapi import FastAPI, HTTPException, Query, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import StreamingResponse
 from prometheus_client import Counter, Histogram, make_asgi_app
@@ -97,16 +97,7 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
     app.state.settings = settings
     app.state.fp_verifier = TokenVerifier.from_file(settings.api.fp_public_key, settings.api.fp_audience)
     app.mount("/metrics", make_asgi_app())
-
-    @app.middleware("http")
-    async def measure(request: Request, call_next):
-        start = time.perf_counter()
-        response = await call_next(request)
-        route = request.scope.get("route")
-        name = getattr(route, "path", "other")
-        LATENCY.labels(request.method, name).observe(time.perf_counter() - start)
-        REQUESTS.labels(request.method, name, str(response.status_code)).inc()
-        return response
+    app.add_middleware(Measure)
 
     # -- ops ---------------------------------------------------------------------------
     @app.get("/v1/health", tags=["ops"])
@@ -363,6 +354,32 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
     return app
 
 
+class Measure:
+    """Counts and times every request by route template (plain ASGI: no per-request task)."""
+
+    def __init__(self, app) -> None:
+        self.app = app
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        start = time.perf_counter()
+        status = [500]
+
+        async def sending(message) -> None:
+            if message["type"] == "http.response.start":
+                status[0] = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, sending)
+        finally:
+            route = getattr(scope.get("route"), "path", "other")
+            LATENCY.labels(scope["method"], route).observe(time.perf_counter() - start)
+            REQUESTS.labels(scope["method"], route, str(status[0])).inc()
+
+
 def invalid(loc: list, msg: str) -> RequestValidationError:
     """A 422 shaped like FastAPI's own validation errors, naming the field."""
     return RequestValidationError([{"type": "value_error", "loc": tuple(loc), "msg": msg, "input": None}])
@@ -431,4 +448,4 @@ def run(settings: Settings) -> None:
     import uvicorn
 
     uvicorn.run(create_app(settings), host=settings.api.host, port=settings.api.port,
-                log_level=settings.log.level.lower(), access_log=False)
+                log_level=settings.log.level.lower(), access_log=False, loop="uvloop", http="httptools")

@@ -99,6 +99,9 @@ class SqliteBackend(Backend):
     def __init__(self, path: str | Path) -> None:
         super().__init__()
         self.path = str(path)
+        # Writers of this process queue here, in order, rather than in sqlite's busy
+        # handler, whose sleeps (up to 100 ms each) would make the tail latency.
+        self._writer = threading.Lock()
         if self.path != ":memory:":
             Path(self.path).parent.mkdir(parents=True, exist_ok=True)
 
@@ -120,13 +123,14 @@ class SqliteBackend(Backend):
         if conn.in_transaction:  # nested: the outer transaction decides
             yield
             return
-        conn.execute("BEGIN IMMEDIATE")
-        try:
-            yield
-        except BaseException:
-            conn.execute("ROLLBACK")
-            raise
-        conn.execute("COMMIT")
+        with self._writer:
+            conn.execute("BEGIN IMMEDIATE")
+            try:
+                yield
+            except BaseException:
+                conn.execute("ROLLBACK")
+                raise
+            conn.execute("COMMIT")
 
     def apply_migration(self, version: int, sql: str) -> None:
         with self.write():
