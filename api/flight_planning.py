@@ -75,12 +75,8 @@ class UpsertFlightPlanResponse(Shape):
                                  "NoAdvisoriesOrConditions"] = "Unknown"
 
 
-class DeleteFlightPlanResponse(Shape):
-    planning_result: PlanningResult
-    notes: str = ""
-    flight_plan_status: PlanStatus
-    includes_advisories: Literal["Unknown", "AtLeastOneAdvisoryOrCondition",
-                                 "NoAdvisoriesOrConditions"] = "Unknown"
+class DeleteFlightPlanResponse(UpsertFlightPlanResponse):
+    """The same fields as the upsert's answer, by the interface's definition."""
 
 
 class ClearAreaRequest(Shape):

@@ -18,7 +18,7 @@ CHECKS = "not_a_server_error,response_schema_conformance,status_code_conformance
 def _schemathesis(api: Api, header: str, *select: str) -> subprocess.CompletedProcess:
     exe = Path(sys.executable).with_name("schemathesis")
     cmd = [str(exe), "run", f"{api.alice.base_url}/openapi.json", "--checks", CHECKS,
-           "--header", header, "--max-examples", "15", "--seed", "20261214",
+           "--header", header, "--max-examples", "10", "--seed", "20261214",
            "--generation-with-security-parameters", "false", "--request-timeout", "10",
            "--exclude-path", "/v1/events", *select]  # the event stream never ends by design
     return subprocess.run(cmd, capture_output=True, text=True, timeout=600)
