@@ -24,6 +24,8 @@ from services.deconflict.zones import (
     travel_distances,
 )
 
+STALLED_RANGE_RATE_MS = 0.3
+"""A PcRz pair whose distance changes slower than this is a stalemate, not a passing flight."""
 MANOEUVRE_REPEAT_S = 0.5
 """While IcRz lasts the manoeuvre is renewed at most this often."""
 
@@ -40,6 +42,8 @@ class Pair:
     me_pctd: float
     other_ictd: float
     other_pctd: float
+    range_rate_ms: float = 0.0
+    """How fast the distance changes (negative: closing)."""
 
 
 @dataclass(frozen=True)
@@ -122,8 +126,11 @@ def assess(me: Twin, others: list[Twin], cfg: DeconflictConfig, now: float) -> l
     risk_ahead, p_ahead = classify(d_ahead, isum, psum)
     risk = np.maximum(risk_now, risk_ahead)
     p_c = np.maximum(p_now, p_ahead)
+    rel = pos_now - me_pos
+    range_rate = np.einsum("ij,ij->i", rel, vel - me_vel) / np.maximum(d_now, 1e-6)
     return [Pair(o.id, int(risk[i]), float(p_c[i]), float(d_now[i]), float(me_ictd),
-                 float(me_pctd), float(o_ictd[i]), float(o_pctd[i])) for i, o in enumerate(sel)]
+                 float(me_pctd), float(o_ictd[i]), float(o_pctd[i]), float(range_rate[i]))
+            for i, o in enumerate(sel)]
 
 
 def _route_enu(route: list[Waypoint], lat0: float, lon0: float) -> np.ndarray:
@@ -176,7 +183,10 @@ def step(state: DroneState, me: Twin, others: list[Twin], drone: DroneInfo,
     pairs = assess(me, others, cfg, now)
     state = replace(state, pairs=pairs)
     imminent = [p for p in pairs if p.risk == ICRZ]
-    probable = [p for p in pairs if p.risk == PCRZ]
+    # After a manoeuvre the drone waits while PcRz lasts, but not with a flight whose
+    # distance no longer changes: two drones holding near each other would wait for ever.
+    probable = [p for p in pairs if p.risk == PCRZ
+                and (state.manoeuvre_start is None or abs(p.range_rate_ms) >= STALLED_RANGE_RATE_MS)]
     worst = max(pairs, key=lambda p: (p.risk, p.p_c), default=None)
     if imminent or probable:
         state.last_risk_t = now

@@ -28,7 +28,8 @@ from services.common.schemas import (
     encode,
 )
 from services.common.session import open_session, to_queue
-from services.deconflict.policy import RISK_NAMES, DroneState, Response, Transition, step
+from services.deconflict.cycle import cycle, fresh_twins
+from services.deconflict.policy import RISK_NAMES, DroneState, Response, Transition
 
 logger = logging.getLogger("dacm.deconflict")
 
@@ -66,39 +67,28 @@ class Deconflict:
             log(logger, logging.WARNING, "malformed message", key=key, error=str(err)[:200])
 
     def twins(self, now: float) -> list[Twin]:
-        max_age = self.settings.deconflict.twin_max_age_s
-        return [tw for b in self.batches.values() for tw in b.twins if now - tw.t_meas <= max_age]
+        return fresh_twins([tw for b in self.batches.values() for tw in b.twins], self.settings.deconflict, now)
 
-    def cycle(self, registry: RegistryView, now: float
-              ) -> list[tuple[str, bytes]]:
+    def cycle(self, registry: RegistryView, now: float) -> list[tuple[str, bytes]]:
         """One pass over every registered drone; returns the (key, payload) puts to make."""
-        cfg = self.settings.deconflict
-        twins = self.twins(now)
+
+        def failed(drone: str, _exc: Exception) -> None:
+            ERRORS.inc()
+            logger.exception("deconfliction failed for one drone", extra={"fields": {"drone": drone}})
+
         puts: list[tuple[str, bytes]] = []
-        for drone_id, drone in registry.drones.items():
-            me = next((tw for tw in twins if tw.drone == drone_id), None)
-            if me is None:
-                continue
-            others = [tw for tw in twins if tw.drone != drone_id and tw.id != drone.transponder]
-            state = self.states.get(drone_id, DroneState(since=now))
-            flight = registry.active_flight(drone_id)
-            try:
-                state, transitions, responses = step(state, me, others, drone, flight, cfg, now)
-            except Exception:  # one drone's failure must not leave the others unprotected
-                ERRORS.inc()
-                logger.exception("deconfliction failed for one drone", extra={"fields": {"drone": drone_id}})
-                continue
-            self.states[drone_id] = state
-            for pair in state.pairs:
+        for o in cycle(self.states, self.twins(now), registry.drones, registry.active_flight,
+                       self.settings.deconflict, now, on_error=failed):
+            for pair in o.state.pairs:
                 if pair.risk:
-                    zone = Zone(t=now, drone=drone_id, track=pair.other, ictd_m=pair.other_ictd,
+                    zone = Zone(t=now, drone=o.drone, track=pair.other, ictd_m=pair.other_ictd,
                                 pctd_m=pair.other_pctd, risk=RISK_NAMES[pair.risk], p_c=pair.p_c,
                                 distance_m=pair.distance_m)
-                    puts.append((self.keys.zones(me.region, pair.other), encode(zone)))
-            for tr in transitions:
-                puts.append(self._alert(drone_id, me.region, tr, now))
-            for resp in responses:
-                puts.append(self._command(drone_id, resp, now))
+                    puts.append((self.keys.zones(o.me.region, pair.other), encode(zone)))
+            for tr in o.transitions:
+                puts.append(self._alert(o.drone, o.me.region, tr, now))
+            for resp in o.responses:
+                puts.append(self._command(o.drone, resp, now))
         return puts
 
     def _alert(self, drone: str, region: str, tr: Transition, now: float) -> tuple[str, bytes]:

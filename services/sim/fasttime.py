@@ -1,0 +1,322 @@
+"""Fast-time simulation: a scenario through the functional cores, in-process.
+
+The same cores as the live services: the tracker's :class:`TwinTable`, the
+deconfliction :func:`cycle` and the simulated autopilot's
+:class:`FlightLogic`, with simulated stations (range, drop rate, latency,
+position noise) and drone telemetry in between, on a simulated clock. No
+sockets, no wall clock, no global random state: the same scenario and seed
+give the same result to the metre.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from services.common.autopilots import ARDUCOPTER, ARDUPLANE
+from services.common.config import TrackerConfig
+from services.common.geodesy import (
+    FT,
+    KT,
+    from_enu,
+    haversine_m,
+    initial_bearing_deg,
+    speed_track,
+    to_enu,
+)
+from services.common.schemas import DroneInfo, FlightInfo, Observation, Telemetry, Waypoint
+from services.deconflict.cycle import cycle, fresh_twins
+from services.deconflict.policy import DroneState, Response
+from services.sim.feed import read_recording
+from services.sim.kinematics import VehicleModel, VehicleState
+from services.sim.scenarios import Drone, Intruder, Resolved
+from services.sim.vehicle import FlightLogic
+from services.tracker.twins import TwinTable
+
+EPU_PER_SIGMA = 2.4477  # 95% horizontal bound of a 2D Gaussian, in sigmas
+
+
+@dataclass
+class Run:
+    """What happened: true tracks, alerts and commands (ENU metres around the origin)."""
+
+    scenario: str
+    resolution: bool
+    seed: int
+    origin: tuple[float, float, float]
+    times: np.ndarray
+    ids: list[str]
+    kinds: list[str]
+    """'drone' (protected), 'manned', 'noncoop' (non-cooperative drone), 'hovering'."""
+    enu: np.ndarray
+    """[aircraft, time, 3], NaN where an aircraft is not in the air."""
+    routes: dict[str, np.ndarray]
+    """Protected drones' routes, ENU [points, 3]."""
+    alerts: list[dict] = field(default_factory=list)
+    commands: list[dict] = field(default_factory=list)
+    moments: list[dict] = field(default_factory=list)
+    """Zones at the key moments (each first IcRz of a pair): for the map plots."""
+    twin_ids: dict[str, str] = field(default_factory=dict)
+    """A twin's id (a drone's transponder) -> the aircraft id."""
+
+
+# -- truth ---------------------------------------------------------------------------------
+def vehicle_model(d: Drone) -> tuple[VehicleModel, object]:
+    if d.model == "fixed_wing":
+        return (VehicleModel(max_speed_ms=d.max_speed_ms, accel_ms2=3.0, climb_ms=d.climb_ms,
+                             descent_ms=d.descent_ms, turn_rate_dps=d.turn_rate_dps,
+                             min_speed_ms=min(d.cruise_ms * 0.7, d.max_speed_ms), loiter_radius_m=80.0),
+                ARDUPLANE)
+    return (VehicleModel(max_speed_ms=d.max_speed_ms, accel_ms2=4.0, climb_ms=d.climb_ms,
+                         descent_ms=d.descent_ms, turn_rate_dps=max(d.turn_rate_dps, 90.0)), ARDUCOPTER)
+
+
+def _logic(d: Drone) -> FlightLogic:
+    model, family = vehicle_model(d)
+    lat, lon, alt = d.route[0]
+    ve = vn = 0.0
+    if len(d.route) > 1 and d.start_s <= 0:
+        track = float(initial_bearing_deg(lat, lon, d.route[1][0], d.route[1][1]))
+        ve, vn = d.cruise_ms * math.sin(math.radians(track)), d.cruise_ms * math.cos(math.radians(track))
+    logic = FlightLogic(VehicleState(lat, lon, alt, ve, vn), model, list(d.route), family=family,
+                        cruise_ms=d.cruise_ms, armed=True)
+    logic.current = 1 if len(d.route) > 1 else 0
+    logic.set_mode(family.mission_mode if d.start_s <= 0 else family.hold_mode)
+    return logic
+
+
+class Path:
+    """A scripted flight along waypoints at constant speed, on past its last point."""
+
+    def __init__(self, it: Intruder) -> None:
+        self.it = it
+        pts = np.array(it.route, dtype=float)
+        self.origin = pts[0]
+        self.enu = to_enu(pts[:, 0], pts[:, 1], pts[:, 2], pts[0, 0], pts[0, 1], pts[0, 2])
+        legs = np.diff(self.enu, axis=0)
+        self.lengths = np.linalg.norm(legs, axis=1) if len(legs) else np.zeros(0)
+        self.cum = np.concatenate([[0.0], np.cumsum(self.lengths)])
+
+    def state(self, t: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """(ENU position around route[0], velocity) at ``t``, None before the start."""
+        it = self.it
+        if t < it.start_s:
+            return None
+        if it.speed_ms <= 0 or len(self.enu) < 2:
+            return self.enu[0], np.zeros(3)
+        s = (t - it.start_s) * it.speed_ms
+        k = min(int(np.searchsorted(self.cum, s, side="right")) - 1, len(self.lengths) - 1)
+        direction = (self.enu[k + 1] - self.enu[k]) / max(self.lengths[k], 1e-9)
+        return self.enu[k] + direction * (s - self.cum[k]), direction * it.speed_ms
+
+
+class Recorded:
+    """Recorded traffic, shifted in time and kept inside an area, interpolated per track."""
+
+    def __init__(self, spec, origin: tuple[float, float, float]) -> None:
+        points = read_recording(None if spec.file == "bundled" else spec.file)
+        if spec.area:
+            lat_lo, lon_lo, lat_hi, lon_hi = spec.area
+        else:
+            lat_lo, lon_lo = math.floor(origin[0]), math.floor(origin[1])
+            lat_hi, lon_hi = lat_lo + 1, lon_lo + 1
+        t0 = min(p.t for p in points) + spec.offset_s
+        tracks: dict[str, list] = {}
+        for p in points:
+            if lat_lo <= p.lat <= lat_hi and lon_lo <= p.lon <= lon_hi and p.t >= t0 - 30:
+                tracks.setdefault(p.icao24, []).append(p)
+        self.tracks = {}
+        for ident, ps in tracks.items():
+            if len(ps) < 2:
+                continue
+            ps.sort(key=lambda p: p.t)
+            arr = np.array([[p.t - t0, p.lat, p.lon, p.alt_ft * FT, p.gs_kt * KT, p.track_deg] for p in ps])
+            self.tracks[ident] = (arr, ps[0].callsign)
+
+    def state(self, ident: str, t: float) -> tuple[float, float, float, float, float] | None:
+        arr, _cs = self.tracks[ident]
+        if t < arr[0, 0] or t > arr[-1, 0]:
+            return None
+        k = int(np.searchsorted(arr[:, 0], t, side="right")) - 1
+        if k + 1 < len(arr) and arr[k + 1, 0] - arr[k, 0] > 60:
+            return None  # a gap in the recording
+        interp = [float(np.interp(t, arr[:, 0], arr[:, c])) for c in (1, 2, 3)]
+        return interp[0], interp[1], interp[2], float(arr[k, 4]), float(arr[k, 5])
+
+
+# -- the run -------------------------------------------------------------------------------
+def run(sc: Resolved, resolution: bool = True, seed: int | None = None, record_every: int = 1) -> Run:
+    """Fly a scenario in fast time; ``resolution=False`` alerts but never commands."""
+    seed = sc.seed if seed is None else seed
+    rng = np.random.default_rng(seed)
+    dt = sc.dt_s
+    steps = int(round(sc.duration_s / dt)) + 1
+    cfg = sc.deconflict
+    table = TwinTable(TrackerConfig())
+    logics = {d.id: _logic(d) for d in sc.drones}
+    infos = {d.id: DroneInfo(id=d.id, operator="sim", transponder=d.transponder,
+                             model=d.model, max_speed_ms=d.max_speed_ms, climb_ms=d.climb_ms,
+                             descent_ms=d.descent_ms, diversion_deg=d.diversion_deg,
+                             turn_rate_dps=d.turn_rate_dps, control=d.control, mission=d.mission)
+             for d in sc.drones}
+    flights = {d.id: FlightInfo(id=f"f-{d.id}", drone=d.id, operator="sim", state="Activated",
+                                route=[Waypoint(lat=p[0], lon=p[1], alt_m=p[2]) for p in d.route],
+                                speed_ms=d.cruise_ms) for d in sc.drones}
+    for d in sc.drones:
+        table.register_drone(d.id, d.transponder)
+    paths = {i.id: Path(i) for i in sc.intruders}
+    recorded = [Recorded(t, sc.origin) for t in sc.traffic]
+    rec_ids = [(k, ident) for k, r in enumerate(recorded) for ident in r.tracks]
+    ids = [d.id for d in sc.drones] + [i.id for i in sc.intruders] + [ident for _k, ident in rec_ids]
+    kinds = (["drone"] * len(sc.drones)
+             + [{"manned": "manned", "drone": "noncoop", "hovering": "hovering"}[i.kind] for i in sc.intruders]
+             + ["manned"] * len(rec_ids))
+    n_rec = (steps + record_every - 1) // record_every
+    enu = np.full((len(ids), n_rec, 3), np.nan)
+    times = np.arange(n_rec) * dt * record_every
+    transponder_of = {d.id: d.transponder for d in sc.drones}
+    # Each station samples each aircraft at its rate with its own phase.
+    next_sample = rng.uniform(0, 1, (len(sc.stations), len(ids))) / np.array(
+        [[stn.rate_hz] for stn in sc.stations])
+    next_tel = rng.uniform(0, 1, len(sc.drones))
+    events: list = []
+    seq = 0
+    pending: list = []  # (due, seq, drone, Response)
+    states: dict[str, DroneState] = {}
+    out = Run(sc.name, resolution, seed, sc.origin, times, ids, kinds, enu,
+              {d.id: _enu(np.array(d.route), sc.origin) for d in sc.drones},
+              twin_ids={d.transponder: d.id for d in sc.drones})
+    cycle_every = max(1, int(round(1.0 / (cfg.cycle_hz * dt))))
+    sens = sc.sensors
+    imminent_seen: set[tuple[str, str]] = set()
+
+    for k in range(steps):
+        t = k * dt
+        # 1. Truth: where everything is now.
+        truth: list[tuple[float, float, float, float, float, float] | None] = []
+        for d in sc.drones:
+            lg = logics[d.id]
+            if d.start_s > 0 and abs(t - d.start_s) < dt / 2:
+                lg.set_mode(lg.family.mission_mode)
+            s = lg.state
+            truth.append((s.lat, s.lon, s.alt_m, s.ve, s.vn, s.vu))
+        for i in sc.intruders:
+            st = paths[i.id].state(t)
+            if st is None:
+                truth.append(None)
+                continue
+            pos, vel = st
+            p0 = paths[i.id].origin
+            lat, lon, alt = _wgs(pos, p0)
+            truth.append((lat, lon, alt, vel[0], vel[1], vel[2]))
+        for rk, ident in rec_ids:
+            st = recorded[rk].state(ident, t)
+            if st is None:
+                truth.append(None)
+                continue
+            lat, lon, alt, gs, track = st
+            truth.append((lat, lon, alt, gs * math.sin(math.radians(track)), gs * math.cos(math.radians(track)), 0.0))
+        if k % record_every == 0:
+            row = k // record_every
+            for a, tr in enumerate(truth):
+                if tr is not None:
+                    enu[a, row] = _enu(np.array([tr[:3]]), sc.origin)[0]
+        # 2. Sensors: station samples and telemetry, delivered after their latency.
+        for si, stn in enumerate(sc.stations):
+            for a, tr in enumerate(truth):
+                if tr is None or t + 1e-9 < next_sample[si, a]:
+                    continue
+                next_sample[si, a] += 1.0 / stn.rate_hz
+                if haversine_m(stn.at[0], stn.at[1], tr[0], tr[1]) > stn.range_m or rng.random() < stn.drop_rate:
+                    continue
+                kind = kinds[a]
+                noise = sens.noncooperative_noise_m if kind in ("noncoop", "hovering") else stn.noise_m
+                lat, lon = _jitter(tr[0], tr[1], rng.normal(0, noise, 2) if noise else (0.0, 0.0))
+                gs, track = speed_track(tr[3], tr[4])
+                ident = transponder_of.get(ids[a], ids[a])
+                obs = Observation(t=t, id=ident, source={"drone": "ec", "manned": "adsb"}.get(kind, "other"),
+                                  lat=lat, lon=lon, alt_m=tr[2] + float(rng.normal(0, noise / 3 if noise else 0)),
+                                  gs_ms=float(gs), track_deg=float(track), vs_ms=tr[5],
+                                  stations=[stn.id], rx_t=t + stn.latency_s,
+                                  accuracy_m=noise * EPU_PER_SIGMA if noise else 0.0)
+                heapq.heappush(events, (t + stn.latency_s, seq, "obs", obs))
+                seq += 1
+        if sens.telemetry_hz > 0:
+            for di, d in enumerate(sc.drones):
+                if t + 1e-9 >= next_tel[di]:
+                    next_tel[di] += 1.0 / sens.telemetry_hz
+                    tr = truth[di]
+                    lat, lon = _jitter(tr[0], tr[1], rng.normal(0, sens.telemetry_noise_m, 2))
+                    tel = Telemetry(t=t, drone=d.id, lat=lat, lon=lon, alt_m=tr[2], ve=tr[3], vn=tr[4], vu=tr[5])
+                    heapq.heappush(events, (t + sens.telemetry_latency_s, seq, "tel", tel))
+                    seq += 1
+        while events and events[0][0] <= t + 1e-9:
+            _at, _s, what, msg = heapq.heappop(events)
+            if what == "obs":
+                table.observe(msg)
+            else:
+                table.observe_telemetry(msg)
+        # 3. Deconflict on its cycle.
+        if k % cycle_every == 0:
+            if k % int(round(1.0 / dt)) == 0:
+                table.expire(t)
+            twins = fresh_twins([tw for ts in table.snapshot(t).values() for tw in ts], cfg, t)
+            for o in cycle(states, twins, infos, flights.get, cfg, t):
+                for tr in o.transitions:
+                    out.alerts.append({"t": t, "drone": o.drone, "level": tr.level, "previous": tr.previous,
+                                       "other": tr.other, "p_c": tr.p_c, "distance_m": tr.distance_m,
+                                       "reason": tr.reason})
+                    if tr.level == "imminent" and (o.drone, tr.other) not in imminent_seen:
+                        imminent_seen.add((o.drone, tr.other))
+                        pair = next((p for p in o.state.pairs if p.other == tr.other), None)
+                        out.moments.append({"t": t, "drone": o.drone, "other": tr.other,
+                                            "me_ictd": pair.me_ictd if pair else 0.0,
+                                            "other_ictd": pair.other_ictd if pair else 0.0,
+                                            "me_pctd": pair.me_pctd if pair else 0.0,
+                                            "other_pctd": pair.other_pctd if pair else 0.0})
+                for resp in o.responses:
+                    out.commands.append({"t": t, "drone": o.drone, "type": resp.type, "lat": resp.lat,
+                                         "lon": resp.lon, "alt_m": resp.alt_m, "waypoint": resp.waypoint,
+                                         "reason": resp.reason})
+                    if resolution:
+                        heapq.heappush(pending, (t + sens.command_latency_s, seq, o.drone, resp))
+                        seq += 1
+        while pending and pending[0][0] <= t + 1e-9:
+            _due, _s, drone, resp = heapq.heappop(pending)
+            apply(logics[drone], resp)
+        # 4. Fly on.
+        for d in sc.drones:
+            logics[d.id].tick(dt)
+    return out
+
+
+def apply(logic: FlightLogic, resp: Response) -> None:
+    """What the link agent's MAVLink steps end in, on the autopilot's flight logic."""
+    fam = logic.family
+    if resp.type == "reposition":
+        logic.reposition(resp.lat, resp.lon, resp.alt_m, resp.speed_ms, change_mode=True)
+    elif resp.type == "resume":
+        if resp.waypoint >= 0:
+            logic.set_item(resp.waypoint + fam.mission_offset)
+        logic.set_mode(fam.mission_mode)
+    elif resp.type == "hold":
+        logic.set_mode(fam.hold_mode)
+    elif resp.type == "rtl":
+        logic.set_mode(fam.rtl_mode)
+
+
+def _enu(latlonalt: np.ndarray, origin: tuple[float, float, float]) -> np.ndarray:
+    return to_enu(latlonalt[:, 0], latlonalt[:, 1], latlonalt[:, 2], *origin)
+
+
+def _wgs(pos: np.ndarray, origin: np.ndarray) -> tuple[float, float, float]:
+    lat, lon, alt = from_enu(pos, origin[0], origin[1], origin[2])
+    return float(lat), float(lon), float(alt)
+
+
+def _jitter(lat: float, lon: float, d_en) -> tuple[float, float]:
+    la, lo, _ = from_enu([float(d_en[0]), float(d_en[1]), 0.0], lat, lon, 0.0)
+    return float(la), float(lo)
