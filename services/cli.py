@@ -81,6 +81,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds after start during which arming is refused")
     v.add_argument("--signing-key", help="MAVLink 2 signing key (64 hex digits)")
 
+    sr = sim.add_parser("run", parents=[common], help="a scenario with and without resolution")
+    sr.add_argument("scenario", help="scenario file (TOML), e.g. scenarios/head-on.toml")
+    sr.add_argument("--live", action="store_true", help="through the whole distributed stack, in real time")
+    sr.add_argument("--out", help="folder for the JSON report and plots")
+    sr.add_argument("--daa", action="store_true", help="also export the closest encounter as DAIDALUS .daa")
+    sr.add_argument("--seed", type=int, help="override the scenario's seed")
+    mc = sim.add_parser("montecarlo", parents=[common], help="a scenario over many seeds, aggregated")
+    mc.add_argument("scenario")
+    mc.add_argument("--runs", type=int, default=20)
+    mc.add_argument("--out", help="JSON file for the aggregate")
+    lb = sim.add_parser("library", parents=[common], help="every scenario of a folder, in fast time")
+    lb.add_argument("folder", nargs="?", help="default: the repository's scenarios/")
+    lb.add_argument("--out", default="docs/simulation", help="table, JSON and plots go here")
+    lb.add_argument("--only", action="append", help="scenario names to run (repeatable)")
     f = sim.add_parser("feed", parents=[common], help="station records: intruders, replays")
     f.add_argument("--ingest", default="127.0.0.1:30010", help="HOST:PORT of the ingest UDP port")
     f.add_argument("--intruder", action="append", default=[],
@@ -182,6 +196,8 @@ def main(argv: list[str] | None = None) -> int:
         else:
             print(json.dumps([vars(op) for op in store.list_operators()]))
         return 0
+    if cmd == "sim" and args.sim_command in ("run", "montecarlo", "library"):
+        return _simulate(args, settings)
     if cmd == "api":
         from services.common.runtime import start_service
 
@@ -228,6 +244,33 @@ def main(argv: list[str] | None = None) -> int:
     elif cmd == "sim" and args.sim_command == "feed":
         return _feed(args, stop)
     return 0
+
+
+def _simulate(args: argparse.Namespace, settings) -> int:
+    from pathlib import Path
+
+    from services.sim import evaluate
+    from services.sim.scenarios import ScenarioError
+
+    try:
+        if args.sim_command == "run" and args.live:
+            from services.sim.live import main_live
+
+            return main_live(args.scenario, args.out, args.seed)
+        if args.sim_command == "run":
+            return evaluate.main_run(args.scenario, args.out, args.daa, args.seed)
+        if args.sim_command == "montecarlo":
+            return evaluate.main_montecarlo(args.scenario, args.runs, args.out)
+        folder = Path(args.folder) if args.folder else evaluate.LIBRARY
+        evs = evaluate.library(folder, Path(args.out), args.only)
+        from services.sim import report
+
+        print(report.table([e.comparison for e in evs]))
+        print(f"wrote {args.out}/library.md, library.json and runs/")
+        return 0
+    except ScenarioError as exc:
+        print(f"dacm sim: {exc}", file=sys.stderr)
+        return 2
 
 
 def _vehicle(args: argparse.Namespace, stop: threading.Event) -> int:

@@ -1,0 +1,126 @@
+"""The evaluation's metrics on hand-computed encounters, scenario validation,
+determinism of fast time, and the DAIDALUS export."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from services.sim.fasttime import Run, run
+from services.sim.metrics import compare, episodes, extra_path, pair_result, progress_along
+from services.sim.report import to_daa
+from services.sim.scenarios import MetricsSpec, ScenarioError, load
+
+M = MetricsSpec()
+T = np.round(np.arange(0, 100.0001, 0.1), 6)
+
+
+def straight(x0: float, y0: float, vx: float, vy: float, z: float = 100.0) -> np.ndarray:
+    return np.stack([x0 + vx * T, y0 + vy * T, np.full_like(T, z)], axis=1)
+
+
+def test_episodes() -> None:
+    assert episodes(np.array([0, 1, 1, 0, 1, 0, 0, 1], bool)) == [(1, 2), (4, 4), (7, 7)]
+    assert episodes(np.zeros(5, bool)) == []
+    assert episodes(np.ones(3, bool)) == [(0, 2)]
+
+
+def test_crossing_pair_by_hand() -> None:
+    # A east at 10 m/s from x = -500; B north at 6 m/s along x = 30 from y = -300.
+    # A - B: r0 = (-530, 300), v = (10, -6): closest at t* = 7100/136 s, d = |r0 x v|/|v| = 180/sqrt(136).
+    a, b = straight(-500, 0, 10, 0), straight(30, -300, 0, 6)
+    p = pair_result(T, a, b, ("A", "B"), "drone-drone", M)
+    t_star, d_min = 7100 / 136, 180 / math.sqrt(136)
+    assert p.min_distance_m == pytest.approx(d_min, abs=0.05)
+    assert p.t_cpa == pytest.approx(t_star, abs=0.06)
+    # Inside 50 m while 136 (t - t*)^2 + d^2 < 2500: one episode starting at t* - 4.078 s.
+    assert p.los_events == 1 and p.first_los_t == pytest.approx(t_star - math.sqrt((2500 - d_min**2) / 136), abs=0.1)
+    assert p.nmac_events == 0  # 15.4 m > the 15 m drone NMAC
+    # 20 m apart vertically: no loss of separation (15 m minimum), the same plan view.
+    p = pair_result(T, a, straight(30, -300, 0, 6, z=120.0), ("A", "B"), "drone-drone", M)
+    assert p.los_events == 0 and p.min_horizontal_m == pytest.approx(d_min, abs=0.05)
+    # With a manned aircraft the NMAC is 500 ft x 100 ft: this pass is one.
+    p = pair_result(T, a, b, ("A", "B"), "drone-manned", M)
+    assert p.nmac_events == 1
+
+
+def test_two_separate_losses_count_twice() -> None:
+    # B oscillates across A's path: in LoS twice.
+    a = np.stack([np.zeros_like(T), np.zeros_like(T), np.full_like(T, 100.0)], axis=1)
+    x = 200 * np.cos(2 * np.pi * T / 60)  # passes x = 0 at t = 15, 45, 75
+    b = np.stack([x, np.zeros_like(T), np.full_like(T, 100.0)], axis=1)
+    assert pair_result(T, a, b, ("A", "B"), "drone-drone", M).los_events == 3
+
+
+def test_extra_path_and_progress() -> None:
+    route = np.array([[0.0, 0, 0], [1000.0, 0, 0]])
+    detour = np.array([[0.0, 0, 0], [250, 50, 0], [500, 100, 0], [750, 50, 0], [1000, 0, 0]])
+    flown, progress = extra_path(detour, route)
+    assert progress == pytest.approx(1000.0)
+    assert flown - progress == pytest.approx(4 * math.hypot(250, 50) - 1000, abs=1e-6)
+    # Stopped half-way: the progress is half the route, whatever was flown.
+    assert progress_along(route, np.array([500.0, 30.0, 0.0])) == pytest.approx(500.0)
+
+
+def _run(enu: np.ndarray, resolution: bool, alerts=(), commands=()) -> Run:
+    return Run("hand", resolution, 1, (47.0, 8.0, 0.0), T, ["A", "B"], ["drone", "drone"], enu,
+               {"A": np.array([[-500.0, 0, 100], [500, 0, 100]]), "B": np.array([[30.0, -300, 100], [30, 300, 100]])},
+               list(alerts), list(commands), twin_ids={"EC-A": "A", "EC-B": "B"})
+
+
+def test_compare_lead_time_reduction_and_induced_conflicts() -> None:
+    a, b = straight(-500, 0, 10, 0), straight(30, -300, 0, 6)
+    unresolved = _run(np.stack([a, b]), False)
+    b_up = straight(30, -300, 0, 6, z=140.0)
+    alert = {"t": 20.0, "drone": "A", "level": "probable", "other": "EC-B", "p_c": 0.3, "reason": "x"}
+    cmd = {"t": 21.0, "drone": "A", "type": "reposition", "reason": "IcRz with EC-B"}
+    resolved = _run(np.stack([a, b_up]), True, [alert], [cmd])
+    c = compare(resolved, unresolved, M, resolved.twin_ids)
+    assert (c.los, c.los_unresolved, c.los_reduction) == (0, 1, 1.0)
+    assert c.lead_times_s == [pytest.approx(7100 / 136 - 20.0, abs=0.06)]
+    assert c.manoeuvres == 1 and c.induced_conflicts == []
+    # A "resolution" that makes a conflict out of a safe pass is counted as induced.
+    safe = _run(np.stack([a, b_up]), False)
+    worse = compare(_run(np.stack([a, b]), True), safe, M, {})
+    assert worse.induced_conflicts == [("A", "B")] and worse.los_reduction is None
+
+
+def test_fast_time_is_deterministic_to_the_metre() -> None:
+    sc = load("scenarios/crossing-90.toml")
+    first, again = run(sc), run(sc)
+    assert np.array_equal(first.enu, again.enu, equal_nan=True)
+    assert first.commands == again.commands
+    other = run(sc, seed=sc.seed + 1)
+    assert not np.array_equal(first.enu, other.enu, equal_nan=True)
+
+
+def test_scenario_errors_name_the_field(tmp_path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "x"\nduration_s = 10\n[[drones]]\nid = "a"\nroute = [[0, 0, 0]]\ncruise_ms = -1\n')
+    with pytest.raises(ScenarioError, match=r"bad.toml: drones.0.cruise_ms"):
+        load(bad)
+    bad.write_text('name = "x"\nduration_s = 10\n[deconflict]\nt_imminent_s = 2\ncolour = 1\n'
+                   '[[drones]]\nid = "a"\nroute = [[0, 0, 0]]\n')
+    with pytest.raises(ScenarioError, match="colour"):
+        load(bad)
+    bad.write_text('name = "x"\nduration_s = 10\n[[drones]]\nid = "a"\nroute = [[0, 0, 0]]\n'
+                   '[[intruders]]\nid = "a"\nroute = [[0, 0, 0]]\n')
+    with pytest.raises(ScenarioError, match="unique"):
+        load(bad)
+    bad.write_text("name = [")
+    with pytest.raises(ScenarioError, match="bad.toml"):
+        load(bad)
+
+
+def test_daa_export() -> None:
+    r = _run(np.stack([straight(-500, 0, 10, 0), straight(30, -300, 0, 6)]), False)
+    lines = to_daa(r, "A", ["B"], step_s=1.0).splitlines()
+    assert lines[0].split(", ") == ["NAME", "lat", "lon", "alt", "vx", "vy", "vz", "time"]
+    assert lines[1].split(", ")[3:] == ["[ft]", "[knot]", "[knot]", "[fpm]", "[s]"]
+    assert [ln.split(",")[0] for ln in lines[2:6]] == ["A", "B", "A", "B"]
+    a0 = [float(v) for v in lines[2].split(",")[1:]]
+    assert a0[3] == pytest.approx(10 / 0.514444, rel=1e-3) and a0[4] == pytest.approx(0, abs=1e-6)
+    assert a0[2] == pytest.approx(100 / 0.3048, rel=1e-6) and a0[6] == 0.0
+    assert float(lines[4].split(",")[-1]) == pytest.approx(1.0)
