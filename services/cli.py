@@ -80,6 +80,10 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--prearm", type=float, default=0.0,
                    help="seconds after start during which arming is refused")
     v.add_argument("--signing-key", help="MAVLink 2 signing key (64 hex digits)")
+    v.add_argument("--feed-latency", type=float, default=0.0, help="station latency of the grid reports, s")
+    v.add_argument("--feed-noise", type=float, default=0.0, help="station position noise (sigma), m")
+    v.add_argument("--airborne", action="store_true", help="take off at cruise speed along the first leg")
+    v.add_argument("--truth-log", help="append the true position (epoch,lat,lon,alt) at 10 Hz to this file")
 
     sr = sim.add_parser("run", parents=[common], help="a scenario with and without resolution")
     sr.add_argument("scenario", help="scenario file (TOML), e.g. scenarios/head-on.toml")
@@ -103,6 +107,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="recorded trajectory file (CSV or CSV.gz); no value: the bundled extract")
     f.add_argument("--speedup", type=float, default=1.0)
     f.add_argument("--rate", type=float, default=2.0, help="intruder report rate, Hz")
+    f.add_argument("--latency", type=float, default=0.0, help="station latency of intruder records, s")
+    f.add_argument("--noise", type=float, default=0.0, help="station position noise (sigma), m")
     f.add_argument("--duration", type=float, help="stop after this many seconds")
     f.add_argument("--window", help="START,END epoch when intruders report")
 
@@ -290,7 +296,8 @@ def _vehicle(args: argparse.Namespace, stop: threading.Event) -> int:
     feed = _hostport(args.feed) if args.feed else None
     key = bytes.fromhex(args.signing_key) if args.signing_key else None
     VehicleSim(args.mavlink, logic, args.system_id, feed, args.transponder, start_at,
-               signing_key=key).run(stop)
+               signing_key=key, feed_latency_s=args.feed_latency, feed_noise_m=args.feed_noise,
+               truth_log=args.truth_log, airborne=args.airborne).run(stop)
     return 0
 
 
@@ -302,7 +309,7 @@ def _feed(args: argparse.Namespace, stop: threading.Event) -> int:
     recording = read_recording(None if args.replay == "bundled" else args.replay) if args.replay else []
     window = tuple(float(x) for x in args.window.split(",")) if args.window else None
     run_feed(_hostport(args.ingest), intruders, recording, stop, args.rate, args.duration,
-             args.speedup, window)
+             args.speedup, window, args.latency, args.noise)
     return 0
 
 

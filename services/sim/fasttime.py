@@ -23,7 +23,6 @@ from services.common.geodesy import (
     KT,
     from_enu,
     haversine_m,
-    initial_bearing_deg,
     speed_track,
     to_enu,
 )
@@ -75,16 +74,13 @@ def vehicle_model(d: Drone) -> tuple[VehicleModel, object]:
 
 
 def _logic(d: Drone) -> FlightLogic:
+    """The drone at its first route point, armed; it takes off at cruise at ``start_s``
+    (as ``dacm sim vehicle --airborne`` does in live mode)."""
     model, family = vehicle_model(d)
     lat, lon, alt = d.route[0]
-    ve = vn = 0.0
-    if len(d.route) > 1 and d.start_s <= 0:
-        track = float(initial_bearing_deg(lat, lon, d.route[1][0], d.route[1][1]))
-        ve, vn = d.cruise_ms * math.sin(math.radians(track)), d.cruise_ms * math.cos(math.radians(track))
-    logic = FlightLogic(VehicleState(lat, lon, alt, ve, vn), model, list(d.route), family=family,
+    logic = FlightLogic(VehicleState(lat, lon, alt), model, list(d.route), family=family,
                         cruise_ms=d.cruise_ms, armed=True)
-    logic.current = 1 if len(d.route) > 1 else 0
-    logic.set_mode(family.mission_mode if d.start_s <= 0 else family.hold_mode)
+    logic.set_mode(family.hold_mode)
     return logic
 
 
@@ -199,8 +195,9 @@ def run(sc: Resolved, resolution: bool = True, seed: int | None = None, record_e
         truth: list[tuple[float, float, float, float, float, float] | None] = []
         for d in sc.drones:
             lg = logics[d.id]
-            if d.start_s > 0 and abs(t - d.start_s) < dt / 2:
+            if abs(t - d.start_s) < dt / 2:
                 lg.set_mode(lg.family.mission_mode)
+                lg.take_off_at_cruise()
             s = lg.state
             truth.append((s.lat, s.lon, s.alt_m, s.ve, s.vn, s.vu))
         for i in sc.intruders:

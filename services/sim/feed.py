@@ -12,7 +12,6 @@ import csv
 import gzip
 import io
 import logging
-import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -24,6 +23,7 @@ from services.common.geodesy import FT, KT
 from services.common.logs import log
 from services.ingest.parse import format_record
 from services.sim.intruders import Intruder
+from services.sim.station import Station
 
 logger = logging.getLogger("dacm.sim.feed")
 
@@ -81,8 +81,10 @@ def replay_lines(points: list[RecordedPoint], t_start: float, speedup: float = 1
                                p.gs_kt, p.callsign, p.vrate_fpm)
 
 
-def intruder_line(intruder: Intruder, t: float) -> str:
+def intruder_line(intruder: Intruder, t: float, station: Station | None = None) -> str:
     lat, lon, alt = intruder.position(t)
+    if station is not None:
+        lat, lon = station.position(lat, lon)
     return format_record(t, intruder.id, intruder.receiver, lat, lon, alt / FT, intruder.track_deg,
                          intruder.speed_ms / KT, intruder.callsign, intruder.vs_ms / FT * 60.0)
 
@@ -103,12 +105,14 @@ def pack(lines: list[str]) -> Iterator[bytes]:
 
 def run_feed(target: tuple[str, int], intruders: list[Intruder], recording: list[RecordedPoint],
              stop: threading.Event, rate_hz: float = 2.0, duration_s: float | None = None,
-             speedup: float = 1.0, t_window: tuple[float, float] | None = None) -> int:
+             speedup: float = 1.0, t_window: tuple[float, float] | None = None,
+             latency_s: float = 0.0, noise_m: float = 0.0) -> int:
     """Send until stopped (or ``duration_s``); returns the number of records sent.
 
-    Intruders report only inside ``t_window`` (epoch seconds) when it is given.
+    Intruders report only inside ``t_window`` (epoch seconds) when it is given,
+    through a simulated station with ``latency_s`` and ``noise_m``.
     """
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    station = Station(target, latency_s, noise_m)
     start = time.time()
     replay = replay_lines(recording, start, speedup)
     pending = next(replay, None)
@@ -125,15 +129,18 @@ def run_feed(target: tuple[str, int], intruders: list[Intruder], recording: list
             lines = []
             if now >= next_tick:
                 if t_window is None or t_window[0] <= now <= t_window[1]:
-                    lines += [intruder_line(i, now) for i in intruders]
+                    for datagram in pack([intruder_line(i, now, station) for i in intruders]):
+                        station.send(datagram, now, now)
                 next_tick += period
+            station.flush(now)
             while pending is not None and pending[0] <= now:
                 lines.append(pending[1])
                 pending = next(replay, None)
             for datagram in pack(lines):
-                sock.sendto(datagram, target)
+                station.sock.sendto(datagram, target)
             sent += len(lines)
-            stop.wait(max(0.0, min(next_tick, pending[0] if pending else next_tick) - time.time()))
+            due = [next_tick] + ([pending[0]] if pending else []) + ([station.queue[0][0]] if station.queue else [])
+            stop.wait(max(0.0, min(due) - time.time()))
     finally:
-        sock.close()
+        station.close()
     return sent

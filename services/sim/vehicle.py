@@ -19,17 +19,17 @@ import contextlib
 import logging
 import math
 import select
-import socket
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from services.common.autopilots import ARDUCOPTER, Autopilot
-from services.common.geodesy import FT, KT
+from services.common.geodesy import FT, KT, initial_bearing_deg
 from services.common.logs import log
 from services.common.mavlink import close_quietly, connect, mavlink
 from services.ingest.parse import format_record
 from services.sim.kinematics import VehicleModel, VehicleState, step_towards
+from services.sim.station import Station
 
 logger = logging.getLogger("dacm.sim.vehicle")
 
@@ -142,6 +142,15 @@ class FlightLogic:
             self.state = step_towards(self.state, target, speed, self.model, dt)
             self.battery_v = max(BATTERY_EMPTY_V, self.battery_v - 0.0005 * dt)
 
+    def take_off_at_cruise(self) -> None:
+        """Be in the air at cruise speed towards the next route point (no acceleration run)."""
+        ahead = self.mission[min(1, len(self.mission) - 1)] if self.mission else None
+        if ahead is None or self.state.distance_to(*ahead) < 1.0:
+            return
+        track = math.radians(float(initial_bearing_deg(self.state.lat, self.state.lon, ahead[0], ahead[1])))
+        self.state = replace(self.state, ve=self.cruise_ms * math.sin(track), vn=self.cruise_ms * math.cos(track))
+        self.current = min(1, len(self.mission) - 1)
+
     @property
     def battery_pct(self) -> int:
         return int(round(100 * (self.battery_v - BATTERY_EMPTY_V) / (BATTERY_FULL_V - BATTERY_EMPTY_V)))
@@ -166,7 +175,8 @@ class VehicleSim:
     def __init__(self, uri: str, logic: FlightLogic, system_id: int = 1,
                  feed: tuple[str, int] | None = None, transponder: str = "",
                  start_at: float | None = None, rate_hz: float = 20.0,
-                 signing_key: bytes | None = None) -> None:
+                 signing_key: bytes | None = None, feed_latency_s: float = 0.0, feed_noise_m: float = 0.0,
+                 truth_log: str | None = None, airborne: bool = False) -> None:
         self.uri = uri
         self.ap = logic
         self.system_id = system_id
@@ -180,6 +190,11 @@ class VehicleSim:
         self.intervals: dict[int, float] = {}
         self.upload = MissionUpload()
         self.unsigned_rejected = 0
+        self.feed_latency_s = feed_latency_s
+        self.feed_noise_m = feed_noise_m
+        self.truth_log = truth_log
+        self.airborne = airborne
+        """Take off already at cruise along the first leg (as fast-time scenarios start)."""
 
     # -- commands ------------------------------------------------------------------------
     def handle(self, conn, msg, now: float) -> None:
@@ -301,12 +316,13 @@ class VehicleSim:
             conn.mav.sys_status_send(0, 0, 0, 500, int(self.ap.battery_v * 1000), -1,
                                      self.ap.battery_pct, 0, 0, 0, 0, 0, 0)
 
-    def report_to_grid(self, sock: socket.socket, now: float) -> None:
+    def report_to_grid(self, station: Station, now: float) -> None:
         s = self.ap.state
-        line = format_record(now, self.transponder, "PAW", s.lat, s.lon, s.alt_m / FT,
+        lat, lon = station.position(s.lat, s.lon)
+        line = format_record(now, self.transponder, "PAW", lat, lon, s.alt_m / FT,
                              s.heading_deg, math.hypot(s.ve, s.vn) / KT, self.transponder[:8],
                              s.vu / FT * 60.0)
-        sock.sendto(line.encode(), self.feed)
+        station.send(line.encode(), now, now)
 
     def run(self, stop: threading.Event) -> None:
         conn = connect(self.uri, self.system_id, 1)
@@ -319,7 +335,9 @@ class VehicleSim:
                 return True
 
             conn.setup_signing(self.signing_key, sign_outgoing=True, allow_unsigned_callback=unsigned)
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM) if self.feed else None
+        station = Station(self.feed, self.feed_latency_s, self.feed_noise_m) if self.feed else None
+        truth = open(self.truth_log, "a", buffering=1) if self.truth_log else None  # noqa: SIM115
+        next_truth = 0.0
         log(logger, logging.INFO, "vehicle running", mavlink=self.uri, system_id=self.system_id,
             family=self.ap.family.name, fixed_wing=self.ap.model.min_speed_ms > 0,
             transponder=self.transponder, signing=bool(self.signing_key))
@@ -345,6 +363,8 @@ class VehicleSim:
                     self.ap.armed = True
                     self.ap.set_mode(self.ap.family.mission_mode)
                     self.start_at = None
+                    if self.airborne:
+                        self.ap.take_off_at_cruise()
                 self.ap.tick(now - last)
                 last = now
                 if now >= next_hb:
@@ -354,9 +374,15 @@ class VehicleSim:
                     if now - self.last_sent.get(msg_id, 0.0) >= interval:
                         self.last_sent[msg_id] = now
                         self.stream(conn, msg_id)
-                if sock is not None and now >= next_feed:
-                    self.report_to_grid(sock, now)
-                    next_feed = now + 1.0
+                if station is not None:
+                    if now >= next_feed:
+                        self.report_to_grid(station, now)
+                        next_feed = now + 1.0
+                    station.flush(now)
+                if truth is not None and now >= next_truth:
+                    st = self.ap.state
+                    truth.write(f"{now:.3f},{st.lat:.8f},{st.lon:.8f},{st.alt_m:.3f}\n")
+                    next_truth = now + 0.1
                 # Sleep until the next step, or until a message arrives (answer at once).
                 remaining = max(0.0, period - (time.time() - now))
                 fd = getattr(conn, "fd", None)
@@ -367,5 +393,7 @@ class VehicleSim:
                     stop.wait(remaining)
         finally:
             close_quietly(conn)
-            if sock:
-                sock.close()
+            if station:
+                station.close()
+            if truth:
+                truth.close()
