@@ -238,9 +238,10 @@ def step(state: DroneState, me: Twin, others: list[Twin], drone: DroneInfo,
                 go("clear", "PcRz over")
     elif state.level == "returning":
         tgt = state.return_target
+        reach = arrive_radius(drone, me_kin.speed_ms, cfg)
         if tgt is None or (
-            haversine_m(me_kin.lat, me_kin.lon, tgt.lat, tgt.lon) <= cfg.arrive_tolerance_m
-            and abs(me_kin.alt_m - tgt.alt_m) <= cfg.arrive_tolerance_m
+            haversine_m(me_kin.lat, me_kin.lon, tgt.lat, tgt.lon) <= reach
+            and abs(me_kin.alt_m - tgt.alt_m) <= max(cfg.arrive_tolerance_m, reach / 4)
         ):
             responses.append(Response("resume", waypoint=state.resume_waypoint,
                                       reason="back on the route: mission resumed"))
@@ -249,6 +250,15 @@ def step(state: DroneState, me: Twin, others: list[Twin], drone: DroneInfo,
     elif probable and state.level == "clear":
         go("probable", f"PcRz with {worst.other}" if worst else "PcRz")
     return state, transitions, responses
+
+
+def arrive_radius(drone: DroneInfo, speed_ms: float, cfg: DeconflictConfig) -> float:
+    """How near the return target counts as there: a fixed wing circles a point at
+    its turn radius (speed / turn rate) and would otherwise never arrive."""
+    if drone.model != "fixed_wing":
+        return cfg.arrive_tolerance_m
+    radius = speed_ms / max(math.radians(drone.turn_rate_dps), 1e-3)
+    return max(cfg.arrive_tolerance_m, 1.2 * radius)
 
 
 def _end_manoeuvre(state: DroneState) -> None:

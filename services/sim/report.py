@@ -94,7 +94,7 @@ def plot(resolved: Run, unresolved: Run, c: Comparison, out_dir: Path, los_h_m: 
                 p = resolved.enu[resolved.ids.index(ident), k]
                 if not np.isnan(p).any():
                     ax.add_patch(Circle((p[0], p[1]), radius, fill=False, color="red", lw=0.8, alpha=0.7))
-    ax.set_aspect("equal")
+    ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("east of origin (m)")
     ax.set_ylabel("north of origin (m)")
     ax.set_title(f"{resolved.scenario}: with resolution (solid), without (dotted); red: ICTZones at IcRz")
@@ -102,7 +102,7 @@ def plot(resolved: Run, unresolved: Run, c: Comparison, out_dir: Path, los_h_m: 
         ax.legend(fontsize=7, loc="best")
     ax.grid(alpha=0.3)
     p = out_dir / f"{resolved.scenario}-map.png"
-    fig.savefig(p, dpi=110, bbox_inches="tight")
+    fig.savefig(p, dpi=80, bbox_inches="tight")
     plt.close(fig)
     paths.append(p)
     pairs = [q for q in c.pairs_unresolved if q["los_events"] or q["min_distance_m"] < 200][:8]
@@ -121,7 +121,7 @@ def plot(resolved: Run, unresolved: Run, c: Comparison, out_dir: Path, los_h_m: 
         ax.legend(fontsize=7, ncol=2)
         ax.grid(alpha=0.3)
         p = out_dir / f"{resolved.scenario}-separation.png"
-        fig.savefig(p, dpi=110, bbox_inches="tight")
+        fig.savefig(p, dpi=80, bbox_inches="tight")
         plt.close(fig)
         paths.append(p)
     return paths
