@@ -54,7 +54,7 @@ from api.models import (
 from api.store import Conflict, NotFound, Operator, Plan, Store, StrategicConflict
 from services.common.auth import drone_key
 from services.common.config import Settings
-from services.common.geodesy import regions_in_bbox
+from services.common.geodesy import region_of, regions_in_bbox
 
 REQUESTS = Counter("dacm_api_requests_total", "REST requests", ["method", "route", "status"])
 LATENCY = Histogram("dacm_api_request_seconds", "REST request latency", ["method", "route"],
@@ -69,7 +69,7 @@ EVENT_KINDS = ("alert", "cmd", "cmd_ack", "drone", "flight", "geofence")
 
 
 def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
-    store = Store(settings.api.database())
+    store = Store(settings.api.database(), settings.grid.tile_deg)
     broadcaster = Broadcaster(settings.api.stream_buffer)
     bridge = Bridge(settings, store, broadcaster)
 
@@ -115,7 +115,7 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
               tags=["operators"])
     def create_operator(body: OperatorIn, _caller: AdminOnly) -> dict:
         """A new operator and its API key (shown once)."""
-        op, key = store.create_operator(body.name, body.role)
+        op, key = store.create_operator(body.name, body.role, body.regions)
         return {**vars(op), "api_key": key}
 
     @app.get("/v1/operators", response_model=list[OperatorOut], responses=AUTH, tags=["operators"])
@@ -247,6 +247,9 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
     def create_geofence(body: GeofenceIn, caller: TrafficOrAdmin) -> dict:
         """A no-fly volume. Live flights it overlaps are listed and their operators notified."""
         extents = _extents(body.volumes, "volumes")
+        outside = store.regions_of(extents) - set(caller.regions) if caller.role == "traffic" and caller.regions else set()
+        if outside:
+            raise HTTPException(403, f"the geofence reaches regions {sorted(outside)} outside the caller's")
         row, affected = store.create_geofence(caller, body.name, body.reason, extents,
                                               [v.model_dump(mode="json", exclude_none=True)
                                                for v in body.volumes])
@@ -267,13 +270,16 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
                     limit: Annotated[int, Query(ge=1, le=1000)] = 100) -> list[dict]:
         """Alerts of the caller's drones (all drones for traffic operators and admins), newest first,
         each with its acknowledgement if any."""
-        rows = store.audit(["alert"], _scope(store, caller), limit if not (level or unacknowledged) else 10_000,
-                           since, until, drone)
+        regional = caller.role == "traffic" and caller.regions
+        rows = store.audit(["alert"], None if regional else _scope(store, caller),
+                           limit if not (level or unacknowledged or regional) else 10_000, since, until, drone)
         acks = store.alert_acks([str(r["body"].get("id", "")) for r in rows])
         out = []
         for r in rows:
             body = r["body"]
             if level and body.get("level") != level:
+                continue
+            if regional and not caller.oversees([body.get("region", "")]):
                 continue
             ack = acks.get(str(body.get("id", "")))
             if unacknowledged and ack:
@@ -285,7 +291,10 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
 
     @app.post("/v1/alerts/{alert_id}/ack", responses={**AUTH, **MISSING}, tags=["events"])
     def ack_alert(alert_id: str, body: AlertAckIn, caller: TrafficOrAdmin) -> dict:
-        """The traffic operator acknowledges an alert (the first acknowledgement stands)."""
+        """The traffic operator acknowledges an alert of its regions (the first acknowledgement stands)."""
+        alert = store.alert(alert_id)
+        if alert is None or not caller.oversees([alert["body"].get("region", "")]):
+            raise HTTPException(404, f"no alert {alert_id}")
         return _found(lambda: store.ack_alert(alert_id, caller, body.note), "alert", alert_id)
 
     @app.get("/v1/commands", responses=AUTH, tags=["events"])
@@ -323,20 +332,34 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
         unknown = kinds - set(EVENT_KINDS)
         if unknown:
             raise invalid(["query", "kind"], f"unknown {sorted(unknown)}; known: {list(EVENT_KINDS)}")
-        everything = caller.role in ("traffic", "admin")
+        everything = caller.role == "admin" or (caller.role == "traffic" and not caller.regions)
+        regional = caller.role == "traffic" and bool(caller.regions)
+        drones = set(_scope(store, caller) or [])
 
         def wants(event: Event) -> bool:
-            return event.kind in kinds and (everything or event.operator in ("", caller.id))
+            if event.kind not in kinds:
+                return False
+            if everything:
+                return True
+            if regional:
+                if event.kind == "alert":
+                    return caller.oversees([event.body.get("region", "")])
+                if event.kind == "flight":
+                    route = event.body.get("route") or []
+                    return caller.oversees({region_of(w["lat"], w["lon"], settings.grid.tile_deg) for w in route})
+                return event.kind in ("drone", "geofence") or event.drone in drones
+            return event.operator in ("", caller.id)
 
         return StreamingResponse(broadcaster.stream(wants), media_type="text/event-stream",
                                  headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
 
     @app.get("/v1/traffic", responses=AUTH, tags=["traffic"])
-    def traffic(_caller: Anyone,
+    def traffic(caller: Anyone,
                 lat_lo: Annotated[float, Query(ge=-90, le=90)], lon_lo: Annotated[float, Query(ge=-180, le=180)],
                 lat_hi: Annotated[float, Query(ge=-90, le=90)], lon_hi: Annotated[float, Query(ge=-180, le=180)]
                 ) -> dict:
-        """The tracker's twins inside a bounding box, from its snapshot queryables."""
+        """The tracker's twins inside a bounding box, from its snapshot queryables (a traffic
+        operator limited to regions gets those regions only)."""
         if lat_lo >= lat_hi or lon_lo >= lon_hi:
             raise invalid(["query", "lat_hi" if lat_lo >= lat_hi else "lon_hi"],
                           "must be above lat_lo / lon_lo")
@@ -344,7 +367,8 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
         if lat_hi - lat_lo > side or lon_hi - lon_lo > side:
             raise invalid(["query", "lat_hi" if lat_hi - lat_lo > side else "lon_hi"],
                           f"the box may span at most {side} degrees a side")
-        regions = regions_in_bbox(lat_lo, lon_lo, lat_hi, lon_hi, settings.grid.tile_deg)
+        regions = [r for r in regions_in_bbox(lat_lo, lon_lo, lat_hi, lon_hi, settings.grid.tile_deg)
+                   if caller.role != "traffic" or caller.oversees([r])]
         tracks = [t for t in bridge.traffic(regions)
                   if lat_lo <= t["lat"] <= lat_hi and lon_lo <= t["lon"] <= lon_hi]
         return {"t": time.time(), "regions": regions, "tracks": tracks}
@@ -393,8 +417,13 @@ def _found(fn, what: str, ident: str) -> Any:
 
 
 def _scope(store: Store, caller: Operator) -> list[str] | None:
-    """The drones whose events the caller may see; None: all."""
-    return None if caller.role in ("traffic", "admin") else [d["id"] for d in store.list_drones(caller)]
+    """The drones whose events the caller may see; None: all. A traffic operator limited to
+    regions sees the drones with flights there."""
+    if caller.role == "admin" or (caller.role == "traffic" and not caller.regions):
+        return None
+    if caller.role == "traffic":
+        return sorted({f["drone_id"] for f in store.list_flights(caller, limit=100_000) if f["state"] != "Ended"})
+    return [d["id"] for d in store.list_drones(caller)]
 
 
 def _secrets(settings: Settings, row: dict) -> dict:

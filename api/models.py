@@ -7,7 +7,7 @@ the ``/v1`` routes and the InterUSS ``flight_planning`` interface.
 from __future__ import annotations
 
 from datetime import UTC, datetime
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -238,6 +238,7 @@ class FlightOut(BaseModel):
     time_end: float
     created: float
     updated: float
+    regions: list[str] = Field([], description="region tiles the flight's volumes touch")
     overlaps: list[str] = Field([], description="lower-priority flights this one overlaps (they were told)")
 
 
@@ -259,15 +260,21 @@ class GeofenceOut(BaseModel):
 
 
 # -- operators, alerts ---------------------------------------------------------------
+REGION = r"^[ns][0-9]{2}(p[0-9]+)?[ew][0-9]{3}(p[0-9]+)?$"
+
+
 class OperatorIn(Body):
     name: str = Field(min_length=1, max_length=200)
     role: Literal["operator", "traffic", "admin"] = "operator"
+    regions: list[Annotated[str, Field(pattern=REGION)]] = Field(
+        [], max_length=1000, description="traffic operators: the region tiles they oversee (none: all)")
 
 
 class OperatorOut(BaseModel):
     id: str
     name: str
     role: str
+    regions: list[str] = []
 
 
 class OperatorCreated(OperatorOut):

@@ -21,6 +21,7 @@ from typing import Any
 
 from api.backends import Backend, open_backend
 from api.extents import Extent, overlaps_4d
+from services.common.geodesy import regions_in_bbox
 from services.common.schemas import decode, encode
 
 KEY_PREFIX = "dacm_"
@@ -61,6 +62,25 @@ class Operator:
     id: str
     name: str
     role: str
+    regions: tuple[str, ...] = ()
+    """Traffic operators: the region tiles they oversee (empty: every region)."""
+
+    def oversees(self, regions) -> bool:
+        """Whether a thing touching these regions is in this operator's view."""
+        return self.role == "admin" or not self.regions or bool(set(self.regions) & set(regions))
+
+
+def _operator(row: dict) -> Operator:
+    return Operator(row["id"], row["name"], row["role"], _split(row.get("regions", "")))
+
+
+def _split(text: str) -> tuple[str, ...]:
+    return tuple(r for r in (text or "").split(",") if r)
+
+
+def _joined(regions) -> str:
+    """Stored as ``,a,b,`` so that one region matches with LIKE '%,a,%'."""
+    return f",{','.join(sorted(set(regions)))}," if regions else ""
 
 
 @dataclass
@@ -82,8 +102,10 @@ def hash_key(key: str) -> str:
     return hashlib.sha256(key.encode()).hexdigest()
 
 
-def may_read(operator: Operator, owner: str) -> bool:
-    return operator.role in ("traffic", "admin") or operator.id == owner
+def may_read(operator: Operator, owner: str, regions=()) -> bool:
+    if operator.role == "admin" or operator.id == owner:
+        return True
+    return operator.role == "traffic" and operator.oversees(regions)
 
 
 def may_write(operator: Operator, owner: str) -> bool:
@@ -91,30 +113,32 @@ def may_write(operator: Operator, owner: str) -> bool:
 
 
 class Store:
-    def __init__(self, db: str | Backend) -> None:
+    def __init__(self, db: str | Backend, tile_deg: float = 1.0) -> None:
         self.db = db if isinstance(db, Backend) else open_backend(str(db))
+        self.tile_deg = tile_deg
         self.db.migrate()
 
     def ping(self) -> None:
         self.db.one("SELECT 1 AS ok")
 
     # -- operators -------------------------------------------------------------------
-    def create_operator(self, name: str, role: str = "operator") -> tuple[Operator, str]:
+    def create_operator(self, name: str, role: str = "operator", regions=()) -> tuple[Operator, str]:
         """A new operator and its API key (shown once, stored hashed)."""
         op_id = uuid.uuid4().hex[:12]
         key_id, key = _new_key()
         with self.db.write():
-            self.db.execute("INSERT INTO operators VALUES (?, ?, ?, ?, ?, ?)",
-                            (op_id, name, role, key_id, hash_key(key), time.time()))
-        return Operator(op_id, name, role), key
+            self.db.execute("INSERT INTO operators (id, name, role, key_id, key_hash, created, regions)"
+                            " VALUES (?, ?, ?, ?, ?, ?, ?)",
+                            (op_id, name, role, key_id, hash_key(key), time.time(), _joined(regions)))
+        return Operator(op_id, name, role, tuple(sorted(set(regions)))), key
 
     def service_operator(self, name: str, role: str = "operator") -> Operator:
         """The operator of this name, made (without a usable key) the first time."""
-        row = self.db.one("SELECT id, name, role FROM operators WHERE name = ? ORDER BY created LIMIT 1", (name,))
+        row = self.db.one("SELECT * FROM operators WHERE name = ? ORDER BY created LIMIT 1", (name,))
         if row is None:
             op, _key = self.create_operator(name, role)
             return op
-        return Operator(row["id"], row["name"], row["role"])
+        return _operator(row)
 
     def rotate_key(self, op_id: str) -> str:
         """A new API key for an operator; the old one stops working at once."""
@@ -127,8 +151,7 @@ class Store:
         return key
 
     def list_operators(self) -> list[Operator]:
-        return [Operator(r["id"], r["name"], r["role"])
-                for r in self.db.rows("SELECT id, name, role FROM operators ORDER BY created")]
+        return [_operator(r) for r in self.db.rows("SELECT * FROM operators ORDER BY created")]
 
     def authenticate(self, key: str) -> Operator | None:
         if not key.startswith(KEY_PREFIX) or key.count("_") < 2:
@@ -137,7 +160,7 @@ class Store:
         row = self.db.one("SELECT * FROM operators WHERE key_id = ?", (key_id,))
         if row is None or not hmac.compare_digest(row["key_hash"], hash_key(key)):
             return None
-        return Operator(row["id"], row["name"], row["role"])
+        return _operator(row)
 
     # -- drones ----------------------------------------------------------------------
     def create_drone(self, operator: Operator, fields: dict[str, Any]) -> dict[str, Any]:
@@ -165,7 +188,9 @@ class Store:
     def get_drone(self, drone_id: str, operator: Operator | None = None,
                   secrets_too: bool = False) -> dict[str, Any]:
         row = self.db.one("SELECT * FROM drones WHERE id = ?", (drone_id,))
-        if row is None or (operator is not None and not may_read(operator, row["operator_id"])):
+        # Drones are not regional: every traffic operator reads the registry.
+        if row is None or (operator is not None and operator.role not in ("traffic", "admin")
+                           and operator.id != row["operator_id"]):
             raise NotFound(drone_id)
         if not secrets_too:
             row.pop("signing_key", None)
@@ -246,21 +271,24 @@ class Store:
             now = time.time()
             t0 = min(e.t0 for e in plan.extents)
             t1 = max(e.t1 for e in plan.extents)
+            regions = _joined(self.regions_of(plan.extents))
             if existing is None:
                 self.db.execute(
                     "INSERT INTO flights (id, drone_id, operator_id, state, route, speed_ms, created, updated,"
-                    " priority, volumes, time_start, time_end, origin) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    " priority, volumes, time_start, time_end, origin, regions)"
+                    " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                     (flight_id, drone_id, drone["operator_id"], plan.state, json.dumps(plan.route),
-                     plan.speed_ms, now, now, plan.priority, json.dumps(plan.volumes), t0, t1, plan.origin))
+                     plan.speed_ms, now, now, plan.priority, json.dumps(plan.volumes), t0, t1, plan.origin,
+                     regions))
                 self._change(operator, "flight", flight_id, "submitted", state=plan.state)
             else:
                 if plan.state != existing["state"] and plan.state not in FLIGHT_TRANSITIONS[existing["state"]]:
                     raise Conflict(f"flight {flight_id} cannot go from {existing['state']} to {plan.state}")
                 self.db.execute(
                     "UPDATE flights SET state = ?, route = ?, speed_ms = ?, updated = ?, priority = ?,"
-                    " volumes = ?, time_start = ?, time_end = ? WHERE id = ?",
+                    " volumes = ?, time_start = ?, time_end = ?, regions = ? WHERE id = ?",
                     (plan.state, json.dumps(plan.route), plan.speed_ms, now, plan.priority,
-                     json.dumps(plan.volumes), t0, t1, flight_id))
+                     json.dumps(plan.volumes), t0, t1, regions, flight_id))
                 self._drop_volumes("flight", flight_id)
                 self._change(operator, "flight", flight_id, "replanned", state=plan.state)
             if plan.state != "Ended":
@@ -291,9 +319,18 @@ class Store:
                     lower.add(row["owner_id"])
         return sorted(blocking), sorted(fences), sorted(lower - blocking)
 
+    def regions_of(self, extents: list[Extent]) -> set[str]:
+        """The region tiles a set of extents touches."""
+        out: set[str] = set()
+        for e in extents:
+            lat_lo, lon_lo, lat_hi, lon_hi = e.bbox()
+            out.update(regions_in_bbox(lat_lo, lon_lo, lat_hi, lon_hi, self.tile_deg))
+        return out
+
     def get_flight(self, flight_id: str, operator: Operator | None = None) -> dict[str, Any]:
         row = self.db.one("SELECT * FROM flights WHERE id = ?", (flight_id,))
-        if row is None or (operator is not None and not may_read(operator, row["operator_id"])):
+        if row is None or (operator is not None
+                           and not may_read(operator, row["operator_id"], _split(row["regions"]))):
             raise NotFound(flight_id)
         return _flight(row)
 
@@ -303,6 +340,9 @@ class Store:
         if operator is not None and operator.role not in ("traffic", "admin"):
             sql += " AND operator_id = ?"
             args.append(operator.id)
+        elif operator is not None and operator.role == "traffic" and operator.regions:
+            sql += " AND (" + " OR ".join("regions LIKE ?" for _ in operator.regions) + ")"
+            args += [f"%,{r},%" for r in operator.regions]
         if state:
             sql += " AND state = ?"
             args.append(state)
@@ -498,6 +538,7 @@ def _extent(shape: str) -> Extent:
 
 def _flight(row: dict[str, Any]) -> dict[str, Any]:
     out = dict(row)
+    out["regions"] = list(_split(out.get("regions", "")))
     out["route"] = json.loads(out["route"])
     out["volumes"] = json.loads(out["volumes"])
     return out

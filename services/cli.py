@@ -125,6 +125,7 @@ def build_parser() -> argparse.ArgumentParser:
     co = ad.add_parser("create-operator", parents=[common], help="print a new operator's API key")
     co.add_argument("name")
     co.add_argument("--role", choices=["operator", "traffic", "admin"], default="operator")
+    co.add_argument("--regions", default="", help="traffic operators: comma-separated region tiles (default all)")
     co.add_argument("--db", help="sqlite file, or postgresql://... URL")
     rk = ad.add_parser("rotate-key", parents=[common], help="print a new API key; the old one stops")
     rk.add_argument("operator_id")
@@ -188,10 +189,12 @@ def main(argv: list[str] | None = None) -> int:
     if cmd == "admin":
         from api.store import NotFound, Store
 
-        store = Store(settings.api.database())
+        store = Store(settings.api.database(), settings.grid.tile_deg)
         if args.admin_command == "create-operator":
-            op, key = store.create_operator(args.name, args.role)
-            print(json.dumps({"operator_id": op.id, "name": op.name, "role": op.role, "api_key": key}))
+            regions = [r.strip() for r in args.regions.split(",") if r.strip()]
+            op, key = store.create_operator(args.name, args.role, regions)
+            print(json.dumps({"operator_id": op.id, "name": op.name, "role": op.role, "regions": list(op.regions),
+                              "api_key": key}))
         elif args.admin_command == "rotate-key":
             try:
                 key = store.rotate_key(args.operator_id)

@@ -153,3 +153,49 @@ def test_cross_tenant_lists_hold_nothing_of_the_other(api: Api) -> None:
     # An admin may register a drone for an operator.
     r = api.admin.post("/v1/drones", json={"transponder": "ZZZ3", "operator_id": api.ids["bob"]})
     assert r.status_code == 201 and r.json()["operator_id"] == api.ids["bob"]
+
+
+def test_a_traffic_operator_limited_to_regions_sees_only_those(api: Api) -> None:
+    import json
+    import time
+
+    from services.common.keys import Keys
+    from services.common.schemas import Alert, encode
+
+    made = json.loads(api.stack.run("admin", "create-operator", "tower-n47", "--role", "traffic",
+                                    "--regions", "n47e008"))
+    assert made["regions"] == ["n47e008"]
+    local = api.client(made["api_key"])
+    assert local.get("/v1/me").json()["regions"] == ["n47e008"]
+    api.alice.post("/v1/drones", json={"id": "here", "transponder": "HERE1"})
+    api.alice.post("/v1/drones", json={"id": "there", "transponder": "THERE1"})
+    here = api.alice.post("/v1/flights", json={"drone_id": "here", "route": [{"lat": 47.4, "lon": 8.5, "alt_m": 600}]})
+    there = api.alice.post("/v1/flights", json={"drone_id": "there", "route": [{"lat": 46.5, "lon": 7.5, "alt_m": 600}]})
+    assert here.json()["regions"] == ["n47e008"] and there.json()["regions"] == ["n46e007"]
+    assert [f["id"] for f in local.get("/v1/flights").json()] == [here.json()["id"]]
+    assert local.get(f"/v1/flights/{there.json()['id']}").status_code == 404
+    assert len(api.traffic.get("/v1/flights").json()) == 2  # the unlimited tower sees both
+    assert {d["id"] for d in local.get("/v1/drones").json()} >= {"here", "there"}  # the registry is not regional
+    # Alerts of other regions are neither listed nor acknowledged.
+    session = api.stack.session()
+    time.sleep(0.5)
+    now = time.time()
+    for ident, drone, region in (("a-here", "here", "n47e008"), ("a-there", "there", "n46e007")):
+        session.put(Keys().alert(region, drone), encode(Alert(t=now, id=ident, drone=drone, region=region,
+                                                              level="probable", previous="clear")))
+    deadline = time.time() + 5
+    while time.time() < deadline and len(api.traffic.get("/v1/alerts").json()) < 2:
+        time.sleep(0.1)
+    assert [a["id"] for a in local.get("/v1/alerts").json()] == ["a-here"]
+    assert local.post("/v1/alerts/a-there/ack", json={}).status_code == 404
+    assert local.post("/v1/alerts/a-here/ack", json={}).status_code == 200
+    # Geofences only inside its regions; traffic snapshots only of its regions.
+    fence = {"name": "f", "volumes": [{"volume": {"outline_circle": {
+        "center": {"lat": 46.5, "lng": 7.5}, "radius": {"value": 100, "units": "M"}}}}]}
+    assert local.post("/v1/geofences", json=fence).status_code == 403
+    fence["volumes"][0]["volume"]["outline_circle"]["center"] = {"lat": 47.5, "lng": 8.5}
+    assert local.post("/v1/geofences", json=fence).status_code == 201
+    snap = local.get("/v1/traffic", params={"lat_lo": 46.2, "lon_lo": 7.2, "lat_hi": 47.8, "lon_hi": 8.8}).json()
+    assert snap["regions"] == ["n47e008"]
+    r = api.admin.post("/v1/operators", json={"name": "x", "role": "traffic", "regions": ["not-a-tile"]})
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"][:2] == ["body", "regions"]

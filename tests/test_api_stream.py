@@ -42,8 +42,11 @@ def _listen(client, out: list, stop: threading.Event, kinds: tuple[str, ...] = (
 def test_stream_is_scoped_to_the_caller(api: Api) -> None:
     assert api.alice.post("/v1/drones", json={"id": "d-a", "transponder": "ECA"}).status_code == 201
     assert api.bob.post("/v1/drones", json={"id": "d-b", "transponder": "ECB"}).status_code == 201
-    got: dict[str, list] = {"alice": [], "bob": [], "tower": [], "alerts_only": []}
+    got: dict[str, list] = {"alice": [], "bob": [], "tower": [], "alerts_only": [], "elsewhere": []}
+    elsewhere = json.loads(api.stack.run("admin", "create-operator", "tower-s", "--role", "traffic",
+                                         "--regions", "n46e007"))["api_key"]
     stop = threading.Event()
+    _listen(api.client(elsewhere), got["elsewhere"], stop)
     _listen(api.alice, got["alice"], stop)
     _listen(api.bob, got["bob"], stop)
     _listen(api.traffic, got["tower"], stop)
@@ -73,6 +76,8 @@ def test_stream_is_scoped_to_the_caller(api: Api) -> None:
     assert summary("bob") == {("alert", "d-b")}
     assert summary("tower") == {("alert", "d-a"), ("alert", "d-b"), ("cmd", "d-a"), ("flight", "d-a")}
     assert summary("alerts_only") == {("alert", "d-a"), ("alert", "d-b")}
+    # A traffic operator of another region hears none of these (all in n47e008).
+    assert summary("elsewhere") == set()
     assert api.traffic.get("/v1/events", params={"kind": "weather"}).status_code == 422
 
 

@@ -98,7 +98,7 @@ def plot(resolved: Run, unresolved: Run, c: Comparison, out_dir: Path, los_h_m: 
     ax.set_xlabel("east of origin (m)")
     ax.set_ylabel("north of origin (m)")
     ax.set_title(f"{resolved.scenario}: with resolution (solid), without (dotted); red: ICTZones at IcRz")
-    if len(near) <= 12:
+    if 0 < len(near) <= 12:
         ax.legend(fontsize=7, loc="best")
     ax.grid(alpha=0.3)
     p = out_dir / f"{resolved.scenario}-map.png"
