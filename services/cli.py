@@ -106,6 +106,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--replay", nargs="?", const="bundled",
                    help="recorded trajectory file (CSV or CSV.gz); no value: the bundled extract")
     f.add_argument("--speedup", type=float, default=1.0)
+    f.add_argument("--replay-offset", type=float, default=0.0, help="seconds into the recording to start at")
+    f.add_argument("--replay-area", help="LAT_LO,LON_LO,LAT_HI,LON_HI: only the recording inside it")
+    f.add_argument("--replay-at", type=float, help="epoch at which the offset point of the recording plays")
     f.add_argument("--rate", type=float, default=2.0, help="intruder report rate, Hz")
     f.add_argument("--latency", type=float, default=0.0, help="station latency of intruder records, s")
     f.add_argument("--noise", type=float, default=0.0, help="station position noise (sigma), m")
@@ -310,9 +313,15 @@ def _feed(args: argparse.Namespace, stop: threading.Event) -> int:
 
     intruders = [Intruder.parse(s) for s in args.intruder]
     recording = read_recording(None if args.replay == "bundled" else args.replay) if args.replay else []
+    origin = None
+    if recording and (args.replay_offset or args.replay_area or args.replay_at):
+        from services.sim.feed import select_recording
+
+        area = tuple(float(x) for x in args.replay_area.split(",")) if args.replay_area else None
+        recording, origin = select_recording(recording, args.replay_offset, area)
     window = tuple(float(x) for x in args.window.split(",")) if args.window else None
     run_feed(_hostport(args.ingest), intruders, recording, stop, args.rate, args.duration,
-             args.speedup, window, args.latency, args.noise)
+             args.speedup, window, args.latency, args.noise, origin, args.replay_at)
     return 0
 
 

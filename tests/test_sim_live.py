@@ -46,7 +46,10 @@ def test_live_and_fast_time_agree_on_every_pair_losing_separation(tmp_path) -> N
     assert any(c["type"] == "reposition" for c in live[True].commands)
 
 
-def test_live_mode_refuses_what_it_cannot_fly() -> None:
-    sc = load(Path(__file__).parents[1] / "scenarios" / "paper-two-drones-manned.toml")
-    with pytest.raises(LiveUnsupported, match="recorded traffic"):
-        check(sc)
+def test_live_mode_refuses_what_it_cannot_fly(tmp_path) -> None:
+    f = tmp_path / "zigzag.toml"
+    f.write_text('name = "z"\nduration_s = 10\n[[drones]]\nid = "a"\nroute = [[0, 0, 100]]\n'
+                 '[[intruders]]\nid = "b"\nroute = [[0, 0, 100], [100, 0, 100], [100, 100, 100]]\n')
+    with pytest.raises(LiveUnsupported, match="waypoints"):
+        check(load(f))
+    check(load(Path(__file__).parents[1] / "scenarios" / "paper-two-drones-manned.toml"))  # replay: fine

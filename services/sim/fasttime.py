@@ -29,7 +29,7 @@ from services.common.geodesy import (
 from services.common.schemas import DroneInfo, FlightInfo, Observation, Telemetry, Waypoint
 from services.deconflict.cycle import cycle, fresh_twins
 from services.deconflict.policy import DroneState, Response
-from services.sim.feed import read_recording
+from services.sim.feed import read_recording, select_recording
 from services.sim.kinematics import VehicleModel, VehicleState
 from services.sim.scenarios import Drone, Intruder, Resolved
 from services.sim.vehicle import FlightLogic
@@ -113,24 +113,21 @@ class Recorded:
     """Recorded traffic, shifted in time and kept inside an area, interpolated per track."""
 
     def __init__(self, spec, origin: tuple[float, float, float]) -> None:
-        points = read_recording(None if spec.file == "bundled" else spec.file)
-        if spec.area:
-            lat_lo, lon_lo, lat_hi, lon_hi = spec.area
-        else:
-            lat_lo, lon_lo = math.floor(origin[0]), math.floor(origin[1])
-            lat_hi, lon_hi = lat_lo + 1, lon_lo + 1
-        t0 = min(p.t for p in points) + spec.offset_s
+        self.tracks = {}
+        area = spec.area or (math.floor(origin[0]), math.floor(origin[1]),
+                             math.floor(origin[0]) + 1, math.floor(origin[1]) + 1)
+        points, t0 = select_recording(read_recording(None if spec.file == "bundled" else spec.file),
+                                      spec.offset_s, area)
         tracks: dict[str, list] = {}
         for p in points:
-            if lat_lo <= p.lat <= lat_hi and lon_lo <= p.lon <= lon_hi and p.t >= t0 - 30:
-                tracks.setdefault(p.icao24, []).append(p)
-        self.tracks = {}
+            tracks.setdefault(p.icao24, []).append(p)
         for ident, ps in tracks.items():
             if len(ps) < 2:
                 continue
             ps.sort(key=lambda p: p.t)
             arr = np.array([[p.t - t0, p.lat, p.lon, p.alt_ft * FT, p.gs_kt * KT, p.track_deg] for p in ps])
             self.tracks[ident] = (arr, ps[0].callsign)
+        self.area, self.t0 = area, t0
 
     def state(self, ident: str, t: float) -> tuple[float, float, float, float, float] | None:
         arr, _cs = self.tracks[ident]

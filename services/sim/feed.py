@@ -69,12 +69,26 @@ def read_recording(path: str | None) -> list[RecordedPoint]:
     return out
 
 
-def replay_lines(points: list[RecordedPoint], t_start: float, speedup: float = 1.0
-                 ) -> Iterator[tuple[float, str]]:
-    """(send time, record) of each recorded point, shifted to start at ``t_start``."""
+def select_recording(points: list[RecordedPoint], offset_s: float = 0.0,
+                     area: tuple[float, float, float, float] | None = None
+                     ) -> tuple[list[RecordedPoint], float]:
+    """The points inside ``area`` (lat_lo, lon_lo, lat_hi, lon_hi) from ``offset_s`` into the
+    recording (and 30 s before, to start the tracks), and the recording time that is t = 0."""
+    if not points:
+        return [], 0.0
+    t0 = min(p.t for p in points) + offset_s
+    keep = [p for p in points if p.t >= t0 - 30
+            and (area is None or (area[0] <= p.lat <= area[2] and area[1] <= p.lon <= area[3]))]
+    return keep, t0
+
+
+def replay_lines(points: list[RecordedPoint], t_start: float, speedup: float = 1.0,
+                 t_origin: float | None = None) -> Iterator[tuple[float, str]]:
+    """(send time, record) of each recorded point, shifted so that ``t_origin`` (default:
+    the first point) plays at ``t_start``."""
     if not points:
         return
-    t0 = points[0].t
+    t0 = points[0].t if t_origin is None else t_origin
     for p in points:
         t = t_start + (p.t - t0) / speedup
         yield t, format_record(t, p.icao24, "ADB", p.lat, p.lon, p.alt_ft, p.track_deg,
@@ -106,7 +120,8 @@ def pack(lines: list[str]) -> Iterator[bytes]:
 def run_feed(target: tuple[str, int], intruders: list[Intruder], recording: list[RecordedPoint],
              stop: threading.Event, rate_hz: float = 2.0, duration_s: float | None = None,
              speedup: float = 1.0, t_window: tuple[float, float] | None = None,
-             latency_s: float = 0.0, noise_m: float = 0.0) -> int:
+             latency_s: float = 0.0, noise_m: float = 0.0, replay_origin: float | None = None,
+             replay_at: float | None = None) -> int:
     """Send until stopped (or ``duration_s``); returns the number of records sent.
 
     Intruders report only inside ``t_window`` (epoch seconds) when it is given,
@@ -114,7 +129,8 @@ def run_feed(target: tuple[str, int], intruders: list[Intruder], recording: list
     """
     station = Station(target, latency_s, noise_m)
     start = time.time()
-    replay = replay_lines(recording, start, speedup)
+    replay = (item for item in replay_lines(recording, replay_at or start, speedup, replay_origin)
+              if item[0] >= start - 1.0)  # what would already be stale is not sent in a burst
     pending = next(replay, None)
     sent = 0
     period = 1.0 / rate_hz

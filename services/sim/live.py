@@ -8,8 +8,10 @@ over REST; intruders come from ``dacm sim feed`` through a simulated station
 positions; the intruders' are known from the script. Without resolution the
 link agents are not started, so commands never reach the vehicles.
 
-Live mode flies straight intruders (one leg) and no recorded traffic: those
-are fast-time only, and a scenario that needs them is refused, saying so.
+Recorded traffic is replayed by ``dacm sim feed --replay`` with the same
+offset and area as fast time. Live mode flies straight intruders (one leg):
+multi-leg intruders are fast-time only, and a scenario with one is refused,
+saying so. Station range and drop rate are fast-time only too.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from services.common.geodesy import initial_bearing_deg, to_enu
 from services.common.keys import Keys
 from services.common.routes import route_arg
 from services.common.session import open_session, to_queue
-from services.sim.fasttime import Run
+from services.sim.fasttime import Recorded, Run
 from services.sim.intruders import Intruder
 from services.sim.scenarios import Resolved, load
 from services.supervisor import Supervisor, dacm, rest, wait_http
@@ -53,8 +55,6 @@ def _port(kind: int = socket.SOCK_STREAM) -> int:
 
 
 def check(sc: Resolved) -> None:
-    if sc.traffic:
-        raise LiveUnsupported(f"{sc.name}: live mode does not replay recorded traffic (fast time does)")
     for i in sc.intruders:
         if len(i.route) > 2:
             raise LiveUnsupported(f"{sc.name}: intruder {i.id} has {len(i.route)} waypoints; live mode "
@@ -122,6 +122,12 @@ def run_live(sc: Resolved, resolution: bool, workdir: Path, out=None) -> Run:
             for it in scripted:
                 argv += ["--intruder", it.spec()]
             sup.add("feed", dacm(*argv), env)
+        for n, spec in enumerate(sc.traffic):
+            recorded = Recorded(spec, sc.origin)
+            area = ",".join(str(x) for x in recorded.area)
+            sup.add(f"replay:{n}", dacm("sim", "feed", "--ingest", f"127.0.0.1:{udp}", "--replay", spec.file,
+                                        "--replay-offset", str(spec.offset_s), "--replay-area", area,
+                                        "--replay-at", str(t0)), env)
         stop = threading.Event()
         while time.time() < t0 + sc.duration_s and not stop.is_set():
             sup.watch_once()
@@ -175,9 +181,12 @@ def _intruder(i, t0: float) -> Intruder:
 def _as_run(sc: Resolved, resolution: bool, t0: float, truth_files: dict[str, Path],
             scripted: list[Intruder]) -> Run:
     times = np.round(np.arange(0, sc.duration_s + 1e-9, 0.1), 6)
-    ids = [d.id for d in sc.drones] + [i.id for i in sc.intruders]
-    kinds = ["drone"] * len(sc.drones) + [{"manned": "manned", "drone": "noncoop", "hovering": "hovering"}[i.kind]
-                                          for i in sc.intruders]
+    recorded = [Recorded(spec, sc.origin) for spec in sc.traffic]
+    rec_ids = [(k, ident) for k, r in enumerate(recorded) for ident in r.tracks]
+    ids = [d.id for d in sc.drones] + [i.id for i in sc.intruders] + [ident for _k, ident in rec_ids]
+    kinds = (["drone"] * len(sc.drones)
+             + [{"manned": "manned", "drone": "noncoop", "hovering": "hovering"}[i.kind] for i in sc.intruders]
+             + ["manned"] * len(rec_ids))
     enu = np.full((len(ids), len(times), 3), np.nan)
     for k, d in enumerate(sc.drones):
         rows = np.loadtxt(truth_files[d.id], delimiter=",", ndmin=2) if truth_files[d.id].exists() else np.zeros((0, 4))
@@ -196,6 +205,12 @@ def _as_run(sc: Resolved, resolution: bool, t0: float, truth_files: dict[str, Pa
                 continue
             lat, lon, alt = it.position(t0 + t)
             enu[row, n] = to_enu(lat, lon, alt, *sc.origin)
+    for j, (k, ident) in enumerate(rec_ids):
+        row = len(sc.drones) + len(sc.intruders) + j
+        for n, t in enumerate(times):
+            st = recorded[k].state(ident, float(t))
+            if st is not None:
+                enu[row, n] = to_enu(st[0], st[1], st[2], *sc.origin)
     routes = {d.id: to_enu(np.array([p[0] for p in d.route]), np.array([p[1] for p in d.route]),
                            np.array([p[2] for p in d.route]), *sc.origin) for d in sc.drones}
     return Run(sc.name, resolution, sc.seed, sc.origin, times, ids, kinds, enu, routes,
