@@ -109,6 +109,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--replay-offset", type=float, default=0.0, help="seconds into the recording to start at")
     f.add_argument("--replay-area", help="LAT_LO,LON_LO,LAT_HI,LON_HI: only the recording inside it")
     f.add_argument("--replay-at", type=float, help="epoch at which the offset point of the recording plays")
+    f.add_argument("--route-intruder", action="append", default=[],
+                   help="ID,SPEED,T_START_EPOCH[,CALLSIGN];lat,lon,alt;lat,lon,alt;... (waypoints)")
     f.add_argument("--rate", type=float, default=2.0, help="intruder report rate, Hz")
     f.add_argument("--latency", type=float, default=0.0, help="station latency of intruder records, s")
     f.add_argument("--noise", type=float, default=0.0, help="station position noise (sigma), m")
@@ -309,9 +311,9 @@ def _vehicle(args: argparse.Namespace, stop: threading.Event) -> int:
 
 def _feed(args: argparse.Namespace, stop: threading.Event) -> int:
     from services.sim.feed import read_recording, run_feed
-    from services.sim.intruders import Intruder
+    from services.sim.intruders import Intruder, RouteIntruder
 
-    intruders = [Intruder.parse(s) for s in args.intruder]
+    intruders = [Intruder.parse(s) for s in args.intruder] + [RouteIntruder.parse(s) for s in args.route_intruder]
     recording = read_recording(None if args.replay == "bundled" else args.replay) if args.replay else []
     origin = None
     if recording and (args.replay_offset or args.replay_area or args.replay_at):

@@ -30,8 +30,9 @@ from services.common.schemas import DroneInfo, FlightInfo, Observation, Telemetr
 from services.deconflict.cycle import cycle, fresh_twins
 from services.deconflict.policy import DroneState, Response
 from services.sim.feed import read_recording, select_recording
+from services.sim.intruders import RouteIntruder
 from services.sim.kinematics import VehicleModel, VehicleState
-from services.sim.scenarios import Drone, Intruder, Resolved
+from services.sim.scenarios import Drone, Resolved
 from services.sim.vehicle import FlightLogic
 from services.tracker.twins import TwinTable
 
@@ -82,31 +83,6 @@ def _logic(d: Drone) -> FlightLogic:
                         cruise_ms=d.cruise_ms, armed=True)
     logic.set_mode(family.hold_mode)
     return logic
-
-
-class Path:
-    """A scripted flight along waypoints at constant speed, on past its last point."""
-
-    def __init__(self, it: Intruder) -> None:
-        self.it = it
-        pts = np.array(it.route, dtype=float)
-        self.origin = pts[0]
-        self.enu = to_enu(pts[:, 0], pts[:, 1], pts[:, 2], pts[0, 0], pts[0, 1], pts[0, 2])
-        legs = np.diff(self.enu, axis=0)
-        self.lengths = np.linalg.norm(legs, axis=1) if len(legs) else np.zeros(0)
-        self.cum = np.concatenate([[0.0], np.cumsum(self.lengths)])
-
-    def state(self, t: float) -> tuple[np.ndarray, np.ndarray] | None:
-        """(ENU position around route[0], velocity) at ``t``, None before the start."""
-        it = self.it
-        if t < it.start_s:
-            return None
-        if it.speed_ms <= 0 or len(self.enu) < 2:
-            return self.enu[0], np.zeros(3)
-        s = (t - it.start_s) * it.speed_ms
-        k = min(int(np.searchsorted(self.cum, s, side="right")) - 1, len(self.lengths) - 1)
-        direction = (self.enu[k + 1] - self.enu[k]) / max(self.lengths[k], 1e-9)
-        return self.enu[k] + direction * (s - self.cum[k]), direction * it.speed_ms
 
 
 class Recorded:
@@ -160,7 +136,7 @@ def run(sc: Resolved, resolution: bool = True, seed: int | None = None, record_e
                                 speed_ms=d.cruise_ms) for d in sc.drones}
     for d in sc.drones:
         table.register_drone(d.id, d.transponder)
-    paths = {i.id: Path(i) for i in sc.intruders}
+    paths = {i.id: RouteIntruder(i.id, tuple(i.route), i.speed_ms, i.start_s, i.callsign) for i in sc.intruders}
     recorded = [Recorded(t, sc.origin) for t in sc.traffic]
     rec_ids = [(k, ident) for k, r in enumerate(recorded) for ident in r.tracks]
     ids = [d.id for d in sc.drones] + [i.id for i in sc.intruders] + [ident for _k, ident in rec_ids]
@@ -198,14 +174,7 @@ def run(sc: Resolved, resolution: bool = True, seed: int | None = None, record_e
             s = lg.state
             truth.append((s.lat, s.lon, s.alt_m, s.ve, s.vn, s.vu))
         for i in sc.intruders:
-            st = paths[i.id].state(t)
-            if st is None:
-                truth.append(None)
-                continue
-            pos, vel = st
-            p0 = paths[i.id].origin
-            lat, lon, alt = _wgs(pos, p0)
-            truth.append((lat, lon, alt, vel[0], vel[1], vel[2]))
+            truth.append(paths[i.id].state(t))
         for rk, ident in rec_ids:
             st = recorded[rk].state(ident, t)
             if st is None:
@@ -304,11 +273,6 @@ def apply(logic: FlightLogic, resp: Response) -> None:
 
 def _enu(latlonalt: np.ndarray, origin: tuple[float, float, float]) -> np.ndarray:
     return to_enu(latlonalt[:, 0], latlonalt[:, 1], latlonalt[:, 2], *origin)
-
-
-def _wgs(pos: np.ndarray, origin: np.ndarray) -> tuple[float, float, float]:
-    lat, lon, alt = from_enu(pos, origin[0], origin[1], origin[2])
-    return float(lat), float(lon), float(alt)
 
 
 def _jitter(lat: float, lon: float, d_en) -> tuple[float, float]:

@@ -12,6 +12,7 @@ import csv
 import gzip
 import io
 import logging
+import math
 import threading
 import time
 from collections.abc import Iterator
@@ -22,7 +23,7 @@ from pathlib import Path
 from services.common.geodesy import FT, KT
 from services.common.logs import log
 from services.ingest.parse import format_record
-from services.sim.intruders import Intruder
+from services.sim.intruders import Intruder, RouteIntruder
 from services.sim.station import Station
 
 logger = logging.getLogger("dacm.sim.feed")
@@ -95,12 +96,21 @@ def replay_lines(points: list[RecordedPoint], t_start: float, speedup: float = 1
                                p.gs_kt, p.callsign, p.vrate_fpm)
 
 
-def intruder_line(intruder: Intruder, t: float, station: Station | None = None) -> str:
-    lat, lon, alt = intruder.position(t)
+def intruder_line(intruder: Intruder | RouteIntruder, t: float, station: Station | None = None) -> str | None:
+    """The intruder's record at ``t`` (None before a route intruder starts)."""
+    if isinstance(intruder, RouteIntruder):
+        st = intruder.state(t)
+        if st is None:
+            return None
+        lat, lon, alt, ve, vn, vu = st
+        gs, track = float(math.hypot(ve, vn)), float(math.degrees(math.atan2(ve, vn)) % 360.0)
+    else:
+        lat, lon, alt = intruder.position(t)
+        gs, track, vu = intruder.speed_ms, intruder.track_deg, intruder.vs_ms
     if station is not None:
         lat, lon = station.position(lat, lon)
-    return format_record(t, intruder.id, intruder.receiver, lat, lon, alt / FT, intruder.track_deg,
-                         intruder.speed_ms / KT, intruder.callsign, intruder.vs_ms / FT * 60.0)
+    return format_record(t, intruder.id, intruder.receiver, lat, lon, alt / FT, track,
+                         gs / KT, intruder.callsign, vu / FT * 60.0)
 
 
 def pack(lines: list[str]) -> Iterator[bytes]:
@@ -145,7 +155,8 @@ def run_feed(target: tuple[str, int], intruders: list[Intruder], recording: list
             lines = []
             if now >= next_tick:
                 if t_window is None or t_window[0] <= now <= t_window[1]:
-                    for datagram in pack([intruder_line(i, now, station) for i in intruders]):
+                    lines_now = [ln for ln in (intruder_line(i, now, station) for i in intruders) if ln]
+                    for datagram in pack(lines_now):
                         station.send(datagram, now, now)
                 next_tick += period
             station.flush(now)

@@ -9,9 +9,9 @@ positions; the intruders' are known from the script. Without resolution the
 link agents are not started, so commands never reach the vehicles.
 
 Recorded traffic is replayed by ``dacm sim feed --replay`` with the same
-offset and area as fast time. Live mode flies straight intruders (one leg):
-multi-leg intruders are fast-time only, and a scenario with one is refused,
-saying so. Station range and drop rate are fast-time only too.
+offset and area as fast time; scripted intruders fly the same
+:class:`RouteIntruder` model. Live mode simulates one station (its latency
+and noise); a scenario with more is refused, saying so.
 """
 
 from __future__ import annotations
@@ -31,12 +31,12 @@ import numpy as np
 
 from api.store import Store
 from services.common.config import ZenohConfig
-from services.common.geodesy import initial_bearing_deg, to_enu
+from services.common.geodesy import to_enu
 from services.common.keys import Keys
 from services.common.routes import route_arg
 from services.common.session import open_session, to_queue
 from services.sim.fasttime import Recorded, Run
-from services.sim.intruders import Intruder
+from services.sim.intruders import RouteIntruder
 from services.sim.scenarios import Resolved, load
 from services.supervisor import Supervisor, dacm, rest, wait_http
 
@@ -55,10 +55,10 @@ def _port(kind: int = socket.SOCK_STREAM) -> int:
 
 
 def check(sc: Resolved) -> None:
-    for i in sc.intruders:
-        if len(i.route) > 2:
-            raise LiveUnsupported(f"{sc.name}: intruder {i.id} has {len(i.route)} waypoints; live mode "
-                                  "flies straight intruders only")
+    """Refuse what live mode cannot fly as fast time does, saying so."""
+    far = [s.id for s in sc.stations[1:]]
+    if far:
+        raise LiveUnsupported(f"{sc.name}: live mode simulates one station; stations {far} are fast-time only")
 
 
 def run_live(sc: Resolved, resolution: bool, workdir: Path, out=None) -> Run:
@@ -120,7 +120,7 @@ def run_live(sc: Resolved, resolution: bool, workdir: Path, out=None) -> Run:
                     "--latency", str(station.latency_s), "--noise", str(station.noise_m),
                     "--window", f"{t0},{t0 + sc.duration_s}"]
             for it in scripted:
-                argv += ["--intruder", it.spec()]
+                argv += ["--route-intruder", it.spec()]
             sup.add("feed", dacm(*argv), env)
         for n, spec in enumerate(sc.traffic):
             recorded = Recorded(spec, sc.origin)
@@ -163,23 +163,13 @@ def _add_events(run: Run, events: queue.Queue, t0: float) -> None:
                                  "waypoint": body.get("waypoint", -1), "reason": body.get("reason", "")})
 
 
-def _intruder(i, t0: float) -> Intruder:
-    """A scripted intruder as ``sim feed`` flies it: at route[0] at its start, straight on."""
-    lat, lon, alt = i.route[0]
-    if len(i.route) > 1 and i.speed_ms > 0:
-        track = float(initial_bearing_deg(lat, lon, i.route[1][0], i.route[1][1]))
-        leg = to_enu(i.route[1][0], i.route[1][1], i.route[1][2], lat, lon, alt)
-        length = float(np.linalg.norm(leg))
-        horizontal = float(np.hypot(leg[0], leg[1]))
-        vs = i.speed_ms * float(leg[2]) / length if length else 0.0
-        gs = i.speed_ms * horizontal / length if length else 0.0
-    else:
-        track, gs, vs = 0.0, 0.0, 0.0
-    return Intruder(i.id, lat, lon, alt, track, gs, t0 + i.start_s, callsign=i.callsign, vs_ms=vs)
+def _intruder(i, t0: float) -> RouteIntruder:
+    """A scripted intruder as ``sim feed`` flies it: the same model as fast time, on the epoch clock."""
+    return RouteIntruder(i.id, tuple(i.route), i.speed_ms, t0 + i.start_s, i.callsign)
 
 
 def _as_run(sc: Resolved, resolution: bool, t0: float, truth_files: dict[str, Path],
-            scripted: list[Intruder]) -> Run:
+            scripted: list[RouteIntruder]) -> Run:
     times = np.round(np.arange(0, sc.duration_s + 1e-9, 0.1), 6)
     recorded = [Recorded(spec, sc.origin) for spec in sc.traffic]
     rec_ids = [(k, ident) for k, r in enumerate(recorded) for ident in r.tracks]
@@ -198,13 +188,12 @@ def _as_run(sc: Resolved, resolution: bool, t0: float, truth_files: dict[str, Pa
             enu[k, :, c] = series
         ok = ~np.isnan(enu[k, :, 0])
         enu[k, ok] = to_enu(enu[k, ok, 0], enu[k, ok, 1], enu[k, ok, 2], *sc.origin)
-    for j, (spec, it) in enumerate(zip(sc.intruders, scripted, strict=True)):
+    for j, it in enumerate(scripted):
         row = len(sc.drones) + j
         for n, t in enumerate(times):
-            if t < spec.start_s:
-                continue
-            lat, lon, alt = it.position(t0 + t)
-            enu[row, n] = to_enu(lat, lon, alt, *sc.origin)
+            st = it.state(t0 + float(t))
+            if st is not None:
+                enu[row, n] = to_enu(st[0], st[1], st[2], *sc.origin)
     for j, (k, ident) in enumerate(rec_ids):
         row = len(sc.drones) + len(sc.intruders) + j
         for n, t in enumerate(times):
