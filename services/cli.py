@@ -80,8 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--prearm", type=float, default=0.0,
                    help="seconds after start during which arming is refused")
     v.add_argument("--signing-key", help="MAVLink 2 signing key (64 hex digits)")
-    v.add_argument("--feed-latency", type=float, default=0.0, help="station latency of the grid reports, s")
-    v.add_argument("--feed-noise", type=float, default=0.0, help="station position noise (sigma), m")
+    v.add_argument("--station", action="append", default=[],
+                   help="ID,lat,lon,range_m,drop_rate,latency_s,noise_m: a station hearing the grid reports "
+                        "(repeatable; default one perfect station)")
     v.add_argument("--airborne", action="store_true", help="take off at cruise speed along the first leg")
     v.add_argument("--truth-log", help="append the true position (epoch,lat,lon,alt) at 10 Hz to this file")
 
@@ -112,8 +113,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--route-intruder", action="append", default=[],
                    help="ID,SPEED,T_START_EPOCH[,CALLSIGN];lat,lon,alt;lat,lon,alt;... (waypoints)")
     f.add_argument("--rate", type=float, default=2.0, help="intruder report rate, Hz")
-    f.add_argument("--latency", type=float, default=0.0, help="station latency of intruder records, s")
-    f.add_argument("--noise", type=float, default=0.0, help="station position noise (sigma), m")
+    f.add_argument("--station", action="append", default=[],
+                   help="ID,lat,lon,range_m,drop_rate,latency_s,noise_m: a station hearing the intruders "
+                        "(repeatable; default one perfect station)")
     f.add_argument("--duration", type=float, help="stop after this many seconds")
     f.add_argument("--window", help="START,END epoch when intruders report")
 
@@ -291,6 +293,7 @@ def _vehicle(args: argparse.Namespace, stop: threading.Event) -> int:
     from services.common.autopilots import ARDUCOPTER, ARDUPLANE, PX4
     from services.common.routes import parse_route
     from services.sim.kinematics import VehicleModel, VehicleState
+    from services.sim.station import StationModel
     from services.sim.vehicle import FlightLogic, VehicleSim
 
     start_at = args.start_at
@@ -304,7 +307,7 @@ def _vehicle(args: argparse.Namespace, stop: threading.Event) -> int:
     feed = _hostport(args.feed) if args.feed else None
     key = bytes.fromhex(args.signing_key) if args.signing_key else None
     VehicleSim(args.mavlink, logic, args.system_id, feed, args.transponder, start_at,
-               signing_key=key, feed_latency_s=args.feed_latency, feed_noise_m=args.feed_noise,
+               signing_key=key, stations=[StationModel.parse(x) for x in args.station],
                truth_log=args.truth_log, airborne=args.airborne).run(stop)
     return 0
 
@@ -312,6 +315,7 @@ def _vehicle(args: argparse.Namespace, stop: threading.Event) -> int:
 def _feed(args: argparse.Namespace, stop: threading.Event) -> int:
     from services.sim.feed import read_recording, run_feed
     from services.sim.intruders import Intruder, RouteIntruder
+    from services.sim.station import StationModel
 
     intruders = [Intruder.parse(s) for s in args.intruder] + [RouteIntruder.parse(s) for s in args.route_intruder]
     recording = read_recording(None if args.replay == "bundled" else args.replay) if args.replay else []
@@ -323,7 +327,7 @@ def _feed(args: argparse.Namespace, stop: threading.Event) -> int:
         recording, origin = select_recording(recording, args.replay_offset, area)
     window = tuple(float(x) for x in args.window.split(",")) if args.window else None
     run_feed(_hostport(args.ingest), intruders, recording, stop, args.rate, args.duration,
-             args.speedup, window, args.latency, args.noise, origin, args.replay_at)
+             args.speedup, window, [StationModel.parse(x) for x in args.station], origin, args.replay_at)
     return 0
 
 

@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = ROOT / "tests" / "scenarios" / "live-head-on.toml"
 
@@ -45,3 +47,36 @@ def test_bad_scenario_is_refused_naming_the_field(tmp_path) -> None:
     bad.write_text('name = "x"\nduration_s = -5\n[[drones]]\nid = "a"\nroute = [[0, 0, 0]]\n')
     out = dacm("sim", "run", str(bad))
     assert out.returncode == 2 and "duration_s" in out.stderr and "bad.toml" in out.stderr
+
+
+def test_simulated_stations_range_drop_latency_and_noise() -> None:
+    """Over real UDP on loopback: who hears, what arrives, when."""
+    import socket
+    import time
+
+    from services.common.geodesy import haversine_scalar_m
+    from services.sim.station import SimulatedStations, StationModel
+
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(2.0)
+    models = [StationModel("near", 47.0, 8.0, 5_000, 0.0, 0.3, 10.0),
+              StationModel("far", 48.0, 8.0, 5_000, 0.0, 0.0, 0.0),       # out of range
+              StationModel("deaf", 47.0, 8.0, 0, 1.0 - 1e-12, 0.0, 0.0)]  # drops everything
+    st = SimulatedStations(rx.getsockname(), models, seed=1)
+    sent = time.time()
+    heard = st.report(47.01, 8.0, lambda la, lo: f"{la:.7f},{lo:.7f}".encode(), sent)
+    assert heard == 1
+    rx.settimeout(0.1)
+    with pytest.raises(socket.timeout):
+        rx.recv(100)  # nothing before the latency
+    while st.queue:
+        st.flush(time.time())
+        time.sleep(0.01)
+    rx.settimeout(2.0)
+    lat, lon = map(float, rx.recv(100).decode().split(","))
+    assert time.time() - sent >= 0.3
+    moved = haversine_scalar_m(47.01, 8.0, lat, lon)
+    assert 0 < moved < 60  # 10 m sigma noise
+    st.close()
+    rx.close()

@@ -49,7 +49,7 @@ def test_live_and_fast_time_agree_on_every_pair_losing_separation(tmp_path) -> N
 def test_live_mode_refuses_what_it_cannot_fly(tmp_path) -> None:
     f = tmp_path / "two-stations.toml"
     f.write_text('name = "z"\nduration_s = 10\n[[drones]]\nid = "a"\nroute = [[0, 0, 100]]\n'
-                 '[[stations]]\nid = "s1"\n[[stations]]\nid = "s2"\n')
-    with pytest.raises(LiveUnsupported, match="s2"):
+                 '[[stations]]\nid = "s1"\n[[stations]]\nid = "s2"\nrate_hz = 2\n')
+    with pytest.raises(LiveUnsupported, match="one rate"):
         check(load(f))
     check(load(Path(__file__).parents[1] / "scenarios" / "paper-two-drones-manned.toml"))  # replay: fine

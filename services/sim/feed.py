@@ -24,7 +24,7 @@ from services.common.geodesy import FT, KT
 from services.common.logs import log
 from services.ingest.parse import format_record
 from services.sim.intruders import Intruder, RouteIntruder
-from services.sim.station import Station
+from services.sim.station import SimulatedStations, StationModel
 
 logger = logging.getLogger("dacm.sim.feed")
 
@@ -96,8 +96,9 @@ def replay_lines(points: list[RecordedPoint], t_start: float, speedup: float = 1
                                p.gs_kt, p.callsign, p.vrate_fpm)
 
 
-def intruder_line(intruder: Intruder | RouteIntruder, t: float, station: Station | None = None) -> str | None:
-    """The intruder's record at ``t`` (None before a route intruder starts)."""
+def intruder_state(intruder: Intruder | RouteIntruder, t: float
+                   ) -> tuple[float, float, float, float, float, float] | None:
+    """(lat, lon, alt, ground speed, track, vertical speed) at ``t``; None before a route intruder starts."""
     if isinstance(intruder, RouteIntruder):
         st = intruder.state(t)
         if st is None:
@@ -107,8 +108,17 @@ def intruder_line(intruder: Intruder | RouteIntruder, t: float, station: Station
     else:
         lat, lon, alt = intruder.position(t)
         gs, track, vu = intruder.speed_ms, intruder.track_deg, intruder.vs_ms
-    if station is not None:
-        lat, lon = station.position(lat, lon)
+    return lat, lon, alt, gs, track, vu
+
+
+def intruder_line(intruder: Intruder | RouteIntruder, t: float, at: tuple[float, float] | None = None) -> str | None:
+    """The intruder's record at ``t`` (at a station-reported position ``at`` if given)."""
+    st = intruder_state(intruder, t)
+    if st is None:
+        return None
+    lat, lon, alt, gs, track, vu = st
+    if at is not None:
+        lat, lon = at
     return format_record(t, intruder.id, intruder.receiver, lat, lon, alt / FT, track,
                          gs / KT, intruder.callsign, vu / FT * 60.0)
 
@@ -130,14 +140,14 @@ def pack(lines: list[str]) -> Iterator[bytes]:
 def run_feed(target: tuple[str, int], intruders: list[Intruder], recording: list[RecordedPoint],
              stop: threading.Event, rate_hz: float = 2.0, duration_s: float | None = None,
              speedup: float = 1.0, t_window: tuple[float, float] | None = None,
-             latency_s: float = 0.0, noise_m: float = 0.0, replay_origin: float | None = None,
+             stations: list[StationModel] | None = None, replay_origin: float | None = None,
              replay_at: float | None = None) -> int:
     """Send until stopped (or ``duration_s``); returns the number of records sent.
 
     Intruders report only inside ``t_window`` (epoch seconds) when it is given,
-    through a simulated station with ``latency_s`` and ``noise_m``.
+    through the simulated ``stations`` (range, drop rate, latency, noise).
     """
-    station = Station(target, latency_s, noise_m)
+    station = SimulatedStations(target, stations or [])
     start = time.time()
     replay = (item for item in replay_lines(recording, replay_at or start, speedup, replay_origin)
               if item[0] >= start - 1.0)  # what would already be stale is not sent in a burst
@@ -155,9 +165,11 @@ def run_feed(target: tuple[str, int], intruders: list[Intruder], recording: list
             lines = []
             if now >= next_tick:
                 if t_window is None or t_window[0] <= now <= t_window[1]:
-                    lines_now = [ln for ln in (intruder_line(i, now, station) for i in intruders) if ln]
-                    for datagram in pack(lines_now):
-                        station.send(datagram, now, now)
+                    for i in intruders:
+                        st = intruder_state(i, now)
+                        if st is not None:
+                            station.report(st[0], st[1],
+                                           lambda la, lo, i=i, t=now: intruder_line(i, t, (la, lo)).encode(), now)
                 next_tick += period
             station.flush(now)
             while pending is not None and pending[0] <= now:
@@ -166,7 +178,7 @@ def run_feed(target: tuple[str, int], intruders: list[Intruder], recording: list
             for datagram in pack(lines):
                 station.sock.sendto(datagram, target)
             sent += len(lines)
-            due = [next_tick] + ([pending[0]] if pending else []) + ([station.queue[0][0]] if station.queue else [])
+            due = [next_tick] + ([pending[0]] if pending else []) + ([station.next_due()] if station.queue else [])
             stop.wait(max(0.0, min(due) - time.time()))
     finally:
         station.close()

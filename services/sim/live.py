@@ -10,8 +10,10 @@ link agents are not started, so commands never reach the vehicles.
 
 Recorded traffic is replayed by ``dacm sim feed --replay`` with the same
 offset and area as fast time; scripted intruders fly the same
-:class:`RouteIntruder` model. Live mode simulates one station (its latency
-and noise); a scenario with more is refused, saying so.
+:class:`RouteIntruder` model; every station of the scenario (range, drop
+rate, latency, noise) stands between the simulated aircraft and ingest. Live
+stations report at one rate; a scenario whose stations differ in rate is
+refused, saying so.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ from services.common.session import open_session, to_queue
 from services.sim.fasttime import Recorded, Run
 from services.sim.intruders import RouteIntruder
 from services.sim.scenarios import Resolved, load
+from services.sim.station import StationModel
 from services.supervisor import Supervisor, dacm, rest, wait_http
 
 LEAD_S = 10.0
@@ -56,9 +59,10 @@ def _port(kind: int = socket.SOCK_STREAM) -> int:
 
 def check(sc: Resolved) -> None:
     """Refuse what live mode cannot fly as fast time does, saying so."""
-    far = [s.id for s in sc.stations[1:]]
-    if far:
-        raise LiveUnsupported(f"{sc.name}: live mode simulates one station; stations {far} are fast-time only")
+    rates = {s.rate_hz for s in sc.stations}
+    if len(rates) > 1:
+        raise LiveUnsupported(f"{sc.name}: live stations report at one rate (the vehicles' 1 Hz, the feed's "
+                              f"rate); these have {sorted(rates)} Hz, which only fast time models")
 
 
 def run_live(sc: Resolved, resolution: bool, workdir: Path, out=None) -> Run:
@@ -76,7 +80,9 @@ def run_live(sc: Resolved, resolution: bool, workdir: Path, out=None) -> Run:
         env[f"DACM_DECONFLICT__{field.upper()}"] = json.dumps(value)
     log = open(workdir / f"live-{'res' if resolution else 'nores'}.log", "w")  # noqa: SIM115
     sup = Supervisor(out=out or log)
-    station = sc.stations[0]
+    stations = [arg for s in sc.stations for arg in
+                ("--station", StationModel(s.id, s.at[0], s.at[1], s.range_m, s.drop_rate, s.latency_s,
+                                           s.noise_m).spec())]
     events: queue.Queue = queue.Queue()
     session = subs = None
     try:
@@ -107,8 +113,7 @@ def run_live(sc: Resolved, resolution: bool, workdir: Path, out=None) -> Run:
                     "--alt", str(alt), "--route", route_arg(d.route), "--speed", str(d.cruise_ms),
                     "--max-speed", str(d.max_speed_ms), "--feed", f"127.0.0.1:{udp}",
                     "--transponder", d.transponder, "--start-at", str(t0 + d.start_s),
-                    "--feed-latency", str(station.latency_s), "--feed-noise", str(station.noise_m),
-                    "--truth-log", str(truth_files[d.id]), "--airborne"]
+                    "--truth-log", str(truth_files[d.id]), "--airborne", *stations]
             if d.model == "fixed_wing":
                 argv.append("--fixed-wing")
             sup.add(f"vehicle:{d.id}", dacm(*argv), env)
@@ -116,9 +121,8 @@ def run_live(sc: Resolved, resolution: bool, workdir: Path, out=None) -> Run:
                 sup.add(f"link:{d.id}", dacm("link", "--drone", d.id, "--mavlink", f"udpout:127.0.0.1:{mav}"), env)
         scripted = [_intruder(i, t0) for i in sc.intruders]
         if scripted:
-            argv = ["sim", "feed", "--ingest", f"127.0.0.1:{udp}", "--rate", str(station.rate_hz),
-                    "--latency", str(station.latency_s), "--noise", str(station.noise_m),
-                    "--window", f"{t0},{t0 + sc.duration_s}"]
+            argv = ["sim", "feed", "--ingest", f"127.0.0.1:{udp}", "--rate", str(sc.stations[0].rate_hz),
+                    "--window", f"{t0},{t0 + sc.duration_s}", *stations]
             for it in scripted:
                 argv += ["--route-intruder", it.spec()]
             sup.add("feed", dacm(*argv), env)

@@ -1,43 +1,89 @@
-"""A simulated receiver station between a live simulated aircraft and ingest: each
-record is sent ``latency_s`` after its sample time with Gaussian position noise,
-as the scenario's station layout says (the fast-time engine models the same)."""
+"""Simulated receiver stations between live simulated aircraft and ingest.
+
+Each station hears an aircraft within its range, loses a report with its drop
+rate, adds Gaussian position noise and forwards the record ``latency_s``
+after it was sampled, as the scenario's station layout says (the fast-time
+engine models the same). Several stations may hear one aircraft: ingest then
+merges their reports, as it does the grid's.
+"""
 
 from __future__ import annotations
 
 import heapq
 import random
 import socket
+from collections.abc import Callable
+from dataclasses import dataclass
 
-from services.common.geodesy import from_enu
+from services.common.geodesy import from_enu, haversine_scalar_m
 
 
-class Station:
-    def __init__(self, target: tuple[str, int], latency_s: float = 0.0, noise_m: float = 0.0,
-                 seed: int | None = None) -> None:
+@dataclass(frozen=True)
+class StationModel:
+    id: str = "st-0"
+    lat: float = 0.0
+    lon: float = 0.0
+    range_m: float = 0.0
+    """0: hears everything."""
+    drop_rate: float = 0.0
+    latency_s: float = 0.0
+    noise_m: float = 0.0
+
+    @classmethod
+    def parse(cls, spec: str) -> StationModel:
+        """``ID,lat,lon,range_m,drop_rate,latency_s,noise_m``."""
+        parts = [p.strip() for p in spec.split(",")]
+        if len(parts) != 7:
+            raise ValueError(f"station spec needs ID,lat,lon,range_m,drop_rate,latency_s,noise_m: {spec!r}")
+        return cls(parts[0], *map(float, parts[1:]))
+
+    def spec(self) -> str:
+        return (f"{self.id},{self.lat:.7f},{self.lon:.7f},{self.range_m:.1f},{self.drop_rate:.4f},"
+                f"{self.latency_s:.3f},{self.noise_m:.2f}")
+
+
+class SimulatedStations:
+    """A set of stations sending to one ingest address."""
+
+    def __init__(self, target: tuple[str, int], models: list[StationModel], seed: int | None = None) -> None:
         self.target = target
-        self.latency_s = latency_s
-        self.noise_m = noise_m
+        self.models = models or [StationModel()]
         self.rng = random.Random(seed)
         self.queue: list[tuple[float, int, bytes]] = []
         self.seq = 0
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 
-    def position(self, lat: float, lon: float) -> tuple[float, float]:
-        """The position as this station reports it (noise added)."""
-        if not self.noise_m:
-            return lat, lon
-        la, lo, _ = from_enu([self.rng.gauss(0, self.noise_m), self.rng.gauss(0, self.noise_m), 0.0], lat, lon)
-        return float(la), float(lo)
+    def hear(self, lat: float, lon: float) -> list[tuple[StationModel, float, float]]:
+        """The stations that hear a report from here, each with the position it reports."""
+        out = []
+        for m in self.models:
+            if m.range_m and haversine_scalar_m(m.lat, m.lon, lat, lon) > m.range_m:
+                continue
+            if m.drop_rate and self.rng.random() < m.drop_rate:
+                continue
+            la, lo = lat, lon
+            if m.noise_m:
+                dla, dlo, _ = from_enu([self.rng.gauss(0, m.noise_m), self.rng.gauss(0, m.noise_m), 0.0], lat, lon)
+                la, lo = float(dla), float(dlo)
+            out.append((m, la, lo))
+        return out
 
-    def send(self, datagram: bytes, sampled_at: float, now: float) -> None:
-        heapq.heappush(self.queue, (sampled_at + self.latency_s, self.seq, datagram))
-        self.seq += 1
+    def report(self, lat: float, lon: float, record: Callable[[float, float], bytes], now: float) -> int:
+        """Queue the record of an aircraft at (lat, lon) through every station hearing it."""
+        heard = self.hear(lat, lon)
+        for m, la, lo in heard:
+            heapq.heappush(self.queue, (now + m.latency_s, self.seq, record(la, lo)))
+            self.seq += 1
         self.flush(now)
+        return len(heard)
 
     def flush(self, now: float) -> None:
         while self.queue and self.queue[0][0] <= now:
             _due, _s, datagram = heapq.heappop(self.queue)
             self.sock.sendto(datagram, self.target)
+
+    def next_due(self) -> float | None:
+        return self.queue[0][0] if self.queue else None
 
     def close(self) -> None:
         self.sock.close()

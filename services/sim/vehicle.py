@@ -29,7 +29,7 @@ from services.common.logs import log
 from services.common.mavlink import close_quietly, connect, mavlink
 from services.ingest.parse import format_record
 from services.sim.kinematics import VehicleModel, VehicleState, step_towards
-from services.sim.station import Station
+from services.sim.station import SimulatedStations, StationModel
 
 logger = logging.getLogger("dacm.sim.vehicle")
 
@@ -175,7 +175,7 @@ class VehicleSim:
     def __init__(self, uri: str, logic: FlightLogic, system_id: int = 1,
                  feed: tuple[str, int] | None = None, transponder: str = "",
                  start_at: float | None = None, rate_hz: float = 20.0,
-                 signing_key: bytes | None = None, feed_latency_s: float = 0.0, feed_noise_m: float = 0.0,
+                 signing_key: bytes | None = None, stations: list[StationModel] | None = None,
                  truth_log: str | None = None, airborne: bool = False) -> None:
         self.uri = uri
         self.ap = logic
@@ -190,8 +190,7 @@ class VehicleSim:
         self.intervals: dict[int, float] = {}
         self.upload = MissionUpload()
         self.unsigned_rejected = 0
-        self.feed_latency_s = feed_latency_s
-        self.feed_noise_m = feed_noise_m
+        self.stations = stations or [StationModel()]
         self.truth_log = truth_log
         self.airborne = airborne
         """Take off already at cruise along the first leg (as fast-time scenarios start)."""
@@ -316,13 +315,14 @@ class VehicleSim:
             conn.mav.sys_status_send(0, 0, 0, 500, int(self.ap.battery_v * 1000), -1,
                                      self.ap.battery_pct, 0, 0, 0, 0, 0, 0)
 
-    def report_to_grid(self, station: Station, now: float) -> None:
+    def report_to_grid(self, stations: SimulatedStations, now: float) -> None:
         s = self.ap.state
-        lat, lon = station.position(s.lat, s.lon)
-        line = format_record(now, self.transponder, "PAW", lat, lon, s.alt_m / FT,
-                             s.heading_deg, math.hypot(s.ve, s.vn) / KT, self.transponder[:8],
-                             s.vu / FT * 60.0)
-        station.send(line.encode(), now, now)
+
+        def record(lat: float, lon: float) -> bytes:
+            return format_record(now, self.transponder, "PAW", lat, lon, s.alt_m / FT, s.heading_deg,
+                                 math.hypot(s.ve, s.vn) / KT, self.transponder[:8], s.vu / FT * 60.0).encode()
+
+        stations.report(s.lat, s.lon, record, now)
 
     def run(self, stop: threading.Event) -> None:
         conn = connect(self.uri, self.system_id, 1)
@@ -335,7 +335,7 @@ class VehicleSim:
                 return True
 
             conn.setup_signing(self.signing_key, sign_outgoing=True, allow_unsigned_callback=unsigned)
-        station = Station(self.feed, self.feed_latency_s, self.feed_noise_m) if self.feed else None
+        station = SimulatedStations(self.feed, self.stations) if self.feed else None
         truth = open(self.truth_log, "a", buffering=1) if self.truth_log else None  # noqa: SIM115
         next_truth = 0.0
         log(logger, logging.INFO, "vehicle running", mavlink=self.uri, system_id=self.system_id,
