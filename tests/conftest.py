@@ -1,6 +1,5 @@
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import uuid
@@ -87,9 +86,15 @@ def api(stack: Stack, db: str):
     stack.start("router", "router")
     stack.start("api", "api")
     stack.wait_api()
-    made = {name: json.loads(stack.run("admin", "create-operator", name, "--role", role))
-            for name, role in (("alice", "operator"), ("bob", "operator"), ("tower", "traffic"),
-                               ("root", "admin"))}
+    # Straight into the same store (a `dacm admin` process each would cost a second apiece;
+    # the command itself is tested where it matters).
+    from api.store import Store
+
+    store = Store(db)
+    made = {}
+    for name, role in (("alice", "operator"), ("bob", "operator"), ("tower", "traffic"), ("root", "admin")):
+        op, key = store.create_operator(name, role)
+        made[name] = {"operator_id": op.id, "api_key": key}
     clients = [client(stack, made[n]["api_key"]) for n in ("alice", "bob", "tower", "root")]
     yield Api(stack, *clients, ids={n: m["operator_id"] for n, m in made.items()}, fp_private_key=private_pem)
     for c in clients:
