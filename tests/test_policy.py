@@ -74,7 +74,7 @@ def run_encounter(info: DroneInfo, flight: FlightInfo | None):
 def test_fa_air_mission_full_cycle() -> None:
     state, log = run_encounter(drone(mission="air", control="FA"), FLIGHT)
     levels = [e.level for _t, kind, e in log if kind == "alert"]
-    assert levels[:3] == ["probable", "imminent", "probable"]
+    assert levels[:4] == ["advisory", "probable", "imminent", "probable"]
     assert levels[-1] == "returning"
     repos = [e for _t, kind, e in log if kind == "cmd" and e.type == "reposition"]
     assert len(repos) >= 2, "manoeuvre repeated while IcRz lasts"
@@ -143,3 +143,24 @@ def test_rejoin_point_is_ahead_on_the_route() -> None:
     assert abs(point.lat - 47.4) < 1e-6
     ahead = float(haversine_m(47.4, 8.5, point.lat, point.lon))
     assert ahead == pytest.approx(550.0, abs=1.0)
+
+
+def test_lookahead_advisory_comes_long_before_the_zones() -> None:
+    """A head-on pair at 15 m/s each, 1,500 m apart: CPA in 50 s, an advisory now;
+    the same pair passing 300 m apart laterally: none."""
+    info = drone()
+    me = twin("EC1", *at(0), ve=15.0, drone="d1")
+    head_on = twin("X", *at(1500), ve=-15.0)
+    state, tr, resp = step(DroneState(), me, [head_on], info, FLIGHT, CFG, 0.0)
+    assert [t.level for t in tr] == ["advisory"] and not resp
+    assert "in 50 s" in tr[0].reason and state.pairs[0].t_cpa_s == pytest.approx(50.0)
+    lat, lon = destination(*at(1500), 0.0, 300.0)
+    beside = twin("X", float(lat), float(lon), ve=-15.0)
+    _state, tr, _ = step(DroneState(), me, [beside], info, FLIGHT, CFG, 0.0)
+    assert tr == []
+    # Out of the lookahead (CPA in 100 s): nothing yet; diverging after the pass: the advisory clears.
+    far = twin("X", *at(3000), ve=-15.0)
+    assert step(DroneState(), me, [far], info, FLIGHT, CFG, 0.0)[1] == []
+    passed = twin("X", *at(-500), ve=-15.0, t=2.0)
+    state, tr, _ = step(state, twin("EC1", *at(0), ve=15.0, t=2.0, drone="d1"), [passed], info, FLIGHT, CFG, 2.0)
+    assert [t.level for t in tr] == ["clear"] and "lookahead" in tr[0].reason

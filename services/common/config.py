@@ -134,6 +134,12 @@ class DeconflictConfig(Section):
     """Floor under the Alg. 5 move distance so that a shallow overlap still separates."""
     arrive_tolerance_m: float = Field(8.0, gt=0)
     twin_max_age_s: float = Field(10.0, gt=0)
+    lookahead_s: float = Field(60.0, ge=0)
+    """State-based closest point of approach this far ahead: an advisory before any zone meets."""
+    advisory_h_m: float = Field(100.0, ge=0)
+    """An advisory when the predicted horizontal miss distance is under this (plus the twins' growth)."""
+    advisory_v_m: float = Field(30.0, ge=0)
+    """... and the vertical one under this."""
 
 
 class ApiConfig(Section):

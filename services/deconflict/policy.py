@@ -44,6 +44,12 @@ class Pair:
     other_pctd: float
     range_rate_ms: float = 0.0
     """How fast the distance changes (negative: closing)."""
+    t_cpa_s: float = 0.0
+    """Time to the closest point of approach on the present velocities (0: it is behind)."""
+    cpa_h_m: float = 0.0
+    """Horizontal distance at that closest approach (within the lookahead)."""
+    advisory: bool = False
+    """The closest approach within the lookahead comes inside the advisory distances."""
 
 
 @dataclass(frozen=True)
@@ -77,6 +83,7 @@ class DroneState:
     """Last time any risk (PcRz or IcRz) was seen."""
     last_imminent_t: float = -math.inf
     last_manoeuvre_t: float = -math.inf
+    last_advisory_t: float = -math.inf
     manoeuvre_start: Waypoint | None = None
     reference_heading: float | None = None
     """The drone's course when the manoeuvre began: every repeat diverts from it, so
@@ -127,9 +134,18 @@ def assess(me: Twin, others: list[Twin], cfg: DeconflictConfig, now: float) -> l
     risk = np.maximum(risk_now, risk_ahead)
     p_c = np.maximum(p_now, p_ahead)
     rel = pos_now - me_pos
-    range_rate = np.einsum("ij,ij->i", rel, vel - me_vel) / np.maximum(d_now, 1e-6)
+    vrel = vel - me_vel
+    range_rate = np.einsum("ij,ij->i", rel, vrel) / np.maximum(d_now, 1e-6)
+    # Lookahead (ALGORITHM.md 7.1): state-based closest point of approach.
+    t_cpa = np.clip(-np.einsum("ij,ij->i", rel, vrel) / np.maximum(np.einsum("ij,ij->i", vrel, vrel), 1e-9),
+                    0.0, cfg.lookahead_s)
+    at_cpa = rel + vrel * t_cpa[:, None]
+    cpa_h = np.hypot(at_cpa[:, 0], at_cpa[:, 1])
+    advisory = ((t_cpa > 0) & (cpa_h < cfg.advisory_h_m + grow) & (np.abs(at_cpa[:, 2]) < cfg.advisory_v_m)
+                & (cfg.lookahead_s > 0))
     return [Pair(o.id, int(risk[i]), float(p_c[i]), float(d_now[i]), float(me_ictd),
-                 float(me_pctd), float(o_ictd[i]), float(o_pctd[i]), float(range_rate[i]))
+                 float(me_pctd), float(o_ictd[i]), float(o_pctd[i]), float(range_rate[i]),
+                 float(t_cpa[i]), float(cpa_h[i]), bool(advisory[i]))
             for i, o in enumerate(sel)]
 
 
@@ -188,6 +204,9 @@ def step(state: DroneState, me: Twin, others: list[Twin], drone: DroneInfo,
     probable = [p for p in pairs if p.risk == PCRZ
                 and (state.manoeuvre_start is None or abs(p.range_rate_ms) >= STALLED_RANGE_RATE_MS)]
     worst = max(pairs, key=lambda p: (p.risk, p.p_c), default=None)
+    advisories = [p for p in pairs if p.advisory and p.risk == 0]
+    if advisories:
+        state.last_advisory_t = now
     if imminent or probable:
         state.last_risk_t = now
     if imminent:
@@ -247,8 +266,16 @@ def step(state: DroneState, me: Twin, others: list[Twin], drone: DroneInfo,
                                       reason="back on the route: mission resumed"))
             _end_manoeuvre(state)
             go("clear", "back on the route, mission resumed", None)
-    elif probable and state.level == "clear":
+    elif probable and state.level in ("clear", "advisory"):
         go("probable", f"PcRz with {worst.other}" if worst else "PcRz")
+    elif advisories and state.level == "clear":
+        first = min(advisories, key=lambda p: p.t_cpa_s)
+        transitions.append(Transition("advisory", state.level,
+                                      f"closest approach with {first.other} in {first.t_cpa_s:.0f} s "
+                                      f"at {first.cpa_h_m:.0f} m", first.other, first.p_c, first.distance_m))
+        state.level, state.since = "advisory", now
+    elif state.level == "advisory" and now - state.last_advisory_t >= cfg.clear_hold_s:
+        go("clear", "no conflict within the lookahead", None)
     return state, transitions, responses
 
 
