@@ -116,6 +116,18 @@ class Recorded:
         return interp[0], interp[1], interp[2], float(arr[k, 4]), float(arr[k, 5])
 
 
+def aircraft(sc: Resolved) -> tuple[list[Recorded], list[tuple[int, str]], list[str], list[str]]:
+    """Every aircraft of a scenario in one order (drones, intruders, recorded tracks), with
+    its kind; the recordings and (recording, track) of the recorded ones."""
+    recorded = [Recorded(spec, sc.origin) for spec in sc.traffic]
+    rec_ids = [(k, ident) for k, r in enumerate(recorded) for ident in r.tracks]
+    ids = [d.id for d in sc.drones] + [i.id for i in sc.intruders] + [ident for _k, ident in rec_ids]
+    kinds = (["drone"] * len(sc.drones)
+             + [{"manned": "manned", "drone": "noncoop", "hovering": "hovering"}[i.kind] for i in sc.intruders]
+             + ["manned"] * len(rec_ids))
+    return recorded, rec_ids, ids, kinds
+
+
 # -- the run -------------------------------------------------------------------------------
 def run(sc: Resolved, resolution: bool = True, seed: int | None = None, record_every: int = 1) -> Run:
     """Fly a scenario in fast time; ``resolution=False`` alerts but never commands."""
@@ -137,12 +149,7 @@ def run(sc: Resolved, resolution: bool = True, seed: int | None = None, record_e
     for d in sc.drones:
         table.register_drone(d.id, d.transponder)
     paths = {i.id: RouteIntruder(i.id, tuple(i.route), i.speed_ms, i.start_s, i.callsign) for i in sc.intruders}
-    recorded = [Recorded(t, sc.origin) for t in sc.traffic]
-    rec_ids = [(k, ident) for k, r in enumerate(recorded) for ident in r.tracks]
-    ids = [d.id for d in sc.drones] + [i.id for i in sc.intruders] + [ident for _k, ident in rec_ids]
-    kinds = (["drone"] * len(sc.drones)
-             + [{"manned": "manned", "drone": "noncoop", "hovering": "hovering"}[i.kind] for i in sc.intruders]
-             + ["manned"] * len(rec_ids))
+    recorded, rec_ids, ids, kinds = aircraft(sc)
     n_rec = (steps + record_every - 1) // record_every
     enu = np.full((len(ids), n_rec, 3), np.nan)
     times = np.arange(n_rec) * dt * record_every

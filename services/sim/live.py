@@ -37,7 +37,7 @@ from services.common.geodesy import to_enu
 from services.common.keys import Keys
 from services.common.routes import route_arg
 from services.common.session import open_session, to_queue
-from services.sim.fasttime import Recorded, Run
+from services.sim.fasttime import Recorded, Run, aircraft
 from services.sim.intruders import RouteIntruder
 from services.sim.scenarios import Resolved, load
 from services.sim.station import StationModel
@@ -175,12 +175,7 @@ def _intruder(i, t0: float) -> RouteIntruder:
 def _as_run(sc: Resolved, resolution: bool, t0: float, truth_files: dict[str, Path],
             scripted: list[RouteIntruder]) -> Run:
     times = np.round(np.arange(0, sc.duration_s + 1e-9, 0.1), 6)
-    recorded = [Recorded(spec, sc.origin) for spec in sc.traffic]
-    rec_ids = [(k, ident) for k, r in enumerate(recorded) for ident in r.tracks]
-    ids = [d.id for d in sc.drones] + [i.id for i in sc.intruders] + [ident for _k, ident in rec_ids]
-    kinds = (["drone"] * len(sc.drones)
-             + [{"manned": "manned", "drone": "noncoop", "hovering": "hovering"}[i.kind] for i in sc.intruders]
-             + ["manned"] * len(rec_ids))
+    recorded, rec_ids, ids, kinds = aircraft(sc)
     enu = np.full((len(ids), len(times), 3), np.nan)
     for k, d in enumerate(sc.drones):
         rows = np.loadtxt(truth_files[d.id], delimiter=",", ndmin=2) if truth_files[d.id].exists() else np.zeros((0, 4))
