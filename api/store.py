@@ -102,10 +102,12 @@ def hash_key(key: str) -> str:
     return hashlib.sha256(key.encode()).hexdigest()
 
 
-def may_read(operator: Operator, owner: str, regions=()) -> bool:
+def may_read(operator: Operator, owner: str, regions=None) -> bool:
+    """Owners and admins; traffic operators too, within their regions when the thing has
+    regions (``None``: not regional, like the drone registry)."""
     if operator.role == "admin" or operator.id == owner:
         return True
-    return operator.role == "traffic" and operator.oversees(regions)
+    return operator.role == "traffic" and (regions is None or operator.oversees(regions))
 
 
 def may_write(operator: Operator, owner: str) -> bool:
@@ -188,9 +190,7 @@ class Store:
     def get_drone(self, drone_id: str, operator: Operator | None = None,
                   secrets_too: bool = False) -> dict[str, Any]:
         row = self.db.one("SELECT * FROM drones WHERE id = ?", (drone_id,))
-        # Drones are not regional: every traffic operator reads the registry.
-        if row is None or (operator is not None and operator.role not in ("traffic", "admin")
-                           and operator.id != row["operator_id"]):
+        if row is None or (operator is not None and not may_read(operator, row["operator_id"])):
             raise NotFound(drone_id)
         if not secrets_too:
             row.pop("signing_key", None)

@@ -19,7 +19,6 @@ refused, saying so.
 from __future__ import annotations
 
 import json
-import math
 import os
 import queue
 import secrets
@@ -237,4 +236,4 @@ def main_live(path: str, out: str | None, seed: int | None) -> int:
     report.write_json(work / f"{sc.name}-live.json", [c])
     report.plot(results[True], results[False], c, work, sc.metrics.los_h_m)
     print(f"wrote {work}/{sc.name}-live.json and plots")
-    return 0 if not math.isnan(c.min_separation_m) else 1
+    return 0

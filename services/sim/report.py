@@ -89,7 +89,7 @@ def plot(resolved: Run, unresolved: Run, c: Comparison, out_dir: Path, los_h_m: 
     dt = resolved.times[1] - resolved.times[0]
     for m in resolved.moments[:6]:
         k = min(int(round(m["t"] / dt)), len(resolved.times) - 1)
-        for ident, radius in ((m["drone"], m["me_ictd"]), (_aircraft_of(resolved, m["other"]), m["other_ictd"])):
+        for ident, radius in ((m["drone"], m["me_ictd"]), (resolved.twin_ids.get(m["other"], m["other"]), m["other_ictd"])):
             if ident in resolved.ids:
                 p = resolved.enu[resolved.ids.index(ident), k]
                 if not np.isnan(p).any():
@@ -125,10 +125,6 @@ def plot(resolved: Run, unresolved: Run, c: Comparison, out_dir: Path, los_h_m: 
         plt.close(fig)
         paths.append(p)
     return paths
-
-
-def _aircraft_of(run: Run, twin_id: str) -> str:
-    return run.twin_ids.get(twin_id, twin_id)
 
 
 def _near_aircraft(run: Run, c: Comparison) -> list[int]:
