@@ -3,7 +3,7 @@
 Routes under ``/v1``; who may call each is in its OpenAPI description (from
 :mod:`api.access`). The InterUSS ``flight_planning`` interface is mounted from
 :mod:`api.flight_planning`. Handlers only move data: checks live in the store
-and in :mod:`api.extents`.
+and in :mod:`services.common.extents`.
 """
 
 from __future__ import annotations
@@ -30,7 +30,6 @@ from api.access import (
 )
 from api.bridge import Bridge
 from api.events import Broadcaster, Event
-from api.extents import corridor
 from api.models import (
     AlertAckIn,
     ConflictProblem,
@@ -54,6 +53,7 @@ from api.models import (
 from api.store import Conflict, NotFound, Operator, Plan, Store, StrategicConflict
 from services.common.auth import drone_key
 from services.common.config import Settings
+from services.common.extents import corridor
 from services.common.geodesy import region_of, regions_in_bbox
 
 REQUESTS = Counter("dacm_api_requests_total", "REST requests", ["method", "route", "status"])

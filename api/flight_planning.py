@@ -28,9 +28,9 @@ from fastapi.responses import JSONResponse
 from pydantic import Field
 
 from api.access import fp_client
-from api.extents import FOREVER
 from api.models import Problem, Shape, Time, Volume4D
 from api.store import Conflict, NotFound, Operator, Plan, Store, StrategicConflict
+from services.common.extents import FOREVER
 
 API_NAME = "Flight Planning Automated Testing Interface"
 API_VERSION = "v0.6.0"

@@ -11,7 +11,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from api.extents import FOREVER, Extent
+from services.common.extents import FOREVER, Extent
 
 IDENT = r"^[A-Za-z0-9_.-]{1,64}$"
 

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from api.backends import Backend, open_backend
-from api.extents import Extent, overlaps_4d
+from services.common.extents import Extent, overlaps_4d
 from services.common.geodesy import regions_in_bbox
 from services.common.schemas import decode, encode
 

@@ -43,9 +43,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from api.extents import corridor  # noqa: E402
 from api.models import Volume4D  # noqa: E402
 from api.store import Plan, Store  # noqa: E402
+from services.common.extents import corridor  # noqa: E402
 
 AREA = (47.0, 8.0, 1.0)  # south-west corner and side, degrees
 DAY = 86_400.0

@@ -8,8 +8,8 @@ import threading
 
 import pytest
 
-from api.extents import overlaps_4d
 from api.store import Plan, Store, StrategicConflict
+from services.common.extents import overlaps_4d
 from services.common.schemas import Extent
 
 

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from api.extents import FOREVER, corridor, overlaps_4d
+from services.common.extents import FOREVER, corridor, overlaps_4d
 from services.common.geodesy import EARTH_RADIUS_M
 from services.common.schemas import Extent
 

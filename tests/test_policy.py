@@ -1,4 +1,8 @@
-"""The protected drone's state machine: alerts, manoeuvres, waiting and return."""
+"""The protected drone's state machine, the paper's layer: alerts, manoeuvres, waiting and return.
+
+These run with the lookahead resolution off (``resolve_lookahead=False``), so that
+each rule of sections 3, 5 and 6 is seen on its own; tests/test_resolution.py
+covers the lookahead layer and the two together."""
 
 from __future__ import annotations
 
@@ -9,7 +13,7 @@ from services.common.geodesy import destination, haversine_m
 from services.common.schemas import DroneInfo, FlightInfo, Twin, Waypoint
 from services.deconflict.policy import DroneState, assess, rejoin_point, step
 
-CFG = DeconflictConfig(response_time_s=0.0, clear_hold_s=1.0)
+CFG = DeconflictConfig(response_time_s=0.0, clear_hold_s=1.0, resolve_lookahead=False)
 ROUTE = [Waypoint(lat=47.4, lon=8.5, alt_m=600.0),
          Waypoint(lat=47.4, lon=float(destination(47.4, 8.5, 90, 2000)[1]), alt_m=600.0)]
 
@@ -36,9 +40,10 @@ def test_assess_bands_with_uncertainty_growth_and_moi() -> None:
     me = twin("EC1", *at(0), ve=10.0, drone="d1")  # ICTD 25, PCTD 50
     near = twin("X", *at(60), ve=-20.0)  # ICTD 50: sum 75 -> IcRz
     mid = twin("Y", *at(120), ve=-20.0)  # PCTD sum 150 -> PcRz
-    far = twin("Z", *at(5000), ve=-20.0)
-    out_of_moi = twin("W", *at(40_000), ve=-20.0)
-    pairs = {p.other: p for p in assess(me, [near, mid, far, out_of_moi], CFG, 0.0)}
+    far = twin("Z", *at(1500), ve=-20.0)
+    # Beyond its reach (2 x 100 m PCTD + (10 + 20) m/s x 60 s = 2,000 m) nothing can come near in the lookahead.
+    out_of_reach = twin("W", *at(2100), ve=-20.0)
+    pairs = {p.other: p for p in assess(me, [near, mid, far, out_of_reach], CFG, 0.0)}
     assert pairs["X"].risk == 2 and pairs["X"].p_c > 0.5
     assert pairs["Y"].risk == 1 and 0 < pairs["Y"].p_c < 0.5
     assert pairs["Z"].risk == 0 and "W" not in pairs
@@ -98,7 +103,7 @@ def test_returning_resumes_the_mission_on_arrival() -> None:
 def test_ground_mission_returns_to_the_manoeuvre_start() -> None:
     state, log = run_encounter(drone(mission="ground"), FLIGHT)
     back = [e for _t, kind, e in log if kind == "cmd"][-1]
-    assert back.type == "reposition" and "manoeuvre start" in back.reason
+    assert back.type == "return_to_start" and "manoeuvre start" in back.reason
     start = state.manoeuvre_start
     assert (back.lat, back.lon) == (start.lat, start.lon)
 

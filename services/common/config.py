@@ -140,6 +140,27 @@ class DeconflictConfig(Section):
     """An advisory when the predicted horizontal miss distance is under this (plus the twins' growth)."""
     advisory_v_m: float = Field(30.0, ge=0)
     """... and the vertical one under this."""
+    separation_h_m: float = Field(50.0, ge=0)
+    """Loss of separation between a protected drone and anything: closer than this horizontally ..."""
+    separation_v_m: float = Field(15.0, ge=0)
+    """... and than this vertically."""
+    resolve_horizon_s: float = Field(30.0, gt=0)
+    """A predicted loss of separation within this is resolved now (tactical lookahead, section 7.1)."""
+    resolve_margin_m: float = Field(15.0, ge=0)
+    """Resolutions aim this much beyond the horizontal separation (noise, turn lag)."""
+    resolve_margin_v_m: float = Field(5.0, ge=0)
+    sample_s: float = Field(2.0, gt=0)
+    """Planned paths are compared at this step (exact in between: piecewise linear)."""
+    resolve_step_deg: float = Field(10.0, gt=0)
+    """Heading step of the resolution sweep."""
+    resolve_refresh_s: float = Field(3.0, gt=0)
+    """A resolution command is renewed this often so its target stays ahead."""
+    manoeuvre_accel_ms2: float = Field(3.0, ge=0)
+    """How hard a track may have manoeuvred since its last measurement (zone growth)."""
+    resolve_lookahead: bool = True
+    """The tactical lookahead resolution of section 7; off: the paper's zones-only method."""
+    on_route_m: float = Field(60.0, gt=0)
+    """A registered drone nearer its route than this is predicted along it (intent)."""
 
 
 class ApiConfig(Section):

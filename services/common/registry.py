@@ -14,7 +14,7 @@ import zenoh
 
 from services.common.keys import Keys
 from services.common.logs import log
-from services.common.schemas import DecodeError, DroneInfo, FlightInfo, decode
+from services.common.schemas import DecodeError, DroneInfo, FlightInfo, GeofenceInfo, decode
 from services.common.session import get_all, is_delete, to_queue
 
 logger = logging.getLogger("dacm.registry")
@@ -25,6 +25,7 @@ class RegistryView:
     keys: Keys
     drones: dict[str, DroneInfo] = field(default_factory=dict)
     flights: dict[str, FlightInfo] = field(default_factory=dict)
+    geofences: dict[str, GeofenceInfo] = field(default_factory=dict)
     _queue: queue.Queue = field(default_factory=queue.Queue)
     _subscriber: zenoh.Subscriber | None = None
     changed: bool = False
@@ -54,14 +55,14 @@ class RegistryView:
             kind, ident = self.keys.chunk(key, 1), self.keys.chunk(key, 2)
         except IndexError:
             return False
-        tables: dict[str, dict] = {"drone": self.drones, "flight": self.flights}
+        tables: dict[str, dict] = {"drone": self.drones, "flight": self.flights, "geofence": self.geofences}
         if kind not in tables:
             return False
         table = tables[kind]
         if deleted:
             return table.pop(ident, None) is not None
         try:
-            item = decode(payload, DroneInfo if kind == "drone" else FlightInfo)
+            item = decode(payload, {"drone": DroneInfo, "flight": FlightInfo, "geofence": GeofenceInfo}[kind])
         except DecodeError as err:
             log(logger, logging.WARNING, "bad registry message", key=key, error=str(err))
             return False

@@ -18,14 +18,16 @@ from services.common.geodesy import EARTH_RADIUS_M
 SCHEMA_VERSION = 1
 
 SourceKind = Literal["adsb", "mlat", "ec", "telemetry", "other"]
-Level = Literal["clear", "advisory", "probable", "imminent", "returning"]
-CommandType = Literal["reposition", "altitude", "speed", "hold", "resume", "rtl", "arm"]
+Level = Literal["clear", "advisory", "manoeuvring", "probable", "imminent", "returning"]
+CommandType = Literal["reposition", "altitude", "speed", "hold", "resume", "return_to_start", "rtl", "arm"]
+"""``return_to_start``: back to where the avoidance began (a ground-based mission's return),
+carried out like a reposition to ``lat``, ``lon``, ``alt_m``."""
 AckResult = Literal[
     "accepted", "denied", "failed", "timeout", "link_down",
     "bad_tag", "expired", "replayed", "unsupported", "superseded", "acknowledged",
 ]
 """``acknowledged``: the autopilot acked, the effect check is still open (not final)."""
-AlertLevel = Literal["clear", "advisory", "probable", "imminent", "returning",
+AlertLevel = Literal["clear", "advisory", "manoeuvring", "probable", "imminent", "returning",
                      "link_lost", "link_restored"]
 
 

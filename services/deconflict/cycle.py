@@ -1,18 +1,51 @@
 """One deconfliction cycle over every protected drone: the functional core of the service.
 
-The live service (zenoh in, signed commands out) and the fast-time simulator
-call the same function with the same plain data, so what is measured in
-simulation is what runs.
+The live service (zenoh in, signed commands out), the fast-time simulator and
+``bench/deconflict.py`` call the same function with the same plain data, so
+what is measured in simulation and benchmarks is what runs.
+
+1. The picture: every fresh twin as arrays, each registered drone's intended
+   velocity (towards its next waypoint, or its resolution or return).
+2. Vectorised over all drones: neighbours from the grid index, then zones,
+   CPA and predicted conflicts of every pair (:mod:`services.deconflict.picture`).
+3. Per drone, only where something is going on (a pair with risk, advisory
+   or predicted conflict, a path that turns with traffic near, or a state that
+   is not clear): the state machine. Drones are taken most urgent first and
+   each new plan is at once the path the later ones are checked against
+   (central coordination, section 7.3).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
+
 from services.common.config import DeconflictConfig
-from services.common.schemas import DroneInfo, FlightInfo, Twin
-from services.deconflict.policy import DroneState, Response, Transition, step
+from services.common.geodesy import to_enu
+from services.common.schemas import DroneInfo, FlightInfo, GeofenceInfo, Twin
+from services.deconflict.intent import Intent, next_leg
+from services.deconflict.picture import (
+    Picture,
+    active_rows,
+    assess_pairs,
+    build_picture,
+    neighbours,
+)
+from services.deconflict.policy import (
+    HOVER_MS,
+    DroneState,
+    Response,
+    Situation,
+    Transition,
+    intent_of,
+    nearest_route_index,
+    step_situation,
+)
+
+FOLLOWING = ("clear", "advisory", "probable")
 
 
 @dataclass(frozen=True)
@@ -24,34 +57,153 @@ class Outcome:
     responses: list[Response]
 
 
+@dataclass
+class CycleStats:
+    """What one cycle did, for metrics and benchmarks."""
+
+    twins: int = 0
+    protected: int = 0
+    pairs: int = 0
+    active: int = 0
+
+
 def fresh_twins(twins: list[Twin], cfg: DeconflictConfig, now: float) -> list[Twin]:
     """Twins measured recently enough to act on."""
     return [tw for tw in twins if now - tw.t_meas <= cfg.twin_max_age_s]
 
 
+class Plans:
+    """Each registered drone's planned path, made when first asked for, replaced as drones are planned."""
+
+    def __init__(self, pic: Picture, states: dict[str, DroneState], drones: dict[str, DroneInfo],
+                 flight_of: Callable[[str], FlightInfo | None], cfg: DeconflictConfig) -> None:
+        self.pic, self.states, self.drones, self.flight_of, self.cfg = pic, states, drones, flight_of, cfg
+        self.made: dict[str, Intent] = {}
+
+    def get(self, drone: str, default: Intent | None = None) -> Intent | None:
+        if drone in self.made:
+            return self.made[drone]
+        row = self.pic.row_of_drone.get(drone)
+        info = self.drones.get(drone)
+        if row is None or info is None:
+            return default
+        state = self.states.get(drone, DroneState())
+        here = (float(self.pic.lat[row]), float(self.pic.lon[row]), float(self.pic.alt[row]))
+        plan = intent_of(state, here, self.pic.vel[row], info, self.flight_of(drone), self.cfg)
+        self.made[drone] = plan
+        return plan
+
+    def __setitem__(self, drone: str, plan: Intent) -> None:
+        self.made[drone] = plan
+
+
+def _intended_velocities(pic: Picture, rows: list[int], ids: list[str], states: dict[str, DroneState],
+                         drones: dict[str, DroneInfo], flights: list[FlightInfo | None],
+                         plans: Plans, cfg: DeconflictConfig) -> None:
+    """Fill ``pic.intent`` and ``pic.bends`` for the protected drones.
+
+    Drones following a route are done as arrays (their next waypoint gathered,
+    then one vectorised direction); the few in a resolution or return ask
+    their plan.
+    """
+    follow_rows, targets, starts, speeds, more = [], [], [], [], []
+    for row, drone, flight in zip(rows, ids, flights, strict=True):
+        state = states.get(drone)
+        level = state.level if state else "clear"
+        speed = math.hypot(pic.vel[row, 0], pic.vel[row, 1])
+        if level in FOLLOWING and flight is not None and len(flight.route) >= 2 and speed >= HOVER_MS:
+            if state is None:
+                state = states[drone] = DroneState(since=pic.now)
+            lat, lon = float(pic.lat[row]), float(pic.lon[row])
+            if state.leg < 1:
+                state.leg = nearest_route_index(flight.route, lat, lon)
+            state.leg = next_leg(flight.route, state.leg, lat, lon, cfg.arrive_tolerance_m)
+            b, a = flight.route[state.leg], flight.route[state.leg - 1]
+            follow_rows.append(row)
+            targets.append((b.lat, b.lon, b.alt_m))
+            starts.append((a.lat, a.lon))
+            speeds.append(speed)
+            more.append(state.leg < len(flight.route) - 1)
+            continue
+        if level == "clear" and speed < HOVER_MS:
+            pic.intent[row] = 0.0
+            continue
+        plan = plans.get(drone)
+        if plan is not None:
+            pic.intent[row] = plan.velocity()
+            pic.bends[row] = plan.bends_within(cfg.resolve_horizon_s)
+    if not follow_rows:
+        return
+    r = np.array(follow_rows)
+    tgt = np.array(targets)
+    st = np.array(starts)
+    to_target = to_enu(tgt[:, 0], tgt[:, 1], tgt[:, 2], pic.lat[r], pic.lon[r], pic.alt[r])
+    dist = np.linalg.norm(to_target, axis=1)
+    # Off its route (beyond on_route_m from the leg): predicted on its own velocity instead.
+    leg_start = to_enu(st[:, 0], st[:, 1], 0.0, pic.lat[r], pic.lon[r])[:, :2]
+    ab = to_target[:, :2] - leg_start
+    frac = np.clip(np.einsum("ij,ij->i", -leg_start, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-9), 0, 1)
+    cross = np.linalg.norm(leg_start + ab * frac[:, None], axis=1)
+    on = cross <= cfg.on_route_m
+    v = to_target / np.maximum(dist, 1e-6)[:, None] * np.array(speeds)[:, None]
+    pic.intent[r[on]] = v[on]
+    pic.bends[r] = on & np.array(more) & (dist < np.array(speeds) * cfg.resolve_horizon_s)
+
+
 def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, DroneInfo],
           flight_of: Callable[[str], FlightInfo | None], cfg: DeconflictConfig, now: float,
-          on_error: Callable[[str, Exception], None] | None = None) -> list[Outcome]:
+          on_error: Callable[[str, Exception], None] | None = None,
+          fences: list[GeofenceInfo] | None = None, stats: CycleStats | None = None) -> list[Outcome]:
     """Advance every protected drone that has a twin; ``states`` is updated in place.
 
     A drone whose step raises is reported to ``on_error`` and skipped, so that one
     drone's failure never leaves the others unprotected.
     """
+    pic = build_picture(twins, now)
+    row_of_id = {tw.id: i for i, tw in enumerate(twins)}
+    ids = [d for d in drones if d in pic.row_of_drone]
+    rows = [pic.row_of_drone[d] for d in ids]
+    flights = [flight_of(d) for d in ids]
+    plans = Plans(pic, states, drones, flight_of, cfg)
+    _intended_velocities(pic, rows, ids, states, drones, flights, plans, cfg)
+    protected = np.array(rows, dtype=np.int64)
+    exclude = np.array([row_of_id.get(drones[d].transponder, -1) if drones[d].transponder else -1 for d in ids],
+                       dtype=np.int64)
+    me, other = neighbours(pic, protected, exclude, cfg)
+    table = assess_pairs(pic, me, other, cfg)
+    order = np.argsort(table.me, kind="stable")
+    starts = np.searchsorted(table.me[order], protected, side="left")
+    ends = np.searchsorted(table.me[order], protected, side="right")
+    hot = set(active_rows(table).tolist())
+    candidates = []
+    for k, drone_id in enumerate(ids):
+        row = rows[k]
+        state = states.get(drone_id)
+        has_pairs = ends[k] > starts[k]
+        busy = state is not None and state.level != "clear"
+        if row in hot or busy or (has_pairs and pic.bends[row]):
+            mine = order[starts[k]:ends[k]]
+            urgency = float(table.t_conflict_s[mine].min()) if len(mine) else math.inf
+            candidates.append((urgency, drone_id, k, mine))
+        elif state is not None and state.pairs:
+            state.pairs = []
+    candidates.sort(key=lambda c: (c[0], c[1]))
+    if stats is not None:
+        stats.twins, stats.protected, stats.pairs, stats.active = len(twins), len(ids), len(table), len(candidates)
     out = []
-    by_drone = {tw.drone: tw for tw in twins if tw.drone}
-    for drone_id, drone in drones.items():
-        me = by_drone.get(drone_id)
-        if me is None:
-            continue
-        others = [tw for tw in twins if tw.drone != drone_id and tw.id != drone.transponder]
+    for _urgency, drone_id, k, mine in candidates:
         state = states.get(drone_id, DroneState(since=now))
+        sit = Situation(now, pic, rows[k], table, mine, drones[drone_id], flights[k], cfg, plans, fences or [])
         try:
-            state, transitions, responses = step(state, me, others, drone, flight_of(drone_id), cfg, now)
+            state, transitions, responses = step_situation(state, sit)
         except Exception as exc:  # noqa: BLE001 - isolation is the point
             if on_error is None:
                 raise
             on_error(drone_id, exc)
             continue
         states[drone_id] = state
-        out.append(Outcome(drone_id, me, state, transitions, responses))
+        plans.made.pop(drone_id, None)
+        if state.plan is not None and state.level == "manoeuvring":
+            plans[drone_id] = state.plan
+        out.append(Outcome(drone_id, twins[rows[k]], state, transitions, responses))
     return out

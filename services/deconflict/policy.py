@@ -1,7 +1,22 @@
-"""One protected drone's risk state machine and responses (ALGORITHM.md sections 3, 5, 6).
+"""One protected drone's risk state machine and responses (ALGORITHM.md sections 3 to 7).
 
-Pure: it gets the drone's twin, the other twins, the drone's registration and
-flight and the time, and returns the new state, the alerts and the commands.
+Pure: it gets the drone's :class:`Situation` (the cycle's traffic picture, its
+rows of the pair table, its registration and flight, the other registered
+drones' plans and the geofences) and returns the new state, the alerts and
+the commands. Two layers:
+
+- the tactical lookahead (section 7): a predicted loss of separation within
+  ``resolve_horizon_s`` on the planned paths starts a resolution from the
+  sweep of :mod:`services.deconflict.resolve` (fully autonomous drones; a
+  pilot gets it as an advisory), kept while needed and ended by the return
+  once the way back is clear over the horizon;
+- the paper's layer (sections 3, 5, 6), as the last line: IcRz starts the
+  Alg. 5 manoeuvre (with the cFz/cRLz sweep), repeated while IcRz lasts; then
+  the drone waits while PcRz lasts and returns (ground: to the manoeuvre
+  start; air: to the route ahead) or hands control back to its pilot.
+
+Levels: clear -> advisory -> manoeuvring | probable -> imminent -> returning,
+each change an alert with its reason; every step down waits ``clear_hold_s``.
 """
 
 from __future__ import annotations
@@ -12,22 +27,37 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from services.common.config import DeconflictConfig
-from services.common.geodesy import from_enu, haversine_m, speed_track, to_enu
-from services.common.schemas import DroneInfo, FlightInfo, Level, Twin, Waypoint
+from services.common.geodesy import from_enu, haversine_scalar_m, to_enu
+from services.common.schemas import DroneInfo, FlightInfo, GeofenceInfo, Level, Twin, Waypoint
+from services.deconflict.intent import Intent, along, next_leg, route_intent, sample, straight
 from services.deconflict.manoeuvre import Capability, Kinematics, manoeuvre
-from services.deconflict.zones import (
-    ICRZ,
-    PCRZ,
-    RISK_NAMES,
-    ZoneSettings,
-    classify,
-    travel_distances,
+from services.deconflict.picture import (
+    PairTable,
+    Picture,
+    assess_pairs,
+    build_picture,
+    neighbours,
+    relative,
 )
+from services.deconflict.resolve import (
+    detect_samples,
+    icrz_target,
+    path_conflicts,
+    plan_horizon_s,
+    sample_times,
+    sweep,
+)
+from services.deconflict.zones import ICRZ, PCRZ, RISK_NAMES
 
 STALLED_RANGE_RATE_MS = 0.3
 """A PcRz pair whose distance changes slower than this is a stalemate, not a passing flight."""
 MANOEUVRE_REPEAT_S = 0.5
 """While IcRz lasts the manoeuvre is renewed at most this often."""
+REPLAN_COST_GAIN = 15.0
+"""A flying resolution that still keeps separation is replaced only by one this much cheaper."""
+HOVER_MS = 0.5
+CHANGE_MARGIN_M = 10.0
+"""A return or a cheaper replan must keep this much more than the minimum: no flapping at the edge."""
 
 
 @dataclass(frozen=True)
@@ -45,11 +75,13 @@ class Pair:
     range_rate_ms: float = 0.0
     """How fast the distance changes (negative: closing)."""
     t_cpa_s: float = 0.0
-    """Time to the closest point of approach on the present velocities (0: it is behind)."""
+    """Time to the closest point of approach on the intended velocities (0: it is behind)."""
     cpa_h_m: float = 0.0
     """Horizontal distance at that closest approach (within the lookahead)."""
     advisory: bool = False
     """The closest approach within the lookahead comes inside the advisory distances."""
+    t_conflict_s: float = math.inf
+    """First predicted loss of separation on straight intended velocities (inf: none)."""
 
 
 @dataclass(frozen=True)
@@ -91,62 +123,66 @@ class DroneState:
     resume_waypoint: int = -1
     return_target: Waypoint | None = None
     """Where the drone is sent before its mission resumes (start point or rejoin point)."""
+    leg: int = -1
+    """The route waypoint the drone is flying to (-1: not known yet)."""
+    plan: Intent | None = None
+    """The resolution being flown (lookahead layer)."""
+    plan_cost: float = 0.0
+    plan_t: float = -math.inf
+    way_back_clear_since: float | None = None
+    suggested: str = ""
+    """The last resolution advised to a pilot (so it is said once)."""
     pairs: list[Pair] = field(default_factory=list)
 
 
-def zone_settings(cfg: DeconflictConfig) -> ZoneSettings:
-    return ZoneSettings(cfg.t_imminent_s, cfg.t_probable_s, cfg.emergency_distance_m)
+@dataclass
+class Situation:
+    """Everything one drone's step reads, prepared by the cycle."""
+
+    now: float
+    pic: Picture
+    row: int
+    table: PairTable
+    rows: np.ndarray
+    """This drone's rows of ``table``."""
+    drone: DroneInfo
+    flight: FlightInfo | None
+    cfg: DeconflictConfig
+    plans: dict[str, Intent] = field(default_factory=dict)
+    """Other registered drones' planned paths (updated as the cycle plans them)."""
+    fences: list[GeofenceInfo] = field(default_factory=list)
+
+    @property
+    def here(self) -> tuple[float, float, float]:
+        p = self.pic
+        return float(p.lat[self.row]), float(p.lon[self.row]), float(p.alt[self.row])
+
+    def pairs(self) -> list[Pair]:
+        t, r = self.table, self.rows
+        return [Pair(self.pic.twins[int(t.other[i])].id, int(t.risk[i]), float(t.p_c[i]),
+                     float(t.distance_m[i]), float(t.me_ictd[i]), float(t.me_pctd[i]),
+                     float(t.other_ictd[i]), float(t.other_pctd[i]), float(t.range_rate_ms[i]),
+                     float(t.t_cpa_s[i]), float(t.cpa_h_m[i]), bool(t.advisory[i]),
+                     float(t.t_conflict_s[i])) for i in r]
+
+    def others_paths(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
+        """Every neighbour's planned path around this drone ``[N, K, 3]``, the minima, the ids."""
+        times = sample_times(self.cfg)
+        other = self.table.other[self.rows]
+        rel = relative(self.pic, np.full(len(other), self.row), other)
+        paths = rel[:, None, :] + self.pic.vel[other][:, None, :] * times[None, :, None]
+        for k, o in enumerate(other):
+            plan = self.plans.get(self.pic.twins[int(o)].drone or "")
+            if plan is not None:
+                paths[k] = sample(plan, self.here, times)
+        return (paths, self.table.h_min_m[self.rows], self.table.v_min_m[self.rows],
+                [self.pic.twins[int(o)].id for o in other])
 
 
-def assess(me: Twin, others: list[Twin], cfg: DeconflictConfig, now: float) -> list[Pair]:
-    """Zones and risk of ``me`` against every other twin within the map of interest.
-
-    Both are evaluated at ``now`` and at ``now + response_time`` (straight-line
-    prediction from the filtered velocities); the worse of the two counts, so
-    that the response lands before the zones meet (ALGORITHM.md section 1).
-    """
-    if not others:
-        return []
-    lat = np.array([o.lat for o in others])
-    lon = np.array([o.lon for o in others])
-    ground = haversine_m(me.lat, me.lon, lat, lon)
-    near = ground <= cfg.moi_radius_m
-    if not near.any():
-        return []
-    sel = [o for o, keep in zip(others, near, strict=True) if keep]
-    pos = to_enu(lat[near], lon[near], np.array([o.alt_m for o in sel]), me.lat, me.lon, 0.0)
-    vel = np.array([[o.ve, o.vn, o.vu] for o in sel])
-    dt_other = np.array([now - o.t for o in sel])[:, None]
-    pos_now = pos + vel * dt_other
-    me_pos = np.array([0.0, 0.0, me.alt_m]) + np.array([me.ve, me.vn, me.vu]) * (now - me.t)
-    me_vel = np.array([me.ve, me.vn, me.vu])
-    s = zone_settings(cfg)
-    me_ictd, me_pctd = travel_distances(math.hypot(me.ve, me.vn), s)
-    o_ictd, o_pctd = travel_distances(np.hypot(vel[:, 0], vel[:, 1]), s)
-    # Zones grow with the twins' position uncertainty (ALGORITHM.md section 7.2).
-    grow = 2.0 * (me.sigma_h_m + np.array([o.sigma_h_m for o in sel]))
-    isum, psum = me_ictd + o_ictd + grow, me_pctd + o_pctd + grow
-    h = cfg.response_time_s
-    d_now = np.linalg.norm(pos_now - me_pos, axis=1)
-    d_ahead = np.linalg.norm((pos_now + vel * h) - (me_pos + me_vel * h), axis=1)
-    risk_now, p_now = classify(d_now, isum, psum)
-    risk_ahead, p_ahead = classify(d_ahead, isum, psum)
-    risk = np.maximum(risk_now, risk_ahead)
-    p_c = np.maximum(p_now, p_ahead)
-    rel = pos_now - me_pos
-    vrel = vel - me_vel
-    range_rate = np.einsum("ij,ij->i", rel, vrel) / np.maximum(d_now, 1e-6)
-    # Lookahead (ALGORITHM.md 7.1): state-based closest point of approach.
-    t_cpa = np.clip(-np.einsum("ij,ij->i", rel, vrel) / np.maximum(np.einsum("ij,ij->i", vrel, vrel), 1e-9),
-                    0.0, cfg.lookahead_s)
-    at_cpa = rel + vrel * t_cpa[:, None]
-    cpa_h = np.hypot(at_cpa[:, 0], at_cpa[:, 1])
-    advisory = ((t_cpa > 0) & (cpa_h < cfg.advisory_h_m + grow) & (np.abs(at_cpa[:, 2]) < cfg.advisory_v_m)
-                & (cfg.lookahead_s > 0))
-    return [Pair(o.id, int(risk[i]), float(p_c[i]), float(d_now[i]), float(me_ictd),
-                 float(me_pctd), float(o_ictd[i]), float(o_pctd[i]), float(range_rate[i]),
-                 float(t_cpa[i]), float(cpa_h[i]), bool(advisory[i]))
-            for i, o in enumerate(sel)]
+def _kin(sit: Situation) -> Kinematics:
+    v = sit.pic.vel[sit.row]
+    lat, lon, alt = sit.here
+    return Kinematics(lat, lon, alt, math.degrees(math.atan2(v[0], v[1])) % 360.0, math.hypot(v[0], v[1]))
 
 
 def _route_enu(route: list[Waypoint], lat0: float, lon0: float) -> np.ndarray:
@@ -183,21 +219,62 @@ def rejoin_point(route: list[Waypoint], lat: float, lon: float) -> tuple[Waypoin
     return Waypoint(lat=float(plat), lon=float(plon), alt_m=float(palt)), seg + 1
 
 
-def _heading(tw: Twin) -> float:
-    return float(speed_track(tw.ve, tw.vn)[1])
+def cruise_speed(drone: DroneInfo, flight: FlightInfo | None) -> float:
+    return min(flight.speed_ms if flight else drone.max_speed_ms, drone.max_speed_ms)
 
 
-def _kin(tw: Twin, now: float) -> Kinematics:
-    lat, lon, alt = from_enu(np.array([tw.ve, tw.vn, tw.vu]) * (now - tw.t), tw.lat, tw.lon, tw.alt_m)
-    return Kinematics(float(lat), float(lon), float(alt), _heading(tw), math.hypot(tw.ve, tw.vn))
+def track_leg(state: DroneState, sit: Situation) -> None:
+    """Keep ``state.leg`` on the waypoint the drone is flying to, while it follows its route."""
+    f = sit.flight
+    if f is None or len(f.route) < 2 or state.level not in ("clear", "advisory", "probable"):
+        return
+    lat, lon, _alt = sit.here
+    if state.leg < 1:
+        state.leg = nearest_route_index(f.route, lat, lon)
+    state.leg = next_leg(f.route, state.leg, lat, lon, sit.cfg.arrive_tolerance_m)
 
 
-def step(state: DroneState, me: Twin, others: list[Twin], drone: DroneInfo,
-         flight: FlightInfo | None, cfg: DeconflictConfig, now: float
-         ) -> tuple[DroneState, list[Transition], list[Response]]:
+def intent_of(state: DroneState, here: tuple[float, float, float], vel: np.ndarray, drone: DroneInfo,
+              flight: FlightInfo | None, cfg: DeconflictConfig) -> Intent:
+    """Where the drone is expected to fly, given what it was told (section 7.1, intent)."""
+    if state.level == "manoeuvring" and state.plan is not None:
+        return replace(state.plan, points=np.vstack([np.array(here)[None, :], state.plan.points[1:]]))
+    if state.level == "returning" and state.return_target is not None:
+        tail = flight.route[max(state.resume_waypoint, 0):] if flight and flight.route else []
+        return along([state.return_target, *tail], here, cruise_speed(drone, flight), "return")
+    speed = math.hypot(vel[0], vel[1])
+    if state.level in ("clear", "advisory", "probable"):
+        if speed < HOVER_MS:
+            return Intent(np.array([here]), 0.0, "hover")
+        planned = route_intent(flight, state.leg, here, speed, cfg.on_route_m)
+        if planned is not None:
+            return planned
+    return straight(*here, vel)
+
+
+def _heading_to(here: tuple[float, float, float], target: Waypoint) -> float:
+    e, n, _u = to_enu(target.lat, target.lon, target.alt_m, here[0], here[1], here[2])
+    return math.degrees(math.atan2(e, n)) % 360.0
+
+
+def preferred(state: DroneState, sit: Situation, kin: Kinematics) -> tuple[float, Waypoint | None]:
+    """The course resolutions are measured from: the route leg's, or the drone's own without a route."""
+    f = sit.flight
+    if f is not None and len(f.route) >= 2:
+        leg = state.resume_waypoint if state.resume_waypoint >= 1 else state.leg
+        if leg < 1:
+            leg = nearest_route_index(f.route, *sit.here[:2])
+        a, b = f.route[leg - 1], f.route[min(leg, len(f.route) - 1)]
+        return _heading_to((a.lat, a.lon, a.alt_m), b), b
+    return kin.heading_deg, None
+
+
+def step_situation(state: DroneState, sit: Situation) -> tuple[DroneState, list[Transition], list[Response]]:
     """Advance one drone's state by one cycle."""
-    pairs = assess(me, others, cfg, now)
+    cfg, now, drone = sit.cfg, sit.now, sit.drone
+    pairs = sit.pairs()
     state = replace(state, pairs=pairs)
+    track_leg(state, sit)
     imminent = [p for p in pairs if p.risk == ICRZ]
     # After a manoeuvre the drone waits while PcRz lasts, but not with a flight whose
     # distance no longer changes: two drones holding near each other would wait for ever.
@@ -220,54 +297,48 @@ def step(state: DroneState, me: Twin, others: list[Twin], drone: DroneInfo,
                                       pair.distance_m if pair else 0.0))
         state.level, state.since = level, now
 
-    me_kin = _kin(me, now)
+    kin = _kin(sit)
     if imminent:
-        target_pair = max(imminent, key=lambda p: p.p_c)
-        if state.level != "imminent":
-            if state.manoeuvre_start is None:
-                state.manoeuvre_start = Waypoint(lat=me_kin.lat, lon=me_kin.lon, alt_m=me_kin.alt_m)
-                state.reference_heading = me_kin.heading_deg
-                if flight and flight.route:
-                    state.resume_waypoint = nearest_route_index(flight.route, me_kin.lat, me_kin.lon)
-            go("imminent", f"IcRz with {target_pair.other}", target_pair)
-        if now - state.last_manoeuvre_t >= MANOEUVRE_REPEAT_S:
-            other = next(o for o in others if o.id == target_pair.other)
-            cap = Capability(drone.diversion_deg, drone.climb_ms, drone.descent_ms, drone.max_speed_ms)
-            course = replace(me_kin, heading_deg=state.reference_heading
-                             if state.reference_heading is not None else me_kin.heading_deg)
-            tgt = manoeuvre(course, _kin(other, now), target_pair.me_ictd, target_pair.other_ictd,
-                            target_pair.distance_m, cap, cfg.t_imminent_s, cfg.min_move_m)
-            responses.append(Response("reposition", tgt.lat, tgt.lon, tgt.alt_m, tgt.speed_ms,
-                                      reason=f"IcRz with {target_pair.other}: heading {tgt.heading_deg:.0f}, move {tgt.move_m:.0f} m"))
-            state.last_manoeuvre_t = now
+        _imminent(state, sit, kin, imminent, responses, go)
         return state, transitions, responses
 
+    lookahead = cfg.resolve_lookahead and len(sit.rows) > 0
     quiet_imminent = now - state.last_imminent_t >= cfg.clear_hold_s
     quiet_all = now - state.last_risk_t >= cfg.clear_hold_s
     if state.level == "imminent" and quiet_imminent:
         if not quiet_all:
             go("probable", "IcRz over; waiting while PcRz lasts")
         else:
-            _start_return(state, drone, flight, me_kin, responses, go)
-    elif state.level == "probable":
+            _way_back(state, sit, kin, responses, go)
+    elif state.level == "probable" and state.manoeuvre_start is not None:
         if quiet_all:
-            if state.manoeuvre_start is not None:
-                _start_return(state, drone, flight, me_kin, responses, go)
-            else:
-                go("clear", "PcRz over")
+            _way_back(state, sit, kin, responses, go)
+    elif state.level == "manoeuvring":
+        _resolving(state, sit, kin, responses, go)
     elif state.level == "returning":
+        if lookahead and _blocked(state, sit):
+            _resolve(state, sit, kin, responses, go, "the way back is not clear")
+            return state, transitions, responses
         tgt = state.return_target
-        reach = arrive_radius(drone, me_kin.speed_ms, cfg)
+        reach = arrive_radius(drone, kin.speed_ms, cfg)
         if tgt is None or (
-            haversine_m(me_kin.lat, me_kin.lon, tgt.lat, tgt.lon) <= reach
-            and abs(me_kin.alt_m - tgt.alt_m) <= max(cfg.arrive_tolerance_m, reach / 4)
+            haversine_scalar_m(kin.lat, kin.lon, tgt.lat, tgt.lon) <= reach
+            and abs(kin.alt_m - tgt.alt_m) <= max(cfg.arrive_tolerance_m, reach / 4)
         ):
             responses.append(Response("resume", waypoint=state.resume_waypoint,
                                       reason="back on the route: mission resumed"))
+            state.leg = state.resume_waypoint
             _end_manoeuvre(state)
             go("clear", "back on the route, mission resumed", None)
+    elif lookahead and _blocked(state, sit):
+        if drone.control == "FA":
+            _resolve(state, sit, kin, responses, go, "")
+        else:
+            _advise_pilot(state, sit, kin, go)
     elif probable and state.level in ("clear", "advisory"):
         go("probable", f"PcRz with {worst.other}" if worst else "PcRz")
+    elif state.level == "probable" and quiet_all:
+        go("clear", "PcRz over")
     elif advisories and state.level == "clear":
         first = min(advisories, key=lambda p: p.t_cpa_s)
         transitions.append(Transition("advisory", state.level,
@@ -276,7 +347,54 @@ def step(state: DroneState, me: Twin, others: list[Twin], drone: DroneInfo,
         state.level, state.since = "advisory", now
     elif state.level == "advisory" and now - state.last_advisory_t >= cfg.clear_hold_s:
         go("clear", "no conflict within the lookahead", None)
+        state.suggested = ""
     return state, transitions, responses
+
+
+# -- the paper's layer ---------------------------------------------------------------------
+def _imminent(state: DroneState, sit: Situation, kin: Kinematics, imminent: list[Pair],
+              responses: list[Response], go) -> None:
+    """IcRz: the Alg. 5 manoeuvre, its target swept for cFz/cRLz, repeated while IcRz lasts."""
+    cfg, now, drone, flight = sit.cfg, sit.now, sit.drone, sit.flight
+    target_pair = max(imminent, key=lambda p: p.p_c)
+    if state.level != "imminent":
+        if state.manoeuvre_start is None:
+            state.manoeuvre_start = Waypoint(lat=kin.lat, lon=kin.lon, alt_m=kin.alt_m)
+            state.reference_heading = kin.heading_deg
+            if flight and flight.route:
+                state.resume_waypoint = nearest_route_index(flight.route, kin.lat, kin.lon)
+        state.plan = None
+        go("imminent", f"IcRz with {target_pair.other}", target_pair)
+    if now - state.last_manoeuvre_t < MANOEUVRE_REPEAT_S:
+        return
+    state.last_manoeuvre_t = now
+    k = next(i for i, p in enumerate(state.pairs) if p.other == target_pair.other)
+    o_row = int(sit.table.other[sit.rows[k]])
+    o_vel = sit.pic.vel[o_row]
+    other = Kinematics(float(sit.pic.lat[o_row]), float(sit.pic.lon[o_row]), float(sit.pic.alt[o_row]),
+                       math.degrees(math.atan2(o_vel[0], o_vel[1])) % 360.0, math.hypot(o_vel[0], o_vel[1]))
+    cap = Capability(drone.diversion_deg, drone.climb_ms, drone.descent_ms, drone.max_speed_ms)
+    course = replace(kin, heading_deg=state.reference_heading if state.reference_heading is not None
+                     else kin.heading_deg)
+    tgt = manoeuvre(course, other, target_pair.me_ictd, target_pair.other_ictd,
+                    target_pair.distance_m, cap, cfg.t_imminent_s, cfg.min_move_m)
+    t = sit.table
+    rows = sit.rows
+    rel = relative(sit.pic, np.full(len(rows), sit.row), t.other[rows])
+    vel_rel = sit.pic.vel[t.other[rows]] - sit.pic.vel[sit.row]
+    choice = icrz_target(tgt.heading_deg, tgt.alt_m, tgt.move_m, tgt.speed_ms, kin.alt_m, course.heading_deg,
+                         rel, vel_rel, t.me_ictd[rows] + t.other_ictd[rows] + t.grow_m[rows],
+                         t.me_pctd[rows] + t.other_pctd[rows] + t.grow_m[rows], drone, sit.here, now,
+                         sit.fences)
+    if choice is None:
+        responses.append(Response("hold", reason=f"IcRz with {target_pair.other}: manoeuvre cancelled, "
+                                                 "every target would enter a geofence; holding"))
+        return
+    lat, lon, _alt = from_enu(np.array([choice.east_m, choice.north_m, 0.0]), kin.lat, kin.lon, 0.0)
+    fenced = f"; geofence {', '.join(choice.blocked)} avoided" if choice.blocked else ""
+    responses.append(Response("reposition", float(lat), float(lon), choice.alt_m, tgt.speed_ms,
+                              reason=f"IcRz with {target_pair.other}: heading {choice.heading_deg:.0f}, "
+                                     f"move {tgt.move_m:.0f} m, target in {choice.zone}{fenced}"))
 
 
 def arrive_radius(drone: DroneInfo, speed_ms: float, cfg: DeconflictConfig) -> float:
@@ -293,11 +411,26 @@ def _end_manoeuvre(state: DroneState) -> None:
     state.return_target = None
     state.reference_heading = None
     state.resume_waypoint = -1
+    state.plan = None
+    state.way_back_clear_since = None
 
 
-def _start_return(state: DroneState, drone: DroneInfo, flight: FlightInfo | None,
-                  here: Kinematics, responses: list[Response], go) -> None:
-    """After the risk: hand back to the pilot, or return to the route (section 5)."""
+def _return_target(state: DroneState, sit: Situation, here: Kinematics) -> tuple[Waypoint, str]:
+    """Ground-based: the manoeuvre start; air-based: the nearest route point ahead (section 5)."""
+    flight = sit.flight
+    if sit.drone.mission == "ground" and state.manoeuvre_start is not None:
+        return state.manoeuvre_start, "the manoeuvre start"
+    # Air-based: the nearest route point ahead, never behind the waypoint it was flying to.
+    target, index = rejoin_point(flight.route, here.lat, here.lon)
+    if index < state.resume_waypoint:
+        target, index = flight.route[state.resume_waypoint], state.resume_waypoint
+    state.resume_waypoint = index
+    return target, f"the route ahead (before waypoint {index})"
+
+
+def _way_back(state: DroneState, sit: Situation, here: Kinematics, responses: list[Response], go) -> None:
+    """After the risk: hand back to the pilot, or return to the route if the way is clear."""
+    drone, flight = sit.drone, sit.flight
     if drone.control == "PC":
         responses.append(Response("hold", reason="risk over: control handed back to the pilot"))
         _end_manoeuvre(state)
@@ -308,20 +441,187 @@ def _start_return(state: DroneState, drone: DroneInfo, flight: FlightInfo | None
         _end_manoeuvre(state)
         go("clear", "risk over, holding (no route)", None)
         return
-    if drone.mission == "ground" and state.manoeuvre_start is not None:
-        target = state.manoeuvre_start
-        why = "the manoeuvre start"
-    else:
-        # Air-based: the nearest route point ahead, never behind the waypoint it was flying to.
-        target, index = rejoin_point(flight.route, here.lat, here.lon)
-        if index < state.resume_waypoint:
-            target, index = flight.route[state.resume_waypoint], state.resume_waypoint
-        state.resume_waypoint = index
-        why = f"the route ahead (before waypoint {index})"
-    responses.append(Response("reposition", target.lat, target.lon, target.alt_m,
-                              drone.max_speed_ms, reason=f"risk over: back to {why}"))
+    target, why = _return_target(state, sit, here)
     state.return_target = target
+    if sit.cfg.resolve_lookahead and _blocked(replace(state, level="returning"), sit):
+        state.return_target = None
+        _resolve(state, sit, here, responses, go, f"the way back to {why} is not clear")
+        return
+    kind = "return_to_start" if why == "the manoeuvre start" else "reposition"
+    responses.append(Response(kind, target.lat, target.lon, target.alt_m,
+                              drone.max_speed_ms, reason=f"risk over: back to {why}"))
+    state.plan = None
     go("returning", f"risk over, returning to {why}", None)
 
 
-__all__ = ["DroneState", "Pair", "Response", "Transition", "assess", "step", "RISK_NAMES"]
+# -- the lookahead layer -------------------------------------------------------------------
+def _blocked(state: DroneState, sit: Situation, extra_m: float = 0.0) -> bool:
+    """Whether the drone's own planned path loses separation within the horizon
+    (``extra_m`` wider: a change of plan must clear with room to spare)."""
+    paths, h_min, v_min, _ids = sit.others_paths()
+    h_min = h_min + extra_m
+    if len(paths) == 0:
+        return False
+    k = detect_samples(sit.cfg)
+    paths = paths[:, :k]
+    own = sample(intent_of(state, sit.here, sit.pic.vel[sit.row], sit.drone, sit.flight, sit.cfg),
+                 sit.here, sample_times(sit.cfg)[:k])
+    return bool(np.isfinite(path_conflicts(own, paths, h_min, v_min, sit.cfg)).any())
+
+
+def _first_conflict_with(state: DroneState, sit: Situation) -> tuple[str, float]:
+    paths, h_min, v_min, ids = sit.others_paths()
+    k = detect_samples(sit.cfg)
+    paths = paths[:, :k]
+    own = sample(intent_of(state, sit.here, sit.pic.vel[sit.row], sit.drone, sit.flight, sit.cfg),
+                 sit.here, sample_times(sit.cfg)[:k])
+    t = path_conflicts(own, paths, h_min, v_min, sit.cfg)
+    if len(t) == 0 or not np.isfinite(t).any():
+        return "", math.inf
+    k = int(np.argmin(t))
+    return ids[k], float(t[k])
+
+
+def _sweep(state: DroneState, sit: Situation, kin: Kinematics, extra_m: float = 0.0):
+    paths, h_min, v_min, _ids = sit.others_paths()
+    h_min = h_min + extra_m
+    heading, _target = preferred(state, sit, kin)
+    return sweep(sit.pic.vel[sit.row], heading, cruise_speed(sit.drone, sit.flight), sit.drone, paths,
+                 h_min, v_min, sit.cfg, sit.here, sit.now, sit.fences)
+
+
+def _fly(state: DroneState, sit: Situation, res, responses: list[Response], why: str) -> None:
+    """Command a resolution and make it this drone's plan (the path others are checked against)."""
+    end = res.path[-1]
+    lat, lon, alt = from_enu(end, *sit.here)
+    target = Waypoint(lat=float(lat), lon=float(lon), alt_m=float(alt))
+    state.plan = along([target], sit.here, res.speed_ms, "resolution")
+    state.plan_cost, state.plan_t = res.cost, sit.now
+    sit.plans[sit.drone.id] = state.plan
+    if res.speed_ms <= 0:
+        responses.append(Response("hold", reason=f"{why}: stop and hold"))
+        state.plan = Intent(np.array([sit.here]), 0.0, "resolution")
+        sit.plans[sit.drone.id] = state.plan
+        return
+    turn = f"{res.offset_deg:+.0f}" if res.offset_deg else "0"
+    climb = f", {res.climb_m:+.0f} m" if res.climb_m else ""
+    safe = "" if res.conflict_free else " (no conflict-free path: latest conflict)"
+    fence = f"; geofence {', '.join(res.blocked)} avoided" if res.blocked else ""
+    responses.append(Response("reposition", target.lat, target.lon, target.alt_m, res.speed_ms,
+                              reason=f"{why}: heading {res.heading_deg:.0f} ({turn}), "
+                                     f"{res.speed_ms:.1f} m/s{climb}{safe}{fence}"))
+
+
+def _resolve(state: DroneState, sit: Situation, kin: Kinematics, responses: list[Response], go,
+             why: str) -> None:
+    """Start (or restart) a lookahead resolution."""
+    other, t_first = _first_conflict_with(state, sit)
+    res = _sweep(state, sit, kin)
+    reason = why or (f"conflict with {other} in {t_first:.0f} s" if other else "conflict predicted")
+    if res is None:
+        responses.append(Response("hold", reason=f"{reason}: every resolution would enter a geofence; holding"))
+        state.plan = Intent(np.array([sit.here]), 0.0, "resolution")
+        sit.plans[sit.drone.id] = state.plan
+    else:
+        _fly(state, sit, res, responses, f"conflict with {other} in {t_first:.0f} s" if other else reason)
+    if state.manoeuvre_start is None:
+        state.manoeuvre_start = Waypoint(lat=kin.lat, lon=kin.lon, alt_m=kin.alt_m)
+        if sit.flight and sit.flight.route:
+            state.resume_waypoint = max(state.leg, nearest_route_index(sit.flight.route, kin.lat, kin.lon))
+    state.return_target = None
+    state.way_back_clear_since = None
+    if state.level != "manoeuvring":
+        pair = next((p for p in state.pairs if p.other == other), None)
+        go("manoeuvring", reason, pair)
+
+
+def _way_back_clear(state: DroneState, sit: Situation, kin: Kinematics) -> bool:
+    """Whether the return (to the manoeuvre start or the route ahead, then on along the
+    route) keeps separation over the detection horizon against every plan."""
+    if sit.drone.control == "PC" or sit.flight is None or not sit.flight.route:
+        return not _blocked(replace(state, level="clear", plan=None), sit, CHANGE_MARGIN_M)
+    trial = replace(state, level="returning")
+    trial.return_target, _why = _return_target(trial, sit, kin)
+    return not _blocked(trial, sit, CHANGE_MARGIN_M)
+
+
+def _resolving(state: DroneState, sit: Situation, kin: Kinematics, responses: list[Response], go) -> None:
+    """While manoeuvring: keep, renew or replace the resolution; return once the way back is clear."""
+    cfg, now = sit.cfg, sit.now
+    if _way_back_clear(state, sit, kin):
+        if state.way_back_clear_since is None:
+            state.way_back_clear_since = now
+        if now - state.way_back_clear_since >= cfg.clear_hold_s:
+            _way_back(state, sit, kin, responses, go)
+            return
+    else:
+        state.way_back_clear_since = None
+    still_clear = not _blocked(state, sit)
+    stale = now - state.plan_t >= cfg.resolve_refresh_s
+    if still_clear and not stale:
+        return
+    settled = now - state.plan_t < MANOEUVRE_REPEAT_S * 2
+    if not still_clear and settled:
+        return
+    res = _sweep(state, sit, kin, 0.0 if not still_clear else CHANGE_MARGIN_M)
+    if res is None:
+        return
+    if not still_clear or (res.conflict_free and res.cost + REPLAN_COST_GAIN < state.plan_cost):
+        other, t_first = _first_conflict_with(state, sit)
+        _fly(state, sit, res, responses,
+             f"conflict with {other} in {t_first:.0f} s" if other else "conflict resolution replanned")
+    elif state.plan is not None and state.plan.speed_ms > 0:
+        # Same resolution, its target moved ahead so that the drone never reaches it.
+        end = state.plan.points[-1]
+        heading = _heading_to(sit.here, Waypoint(lat=float(end[0]), lon=float(end[1]), alt_m=float(end[2])))
+        ahead = np.array([math.sin(math.radians(heading)), math.cos(math.radians(heading)), 0.0])
+        move = ahead * state.plan.speed_ms * plan_horizon_s(cfg)
+        move[2] = end[2] - sit.here[2]
+        lat, lon, alt = from_enu(move, *sit.here)
+        target = Waypoint(lat=float(lat), lon=float(lon), alt_m=float(alt))
+        state.plan = along([target], sit.here, state.plan.speed_ms, "resolution")
+        state.plan_t = now
+        sit.plans[sit.drone.id] = state.plan
+        responses.append(Response("reposition", target.lat, target.lon, target.alt_m, state.plan.speed_ms,
+                                  reason=f"conflict resolution renewed: heading {heading:.0f}"))
+
+
+def _advise_pilot(state: DroneState, sit: Situation, kin: Kinematics, go) -> None:
+    """A pilot-controlled drone: the resolution is advice, said once (section 5: inform the pilot)."""
+    other, t_first = _first_conflict_with(state, sit)
+    res = _sweep(state, sit, kin)
+    advice = f"heading {res.heading_deg:.0f}" if res is not None else "hold"
+    if advice == state.suggested and state.level == "advisory":
+        return
+    state.suggested = advice
+    state.last_advisory_t = sit.now
+    pair = next((p for p in state.pairs if p.other == other), None)
+    go("advisory", f"conflict with {other} in {t_first:.0f} s: pilot advised {advice}", pair)
+
+
+# -- one drone against a list of twins (tests, tools) --------------------------------------
+def situation(me: Twin, others: list[Twin], drone: DroneInfo | None, flight: FlightInfo | None,
+              cfg: DeconflictConfig, now: float, fences: list[GeofenceInfo] | None = None) -> Situation:
+    pic = build_picture([me, *others], now)
+    protected = np.array([0])
+    exclude = np.array([next((i for i, o in enumerate([me, *others]) if drone and i and o.id == drone.transponder), -1)])
+    a, b = neighbours(pic, protected, exclude, cfg)
+    table = assess_pairs(pic, a, b, cfg)
+    info = drone or DroneInfo(id=me.drone or me.id, operator="", transponder=me.id)
+    return Situation(now, pic, 0, table, np.arange(len(table)), info, flight, cfg, {}, fences or [])
+
+
+def assess(me: Twin, others: list[Twin], cfg: DeconflictConfig, now: float) -> list[Pair]:
+    """Zones and risk of ``me`` against every other twin that can matter (within its reach)."""
+    return situation(me, others, None, None, cfg, now).pairs()
+
+
+def step(state: DroneState, me: Twin, others: list[Twin], drone: DroneInfo, flight: FlightInfo | None,
+         cfg: DeconflictConfig, now: float, fences: list[GeofenceInfo] | None = None
+         ) -> tuple[DroneState, list[Transition], list[Response]]:
+    """:func:`step_situation` for one drone against a list of twins."""
+    return step_situation(state, situation(me, others, drone, flight, cfg, now, fences))
+
+
+__all__ = ["DroneState", "Pair", "Response", "Situation", "Transition", "assess", "step",
+           "step_situation", "RISK_NAMES"]

@@ -8,7 +8,7 @@ import threading
 import time
 import uuid
 
-from prometheus_client import Counter, Histogram
+from prometheus_client import Counter, Gauge, Histogram
 
 from services.common.auth import drone_key, sign
 from services.common.config import Settings
@@ -28,7 +28,7 @@ from services.common.schemas import (
     encode,
 )
 from services.common.session import open_session, to_queue
-from services.deconflict.cycle import cycle, fresh_twins
+from services.deconflict.cycle import CycleStats, cycle, fresh_twins
 from services.deconflict.policy import RISK_NAMES, DroneState, Response, Transition
 
 logger = logging.getLogger("dacm.deconflict")
@@ -38,6 +38,9 @@ CYCLE = Histogram("dacm_deconflict_cycle_seconds", "Time of one deconfliction cy
 ALERTS = Counter("dacm_deconflict_alerts_total", "Alerts published", ["level"])
 COMMANDS = Counter("dacm_deconflict_commands_total", "Commands published", ["type"])
 ERRORS = Counter("dacm_deconflict_errors_total", "Drone cycles that raised")
+PAIRS = Gauge("dacm_deconflict_pairs", "Pairs assessed in the last cycle (protected drone, track within reach)")
+ACTIVE = Gauge("dacm_deconflict_active_drones", "Drones that needed the per-drone state machine last cycle")
+PROTECTED = Gauge("dacm_deconflict_protected_drones", "Registered drones with a twin in the last cycle")
 ACKS = Counter("dacm_deconflict_acks_total", "Command results received", ["result"])
 
 
@@ -77,8 +80,10 @@ class Deconflict:
             logger.exception("deconfliction failed for one drone", extra={"fields": {"drone": drone}})
 
         puts: list[tuple[str, bytes]] = []
+        stats = CycleStats()
         for o in cycle(self.states, self.twins(now), registry.drones, registry.active_flight,
-                       self.settings.deconflict, now, on_error=failed):
+                       self.settings.deconflict, now, on_error=failed,
+                       fences=list(registry.geofences.values()), stats=stats):
             for pair in o.state.pairs:
                 if pair.risk:
                     zone = Zone(t=now, drone=o.drone, track=pair.other, ictd_m=pair.other_ictd,
@@ -89,6 +94,9 @@ class Deconflict:
                 puts.append(self._alert(o.drone, o.me.region, tr, now))
             for resp in o.responses:
                 puts.append(self._command(o.drone, resp, now))
+        PAIRS.set(stats.pairs)
+        ACTIVE.set(stats.active)
+        PROTECTED.set(stats.protected)
         return puts
 
     def _alert(self, drone: str, region: str, tr: Transition, now: float) -> tuple[str, bytes]:

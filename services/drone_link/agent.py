@@ -56,7 +56,7 @@ ROUND_TRIP = Histogram("dacm_link_command_seconds", "Command receipt to result",
 RECONNECT_S = 1.0
 LOOP_S = 0.02
 """Longest sleep of the loop; MAVLink data and commands wake it at once."""
-MOTION = {"reposition", "altitude", "hold", "resume", "rtl"}
+MOTION = {"reposition", "altitude", "hold", "resume", "return_to_start", "rtl"}
 """Commands that say where the drone goes: a newer one supersedes an older one."""
 
 

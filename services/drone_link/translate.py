@@ -50,7 +50,7 @@ def _reposition(lat: float, lon: float, alt: float, speed: float) -> Step:
 
 def plan_for(cmd: Command, ap: Autopilot, here: Telemetry | None = None) -> Plan:
     """The steps that carry out a command; ValueError for one that cannot be."""
-    if cmd.type == "reposition":
+    if cmd.type in ("reposition", "return_to_start"):
         return Plan([_reposition(cmd.lat, cmd.lon, cmd.alt_m, cmd.speed_ms)], ap.reposition_mode)
     if cmd.type == "altitude":
         # An altitude change is a reposition at the same lat/lon (DO_CHANGE_ALTITUDE is

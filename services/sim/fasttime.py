@@ -178,6 +178,9 @@ def run(sc: Resolved, resolution: bool = True, seed: int | None = None, record_e
             if abs(t - d.start_s) < dt / 2:
                 lg.set_mode(lg.family.mission_mode)
                 lg.take_off_at_cruise()
+            if t < d.start_s - dt / 2:
+                truth.append(None)  # not in the air yet: entering the area at its start time
+                continue
             s = lg.state
             truth.append((s.lat, s.lon, s.alt_m, s.ve, s.vn, s.vu))
         for i in sc.intruders:
@@ -219,6 +222,8 @@ def run(sc: Resolved, resolution: bool = True, seed: int | None = None, record_e
                 if t + 1e-9 >= next_tel[di]:
                     next_tel[di] += 1.0 / sens.telemetry_hz
                     tr = truth[di]
+                    if tr is None:
+                        continue
                     lat, lon = _jitter(tr[0], tr[1], rng.normal(0, sens.telemetry_noise_m, 2))
                     tel = Telemetry(t=t, drone=d.id, lat=lat, lon=lon, alt_m=tr[2], ve=tr[3], vn=tr[4], vu=tr[5])
                     heapq.heappush(events, (t + sens.telemetry_latency_s, seq, "tel", tel))
@@ -266,7 +271,7 @@ def run(sc: Resolved, resolution: bool = True, seed: int | None = None, record_e
 def apply(logic: FlightLogic, resp: Response) -> None:
     """What the link agent's MAVLink steps end in, on the autopilot's flight logic."""
     fam = logic.family
-    if resp.type == "reposition":
+    if resp.type in ("reposition", "return_to_start"):
         logic.reposition(resp.lat, resp.lon, resp.alt_m, resp.speed_ms, change_mode=True)
     elif resp.type == "resume":
         if resp.waypoint >= 0:

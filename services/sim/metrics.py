@@ -41,7 +41,7 @@ class DroneResult:
     progress_m: float
     """Metres of its route covered by the end of the run."""
     manoeuvres: int
-    """Avoidance repositions commanded (each IcRz repeat counts)."""
+    """Avoidance commands (each IcRz repeat, lookahead resolution and renewal counts)."""
     avoidances: int
     """Times the drone entered the imminent state."""
 
@@ -134,6 +134,11 @@ def pairs_of(run, m: MetricsSpec) -> list[PairResult]:
     return sorted(out, key=lambda p: p.min_distance_m)
 
 
+def is_avoidance(cmd: dict) -> bool:
+    """A command that moves a drone away from a conflict (not a return or a resume)."""
+    return cmd["type"] in ("reposition", "hold") and cmd["reason"].startswith(("IcRz", "conflict"))
+
+
 def drones_of(run) -> list[DroneResult]:
     out = []
     for i, k in enumerate(run.kinds):
@@ -141,7 +146,7 @@ def drones_of(run) -> list[DroneResult]:
             continue
         ident = run.ids[i]
         manoeuvres = sum(1 for c in run.commands
-                         if c["drone"] == ident and c["type"] == "reposition" and c["reason"].startswith("IcRz"))
+                         if c["drone"] == ident and is_avoidance(c))
         avoid = sum(1 for a in run.alerts if a["drone"] == ident and a["level"] == "imminent")
         flown, progress = extra_path(run.enu[i], run.routes[ident])
         out.append(DroneResult(ident, flown, progress, manoeuvres if run.resolution else 0, avoid))

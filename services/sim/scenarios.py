@@ -268,6 +268,9 @@ def _transponder(n: int) -> str:
     return f"EC{n:06d}"
 
 
+START_APART_M = 150.0
+
+
 def _generate(g: Generate, o: Origin, rng: random.Random, base: int) -> tuple[list[Drone], list[Intruder]]:
     def drone(n: int, route: list[Point], speed: float, start: float = 0.0) -> Drone:
         return Drone(f"g{base + n}", _transponder(base + n), "multirotor", [_wgs(o, p) for p in route],
@@ -284,13 +287,21 @@ def _generate(g: Generate, o: Origin, rng: random.Random, base: int) -> tuple[li
         n = max(1, round(g.density_per_km2 * (g.side_m / 1000.0) ** 2))
         half = g.side_m / 2
         out = []
+        starts: list[tuple[tuple[float, float], float]] = []
         for k in range(n):
-            a, b = _edge_point(rng, half), _edge_point(rng, half)
+            # No two drones enter at the same place at about the same time: a conflict
+            # that exists from the first second is the scenario's, not the method's.
+            for _try in range(100):
+                a, start = _edge_point(rng, half), rng.uniform(0, g.start_spread_s)
+                if all(math.dist(a, p) >= START_APART_M for p, _s in starts):
+                    break
+            starts.append((a, start))
+            b = _edge_point(rng, half)
             while math.dist(a, b) < half:
                 b = _edge_point(rng, half)
             alt = g.alt_m + rng.uniform(-g.alt_spread_m, g.alt_spread_m) / 2
             speed = g.speed_ms + rng.uniform(-g.speed_spread_ms, g.speed_spread_ms) / 2
-            out.append(drone(k, [(a[0], a[1], alt), (b[0], b[1], alt)], speed, rng.uniform(0, g.start_spread_s)))
+            out.append(drone(k, [(a[0], a[1], alt), (b[0], b[1], alt)], speed, start))
         return out, []
     # pair: the drone flies north through the origin, reaching it at cpa_s; the intruder
     # crosses the origin at the same time on a course angle_deg from the drone's.

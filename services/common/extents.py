@@ -13,7 +13,7 @@ import numpy as np
 from services.common.geodesy import destination, initial_bearing_deg, to_enu
 from services.common.schemas import Extent
 
-__all__ = ["FOREVER", "Extent", "corridor", "overlaps_2d", "overlaps_4d"]
+__all__ = ["FOREVER", "Extent", "contains", "corridor", "overlaps_2d", "overlaps_4d"]
 
 FOREVER = 4_102_444_800.0
 """2100-01-01: the end of a volume that gives no end time."""
@@ -130,3 +130,26 @@ def _edges_cross(p: np.ndarray, q: np.ndarray) -> bool:
 def _on(u, v, w) -> np.ndarray:
     return ((np.minimum(u[..., 0], v[..., 0]) <= w[..., 0]) & (w[..., 0] <= np.maximum(u[..., 0], v[..., 0]))
             & (np.minimum(u[..., 1], v[..., 1]) <= w[..., 1]) & (w[..., 1] <= np.maximum(u[..., 1], v[..., 1])))
+
+
+def contains(extent: Extent, lat: np.ndarray, lon: np.ndarray, alt: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Which points (any shape, broadcast together) lie inside an extent, at their times."""
+    lat, lon, alt, t = np.broadcast_arrays(*(np.asarray(x, dtype=float) for x in (lat, lon, alt, t)))
+    inside = (t >= extent.t0) & (t <= extent.t1) & (alt >= extent.alt_lo) & (alt <= extent.alt_hi)
+    if not inside.any():
+        return inside
+    if extent.center is not None:
+        plane = to_enu(lat, lon, 0.0, extent.center[0], extent.center[1])
+        return inside & (np.hypot(plane[..., 0], plane[..., 1]) <= extent.radius_m)
+    lat0 = float(np.mean([p[0] for p in extent.polygon]))
+    lon0 = float(np.mean([p[1] for p in extent.polygon]))
+    poly = _plane(extent.polygon, lat0, lon0)
+    pts = to_enu(lat, lon, 0.0, lat0, lon0)[..., :2]
+    x, y = pts[..., 0][..., None], pts[..., 1][..., None]
+    xs, ys = poly[:, 0], poly[:, 1]
+    xn, yn = np.roll(xs, -1), np.roll(ys, -1)
+    crosses = (ys > y) != (yn > y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x_at = xs + (y - ys) * (xn - xs) / (yn - ys)
+    odd = np.count_nonzero(crosses & (x < x_at), axis=-1) % 2 == 1
+    return inside & odd

@@ -1,0 +1,118 @@
+"""Where each flight is expected to be over the horizon: intent for registered drones, state for the rest.
+
+A registered drone that keeps to its route is predicted along it (its
+remaining waypoints at its present speed), a manoeuvring one along its
+commanded resolution, a returning one to its return target and on along the
+route; any other track straight on its filtered velocity (section 7.1). All as
+piecewise-linear paths sampled every ``sample_s`` so that
+:func:`services.deconflict.conflicts.first_conflict` is exact between samples.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.common.geodesy import EARTH_RADIUS_M, from_enu, haversine_scalar_m, to_enu
+from services.common.schemas import FlightInfo, Waypoint
+
+STRAIGHT_S = 3600.0
+"""A straight prediction is a polyline this long in time (longer than any horizon)."""
+
+
+@dataclass(frozen=True)
+class Intent:
+    """A planned path: points (lat, lon, alt) from where the flight is now, flown at one speed."""
+
+    points: np.ndarray
+    speed_ms: float
+    kind: str = "state"
+    """'route', 'resolution', 'return', 'hover' or 'state' (straight on the filtered velocity)."""
+
+    def velocity(self, dt: float = 1.0) -> np.ndarray:
+        """East, north, up velocity at the start of the path."""
+        if len(self.points) < 2 or self.speed_ms <= 0:
+            return np.zeros(3)
+        p = sample(self, tuple(self.points[0]), np.array([0.0, dt]))
+        return (p[1] - p[0]) / dt
+
+    def bends_within(self, seconds: float) -> bool:
+        """Whether the path turns before ``seconds`` from now."""
+        if len(self.points) < 3 or self.speed_ms <= 0:
+            return False
+        first = to_enu(*self.points[1], *self.points[0])
+        return float(np.linalg.norm(first)) < self.speed_ms * seconds
+
+
+def straight(lat: float, lon: float, alt: float, vel: np.ndarray) -> Intent:
+    speed = float(np.linalg.norm(vel))
+    if speed < 1e-6:
+        return Intent(np.array([[lat, lon, alt]]), 0.0)
+    end = np.asarray(vel, dtype=float) * STRAIGHT_S
+    lat2, lon2, alt2 = from_enu(end, lat, lon, alt)
+    return Intent(np.array([[lat, lon, alt], [float(lat2), float(lon2), float(alt2)]]), speed)
+
+
+def along(points: list[Waypoint] | np.ndarray, start: tuple[float, float, float], speed: float,
+          kind: str) -> Intent:
+    """From ``start`` through ``points`` at ``speed``."""
+    pts = np.array([(w.lat, w.lon, w.alt_m) if isinstance(w, Waypoint) else tuple(w) for w in points])
+    return Intent(np.vstack([np.array(start)[None, :], pts.reshape(-1, 3)]), speed, kind)
+
+
+def sample(intent: Intent, origin: tuple[float, float, float], times: np.ndarray) -> np.ndarray:
+    """``[K, 3]`` east-north-up positions around ``origin`` at ``times`` seconds from now."""
+    pts = to_enu(intent.points[:, 0], intent.points[:, 1], intent.points[:, 2], *origin)
+    if len(pts) == 1 or intent.speed_ms <= 0:
+        return np.repeat(pts[:1], len(times), axis=0)
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    s = np.minimum(np.asarray(times) * intent.speed_ms, cum[-1])
+    return np.stack([np.interp(s, cum, pts[:, c]) for c in range(3)], axis=-1)
+
+
+def _plane(lat: float, lon: float, lat0: float, lon0: float) -> tuple[float, float]:
+    """East, north metres of a point from another (tangent plane, plain floats: per-drone hot path)."""
+    k = math.pi / 180.0 * EARTH_RADIUS_M
+    return (lon - lon0) * k * math.cos(math.radians(lat0)), (lat - lat0) * k
+
+
+def next_leg(route: list[Waypoint], leg: int, lat: float, lon: float, tolerance_m: float) -> int:
+    """The waypoint a drone on its route flies to, advanced past those it has reached or passed."""
+    leg = max(1, min(leg, len(route) - 1)) if len(route) > 1 else 0
+    while 0 < leg < len(route) - 1:
+        a, b = route[leg - 1], route[leg]
+        if haversine_scalar_m(lat, lon, b.lat, b.lon) <= tolerance_m:
+            leg += 1
+            continue
+        abe, abn = _plane(b.lat, b.lon, a.lat, a.lon)
+        ape, apn = _plane(lat, lon, a.lat, a.lon)
+        if ape * abe + apn * abn >= abe * abe + abn * abn:
+            leg += 1
+            continue
+        break
+    return leg
+
+
+def cross_track_m(route: list[Waypoint], leg: int, lat: float, lon: float) -> float:
+    """Distance from the leg ``leg - 1 -> leg`` of the route (the point itself for a 1-point route)."""
+    if len(route) < 2 or leg < 1:
+        w = route[0]
+        return haversine_scalar_m(lat, lon, w.lat, w.lon)
+    a, b = route[leg - 1], route[leg]
+    ab = to_enu(b.lat, b.lon, 0.0, a.lat, a.lon)[:2]
+    ap = to_enu(lat, lon, 0.0, a.lat, a.lon)[:2]
+    frac = float(np.clip(np.dot(ap, ab) / max(float(np.dot(ab, ab)), 1e-9), 0.0, 1.0))
+    return float(np.linalg.norm(ap - ab * frac))
+
+
+def route_intent(flight: FlightInfo | None, leg: int, here: tuple[float, float, float],
+                 speed: float, on_route_m: float) -> Intent | None:
+    """Along the rest of the route from ``leg`` at ``speed``; None when the drone is off it."""
+    if flight is None or len(flight.route) < 2 or leg < 1:
+        return None
+    if cross_track_m(flight.route, leg, here[0], here[1]) > on_route_m:
+        return None
+    return along(flight.route[leg:], here, speed, "route")

@@ -1,0 +1,222 @@
+"""The whole traffic picture of one cycle as arrays, and every pair that can matter, assessed at once.
+
+Stage one of a cycle, vectorised over all protected drones and all traffic:
+the twins predicted to now, a grid index, the neighbours each protected
+drone can meet within the lookahead (its *reach*: what is farther than the
+advisory distance plus both speeds times the lookahead cannot come near, the
+exact form of the paper's region of interest), and for each such pair the
+zones, P_c, the closest point of approach and the first predicted loss of
+separation. Only drones with something in that table get the per-drone state
+machine; the rest of the region costs a few numpy calls.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.common.config import DeconflictConfig
+from services.common.geodesy import EARTH_RADIUS_M, to_enu
+from services.common.schemas import Twin
+from services.deconflict.conflicts import straight_conflict
+from services.deconflict.index import GridIndex
+from services.deconflict.zones import NONE, ZoneSettings, classify, travel_distances
+
+FAST_MS = 40.0
+"""Tracks faster than this are indexed apart, so that one airliner does not widen every
+slow drone's search to its reach."""
+VERTICAL_RATE_MARGIN_MS = 5.0
+"""A track may start climbing or descending at this rate within the lookahead."""
+
+
+@dataclass
+class Picture:
+    """Every fresh twin at ``now``: positions predicted from each twin's own time."""
+
+    now: float
+    twins: list[Twin]
+    lat: np.ndarray
+    lon: np.ndarray
+    alt: np.ndarray
+    vel: np.ndarray
+    """[N, 3] east, north, up m/s as the tracker estimates them."""
+    intent: np.ndarray
+    """[N, 3] the velocity each track is expected to fly: its own for unregistered traffic,
+    the velocity towards its next planned point for a registered drone (section 7.1)."""
+    bends: np.ndarray
+    """Registered drones whose planned path turns within the resolution horizon."""
+    sigma_h: np.ndarray
+    age: np.ndarray
+    """Seconds since each twin's last measurement (the data delay and any coasting)."""
+    xy: np.ndarray
+    """Plane coordinates of the region (binning only: pair geometry uses per-pair frames)."""
+    row_of_drone: dict[str, int]
+
+
+def build_picture(twins: list[Twin], now: float) -> Picture:
+    n = len(twins)
+    lat = np.fromiter((tw.lat for tw in twins), float, n)
+    lon = np.fromiter((tw.lon for tw in twins), float, n)
+    alt = np.fromiter((tw.alt_m for tw in twins), float, n)
+    vel = np.array([(tw.ve, tw.vn, tw.vu) for tw in twins], dtype=float).reshape(n, 3)
+    age = now - np.fromiter((tw.t for tw in twins), float, n)
+    lat = lat + np.degrees(vel[:, 1] * age / EARTH_RADIUS_M)
+    lon = lon + np.degrees(vel[:, 0] * age / (EARTH_RADIUS_M * np.cos(np.radians(lat))))
+    alt = alt + vel[:, 2] * age
+    sigma = np.fromiter((tw.sigma_h_m for tw in twins), float, n)
+    lat0 = float(lat.mean()) if n else 0.0
+    lon0 = float(lon.mean()) if n else 0.0
+    xy = to_enu(lat, lon, 0.0, lat0, lon0)[:, :2] if n else np.empty((0, 2))
+    rows = {tw.drone: i for i, tw in enumerate(twins) if tw.drone}
+    meas_age = np.maximum(now - np.fromiter((tw.t_meas for tw in twins), float, n), 0.0)
+    return Picture(now, twins, lat, lon, alt, vel, vel.copy(), np.zeros(n, bool), sigma, meas_age, xy, rows)
+
+
+def relative(pic: Picture, me: np.ndarray, other: np.ndarray) -> np.ndarray:
+    """``[P, 3]`` position of ``other`` in the east-north-up frame of ``me`` (per pair)."""
+    return to_enu(pic.lat[other], pic.lon[other], pic.alt[other], pic.lat[me], pic.lon[me], pic.alt[me])
+
+
+def reach_m(speed_me: np.ndarray, speed_other_max: float, cfg: DeconflictConfig) -> np.ndarray:
+    """Farthest horizontal distance from which a track can reach the advisory distance."""
+    horizon = max(cfg.lookahead_s, cfg.resolve_horizon_s, cfg.response_time_s + cfg.t_probable_s)
+    floor = 2 * travel_distances(np.array([speed_other_max]), zone_settings(cfg))[1][0]
+    return np.maximum(cfg.advisory_h_m + cfg.separation_h_m, floor) + (speed_me + speed_other_max) * horizon
+
+
+def zone_settings(cfg: DeconflictConfig) -> ZoneSettings:
+    return ZoneSettings(cfg.t_imminent_s, cfg.t_probable_s, cfg.emergency_distance_m)
+
+
+def neighbours(pic: Picture, protected: np.ndarray, exclude: np.ndarray, cfg: DeconflictConfig
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """(me, other) rows of every pair that can matter: within reach horizontally and vertically.
+
+    ``protected``: rows of the protected drones; ``exclude``: per protected
+    drone a row that is the same aircraft (its transponder's own twin), or -1.
+    """
+    if len(protected) == 0 or len(pic.twins) < 2:
+        return np.empty(0, np.int64), np.empty(0, np.int64)
+    speed = np.hypot(pic.intent[:, 0], pic.intent[:, 1])
+    fast = speed > FAST_MS
+    mine = np.maximum(np.hypot(pic.vel[protected, 0], pic.vel[protected, 1]),
+                      np.hypot(pic.intent[protected, 0], pic.intent[protected, 1]))
+    mes, others = [], []
+    for cls in (~fast, fast):
+        rows = np.flatnonzero(cls)
+        if len(rows) == 0:
+            continue
+        vmax = float(speed[rows].max())
+        cell = float(max(500.0, min(reach_m(np.array([0.0]), vmax, cfg)[0], 20_000.0)))
+        index = GridIndex.build(pic.xy[rows], cell)
+        qi, ti = index.query(pic.xy[protected], reach_m(mine, vmax, cfg))
+        mes.append(protected[qi])
+        others.append(rows[ti])
+        exc = exclude[qi]
+        keep = (rows[ti] != protected[qi]) & (rows[ti] != exc)
+        mes[-1], others[-1] = mes[-1][keep], others[-1][keep]
+    me = np.concatenate(mes)
+    other = np.concatenate(others)
+    horizon = max(cfg.lookahead_s, cfg.resolve_horizon_s)
+    climb = (np.abs(pic.vel[me, 2]) + np.abs(pic.vel[other, 2]) + 2 * VERTICAL_RATE_MARGIN_MS) * horizon
+    near = np.abs(pic.alt[me] - pic.alt[other]) <= max(cfg.advisory_v_m, cfg.separation_v_m) + climb
+    return me[near], other[near]
+
+
+@dataclass
+class PairTable:
+    """Per pair (protected drone ``me``, track ``other``), the quantities of sections 3 and 7."""
+
+    me: np.ndarray
+    other: np.ndarray
+    risk: np.ndarray
+    p_c: np.ndarray
+    distance_m: np.ndarray
+    me_ictd: np.ndarray
+    me_pctd: np.ndarray
+    other_ictd: np.ndarray
+    other_pctd: np.ndarray
+    range_rate_ms: np.ndarray
+    t_cpa_s: np.ndarray
+    cpa_h_m: np.ndarray
+    advisory: np.ndarray
+    t_conflict_s: np.ndarray
+    """First predicted loss of separation on the intended velocities, ``inf`` when none
+    within the resolution horizon."""
+    grow_m: np.ndarray
+    h_min_m: np.ndarray
+    v_min_m: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.me)
+
+
+def growth_m(pic: Picture, me: np.ndarray, other: np.ndarray, cfg: DeconflictConfig) -> np.ndarray:
+    """How much every zone and minimum grows for a pair (section 7.2): two sigmas of each
+    twin's position, and how far either could have strayed from its straight prediction
+    since its last measurement (half the manoeuvre acceleration times the age squared)."""
+    stray = 0.5 * cfg.manoeuvre_accel_ms2 * (pic.age[me] ** 2 + pic.age[other] ** 2)
+    return 2.0 * (pic.sigma_h[me] + pic.sigma_h[other]) + stray
+
+
+def separation_minima(cfg: DeconflictConfig, grow_m: np.ndarray | float, ictd_sum_m: np.ndarray | float
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """(horizontal, vertical) distances a resolution keeps, per pair.
+
+    The separation and its margin, grown like the zones; and never less than
+    the pair's ICTZone sum (a cylinder around the paper's spheres), so that a
+    resolution that works never lets the IcRz of section 3 begin.
+    """
+    grow = np.asarray(grow_m, dtype=float)
+    sphere = np.asarray(ictd_sum_m, dtype=float) + grow
+    h = np.maximum(cfg.separation_h_m + cfg.resolve_margin_m + grow, sphere + cfg.resolve_margin_m)
+    v = np.maximum(np.full_like(sphere, cfg.separation_v_m + cfg.resolve_margin_v_m), sphere)
+    return h, v
+
+
+def assess_pairs(pic: Picture, me: np.ndarray, other: np.ndarray, cfg: DeconflictConfig) -> PairTable:
+    """Zones, P_c, CPA, advisory and predicted conflict of every pair, vectorised.
+
+    Zones are evaluated now and ``response_time_s`` ahead (the worse counts, so
+    that a response lands before the zones meet); they grow by the twins'
+    position uncertainty and by the distance the data delay hides (section 7.2).
+    """
+    rel = relative(pic, me, other)
+    v_me, v_other = pic.vel[me], pic.vel[other]
+    s = zone_settings(cfg)
+    me_ictd, me_pctd = travel_distances(np.hypot(v_me[:, 0], v_me[:, 1]), s)
+    o_ictd, o_pctd = travel_distances(np.hypot(v_other[:, 0], v_other[:, 1]), s)
+    grow = growth_m(pic, me, other, cfg)
+    isum, psum = me_ictd + o_ictd + grow, me_pctd + o_pctd + grow
+    vrel = v_other - v_me
+    d_now = np.linalg.norm(rel, axis=1)
+    d_ahead = np.linalg.norm(rel + vrel * cfg.response_time_s, axis=1)
+    risk_now, p_now = classify(d_now, isum, psum)
+    risk_ahead, p_ahead = classify(d_ahead, isum, psum)
+    risk = np.maximum(risk_now, risk_ahead)
+    p_c = np.maximum(p_now, p_ahead)
+    range_rate = np.einsum("ij,ij->i", rel, vrel) / np.maximum(d_now, 1e-6)
+    # Lookahead on intended velocities: state-based CPA for traffic, intent for registered drones.
+    vint = pic.intent[other] - pic.intent[me]
+    speed2 = np.maximum(np.einsum("ij,ij->i", vint, vint), 1e-9)
+    t_cpa = np.clip(-np.einsum("ij,ij->i", rel, vint) / speed2, 0.0, cfg.lookahead_s)
+    at_cpa = rel + vint * t_cpa[:, None]
+    cpa_h = np.hypot(at_cpa[:, 0], at_cpa[:, 1])
+    advisory = ((t_cpa > 0) & (cpa_h < cfg.advisory_h_m + grow) & (np.abs(at_cpa[:, 2]) < cfg.advisory_v_m)
+                & (cfg.lookahead_s > 0))
+    h_min, v_min = separation_minima(cfg, grow, me_ictd + o_ictd)
+    t_conflict, _ = straight_conflict(rel, vint, cfg.resolve_horizon_s, h_min, v_min)
+    return PairTable(me, other, risk.astype(np.int8), p_c, d_now, me_ictd, me_pctd, o_ictd, o_pctd,
+                     range_rate, t_cpa, cpa_h, advisory, t_conflict, grow, h_min, v_min)
+
+
+def active_rows(table: PairTable) -> np.ndarray:
+    """Protected drones' rows with any risk, advisory, or predicted conflict in the table."""
+    hot = (table.risk > NONE) | table.advisory | np.isfinite(table.t_conflict_s)
+    return np.unique(table.me[hot])
+
+
+def ground_speed(pic: Picture, row: int) -> float:
+    return math.hypot(pic.vel[row, 0], pic.vel[row, 1])

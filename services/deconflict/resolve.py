@@ -1,0 +1,233 @@
+"""Choosing a manoeuvre: the lookahead resolution sweep (section 7.3) and the IcRz target sweep (section 6).
+
+Both are sweeps over candidate manoeuvres scored against every flight at once
+(numpy over candidates x flights x samples), and both drop any candidate that
+would take the drone into a geofence (the paper's geofencing module).
+
+- :func:`sweep` (lookahead): candidate velocities (heading offsets from the
+  preferred course, a slower speed, a climb or descent, a stop for a
+  multirotor) flown after the response delay, checked over the resolution
+  horizon against every other flight's *planned* path; the cheapest one that
+  keeps separation wins, else the one that postpones the conflict longest.
+  Drones are planned one after the other in a cycle and each plan becomes the
+  path the next ones are checked against, so two registered drones get
+  complementary manoeuvres and no plan walks into another's.
+- :func:`icrz_target` (the paper's Alg. 5 sweep): candidate targets around
+  the Alg. 5 target, the nearest in cFz of all flights, else in cRLz, else the
+  Alg. 5 target itself.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.common.config import DeconflictConfig
+from services.common.extents import contains
+from services.common.geodesy import from_enu
+from services.common.schemas import DroneInfo, GeofenceInfo
+from services.deconflict.conflicts import first_conflict
+
+RIGHT_BIAS = 0.5
+"""Cost taken off a turn to the right: of two equal turns the right one wins (rules of the air)."""
+SLOW_FACTOR = 0.5
+SLOW_COST = 25.0
+CLIMB_COST_PER_M = 1.2
+STOP_COST = 150.0
+MAX_CLIMB_M = 60.0
+"""The largest altitude change a resolution proposes."""
+
+
+@dataclass(frozen=True)
+class Resolution:
+    heading_deg: float
+    speed_ms: float
+    climb_m: float
+    offset_deg: float
+    conflict_free: bool
+    t_first_s: float
+    """Earliest predicted loss of separation on this path (inf: none within the horizon)."""
+    min_h_m: float
+    cost: float
+    path: np.ndarray
+    """[K, 3] east-north-up around the drone, at the sample times."""
+    blocked: tuple[str, ...] = ()
+    """Geofences that cancelled candidates (for the reason text)."""
+
+
+def plan_horizon_s(cfg: DeconflictConfig) -> float:
+    """How far ahead a resolution must keep separation: longer than the detection horizon, or a
+    resolution would only push the conflict just beyond it (and the other drone would then
+    resolve the same conflict again)."""
+    return max(cfg.lookahead_s, 2.0 * cfg.resolve_horizon_s)
+
+
+def sample_times(cfg: DeconflictConfig, horizon_s: float | None = None) -> np.ndarray:
+    horizon = plan_horizon_s(cfg) if horizon_s is None else horizon_s
+    k = max(2, int(math.ceil(horizon / cfg.sample_s)) + 1)
+    return np.arange(k) * cfg.sample_s
+
+
+def detect_samples(cfg: DeconflictConfig) -> int:
+    """How many of the samples lie within the detection horizon."""
+    return len(sample_times(cfg, cfg.resolve_horizon_s))
+
+
+def _heading_of(v: np.ndarray) -> float:
+    return math.degrees(math.atan2(v[0], v[1])) % 360.0
+
+
+def candidates(vel_now: np.ndarray, pref_heading: float, pref_speed: float, drone: DroneInfo,
+               cfg: DeconflictConfig, times: np.ndarray, climb: float) -> dict[str, np.ndarray]:
+    """Every candidate manoeuvre as arrays, with its path ``[C, K, 3]`` from the drone (origin)."""
+    div = min(drone.diversion_deg, 90.0)
+    step = cfg.resolve_step_deg
+    offsets = np.arange(-math.floor(div / step), math.floor(div / step) + 1) * step
+    speed = max(pref_speed, 0.5)
+    rows = [(o, 1.0, 0.0) for o in offsets]
+    if drone.model == "multirotor":
+        rows += [(o, SLOW_FACTOR, 0.0) for o in offsets]
+    rows += [(0.0, 1.0, climb), (0.0, 1.0, -climb)]
+    if drone.model == "multirotor":
+        rows.append((0.0, 0.0, 0.0))
+    off = np.array([r[0] for r in rows])
+    factor = np.array([r[1] for r in rows])
+    dz = np.array([r[2] for r in rows])
+    heading = (pref_heading + off) % 360.0
+    v_c = speed * factor
+    current = _heading_of(vel_now) if math.hypot(vel_now[0], vel_now[1]) > 0.5 else pref_heading
+    turn = np.abs((heading - current + 180.0) % 360.0 - 180.0)
+    delay = cfg.response_time_s + turn / max(drone.turn_rate_dps, 1.0)
+    t = times[None, :]
+    before = np.minimum(t, delay[:, None])
+    after = np.maximum(t - delay[:, None], 0.0)
+    rad = np.radians(heading)[:, None]
+    east = vel_now[0] * before + v_c[:, None] * np.sin(rad) * after
+    north = vel_now[1] * before + v_c[:, None] * np.cos(rad) * after
+    rate = np.where(dz > 0, drone.climb_ms, np.where(dz < 0, -drone.descent_ms, 0.0))[:, None]
+    up = vel_now[2] * before + np.clip(rate * after, np.minimum(dz, 0)[:, None], np.maximum(dz, 0)[:, None])
+    cost = (np.abs(off) - RIGHT_BIAS * (off > 0) + SLOW_COST * (factor == SLOW_FACTOR)
+            + CLIMB_COST_PER_M * np.abs(dz) + STOP_COST * (factor == 0.0))
+    return {"offset": off, "heading": heading, "speed": v_c, "climb": dz, "cost": cost,
+            "path": np.stack([east, north, up], axis=-1)}
+
+
+def fenced(paths: np.ndarray, origin: tuple[float, float, float], now: float, times: np.ndarray,
+           fences: list[GeofenceInfo]) -> tuple[np.ndarray, list[str]]:
+    """Which candidate paths ``[C, K, 3]`` enter a geofence at the time they would be there."""
+    blocked = np.zeros(paths.shape[0], bool)
+    names: list[str] = []
+    if not fences:
+        return blocked, names
+    lat, lon, alt = from_enu(paths, *origin)
+    for fence in fences:
+        hit = np.zeros_like(blocked)
+        for ext in fence.extents:
+            hit |= contains(ext, lat, lon, alt, now + times[None, :]).any(axis=1)
+        if hit.any():
+            names.append(fence.name or fence.id)
+        blocked |= hit
+    return blocked, names
+
+
+def sweep(vel_now: np.ndarray, pref_heading: float, pref_speed: float, drone: DroneInfo,
+          others: np.ndarray, h_min: np.ndarray, v_min: np.ndarray, cfg: DeconflictConfig,
+          origin: tuple[float, float, float], now: float, fences: list[GeofenceInfo]) -> Resolution | None:
+    """The resolution to fly; ``others``: every flight's planned path ``[N, K, 3]`` around the drone.
+
+    None when every candidate is fenced off.
+    """
+    times = sample_times(cfg)
+    v_min = np.asarray(v_min, dtype=float)
+    climb = float(min(v_min.max() + 5.0, MAX_CLIMB_M)) if v_min.size else cfg.separation_v_m + cfg.resolve_margin_v_m + 5.0
+    c = candidates(vel_now, pref_heading, pref_speed, drone, cfg, times, climb)
+    paths = c["path"]
+    if len(others):
+        rel = others[None, :, :, :] - paths[:, None, :, :]
+        t_first, min_h = first_conflict(rel, cfg.sample_s, np.asarray(h_min)[None, :], v_min[None, :])
+        earliest, closest = t_first.min(axis=1), min_h.min(axis=1)
+        # How far from the nearest flight each candidate ends: the way out of a conflict
+        # that can no longer be avoided.
+        end = rel[:, :, -1, :]
+        apart = np.hypot(end[..., 0], end[..., 1]) + np.maximum(np.abs(end[..., 2]) - v_min[None, :], 0.0) * 3.0
+        exit_m = apart.min(axis=1)
+    else:
+        earliest = np.full(len(paths), np.inf)
+        closest = np.full(len(paths), np.inf)
+        exit_m = closest
+    blocked, names = fenced(paths, origin, now, times, fences)
+    free = np.isinf(earliest) & ~blocked
+    if free.any():
+        pick = int(np.argmin(np.where(free, c["cost"], np.inf)))
+    elif (~blocked).any():
+        # No candidate keeps separation: postpone the conflict longest, then end farthest away.
+        score = np.where(blocked, -np.inf, np.minimum(earliest, 1e6) * 1e3 + np.minimum(exit_m, 900.0))
+        pick = int(np.argmax(score))
+    else:
+        return None
+    return Resolution(float(c["heading"][pick]), float(c["speed"][pick]), float(c["climb"][pick]),
+                      float(c["offset"][pick]), bool(free[pick]), float(earliest[pick]),
+                      float(closest[pick]), float(c["cost"][pick]), paths[pick], tuple(names))
+
+
+def path_conflicts(path: np.ndarray, others: np.ndarray, h_min: np.ndarray, v_min: np.ndarray,
+                   cfg: DeconflictConfig) -> np.ndarray:
+    """First conflict time of one path ``[K, 3]`` against each of ``others`` ``[N, K, 3]``."""
+    if len(others) == 0:
+        return np.empty(0)
+    t_first, _ = first_conflict(others - path[None, :, :], cfg.sample_s, h_min, v_min)
+    return t_first
+
+
+@dataclass(frozen=True)
+class IcrzChoice:
+    heading_deg: float
+    alt_m: float
+    east_m: float
+    north_m: float
+    zone: str
+    """'cFz', 'cRLz' or 'Alg5' (no safe space found: the paper's target as it is)."""
+    blocked: tuple[str, ...] = ()
+
+
+def icrz_target(heading_alg5: float, alt_alg5: float, move_m: float, speed_ms: float, me_alt: float,
+                me_heading: float, rel: np.ndarray, vel_rel: np.ndarray, ictd_sum: np.ndarray,
+                pctd_sum: np.ndarray, drone: DroneInfo, origin: tuple[float, float, float], now: float,
+                fences: list[GeofenceInfo], step_deg: float = 15.0) -> IcrzChoice | None:
+    """The nearest target to the Alg. 5 one that is in cFz of every flight, else in cRLz.
+
+    ``rel``/``vel_rel``: every flight's position and velocity relative to the
+    drone ``[N, 3]``; zone sums per flight. Candidate headings sweep either side
+    of the Alg. 5 heading within the drone's diversion of its own course, at the
+    Alg. 5 altitude and at its present one; each is judged where the flights
+    will be when the drone gets there. None when all are fenced off.
+    """
+    div = max(drone.diversion_deg, step_deg)
+    k = np.arange(-math.floor(2 * div / step_deg), math.floor(2 * div / step_deg) + 1)
+    heads = (heading_alg5 + k * step_deg) % 360.0
+    off_own = np.abs((heads - me_heading + 180.0) % 360.0 - 180.0)
+    heads = heads[off_own <= div + 1e-9]
+    alts = np.array([alt_alg5, me_alt]) if abs(alt_alg5 - me_alt) > 0.5 else np.array([alt_alg5])
+    hh, aa = np.meshgrid(heads, alts, indexing="ij")
+    hh, aa = hh.ravel(), aa.ravel()
+    move = max(move_m, 1.0)
+    tgt = np.stack([move * np.sin(np.radians(hh)), move * np.cos(np.radians(hh)), aa - origin[2]], axis=-1)
+    t_arrive = move / max(speed_ms, 0.5)
+    others_then = rel + vel_rel * t_arrive
+    d = np.linalg.norm(tgt[:, None, :] - others_then[None, :, :], axis=-1) if len(rel) else np.full((len(tgt), 0), np.inf)
+    cfz = (d > pctd_sum[None, :]).all(axis=1)
+    crlz = (d > ictd_sum[None, :]).all(axis=1)
+    line = np.linspace(0.0, 1.0, 6)[None, :, None] * tgt[:, None, :]
+    blocked, names = fenced(line, origin, now, line[0, :, 0] * 0 + t_arrive * np.linspace(0, 1, 6), fences)
+    cost = np.abs((hh - heading_alg5 + 180.0) % 360.0 - 180.0) + np.abs(aa - alt_alg5)
+    for mask, zone in ((cfz & ~blocked, "cFz"), (crlz & ~blocked, "cRLz")):
+        if mask.any():
+            i = int(np.argmin(np.where(mask, cost, np.inf)))
+            return IcrzChoice(float(hh[i]), float(aa[i]), float(tgt[i, 0]), float(tgt[i, 1]), zone, tuple(names))
+    base = np.isclose(cost, 0.0) & ~blocked
+    if base.any():
+        i = int(np.flatnonzero(base)[0])
+        return IcrzChoice(float(hh[i]), float(aa[i]), float(tgt[i, 0]), float(tgt[i, 1]), "Alg5", tuple(names))
+    return None

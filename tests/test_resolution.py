@@ -1,0 +1,318 @@
+"""The lookahead layer of section 7: exact conflict windows, the grid index, intent,
+the resolution sweep with geofences, central coordination and the state machine."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from services.common.config import DeconflictConfig
+from services.common.geodesy import destination
+from services.common.schemas import (
+    Command,
+    DroneInfo,
+    Extent,
+    FlightInfo,
+    GeofenceInfo,
+    Twin,
+    Waypoint,
+)
+from services.deconflict.conflicts import first_conflict, straight_conflict
+from services.deconflict.cycle import CycleStats, cycle
+from services.deconflict.index import GridIndex
+from services.deconflict.intent import along, next_leg, route_intent, sample
+from services.deconflict.policy import DroneState, assess, step
+from services.deconflict.resolve import icrz_target, sample_times, sweep
+
+CFG = DeconflictConfig(clear_hold_s=1.0)
+LAT0, LON0 = 47.4, 8.5
+
+
+def at(east: float, north: float = 0.0) -> tuple[float, float]:
+    lat, lon = destination(LAT0, LON0, 90.0, east)
+    lat, lon = destination(float(lat), float(lon), 0.0, north)
+    return float(lat), float(lon)
+
+
+def twin(ident: str, east: float, north: float = 0.0, ve: float = 0.0, vn: float = 0.0, alt: float = 100.0,
+         t: float = 0.0, drone: str | None = None) -> Twin:
+    lat, lon = at(east, north)
+    return Twin(t=t, id=ident, lat=lat, lon=lon, alt_m=alt, ve=ve, vn=vn, vu=0.0, sigma_h_m=0.0,
+                sigma_v_m=0.0, t_meas=t, source="ec", region="n47e008", drone=drone)
+
+
+def info(ident: str, **kw) -> DroneInfo:
+    return DroneInfo(**{"id": ident, "operator": "op", "transponder": f"T-{ident}", **kw})
+
+
+def flight(ident: str, *points: tuple[float, float]) -> FlightInfo:
+    return FlightInfo(id=f"f-{ident}", drone=ident, operator="op", speed_ms=10.0,
+                      route=[Waypoint(lat=at(e, n)[0], lon=at(e, n)[1], alt_m=100.0) for e, n in points])
+
+
+# -- exact conflict windows ----------------------------------------------------------------
+def test_straight_conflict_times_head_on_and_vertical() -> None:
+    t, min_h = straight_conflict(np.array([[100.0, 0.0, 0.0]]), np.array([[-10.0, 0.0, 0.0]]), 30.0, 50.0, 15.0)
+    assert t[0] == pytest.approx(5.0) and min_h[0] == pytest.approx(0.0, abs=1e-9)
+    t, _ = straight_conflict(np.array([[100.0, 0.0, 20.0]]), np.array([[-10.0, 0.0, 0.0]]), 30.0, 50.0, 15.0)
+    assert np.isinf(t[0]), "20 m apart vertically is separated at 15 m"
+    t, _ = straight_conflict(np.array([[100.0, 60.0, 0.0]]), np.array([[-10.0, 0.0, 0.0]]), 30.0, 50.0, 15.0)
+    assert np.isinf(t[0]), "passes 60 m abeam"
+    # Converging vertically: horizontally inside from the start, vertically inside after 1 s.
+    t, _ = straight_conflict(np.array([[10.0, 0.0, 25.0]]), np.array([[0.0, 0.0, -10.0]]), 30.0, 50.0, 15.0)
+    assert t[0] == pytest.approx(1.0)
+
+
+def test_first_conflict_matches_dense_sampling_on_random_paths() -> None:
+    rng = np.random.default_rng(7)
+    rel = rng.uniform(-300, 300, (400, 16, 3))
+    rel[..., 2] *= 0.1
+    t, min_h = first_conflict(rel, 2.0, 50.0, 15.0)
+    fine = np.linspace(0.0, 1.0, 401)
+    for i in range(len(rel)):
+        seg = rel[i, :-1, None, :] + (rel[i, 1:, None, :] - rel[i, :-1, None, :]) * fine[None, :, None]
+        h = np.hypot(seg[..., 0], seg[..., 1])
+        inside = (h < 50.0) & (np.abs(seg[..., 2]) < 15.0)
+        times = (np.arange(15)[:, None] + fine[None, :]) * 2.0
+        dense = times[inside].min() if inside.any() else np.inf
+        if np.isinf(dense):
+            assert np.isinf(t[i]) or t[i] >= dense - 0.02
+        else:
+            assert t[i] == pytest.approx(dense, abs=0.01)
+        assert min_h[i] == pytest.approx(h.min(), abs=0.5)
+
+
+# -- spatial index -------------------------------------------------------------------------
+def test_grid_index_finds_exactly_what_brute_force_finds() -> None:
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(-20_000, 20_000, (5000, 2))
+    centres = rng.uniform(-20_000, 20_000, (200, 2))
+    radii = rng.uniform(100, 4000, 200)
+    qi, ti = GridIndex.build(xy, 1500.0).query(centres, radii)
+    got = set(zip(qi.tolist(), ti.tolist(), strict=True))
+    d = np.linalg.norm(xy[None, :, :] - centres[:, None, :], axis=2)
+    want = {(int(q), int(t)) for q, t in zip(*np.nonzero(d <= radii[:, None]), strict=True)}
+    assert got == want and len(got) > 1000
+
+
+# -- intent --------------------------------------------------------------------------------
+def test_route_intent_turns_at_the_waypoint_and_legs_advance() -> None:
+    f = flight("d1", (0, 0), (200, 0), (200, 300))
+    here = (*at(100, 0), 100.0)
+    intent = route_intent(f, 1, here, 10.0, 60.0)
+    assert intent is not None and intent.bends_within(30.0) and not intent.bends_within(5.0)
+    p = sample(intent, here, np.array([0.0, 10.0, 20.0]))
+    assert p[1] == pytest.approx([100.0, 0.0, 0.0], abs=0.5)  # at the corner after 10 s
+    assert p[2] == pytest.approx([100.0, 100.0, 0.0], abs=0.5)  # then north
+    assert route_intent(f, 1, (*at(100, 80), 100.0), 10.0, 60.0) is None, "80 m off the route"
+    assert next_leg(f.route, 1, *at(150, 0), 8.0) == 1
+    assert next_leg(f.route, 1, *at(205, 5), 8.0) == 2, "reached"
+    assert next_leg(f.route, 1, *at(230, 40), 8.0) == 2, "passed"
+
+
+def test_intent_prediction_sees_a_conflict_after_a_turn_that_state_does_not() -> None:
+    """A registered drone about to turn onto the protected drone's track."""
+    me = twin("T-d1", 200, 0, ve=10.0, drone="d1")  # at (400, 0) in 20 s
+    other = twin("T-d2", 300, -100, ve=10.0, drone="d2")  # east, north at (400, -100): (400, 0) in 20 s
+    drones = {"d1": info("d1"), "d2": info("d2")}
+    flights = {"d1": flight("d1", (-100, 0), (2000, 0)), "d2": flight("d2", (0, -100), (400, -100), (400, 2000))}
+    states: dict[str, DroneState] = {}
+    out = {o.drone: o for o in cycle(states, [me, other], drones, flights.get, CFG, 0.0)}
+    assert any(o.state.level == "manoeuvring" for o in out.values()), out
+    # State-based only (both straight east, 100 m apart): no predicted loss of separation.
+    pairs = assess(me, [twin("X", 300, -100, ve=10.0)], CFG, 0.0)
+    assert pairs[0].distance_m == pytest.approx(141.4, abs=0.5)
+    assert np.isinf(pairs[0].t_conflict_s)
+
+
+# -- the sweep -----------------------------------------------------------------------------
+def _head_on_paths(distance: float, speed: float = 10.0) -> np.ndarray:
+    times = sample_times(CFG)
+    return np.stack([distance - speed * times, 0 * times, 0 * times], axis=-1)[None]
+
+
+def test_sweep_turns_right_by_the_least_that_keeps_separation() -> None:
+    others = _head_on_paths(400.0)
+    res = sweep(np.array([0.0, 10.0, 0.0]) * 0 + np.array([10.0, 0.0, 0.0]), 90.0, 10.0, info("d1"), others,
+                np.array([65.0]), np.array([50.0]), CFG, (LAT0, LON0, 100.0), 0.0, [])
+    assert res is not None and res.conflict_free
+    assert res.offset_deg > 0, "of two equal turns, the right one"
+    smaller = sweep(np.array([10.0, 0.0, 0.0]), 90.0, 10.0, info("d1"), others, np.array([65.0]),
+                    np.array([50.0]), CFG.model_copy(update={"resolve_step_deg": 5.0}), (LAT0, LON0, 100.0), 0.0, [])
+    assert smaller.offset_deg <= res.offset_deg
+    # Every sampled point of the chosen path keeps the minimum from the intruder.
+    gap = np.hypot(*(others[0][:, :2] - res.path[:, :2]).T)
+    assert gap.min() >= 65.0 - 1.0
+
+
+def _fence(name: str, corners: list[tuple[float, float]]) -> GeofenceInfo:
+    return GeofenceInfo(id=name, name=name, extents=[Extent(t0=-1e9, t1=1e9, alt_lo=0.0, alt_hi=500.0,
+                                                            polygon=tuple(at(e, n) for e, n in corners))])
+
+
+def test_geofence_cancels_the_turn_into_it_and_everything_fenced_means_none() -> None:
+    others = _head_on_paths(400.0)
+    south = _fence("school", [(0, -20), (600, -20), (600, -600), (0, -600)])  # right of an eastbound drone
+    res = sweep(np.array([10.0, 0.0, 0.0]), 90.0, 10.0, info("d1"), others, np.array([65.0]), np.array([50.0]),
+                CFG, (LAT0, LON0, 100.0), 0.0, [south])
+    assert res is not None and res.offset_deg < 0 and "school" in res.blocked
+    everywhere = _fence("all", [(-2000, -2000), (2000, -2000), (2000, 2000), (-2000, 2000)])
+    assert sweep(np.array([10.0, 0.0, 0.0]), 90.0, 10.0, info("d1"), others, np.array([65.0]), np.array([50.0]),
+                 CFG, (LAT0, LON0, 100.0), 0.0, [everywhere]) is None
+
+
+def test_icrz_sweep_prefers_cfz_then_crlz_and_is_cancelled_by_geofences() -> None:
+    me_origin = (LAT0, LON0, 100.0)
+    rel = np.array([[40.0, 0.0, 0.0]])
+    vel = np.array([[-20.0, 0.0, 0.0]])
+    # In 2 s the intruder is where the drone was; every 30 m target is 30 m from it.
+    args = (150.0, 100.0, 30.0, 15.0, 100.0, 90.0, rel, vel)
+    assert icrz_target(*args, np.array([20.0]), np.array([25.0]), info("d1"), me_origin, 0.0, []).zone == "cFz"
+    assert icrz_target(*args, np.array([20.0]), np.array([40.0]), info("d1"), me_origin, 0.0, []).zone == "cRLz"
+    assert icrz_target(*args, np.array([50.0]), np.array([100.0]), info("d1"), me_origin, 0.0, []).zone == "Alg5"
+    everywhere = _fence("all", [(-2000, -2000), (2000, -2000), (2000, 2000), (-2000, 2000)])
+    assert icrz_target(150.0, 100.0, 30.0, 15.0, 100.0, 90.0, rel, vel, np.array([50.0]), np.array([100.0]),
+                       info("d1"), me_origin, 0.0, [everywhere]) is None
+    me = twin("T-d1", 0, 0, ve=10.0, drone="d1")
+    intruder = twin("X", 40, 0, ve=-20.0)
+    _state, _tr, resp = step(DroneState(), me, [intruder], info("d1"), None, CFG, 0.0, fences=[everywhere])
+    assert resp and resp[0].type == "hold" and "cancelled" in resp[0].reason
+
+
+# -- the state machine and coordination over a whole encounter -----------------------------
+def fly(states, twins_at, drones, flights, seconds: float, dt: float = 0.2, fences=None):
+    """Advance a tiny world: each drone flies its last command's target at its speed."""
+    log = []
+    pos = {k: np.array(v[0], dtype=float) for k, v in twins_at.items()}
+    vel = {k: np.array(v[1], dtype=float) for k, v in twins_at.items()}
+    for step_k in range(int(seconds / dt)):
+        t = step_k * dt
+        twins = [twin(f"T-{k}" if k in drones else k, *pos[k][:2], ve=vel[k][0], vn=vel[k][1], alt=pos[k][2],
+                      t=t, drone=k if k in drones else None) for k in pos]
+        for o in cycle(states, twins, drones, flights.get, CFG, t, fences=fences):
+            log += [(t, o.drone, "alert", tr) for tr in o.transitions]
+            for r in o.responses:
+                log.append((t, o.drone, "cmd", r))
+                if r.type in ("reposition", "return_to_start"):
+                    lat, lon = r.lat, r.lon
+                    e = (lon - LON0) * math.pi / 180 * 6_378_137.0 * math.cos(math.radians(LAT0))
+                    n = (lat - LAT0) * math.pi / 180 * 6_378_137.0
+                    d = np.array([e, n, r.alt_m]) - pos[o.drone]
+                    speed = r.speed_ms or 10.0
+                    vel[o.drone] = d / max(np.linalg.norm(d), 1e-6) * speed
+                elif r.type == "resume":
+                    route = flights[o.drone].route
+                    w = route[r.waypoint]
+                    e = (w.lon - LON0) * math.pi / 180 * 6_378_137.0 * math.cos(math.radians(LAT0))
+                    n = (w.lat - LAT0) * math.pi / 180 * 6_378_137.0
+                    d = np.array([e, n, w.alt_m]) - pos[o.drone]
+                    vel[o.drone] = d / max(np.linalg.norm(d), 1e-6) * 10.0
+        for k in pos:
+            pos[k] = pos[k] + vel[k] * dt
+        log.append((t, None, "pos", {k: pos[k].copy() for k in pos}))
+    return log
+
+
+def min_separation(log, a: str, b: str) -> float:
+    return min(float(np.hypot(*(p[a][:2] - p[b][:2]))) for _t, _d, kind, p in log if kind == "pos")
+
+
+def test_head_on_registered_pair_complementary_no_loss_and_return() -> None:
+    drones = {"d1": info("d1"), "d2": info("d2")}
+    flights = {"d1": flight("d1", (-100, 0), (1500, 0)), "d2": flight("d2", (1500, 0), (-100, 0))}
+    states: dict[str, DroneState] = {}
+    log = fly(states, {"d1": ((0, 0, 100), (10, 0, 0)), "d2": ((1400, 0, 100), (-10, 0, 0))},
+              drones, flights, 120.0)
+    assert min_separation(log, "d1", "d2") >= CFG.separation_h_m
+    levels = {d: [e.level for _t, dd, k, e in log if k == "alert" and dd == d] for d in drones}
+    first = min((t, e) for t, _d, k, e in log if k == "alert")
+    assert first[1].level == "advisory" and 70.0 - first[0] >= 40.0, "CPA at 70 s: alerted 40 s or more before"
+    manoeuvred = [d for d in drones if "manoeuvring" in levels[d]]
+    assert manoeuvred, levels
+    for d in manoeuvred:
+        assert levels[d][-1] == "clear" and "returning" in levels[d], levels[d]
+    # Turns are complementary: both to their own right (south for d1, north for d2), never into each other.
+    repos = [(d, e) for _t, d, k, e in log if k == "cmd" and e.type == "reposition" and e.reason.startswith("conflict")]
+    for d, e in repos:
+        north = (e.lat - LAT0) * 111_000
+        assert (north < 0) if d == "d1" else (north > 0), (d, e.reason)
+    # Alerts do not flap: no level is entered twice in a row and each drone has few changes.
+    for d in drones:
+        assert all(a != b for a, b in zip(levels[d], levels[d][1:], strict=False)), levels[d]
+        assert len(levels[d]) <= 6, levels[d]
+
+
+def test_no_resolution_walks_into_a_third_drone() -> None:
+    """d1 meets d2 head-on while d3 flies beside d1 on its right: d1 must not turn into d3."""
+    drones = {k: info(k) for k in ("d1", "d2", "d3")}
+    flights = {"d1": flight("d1", (-100, 0), (1500, 0)), "d2": flight("d2", (1500, 0), (-100, 0)),
+               "d3": flight("d3", (-100, -90), (1500, -90))}
+    states: dict[str, DroneState] = {}
+    log = fly(states, {"d1": ((0, 0, 100), (10, 0, 0)), "d2": ((1000, 0, 100), (-10, 0, 0)),
+                       "d3": ((0, -90, 100), (10, 0, 0))}, drones, flights, 100.0)
+    for a, b in (("d1", "d2"), ("d1", "d3"), ("d2", "d3")):
+        assert min_separation(log, a, b) >= CFG.separation_h_m, (a, b)
+
+
+def test_pilot_controlled_drone_is_advised_not_commanded() -> None:
+    me = twin("T-d1", 0, 0, ve=10.0, drone="d1")
+    other = twin("X", 350, 0, ve=-10.0)
+    state, tr, resp = step(DroneState(), me, [other], info("d1", control="PC"), flight("d1", (-100, 0), (2000, 0)),
+                           CFG, 0.0)
+    assert [t.level for t in tr] == ["advisory"] and "pilot advised heading" in tr[0].reason and not resp
+
+
+def test_fully_autonomous_drone_resolves_on_the_lookahead_before_any_zone() -> None:
+    me = twin("T-d1", 0, 0, ve=10.0, drone="d1")
+    other = twin("X", 350, 0, ve=-10.0)  # conflict in about 14 s, zones far apart
+    state, tr, resp = step(DroneState(), me, [other], info("d1"), flight("d1", (-100, 0), (2000, 0)), CFG, 0.0)
+    assert state.pairs[0].risk == 0
+    assert [t.level for t in tr] == ["manoeuvring"] and "conflict with X in" in tr[0].reason
+    assert resp[0].type == "reposition" and resp[0].reason.startswith("conflict with X")
+    # A registered drone's resolution becomes its plan (the path others are checked against).
+    assert state.plan is not None and state.plan.kind == "resolution"
+
+
+def test_cycle_only_steps_drones_with_something_near_and_matches_single_drone_assessment() -> None:
+    rng = np.random.default_rng(11)
+    twins = []
+    for k in range(400):
+        e, n = rng.uniform(-15_000, 15_000, 2)
+        speed, track = rng.uniform(5, 60), rng.uniform(0, 2 * math.pi)
+        twins.append(twin(f"X{k}", e, n, ve=speed * math.sin(track), vn=speed * math.cos(track),
+                          alt=float(rng.uniform(50, 400)), drone=f"d{k}" if k < 40 else None))
+    drones = {f"d{k}": info(f"d{k}") for k in range(40)}
+    stats = CycleStats()
+    states: dict[str, DroneState] = {}
+    outcomes = cycle(states, twins, drones, lambda _d: None, CFG, 0.0, stats=stats)
+    assert stats.protected == 40 and stats.active == len(outcomes) < 40
+    by_drone = {o.drone: o for o in outcomes}
+    for k in range(40):
+        me = twins[k]
+        single = {p.other: p for p in assess(me, [tw for tw in twins if tw is not me], CFG, 0.0)}
+        if f"d{k}" in by_drone:
+            batch = {p.other: p for p in by_drone[f"d{k}"].state.pairs}
+            assert batch.keys() == single.keys()
+            for other, p in batch.items():
+                assert p.risk == single[other].risk and p.t_cpa_s == pytest.approx(single[other].t_cpa_s)
+        else:
+            assert not any(p.risk or p.advisory or math.isfinite(p.t_conflict_s) for p in single.values())
+
+
+def test_return_to_start_is_a_typed_command_the_link_carries_out() -> None:
+    from services.common.autopilots import ARDUCOPTER
+    from services.drone_link.translate import plan_for
+
+    cmd = Command(id="c1", drone="d1", seq=1, t=0.0, expires=5.0, type="return_to_start", lat=47.4, lon=8.5,
+                  alt_m=100.0, speed_ms=5.0)
+    plan = plan_for(cmd, ARDUCOPTER)
+    assert plan.steps[0].params[4] == round(47.4 * 1e7) and plan.expect_mode == ARDUCOPTER.reposition_mode
+
+
+def test_along_samples_constant_speed() -> None:
+    here = (LAT0, LON0, 100.0)
+    intent = along([Waypoint(lat=at(100)[0], lon=at(100)[1], alt_m=100.0)], here, 10.0, "resolution")
+    p = sample(intent, here, np.array([0.0, 5.0, 20.0]))
+    assert p[1][0] == pytest.approx(50.0, abs=0.1) and p[2][0] == pytest.approx(100.0, abs=0.1)
