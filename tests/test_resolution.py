@@ -123,8 +123,7 @@ def test_intent_prediction_sees_a_conflict_after_a_turn_that_state_does_not() ->
     assert any(o.state.level == "manoeuvring" for o in out.values()), out
     # State-based only (both straight east, 100 m apart): no predicted loss of separation.
     pairs = assess(me, [twin("X", 300, -100, ve=10.0)], CFG, 0.0)
-    assert pairs[0].distance_m == pytest.approx(141.4, abs=0.5)
-    assert np.isinf(pairs[0].t_conflict_s)
+    assert not any(math.isfinite(p.t_conflict_s) for p in pairs)
 
 
 # -- the sweep -----------------------------------------------------------------------------

@@ -24,11 +24,12 @@ from services.deconflict.conflicts import straight_conflict
 from services.deconflict.index import GridIndex
 from services.deconflict.zones import NONE, ZoneSettings, classify, travel_distances
 
-FAST_MS = 40.0
-"""Tracks faster than this are indexed apart, so that one airliner does not widen every
-slow drone's search to its reach."""
-VERTICAL_RATE_MARGIN_MS = 5.0
+VERTICAL_RATE_MARGIN_MS = 2.5
 """A track may start climbing or descending at this rate within the lookahead."""
+SPEED_CLASSES_MS = np.array([25.0, 45.0, 90.0])
+"""Boundaries of the speed classes indexed apart, so that one airliner does not widen every
+slow drone's search to its reach."""
+ALT_BAND_M = 300.0
 
 
 @dataclass
@@ -53,6 +54,8 @@ class Picture:
     xy: np.ndarray
     """Plane coordinates of the region (binning only: pair geometry uses per-pair frames)."""
     row_of_drone: dict[str, int]
+    registered: np.ndarray
+    """Tracks that are registered drones (their plans are known)."""
 
 
 def build_picture(twins: list[Twin], now: float) -> Picture:
@@ -71,7 +74,9 @@ def build_picture(twins: list[Twin], now: float) -> Picture:
     xy = to_enu(lat, lon, 0.0, lat0, lon0)[:, :2] if n else np.empty((0, 2))
     rows = {tw.drone: i for i, tw in enumerate(twins) if tw.drone}
     meas_age = np.maximum(now - np.fromiter((tw.t_meas for tw in twins), float, n), 0.0)
-    return Picture(now, twins, lat, lon, alt, vel, vel.copy(), np.zeros(n, bool), sigma, meas_age, xy, rows)
+    registered = np.fromiter((tw.drone is not None for tw in twins), bool, n)
+    return Picture(now, twins, lat, lon, alt, vel, vel.copy(), np.zeros(n, bool), sigma, meas_age, xy, rows,
+                   registered)
 
 
 def relative(pic: Picture, me: np.ndarray, other: np.ndarray) -> np.ndarray:
@@ -90,39 +95,68 @@ def zone_settings(cfg: DeconflictConfig) -> ZoneSettings:
     return ZoneSettings(cfg.t_imminent_s, cfg.t_probable_s, cfg.emergency_distance_m)
 
 
+def _groups(speed: np.ndarray, alt: np.ndarray) -> list[np.ndarray]:
+    """Tracks in groups of like speed and height, each searched with its own reach."""
+    band = np.floor(alt / ALT_BAND_M).astype(np.int64)
+    speed_class = np.searchsorted(SPEED_CLASSES_MS, speed)
+    key = speed_class * 1_000_000 + band
+    order = np.argsort(key, kind="stable")
+    cuts = np.flatnonzero(np.diff(key[order])) + 1
+    return np.split(order, cuts)
+
+
 def neighbours(pic: Picture, protected: np.ndarray, exclude: np.ndarray, cfg: DeconflictConfig
                ) -> tuple[np.ndarray, np.ndarray]:
     """(me, other) rows of every pair that can matter: within reach horizontally and vertically.
 
     ``protected``: rows of the protected drones; ``exclude``: per protected
     drone a row that is the same aircraft (its transponder's own twin), or -1.
+    Tracks are grouped by speed class and height band; each group gets its own
+    grid, searched only by the drones that can reach its heights, with a radius
+    from the group's fastest track; then every candidate is checked with both
+    actual speeds.
     """
     if len(protected) == 0 or len(pic.twins) < 2:
         return np.empty(0, np.int64), np.empty(0, np.int64)
-    speed = np.hypot(pic.intent[:, 0], pic.intent[:, 1])
-    fast = speed > FAST_MS
-    mine = np.maximum(np.hypot(pic.vel[protected, 0], pic.vel[protected, 1]),
-                      np.hypot(pic.intent[protected, 0], pic.intent[protected, 1]))
+    speed = np.maximum(np.hypot(pic.intent[:, 0], pic.intent[:, 1]), np.hypot(pic.vel[:, 0], pic.vel[:, 1]))
+    horizon = max(cfg.lookahead_s, cfg.resolve_horizon_s)
+    v_floor = max(cfg.advisory_v_m, cfg.separation_v_m)
+    mine = speed[protected]
+    my_vz = np.abs(pic.vel[protected, 2])
     mes, others = [], []
-    for cls in (~fast, fast):
-        rows = np.flatnonzero(cls)
-        if len(rows) == 0:
-            continue
+    for rows in _groups(speed, pic.alt):
         vmax = float(speed[rows].max())
+        lo, hi = float(pic.alt[rows].min()), float(pic.alt[rows].max())
+        vz = float(np.abs(pic.vel[rows, 2]).max())
+        gap = np.maximum(lo - pic.alt[protected], 0.0) + np.maximum(pic.alt[protected] - hi, 0.0)
+        can = gap <= v_floor + (my_vz + vz + 2 * VERTICAL_RATE_MARGIN_MS) * horizon
+        if not can.any():
+            continue
+        q = np.flatnonzero(can)
         cell = float(max(500.0, min(reach_m(np.array([0.0]), vmax, cfg)[0], 20_000.0)))
-        index = GridIndex.build(pic.xy[rows], cell)
-        qi, ti = index.query(pic.xy[protected], reach_m(mine, vmax, cfg))
-        mes.append(protected[qi])
-        others.append(rows[ti])
-        exc = exclude[qi]
-        keep = (rows[ti] != protected[qi]) & (rows[ti] != exc)
-        mes[-1], others[-1] = mes[-1][keep], others[-1][keep]
+        qi, ti = GridIndex.build(pic.xy[rows], cell).query(pic.xy[protected[q]], reach_m(mine[q], vmax, cfg))
+        me_rows, other_rows = protected[q[qi]], rows[ti]
+        keep = (other_rows != me_rows) & (other_rows != exclude[q[qi]])
+        mes.append(me_rows[keep])
+        others.append(other_rows[keep])
+    if not mes:
+        return np.empty(0, np.int64), np.empty(0, np.int64)
     me = np.concatenate(mes)
     other = np.concatenate(others)
-    horizon = max(cfg.lookahead_s, cfg.resolve_horizon_s)
+    # Exact reach with both speeds, and the vertical reach with both climb rates.
+    d = np.hypot(*(pic.xy[other] - pic.xy[me]).T)
+    near_h = d <= reach_pair_m(speed[me], speed[other], cfg)
     climb = (np.abs(pic.vel[me, 2]) + np.abs(pic.vel[other, 2]) + 2 * VERTICAL_RATE_MARGIN_MS) * horizon
-    near = np.abs(pic.alt[me] - pic.alt[other]) <= max(cfg.advisory_v_m, cfg.separation_v_m) + climb
-    return me[near], other[near]
+    near_v = np.abs(pic.alt[me] - pic.alt[other]) <= v_floor + climb
+    keep = near_h & near_v
+    return me[keep], other[keep]
+
+
+def reach_pair_m(speed_me: np.ndarray, speed_other: np.ndarray, cfg: DeconflictConfig) -> np.ndarray:
+    """:func:`reach_m` with the other's own speed (and its own zone floor)."""
+    horizon = max(cfg.lookahead_s, cfg.resolve_horizon_s, cfg.response_time_s + cfg.t_probable_s)
+    floor = 2 * travel_distances(speed_other, zone_settings(cfg))[1]
+    return np.maximum(cfg.advisory_h_m + cfg.separation_h_m, floor) + (speed_me + speed_other) * horizon
 
 
 @dataclass

@@ -56,6 +56,8 @@ MANOEUVRE_REPEAT_S = 0.5
 REPLAN_COST_GAIN = 15.0
 """A flying resolution that still keeps separation is replaced only by one this much cheaper."""
 HOVER_MS = 0.5
+WAY_BACK_CHECK_S = 0.5
+"""A manoeuvring drone looks for a clear way back this often (it must stay clear for clear_hold_s)."""
 CHANGE_MARGIN_M = 10.0
 """A return or a cheaper replan must keep this much more than the minimum: no flapping at the edge."""
 
@@ -130,6 +132,7 @@ class DroneState:
     plan_cost: float = 0.0
     plan_t: float = -math.inf
     way_back_clear_since: float | None = None
+    way_back_checked_t: float = -math.inf
     suggested: str = ""
     """The last resolution advised to a pilot (so it is said once)."""
     pairs: list[Pair] = field(default_factory=list)
@@ -151,14 +154,29 @@ class Situation:
     plans: dict[str, Intent] = field(default_factory=dict)
     """Other registered drones' planned paths (updated as the cycle plans them)."""
     fences: list[GeofenceInfo] = field(default_factory=list)
+    _paths: tuple | None = None
+
+    @property
+    def may_conflict(self) -> bool:
+        """Whether the sampled path check can find anything the straight check did not: a
+        predicted conflict already, or a planned path (its own or a neighbour's) that turns."""
+        t, r = self.table, self.rows
+        return bool(np.isfinite(t.t_conflict_s[r]).any() or self.pic.bends[self.row]
+                    or self.pic.bends[t.other[r]].any())
 
     @property
     def here(self) -> tuple[float, float, float]:
         p = self.pic
         return float(p.lat[self.row]), float(p.lon[self.row]), float(p.alt[self.row])
 
-    def pairs(self) -> list[Pair]:
+    @property
+    def pair_rows(self) -> np.ndarray:
+        """The rows of ``table`` with something to say: a risk, an advisory or a predicted conflict."""
         t, r = self.table, self.rows
+        return r[(t.risk[r] > 0) | t.advisory[r] | np.isfinite(t.t_conflict_s[r])]
+
+    def pairs(self) -> list[Pair]:
+        t, r = self.table, self.pair_rows
         return [Pair(self.pic.twins[int(t.other[i])].id, int(t.risk[i]), float(t.p_c[i]),
                      float(t.distance_m[i]), float(t.me_ictd[i]), float(t.me_pctd[i]),
                      float(t.other_ictd[i]), float(t.other_pctd[i]), float(t.range_rate_ms[i]),
@@ -166,17 +184,26 @@ class Situation:
                      float(t.t_conflict_s[i])) for i in r]
 
     def others_paths(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
-        """Every neighbour's planned path around this drone ``[N, K, 3]``, the minima, the ids."""
+        """The planned path around this drone ``[N, K, 3]`` of every neighbour that any of its
+        own paths could meet, the minima, the ids (computed once per step)."""
+        if self._paths is not None:
+            return self._paths
         times = sample_times(self.cfg)
         other = self.table.other[self.rows]
         rel = relative(self.pic, np.full(len(other), self.row), other)
         paths = rel[:, None, :] + self.pic.vel[other][:, None, :] * times[None, :, None]
-        for k, o in enumerate(other):
-            plan = self.plans.get(self.pic.twins[int(o)].drone or "")
+        for k in np.flatnonzero(self.pic.registered[other]):
+            plan = self.plans.get(self.pic.twins[int(other[k])].drone or "")
             if plan is not None:
                 paths[k] = sample(plan, self.here, times)
-        return (paths, self.table.h_min_m[self.rows], self.table.v_min_m[self.rows],
-                [self.pic.twins[int(o)].id for o in other])
+        h_min, v_min = self.table.h_min_m[self.rows], self.table.v_min_m[self.rows]
+        # No path of this drone gets farther than its top speed allows: a flight that never
+        # comes within that (plus the minimum) of where the drone is now cannot meet any.
+        mine = max(self.drone.max_speed_ms, float(np.linalg.norm(self.pic.vel[self.row]))) * times
+        gap = np.hypot(paths[..., 0], paths[..., 1]) - mine[None, :]
+        keep = (gap <= h_min[:, None]).any(axis=1)
+        self._paths = (paths[keep], h_min[keep], v_min[keep], [self.pic.twins[int(o)].id for o in other[keep]])
+        return self._paths
 
 
 def _kin(sit: Situation) -> Kinematics:
@@ -330,7 +357,7 @@ def step_situation(state: DroneState, sit: Situation) -> tuple[DroneState, list[
             state.leg = state.resume_waypoint
             _end_manoeuvre(state)
             go("clear", "back on the route, mission resumed", None)
-    elif lookahead and _blocked(state, sit):
+    elif lookahead and sit.may_conflict and _blocked(state, sit):
         if drone.control == "FA":
             _resolve(state, sit, kin, responses, go, "")
         else:
@@ -369,7 +396,7 @@ def _imminent(state: DroneState, sit: Situation, kin: Kinematics, imminent: list
         return
     state.last_manoeuvre_t = now
     k = next(i for i, p in enumerate(state.pairs) if p.other == target_pair.other)
-    o_row = int(sit.table.other[sit.rows[k]])
+    o_row = int(sit.table.other[sit.pair_rows[k]])
     o_vel = sit.pic.vel[o_row]
     other = Kinematics(float(sit.pic.lat[o_row]), float(sit.pic.lon[o_row]), float(sit.pic.alt[o_row]),
                        math.degrees(math.atan2(o_vel[0], o_vel[1])) % 360.0, math.hypot(o_vel[0], o_vel[1]))
@@ -548,15 +575,19 @@ def _way_back_clear(state: DroneState, sit: Situation, kin: Kinematics) -> bool:
 def _resolving(state: DroneState, sit: Situation, kin: Kinematics, responses: list[Response], go) -> None:
     """While manoeuvring: keep, renew or replace the resolution; return once the way back is clear."""
     cfg, now = sit.cfg, sit.now
-    if _way_back_clear(state, sit, kin):
-        if state.way_back_clear_since is None:
-            state.way_back_clear_since = now
-        if now - state.way_back_clear_since >= cfg.clear_hold_s:
-            _way_back(state, sit, kin, responses, go)
-            return
-    else:
-        state.way_back_clear_since = None
-    still_clear = not _blocked(state, sit)
+    if now - state.way_back_checked_t >= WAY_BACK_CHECK_S:
+        state.way_back_checked_t = now
+        if _way_back_clear(state, sit, kin):
+            if state.way_back_clear_since is None:
+                state.way_back_clear_since = now
+        else:
+            state.way_back_clear_since = None
+    if state.way_back_clear_since is not None and now - state.way_back_clear_since >= cfg.clear_hold_s:
+        _way_back(state, sit, kin, responses, go)
+        return
+    # The cycle's straight check already covers the plan (it is this drone's intended
+    # velocity); the sampled one is needed only where a path turns or that check found one.
+    still_clear = not (sit.may_conflict and _blocked(state, sit))
     stale = now - state.plan_t >= cfg.resolve_refresh_s
     if still_clear and not stale:
         return
@@ -612,7 +643,8 @@ def situation(me: Twin, others: list[Twin], drone: DroneInfo | None, flight: Fli
 
 
 def assess(me: Twin, others: list[Twin], cfg: DeconflictConfig, now: float) -> list[Pair]:
-    """Zones and risk of ``me`` against every other twin that can matter (within its reach)."""
+    """Zones and risk of ``me`` against every other twin with a risk, an advisory or a predicted
+    conflict (the others within its reach are assessed too, and have nothing to say)."""
     return situation(me, others, None, None, cfg, now).pairs()
 
 

@@ -1,0 +1,216 @@
+"""Deconfliction cycle time at grid scale, against an all-pairs numpy baseline (and BlueSky).
+
+One region tile (1 x 1 degree, about 111 x 75 km) holds N tracks: 10% are
+registered drones flying straight routes (the protected ones), 60% other
+drones, 25% light aircraft, 5% airliners, at their usual heights and speeds.
+For each N it times :func:`services.deconflict.cycle.cycle` (the very code
+the service runs: picture, grid index, pair table, per-drone state machine
+where something is going on) over steady-state cycles, and in the same run
+the same pair assessment over *every* (protected drone, track) pair, which is
+what the cycle would cost without the index. At 100k tracks the baseline is
+timed on a sample of the drones and scaled (it is linear in them).
+
+BlueSky's C++ state-based detection (all traffic against all traffic, its
+own method) is timed where ``bluesky`` imports, or through
+``--bluesky-python`` naming an interpreter that has it (``pip install
+bluesky-simulator``), up to 20k tracks (it is quadratic: 100k would take tens
+of minutes).
+
+    python bench/deconflict.py [--sizes 1000,10000,20000,100000] [--cycles 5]
+                               [--bluesky-python PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from services.common.config import DeconflictConfig  # noqa: E402
+from services.common.geodesy import EARTH_RADIUS_M, destination  # noqa: E402
+from services.common.schemas import DroneInfo, FlightInfo, Twin, Waypoint  # noqa: E402
+from services.deconflict.cycle import CycleStats, cycle, fresh_twins  # noqa: E402
+from services.deconflict.picture import assess_pairs, build_picture  # noqa: E402
+from services.deconflict.policy import DroneState  # noqa: E402
+
+LAT0, LON0 = 47.0, 8.0
+KINDS = (("protected", 0.10, (5, 20), (30, 150)), ("drone", 0.60, (5, 20), (30, 150)),
+         ("light", 0.25, (40, 70), (300, 1500)), ("airliner", 0.05, (100, 250), (1000, 11000)))
+BASELINE_PAIRS = 4_000_000
+"""Pairs per chunk of the all-pairs baseline (bounded memory)."""
+BASELINE_SAMPLE = 400
+"""Drones the baseline is timed on when there are more (then scaled)."""
+BLUESKY_MAX = 20_000
+
+
+def world(n: int, seed: int = 1) -> dict:
+    rng = np.random.default_rng(seed)
+    counts = [int(round(n * share)) for _k, share, _s, _a in KINDS]
+    counts[1] += n - sum(counts)
+    kind = np.concatenate([[k] * c for (k, *_), c in zip(KINDS, counts, strict=True)])
+    speed = np.concatenate([rng.uniform(*s, c) for (_k, _sh, s, _a), c in zip(KINDS, counts, strict=True)])
+    alt = np.concatenate([rng.uniform(*a, c) for (_k, _sh, _s, a), c in zip(KINDS, counts, strict=True)])
+    lat = LAT0 + rng.uniform(0, 1, n)
+    lon = LON0 + rng.uniform(0, 1, n)
+    track = rng.uniform(0, 360, n)
+    return {"kind": kind, "speed": speed, "alt": alt, "lat": lat, "lon": lon, "track": track}
+
+
+def twins_at(w: dict, t: float) -> list[Twin]:
+    rad = np.radians(w["track"])
+    ve, vn = w["speed"] * np.sin(rad), w["speed"] * np.cos(rad)
+    lat = w["lat"] + np.degrees(vn * t / EARTH_RADIUS_M)
+    lon = w["lon"] + np.degrees(ve * t / (EARTH_RADIUS_M * np.cos(np.radians(w["lat"]))))
+    out = []
+    for i in range(len(lat)):
+        protected = w["kind"][i] == "protected"
+        out.append(Twin(t=t, id=f"T{i}", lat=float(lat[i]), lon=float(lon[i]), alt_m=float(w["alt"][i]),
+                        ve=float(ve[i]), vn=float(vn[i]), vu=0.0, sigma_h_m=3.0, sigma_v_m=3.0, t_meas=t - 1.0,
+                        source="ec" if protected else "adsb", region="n47e008",
+                        drone=f"d{i}" if protected else None))
+    return out
+
+
+def registry(w: dict) -> tuple[dict[str, DroneInfo], dict[str, FlightInfo]]:
+    drones, flights = {}, {}
+    for i in np.flatnonzero(w["kind"] == "protected"):
+        d = f"d{i}"
+        drones[d] = DroneInfo(id=d, operator="bench", transponder=f"T{i}")
+        a = destination(w["lat"][i], w["lon"][i], w["track"][i] + 180.0, 500.0)
+        b = destination(w["lat"][i], w["lon"][i], w["track"][i], 20_000.0)
+        alt = float(w["alt"][i])
+        flights[d] = FlightInfo(id=f"f{i}", drone=d, operator="bench", speed_ms=float(w["speed"][i]),
+                                route=[Waypoint(lat=float(a[0]), lon=float(a[1]), alt_m=alt),
+                                       Waypoint(lat=float(b[0]), lon=float(b[1]), alt_m=alt)])
+    return drones, flights
+
+
+def time_cycles(w: dict, cfg: DeconflictConfig, cycles: int) -> tuple[list[float], CycleStats, int]:
+    drones, flights = registry(w)
+    states: dict[str, DroneState] = {}
+    times, stats, commands = [], CycleStats(), 0
+    for k in range(cycles + 1):
+        t = k / cfg.cycle_hz
+        twins = fresh_twins(twins_at(w, t), cfg, t)
+        started = time.perf_counter()
+        out = cycle(states, twins, drones, flights.get, cfg, t, stats=stats)
+        elapsed = time.perf_counter() - started
+        commands += sum(len(o.responses) for o in out)
+        if k:  # the first cycle also finds every drone's route leg once
+            times.append(elapsed)
+    return times, stats, commands
+
+
+def time_all_pairs(w: dict, cfg: DeconflictConfig) -> tuple[float, bool]:
+    """Seconds of the same pair assessment over every (protected, track) pair; scaled when sampled."""
+    twins = twins_at(w, 0.0)
+    pic = build_picture(twins, 0.0)
+    protected = np.flatnonzero(w["kind"] == "protected")
+    sampled = len(protected) > BASELINE_SAMPLE and len(twins) > 20_000
+    rows = protected[:BASELINE_SAMPLE] if sampled else protected
+    n = len(twins)
+    per_chunk = max(1, BASELINE_PAIRS // n)
+    started = time.perf_counter()
+    for c in range(0, len(rows), per_chunk):
+        chunk = rows[c:c + per_chunk]
+        me = np.repeat(chunk, n)
+        other = np.tile(np.arange(n), len(chunk))
+        keep = me != other
+        assess_pairs(pic, me[keep], other[keep], cfg)
+    elapsed = time.perf_counter() - started
+    return (elapsed * len(protected) / len(rows) if sampled else elapsed), sampled
+
+
+BLUESKY_SCRIPT = r"""
+import sys, time, types, numpy as np
+from bluesky.traffic.asas import cstatebased
+d = np.load(sys.argv[1])
+n = len(d["lat"])
+ac = types.SimpleNamespace(lat=d["lat"], lon=d["lon"], trk=d["trk"], gs=d["gs"], alt=d["alt"], vs=d["vs"],
+                           id=[f"A{i}" for i in range(n)], ntraf=n)
+rpz, hpz, look = np.full(n, 50.0), np.full(n, 15.0 * 0.3048 / 0.3048), np.full(n, 60.0)
+t = time.perf_counter()
+cstatebased.detect(ac, ac, rpz, hpz, look)
+print(time.perf_counter() - t)
+"""
+
+
+def time_bluesky(w: dict, python: str) -> float | None:
+    n = len(w["lat"])
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "traffic.npz"
+        np.savez(path, lat=w["lat"], lon=w["lon"], trk=w["track"], gs=w["speed"], alt=w["alt"], vs=np.zeros(n))
+        try:
+            out = subprocess.run([python, "-c", BLUESKY_SCRIPT, str(path)], capture_output=True, text=True,
+                                 timeout=1800, check=True)
+        except (subprocess.SubprocessError, OSError) as err:
+            print(f"  BlueSky run failed: {err}", file=sys.stderr)
+            return None
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def bluesky_python(given: str | None) -> str | None:
+    if given:
+        return given
+    try:
+        import bluesky.traffic.asas.cstatebased  # noqa: F401
+    except ImportError:
+        return None
+    return sys.executable
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", default="1000,10000,20000,100000")
+    ap.add_argument("--cycles", type=int, default=5)
+    ap.add_argument("--bluesky-python", default=None)
+    ap.add_argument("--json", default=None, help="write the rows here as JSON")
+    args = ap.parse_args(argv)
+    cfg = DeconflictConfig()
+    bs = bluesky_python(args.bluesky_python)
+    if bs is None:
+        print("BlueSky: not installed here (pip install bluesky-simulator, or --bluesky-python PATH); skipped")
+    rows = []
+    print(f"{'tracks':>7} {'drones':>6} {'pairs':>9} {'active':>6} {'cycle p50':>10} {'cycle max':>10} "
+          f"{'all-pairs':>11} {'speed-up':>8} {'BlueSky':>9}")
+    for n in (int(s) for s in args.sizes.split(",")):
+        w = world(n)
+        times, stats, commands = time_cycles(w, cfg, args.cycles)
+        base, sampled = time_all_pairs(w, cfg)
+        blue = time_bluesky(w, bs) if bs and n <= BLUESKY_MAX else None
+        p50 = float(np.median(times))
+        row = {"tracks": n, "protected": stats.protected, "pairs": stats.pairs, "active": stats.active,
+               "cycle_p50_ms": round(p50 * 1e3, 1), "cycle_max_ms": round(max(times) * 1e3, 1),
+               "all_pairs_ms": round(base * 1e3, 1), "all_pairs_sampled": sampled,
+               "speed_up": round(base / p50, 1), "bluesky_s": None if blue is None else round(blue, 2),
+               "commands": commands}
+        rows.append(row)
+        blue_text = "-" if blue is None else f"{blue:.2f} s"
+        print(f"{n:>7} {stats.protected:>6} {stats.pairs:>9} {stats.active:>6} {p50 * 1e3:>8.1f} ms "
+              f"{max(times) * 1e3:>8.1f} ms {base * 1e3:>9.0f} ms{'*' if sampled else ' '} "
+              f"{base / p50:>7.1f}x {blue_text:>9}", flush=True)
+    if any(r["all_pairs_sampled"] for r in rows):
+        print(f"* timed on {BASELINE_SAMPLE} of the drones and scaled (the baseline is linear in them)")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+    by = {r["tracks"]: r for r in rows}
+    key = by.get(20_000) or rows[-1]
+    last = by.get(100_000) or rows[-1]
+    print(f"deconflict: {key['tracks']} tracks {key['cycle_p50_ms']} ms a cycle "
+          f"({key['speed_up']}x faster than all-pairs numpy); {last['tracks']} tracks {last['cycle_p50_ms']} ms "
+          f"({last['speed_up']}x)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
