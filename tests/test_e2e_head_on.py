@@ -28,6 +28,7 @@ from services.sim.scenario import head_on
 from tests.stack import Stack, free_port
 
 EMERGENCY_M = 15.0  # the default deconflict.emergency_distance_m
+SEPARATION_M = 50.0  # the default deconflict.separation_h_m: kept, not only the emergency floor
 ENCOUNTER_S = 28.0
 TAKEOFF_DELAY_S = 8.0
 
@@ -114,9 +115,11 @@ def test_head_on_is_avoided_and_drone_returns_to_route(stack: Stack) -> None:
     out = fly_encounter(stack, with_deconflict=True)
     sc = out["scenario"]
     levels = [a.level for a in out["alert"]]
-    assert "imminent" in levels, levels
-    imminent = next(a for a in out["alert"] if a.level == "imminent")
-    assert imminent.other == sc.intruder.id and imminent.p_c > 0.5
+    # The lookahead resolves the conflict before any zone meets: advisory, then manoeuvring
+    # on the predicted loss of separation, then the return; no IcRz is needed.
+    assert levels[:2] == ["advisory", "manoeuvring"] and levels[-2:] == ["returning", "clear"], levels
+    resolving = next(a for a in out["alert"] if a.level == "manoeuvring")
+    assert resolving.other == sc.intruder.id and "conflict with" in resolving.reason
     repositions = [c for c in out["cmd"] if c.type == "reposition"]
     assert repositions, "no avoidance command"
     accepted = {a.id for a in out["ack"] if a.result == "accepted"}
@@ -124,7 +127,7 @@ def test_head_on_is_avoided_and_drone_returns_to_route(stack: Stack) -> None:
     # The vehicle executed it: it left its straight eastbound track, in GUIDED.
     guided = [t for t in out["telemetry"] if t.mode == "GUIDED"]
     assert guided, "vehicle never flew GUIDED"
-    assert out["min_sep"] > EMERGENCY_M, f"closest approach {out['min_sep']:.1f} m"
+    assert out["min_sep"] > SEPARATION_M, f"closest approach {out['min_sep']:.1f} m"
     # And went back to its route: a resume accepted, AUTO again, and on to the last waypoint.
     resumes = [c for c in out["cmd"] if c.type == "resume"]
     assert resumes and resumes[-1].id in accepted, out["cmd"]

@@ -42,7 +42,7 @@ def test_live_and_fast_time_agree_on_every_pair_losing_separation(tmp_path) -> N
     assert {(p.a, p.b): p.los_events for p in pairs_of(live[False], sc.metrics)}[head_on] == 1
     assert {(p.a, p.b): p.los_events for p in pairs_of(live[True], sc.metrics)}[head_on] == 0
     # The live deconflict really alerted and commanded the drones.
-    assert any(a["level"] == "imminent" for a in live[True].alerts)
+    assert any(a["level"] == "manoeuvring" for a in live[True].alerts)
     assert any(c["type"] == "reposition" for c in live[True].commands)
 
 

@@ -85,10 +85,12 @@ def relative(pic: Picture, me: np.ndarray, other: np.ndarray) -> np.ndarray:
 
 
 def reach_m(speed_me: np.ndarray, speed_other_max: float, cfg: DeconflictConfig) -> np.ndarray:
-    """Farthest horizontal distance from which a track can reach the advisory distance."""
+    """Farthest horizontal distance from which a track can reach the advisory distance
+    within the lookahead, never beyond the map of interest (``moi_radius_m``)."""
     horizon = max(cfg.lookahead_s, cfg.resolve_horizon_s, cfg.response_time_s + cfg.t_probable_s)
     floor = 2 * travel_distances(np.array([speed_other_max]), zone_settings(cfg))[1][0]
-    return np.maximum(cfg.advisory_h_m + cfg.separation_h_m, floor) + (speed_me + speed_other_max) * horizon
+    reach = np.maximum(cfg.advisory_h_m + cfg.separation_h_m, floor) + (speed_me + speed_other_max) * horizon
+    return np.minimum(reach, cfg.moi_radius_m)
 
 
 def zone_settings(cfg: DeconflictConfig) -> ZoneSettings:
@@ -156,7 +158,8 @@ def reach_pair_m(speed_me: np.ndarray, speed_other: np.ndarray, cfg: DeconflictC
     """:func:`reach_m` with the other's own speed (and its own zone floor)."""
     horizon = max(cfg.lookahead_s, cfg.resolve_horizon_s, cfg.response_time_s + cfg.t_probable_s)
     floor = 2 * travel_distances(speed_other, zone_settings(cfg))[1]
-    return np.maximum(cfg.advisory_h_m + cfg.separation_h_m, floor) + (speed_me + speed_other) * horizon
+    reach = np.maximum(cfg.advisory_h_m + cfg.separation_h_m, floor) + (speed_me + speed_other) * horizon
+    return np.minimum(reach, cfg.moi_radius_m)
 
 
 @dataclass
