@@ -95,7 +95,7 @@ def test_demo_shows_an_avoidance_within_a_minute(stack: Stack) -> None:
     try:
         started = time.time()
         up.wait_for(r"msg=\"demo started\"", 40)
-        up.wait_for(r"msg=alert drone=demo-1-\d+ level_=imminent", 75)
+        up.wait_for(r"msg=alert drone=demo-1-\d+ level_=manoeuvring", 75)
         assert time.time() - started < 90
         up.wait_for(r"type=reposition result=accepted", 10)
         up.wait_for(r"msg=alert drone=demo-1-\d+ level_=clear previous=returning", 60)
