@@ -1,8 +1,12 @@
 """Deconfliction cycle time at grid scale, against an all-pairs numpy baseline (and BlueSky).
 
-One region tile (1 x 1 degree, about 111 x 75 km) holds N tracks: 10% are
+Tracks at the density of 20,000 per 1 x 1 degree tile (about 111 x 75 km; beyond 20k
+the area grows; `--fixed-area` keeps one tile and lets the density grow): 10% are
 registered drones flying straight routes (the protected ones), 60% other
 drones, 25% light aircraft, 5% airliners, at their usual heights and speeds.
+The registered drones obey their commands (turning at once to the commanded
+target), everything else flies straight, and cycles are timed after 10 s of
+flight (the first ones resolve every conflict the random start put in place).
 For each N it times :func:`services.deconflict.cycle.cycle` (the very code
 the service runs: picture, grid index, pair table, per-drone state machine
 where something is going on) over steady-state cycles, and in the same run
@@ -24,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import subprocess
 import sys
 import tempfile
@@ -50,26 +55,46 @@ BASELINE_PAIRS = 4_000_000
 BASELINE_SAMPLE = 400
 """Drones the baseline is timed on when there are more (then scaled)."""
 BLUESKY_MAX = 20_000
+DENSITY_TRACKS = 20_000
+"""Tracks per 1 x 1 degree tile in the default world (1.7 unregistered and 0.24 registered
+drones per km2 at 30-150 m, 0.7 light aircraft per km2): beyond 20k the area grows."""
 
 
-def world(n: int, seed: int = 1) -> dict:
+def world(n: int, seed: int = 1, side_deg: float = 1.0) -> dict:
+    """N tracks uniform over a ``side_deg`` square from 47 N 8 E."""
     rng = np.random.default_rng(seed)
     counts = [int(round(n * share)) for _k, share, _s, _a in KINDS]
     counts[1] += n - sum(counts)
     kind = np.concatenate([[k] * c for (k, *_), c in zip(KINDS, counts, strict=True)])
     speed = np.concatenate([rng.uniform(*s, c) for (_k, _sh, s, _a), c in zip(KINDS, counts, strict=True)])
     alt = np.concatenate([rng.uniform(*a, c) for (_k, _sh, _s, a), c in zip(KINDS, counts, strict=True)])
-    lat = LAT0 + rng.uniform(0, 1, n)
-    lon = LON0 + rng.uniform(0, 1, n)
+    lat = LAT0 + rng.uniform(0, side_deg, n)
+    lon = LON0 + rng.uniform(0, side_deg, n)
     track = rng.uniform(0, 360, n)
-    return {"kind": kind, "speed": speed, "alt": alt, "lat": lat, "lon": lon, "track": track}
+    rad = np.radians(track)
+    return {"kind": kind, "speed": speed, "alt": alt, "lat": lat, "lon": lon, "track": track,
+            "ve": speed * np.sin(rad), "vn": speed * np.cos(rad)}
+
+
+def fly(w: dict, dt: float) -> None:
+    w["lat"] = w["lat"] + np.degrees(w["vn"] * dt / EARTH_RADIUS_M)
+    w["lon"] = w["lon"] + np.degrees(w["ve"] * dt / (EARTH_RADIUS_M * np.cos(np.radians(w["lat"]))))
+
+
+def obey(w: dict, i: int, lat: float, lon: float, speed: float) -> None:
+    """A commanded drone turns at once towards its target (the bench's autopilot)."""
+    de = math.radians(lon - w["lon"][i]) * EARTH_RADIUS_M * math.cos(math.radians(w["lat"][i]))
+    dn = math.radians(lat - w["lat"][i]) * EARTH_RADIUS_M
+    d = math.hypot(de, dn)
+    if d < 1.0 or speed <= 0:
+        w["ve"][i] = w["vn"][i] = 0.0
+        return
+    w["ve"][i], w["vn"][i] = de / d * speed, dn / d * speed
 
 
 def twins_at(w: dict, t: float) -> list[Twin]:
-    rad = np.radians(w["track"])
-    ve, vn = w["speed"] * np.sin(rad), w["speed"] * np.cos(rad)
-    lat = w["lat"] + np.degrees(vn * t / EARTH_RADIUS_M)
-    lon = w["lon"] + np.degrees(ve * t / (EARTH_RADIUS_M * np.cos(np.radians(w["lat"]))))
+    """The tracks now, each last measured 1 s ago (the data delay)."""
+    lat, lon, ve, vn = w["lat"], w["lon"], w["ve"], w["vn"]
     out = []
     for i in range(len(lat)):
         protected = w["kind"][i] == "protected"
@@ -94,19 +119,37 @@ def registry(w: dict) -> tuple[dict[str, DroneInfo], dict[str, FlightInfo]]:
     return drones, flights
 
 
-def time_cycles(w: dict, cfg: DeconflictConfig, cycles: int) -> tuple[list[float], CycleStats, int]:
+def time_cycles(w: dict, cfg: DeconflictConfig, cycles: int, warm_s: float
+                ) -> tuple[list[float], CycleStats, int]:
+    """Cycles over a world whose registered drones obey their commands; only the cycles
+    after ``warm_s`` of flight are timed (the first ones find every route leg and
+    resolve every conflict the random start put in place at once)."""
+    w = {k: v.copy() for k, v in w.items()}
     drones, flights = registry(w)
     states: dict[str, DroneState] = {}
     times, stats, commands = [], CycleStats(), 0
-    for k in range(cycles + 1):
-        t = k / cfg.cycle_hz
+    dt = 1.0 / cfg.cycle_hz
+    warm = int(round(warm_s / dt))
+    for k in range(warm + cycles):
+        t = k * dt
         twins = fresh_twins(twins_at(w, t), cfg, t)
         started = time.perf_counter()
         out = cycle(states, twins, drones, flights.get, cfg, t, stats=stats)
         elapsed = time.perf_counter() - started
-        commands += sum(len(o.responses) for o in out)
-        if k:  # the first cycle also finds every drone's route leg once
+        for o in out:
+            i = int(o.drone[1:])
+            for r in o.responses:
+                commands += 1
+                if r.type in ("reposition", "return_to_start"):
+                    obey(w, i, r.lat, r.lon, r.speed_ms)
+                elif r.type == "hold":
+                    obey(w, i, 0.0, 0.0, 0.0)
+                elif r.type == "resume":
+                    wp = flights[o.drone].route[r.waypoint]
+                    obey(w, i, wp.lat, wp.lon, flights[o.drone].speed_ms)
+        if k >= warm:
             times.append(elapsed)
+        fly(w, dt)
     return times, stats, commands
 
 
@@ -171,9 +214,13 @@ def bluesky_python(given: str | None) -> str | None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", default="1000,10000,20000,100000")
-    ap.add_argument("--cycles", type=int, default=5)
+    ap.add_argument("--cycles", type=int, default=10)
+    ap.add_argument("--warm", type=float, default=10.0, help="seconds flown before cycles are timed")
     ap.add_argument("--bluesky-python", default=None)
     ap.add_argument("--json", default=None, help="write the rows here as JSON")
+    ap.add_argument("--fixed-area", action="store_true",
+                    help="every size in one 1 x 1 degree tile (density grows with N) instead of "
+                         f"{DENSITY_TRACKS} tracks per tile (the area grows with N)")
     args = ap.parse_args(argv)
     cfg = DeconflictConfig()
     bs = bluesky_python(args.bluesky_python)
@@ -183,8 +230,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'tracks':>7} {'drones':>6} {'pairs':>9} {'active':>6} {'cycle p50':>10} {'cycle max':>10} "
           f"{'all-pairs':>11} {'speed-up':>8} {'BlueSky':>9}")
     for n in (int(s) for s in args.sizes.split(",")):
-        w = world(n)
-        times, stats, commands = time_cycles(w, cfg, args.cycles)
+        side = 1.0 if args.fixed_area else math.sqrt(max(1.0, n / DENSITY_TRACKS))
+        w = world(n, side_deg=side)
+        times, stats, commands = time_cycles(w, cfg, args.cycles, args.warm)
         base, sampled = time_all_pairs(w, cfg)
         blue = time_bluesky(w, bs) if bs and n <= BLUESKY_MAX else None
         p50 = float(np.median(times))

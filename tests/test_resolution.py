@@ -27,6 +27,8 @@ from services.deconflict.policy import DroneState, assess, step
 from services.deconflict.resolve import icrz_target, sample_times, sweep
 
 CFG = DeconflictConfig(clear_hold_s=1.0)
+EVERY_CYCLE = CFG.model_copy(update={"resolve_hz": CFG.cycle_hz})
+"""For one-cycle tests: every drone looked at in every cycle (no staggering)."""
 LAT0, LON0 = 47.4, 8.5
 
 
@@ -119,7 +121,7 @@ def test_intent_prediction_sees_a_conflict_after_a_turn_that_state_does_not() ->
     drones = {"d1": info("d1"), "d2": info("d2")}
     flights = {"d1": flight("d1", (-100, 0), (2000, 0)), "d2": flight("d2", (0, -100), (400, -100), (400, 2000))}
     states: dict[str, DroneState] = {}
-    out = {o.drone: o for o in cycle(states, [me, other], drones, flights.get, CFG, 0.0)}
+    out = {o.drone: o for o in cycle(states, [me, other], drones, flights.get, EVERY_CYCLE, 0.0)}
     assert any(o.state.level == "manoeuvring" for o in out.values()), out
     # State-based only (both straight east, 100 m apart): no predicted loss of separation.
     pairs = assess(me, [twin("X", 300, -100, ve=10.0)], CFG, 0.0)
@@ -226,7 +228,7 @@ def test_head_on_registered_pair_complementary_no_loss_and_return() -> None:
               drones, flights, 120.0)
     assert min_separation(log, "d1", "d2") >= CFG.separation_h_m
     levels = {d: [e.level for _t, dd, k, e in log if k == "alert" and dd == d] for d in drones}
-    first = min((t, e) for t, _d, k, e in log if k == "alert")
+    first = min(((t, e) for t, _d, k, e in log if k == "alert"), key=lambda te: te[0])
     assert first[1].level == "advisory" and 70.0 - first[0] >= 40.0, "CPA at 70 s: alerted 40 s or more before"
     manoeuvred = [d for d in drones if "manoeuvring" in levels[d]]
     assert manoeuvred, levels
@@ -274,6 +276,21 @@ def test_fully_autonomous_drone_resolves_on_the_lookahead_before_any_zone() -> N
     assert state.plan is not None and state.plan.kind == "resolution"
 
 
+def test_staggering_looks_at_each_quiet_drone_once_per_resolve_period() -> None:
+    """Drones with only an advisory are stepped on their own slot; a zone risk every cycle."""
+    drones = {f"d{k}": info(f"d{k}") for k in range(20)}
+    twins = [twin(f"T-d{k}", 5000.0 * k, 0, ve=10.0, drone=f"d{k}") for k in range(20)]
+    twins += [twin(f"X{k}", 5000.0 * k + 1200, 30, ve=-10.0) for k in range(19)]  # advisory, CPA in 60 s
+    twins.append(twin("X19", 5000.0 * 19 + 40, 0, ve=-10.0))  # IcRz for d19
+    seen: dict[str, int] = {}
+    states: dict[str, DroneState] = {}
+    for k in range(5):
+        for o in cycle(states, twins, drones, lambda _d: None, CFG, k / CFG.cycle_hz):
+            seen[o.drone] = seen.get(o.drone, 0) + 1
+    assert seen.pop("d19") == 5
+    assert set(seen.values()) == {1} and len(seen) == 19
+
+
 def test_cycle_only_steps_drones_with_something_near_and_matches_single_drone_assessment() -> None:
     rng = np.random.default_rng(11)
     twins = []
@@ -285,7 +302,7 @@ def test_cycle_only_steps_drones_with_something_near_and_matches_single_drone_as
     drones = {f"d{k}": info(f"d{k}") for k in range(40)}
     stats = CycleStats()
     states: dict[str, DroneState] = {}
-    outcomes = cycle(states, twins, drones, lambda _d: None, CFG, 0.0, stats=stats)
+    outcomes = cycle(states, twins, drones, lambda _d: None, EVERY_CYCLE, 0.0, stats=stats)
     assert stats.protected == 40 and stats.active == len(outcomes) < 40
     by_drone = {o.drone: o for o in outcomes}
     for k in range(40):

@@ -157,6 +157,10 @@ class DeconflictConfig(Section):
     """A resolution command is renewed this often so its target stays ahead."""
     manoeuvre_accel_ms2: float = Field(3.0, ge=0)
     """How hard a track may have manoeuvred since its last measurement (zone growth)."""
+    resolve_hz: float = Field(1.0, gt=0)
+    """How often each drone's lookahead layer is looked at again when nothing urgent happens
+    (drones staggered over the cycles); zones, IcRz and new conflicts within half the
+    horizon are looked at every cycle."""
     resolve_lookahead: bool = True
     """The tactical lookahead resolution of section 7; off: the paper's zones-only method."""
     on_route_m: float = Field(60.0, gt=0)

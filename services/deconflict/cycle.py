@@ -18,6 +18,7 @@ what is measured in simulation and benchmarks is what runs.
 from __future__ import annotations
 
 import math
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -33,6 +34,7 @@ from services.deconflict.picture import (
     assess_pairs,
     build_picture,
     neighbours,
+    urgent_rows,
 )
 from services.deconflict.policy import (
     HOVER_MS,
@@ -106,24 +108,19 @@ def _intended_velocities(pic: Picture, rows: list[int], ids: list[str], states: 
     then one vectorised direction); the few in a resolution or return ask
     their plan.
     """
-    follow_rows, targets, starts, speeds, more = [], [], [], [], []
+    follow_rows, follow = [], []
+    speeds_all = np.hypot(pic.vel[:, 0], pic.vel[:, 1])
     for row, drone, flight in zip(rows, ids, flights, strict=True):
         state = states.get(drone)
         level = state.level if state else "clear"
-        speed = math.hypot(pic.vel[row, 0], pic.vel[row, 1])
+        speed = speeds_all[row]
         if level in FOLLOWING and flight is not None and len(flight.route) >= 2 and speed >= HOVER_MS:
             if state is None:
                 state = states[drone] = DroneState(since=pic.now)
-            lat, lon = float(pic.lat[row]), float(pic.lon[row])
             if state.leg < 1:
-                state.leg = nearest_route_index(flight.route, lat, lon)
-            state.leg = next_leg(flight.route, state.leg, lat, lon, cfg.arrive_tolerance_m)
-            b, a = flight.route[state.leg], flight.route[state.leg - 1]
+                state.leg = nearest_route_index(flight.route, float(pic.lat[row]), float(pic.lon[row]))
             follow_rows.append(row)
-            targets.append((b.lat, b.lon, b.alt_m))
-            starts.append((a.lat, a.lon))
-            speeds.append(speed)
-            more.append(state.leg < len(flight.route) - 1)
+            follow.append((state, flight))
             continue
         if level == "clear" and speed < HOVER_MS:
             pic.intent[row] = 0.0
@@ -135,19 +132,34 @@ def _intended_velocities(pic: Picture, rows: list[int], ids: list[str], states: 
     if not follow_rows:
         return
     r = np.array(follow_rows)
-    tgt = np.array(targets)
-    st = np.array(starts)
-    to_target = to_enu(tgt[:, 0], tgt[:, 1], tgt[:, 2], pic.lat[r], pic.lon[r], pic.alt[r])
+    for _pass in range(2):
+        legs = [(f.route[s.leg].lat, f.route[s.leg].lon, f.route[s.leg].alt_m,
+                 f.route[s.leg - 1].lat, f.route[s.leg - 1].lon) for s, f in follow]
+        arr = np.array(legs)
+        to_target = to_enu(arr[:, 0], arr[:, 1], arr[:, 2], pic.lat[r], pic.lon[r], pic.alt[r])
+        leg_start = to_enu(arr[:, 3], arr[:, 4], 0.0, pic.lat[r], pic.lon[r])[:, :2]
+        ab = to_target[:, :2] - leg_start
+        # Reached (within the tolerance) or passed (beyond the leg's end): on to the next leg.
+        reached = np.hypot(to_target[:, 0], to_target[:, 1]) <= cfg.arrive_tolerance_m
+        passed = np.einsum("ij,ij->i", -leg_start, ab) >= np.einsum("ij,ij->i", ab, ab)
+        moved = False
+        for k in np.flatnonzero(reached | passed):
+            state, flight = follow[k]
+            leg = next_leg(flight.route, state.leg, float(pic.lat[r[k]]), float(pic.lon[r[k]]),
+                           cfg.arrive_tolerance_m)
+            moved |= leg != state.leg
+            state.leg = leg
+        if not moved:
+            break
+    speeds = speeds_all[r]
+    more = np.array([s.leg < len(f.route) - 1 for s, f in follow])
     dist = np.linalg.norm(to_target, axis=1)
-    # Off its route (beyond on_route_m from the leg): predicted on its own velocity instead.
-    leg_start = to_enu(st[:, 0], st[:, 1], 0.0, pic.lat[r], pic.lon[r])[:, :2]
-    ab = to_target[:, :2] - leg_start
     frac = np.clip(np.einsum("ij,ij->i", -leg_start, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-9), 0, 1)
     cross = np.linalg.norm(leg_start + ab * frac[:, None], axis=1)
     on = cross <= cfg.on_route_m
-    v = to_target / np.maximum(dist, 1e-6)[:, None] * np.array(speeds)[:, None]
+    v = to_target / np.maximum(dist, 1e-6)[:, None] * speeds[:, None]
     pic.intent[r[on]] = v[on]
-    pic.bends[r] = on & np.array(more) & (dist < np.array(speeds) * cfg.resolve_horizon_s)
+    pic.bends[r] = on & more & (dist < speeds * cfg.resolve_horizon_s)
 
 
 def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, DroneInfo],
@@ -175,6 +187,9 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
     starts = np.searchsorted(table.me[order], protected, side="left")
     ends = np.searchsorted(table.me[order], protected, side="right")
     hot = set(active_rows(table).tolist())
+    urgent = set(urgent_rows(table, cfg).tolist())
+    slots = max(1, int(round(cfg.cycle_hz / cfg.resolve_hz)))
+    slot = int(math.floor(now * cfg.cycle_hz + 1e-6)) % slots
     candidates = []
     for k, drone_id in enumerate(ids):
         row = rows[k]
@@ -182,6 +197,11 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
         has_pairs = ends[k] > starts[k]
         busy = state is not None and state.level != "clear"
         if row in hot or busy or (has_pairs and pic.bends[row]):
+            # Zones, IcRz and near conflicts every cycle; the rest on the drone's own slot.
+            due = (row in urgent or slots == 1 or zlib.crc32(drone_id.encode()) % slots == slot
+                   or (state is not None and state.level in ("imminent", "returning")))
+            if not due:
+                continue
             mine = order[starts[k]:ends[k]]
             urgency = float(table.t_conflict_s[mine].min()) if len(mine) else math.inf
             candidates.append((urgency, drone_id, k, mine))

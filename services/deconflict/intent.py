@@ -31,19 +31,19 @@ class Intent:
     kind: str = "state"
     """'route', 'resolution', 'return', 'hover' or 'state' (straight on the filtered velocity)."""
 
-    def velocity(self, dt: float = 1.0) -> np.ndarray:
+    def velocity(self) -> np.ndarray:
         """East, north, up velocity at the start of the path."""
         if len(self.points) < 2 or self.speed_ms <= 0:
             return np.zeros(3)
-        p = sample(self, tuple(self.points[0]), np.array([0.0, dt]))
-        return (p[1] - p[0]) / dt
+        d = _enu(self.points[1:2], tuple(self.points[0]))[0]
+        return d * (self.speed_ms / max(math.sqrt(float(d @ d)), 1e-9))
 
     def bends_within(self, seconds: float) -> bool:
         """Whether the path turns before ``seconds`` from now."""
         if len(self.points) < 3 or self.speed_ms <= 0:
             return False
-        first = to_enu(*self.points[1], *self.points[0])
-        return float(np.linalg.norm(first)) < self.speed_ms * seconds
+        first = _enu(self.points[1:2], tuple(self.points[0]))[0]
+        return math.sqrt(float(first @ first)) < self.speed_ms * seconds
 
 
 def straight(lat: float, lon: float, alt: float, vel: np.ndarray) -> Intent:
@@ -62,14 +62,30 @@ def along(points: list[Waypoint] | np.ndarray, start: tuple[float, float, float]
     return Intent(np.vstack([np.array(start)[None, :], pts.reshape(-1, 3)]), speed, kind)
 
 
+def _enu(points: np.ndarray, origin: tuple[float, float, float]) -> np.ndarray:
+    """:func:`services.common.geodesy.to_enu` for a few points (the per-drone hot path)."""
+    k = math.pi / 180.0 * EARTH_RADIUS_M
+    out = np.empty_like(points)
+    out[:, 0] = (points[:, 1] - origin[1]) * (k * math.cos(math.radians(origin[0])))
+    out[:, 1] = (points[:, 0] - origin[0]) * k
+    out[:, 2] = points[:, 2] - origin[2]
+    return out
+
+
 def sample(intent: Intent, origin: tuple[float, float, float], times: np.ndarray) -> np.ndarray:
     """``[K, 3]`` east-north-up positions around ``origin`` at ``times`` seconds from now."""
-    pts = to_enu(intent.points[:, 0], intent.points[:, 1], intent.points[:, 2], *origin)
+    pts = _enu(intent.points, origin)
+    times = np.asarray(times, dtype=float)
     if len(pts) == 1 or intent.speed_ms <= 0:
         return np.repeat(pts[:1], len(times), axis=0)
-    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    if len(pts) == 2:
+        d = pts[1] - pts[0]
+        length = math.sqrt(float(d @ d))
+        frac = np.minimum(times * (intent.speed_ms / max(length, 1e-9)), 1.0)
+        return pts[0] + frac[:, None] * d
+    seg = np.sqrt((np.diff(pts, axis=0) ** 2).sum(axis=1))
     cum = np.concatenate([[0.0], np.cumsum(seg)])
-    s = np.minimum(np.asarray(times) * intent.speed_ms, cum[-1])
+    s = np.minimum(times * intent.speed_ms, cum[-1])
     return np.stack([np.interp(s, cum, pts[:, c]) for c in range(3)], axis=-1)
 
 

@@ -29,7 +29,8 @@ VERTICAL_RATE_MARGIN_MS = 2.5
 SPEED_CLASSES_MS = np.array([25.0, 45.0, 90.0])
 """Boundaries of the speed classes indexed apart, so that one airliner does not widen every
 slow drone's search to its reach."""
-ALT_BAND_M = 300.0
+ALT_BANDS_M = np.array([200.0, 500.0, 1000.0, 2000.0, 4000.0, 8000.0])
+"""Height bands indexed apart (finer low down, where drones are)."""
 
 
 @dataclass
@@ -60,20 +61,20 @@ class Picture:
 
 def build_picture(twins: list[Twin], now: float) -> Picture:
     n = len(twins)
-    lat = np.fromiter((tw.lat for tw in twins), float, n)
-    lon = np.fromiter((tw.lon for tw in twins), float, n)
-    alt = np.fromiter((tw.alt_m for tw in twins), float, n)
-    vel = np.array([(tw.ve, tw.vn, tw.vu) for tw in twins], dtype=float).reshape(n, 3)
-    age = now - np.fromiter((tw.t for tw in twins), float, n)
+    cols = np.array([(tw.lat, tw.lon, tw.alt_m, tw.ve, tw.vn, tw.vu, tw.t, tw.sigma_h_m, tw.t_meas)
+                     for tw in twins], dtype=float).reshape(n, 9)
+    lat, lon, alt = cols[:, 0], cols[:, 1], cols[:, 2]
+    vel = np.ascontiguousarray(cols[:, 3:6])
+    age = now - cols[:, 6]
     lat = lat + np.degrees(vel[:, 1] * age / EARTH_RADIUS_M)
     lon = lon + np.degrees(vel[:, 0] * age / (EARTH_RADIUS_M * np.cos(np.radians(lat))))
     alt = alt + vel[:, 2] * age
-    sigma = np.fromiter((tw.sigma_h_m for tw in twins), float, n)
+    sigma = cols[:, 7]
     lat0 = float(lat.mean()) if n else 0.0
     lon0 = float(lon.mean()) if n else 0.0
     xy = to_enu(lat, lon, 0.0, lat0, lon0)[:, :2] if n else np.empty((0, 2))
     rows = {tw.drone: i for i, tw in enumerate(twins) if tw.drone}
-    meas_age = np.maximum(now - np.fromiter((tw.t_meas for tw in twins), float, n), 0.0)
+    meas_age = np.maximum(now - cols[:, 8], 0.0)
     registered = np.fromiter((tw.drone is not None for tw in twins), bool, n)
     return Picture(now, twins, lat, lon, alt, vel, vel.copy(), np.zeros(n, bool), sigma, meas_age, xy, rows,
                    registered)
@@ -99,7 +100,7 @@ def zone_settings(cfg: DeconflictConfig) -> ZoneSettings:
 
 def _groups(speed: np.ndarray, alt: np.ndarray) -> list[np.ndarray]:
     """Tracks in groups of like speed and height, each searched with its own reach."""
-    band = np.floor(alt / ALT_BAND_M).astype(np.int64)
+    band = np.searchsorted(ALT_BANDS_M, alt)
     speed_class = np.searchsorted(SPEED_CLASSES_MS, speed)
     key = speed_class * 1_000_000 + band
     order = np.argsort(key, kind="stable")
@@ -252,6 +253,13 @@ def assess_pairs(pic: Picture, me: np.ndarray, other: np.ndarray, cfg: Deconflic
 def active_rows(table: PairTable) -> np.ndarray:
     """Protected drones' rows with any risk, advisory, or predicted conflict in the table."""
     hot = (table.risk > NONE) | table.advisory | np.isfinite(table.t_conflict_s)
+    return np.unique(table.me[hot])
+
+
+def urgent_rows(table: PairTable, cfg: DeconflictConfig) -> np.ndarray:
+    """Protected drones' rows that must be looked at this very cycle: a zone risk, or a loss
+    of separation predicted within half the resolution horizon."""
+    hot = (table.risk > NONE) | (table.t_conflict_s <= cfg.resolve_horizon_s / 2)
     return np.unique(table.me[hot])
 
 

@@ -300,7 +300,7 @@ def step_situation(state: DroneState, sit: Situation) -> tuple[DroneState, list[
     """Advance one drone's state by one cycle."""
     cfg, now, drone = sit.cfg, sit.now, sit.drone
     pairs = sit.pairs()
-    state = replace(state, pairs=pairs)
+    state.pairs = pairs
     track_leg(state, sit)
     imminent = [p for p in pairs if p.risk == ICRZ]
     # After a manoeuvre the drone waits while PcRz lasts, but not with a flight whose
@@ -343,7 +343,7 @@ def step_situation(state: DroneState, sit: Situation) -> tuple[DroneState, list[
     elif state.level == "manoeuvring":
         _resolving(state, sit, kin, responses, go)
     elif state.level == "returning":
-        if lookahead and _blocked(state, sit):
+        if lookahead and sit.may_conflict and _blocked(state, sit):
             _resolve(state, sit, kin, responses, go, "the way back is not clear")
             return state, transitions, responses
         tgt = state.return_target
