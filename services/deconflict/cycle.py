@@ -172,7 +172,8 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
     drone's failure never leaves the others unprotected.
     """
     pic = build_picture(twins, now)
-    row_of_id = {tw.id: i for i, tw in enumerate(twins)}
+    transponders = {d.transponder for d in drones.values() if d.transponder}
+    row_of_id = {tw.id: i for i, tw in enumerate(twins) if tw.id in transponders}
     ids = [d for d in drones if d in pic.row_of_drone]
     rows = [pic.row_of_drone[d] for d in ids]
     flights = [flight_of(d) for d in ids]

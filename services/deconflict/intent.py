@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.common.geodesy import EARTH_RADIUS_M, from_enu, haversine_scalar_m, to_enu
+from services.common.geodesy import EARTH_RADIUS_M, from_enu, haversine_scalar_m
 from services.common.schemas import FlightInfo, Waypoint
 
 STRAIGHT_S = 3600.0
@@ -118,10 +118,10 @@ def cross_track_m(route: list[Waypoint], leg: int, lat: float, lon: float) -> fl
         w = route[0]
         return haversine_scalar_m(lat, lon, w.lat, w.lon)
     a, b = route[leg - 1], route[leg]
-    ab = to_enu(b.lat, b.lon, 0.0, a.lat, a.lon)[:2]
-    ap = to_enu(lat, lon, 0.0, a.lat, a.lon)[:2]
-    frac = float(np.clip(np.dot(ap, ab) / max(float(np.dot(ab, ab)), 1e-9), 0.0, 1.0))
-    return float(np.linalg.norm(ap - ab * frac))
+    abe, abn = _plane(b.lat, b.lon, a.lat, a.lon)
+    ape, apn = _plane(lat, lon, a.lat, a.lon)
+    frac = min(max((ape * abe + apn * abn) / max(abe * abe + abn * abn, 1e-9), 0.0), 1.0)
+    return math.hypot(ape - abe * frac, apn - abn * frac)
 
 
 def route_intent(flight: FlightInfo | None, leg: int, here: tuple[float, float, float],

@@ -22,7 +22,7 @@ from services.common.geodesy import EARTH_RADIUS_M, to_enu
 from services.common.schemas import Twin
 from services.deconflict.conflicts import straight_conflict
 from services.deconflict.index import GridIndex
-from services.deconflict.zones import NONE, ZoneSettings, classify, travel_distances
+from services.deconflict.zones import ICRZ, NONE, ZoneSettings, classify, travel_distances
 
 VERTICAL_RATE_MARGIN_MS = 2.5
 """A track may start climbing or descending at this rate within the lookahead."""
@@ -73,9 +73,10 @@ def build_picture(twins: list[Twin], now: float) -> Picture:
     lat0 = float(lat.mean()) if n else 0.0
     lon0 = float(lon.mean()) if n else 0.0
     xy = to_enu(lat, lon, 0.0, lat0, lon0)[:, :2] if n else np.empty((0, 2))
-    rows = {tw.drone: i for i, tw in enumerate(twins) if tw.drone}
+    rows = {tw.drone: i for i, tw in enumerate(twins) if tw.drone is not None}
     meas_age = np.maximum(now - cols[:, 8], 0.0)
-    registered = np.fromiter((tw.drone is not None for tw in twins), bool, n)
+    registered = np.zeros(n, bool)
+    registered[list(rows.values())] = True
     return Picture(now, twins, lat, lon, alt, vel, vel.copy(), np.zeros(n, bool), sigma, meas_age, xy, rows,
                    registered)
 
@@ -136,7 +137,7 @@ def neighbours(pic: Picture, protected: np.ndarray, exclude: np.ndarray, cfg: De
         if not can.any():
             continue
         q = np.flatnonzero(can)
-        cell = float(max(500.0, min(reach_m(np.array([0.0]), vmax, cfg)[0], 20_000.0)))
+        cell = float(max(300.0, min(reach_m(np.array([0.0]), vmax, cfg)[0] / 2, 20_000.0)))
         qi, ti = GridIndex.build(pic.xy[rows], cell).query(pic.xy[protected[q]], reach_m(mine[q], vmax, cfg))
         me_rows, other_rows = protected[q[qi]], rows[ti]
         keep = (other_rows != me_rows) & (other_rows != exclude[q[qi]])
@@ -245,7 +246,15 @@ def assess_pairs(pic: Picture, me: np.ndarray, other: np.ndarray, cfg: Deconflic
     advisory = ((t_cpa > 0) & (cpa_h < cfg.advisory_h_m + grow) & (np.abs(at_cpa[:, 2]) < cfg.advisory_v_m)
                 & (cfg.lookahead_s > 0))
     h_min, v_min = separation_minima(cfg, grow, me_ictd + o_ictd)
-    t_conflict, _ = straight_conflict(rel, vint, cfg.resolve_horizon_s, h_min, v_min)
+    # Only pairs whose horizontal closest approach within the horizon is inside the minimum
+    # can lose separation; the exact window is computed for those alone.
+    t_h = np.clip(-np.einsum("ij,ij->i", rel[:, :2], vint[:, :2])
+                  / np.maximum(np.einsum("ij,ij->i", vint[:, :2], vint[:, :2]), 1e-9), 0.0, cfg.resolve_horizon_s)
+    near = np.hypot(rel[:, 0] + vint[:, 0] * t_h, rel[:, 1] + vint[:, 1] * t_h) < h_min
+    t_conflict = np.full(len(rel), np.inf)
+    if near.any():
+        t_conflict[near] = straight_conflict(rel[near], vint[near], cfg.resolve_horizon_s, h_min[near],
+                                             v_min[near])[0]
     return PairTable(me, other, risk.astype(np.int8), p_c, d_now, me_ictd, me_pctd, o_ictd, o_pctd,
                      range_rate, t_cpa, cpa_h, advisory, t_conflict, grow, h_min, v_min)
 
@@ -257,9 +266,10 @@ def active_rows(table: PairTable) -> np.ndarray:
 
 
 def urgent_rows(table: PairTable, cfg: DeconflictConfig) -> np.ndarray:
-    """Protected drones' rows that must be looked at this very cycle: a zone risk, or a loss
-    of separation predicted within half the resolution horizon."""
-    hot = (table.risk > NONE) | (table.t_conflict_s <= cfg.resolve_horizon_s / 2)
+    """Protected drones' rows that must be looked at this very cycle: an IcRz, or a loss of
+    separation predicted within half the resolution horizon (a PcRz, a warning, can wait for
+    the drone's own slot)."""
+    hot = (table.risk >= ICRZ) | (table.t_conflict_s <= cfg.resolve_horizon_s / 2)
     return np.unique(table.me[hot])
 
 

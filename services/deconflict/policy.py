@@ -56,7 +56,7 @@ MANOEUVRE_REPEAT_S = 0.5
 REPLAN_COST_GAIN = 15.0
 """A flying resolution that still keeps separation is replaced only by one this much cheaper."""
 HOVER_MS = 0.5
-WAY_BACK_CHECK_S = 0.5
+WAY_BACK_CHECK_S = 1.0
 """A manoeuvring drone looks for a clear way back this often (it must stay clear for clear_hold_s)."""
 CHANGE_MARGIN_M = 10.0
 """A return or a cheaper replan must keep this much more than the minimum: no flapping at the edge."""
@@ -575,6 +575,8 @@ def _way_back_clear(state: DroneState, sit: Situation, kin: Kinematics) -> bool:
 def _resolving(state: DroneState, sit: Situation, kin: Kinematics, responses: list[Response], go) -> None:
     """While manoeuvring: keep, renew or replace the resolution; return once the way back is clear."""
     cfg, now = sit.cfg, sit.now
+    if now - state.plan_t < MANOEUVRE_REPEAT_S * 2:
+        return  # a plan just made (or renewed) is flown a moment before it is judged again
     if now - state.way_back_checked_t >= WAY_BACK_CHECK_S:
         state.way_back_checked_t = now
         if _way_back_clear(state, sit, kin):
@@ -590,9 +592,6 @@ def _resolving(state: DroneState, sit: Situation, kin: Kinematics, responses: li
     still_clear = not (sit.may_conflict and _blocked(state, sit))
     stale = now - state.plan_t >= cfg.resolve_refresh_s
     if still_clear and not stale:
-        return
-    settled = now - state.plan_t < MANOEUVRE_REPEAT_S * 2
-    if not still_clear and settled:
         return
     res = _sweep(state, sit, kin, 0.0 if not still_clear else CHANGE_MARGIN_M)
     if res is None:
