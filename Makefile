@@ -21,6 +21,7 @@ run: $(STAMP)
 ## Install, then lint and run the whole test suite.
 test: $(STAMP)
 	bash tests/ensure_postgres.sh
+	bash tests/ensure_browser.sh
 	$(VENV)/bin/ruff check .
 	$(PY) -m pytest -q
 

@@ -12,11 +12,13 @@ import asyncio
 import threading
 import time
 from contextlib import asynccontextmanager
+from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import FastAPI, HTTPException, Query, Response
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import StreamingResponse
+from fastapi.responses import FileResponse, StreamingResponse
+from fastapi.staticfiles import StaticFiles
 from prometheus_client import Counter, Histogram, make_asgi_app
 
 from api import flight_planning
@@ -65,7 +67,10 @@ AUTH = {401: {"model": Problem, "description": "no valid API key"},
         403: {"model": Problem, "description": "the caller's role may not call this"}}
 MISSING = {404: {"model": Problem, "description": "no such thing visible to the caller"}}
 CONFLICT = {409: {"model": ConflictProblem, "description": "conflict; the ids of what conflicts"}}
-EVENT_KINDS = ("alert", "cmd", "cmd_ack", "drone", "flight", "geofence")
+EVENT_KINDS = ("alert", "cmd", "cmd_ack", "drone", "flight", "geofence", "traffic")
+DEFAULT_KINDS = tuple(k for k in EVENT_KINDS if k != "traffic")
+"""``traffic`` (a frame of every twin of a region each second) only when asked for."""
+DASHBOARD = Path(__file__).parent / "dashboard" / "static"
 
 
 def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
@@ -327,8 +332,9 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
              response_class=StreamingResponse)
     async def events(caller: Anyone, kind: Annotated[list[str] | None, Query()] = None) -> StreamingResponse:
         """Server-sent events, scoped to the caller: alerts, commands, acknowledgements and
-        registry changes (drones, flights, geofences) as they happen."""
-        kinds = set(kind or EVENT_KINDS)
+        registry changes (drones, flights, geofences) as they happen; with ``kind=traffic``
+        (traffic operators and admins) a frame of each region's twins and zones every second."""
+        kinds = set(kind or DEFAULT_KINDS)
         unknown = kinds - set(EVENT_KINDS)
         if unknown:
             raise invalid(["query", "kind"], f"unknown {sorted(unknown)}; known: {list(EVENT_KINDS)}")
@@ -339,6 +345,8 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
         def wants(event: Event) -> bool:
             if event.kind not in kinds:
                 return False
+            if event.kind == "traffic":
+                return everything or (regional and caller.oversees([event.region]))
             if everything:
                 return True
             if regional:
@@ -372,6 +380,20 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
         tracks = [t for t in bridge.traffic(regions)
                   if lat_lo <= t["lat"] <= lat_hi and lon_lo <= t["lon"] <= lon_hi]
         return {"t": time.time(), "regions": regions, "tracks": tracks}
+
+    @app.get("/v1/stations", responses=AUTH, tags=["traffic"])
+    def stations(_caller: TrafficOrAdmin) -> list[dict]:
+        """The receiver stations' health as ingest sees it (rate, delay, quarantine, position
+        and nominal range where configured)."""
+        return bridge.stations()
+
+    # -- the traffic operator's dashboard (static: every byte of data comes through /v1) --
+    app.mount("/dashboard", StaticFiles(directory=DASHBOARD), name="dashboard")
+
+    @app.get("/", include_in_schema=False)
+    def dashboard() -> FileResponse:
+        """The dashboard's page (its login asks for a traffic operator's key)."""
+        return FileResponse(DASHBOARD / "index.html")
 
     app.include_router(flight_planning.router)
     document_access(app.routes)

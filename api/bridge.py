@@ -1,14 +1,17 @@
 """The api's zenoh side: registry changes out, registry snapshot queryable,
 alerts, commands and acknowledgements into the audit log and the live stream,
-and traffic snapshots from the tracker's queryables."""
+traffic snapshots from the tracker's queryables, once-a-second traffic frames
+(twins and zones) to the stream, and the stations' health from ingest."""
 
 from __future__ import annotations
 
 import json
 import logging
+import math
 import queue
 import threading
 
+import numpy as np
 import zenoh
 
 from api.events import Broadcaster, Event
@@ -28,6 +31,7 @@ from services.common.schemas import (
     encode,
 )
 from services.common.session import get_all, is_delete, open_session, to_queue
+from services.deconflict.zones import ZoneSettings, travel_distances
 
 logger = logging.getLogger("dacm.api.bridge")
 AUDITED = ("alert", "cmd", "cmd_ack")
@@ -52,6 +56,26 @@ def geofence_info(row: dict, extents: list[Extent]) -> GeofenceInfo:
                         t=row["updated"])
 
 
+TRACK_FIELDS = ("id", "lat", "lon", "alt_m", "ve", "vn", "vu", "kind", "drone", "callsign", "ictd_m",
+                "pctd_m", "coasting", "sigma_h_m")
+
+
+def traffic_frame(batch: TwinBatch, zones: list[dict], settings: Settings) -> dict:
+    """A region's twins as rows of ``TRACK_FIELDS`` (compact: thousands a second), with the
+    ICTD/PCTD of every track (section 3's formulas, one home) and the zones deconflict saw."""
+    twins = batch.twins
+    speed = np.array([math.hypot(t.ve, t.vn) for t in twins])
+    cfg = settings.deconflict
+    ictd, pctd = travel_distances(speed, ZoneSettings(cfg.t_imminent_s, cfg.t_probable_s, cfg.emergency_distance_m))
+    rows = [[t.id, round(t.lat, 6), round(t.lon, 6), round(t.alt_m, 1), round(t.ve, 2), round(t.vn, 2),
+             round(t.vu, 2), "registered" if t.drone else ("manned" if t.source in ("adsb", "mlat") else "drone"),
+             t.drone or "", t.callsign, round(float(ictd[i]), 1), round(float(pctd[i]), 1), t.coasting,
+             round(t.sigma_h_m, 1)] for i, t in enumerate(twins)]
+    return {"t": batch.t, "region": batch.region, "fields": list(TRACK_FIELDS), "tracks": rows,
+            "zones": [{k: z.get(k) for k in ("drone", "track", "risk", "p_c", "ictd_m", "pctd_m", "distance_m")}
+                      for z in zones]}
+
+
 def digest(kind: str, body: dict) -> str:
     """The identity of an audited event, so several api instances write it once."""
     if kind == "cmd_ack":
@@ -72,6 +96,10 @@ class Bridge:
         self.threads: list[threading.Thread] = []
         self.declared: list = []
         self.owners: dict[str, str] = {}
+        self.latest_twins: dict[str, bytes] = {}
+        """The last twin batch of each region (raw: decoded only by the 1 Hz frame loop)."""
+        self.zones: dict[tuple[str, str], dict] = {}
+        self._zones_lock = threading.Lock()
 
     def start(self) -> None:
         """Opens the session (blocking until a router answers), then serves."""
@@ -85,10 +113,12 @@ class Bridge:
             s.declare_subscriber(self.keys.cmd(), to_queue(self.events)),
             s.declare_subscriber(self.keys.cmd_ack(), to_queue(self.events)),
             s.declare_subscriber(self.keys.registry_all(), to_queue(self.events)),
+            s.declare_subscriber(self.keys.twin(), self._on_twins),
+            s.declare_subscriber(self.keys.zones(), self._on_zone),
         ]
         self.declared.append(s.liveliness().declare_token(self.keys.alive("api", instance_id())))
         self.session = s
-        for target in (self._serve_queries, self._handle_events):
+        for target in (self._serve_queries, self._handle_events, self._frames):
             t = threading.Thread(target=target, daemon=True)
             t.start()
             self.threads.append(t)
@@ -140,6 +170,47 @@ class Bridge:
                     continue
                 out.extend(json.loads(encode(t)) for t in batch.twins)
         return out
+
+    def stations(self, timeout_s: float = 2.0) -> list[dict]:
+        """Every ingest instance's station health (its status queryable)."""
+        if self.session is None:
+            return []
+        out = []
+        for _key, payload in get_all(self.session, self.keys.ingest_status(), timeout_s):
+            try:
+                out.extend(json.loads(payload).get("stations", []))
+            except (ValueError, AttributeError):
+                continue
+        return out
+
+    # -- live traffic frames ---------------------------------------------------------
+    def _on_twins(self, sample: zenoh.Sample) -> None:
+        """zenoh callback: keep the newest batch of the region, nothing more (no decoding here)."""
+        self.latest_twins[self.keys.last_chunk(str(sample.key_expr))] = sample.payload.to_bytes()
+
+    def _on_zone(self, sample: zenoh.Sample) -> None:
+        try:
+            z = json.loads(sample.payload.to_bytes())
+        except ValueError:
+            return
+        with self._zones_lock:
+            self.zones[(str(z.get("drone", "")), str(z.get("track", "")))] = z
+
+    def _frames(self) -> None:
+        """Once a second, each region's compact traffic frame to the stream (section: dashboard)."""
+        while not self.stop.wait(1.0):
+            if not self.broadcaster.clients:
+                continue
+            with self._zones_lock:
+                zones, self.zones = list(self.zones.values()), {}
+            for region, payload in list(self.latest_twins.items()):
+                try:
+                    batch = decode(payload, TwinBatch)
+                except Exception:  # a bad batch is skipped, not fatal
+                    continue
+                frame = traffic_frame(batch, [z for z in zones if z.get("t", 0) >= batch.t - 2.0],
+                                      self.settings)
+                self.broadcaster.publish(Event("traffic", frame, region=region))
 
     # -- registry queries and events in ----------------------------------------------
     def _serve_queries(self) -> None:

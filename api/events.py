@@ -30,6 +30,8 @@ class Event:
     drone: str = ""
     operator: str = ""
     """Owner of what the event is about; empty: every caller may see it."""
+    region: str = ""
+    """The region tile a traffic frame covers."""
 
 
 @dataclass(eq=False)

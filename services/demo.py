@@ -20,7 +20,9 @@ ENCOUNTER_S = 45.0
 
 def start_demo(sup: Supervisor, settings: Settings, env: dict[str, str], api_url: str,
                common: list[str], mavlink_base: int = 14561) -> None:
-    _op, key = Store(settings.api.database()).create_operator(f"demo-{int(time.time())}")
+    store = Store(settings.api.database())
+    _op, key = store.create_operator(f"demo-{int(time.time())}")
+    _tower, tower_key = store.create_operator(f"demo-tower-{int(time.time())}", role="traffic")
     t0 = time.time() + 8.0  # let the links connect before the drones take off
     ingest = f"{settings.ingest.udp_host}:{settings.ingest.udp_port}"
     drones = []
@@ -52,3 +54,5 @@ def start_demo(sup: Supervisor, settings: Settings, env: dict[str, str], api_url
     log(logger, logging.INFO, "demo started", drones=len(drones), takeoff_in_s=8,
         head_on_encounter_in_s=round(t0 + ENCOUNTER_S - time.time()),
         watch="alerts and commands appear in the deconflict and link lines")
+    log(logger, logging.INFO, "dashboard", url=f"{api_url}/", traffic_operator_key=tower_key,
+        note="a traffic operator made for this demo; sign in with its key")

@@ -87,8 +87,10 @@ TABLE = [
     ("GET", "/v1/events", lambda a: ("/v1/events", None), {}),
     ("GET", "/v1/traffic",
      lambda a: ("/v1/traffic?lat_lo=47&lon_lo=8&lat_hi=47.5&lon_hi=8.5", None), {}),
+    ("GET", "/v1/stations", lambda a: ("/v1/stations", None), TRAFFIC),
 ]
-PUBLIC = {("GET", "/v1/health")}
+PUBLIC = {("GET", "/v1/health"), ("GET", "/")}
+"""The dashboard's page is public: it holds no data and asks for a key (tests/test_dashboard.py)."""
 
 
 def _new_op(api: Api) -> str:
@@ -106,7 +108,7 @@ def test_every_route_is_in_the_table_and_declares_who_may_call_it() -> None:
     app = create_app(settings, with_bridge=False)
     routes = {(m, r.path): r for r in app.routes if isinstance(r, APIRoute) for m in r.methods}
     v1 = {k for k in routes if k[1].startswith("/v1/")}
-    assert v1 == {(m, p) for m, p, _f, _e in TABLE} | PUBLIC
+    assert v1 == {(m, p) for m, p, _f, _e in TABLE} | {k for k in PUBLIC if k[1].startswith("/v1/")}
     for key, route in routes.items():
         if key in PUBLIC:
             assert route_access(route) is None

@@ -63,6 +63,7 @@ class StationConfig(Section):
     """Delay compensation for records without a time of their own (SBS lines with empty
     time fields): their time is the arrival minus this D_t."""
     lat: float | None = None
+    """Where the station is (range checks, and the dashboard's coverage picture); optional."""
     lon: float | None = None
     range_m: float = 0.0
     """Reports farther than this from the station are implausible (0: no check)."""

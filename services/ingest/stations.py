@@ -151,7 +151,13 @@ class Stations:
             h.recent_bad = 0
 
     def status(self, now: float) -> list[dict]:
-        return [h.status(now) for h in self.health.values()]
+        """Each station's health, with where it is and its range when configured."""
+        out = []
+        for h in self.health.values():
+            c = self.by_id.get(h.id)
+            place = {"lat": c.lat, "lon": c.lon, "range_m": c.range_m} if c is not None else {}
+            out.append({**h.status(now), **place})
+        return out
 
 
 def _records(entry: object) -> int:
