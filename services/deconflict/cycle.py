@@ -110,10 +110,11 @@ def _intended_velocities(pic: Picture, rows: list[int], ids: list[str], states: 
     """
     follow_rows, follow = [], []
     speeds_all = np.hypot(pic.vel[:, 0], pic.vel[:, 1])
-    for row, drone, flight in zip(rows, ids, flights, strict=True):
-        state = states.get(drone)
+    speeds = speeds_all[np.asarray(rows, dtype=np.int64)].tolist() if rows else []
+    get = states.get
+    for row, drone, flight, speed in zip(rows, ids, flights, speeds, strict=True):
+        state = get(drone)
         level = state.level if state else "clear"
-        speed = speeds_all[row]
         if level in FOLLOWING and flight is not None and len(flight.route) >= 2 and speed >= HOVER_MS:
             if state is None:
                 state = states[drone] = DroneState(since=pic.now)
@@ -172,16 +173,18 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
     drone's failure never leaves the others unprotected.
     """
     pic = build_picture(twins, now)
-    transponders = {d.transponder for d in drones.values() if d.transponder}
-    row_of_id = {tw.id: i for i, tw in enumerate(twins) if tw.id in transponders}
     ids = [d for d in drones if d in pic.row_of_drone]
     rows = [pic.row_of_drone[d] for d in ids]
     flights = [flight_of(d) for d in ids]
     plans = Plans(pic, states, drones, flight_of, cfg)
     _intended_velocities(pic, rows, ids, states, drones, flights, plans, cfg)
     protected = np.array(rows, dtype=np.int64)
-    exclude = np.array([row_of_id.get(drones[d].transponder, -1) if drones[d].transponder else -1 for d in ids],
-                       dtype=np.int64)
+    # A drone's transponder is normally its own twin (fused with its telemetry); only where a
+    # separate twin carries it is the whole picture searched for it.
+    apart = {drones[d].transponder for d, r in zip(ids, rows, strict=True)
+             if drones[d].transponder and twins[r].id != drones[d].transponder}
+    row_of_id = {tw.id: i for i, tw in enumerate(twins) if tw.id in apart} if apart else {}
+    exclude = np.array([row_of_id.get(drones[d].transponder, -1) for d in ids], dtype=np.int64)
     me, other = neighbours(pic, protected, exclude, cfg)
     table = assess_pairs(pic, me, other, cfg)
     order = np.argsort(table.me, kind="stable")

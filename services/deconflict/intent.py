@@ -89,7 +89,7 @@ def sample(intent: Intent, origin: tuple[float, float, float], times: np.ndarray
     return np.stack([np.interp(s, cum, pts[:, c]) for c in range(3)], axis=-1)
 
 
-def _plane(lat: float, lon: float, lat0: float, lon0: float) -> tuple[float, float]:
+def plane_offset(lat: float, lon: float, lat0: float, lon0: float) -> tuple[float, float]:
     """East, north metres of a point from another (tangent plane, plain floats: per-drone hot path)."""
     k = math.pi / 180.0 * EARTH_RADIUS_M
     return (lon - lon0) * k * math.cos(math.radians(lat0)), (lat - lat0) * k
@@ -103,8 +103,8 @@ def next_leg(route: list[Waypoint], leg: int, lat: float, lon: float, tolerance_
         if haversine_scalar_m(lat, lon, b.lat, b.lon) <= tolerance_m:
             leg += 1
             continue
-        abe, abn = _plane(b.lat, b.lon, a.lat, a.lon)
-        ape, apn = _plane(lat, lon, a.lat, a.lon)
+        abe, abn = plane_offset(b.lat, b.lon, a.lat, a.lon)
+        ape, apn = plane_offset(lat, lon, a.lat, a.lon)
         if ape * abe + apn * abn >= abe * abe + abn * abn:
             leg += 1
             continue
@@ -118,8 +118,8 @@ def cross_track_m(route: list[Waypoint], leg: int, lat: float, lon: float) -> fl
         w = route[0]
         return haversine_scalar_m(lat, lon, w.lat, w.lon)
     a, b = route[leg - 1], route[leg]
-    abe, abn = _plane(b.lat, b.lon, a.lat, a.lon)
-    ape, apn = _plane(lat, lon, a.lat, a.lon)
+    abe, abn = plane_offset(b.lat, b.lon, a.lat, a.lon)
+    ape, apn = plane_offset(lat, lon, a.lat, a.lon)
     frac = min(max((ape * abe + apn * abn) / max(abe * abe + abn * abn, 1e-9), 0.0), 1.0)
     return math.hypot(ape - abe * frac, apn - abn * frac)
 

@@ -29,7 +29,15 @@ import numpy as np
 from services.common.config import DeconflictConfig
 from services.common.geodesy import from_enu, haversine_scalar_m, to_enu
 from services.common.schemas import DroneInfo, FlightInfo, GeofenceInfo, Level, Twin, Waypoint
-from services.deconflict.intent import Intent, along, next_leg, route_intent, sample, straight
+from services.deconflict.intent import (
+    Intent,
+    along,
+    next_leg,
+    plane_offset,
+    route_intent,
+    sample,
+    straight,
+)
 from services.deconflict.manoeuvre import Capability, Kinematics, manoeuvre
 from services.deconflict.picture import (
     PairTable,
@@ -212,11 +220,6 @@ def _kin(sit: Situation) -> Kinematics:
     return Kinematics(lat, lon, alt, math.degrees(math.atan2(v[0], v[1])) % 360.0, math.hypot(v[0], v[1]))
 
 
-def _route_enu(route: list[Waypoint], lat0: float, lon0: float) -> np.ndarray:
-    return to_enu(np.array([w.lat for w in route]), np.array([w.lon for w in route]),
-                  np.array([w.alt_m for w in route]), lat0, lon0)
-
-
 def nearest_route_index(route: list[Waypoint], lat: float, lon: float) -> int:
     """Index of the end of the route segment nearest to a point: the next point ahead."""
     return rejoin_point(route, lat, lon)[1]
@@ -231,18 +234,22 @@ def rejoin_point(route: list[Waypoint], lat: float, lon: float) -> tuple[Waypoin
     """
     if len(route) < 2:
         return route[0], 0
-    pts = _route_enu(route, lat, lon)
-    a, b = pts[:-1], pts[1:]
-    ab = b - a
-    length2 = np.maximum(np.einsum("ij,ij->i", ab[:, :2], ab[:, :2]), 1e-9)
-    frac = np.clip(np.einsum("ij,ij->i", -a[:, :2], ab[:, :2]) / length2, 0, 1)
-    foot = a + ab * frac[:, None]
-    dist = np.linalg.norm(foot[:, :2], axis=1)
-    seg = int(np.argmin(dist))
-    length = math.sqrt(length2[seg])
-    frac_ahead = min(1.0, frac[seg] + dist[seg] / length)
-    point = a[seg] + ab[seg] * frac_ahead
-    plat, plon, palt = from_enu(point, lat, lon, 0.0)
+    # Plain floats: routes are short and this runs for every drone that returns.
+    pts = [(*plane_offset(w.lat, w.lon, lat, lon), w.alt_m) for w in route]
+    best = None
+    for k in range(len(pts) - 1):
+        (ae, an, au), (be, bn, bu) = pts[k], pts[k + 1]
+        de, dn = be - ae, bn - an
+        length2 = max(de * de + dn * dn, 1e-9)
+        frac = min(max(-(ae * de + an * dn) / length2, 0.0), 1.0)
+        dist = math.hypot(ae + de * frac, an + dn * frac)
+        if best is None or dist < best[0]:
+            best = (dist, k, frac, length2)
+    dist, seg, frac, length2 = best
+    (ae, an, au), (be, bn, bu) = pts[seg], pts[seg + 1]
+    ahead = min(1.0, frac + dist / math.sqrt(length2))
+    plat, plon, palt = from_enu(np.array([ae + (be - ae) * ahead, an + (bn - an) * ahead, au + (bu - au) * ahead]),
+                                lat, lon, 0.0)
     return Waypoint(lat=float(plat), lon=float(plon), alt_m=float(palt)), seg + 1
 
 
