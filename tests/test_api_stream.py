@@ -8,6 +8,7 @@ import threading
 import time
 
 import httpx
+import pytest
 
 from services.common.keys import Keys
 from services.common.schemas import Alert, Command, encode
@@ -86,6 +87,13 @@ def test_traffic_snapshot_by_bounding_box(api: Api) -> None:
 
     api.stack.start("ingest", "ingest")
     api.stack.start("tracker", "tracker", "--regions", "n47e008,n46e007")
+    south = json.loads(api.stack.run("admin", "create-operator", "tower-south", "--role", "traffic",
+                                     "--regions", "n46e007"))["api_key"]
+    frames: dict[str, list] = {"tower": [], "south": [], "alice": []}
+    stop = threading.Event()
+    _listen(api.traffic, frames["tower"], stop, kinds=("traffic",))
+    _listen(api.client(south), frames["south"], stop, kinds=("traffic",))
+    _listen(api.alice, frames["alice"], stop, kinds=("traffic",))
     time.sleep(1.5)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     t0 = time.time()
@@ -106,6 +114,19 @@ def test_traffic_snapshot_by_bounding_box(api: Api) -> None:
             break
         time.sleep(0.3)
     assert [t["id"] for t in body["tracks"]] == ["4B1A2F"] and body["regions"] == ["n47e008"]
+    # The stream's traffic frames (the dashboard's live picture): every region for the
+    # traffic operator, its own region only for a regional one, nothing for a drone operator.
+    deadline = time.time() + 10
+    while time.time() < deadline and len({f["region"] for e, f in frames["tower"] if e == "traffic"}) < 2:
+        time.sleep(0.3)
+    stop.set()
+    tower = [f for e, f in frames["tower"] if e == "traffic"]
+    assert {f["region"] for f in tower} == {"n47e008", "n46e007"}
+    row = dict(zip(tower[-1]["fields"], next(f for f in reversed(tower) if f["region"] == "n47e008")["tracks"][0],
+                   strict=True))
+    assert row["id"] == "4B1A2F" and row["kind"] == "manned" and row["ictd_m"] == pytest.approx(120 * 0.514444 * 2.5, rel=0.1)
+    assert {f["region"] for e, f in frames["south"] if e == "traffic"} == {"n46e007"}
+    assert [e for e, _f in frames["alice"] if e == "traffic"] == []
     both = api.traffic.get("/v1/traffic", params={"lat_lo": 46, "lon_lo": 7, "lat_hi": 48, "lon_hi": 9}).json()
     assert sorted(t["id"] for t in both["tracks"]) == ["4B1A2F", "4B1A30"]
     r = api.traffic.get("/v1/traffic", params={"lat_lo": 40, "lon_lo": 0, "lat_hi": 50, "lon_hi": 9})

@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 from urllib.parse import urlparse
 
+import httpx
 import pytest
 from playwright.sync_api import sync_playwright
 
@@ -92,6 +93,24 @@ def test_dashboard_live_over_the_demo(stack: Stack) -> None:
             wait_js(page, "[...document.querySelectorAll('#alerts li')].some(li => /demo-1-/.test(li.textContent)"
                           " && /(advisory|manoeuvring)/.test(li.textContent))", 100, "an alert")
             wait_js(page, "document.querySelectorAll('#commands li').length > 0", 60, "a command")
+            assert page.inner_text("#conflict-count") != "0"
+
+            # Acknowledge the newest alert from the page: the store has it acknowledged.
+            alert_id = page.get_attribute("#alerts li [data-ack]", "data-ack")
+            page.click(f"#alerts li [data-ack='{alert_id}']")
+            tower = httpx.Client(base_url=base, headers={"Authorization": f"Bearer {key}"}, timeout=10)
+            deadline = time.time() + 10
+            while time.time() < deadline:
+                acked = {a["id"]: a["acknowledged"] for a in tower.get("/v1/alerts", params={"limit": 200}).json()}
+                if acked.get(alert_id):
+                    break
+                time.sleep(0.3)
+            assert acked.get(alert_id), f"alert {alert_id} not acknowledged"
+
+            # Replay of the last minutes from the audit history: the timeline plays the alerts back.
+            page.click("#replay-button")
+            page.wait_for_function("document.querySelector('#replay-time').textContent.startsWith('replay')")
+            wait_js(page, "document.querySelector('#replay-time').textContent === 'live'", 30, "the replay's end")
 
             # Filters: manned traffic off, then only one drone by its id.
             total = page.evaluate("window.dacm.visibleTracks().length")

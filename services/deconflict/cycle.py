@@ -45,7 +45,9 @@ from services.deconflict.policy import (
     intent_of,
     nearest_route_index,
     step_situation,
+    straight_paths,
 )
+from services.deconflict.resolve import sample_times
 
 FOLLOWING = ("clear", "advisory", "probable")
 
@@ -215,9 +217,19 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
     if stats is not None:
         stats.twins, stats.protected, stats.pairs, stats.active = len(twins), len(ids), len(table), len(candidates)
     out = []
-    for _urgency, drone_id, k, mine in candidates:
+    # The straight paths of every stepped drone's neighbours in one pass (plans replace
+    # the registered ones' per drone, as the cycle makes them).
+    batch = [c[3] for c in candidates]
+    if batch:
+        every = np.concatenate(batch)
+        top = np.array([drones[c[1]].max_speed_ms for c in candidates for _ in range(len(c[3]))])
+        paths, keep = straight_paths(pic, table.me[every], table.other[every], table.h_min_m[every], top,
+                                     sample_times(cfg))
+        cuts = np.cumsum([0, *(len(b) for b in batch)])
+    for n, (_urgency, drone_id, k, mine) in enumerate(candidates):
         state = states.get(drone_id, DroneState(since=now))
-        sit = Situation(now, pic, rows[k], table, mine, drones[drone_id], flights[k], cfg, plans, fences or [])
+        sit = Situation(now, pic, rows[k], table, mine, drones[drone_id], flights[k], cfg, plans, fences or [],
+                        (paths[cuts[n]:cuts[n + 1]], keep[cuts[n]:cuts[n + 1]]))
         try:
             state, transitions, responses = step_situation(state, sit)
         except Exception as exc:  # noqa: BLE001 - isolation is the point

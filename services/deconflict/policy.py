@@ -162,6 +162,8 @@ class Situation:
     plans: dict[str, Intent] = field(default_factory=dict)
     """Other registered drones' planned paths (updated as the cycle plans them)."""
     fences: list[GeofenceInfo] = field(default_factory=list)
+    straight: tuple[np.ndarray, np.ndarray] | None = None
+    """This drone's rows of the cycle's batched straight paths and their prefilter."""
     _paths: tuple | None = None
 
     @property
@@ -198,20 +200,35 @@ class Situation:
             return self._paths
         times = sample_times(self.cfg)
         other = self.table.other[self.rows]
-        rel = relative(self.pic, np.full(len(other), self.row), other)
-        paths = rel[:, None, :] + self.pic.vel[other][:, None, :] * times[None, :, None]
-        for k in np.flatnonzero(self.pic.registered[other]):
+        h_min, v_min = self.table.h_min_m[self.rows], self.table.v_min_m[self.rows]
+        if self.straight is not None:
+            paths, keep = self.straight[0].copy(), self.straight[1].copy()
+        else:
+            paths, keep = straight_paths(self.pic, np.full(len(other), self.row), other, h_min,
+                                         np.array([self.drone.max_speed_ms]), times)
+        registered = np.flatnonzero(self.pic.registered[other])
+        for k in registered:
             plan = self.plans.get(self.pic.twins[int(other[k])].drone or "")
             if plan is not None:
                 paths[k] = sample(plan, self.here, times)
-        h_min, v_min = self.table.h_min_m[self.rows], self.table.v_min_m[self.rows]
-        # No path of this drone gets farther than its top speed allows: a flight that never
-        # comes within that (plus the minimum) of where the drone is now cannot meet any.
-        mine = max(self.drone.max_speed_ms, float(np.linalg.norm(self.pic.vel[self.row]))) * times
-        gap = np.hypot(paths[..., 0], paths[..., 1]) - mine[None, :]
-        keep = (gap <= h_min[:, None]).any(axis=1)
+        if len(registered):
+            mine = max(self.drone.max_speed_ms, float(np.linalg.norm(self.pic.vel[self.row]))) * times
+            gap = np.hypot(paths[registered, :, 0], paths[registered, :, 1]) - mine[None, :]
+            keep[registered] = (gap <= h_min[registered, None]).any(axis=1)
         self._paths = (paths[keep], h_min[keep], v_min[keep], [self.pic.twins[int(o)].id for o in other[keep]])
         return self._paths
+
+
+def straight_paths(pic: Picture, me: np.ndarray, other: np.ndarray, h_min: np.ndarray,
+                   max_speed: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every pair's straight relative path ``[P, K, 3]`` (the other around ``me``), and which
+    can meet any path of ``me``: none of them gets farther than its top speed allows, so a
+    flight that never comes within that (plus the minimum) of where it is now cannot."""
+    rel = relative(pic, me, other)
+    paths = rel[:, None, :] + pic.vel[other][:, None, :] * times[None, :, None]
+    reach = np.maximum(max_speed, np.linalg.norm(pic.vel[me], axis=1))[:, None] * times[None, :]
+    gap = np.hypot(paths[..., 0], paths[..., 1]) - reach
+    return paths, (gap <= h_min[:, None]).any(axis=1)
 
 
 def _kin(sit: Situation) -> Kinematics:

@@ -455,7 +455,11 @@ document.querySelector(".side").addEventListener("click", async e => {
   const ack = e.target.getAttribute && e.target.getAttribute("data-ack");
   if (ack) {
     e.stopPropagation();
-    try { await api(`/v1/alerts/${ack}/ack`, { method: "POST", body: JSON.stringify({ note: "seen on the dashboard" }) }); e.target.remove(); } catch (err) { console.warn(err); }
+    try {
+      await api(`/v1/alerts/${ack}/ack`, { method: "POST", body: JSON.stringify({ note: "seen on the dashboard" }) });
+      for (const a of S.alerts) if (a.id === ack) a.acknowledged = { by: S.me.id, t: Date.now() / 1000 };
+      renderLists();
+    } catch (err) { console.warn(err); }
     return;
   }
   const li = e.target.closest && e.target.closest("li[data-drone]");
