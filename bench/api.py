@@ -33,7 +33,6 @@ import subprocess
 import sys
 import tempfile
 import time
-import urllib.request
 import uuid
 from pathlib import Path
 
@@ -46,6 +45,7 @@ sys.path.insert(0, str(ROOT))
 from api.models import Volume4D  # noqa: E402
 from api.store import Plan, Store  # noqa: E402
 from services.common.extents import corridor  # noqa: E402
+from services.supervisor import wait_http  # noqa: E402
 
 AREA = (47.0, 8.0, 1.0)  # south-west corner and side, degrees
 DAY = 86_400.0
@@ -163,12 +163,7 @@ def run(db_kind: str, flights: int, clients: int, rate: float, seconds: float, s
                      for name in ("router", "api")]
             try:
                 base = f"http://127.0.0.1:{port}"
-                for _ in range(150):
-                    try:
-                        urllib.request.urlopen(f"{base}/v1/health", timeout=1)
-                        break
-                    except OSError:
-                        time.sleep(0.2)
+                wait_http(f"{base}/v1/health")
                 load(base, key, clients, clients * 5, seed + 1, None)  # warm-up
                 return {"open": load(base, key, clients, int(rate * seconds), seed, rate),
                         "closed": load(base, key, min(clients, 16), int(rate * seconds / 2), seed + 2, None)}

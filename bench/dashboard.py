@@ -22,7 +22,6 @@ import subprocess
 import sys
 import tempfile
 import time
-import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +31,7 @@ sys.path.insert(0, str(ROOT))
 
 from playwright.sync_api import sync_playwright  # noqa: E402
 
+from services.supervisor import wait_http  # noqa: E402
 from tests.stack import free_port  # noqa: E402
 
 
@@ -62,12 +62,7 @@ def main() -> int:
         api = subprocess.Popen([sys.executable, "-m", "services.cli", "api"], env=env, cwd=ROOT,
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
-            for _ in range(100):
-                try:
-                    urllib.request.urlopen(f"http://127.0.0.1:{port}/v1/health", timeout=1)
-                    break
-                except OSError:
-                    time.sleep(0.2)
+            wait_http(f"http://127.0.0.1:{port}/v1/health")
             rng = np.random.default_rng(1)
             with sync_playwright() as pw:
                 browser = pw.chromium.launch(executable_path=chromium, headless=True, args=["--no-sandbox"])
