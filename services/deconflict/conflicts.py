@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import numpy as np
 
-NO_CONFLICT = np.inf
-
 
 def _horizontal_window(a: np.ndarray, b: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Where ``|a + b s| < h`` for the horizontal components, as (lo, hi) in segment units."""

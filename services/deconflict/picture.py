@@ -12,7 +12,6 @@ machine; the rest of the region costs a few numpy calls.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -271,7 +270,3 @@ def urgent_rows(table: PairTable, cfg: DeconflictConfig) -> np.ndarray:
     the drone's own slot)."""
     hot = (table.risk >= ICRZ) | (table.t_conflict_s <= cfg.resolve_horizon_s / 2)
     return np.unique(table.me[hot])
-
-
-def ground_speed(pic: Picture, row: int) -> float:
-    return math.hypot(pic.vel[row, 0], pic.vel[row, 1])
