@@ -180,7 +180,7 @@ d = np.load(sys.argv[1])
 n = len(d["lat"])
 ac = types.SimpleNamespace(lat=d["lat"], lon=d["lon"], trk=d["trk"], gs=d["gs"], alt=d["alt"], vs=d["vs"],
                            id=[f"A{i}" for i in range(n)], ntraf=n)
-rpz, hpz, look = np.full(n, 50.0), np.full(n, 15.0 * 0.3048 / 0.3048), np.full(n, 60.0)
+rpz, hpz, look = np.full(n, 50.0), np.full(n, 15.0), np.full(n, 60.0)  # m, m, s
 t = time.perf_counter()
 cstatebased.detect(ac, ac, rpz, hpz, look)
 print(time.perf_counter() - t)
