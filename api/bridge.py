@@ -31,7 +31,7 @@ from services.common.schemas import (
     encode,
 )
 from services.common.session import get_all, is_delete, open_session, to_queue
-from services.deconflict.zones import ZoneSettings, travel_distances
+from services.deconflict.zones import travel_distances, zone_settings
 
 logger = logging.getLogger("dacm.api.bridge")
 AUDITED = ("alert", "cmd", "cmd_ack")
@@ -66,7 +66,7 @@ def traffic_frame(batch: TwinBatch, zones: list[dict], settings: Settings) -> di
     twins = batch.twins
     speed = np.array([math.hypot(t.ve, t.vn) for t in twins])
     cfg = settings.deconflict
-    ictd, pctd = travel_distances(speed, ZoneSettings(cfg.t_imminent_s, cfg.t_probable_s, cfg.emergency_distance_m))
+    ictd, pctd = travel_distances(speed, zone_settings(cfg))
     rows = [[t.id, round(t.lat, 6), round(t.lon, 6), round(t.alt_m, 1), round(t.ve, 2), round(t.vn, 2),
              round(t.vu, 2), "registered" if t.drone else ("manned" if t.source in ("adsb", "mlat") else "drone"),
              t.drone or "", t.callsign, round(float(ictd[i]), 1), round(float(pctd[i]), 1), t.coasting,

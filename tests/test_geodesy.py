@@ -97,3 +97,12 @@ def test_scalar_haversine_equals_the_vectorised_one() -> None:
 
     for args in [(47.0, 8.0, 47.1, 8.2), (0, 0, 0, 90), (-33.9, 151.2, 51.5, -0.1), (10, 20, 10, 20)]:
         assert haversine_scalar_m(*args) == pytest.approx(float(haversine_m(*args)), rel=1e-12, abs=1e-9)
+
+
+def test_fast_plane_helpers_agree_with_to_enu() -> None:
+    from services.common.geodesy import plane_offset_m, points_to_enu, to_enu
+
+    pts = np.array([[47.41, 8.52, 120.0], [47.39, 8.47, 80.0], [47.40, 8.50, 100.0]])
+    want = to_enu(pts[:, 0], pts[:, 1], pts[:, 2], 47.40, 8.50, 100.0)
+    assert np.allclose(points_to_enu(pts, (47.40, 8.50, 100.0)), want, atol=1e-6)
+    assert np.allclose(plane_offset_m(47.41, 8.52, 47.40, 8.50), want[0, :2], atol=1e-6)

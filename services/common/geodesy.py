@@ -81,6 +81,23 @@ def to_enu(lat: ArrayLike, lon: ArrayLike, alt: ArrayLike,
     return np.stack(np.broadcast_arrays(e, n, u), axis=-1)
 
 
+def plane_offset_m(lat: float, lon: float, lat0: float, lon0: float) -> tuple[float, float]:
+    """:func:`to_enu`'s east and north for plain floats (10x faster per call: per-drone hot paths)."""
+    k = math.pi / 180.0 * EARTH_RADIUS_M
+    return (lon - lon0) * k * math.cos(math.radians(lat0)), (lat - lat0) * k
+
+
+def points_to_enu(points: np.ndarray, origin: tuple[float, float, float]) -> np.ndarray:
+    """:func:`to_enu` of a few (lat, lon, alt) rows ``[N, 3]`` around one origin, without its
+    broadcasting overhead."""
+    k = math.pi / 180.0 * EARTH_RADIUS_M
+    out = np.empty_like(points, dtype=float)
+    out[:, 0] = (points[:, 1] - origin[1]) * (k * math.cos(math.radians(origin[0])))
+    out[:, 1] = (points[:, 0] - origin[0]) * k
+    out[:, 2] = points[:, 2] - origin[2]
+    return out
+
+
 def from_enu(enu: ArrayLike, lat0: ArrayLike, lon0: ArrayLike, alt0: ArrayLike = 0.0
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Inverse of :func:`to_enu`: (lat, lon, alt)."""

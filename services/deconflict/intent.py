@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.common.geodesy import EARTH_RADIUS_M, from_enu, haversine_scalar_m
+from services.common.geodesy import from_enu, haversine_scalar_m, plane_offset_m, points_to_enu
 from services.common.schemas import FlightInfo, Waypoint
 
 STRAIGHT_S = 3600.0
@@ -35,14 +35,14 @@ class Intent:
         """East, north, up velocity at the start of the path."""
         if len(self.points) < 2 or self.speed_ms <= 0:
             return np.zeros(3)
-        d = _enu(self.points[1:2], tuple(self.points[0]))[0]
+        d = points_to_enu(self.points[1:2], tuple(self.points[0]))[0]
         return d * (self.speed_ms / max(math.sqrt(float(d @ d)), 1e-9))
 
     def bends_within(self, seconds: float) -> bool:
         """Whether the path turns before ``seconds`` from now."""
         if len(self.points) < 3 or self.speed_ms <= 0:
             return False
-        first = _enu(self.points[1:2], tuple(self.points[0]))[0]
+        first = points_to_enu(self.points[1:2], tuple(self.points[0]))[0]
         return math.sqrt(float(first @ first)) < self.speed_ms * seconds
 
 
@@ -62,19 +62,9 @@ def along(points: list[Waypoint] | np.ndarray, start: tuple[float, float, float]
     return Intent(np.vstack([np.array(start)[None, :], pts.reshape(-1, 3)]), speed, kind)
 
 
-def _enu(points: np.ndarray, origin: tuple[float, float, float]) -> np.ndarray:
-    """:func:`services.common.geodesy.to_enu` for a few points (the per-drone hot path)."""
-    k = math.pi / 180.0 * EARTH_RADIUS_M
-    out = np.empty_like(points)
-    out[:, 0] = (points[:, 1] - origin[1]) * (k * math.cos(math.radians(origin[0])))
-    out[:, 1] = (points[:, 0] - origin[0]) * k
-    out[:, 2] = points[:, 2] - origin[2]
-    return out
-
-
 def sample(intent: Intent, origin: tuple[float, float, float], times: np.ndarray) -> np.ndarray:
     """``[K, 3]`` east-north-up positions around ``origin`` at ``times`` seconds from now."""
-    pts = _enu(intent.points, origin)
+    pts = points_to_enu(intent.points, origin)
     times = np.asarray(times, dtype=float)
     if len(pts) == 1 or intent.speed_ms <= 0:
         return np.repeat(pts[:1], len(times), axis=0)
@@ -89,12 +79,6 @@ def sample(intent: Intent, origin: tuple[float, float, float], times: np.ndarray
     return np.stack([np.interp(s, cum, pts[:, c]) for c in range(3)], axis=-1)
 
 
-def plane_offset(lat: float, lon: float, lat0: float, lon0: float) -> tuple[float, float]:
-    """East, north metres of a point from another (tangent plane, plain floats: per-drone hot path)."""
-    k = math.pi / 180.0 * EARTH_RADIUS_M
-    return (lon - lon0) * k * math.cos(math.radians(lat0)), (lat - lat0) * k
-
-
 def next_leg(route: list[Waypoint], leg: int, lat: float, lon: float, tolerance_m: float) -> int:
     """The waypoint a drone on its route flies to, advanced past those it has reached or passed."""
     leg = max(1, min(leg, len(route) - 1)) if len(route) > 1 else 0
@@ -103,8 +87,8 @@ def next_leg(route: list[Waypoint], leg: int, lat: float, lon: float, tolerance_
         if haversine_scalar_m(lat, lon, b.lat, b.lon) <= tolerance_m:
             leg += 1
             continue
-        abe, abn = plane_offset(b.lat, b.lon, a.lat, a.lon)
-        ape, apn = plane_offset(lat, lon, a.lat, a.lon)
+        abe, abn = plane_offset_m(b.lat, b.lon, a.lat, a.lon)
+        ape, apn = plane_offset_m(lat, lon, a.lat, a.lon)
         if ape * abe + apn * abn >= abe * abe + abn * abn:
             leg += 1
             continue
@@ -118,8 +102,8 @@ def cross_track_m(route: list[Waypoint], leg: int, lat: float, lon: float) -> fl
         w = route[0]
         return haversine_scalar_m(lat, lon, w.lat, w.lon)
     a, b = route[leg - 1], route[leg]
-    abe, abn = plane_offset(b.lat, b.lon, a.lat, a.lon)
-    ape, apn = plane_offset(lat, lon, a.lat, a.lon)
+    abe, abn = plane_offset_m(b.lat, b.lon, a.lat, a.lon)
+    ape, apn = plane_offset_m(lat, lon, a.lat, a.lon)
     frac = min(max((ape * abe + apn * abn) / max(abe * abe + abn * abn, 1e-9), 0.0), 1.0)
     return math.hypot(ape - abe * frac, apn - abn * frac)
 

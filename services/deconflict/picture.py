@@ -21,7 +21,7 @@ from services.common.geodesy import EARTH_RADIUS_M, to_enu
 from services.common.schemas import Twin
 from services.deconflict.conflicts import straight_conflict
 from services.deconflict.index import GridIndex
-from services.deconflict.zones import ICRZ, NONE, ZoneSettings, classify, travel_distances
+from services.deconflict.zones import ICRZ, NONE, classify, travel_distances, zone_settings
 
 VERTICAL_RATE_MARGIN_MS = 2.5
 """A track may start climbing or descending at this rate within the lookahead."""
@@ -92,10 +92,6 @@ def reach_m(speed_me: np.ndarray, speed_other_max: float, cfg: DeconflictConfig)
     floor = 2 * travel_distances(np.array([speed_other_max]), zone_settings(cfg))[1][0]
     reach = np.maximum(cfg.advisory_h_m + cfg.separation_h_m, floor) + (speed_me + speed_other_max) * horizon
     return np.minimum(reach, cfg.moi_radius_m)
-
-
-def zone_settings(cfg: DeconflictConfig) -> ZoneSettings:
-    return ZoneSettings(cfg.t_imminent_s, cfg.t_probable_s, cfg.emergency_distance_m)
 
 
 def _groups(speed: np.ndarray, alt: np.ndarray) -> list[np.ndarray]:

@@ -27,13 +27,12 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from services.common.config import DeconflictConfig
-from services.common.geodesy import from_enu, haversine_scalar_m, to_enu
+from services.common.geodesy import from_enu, haversine_scalar_m, plane_offset_m, to_enu
 from services.common.schemas import DroneInfo, FlightInfo, GeofenceInfo, Level, Twin, Waypoint
 from services.deconflict.intent import (
     Intent,
     along,
     next_leg,
-    plane_offset,
     route_intent,
     sample,
     straight,
@@ -252,7 +251,7 @@ def rejoin_point(route: list[Waypoint], lat: float, lon: float) -> tuple[Waypoin
     if len(route) < 2:
         return route[0], 0
     # Plain floats: routes are short and this runs for every drone that returns.
-    pts = [(*plane_offset(w.lat, w.lon, lat, lon), w.alt_m) for w in route]
+    pts = [(*plane_offset_m(w.lat, w.lon, lat, lon), w.alt_m) for w in route]
     best = None
     for k in range(len(pts) - 1):
         (ae, an, au), (be, bn, bu) = pts[k], pts[k + 1]
@@ -308,7 +307,7 @@ def _heading_to(here: tuple[float, float, float], target: Waypoint) -> float:
     return math.degrees(math.atan2(e, n)) % 360.0
 
 
-def preferred(state: DroneState, sit: Situation, kin: Kinematics) -> tuple[float, Waypoint | None]:
+def preferred(state: DroneState, sit: Situation, kin: Kinematics) -> float:
     """The course resolutions are measured from: the route leg's, or the drone's own without a route."""
     f = sit.flight
     if f is not None and len(f.route) >= 2:
@@ -316,8 +315,8 @@ def preferred(state: DroneState, sit: Situation, kin: Kinematics) -> tuple[float
         if leg < 1:
             leg = nearest_route_index(f.route, *sit.here[:2])
         a, b = f.route[leg - 1], f.route[min(leg, len(f.route) - 1)]
-        return _heading_to((a.lat, a.lon, a.alt_m), b), b
-    return kin.heading_deg, None
+        return _heading_to((a.lat, a.lon, a.alt_m), b)
+    return kin.heading_deg
 
 
 def step_situation(state: DroneState, sit: Situation) -> tuple[DroneState, list[Transition], list[Response]]:
@@ -536,7 +535,7 @@ def _first_conflict_with(state: DroneState, sit: Situation) -> tuple[str, float]
 def _sweep(state: DroneState, sit: Situation, kin: Kinematics, extra_m: float = 0.0):
     paths, h_min, v_min, _ids = sit.others_paths()
     h_min = h_min + extra_m
-    heading, _target = preferred(state, sit, kin)
+    heading = preferred(state, sit, kin)
     return sweep(sit.pic.vel[sit.row], heading, cruise_speed(sit.drone, sit.flight), sit.drone, paths,
                  h_min, v_min, sit.cfg, sit.here, sit.now, sit.fences)
 

@@ -20,6 +20,11 @@ class ZoneSettings:
     """Below this a flight counts as hovering: its reaction times are halved."""
 
 
+def zone_settings(cfg) -> ZoneSettings:
+    """The zones' settings from the ``[deconflict]`` configuration (one place for the mapping)."""
+    return ZoneSettings(cfg.t_imminent_s, cfg.t_probable_s, cfg.emergency_distance_m)
+
+
 def travel_distances(speed_ms: ArrayLike, s: ZoneSettings) -> tuple[np.ndarray, np.ndarray]:
     """(ICTD, PCTD) per flight, with the emergency reaction distance as a floor.
 
