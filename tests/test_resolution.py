@@ -19,7 +19,7 @@ from services.common.schemas import (
     Twin,
     Waypoint,
 )
-from services.deconflict.conflicts import first_conflict, straight_conflict
+from services.deconflict.conflicts import conflict_times, first_conflict, straight_conflict
 from services.deconflict.cycle import CycleStats, cycle
 from services.deconflict.index import GridIndex
 from services.deconflict.intent import along, next_leg, route_intent, sample
@@ -86,6 +86,28 @@ def test_first_conflict_matches_dense_sampling_on_random_paths() -> None:
         assert min_h[i] == pytest.approx(h.min(), abs=0.5)
 
 
+def test_conflict_times_match_dense_sampling_with_still_and_level_segments() -> None:
+    rng = np.random.default_rng(11)
+    start = rng.uniform(-400, 400, (300, 1, 3))
+    step = rng.uniform(-60, 60, (300, 1, 3))
+    rel = start + step * np.arange(8)[None, :, None]
+    rel[..., 2] *= 0.05
+    rel[::5, :, 2] = rel[::5, :1, 2]          # level flight
+    rel[::7, :, :2] = rel[::7, :1, :2]        # no horizontal motion (inside the disc or never)
+    rel[::9, 3:, :] = rel[::9, 3:4, :]        # stops half way
+    h, v = rng.uniform(30, 120, 300), rng.uniform(5, 30, 300)
+    t = conflict_times(rel, 2.0, h, v)
+    fine = np.linspace(0.0, 1.0, 801)
+    seg = rel[:, :-1, None, :] + (rel[:, 1:, None, :] - rel[:, :-1, None, :]) * fine[None, None, :, None]
+    inside = (np.hypot(seg[..., 0], seg[..., 1]) < h[:, None, None]) & (np.abs(seg[..., 2]) < v[:, None, None])
+    times = (np.arange(7)[:, None] + fine[None, :]) * 2.0
+    dense = np.where(inside, times[None], np.inf).reshape(300, -1).min(axis=1)
+    assert np.isfinite(dense).sum() > 20 and np.isinf(dense).sum() > 100
+    assert (np.isfinite(t) == np.isfinite(dense)).all()
+    np.testing.assert_allclose(t[np.isfinite(t)], dense[np.isfinite(dense)], atol=0.01)
+    np.testing.assert_array_equal(t, first_conflict(rel, 2.0, h, v)[0])
+
+
 # -- spatial index -------------------------------------------------------------------------
 def test_grid_index_finds_exactly_what_brute_force_finds() -> None:
     rng = np.random.default_rng(3)
@@ -97,6 +119,8 @@ def test_grid_index_finds_exactly_what_brute_force_finds() -> None:
     d = np.linalg.norm(xy[None, :, :] - centres[:, None, :], axis=2)
     want = {(int(q), int(t)) for q, t in zip(*np.nonzero(d <= radii[:, None]), strict=True)}
     assert got == want and len(got) > 1000
+    qi, ti, dist = GridIndex.build(xy, 1500.0).query_distances(centres, radii)
+    np.testing.assert_allclose(dist, d[qi, ti], rtol=1e-12)
 
 
 # -- intent --------------------------------------------------------------------------------

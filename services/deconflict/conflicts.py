@@ -7,68 +7,71 @@ horizontal disc (a quadratic) and inside the vertical band (linear) are exact
 intervals; the first instant where both hold is the first conflict. The same
 function serves the straight-line lookahead (one segment) and the sampled
 intent paths of the resolution sweep (many).
+
+The per-drone checks run on small arrays, where each numpy call costs more
+than its arithmetic: the windows are written with as few calls as possible
+(no masks for the degenerate cases: a segment with no horizontal motion gets
+a tiny one, whose window is then the whole segment or nothing, exactly as it
+should be).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-
-def _horizontal_window(a: np.ndarray, b: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Where ``|a + b s| < h`` for the horizontal components, as (lo, hi) in segment units."""
-    qa = b[..., 0] ** 2 + b[..., 1] ** 2
-    qb = 2.0 * (a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1])
-    qc = a[..., 0] ** 2 + a[..., 1] ** 2 - h ** 2
-    disc = qb ** 2 - 4.0 * qa * qc
-    moving = qa > 1e-12
-    with np.errstate(divide="ignore", invalid="ignore"):
-        root = np.sqrt(np.maximum(disc, 0.0))
-        lo = np.where(moving, (-qb - root) / (2.0 * qa), np.where(qc < 0, -np.inf, np.inf))
-        hi = np.where(moving, (-qb + root) / (2.0 * qa), np.where(qc < 0, np.inf, -np.inf))
-    never = moving & (disc <= 0)
-    return np.where(never, np.inf, lo), np.where(never, -np.inf, hi)
+_TINY_H2 = 1e-12
+"""Squared horizontal motion of a segment below which it counts as still (m^2)."""
+_TINY_V = 1e-9
+"""Vertical motion of a segment below which it counts as level (m)."""
 
 
-def _vertical_window(az: np.ndarray, bz: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Where ``|az + bz s| < v``, as (lo, hi) in segment units."""
-    moving = np.abs(bz) > 1e-9
-    inside = np.abs(az) < v
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s1 = (-v - az) / bz
-        s2 = (v - az) / bz
-    lo = np.where(moving, np.minimum(s1, s2), np.where(inside, -np.inf, np.inf))
-    hi = np.where(moving, np.maximum(s1, s2), np.where(inside, np.inf, -np.inf))
-    return lo, hi
+def _first_times(a: np.ndarray, b: np.ndarray, h: np.ndarray, v: np.ndarray, dt: float) -> np.ndarray:
+    """First time inside both windows, ``inf`` when never; segments ``a + b s``, ``s`` in [0, 1]."""
+    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
+    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
+    # Horizontal: |a + b s|^2 < h^2, a quadratic in s (halved middle coefficient).
+    qa = np.maximum(bx * bx + by * by, _TINY_H2)
+    half_qb = ax * bx + ay * by
+    qc = ax * ax + ay * ay - h * h
+    root = np.sqrt(np.maximum(half_qb * half_qb - qa * qc, 0.0))
+    lo = (-half_qb - root) / qa
+    hi = (-half_qb + root) / qa
+    # Vertical: |az + bz s| < v, linear in s.
+    bz = np.where(np.abs(bz) < _TINY_V, _TINY_V, bz)
+    s1 = (-v - az) / bz
+    s2 = (v - az) / bz
+    lo = np.maximum(np.maximum(lo, np.minimum(s1, s2)), 0.0)
+    hi = np.minimum(np.minimum(hi, np.maximum(s1, s2)), 1.0)
+    return np.where(lo < hi, (np.arange(a.shape[-2]) + lo) * dt, np.inf).min(axis=-1)
+
+
+def _segments(rel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    rel = np.asarray(rel, dtype=float)
+    a = rel[..., :-1, :]
+    return a, rel[..., 1:, :] - a
+
+
+def conflict_times(rel: np.ndarray, dt: float, h: float | np.ndarray, v: float | np.ndarray) -> np.ndarray:
+    """First time of lost separation along sampled relative paths (``inf`` when none).
+
+    ``rel``: relative positions ``[..., K, 3]`` at times ``0, dt, ..., (K-1) dt``
+    (the other minus me). ``h``, ``v``: the separation minima, broadcast over
+    the leading axes. Shaped like the leading axes.
+    """
+    a, b = _segments(rel)
+    return _first_times(a, b, np.asarray(h, dtype=float)[..., None], np.asarray(v, dtype=float)[..., None], dt)
 
 
 def first_conflict(rel: np.ndarray, dt: float, h: float | np.ndarray, v: float | np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray]:
-    """First time of lost separation and the least horizontal distance along sampled relative paths.
-
-    ``rel``: relative positions ``[..., K, 3]`` at times ``0, dt, ..., (K-1) dt``
-    (the other minus me). ``h``, ``v``: the separation minima, broadcast over
-    the leading axes. Returns (time of first conflict, ``inf`` when none;
-    least horizontal distance), both shaped like the leading axes.
-    """
-    rel = np.asarray(rel, dtype=float)
-    h = np.asarray(h, dtype=float)[..., None]
-    v = np.asarray(v, dtype=float)[..., None]
-    a = rel[..., :-1, :]
-    b = rel[..., 1:, :] - a
-    h_lo, h_hi = _horizontal_window(a, b, h)
-    v_lo, v_hi = _vertical_window(a[..., 2], b[..., 2], v)
-    lo = np.maximum(np.maximum(h_lo, v_lo), 0.0)
-    hi = np.minimum(np.minimum(h_hi, v_hi), 1.0)
-    hit = lo < hi
-    k = np.arange(a.shape[-2])
-    t_hit = np.where(hit, (k + np.where(hit, lo, 0.0)) * dt, np.inf)
+    """:func:`conflict_times` and the least horizontal distance along each path."""
+    a, b = _segments(rel)
+    t_first = _first_times(a, b, np.asarray(h, dtype=float)[..., None], np.asarray(v, dtype=float)[..., None], dt)
     # Least horizontal distance on each segment: at the clamped foot of the quadratic.
-    qa = b[..., 0] ** 2 + b[..., 1] ** 2
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s = np.clip(np.where(qa > 1e-12, -(a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]) / qa, 0.0), 0.0, 1.0)
+    qa = np.maximum(b[..., 0] ** 2 + b[..., 1] ** 2, _TINY_H2)
+    s = np.clip(-(a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]) / qa, 0.0, 1.0)
     foot = a[..., :2] + b[..., :2] * s[..., None]
-    min_h = np.hypot(foot[..., 0], foot[..., 1]).min(axis=-1)
-    return t_hit.min(axis=-1), min_h
+    return t_first, np.hypot(foot[..., 0], foot[..., 1]).min(axis=-1)
 
 
 def straight_conflict(rel: np.ndarray, vrel: np.ndarray, horizon_s: float, h, v

@@ -28,7 +28,9 @@ class GridIndex:
     order: np.ndarray
     """Track indices sorted by cell key."""
     sorted_keys: np.ndarray
-    xy: np.ndarray
+    sorted_x: np.ndarray
+    sorted_y: np.ndarray
+    """East and north of the tracks in ``order``."""
 
     @classmethod
     def build(cls, xy: np.ndarray, cell_m: float) -> GridIndex:
@@ -37,7 +39,7 @@ class GridIndex:
         cells = np.floor(xy / cell_m).astype(np.int64)
         keys = _keys(cells[:, 0], cells[:, 1])
         order = np.argsort(keys, kind="stable")
-        return cls(cell_m, order, keys[order], xy)
+        return cls(cell_m, order, keys[order], np.ascontiguousarray(xy[order, 0]), np.ascontiguousarray(xy[order, 1]))
 
     def query(self, centres: np.ndarray, radii: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         """Every (query, track) with the track within ``radii`` of the query centre.
@@ -45,10 +47,17 @@ class GridIndex:
         Returns two index arrays of equal length (query index, track index),
         exact in the plane (candidate cells first, then the distance test).
         """
+        qi, ti, _d = self.query_distances(centres, radii)
+        return qi, ti
+
+    def query_distances(self, centres: np.ndarray, radii: np.ndarray | float
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`query` and each pair's distance in the plane (the caller's next test needs it)."""
         centres = np.asarray(centres, dtype=float).reshape(-1, 2)
         radii = np.broadcast_to(np.asarray(radii, dtype=float), (len(centres),))
+        none = np.empty(0, np.int64)
         if len(centres) == 0 or len(self.order) == 0:
-            return np.empty(0, np.int64), np.empty(0, np.int64)
+            return none, none, np.empty(0)
         reach = np.ceil(radii / self.cell_m).astype(np.int64)
         cells = np.floor(centres / self.cell_m).astype(np.int64)
         width = int(reach.max()) if len(reach) else 0
@@ -64,10 +73,12 @@ class GridIndex:
         counts = hi - lo
         total = int(counts.sum())
         if total == 0:
-            return np.empty(0, np.int64), np.empty(0, np.int64)
+            return none, none, np.empty(0)
         qi = np.repeat(q, counts)
-        starts = np.repeat(lo - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)
-        ti = self.order[starts + np.arange(total)]
-        d2 = ((self.xy[ti] - centres[qi]) ** 2).sum(axis=1)
-        near = d2 <= radii[qi] ** 2
-        return qi[near], ti[near]
+        at = np.repeat(lo - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts) + np.arange(total)
+        # Sorted order: the candidates' coordinates are contiguous slices, cheap to gather.
+        de = self.sorted_x[at] - centres[qi, 0]
+        dn = self.sorted_y[at] - centres[qi, 1]
+        d2 = de * de + dn * dn
+        near = np.flatnonzero(d2 <= radii[qi] ** 2)
+        return qi[near], self.order[at[near]], np.sqrt(d2[near])

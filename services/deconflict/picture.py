@@ -122,7 +122,7 @@ def neighbours(pic: Picture, protected: np.ndarray, exclude: np.ndarray, cfg: De
     v_floor = max(cfg.advisory_v_m, cfg.separation_v_m)
     mine = speed[protected]
     my_vz = np.abs(pic.vel[protected, 2])
-    mes, others = [], []
+    mes, others, dists = [], [], []
     for rows in _groups(speed, pic.alt):
         vmax = float(speed[rows].max())
         lo, hi = float(pic.alt[rows].min()), float(pic.alt[rows].max())
@@ -133,17 +133,19 @@ def neighbours(pic: Picture, protected: np.ndarray, exclude: np.ndarray, cfg: De
             continue
         q = np.flatnonzero(can)
         cell = float(max(300.0, min(reach_m(np.array([0.0]), vmax, cfg)[0] / 2, 20_000.0)))
-        qi, ti = GridIndex.build(pic.xy[rows], cell).query(pic.xy[protected[q]], reach_m(mine[q], vmax, cfg))
+        qi, ti, d = GridIndex.build(pic.xy[rows], cell).query_distances(pic.xy[protected[q]],
+                                                                         reach_m(mine[q], vmax, cfg))
         me_rows, other_rows = protected[q[qi]], rows[ti]
         keep = (other_rows != me_rows) & (other_rows != exclude[q[qi]])
         mes.append(me_rows[keep])
         others.append(other_rows[keep])
+        dists.append(d[keep])
     if not mes:
         return np.empty(0, np.int64), np.empty(0, np.int64)
     me = np.concatenate(mes)
     other = np.concatenate(others)
     # Exact reach with both speeds, and the vertical reach with both climb rates.
-    d = np.hypot(*(pic.xy[other] - pic.xy[me]).T)
+    d = np.concatenate(dists)
     near_h = d <= reach_pair_m(speed[me], speed[other], cfg)
     climb = (np.abs(pic.vel[me, 2]) + np.abs(pic.vel[other, 2]) + 2 * VERTICAL_RATE_MARGIN_MS) * horizon
     near_v = np.abs(pic.alt[me] - pic.alt[other]) <= v_floor + climb

@@ -64,7 +64,10 @@ REPLAN_COST_GAIN = 15.0
 """A flying resolution that still keeps separation is replaced only by one this much cheaper."""
 HOVER_MS = 0.5
 WAY_BACK_CHECK_S = 1.0
-"""A manoeuvring drone looks for a clear way back this often (it must stay clear for clear_hold_s)."""
+"""A manoeuvring drone looks for a clear way back this often (it must stay clear for clear_hold_s)..."""
+WAY_BACK_MAX_S = 2.0
+"""...and, while the way stays blocked, twice as long after each blocked look, up to this: most
+looks find it blocked (the conflict is still ahead), and a look is a full path check."""
 CHANGE_MARGIN_M = 10.0
 """A return or a cheaper replan must keep this much more than the minimum: no flapping at the edge."""
 
@@ -140,6 +143,7 @@ class DroneState:
     plan_t: float = -math.inf
     way_back_clear_since: float | None = None
     way_back_checked_t: float = -math.inf
+    way_back_wait_s: float = WAY_BACK_CHECK_S
     suggested: str = ""
     """The last resolution advised to a pilot (so it is said once)."""
     pairs: list[Pair] = field(default_factory=list)
@@ -463,6 +467,7 @@ def _end_manoeuvre(state: DroneState) -> None:
     state.resume_waypoint = -1
     state.plan = None
     state.way_back_clear_since = None
+    state.way_back_wait_s = WAY_BACK_CHECK_S
 
 
 def _return_target(state: DroneState, sit: Situation, here: Kinematics) -> tuple[Waypoint, str]:
@@ -600,12 +605,14 @@ def _resolving(state: DroneState, sit: Situation, kin: Kinematics, responses: li
     cfg, now = sit.cfg, sit.now
     if now - state.plan_t < MANOEUVRE_REPEAT_S * 2:
         return  # a plan just made (or renewed) is flown a moment before it is judged again
-    if now - state.way_back_checked_t >= WAY_BACK_CHECK_S:
+    if now - state.way_back_checked_t >= state.way_back_wait_s - 1e-6:
         state.way_back_checked_t = now
         if _way_back_clear(state, sit, kin):
+            state.way_back_wait_s = WAY_BACK_CHECK_S
             if state.way_back_clear_since is None:
                 state.way_back_clear_since = now
         else:
+            state.way_back_wait_s = min(2.0 * state.way_back_wait_s, WAY_BACK_MAX_S)
             state.way_back_clear_since = None
     if state.way_back_clear_since is not None and now - state.way_back_clear_since >= cfg.clear_hold_s:
         _way_back(state, sit, kin, responses, go)

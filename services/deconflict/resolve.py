@@ -28,7 +28,7 @@ from services.common.config import DeconflictConfig
 from services.common.extents import contains
 from services.common.geodesy import from_enu
 from services.common.schemas import DroneInfo, GeofenceInfo
-from services.deconflict.conflicts import first_conflict
+from services.deconflict.conflicts import conflict_times, first_conflict
 
 RIGHT_BIAS = 0.5
 """Cost taken off a turn to the right: of two equal turns the right one wins (rules of the air)."""
@@ -177,8 +177,7 @@ def path_conflicts(path: np.ndarray, others: np.ndarray, h_min: np.ndarray, v_mi
     """First conflict time of one path ``[K, 3]`` against each of ``others`` ``[N, K, 3]``."""
     if len(others) == 0:
         return np.empty(0)
-    t_first, _ = first_conflict(others - path[None, :, :], cfg.sample_s, h_min, v_min)
-    return t_first
+    return conflict_times(others - path[None, :, :], cfg.sample_s, h_min, v_min)
 
 
 @dataclass(frozen=True)
