@@ -127,6 +127,22 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--mavlink-base", type=int, default=14561,
                    help="demo: simulated vehicle i listens for MAVLink on UDP base+i")
 
+    w = sub.add_parser("watch", parents=[common], help="protection, alerts and commands as JSON lines")
+    w.add_argument("--out", help="append to this file instead of stdout")
+
+    ce = sub.add_parser("certs", help="a CA and certificates for the fabric's mutual TLS")
+    ce.add_argument("--out", required=True, help="folder (the CA is made there when it has none)")
+    ce.add_argument("--router", action="append", default=[], metavar="SITE=HOST[,HOST...]",
+                    help="a router certificate router-SITE for these addresses (repeatable)")
+    ce.add_argument("--service", action="append", default=[], metavar="ROLE",
+                    help="a client certificate with this role as its name: ingest, tracker, deconflict, "
+                         "api, station-ID, link-DRONE (repeatable)")
+    ac = sub.add_parser("acl", parents=[common], help="the routers' access-control rules (JSON5)")
+    ac.add_argument("--station", action="append", default=[], help="station id (repeatable)")
+    ac.add_argument("--drone", action="append", default=[], help="registered drone id (repeatable)")
+    ac.add_argument("--router-site", action="append", default=[], help="router site name (repeatable)")
+    ac.add_argument("--out", help="file to write (default: stdout)")
+
     ad = sub.add_parser("admin", parents=[common], help="operators and keys").add_subparsers(
         dest="admin_command", required=True)
     co = ad.add_parser("create-operator", parents=[common], help="print a new operator's API key")
@@ -151,6 +167,8 @@ def settings_from(args: argparse.Namespace) -> Settings:
         "log.as_json": getattr(args, "log_json", None),
     }
     cmd = args.command
+    if cmd == "certs":
+        return load_settings(None, {})
     if cmd == "router":
         over["router.listen"] = args.listen
         over["router.connect"] = args.peer
@@ -189,6 +207,20 @@ def main(argv: list[str] | None = None) -> int:
         print(f"dacm: {exc}", file=sys.stderr)
         return 2
     cmd = args.command
+    if cmd == "certs":
+        return _certs(args)
+    if cmd == "acl":
+        from services.common.acl import render
+        from services.common.keys import Keys
+
+        text = render(Keys(settings.zenoh.prefix), args.station, args.drone, args.router_site)
+        if args.out:
+            from pathlib import Path
+
+            Path(args.out).write_text(text)
+        else:
+            print(text, end="")
+        return 0
     if cmd == "up":
         from services.supervisor import run_up
 
@@ -255,10 +287,35 @@ def main(argv: list[str] | None = None) -> int:
         signing = bytes.fromhex(args.signing_key) if args.signing_key else None
         route = parse_route(args.upload_route) if args.upload_route else None
         LinkAgent(settings, args.drone, args.mavlink, key, signing, route).run(stop)
+    elif cmd == "watch":
+        from services.watch import run
+
+        if args.out:
+            with open(args.out, "a") as out:
+                run(settings, stop, out)
+        else:
+            run(settings, stop)
     elif cmd == "sim" and args.sim_command == "vehicle":
         return _vehicle(args, stop)
     elif cmd == "sim" and args.sim_command == "feed":
         return _feed(args, stop)
+    return 0
+
+
+def _certs(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from services.common.pki import make_fabric
+
+    routers = {}
+    for spec in args.router:
+        site, _, hosts = spec.partition("=")
+        if not site:
+            print(f"dacm certs: --router wants SITE=HOST[,HOST...], got {spec!r}", file=sys.stderr)
+            return 2
+        routers[site] = [h for h in hosts.split(",") if h]
+    for issued in make_fabric(Path(args.out), routers, args.service):
+        print(json.dumps({"name": issued.name, "cert": str(issued.cert), "key": str(issued.key)}))
     return 0
 
 

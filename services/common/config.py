@@ -25,6 +25,21 @@ class Section(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+class TlsConfig(Section):
+    """Mutual TLS on every zenoh link (endpoints ``tls/HOST:PORT``); empty: plain TCP."""
+
+    ca: str = ""
+    """The fabric CA's certificate (PEM): the only issuer a peer's certificate may have."""
+    cert: str = ""
+    """This process's certificate (PEM); its common name is its role in the access control."""
+    key: str = ""
+    """This process's private key (PEM)."""
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.ca)
+
+
 class ZenohConfig(Section):
     mode: Literal["client", "peer"] = "client"
     connect: list[str] = ["tcp/127.0.0.1:7447"]
@@ -32,12 +47,17 @@ class ZenohConfig(Section):
     prefix: str = "dacm"
     lease_ms: int | None = None
     """Transport lease; lower it for faster detection of frozen peers."""
+    tls: TlsConfig = TlsConfig()
 
 
 class RouterConfig(Section):
     listen: list[str] = ["tcp/127.0.0.1:7447"]
     connect: list[str] = []
     """Other routers to link to (a mesh across sites)."""
+    tls: TlsConfig = TlsConfig()
+    access_control: str = ""
+    """A file with the ``access_control`` section (JSON5), made by ``dacm acl``; empty: none."""
+    lease_ms: int | None = None
 
 
 class GridConfig(Section):
@@ -135,6 +155,10 @@ class DeconflictConfig(Section):
     """Floor under the Alg. 5 move distance so that a shallow overlap still separates."""
     arrive_tolerance_m: float = Field(8.0, gt=0)
     twin_max_age_s: float = Field(10.0, gt=0)
+    protect_max_age_s: float = Field(1.5, gt=0)
+    """A flying drone counts as protected while its twin was measured this recently and its link is up..."""
+    unprotected_after_s: float = Field(1.5, ge=0)
+    """...and is alerted ``unprotected`` when it has not been for this long."""
     lookahead_s: float = Field(60.0, ge=0)
     """State-based closest point of approach this far ahead: an advisory before any zone meets."""
     advisory_h_m: float = Field(100.0, ge=0)

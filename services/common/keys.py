@@ -55,6 +55,10 @@ class Keys:
     def alert(self, region: str = "*", drone: str = "*") -> str:
         return f"{self.prefix}/alert/{region}/{drone}"
 
+    def protection(self, instance: str = "*") -> str:
+        """Which drones a deconflict instance protects now (a status, twice a second)."""
+        return f"{self.prefix}/protection/{instance}"
+
     def cmd(self, drone: str = "*") -> str:
         return f"{self.prefix}/cmd/{drone}"
 

@@ -28,7 +28,9 @@ AckResult = Literal[
 ]
 """``acknowledged``: the autopilot acked, the effect check is still open (not final)."""
 AlertLevel = Literal["clear", "advisory", "manoeuvring", "probable", "imminent", "returning",
-                     "link_lost", "link_restored"]
+                     "link_lost", "link_restored", "unprotected", "protected"]
+"""``unprotected``: a flying registered drone has gone without a fresh twin or a command link
+for longer than ``deconflict.unprotected_after_s``; ``protected``: it is protected again."""
 
 
 class Message(msgspec.Struct, kw_only=True, omit_defaults=False):
@@ -241,6 +243,15 @@ class Zone(Message, kw_only=True):
     risk: Literal["none", "PcRz", "IcRz"]
     p_c: float
     distance_m: float
+
+
+class Protection(Message, kw_only=True):
+    """Which flying registered drones a deconflict instance protects now (fresh twin, link up)."""
+
+    t: float
+    instance: str
+    protected: list[str]
+    unprotected: list[str]
 
 
 class Command(Message, kw_only=True):

@@ -5,14 +5,31 @@ from __future__ import annotations
 import json
 import queue
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import zenoh
 
-from services.common.config import RouterConfig, ZenohConfig
+from services.common.config import ConfigError, RouterConfig, TlsConfig, ZenohConfig
 
 
-def _config(mode: str, listen: list[str], connect: list[str], lease_ms: int | None) -> zenoh.Config:
+def _tls(conf: zenoh.Config, tls: TlsConfig, listening: bool) -> None:
+    """Mutual TLS: peers must show a certificate of the fabric's CA, and so must we."""
+    for name, path in (("ca", tls.ca), ("cert", tls.cert), ("key", tls.key)):
+        if not path or not Path(path).is_file():
+            raise ConfigError(f"tls.{name}: no such file {path!r} (all of ca, cert and key are needed)")
+    base = "transport/link/tls/"
+    conf.insert_json5(base + "root_ca_certificate", json.dumps(tls.ca))
+    conf.insert_json5(base + "enable_mtls", "true")
+    conf.insert_json5(base + "connect_certificate", json.dumps(tls.cert))
+    conf.insert_json5(base + "connect_private_key", json.dumps(tls.key))
+    if listening:
+        conf.insert_json5(base + "listen_certificate", json.dumps(tls.cert))
+        conf.insert_json5(base + "listen_private_key", json.dumps(tls.key))
+
+
+def _config(mode: str, listen: list[str], connect: list[str], lease_ms: int | None,
+            tls: TlsConfig | None = None) -> zenoh.Config:
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     # Tests, CI and separate deployments must never find each other by multicast.
@@ -25,20 +42,33 @@ def _config(mode: str, listen: list[str], connect: list[str], lease_ms: int | No
             # Keep retrying the router forever rather than failing at start.
             conf.insert_json5("connect/timeout_ms", "-1")
             conf.insert_json5("connect/exit_on_failure", "false")
+    if mode == "router" and connect:
+        # A router keeps retrying the routers it links to: a site may start before the others.
+        conf.insert_json5("connect/timeout_ms", "-1")
+        conf.insert_json5("connect/exit_on_failure", "false")
     if lease_ms:
         conf.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
         conf.insert_json5("transport/link/tx/keep_alive", "4")
+    if tls is not None and tls.enabled:
+        _tls(conf, tls, listening=bool(listen))
     return conf
 
 
 def open_session(cfg: ZenohConfig) -> zenoh.Session:
     """A client (or peer) session connected to the configured routers."""
-    return zenoh.open(_config(cfg.mode, cfg.listen, cfg.connect, cfg.lease_ms))
+    return zenoh.open(_config(cfg.mode, cfg.listen, cfg.connect, cfg.lease_ms, cfg.tls))
 
 
 def open_router(cfg: RouterConfig) -> zenoh.Session:
-    """A session in ``router`` mode: this process is a working zenoh router."""
-    return zenoh.open(_config("router", cfg.listen, cfg.connect, None))
+    """A session in ``router`` mode: this process is a working zenoh router (with the fabric's
+    access control when ``access_control`` names a file)."""
+    conf = _config("router", cfg.listen, cfg.connect, cfg.lease_ms, cfg.tls)
+    if cfg.access_control:
+        path = Path(cfg.access_control)
+        if not path.is_file():
+            raise ConfigError(f"router.access_control: no such file {cfg.access_control!r}")
+        conf.insert_json5("access_control", path.read_text())
+    return zenoh.open(conf)
 
 
 def to_queue(q: queue.Queue) -> Callable[[zenoh.Sample], None]:

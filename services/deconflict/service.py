@@ -12,6 +12,7 @@ from prometheus_client import Counter, Gauge, Histogram
 
 from services.common.auth import drone_key, sign
 from services.common.config import Settings
+from services.common.geodesy import region_of
 from services.common.keys import Keys
 from services.common.logs import log
 from services.common.registry import RegistryView
@@ -21,15 +22,17 @@ from services.common.schemas import (
     Command,
     CommandAck,
     DecodeError,
+    Protection,
     Twin,
     TwinBatch,
     Zone,
     decode,
     encode,
 )
-from services.common.session import open_session, to_queue
+from services.common.session import is_delete, open_session, to_queue
 from services.deconflict.cycle import CycleStats, cycle, fresh_twins
 from services.deconflict.policy import RISK_NAMES, DroneState, Response, Transition
+from services.deconflict.protection import ProtectionEvent, ProtectionWatch
 
 logger = logging.getLogger("dacm.deconflict")
 
@@ -42,6 +45,10 @@ PAIRS = Gauge("dacm_deconflict_pairs", "Pairs assessed in the last cycle (protec
 ACTIVE = Gauge("dacm_deconflict_active_drones", "Drones that needed the per-drone state machine last cycle")
 PROTECTED = Gauge("dacm_deconflict_protected_drones", "Registered drones with a twin in the last cycle")
 ACKS = Counter("dacm_deconflict_acks_total", "Command results received", ["result"])
+UNPROTECTED = Gauge("dacm_deconflict_unprotected_drones", "Flying registered drones not protected now")
+LINK_UP, LINK_GONE = b"up", b"gone"
+STATUS_PERIOD_S = 0.5
+"""The protection status is published this often."""
 
 
 class Deconflict:
@@ -54,9 +61,19 @@ class Deconflict:
         self.batches: dict[str, TwinBatch] = {}
         self.states: dict[str, DroneState] = {}
         self.inbox: queue.Queue = queue.Queue()
+        self.instance = instance_id()
+        self.watch = ProtectionWatch(settings.deconflict.unprotected_after_s)
+        self.links: set[str] = set()
+        """Drones whose link agent's liveliness token is up (their command path)."""
+        self.regions: dict[str, str] = {}
+        self.next_status = 0.0
 
     def handle(self, key: str, payload: bytes) -> None:
         kind = self.keys.chunk(key, 0)
+        if kind == "alive":  # a link agent's token: payload LINK_UP or LINK_GONE (see run)
+            drone = self.keys.last_chunk(key)
+            (self.links.add if payload == LINK_UP else self.links.discard)(drone)
+            return
         try:
             if kind == "twin":
                 batch = decode(payload, TwinBatch)
@@ -97,7 +114,38 @@ class Deconflict:
         PAIRS.set(stats.pairs)
         ACTIVE.set(stats.active)
         PROTECTED.set(stats.protected)
+        puts += self.protection(registry, now)
         return puts
+
+    def protection(self, registry: RegistryView, now: float) -> list[tuple[str, bytes]]:
+        """Alerts for drones that lost (or regained) protection; the status twice a second."""
+        cfg = self.settings.deconflict
+        flying = {d for d in registry.drones if registry.active_flight(d) is not None}
+        assessed = set()
+        for tw in self.twins(now):
+            if tw.drone in flying:
+                self.regions[tw.drone] = tw.region
+                if now - tw.t_meas <= cfg.protect_max_age_s:
+                    assessed.add(tw.drone)
+        puts = [self._protection_alert(ev, registry, now)
+                for ev in self.watch.update(now, flying, assessed, self.links & flying)]
+        protected = sorted(self.watch.now_protected)
+        unprotected = sorted(flying - self.watch.now_protected)
+        UNPROTECTED.set(len(self.watch.lapsed))
+        if now >= self.next_status:
+            self.next_status = now + STATUS_PERIOD_S
+            puts.append((self.keys.protection(self.instance),
+                         encode(Protection(t=now, instance=self.instance, protected=protected,
+                                           unprotected=unprotected))))
+        return puts
+
+    def _protection_alert(self, ev: ProtectionEvent, registry: RegistryView, now: float) -> tuple[str, bytes]:
+        region = self.regions.get(ev.drone)
+        if region is None:
+            flight = registry.active_flight(ev.drone)
+            first = flight.route[0] if flight and flight.route else None
+            region = region_of(first.lat, first.lon, self.settings.grid.tile_deg) if first else "unknown"
+        return self._alert(ev.drone, region, Transition(ev.level, ev.previous, ev.reason), now)
 
     def _alert(self, drone: str, region: str, tr: Transition, now: float) -> tuple[str, bytes]:
         alert = Alert(t=now, id=uuid.uuid4().hex, drone=drone, region=region, level=tr.level,
@@ -120,14 +168,20 @@ class Deconflict:
             waypoint=resp.waypoint, reason=resp.reason)
         return self.keys.cmd(drone), encode(cmd)
 
+    def _on_link(self, sample) -> None:
+        """Zenoh callback: only queue the token's appearance or disappearance."""
+        self.inbox.put_nowait((str(sample.key_expr), LINK_GONE if is_delete(sample.kind) else LINK_UP, sample.kind))
+
     def run(self, stop: threading.Event) -> None:
         period = 1.0 / self.settings.deconflict.cycle_hz
         with open_session(self.settings.zenoh) as session:
             subs = [session.declare_subscriber(self.keys.twin(), to_queue(self.inbox)),
-                    session.declare_subscriber(self.keys.cmd_ack(), to_queue(self.inbox))]
+                    session.declare_subscriber(self.keys.cmd_ack(), to_queue(self.inbox)),
+                    session.liveliness().declare_subscriber(self.keys.alive("link"), self._on_link,
+                                                            history=True)]
             registry = RegistryView(self.keys)
             registry.start(session)
-            token = session.liveliness().declare_token(self.keys.alive("deconflict", instance_id()))
+            token = session.liveliness().declare_token(self.keys.alive("deconflict", self.instance))
             log(logger, logging.INFO, "deconflict running", drones=len(registry.drones))
             next_cycle = time.time()
             try:

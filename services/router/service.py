@@ -13,7 +13,9 @@ logger = logging.getLogger("dacm.router")
 
 
 def run(settings: Settings, stop: threading.Event) -> None:
-    with open_router(settings.router):
-        log(logger, logging.INFO, "router running", listen=",".join(settings.router.listen),
-            connect=",".join(settings.router.connect), multicast_scouting=False)
+    cfg = settings.router
+    with open_router(cfg):
+        log(logger, logging.INFO, "router running", listen=",".join(cfg.listen),
+            connect=",".join(cfg.connect), multicast_scouting=False, tls=cfg.tls.enabled,
+            access_control=cfg.access_control or "none")
         stop.wait()

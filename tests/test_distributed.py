@@ -1,0 +1,302 @@
+"""The whole system over three hosts (network namespaces, veth links, mutual TLS, access
+control), end to end, then under faults: each must leave no flying registered drone
+unprotected for more than 3 s, and raise the alerts that say what happened.
+
+One fabric for the module (it takes ~20 s to come up); the tests run in order on
+one timeline: the head-on encounter first, then one fault after the other.
+What "protected" means is the deconflict service's own status (fresh twin and
+command link up, twice a second), read by ``dacm watch`` on host b.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+
+import httpx
+import pytest
+import zenoh
+
+from services.common.auth import drone_key, sign
+from services.common.config import TlsConfig
+from services.common.routes import route_arg
+from services.common.schemas import Command, encode
+from services.common.session import _config as session_config
+from services.sim.scenario import head_on
+from tests.netns import API_PORT, ROUTER_PORT, UDP_PORT, Hosts, available
+
+DRONE = "mesh-d1"
+TRANSPONDER = "EC7701"
+ENCOUNTER_S = 25.0
+MAX_UNPROTECTED_S = 3.0
+
+reason = available()
+pytestmark = [pytest.mark.timeout(240),
+              pytest.mark.skipif(reason is not None and os.environ.get("DACM_NETNS_OPTIONAL") == "1",
+                                 reason=f"multi-host tests: {reason}")]
+
+
+@pytest.fixture(scope="module")
+def mesh(tmp_path_factory):
+    if reason is not None:
+        pytest.fail(f"the multi-host harness cannot run: {reason} (DACM_NETNS_OPTIONAL=1 skips it)")
+    work = tmp_path_factory.mktemp("mesh")
+    hosts = Hosts(work, [DRONE])
+    try:
+        hosts.up()
+        hosts.make_security()
+        for h in "abc":
+            hosts.start_router(h)
+        for h in "abc":
+            hosts.wait_log(f"router-{h}", "router running")
+        hosts.start("a", "ingest", "ingest", "ingest", env={
+            "DACM_INGEST__UDP_HOST": "0.0.0.0", "DACM_INGEST__UDP_PORT": str(UDP_PORT),
+            "DACM_INGEST__STATIONS": json.dumps([
+                {"id": "site-a", "source": "127.0.0.1"},
+                {"id": "site-c", "source": hosts.address("c", "a")}])})
+        hosts.start("b", "tracker-1", "tracker", "tracker")
+        time.sleep(1.0)  # the first shard is the older one: it becomes the active one
+        hosts.start("b", "tracker-2", "tracker", "tracker")
+        hosts.start("b", "deconflict", "deconflict", "deconflict")
+        watch = work / "watch.jsonl"
+        hosts.start("b", "watch", "monitor", "watch", "--out", str(watch))
+        hosts.start("c", "api", "api", "api", "--host", "0.0.0.0", "--port", str(API_PORT))
+        api = f"http://{hosts.mgmt_c}:{API_PORT}"
+        deadline = time.time() + 30
+        while True:
+            try:
+                if httpx.get(f"{api}/v1/health", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            assert time.time() < deadline, hosts.log("api")
+            time.sleep(0.3)
+        key = json.loads(hosts.run("c", "api", "admin", "create-operator", "mesh-operator"))["api_key"]
+        http = httpx.Client(base_url=api, headers={"Authorization": f"Bearer {key}"}, timeout=10)
+        t0 = time.time() + 10.0
+        sc = head_on(t0, encounter_s=ENCOUNTER_S)
+        r = http.post("/v1/drones", json={"id": DRONE, "transponder": TRANSPONDER, "mission": "air",
+                                           "control": "FA", "max_speed_ms": 15, "climb_ms": 3,
+                                           "descent_ms": 2, "diversion_deg": 60})
+        assert r.status_code == 201, r.text
+        r = http.post("/v1/flights", json={"drone_id": DRONE, "speed_ms": sc.cruise_ms, "state": "Activated",
+                                            "route": [{"lat": a, "lon": b, "alt_m": c} for a, b, c in sc.route]})
+        assert r.status_code == 201, r.text
+        lat, lon, alt = sc.start
+        hosts.start("c", "vehicle", "monitor", "sim", "vehicle", "--mavlink", "udpin:127.0.0.1:14561",
+                    "--lat", str(lat), "--lon", str(lon), "--alt", str(alt), "--route", route_arg(sc.route),
+                    "--speed", str(sc.cruise_ms), "--feed", f"{hosts.address('a', 'c')}:{UDP_PORT}",
+                    "--transponder", TRANSPONDER, "--start-at", str(t0), "--loop")
+        hosts.start("c", f"link-{DRONE}", f"link-{DRONE}", "link", "--drone", DRONE,
+                    "--mavlink", "udpout:127.0.0.1:14561")
+        hosts.start("a", "feed", "monitor", "sim", "feed", "--ingest", f"127.0.0.1:{UDP_PORT}",
+                    "--intruder", sc.intruder.spec(), "--rate", "2",
+                    "--window", f"{t0},{sc.t_cpa + 30}")
+        yield {"hosts": hosts, "watch": watch, "scenario": sc, "t0": t0, "http": http}
+    finally:
+        hosts.close()
+
+
+def rows(mesh) -> list[dict]:
+    text = mesh["watch"].read_text() if mesh["watch"].exists() else ""
+    return [json.loads(line) for line in text.splitlines() if line.strip()]
+
+
+def drone_alerts(mesh, since: float) -> list[dict]:
+    return [r for r in rows(mesh) if r["kind"] == "alert" and r.get("drone") == DRONE and r["rx"] >= since]
+
+
+def longest_unprotected(mesh, start: float, end: float) -> float:
+    """The longest time within [start, end] between two statuses that list the drone as protected."""
+    seen = [r["rx"] for r in rows(mesh) if r["kind"] == "protection" and DRONE in r.get("protected", [])]
+    inside = [start] + [t for t in seen if start <= t <= end] + [end]
+    assert len(inside) > 2, "the drone was never protected in the window"
+    return max(b - a for a, b in zip(inside, inside[1:], strict=False))
+
+
+def wait_protected(mesh, timeout_s: float = 60.0) -> float:
+    deadline = time.time() + timeout_s
+    while time.time() < deadline:
+        recent = [r for r in rows(mesh) if r["kind"] == "protection" and r["rx"] > time.time() - 1.0]
+        if any(DRONE in r["protected"] for r in recent):
+            return time.time()
+        time.sleep(0.3)
+    raise AssertionError("the drone is not protected:\n" + mesh["hosts"].log("deconflict")[-3000:])
+
+
+def active_tracker(hosts: Hosts) -> str:
+    def last_state(name: str) -> str:
+        lines = [line for line in hosts.log(name).splitlines() if "became active" in line or "standing by" in line]
+        return lines[-1] if lines else ""
+    actives = [n for n in ("tracker-1", "tracker-2") if n in hosts.procs and "became active" in last_state(n)]
+    assert len(actives) == 1, {n: last_state(n) for n in ("tracker-1", "tracker-2")}
+    return actives[0]
+
+
+def report(fault: str, mesh, start: float, end: float) -> float:
+    """The figure of one fault (printed with ``-s``; the note quotes it), and the check."""
+    gap = longest_unprotected(mesh, start, end)
+    alerts = [f"{a['level']}: {a['reason']}" for a in drone_alerts(mesh, start)
+              if a["level"] in ("unprotected", "protected")]
+    print(f"\n{fault}: longest without protection {gap:.2f} s; alerts {alerts or 'none'}")
+    assert gap <= MAX_UNPROTECTED_S, (fault, gap)
+    return gap
+
+
+def assert_alerts_paired(alerts: list[dict]) -> None:
+    """Every ``unprotected`` is followed by its ``protected`` (the fault healed)."""
+    levels = [a["level"] for a in alerts if a["level"] in ("unprotected", "protected")]
+    assert levels.count("unprotected") == levels.count("protected"), alerts
+    assert all(a != b for a, b in zip(levels, levels[1:], strict=False)), levels
+
+
+def test_end_to_end_deconfliction_across_three_hosts(mesh) -> None:
+    """Intruder records into ingest on a, twins and DACM on b, the command out of the link on c."""
+    sc = mesh["scenario"]
+    deadline = sc.t_cpa + 25.0
+    while time.time() < deadline:
+        time.sleep(1.0)
+    got = rows(mesh)
+    alerts = [r for r in got if r["kind"] == "alert" and r.get("drone") == DRONE]
+    levels = [a["level"] for a in alerts]
+    assert "manoeuvring" in levels and levels[-1] == "clear", levels
+    resolving = next(a for a in alerts if a["level"] == "manoeuvring")
+    assert resolving["other"] == sc.intruder.id, resolving
+    cmds = [r for r in got if r["kind"] == "cmd" and r["drone"] == DRONE and r["type"] == "reposition"]
+    assert cmds, "no avoidance command reached the fabric"
+    accepted = {r["id"] for r in got if r["kind"] == "cmd_ack" and r["result"] == "accepted"}
+    assert cmds[0]["id"] in accepted, "the link agent on c did not carry out the command from b"
+    assert any(r["kind"] == "alive" and r["key"].endswith(f"/link/{DRONE}") and r["up"] for r in got)
+    assert "unprotected" not in levels, alerts
+    for name, proc in mesh["hosts"].procs.items():
+        assert proc.poll() is None, f"{name} died:\n{mesh['hosts'].log(name)[-2000:]}"
+
+
+def test_sigkill_of_the_active_tracker_shard_the_standby_takes_over(mesh) -> None:
+    hosts = mesh["hosts"]
+    start = wait_protected(mesh)
+    victim = active_tracker(hosts)
+    hosts.send(victim, signal.SIGKILL)
+    hosts.procs[victim].wait(timeout=5)
+    time.sleep(8.0)
+    survivor = "tracker-2" if victim == "tracker-1" else "tracker-1"
+    hosts.procs.pop(victim)
+    assert active_tracker(hosts) == survivor
+    end = time.time()
+    report("SIGKILL active tracker", mesh, start, end)
+    assert_alerts_paired(drone_alerts(mesh, start))
+    # A new standby for the next faults (it joins as the younger one).
+    hosts.start("b", victim, "tracker", "tracker")
+    hosts.wait_log(victim, "tracker running")
+    time.sleep(3.0)  # past its election grace: a standby from here on
+
+
+def test_router_restart_services_reconnect_by_themselves(mesh) -> None:
+    hosts = mesh["hosts"]
+    start = wait_protected(mesh)
+    hosts.stop("router-c", signal.SIGKILL)
+    hosts.start_router("c")
+    hosts.wait_log("router-c", "router running")
+    time.sleep(10.0)
+    end = time.time()
+    got = [r for r in rows(mesh) if r["rx"] >= start]
+    link_events = [r["up"] for r in got if r["kind"] == "alive" and r["key"].endswith(f"/link/{DRONE}")]
+    assert link_events and link_events[-1] is True, link_events
+    report("router c restarted", mesh, start, end)
+    alerts = drone_alerts(mesh, start)
+    assert_alerts_paired(alerts)
+    assert all("no command link" in a["reason"] for a in alerts if a["level"] == "unprotected"), alerts
+    # The api on c is back on the fabric too: the registry still answers from b's side.
+    assert mesh["http"].get(f"/v1/drones/{DRONE}").status_code == 200
+
+
+def test_cut_link_between_b_and_c_reroutes_through_a(mesh) -> None:
+    hosts = mesh["hosts"]
+    start = wait_protected(mesh)
+    hosts.set_link("b", "c", up=False)
+    time.sleep(8.0)
+    cut_end = time.time()
+    hosts.set_link("b", "c", up=True)
+    time.sleep(4.0)
+    end = time.time()
+    report("link b-c down 8 s", mesh, start, end)
+    assert_alerts_paired(drone_alerts(mesh, start))
+    # Commands still flowed b -> c while the direct link was down: protection needs the link token.
+    during = [r for r in rows(mesh) if r["kind"] == "protection" and start + 4 <= r["rx"] <= cut_end]
+    assert during and all(DRONE in r["protected"] for r in during[-4:]), during[-4:]
+
+
+def test_sigstop_of_the_active_tracker_the_standby_takes_over_after_the_lease(mesh) -> None:
+    hosts = mesh["hosts"]
+    start = wait_protected(mesh)
+    victim = active_tracker(hosts)
+    hosts.send(victim, signal.SIGSTOP)
+    try:
+        time.sleep(8.0)
+        others = [n for n in ("tracker-1", "tracker-2") if n != victim]
+        assert any("became active" in hosts.log(n).splitlines()[-1] or "became active" in hosts.log(n)
+                   for n in others)
+        end = time.time()
+    finally:
+        hosts.send(victim, signal.SIGCONT)
+    report("SIGSTOP active tracker", mesh, start, end)
+    assert_alerts_paired(drone_alerts(mesh, start))
+
+
+def test_a_long_outage_is_alerted_unprotected_then_protected(mesh) -> None:
+    """Both shards frozen for 6 s: no fresh twin, so the drone is unprotected, and said so."""
+    hosts = mesh["hosts"]
+    start = wait_protected(mesh)
+    trackers = [n for n in ("tracker-1", "tracker-2") if n in hosts.procs]
+    for n in trackers:
+        hosts.send(n, signal.SIGSTOP)
+    time.sleep(6.0)
+    for n in trackers:
+        hosts.send(n, signal.SIGCONT)
+    wait_protected(mesh, 20.0)
+    time.sleep(1.0)
+    alerts = [a for a in drone_alerts(mesh, start) if a["level"] in ("unprotected", "protected")]
+    assert [a["level"] for a in alerts][:2] == ["unprotected", "protected"], alerts
+    assert "no fresh twin" in alerts[0]["reason"], alerts[0]
+    print(f"\nboth trackers frozen 6 s: longest without protection "
+          f"{longest_unprotected(mesh, start, time.time()):.2f} s; alerts {[a['reason'] for a in alerts]}")
+
+
+def test_forged_publications_from_another_host_are_refused(mesh) -> None:
+    """From the operators' network (not one of the three hosts): a fabric certificate of the
+    wrong role, and one of another CA, try to command the drone."""
+    hosts = mesh["hosts"]
+    certs = hosts.certs
+    forged = Command(id="forged-0001", drone=DRONE, seq=time.time_ns() // 1000, t=time.time(),
+                     expires=time.time() + 30, type="hold", reason="forged")
+    # Even with the right HMAC (a leaked master secret), the router refuses the publisher.
+    payload = encode(sign(forged, drone_key(hosts.secret, DRONE)))
+    endpoint = f"tls/{hosts.mgmt_c}:{ROUTER_PORT}"
+    conf = session_config("client", [], [endpoint], None,
+                          TlsConfig(ca=str(certs / "ca.pem"), cert=str(certs / f"link-{DRONE}.pem"),
+                                    key=str(certs / f"link-{DRONE}.key")))
+    with zenoh.open(conf) as session:
+        time.sleep(1.0)
+        for _ in range(5):
+            session.put(hosts.keys.cmd(DRONE), payload)
+            time.sleep(0.2)
+    time.sleep(2.0)
+    got = rows(mesh)
+    assert not [r for r in got if r["kind"] == "cmd" and r.get("id") == "forged-0001"]
+    assert not [r for r in got if r["kind"] == "cmd_ack" and r.get("id") == "forged-0001"]
+    assert "forged-0001" not in hosts.log(f"link-{DRONE}")
+    # A certificate of another CA does not get a session at all.
+    from services.common.pki import issue, make_ca
+
+    other = hosts.workdir / "other-ca"
+    make_ca(other)
+    issue(other, "deconflict")
+    conf = session_config("client", [], [endpoint], None,
+                          TlsConfig(ca=str(certs / "ca.pem"), cert=str(other / "deconflict.pem"),
+                                    key=str(other / "deconflict.key")))
+    conf.insert_json5("connect/timeout_ms", "3000")
+    conf.insert_json5("connect/exit_on_failure", "true")
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(conf).close()
