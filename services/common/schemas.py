@@ -280,6 +280,8 @@ class CommandAck(Message, kw_only=True):
     result: AckResult
     detail: str = ""
     attempts: int = 0
+    sent_t: float = 0.0
+    """When the command's first MAVLink message left the agent (0: it never did)."""
 
 
 class LinkState(Message, kw_only=True):

@@ -279,8 +279,9 @@ class LinkAgent:
                     final: bool = True) -> None:
         cmd = fl.cmd if isinstance(fl, InFlight) else fl
         attempts = fl.sends if isinstance(fl, InFlight) else 0
+        sent_t = fl.first_sent if isinstance(fl, InFlight) and fl.sends else 0.0
         ack = CommandAck(t=now, id=cmd.id, drone=self.drone, result=result, detail=detail,
-                         attempts=attempts)
+                         attempts=attempts, sent_t=sent_t)
         session.put(self.keys.cmd_ack(self.drone), encode(ack))
         RESULTS.labels(result).inc()
         if isinstance(fl, InFlight) and final:

@@ -1,0 +1,275 @@
+"""End-to-end latency: a station record arriving at ingest to the MAVLink command leaving the link agent.
+
+Real processes on loopback: router, ingest, tracker, deconflict, api, and for
+each of two registered drones a simulated vehicle (MAVLink 2 over UDP) and
+its link agent. A trial: a new intruder appears head-on ahead of a drone
+that is clear, on a collision course, its records sent to ingest over UDP
+five times a second; the latency is from the send of its first record (same
+machine, same clock, loopback) to the ``sent_t`` of the first command the
+link agent carries out because of it (the agent's ack reports when the
+command's first MAVLink message left it). Trials alternate between the
+drones and wait until the drone is clear again.
+
+Baseline in the same run: the same trials with no other traffic. Then the
+background: ``--load`` records/s (default 20,000: aircraft spread over the
+region, 5 reports a second each, away from the drones) from another process,
+a warm-up, and the trials again; the resident memory of every service is
+read after the warm-up and at the end (the soak: ``--soak`` more seconds
+under load before the last reading).
+
+    python bench/e2e.py [--trials 30] [--baseline-trials 10] [--load 20000] [--soak 60]
+
+Last line: p50 and p99 under load, the ratio to the unloaded p50, memory growth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import queue
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from services.common.geodesy import FT, KT, destination  # noqa: E402
+from services.common.keys import Keys  # noqa: E402
+from services.common.routes import route_arg  # noqa: E402
+from services.common.schemas import Alert, Command, CommandAck, decode  # noqa: E402
+from services.ingest.parse import format_record  # noqa: E402
+from services.supervisor import rest, wait_http  # noqa: E402
+from tests.stack import Stack, free_port  # noqa: E402
+
+LOAD_SCRIPT = r"""
+import socket, sys, time
+import numpy as np
+from services.ingest.parse import format_record
+port, rate, lat0, lon0 = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3]), float(sys.argv[4])
+n = max(1, int(rate / 5))                     # aircraft, 5 reports a second each
+rng = np.random.default_rng(1)
+# A ring 8-40 km around the drones: the same region and tracker, no conflicts with them.
+r, b = rng.uniform(8_000, 40_000, n), rng.uniform(0, 2 * np.pi, n)
+lat = lat0 + np.degrees(r * np.cos(b) / 6_371_000.0)
+lon = lon0 + np.degrees(r * np.sin(b) / (6_371_000.0 * np.cos(np.radians(lat0))))
+trk, spd = rng.uniform(0, 360, n), rng.uniform(60, 250, n)
+ids = [f"B{i:05X}" for i in range(n)]
+sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+sent, start = 0, time.time()
+while True:
+    t = time.time()
+    dt = t - start
+    la = lat + np.degrees(spd * 0.5144 * dt * np.cos(np.radians(trk)) / 6_371_000.0)
+    lo = lon + np.degrees(spd * 0.5144 * dt * np.sin(np.radians(trk)) / (6_371_000.0 * np.cos(np.radians(lat0))))
+    lines = [format_record(t, ids[i], "ADB", la[i], lo[i], 3000.0, trk[i], spd[i], "LOAD") for i in range(n)]
+    for i in range(0, n, 60):
+        sock.sendto("\n".join(lines[i:i + 60]).encode(), ("127.0.0.1", port))
+    sent += n
+    ahead = sent / rate - (time.time() - start)
+    if ahead > 0:
+        time.sleep(ahead)
+    if sent % (n * 10) == 0:
+        print(f"{sent / (time.time() - start):.0f}", flush=True)
+"""
+
+
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return math.nan
+
+
+class Bench:
+    def __init__(self, work: Path) -> None:
+        self.stack = Stack(work)
+        self.keys = Keys()
+        self.inbox: queue.Queue = queue.Queue()
+        self.drones: list[dict] = []
+        self.levels: dict[str, str] = {}
+        self.cmd_reason: dict[str, tuple[str, str]] = {}
+        self.acks: list[CommandAck] = []
+
+    def start(self) -> None:
+        s = self.stack
+        # Stations: the trials' station on 127.0.0.1, the background on 127.0.0.1 too (one station).
+        s.env["DACM_INGEST__STATION_QUEUE"] = "200000"
+        s.start("router", "router")
+        for name in ("ingest", "tracker", "deconflict", "api"):
+            s.start(name, name)
+        wait_http(f"http://127.0.0.1:{s.api_port}/v1/health")
+        key = json.loads(s.run("admin", "create-operator", "e2e-bench"))["api_key"]
+        api = f"http://127.0.0.1:{s.api_port}"
+        for k, (lat, lon) in enumerate(((47.40, 8.50), (47.40, 8.65))):
+            drone = f"bench-d{k}"
+            end_lat, end_lon = destination(lat, lon, 90.0, 3000.0)
+            route = [(lat, lon, 600.0), (float(end_lat), float(end_lon), 600.0)]
+            rest("POST", f"{api}/v1/drones", key, {
+                "id": drone, "transponder": f"EB00{k:02d}", "mission": "air", "control": "FA",
+                "max_speed_ms": 15.0, "climb_ms": 3.0, "descent_ms": 2.0, "diversion_deg": 60.0})
+            rest("POST", f"{api}/v1/flights", key, {
+                "drone_id": drone, "speed_ms": 8.0, "state": "Activated",
+                "route": [{"lat": a, "lon": b, "alt_m": c} for a, b, c in route]})
+            port = free_port(socket.SOCK_DGRAM)
+            s.start(f"vehicle-{k}", "sim", "vehicle", "--mavlink", f"udpin:127.0.0.1:{port}", "--lat", str(lat),
+                    "--lon", str(lon), "--alt", "600", "--route", route_arg(route), "--speed", "8",
+                    "--feed", f"127.0.0.1:{s.udp_port}", "--transponder", f"EB00{k:02d}", "--start-in", "3",
+                    "--loop")
+            s.start(f"link-{k}", "link", "--drone", drone, "--mavlink", f"udpout:127.0.0.1:{port}")
+            self.drones.append({"id": drone, "lat": lat, "lon": lon})
+        session = s.session()
+        for key_expr in (self.keys.alert(), self.keys.cmd(), self.keys.cmd_ack(), self.keys.telemetry()):
+            session.declare_subscriber(key_expr, lambda x: self.inbox.put_nowait(
+                (str(x.key_expr), x.payload.to_bytes())))
+        self.udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.here: dict[str, tuple[float, float, float, float]] = {}
+
+    def pump(self) -> None:
+        from services.common.schemas import Telemetry
+
+        while True:
+            try:
+                key, payload = self.inbox.get_nowait()
+            except queue.Empty:
+                return
+            kind = self.keys.chunk(key, 0)
+            if kind == "alert":
+                a = decode(payload, Alert)
+                self.levels[a.drone] = a.level
+            elif kind == "cmd":
+                c = decode(payload, Command)
+                self.cmd_reason[c.id] = (c.drone, c.reason)
+            elif kind == "cmd_ack":
+                self.acks.append(decode(payload, CommandAck))
+            elif kind == "telemetry":
+                t = decode(payload, Telemetry)
+                self.here[t.drone] = (t.lat, t.lon, t.alt_m, t.heading_deg)
+
+    def wait(self, seconds: float, until=None) -> bool:
+        end = time.time() + seconds
+        while time.time() < end:
+            self.pump()
+            if until is not None and until():
+                return True
+            time.sleep(0.01)
+        return False
+
+    def trial(self, n: int, drone: dict) -> float | None:
+        """One intruder for one drone: seconds from its first record to the first MAVLink command."""
+        if not self.wait(40.0, lambda: self.levels.get(drone["id"], "clear") == "clear"
+                         and drone["id"] in self.here):
+            return None
+        lat, lon, alt, heading = self.here[drone["id"]]
+        ilat, ilon = destination(lat, lon, heading, 450.0)
+        ident = f"T{n:05X}"
+        track, speed = (heading + 180.0) % 360.0, 20.0
+        first = None
+        acked: float | None = None
+        t_start = time.time()
+        k = 0
+        while time.time() - t_start < 6.0 and acked is None:
+            t = time.time()
+            plat, plon = destination(ilat, ilon, track, speed * (t - t_start))
+            line = format_record(t, ident, "ADB", float(plat), float(plon), alt / FT, track, speed / KT, "TRIAL")
+            self.udp.sendto(line.encode(), ("127.0.0.1", self.stack.udp_port))
+            first = first or t
+            k += 1
+            deadline = t_start + k * 0.2
+            while time.time() < deadline:
+                self.pump()
+                for ack in self.acks:
+                    drone_id, reason = self.cmd_reason.get(ack.id, ("", ""))
+                    if drone_id == drone["id"] and ident in reason and ack.sent_t > 0:
+                        acked = ack.sent_t
+                time.sleep(0.002)
+        return None if acked is None else acked - first
+
+    def trials(self, count: int, label: str) -> list[float]:
+        out = []
+        for n in range(count):
+            drone = self.drones[n % len(self.drones)]
+            lat = self.trial(self._next(), drone)
+            if lat is not None:
+                out.append(lat)
+            p50 = f"{np.median(out) * 1e3:.0f} ms" if out else "-"
+            print(f"\r{label}: trial {n + 1}/{count}, {len(out)} measured, p50 {p50}   ",
+                  end="", file=sys.stderr, flush=True)
+        print(file=sys.stderr)
+        return out
+
+    _n = 0
+
+    def _next(self) -> int:
+        Bench._n += 1
+        return Bench._n
+
+
+def summary(x: list[float]) -> str:
+    if not x:
+        return "no samples"
+    a = np.array(x) * 1e3
+    return f"p50 {np.percentile(a, 50):.0f} ms, p99 {np.percentile(a, 99):.0f} ms, max {a.max():.0f} ms (n={len(a)})"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--trials", type=int, default=30)
+    ap.add_argument("--baseline-trials", type=int, default=10)
+    ap.add_argument("--load", type=float, default=20_000.0, help="background records/s")
+    ap.add_argument("--warm", type=float, default=20.0, help="seconds of load before the first memory reading")
+    ap.add_argument("--soak", type=float, default=60.0, help="more seconds under load before the last reading")
+    args = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        b = Bench(Path(tmp))
+        load = None
+        try:
+            b.start()
+            print("waiting for the drones to fly ...", file=sys.stderr)
+            b.wait(12.0)
+            base = b.trials(args.baseline_trials, "no load")
+            load = subprocess.Popen([sys.executable, "-c", LOAD_SCRIPT, str(b.stack.udp_port), str(args.load),
+                                     "47.40", "8.575"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+            b.wait(args.warm)
+            services = {n: p.pid for n, p in b.stack.procs.items() if not n.startswith("vehicle")}
+            before = {n: rss_mb(pid) for n, pid in services.items()}
+            loaded = b.trials(args.trials, f"{args.load:.0f} rec/s")
+            b.wait(args.soak)
+            after = {n: rss_mb(pid) for n, pid in services.items()}
+            for name, proc in b.stack.procs.items():
+                if proc.poll() is not None:
+                    print(f"{name} died:\n{b.stack.log(name)[-2000:]}", file=sys.stderr)
+                    return 1
+            ingest_log = b.stack.log("ingest")
+        finally:
+            if load is not None:
+                load.kill()
+                load.wait()
+            b.stack.close()
+    print(f"no load:   {summary(base)}")
+    print(f"{args.load:.0f} rec/s: {summary(loaded)}")
+    print("memory after warm-up -> after trials and soak (MB):")
+    for name in before:
+        print(f"  {name:12s} {before[name]:7.1f} -> {after[name]:7.1f}  ({after[name] - before[name]:+.1f})")
+    dropped = [line for line in ingest_log.splitlines() if "dropped" in line][-1:]
+    if dropped:
+        print(f"ingest: {dropped[0][:200]}")
+    if not loaded or not base:
+        print("e2e: not enough samples")
+        return 1
+    growth = sum(after.values()) - sum(before.values())
+    p50, p99 = np.percentile(loaded, 50) * 1e3, np.percentile(loaded, 99) * 1e3
+    print(f"e2e: p50 {p50:.0f} ms, p99 {p99:.0f} ms at {args.load:.0f} rec/s "
+          f"({p50 / (np.median(base) * 1e3):.2f}x the unloaded p50); services' memory {growth:+.1f} MB "
+          f"over {args.trials} trials + {args.soak:.0f} s soak")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
