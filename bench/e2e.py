@@ -1,7 +1,7 @@
 """End-to-end latency: a station record arriving at ingest to the MAVLink command leaving the link agent.
 
 Real processes on loopback: router, ingest, tracker, deconflict, api, and for
-each of two registered drones a simulated vehicle (MAVLink 2 over UDP) and
+each of four registered drones a simulated vehicle (MAVLink 2 over UDP) and
 its link agent. A trial: a new intruder appears head-on ahead of a drone
 that is clear, on a collision course, its records sent to ingest over UDP
 five times a second; the latency is from the send of its first record (same
@@ -43,7 +43,7 @@ sys.path.insert(0, str(ROOT))
 from services.common.geodesy import FT, KT, destination  # noqa: E402
 from services.common.keys import Keys  # noqa: E402
 from services.common.routes import route_arg  # noqa: E402
-from services.common.schemas import Alert, Command, CommandAck, decode  # noqa: E402
+from services.common.schemas import Alert, Command, CommandAck, TwinBatch, decode  # noqa: E402
 from services.ingest.parse import format_record  # noqa: E402
 from services.supervisor import rest, wait_http  # noqa: E402
 from tests.stack import Stack, free_port  # noqa: E402
@@ -96,6 +96,11 @@ class Bench:
         self.levels: dict[str, str] = {}
         self.cmd_reason: dict[str, tuple[str, str]] = {}
         self.acks: list[CommandAck] = []
+        self.cmd_rx: dict[str, float] = {}
+        self.urgent_rx: dict[str, float] = {}
+        """When the bench first saw each intruder in the fast lane, and each command."""
+        self.stages: list[tuple[float, float, float]] = []
+        """Per measured trial: record -> fast lane, fast lane -> command, command -> MAVLink (s)."""
 
     def start(self) -> None:
         s = self.stack
@@ -107,7 +112,7 @@ class Bench:
         wait_http(f"http://127.0.0.1:{s.api_port}/v1/health")
         key = json.loads(s.run("admin", "create-operator", "e2e-bench"))["api_key"]
         api = f"http://127.0.0.1:{s.api_port}"
-        for k, (lat, lon) in enumerate(((47.40, 8.50), (47.40, 8.65))):
+        for k, (lat, lon) in enumerate(((47.40, 8.50), (47.40, 8.65), (47.48, 8.50), (47.48, 8.65))):
             drone = f"bench-d{k}"
             end_lat, end_lon = destination(lat, lon, 90.0, 3000.0)
             route = [(lat, lon, 600.0), (float(end_lat), float(end_lon), 600.0)]
@@ -125,7 +130,8 @@ class Bench:
             s.start(f"link-{k}", "link", "--drone", drone, "--mavlink", f"udpout:127.0.0.1:{port}")
             self.drones.append({"id": drone, "lat": lat, "lon": lon})
         session = s.session()
-        for key_expr in (self.keys.alert(), self.keys.cmd(), self.keys.cmd_ack(), self.keys.telemetry()):
+        for key_expr in (self.keys.alert(), self.keys.cmd(), self.keys.cmd_ack(), self.keys.telemetry(),
+                         self.keys.twin_urgent()):
             session.declare_subscriber(key_expr, lambda x: self.inbox.put_nowait(
                 (str(x.key_expr), x.payload.to_bytes())))
         self.udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -140,12 +146,17 @@ class Bench:
             except queue.Empty:
                 return
             kind = self.keys.chunk(key, 0)
+            if kind == "twin":
+                for tw in decode(payload, TwinBatch).twins:
+                    self.urgent_rx.setdefault(tw.id, time.time())
+                continue
             if kind == "alert":
                 a = decode(payload, Alert)
                 self.levels[a.drone] = a.level
             elif kind == "cmd":
                 c = decode(payload, Command)
                 self.cmd_reason[c.id] = (c.drone, c.reason)
+                self.cmd_rx[c.id] = time.time()
             elif kind == "cmd_ack":
                 self.acks.append(decode(payload, CommandAck))
             elif kind == "telemetry":
@@ -186,8 +197,11 @@ class Bench:
                 self.pump()
                 for ack in self.acks:
                     drone_id, reason = self.cmd_reason.get(ack.id, ("", ""))
-                    if drone_id == drone["id"] and ident in reason and ack.sent_t > 0:
+                    if drone_id == drone["id"] and ident in reason and ack.sent_t > 0 and acked is None:
                         acked = ack.sent_t
+                        lane = self.urgent_rx.get(ident, math.nan)
+                        cmd_at = self.cmd_rx.get(ack.id, math.nan)
+                        self.stages.append((lane - first, cmd_at - lane, acked - cmd_at))
                 time.sleep(0.002)
         return None if acked is None else acked - first
 
@@ -235,11 +249,13 @@ def main(argv: list[str] | None = None) -> int:
             b.wait(12.0)
             base = b.trials(args.baseline_trials, "no load")
             load = subprocess.Popen([sys.executable, "-c", LOAD_SCRIPT, str(b.stack.udp_port), str(args.load),
-                                     "47.40", "8.575"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+                                     "47.44", "8.575"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
             b.wait(args.warm)
             services = {n: p.pid for n, p in b.stack.procs.items() if not n.startswith("vehicle")}
             before = {n: rss_mb(pid) for n, pid in services.items()}
+            b.stages.clear()
             loaded = b.trials(args.trials, f"{args.load:.0f} rec/s")
+            stages = np.array(b.stages) * 1e3
             b.wait(args.soak)
             after = {n: rss_mb(pid) for n, pid in services.items()}
             for name, proc in b.stack.procs.items():
@@ -254,6 +270,16 @@ def main(argv: list[str] | None = None) -> int:
             b.stack.close()
     print(f"no load:   {summary(base)}")
     print(f"{args.load:.0f} rec/s: {summary(loaded)}")
+    print(f"  trials without a command in 6 s: {args.trials - len(loaded)} of {args.trials}")
+    if len(stages):
+        for k, name in enumerate(("record -> fast lane (ingest, tracker)", "fast lane -> command (deconflict)",
+                                  "command -> MAVLink out (link agent)")):
+            col = stages[:, k][np.isfinite(stages[:, k])]
+            if len(col):
+                print(f"  {name:40s} p50 {np.percentile(col, 50):6.1f} ms  p99 {np.percentile(col, 99):6.1f} ms")
+        slow = stages[np.nansum(stages, axis=1) > 100]
+        for row in slow:
+            print(f"  slow trial: {row[0]:.0f} + {row[1]:.0f} + {row[2]:.0f} ms")
     print("memory after warm-up -> after trials and soak (MB):")
     for name in before:
         print(f"  {name:12s} {before[name]:7.1f} -> {after[name]:7.1f}  ({after[name] - before[name]:+.1f})")

@@ -98,7 +98,8 @@ class IngestConfig(Section):
     max_age_s: float = Field(30.0, gt=0)
     """Reports older than this on arrival are stale and dropped."""
     max_future_s: float = Field(5.0, ge=0)
-    batch_interval_s: float = Field(0.1, gt=0)
+    batch_interval_s: float = Field(0.02, gt=0)
+    """Observations are published this often (per region, up to 1000 a message)."""
     tcp_port: int = Field(0, ge=0, le=65535)
     """Port where TCP stations (ATOM-GRID or SBS lines) connect to ingest; 0: none."""
     tcp_host: str = "127.0.0.1"
@@ -113,6 +114,9 @@ class TrackerConfig(Section):
     regions: list[str] = ["*"]
     """Region tiles this shard owns; ``*`` means every region."""
     publish_hz: float = Field(5.0, gt=0)
+    urgent_radius_m: float = Field(3000.0, ge=0)
+    """The fast lane: a twin updated within this of a registered drone is published at once
+    (``twin/REGION/urgent``), not only with the region's next batch; 0: off."""
     shard: str = Field("", pattern=r"^(\d+/\d+)?$")
     """``k/n``: own the regions whose name hashes to k modulo n (instead of ``regions``)."""
     group: str = ""
@@ -155,6 +159,9 @@ class DeconflictConfig(Section):
     """Floor under the Alg. 5 move distance so that a shallow overlap still separates."""
     arrive_tolerance_m: float = Field(8.0, gt=0)
     twin_max_age_s: float = Field(10.0, gt=0)
+    fast_interval_s: float = Field(0.02, ge=0)
+    """Urgent twins (the tracker's fast lane) start an immediate cycle of the drones near them,
+    at most this often; 0 cycles on every one."""
     protect_max_age_s: float = Field(1.5, gt=0)
     """A flying drone counts as protected while its twin was measured this recently and its link is up..."""
     unprotected_after_s: float = Field(1.5, ge=0)

@@ -40,6 +40,10 @@ class Keys:
     def twin_snapshot(self, region: str = "*") -> str:
         return f"{self.prefix}/twin/{region}/snapshot"
 
+    def twin_urgent(self, region: str = "*") -> str:
+        """The fast lane: twins near a registered drone, as soon as they are updated."""
+        return f"{self.prefix}/twin/{region}/urgent"
+
     def handoff(self, region: str = "*") -> str:
         return f"{self.prefix}/handoff/{region}"
 

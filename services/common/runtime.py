@@ -47,11 +47,12 @@ def start_service(name: str, settings: Settings) -> threading.Event:
 
 
 def handle_until(inbox: queue.Queue, deadline: float, handle: Callable[[str, bytes], None],
-                 stop: threading.Event) -> None:
+                 stop: threading.Event, wake: Callable[[], bool] | None = None) -> None:
     """Hand queued (key, payload, kind) messages to ``handle`` until ``deadline`` (epoch s).
 
     The loop of every service that works in cycles: messages are handled as
-    they come, the cycle's own work runs at the deadline.
+    they come, the cycle's own work runs at the deadline (or as soon as ``wake``
+    says, after a message: urgent work that cannot wait for the deadline).
     """
     while not stop.is_set():
         timeout = deadline - time.time()
@@ -62,3 +63,5 @@ def handle_until(inbox: queue.Queue, deadline: float, handle: Callable[[str, byt
         except queue.Empty:
             continue
         handle(key, payload)
+        if wake is not None and wake():
+            return

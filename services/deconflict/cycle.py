@@ -168,8 +168,12 @@ def _intended_velocities(pic: Picture, rows: list[int], ids: list[str], states: 
 def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, DroneInfo],
           flight_of: Callable[[str], FlightInfo | None], cfg: DeconflictConfig, now: float,
           on_error: Callable[[str, Exception], None] | None = None,
-          fences: list[GeofenceInfo] | None = None, stats: CycleStats | None = None) -> list[Outcome]:
+          fences: list[GeofenceInfo] | None = None, stats: CycleStats | None = None,
+          stagger: bool = True) -> list[Outcome]:
     """Advance every protected drone that has a twin; ``states`` is updated in place.
+
+    ``stagger``: quiet drones only on their own slot (``resolve_hz``); off for the
+    fast lane's cycles of a few drones, where a new threat must not wait for it.
 
     A drone whose step raises is reported to ``on_error`` and skipped, so that one
     drone's failure never leaves the others unprotected.
@@ -194,7 +198,7 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
     ends = np.searchsorted(table.me[order], protected, side="right")
     hot = set(active_rows(table).tolist())
     urgent = set(urgent_rows(table, cfg).tolist())
-    slots = max(1, int(round(cfg.cycle_hz / cfg.resolve_hz)))
+    slots = max(1, int(round(cfg.cycle_hz / cfg.resolve_hz))) if stagger else 1
     slot = int(math.floor(now * cfg.cycle_hz + 1e-6)) % slots
     candidates = []
     for k, drone_id in enumerate(ids):

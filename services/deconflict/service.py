@@ -8,11 +8,12 @@ import threading
 import time
 import uuid
 
+import numpy as np
 from prometheus_client import Counter, Gauge, Histogram
 
 from services.common.auth import drone_key, sign
 from services.common.config import Settings
-from services.common.geodesy import region_of
+from services.common.geodesy import EARTH_RADIUS_M, region_of
 from services.common.keys import Keys
 from services.common.logs import log
 from services.common.registry import RegistryView
@@ -45,6 +46,9 @@ PAIRS = Gauge("dacm_deconflict_pairs", "Pairs assessed in the last cycle (protec
 ACTIVE = Gauge("dacm_deconflict_active_drones", "Drones that needed the per-drone state machine last cycle")
 PROTECTED = Gauge("dacm_deconflict_protected_drones", "Registered drones with a twin in the last cycle")
 ACKS = Counter("dacm_deconflict_acks_total", "Command results received", ["result"])
+FAST = Counter("dacm_deconflict_fast_cycles_total", "Cycles started at once by fast-lane twins")
+FAST_CYCLE = Histogram("dacm_deconflict_fast_cycle_seconds", "Time of one fast-lane cycle",
+                       buckets=(0.001, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25))
 UNPROTECTED = Gauge("dacm_deconflict_unprotected_drones", "Flying registered drones not protected now")
 LINK_UP, LINK_GONE = b"up", b"gone"
 STATUS_PERIOD_S = 0.5
@@ -66,6 +70,10 @@ class Deconflict:
         self.links: set[str] = set()
         """Drones whose link agent's liveliness token is up (their command path)."""
         self.regions: dict[str, str] = {}
+        self.urgent: dict[str, Twin] = {}
+        """Fast-lane twins newer than the batches' (by id)."""
+        self.urgent_pending: list[Twin] = []
+        """Fast-lane twins not yet looked at by a fast cycle."""
         self.next_status = 0.0
 
     def handle(self, key: str, payload: bytes) -> None:
@@ -75,7 +83,11 @@ class Deconflict:
             (self.links.add if payload == LINK_UP else self.links.discard)(drone)
             return
         try:
-            if kind == "twin":
+            if kind == "twin" and key.endswith("/urgent"):
+                for tw in decode(payload, TwinBatch).twins:
+                    self.urgent[tw.id] = tw
+                    self.urgent_pending.append(tw)
+            elif kind == "twin":
                 batch = decode(payload, TwinBatch)
                 self.batches[batch.region] = batch
             elif kind == "cmd_ack":
@@ -87,10 +99,33 @@ class Deconflict:
             log(logger, logging.WARNING, "malformed message", key=key, error=str(err)[:200])
 
     def twins(self, now: float) -> list[Twin]:
-        return fresh_twins([tw for b in self.batches.values() for tw in b.twins], self.settings.deconflict, now)
+        """The regions' latest batches, each twin replaced by a newer one from the fast lane;
+        fast-lane twins the batches have caught up with are dropped."""
+        merged = {tw.id: tw for b in self.batches.values() for tw in b.twins}
+        for ident, tw in list(self.urgent.items()):
+            have = merged.get(ident)
+            if have is not None and have.t_meas >= tw.t_meas:
+                del self.urgent[ident]
+            else:
+                merged[ident] = tw
+        return fresh_twins(list(merged.values()), self.settings.deconflict, now)
 
-    def cycle(self, registry: RegistryView, now: float) -> list[tuple[str, bytes]]:
-        """One pass over every registered drone; returns the (key, payload) puts to make."""
+    def near_urgent(self, registry: RegistryView, twins: list[Twin], radius_m: float) -> set[str]:
+        """The registered drones within ``radius_m`` of a twin that came through the fast lane."""
+        pending, self.urgent_pending = self.urgent_pending, []
+        mine = [tw for tw in twins if tw.drone in registry.drones]
+        if not pending or not mine:
+            return set()
+        a = np.array([(tw.lat, tw.lon) for tw in pending])
+        d = np.array([(tw.lat, tw.lon) for tw in mine])
+        e = np.radians(a[:, None, 1] - d[None, :, 1]) * EARTH_RADIUS_M * np.cos(np.radians(a[:, None, 0]))
+        n = np.radians(a[:, None, 0] - d[None, :, 0]) * EARTH_RADIUS_M
+        hit = (e * e + n * n <= radius_m * radius_m).any(axis=0)
+        return {tw.drone for tw, h in zip(mine, hit, strict=True) if h and tw.drone}
+
+    def cycle(self, registry: RegistryView, now: float, only: set[str] | None = None) -> list[tuple[str, bytes]]:
+        """One pass over every registered drone (or ``only`` these: a fast-lane cycle); returns
+        the (key, payload) puts to make."""
 
         def failed(drone: str, _exc: Exception) -> None:
             ERRORS.inc()
@@ -98,9 +133,10 @@ class Deconflict:
 
         puts: list[tuple[str, bytes]] = []
         stats = CycleStats()
-        for o in cycle(self.states, self.twins(now), registry.drones, registry.active_flight,
+        drones = registry.drones if only is None else {d: registry.drones[d] for d in only if d in registry.drones}
+        for o in cycle(self.states, self.twins(now), drones, registry.active_flight,
                        self.settings.deconflict, now, on_error=failed,
-                       fences=list(registry.geofences.values()), stats=stats):
+                       fences=list(registry.geofences.values()), stats=stats, stagger=only is None):
             for pair in o.state.pairs:
                 if pair.risk:
                     zone = Zone(t=now, drone=o.drone, track=pair.other, ictd_m=pair.other_ictd,
@@ -111,11 +147,22 @@ class Deconflict:
                 puts.append(self._alert(o.drone, o.me.region, tr, now))
             for resp in o.responses:
                 puts.append(self._command(o.drone, resp, now))
+        if only is not None:
+            return puts
         PAIRS.set(stats.pairs)
         ACTIVE.set(stats.active)
         PROTECTED.set(stats.protected)
         puts += self.protection(registry, now)
         return puts
+
+    def fast_cycle(self, registry: RegistryView, now: float) -> list[tuple[str, bytes]]:
+        """The drones near fast-lane twins, at once (their regular cycle comes too)."""
+        radius = self.settings.tracker.urgent_radius_m
+        near = self.near_urgent(registry, self.twins(now), radius)
+        if not near:
+            return []
+        FAST.inc()
+        return self.cycle(registry, now, only=near)
 
     def protection(self, registry: RegistryView, now: float) -> list[tuple[str, bytes]]:
         """Alerts for drones that lost (or regained) protection; the status twice a second."""
@@ -176,6 +223,7 @@ class Deconflict:
         period = 1.0 / self.settings.deconflict.cycle_hz
         with open_session(self.settings.zenoh) as session:
             subs = [session.declare_subscriber(self.keys.twin(), to_queue(self.inbox)),
+                    session.declare_subscriber(self.keys.twin_urgent(), to_queue(self.inbox)),
                     session.declare_subscriber(self.keys.cmd_ack(), to_queue(self.inbox)),
                     session.liveliness().declare_subscriber(self.keys.alive("link"), self._on_link,
                                                             history=True)]
@@ -184,9 +232,25 @@ class Deconflict:
             token = session.liveliness().declare_token(self.keys.alive("deconflict", self.instance))
             log(logger, logging.INFO, "deconflict running", drones=len(registry.drones))
             next_cycle = time.time()
+            last_fast = 0.0
+            fast_gap = self.settings.deconflict.fast_interval_s
+
+            def urgent_due() -> bool:
+                return bool(self.urgent_pending) and time.time() - last_fast >= fast_gap
+
             try:
                 while not stop.is_set():
-                    handle_until(self.inbox, next_cycle, self.handle, stop)
+                    if urgent_due():  # the fast lane first, whatever woke the loop
+                        started = time.perf_counter()
+                        last_fast = time.time()
+                        registry.poll()
+                        for key, payload in self.fast_cycle(registry, last_fast):
+                            session.put(key, payload)
+                        FAST_CYCLE.observe(time.perf_counter() - started)
+                    handle_until(self.inbox, min(next_cycle, last_fast + fast_gap) if self.urgent_pending
+                                 else next_cycle, self.handle, stop, wake=urgent_due)
+                    if time.time() < next_cycle:
+                        continue
                     registry.poll()
                     started = time.perf_counter()
                     now = time.time()

@@ -43,6 +43,7 @@ logger = logging.getLogger("dacm.tracker")
 UPDATES = Counter("dacm_tracker_updates_total", "Measurements fused")
 REJECTED = Counter("dacm_tracker_rejected_total", "Messages not fused", ["reason"])
 TWINS = Gauge("dacm_tracker_twins", "Twins held by this shard")
+URGENT = Counter("dacm_tracker_urgent_twins_total", "Twins published at once through the fast lane")
 ACTIVE = Gauge("dacm_tracker_active", "1 when this shard is its group's active publisher")
 HANDOFFS = Counter("dacm_tracker_handoffs_total", "Twins handed over at region borders",
                    ["direction"])
@@ -71,6 +72,7 @@ class Tracker:
         self.members: queue.Queue = queue.Queue()
         self.was_active = False
         self.started = time.time()
+        self.session: zenoh.Session | None = None
 
     def handle(self, key: str, payload: bytes) -> None:
         kind = self.keys.chunk(key, 0)
@@ -82,6 +84,7 @@ class Tracker:
                 before = self.table.rejected
                 UPDATES.inc(self.table.observe_batch(obs_batch.obs))
                 REJECTED.labels("older_than_twin").inc(self.table.rejected - before)
+                self.fast_lane(obs_batch)
             elif kind == "telemetry":
                 tel = decode(payload, Telemetry)
                 ident = self.table.transponder_of_drone.get(tel.drone, f"drone:{tel.drone}")
@@ -99,6 +102,19 @@ class Tracker:
         except (DecodeError, ValueError) as err:
             REJECTED.labels("malformed").inc()
             log(logger, logging.WARNING, "malformed message", key=key, error=str(err)[:200])
+
+    def fast_lane(self, obs_batch: ObsBatch) -> None:
+        """Twins this batch updated near a registered drone go out now, not with the next
+        batch (up to 1 / publish_hz later): a new threat reaches deconflict at once."""
+        radius = self.settings.tracker.urgent_radius_m
+        if not radius or not self.was_active or self.session is None:
+            return
+        now = time.time()
+        urgent = self.table.near_drones({o.id for o in obs_batch.obs}, radius, now)
+        if urgent:
+            self.session.put(self.keys.twin_urgent(obs_batch.region),
+                             encode(TwinBatch(t=now, region=obs_batch.region, twins=urgent)))
+            URGENT.inc(len(urgent))
 
     def on_member(self, key: str, deleted: bool) -> None:
         member = self.keys.last_chunk(key)
@@ -157,6 +173,7 @@ class Tracker:
         period = 1.0 / self.settings.tracker.publish_hz
         chunks = self.own.subscriptions()
         with open_session(self.settings.zenoh) as session:
+            self.session = session
             subs = [session.declare_subscriber(self.keys.obs(r), to_queue(self.inbox)) for r in chunks]
             subs += [session.declare_subscriber(self.keys.handoff(r), to_queue(self.inbox)) for r in chunks]
             subs.append(session.declare_subscriber(self.keys.telemetry(), to_queue(self.inbox)))

@@ -397,6 +397,25 @@ class TwinTable:
                             np.radians(to_lon) * EARTH_RADIUS_M * np.cos(np.radians(lat)))
         return {self.ids[r] for r in rows[edge_m < margin]}
 
+    def near_drones(self, idents: set[str], radius_m: float, now: float) -> list[Twin]:
+        """The twins among ``idents`` (predicted to ``now``) within ``radius_m`` of a registered
+        drone's twin, the drones' own excluded: what the fast lane publishes at once."""
+        rows = np.array([self.index[i] for i in idents if i in self.index], dtype=np.int64)
+        drones = np.flatnonzero(self.live & np.array([d is not None for d in self.drone[:self.capacity]]))
+        if not len(rows) or not len(drones):
+            return []
+        rows = rows[[self.drone[r] is None for r in rows]]
+        if not len(rows):
+            return []
+        _x, _P, lat, lon, _alt = self._predicted(rows, now)
+        _x, _P, dlat, dlon, _alt = self._predicted(drones, now)
+        near = np.zeros(len(rows), dtype=bool)
+        for start in range(0, len(drones), 256):  # bounded memory: rows x 256 at a time
+            e = np.radians(lon[:, None] - dlon[None, start:start + 256]) * EARTH_RADIUS_M * np.cos(np.radians(lat))[:, None]
+            n = np.radians(lat[:, None] - dlat[None, start:start + 256]) * EARTH_RADIUS_M
+            near |= (e * e + n * n <= radius_m * radius_m).any(axis=1)
+        return self._twins(rows[near], now)
+
     def twin(self, ident: str, now: float) -> Twin:
         """One twin predicted to ``now``; KeyError for an unknown one."""
         return self._twins(np.array([self.index[ident]]), now)[0]

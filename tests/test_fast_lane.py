@@ -1,0 +1,90 @@
+"""The fast lane: twins updated near a registered drone go out at once, and deconflict
+cycles the drones near them at once, without waiting for the stagger slot."""
+
+from __future__ import annotations
+
+from services.common.config import DeconflictConfig, Settings, TrackerConfig
+from services.common.geodesy import destination
+from services.common.keys import Keys
+from services.common.registry import RegistryView
+from services.common.schemas import (
+    DroneInfo,
+    FlightInfo,
+    Observation,
+    Telemetry,
+    Twin,
+    TwinBatch,
+    Waypoint,
+    encode,
+)
+from services.deconflict.cycle import cycle
+from services.deconflict.policy import DroneState
+from services.deconflict.service import Deconflict
+from services.tracker.twins import TwinTable
+
+T = 1_000.0
+
+
+def obs(ident: str, lat: float, lon: float, t: float = T) -> Observation:
+    return Observation(t=t, id=ident, source="adsb", lat=lat, lon=lon, alt_m=600.0, gs_ms=20.0,
+                       track_deg=270.0, stations=["s"], rx_t=t)
+
+
+def test_near_drones_picks_only_twins_within_the_radius_of_a_registered_drone() -> None:
+    table = TwinTable(TrackerConfig())
+    table.register_drone("d1", "EC0001")
+    table.observe_telemetry(Telemetry(t=T, drone="d1", lat=47.4, lon=8.5, alt_m=600.0, ve=8.0, vn=0.0, vu=0.0))
+    near_lat, near_lon = destination(47.4, 8.5, 90.0, 2_000.0)
+    far_lat, far_lon = destination(47.4, 8.5, 90.0, 5_000.0)
+    table.observe_batch([obs("NEAR01", float(near_lat), float(near_lon)), obs("FAR001", float(far_lat), float(far_lon))])
+    drone_ident = next(i for i in table.index if i != "NEAR01" and i != "FAR001")
+    got = table.near_drones({"NEAR01", "FAR001", drone_ident, "UNKNOWN"}, 3_000.0, T + 0.1)
+    assert [tw.id for tw in got] == ["NEAR01"]
+    assert table.near_drones({"NEAR01"}, 1_000.0, T + 0.1) == []
+
+
+def flight(drone: str, lat: float, lon: float) -> FlightInfo:
+    end = destination(lat, lon, 90.0, 3_000.0)
+    return FlightInfo(id=f"f-{drone}", drone=drone, operator="o", state="Activated", speed_ms=8.0,
+                      route=[Waypoint(lat=lat, lon=lon, alt_m=600.0),
+                             Waypoint(lat=float(end[0]), lon=float(end[1]), alt_m=600.0)])
+
+
+def twin(ident: str, lat: float, lon: float, ve: float, t: float, drone: str | None = None) -> Twin:
+    return Twin(t=t, id=ident, lat=lat, lon=lon, alt_m=600.0, ve=ve, vn=0.0, vu=0.0, sigma_h_m=3.0,
+                sigma_v_m=3.0, t_meas=t, source="telemetry" if drone else "adsb", region="n47e008",
+                drone=drone)
+
+
+def test_a_fast_cycle_resolves_a_new_threat_of_a_quiet_drone_outside_its_stagger_slot() -> None:
+    cfg = DeconflictConfig(resolve_hz=0.2)  # 25 slots: a quiet drone is looked at every 5 s
+    drones = {"d1": DroneInfo(id="d1", operator="o", transponder="EC0001", max_speed_ms=15.0)}
+    flights = {"d1": flight("d1", 47.4, 8.5)}
+    ilat, ilon = destination(47.4, 8.5, 90.0, 700.0)  # head-on, conflict in ~23 s: not urgent
+    twins = [twin("drone:d1", 47.4, 8.5, 8.0, T, "d1"), twin("INTR01", float(ilat), float(ilon), -20.0, T)]
+    slotted = [bool(cycle({}, twins, drones, flights.get, cfg, T + k * 0.2)) for k in range(25)]
+    assert 1 <= sum(slotted) < 5, slotted                    # stepped only on its slot(s)
+    k = slotted.index(False)
+    states: dict[str, DroneState] = {}
+    [out] = cycle(states, twins, drones, flights.get, cfg, T + k * 0.2, stagger=False)
+    assert out.responses and out.responses[0].type == "reposition" and "INTR01" in out.responses[0].reason
+
+
+def test_deconflict_merges_newer_fast_lane_twins_and_finds_the_drones_near_them() -> None:
+    settings = Settings(security={"command_secret": "s" * 32})
+    d = Deconflict(settings)
+    keys = Keys()
+    d.handle(keys.twin("n47e008"), encode(TwinBatch(t=T, region="n47e008", twins=[
+        twin("drone:d1", 47.4, 8.5, 8.0, T, "d1"), twin("INTR01", 47.4, 8.52, -20.0, T)])))
+    d.handle(keys.twin_urgent("n47e008"), encode(TwinBatch(t=T + 0.05, region="n47e008", twins=[
+        twin("INTR01", 47.4, 8.519, -20.0, T + 0.05)])))
+    merged = {tw.id: tw for tw in d.twins(T + 0.1)}
+    assert merged["INTR01"].t_meas == T + 0.05 and merged["drone:d1"].t_meas == T
+    registry = RegistryView(keys)
+    registry.drones["d1"] = DroneInfo(id="d1", operator="o", transponder="EC0001")
+    assert d.near_urgent(registry, list(merged.values()), 3_000.0) == {"d1"}
+    assert d.urgent_pending == []                        # each fast-lane twin looked at once
+    # The next batch catches up: the overlay entry goes.
+    d.handle(keys.twin("n47e008"), encode(TwinBatch(t=T + 0.2, region="n47e008", twins=[
+        twin("drone:d1", 47.4, 8.5, 8.0, T + 0.2, "d1"), twin("INTR01", 47.4, 8.518, -20.0, T + 0.2)])))
+    assert {tw.id: tw.t_meas for tw in d.twins(T + 0.3)}["INTR01"] == T + 0.2 and "INTR01" not in d.urgent
