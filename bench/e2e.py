@@ -12,7 +12,7 @@ drones and wait until the drone is clear again.
 
 Baseline in the same run: the same trials with no other traffic. Then the
 background: ``--load`` records/s (default 20,000: aircraft spread over the
-region, 5 reports a second each, away from the drones) from another process,
+region, 5 reports a second each, 20 km or more from the drones) from another process,
 a warm-up, and the trials again; the resident memory of every service is
 read after the warm-up and at the end (the soak: ``--soak`` more seconds
 under load before the last reading).
@@ -55,8 +55,10 @@ from services.ingest.parse import format_record
 port, rate, lat0, lon0 = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3]), float(sys.argv[4])
 n = max(1, int(rate / 5))                     # aircraft, 5 reports a second each
 rng = np.random.default_rng(1)
-# A ring 8-40 km around the drones: the same region and tracker, no conflicts with them.
-r, b = rng.uniform(8_000, 40_000, n), rng.uniform(0, 2 * np.pi, n)
+# A disc 3-20 km around a point of the drones' region tile ~40 km from them: the same
+# region, batches and tracker, but never near a drone (an encounter with the load would
+# keep a drone busy and spoil the trials).
+r, b = rng.uniform(3_000, 20_000, n), rng.uniform(0, 2 * np.pi, n)
 lat = lat0 + np.degrees(r * np.cos(b) / 6_371_000.0)
 lon = lon0 + np.degrees(r * np.sin(b) / (6_371_000.0 * np.cos(np.radians(lat0))))
 trk, spd = rng.uniform(0, 360, n), rng.uniform(60, 250, n)
@@ -249,7 +251,7 @@ def main(argv: list[str] | None = None) -> int:
             b.wait(12.0)
             base = b.trials(args.baseline_trials, "no load")
             load = subprocess.Popen([sys.executable, "-c", LOAD_SCRIPT, str(b.stack.udp_port), str(args.load),
-                                     "47.44", "8.575"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+                                     "47.80", "8.20"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
             b.wait(args.warm)
             services = {n: p.pid for n, p in b.stack.procs.items() if not n.startswith("vehicle")}
             before = {n: rss_mb(pid) for n, pid in services.items()}

@@ -162,7 +162,10 @@ class Deconflict:
         if not near:
             return []
         FAST.inc()
-        return self.cycle(registry, now, only=near)
+        puts = self.cycle(registry, now, only=near)
+        logger.debug("fast cycle", extra={"fields": {"drones": ",".join(sorted(near)), "puts": len(puts),
+                                                      "commands": sum(1 for k, _p in puts if "/cmd/" in k)}})
+        return puts
 
     def protection(self, registry: RegistryView, now: float) -> list[tuple[str, bytes]]:
         """Alerts for drones that lost (or regained) protection; the status twice a second."""
