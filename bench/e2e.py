@@ -8,7 +8,8 @@ five times a second; the latency is from the send of its first record (same
 machine, same clock, loopback) to the ``sent_t`` of the first command the
 link agent carries out because of it (the agent's ack reports when the
 command's first MAVLink message left it). Trials alternate between the
-drones and wait until the drone is clear again.
+drones and wait until the drone is clear again; with nothing else near it,
+the drone's first command after the intruder's first record is the answer.
 
 Baseline in the same run: the same trials with no other traffic. Then the
 background: ``--load`` records/s (default 20,000: aircraft spread over the
@@ -99,6 +100,7 @@ class Bench:
         self.cmd_reason: dict[str, tuple[str, str]] = {}
         self.acks: list[CommandAck] = []
         self.cmd_rx: dict[str, float] = {}
+        self.cmd_t: dict[str, float] = {}
         self.urgent_rx: dict[str, float] = {}
         """When the bench first saw each intruder in the fast lane, and each command."""
         self.stages: list[tuple[float, float, float]] = []
@@ -159,6 +161,7 @@ class Bench:
                 c = decode(payload, Command)
                 self.cmd_reason[c.id] = (c.drone, c.reason)
                 self.cmd_rx[c.id] = time.time()
+                self.cmd_t[c.id] = c.t
             elif kind == "cmd_ack":
                 self.acks.append(decode(payload, CommandAck))
             elif kind == "telemetry":
@@ -199,7 +202,10 @@ class Bench:
                 self.pump()
                 for ack in self.acks:
                     drone_id, reason = self.cmd_reason.get(ack.id, ("", ""))
-                    if drone_id == drone["id"] and ident in reason and ack.sent_t > 0 and acked is None:
+                    # The drone was clear and nothing else is near it: its first command after
+                    # the intruder's first record is the answer to it (whatever its reason says).
+                    if drone_id == drone["id"] and self.cmd_t.get(ack.id, 0.0) >= first and ack.sent_t > 0 \
+                            and acked is None:
                         acked = ack.sent_t
                         lane = self.urgent_rx.get(ident, math.nan)
                         cmd_at = self.cmd_rx.get(ack.id, math.nan)
