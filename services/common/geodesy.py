@@ -87,6 +87,23 @@ def plane_offset_m(lat: float, lon: float, lat0: float, lon0: float) -> tuple[fl
     return (lon - lon0) * k * math.cos(math.radians(lat0)), (lat - lat0) * k
 
 
+def near_any(lat: ArrayLike, lon: ArrayLike, lat_pts: ArrayLike, lon_pts: ArrayLike, radius_m: float,
+             chunk: int = 256) -> np.ndarray:
+    """Which of the points (lat, lon) lie within ``radius_m`` (horizontally) of any of the
+    points (lat_pts, lon_pts): the tangent plane of each first point, chunked over the
+    second set so memory stays ``len(lat) x chunk``."""
+    lat, lon = np.atleast_1d(np.asarray(lat, dtype=float)), np.atleast_1d(np.asarray(lon, dtype=float))
+    lat_pts, lon_pts = np.atleast_1d(np.asarray(lat_pts, dtype=float)), np.atleast_1d(np.asarray(lon_pts, dtype=float))
+    near = np.zeros(len(lat), dtype=bool)
+    k = math.pi / 180.0 * EARTH_RADIUS_M
+    east_scale = (k * np.cos(np.radians(lat)))[:, None]
+    for start in range(0, len(lat_pts), chunk):
+        e = (lon[:, None] - lon_pts[None, start:start + chunk]) * east_scale
+        n = (lat[:, None] - lat_pts[None, start:start + chunk]) * k
+        near |= (e * e + n * n <= radius_m * radius_m).any(axis=1)
+    return near
+
+
 def points_to_enu(points: np.ndarray, origin: tuple[float, float, float]) -> np.ndarray:
     """:func:`to_enu` of a few (lat, lon, alt) rows ``[N, 3]`` around one origin, without its
     broadcasting overhead."""

@@ -8,12 +8,11 @@ import threading
 import time
 import uuid
 
-import numpy as np
 from prometheus_client import Counter, Gauge, Histogram
 
 from services.common.auth import drone_key, sign
 from services.common.config import Settings
-from services.common.geodesy import EARTH_RADIUS_M, region_of
+from services.common.geodesy import near_any, region_of
 from services.common.keys import Keys
 from services.common.logs import log
 from services.common.registry import RegistryView
@@ -116,16 +115,14 @@ class Deconflict:
         mine = [tw for tw in twins if tw.drone in registry.drones]
         if not pending or not mine:
             return set()
-        a = np.array([(tw.lat, tw.lon) for tw in pending])
-        d = np.array([(tw.lat, tw.lon) for tw in mine])
-        e = np.radians(a[:, None, 1] - d[None, :, 1]) * EARTH_RADIUS_M * np.cos(np.radians(a[:, None, 0]))
-        n = np.radians(a[:, None, 0] - d[None, :, 0]) * EARTH_RADIUS_M
-        hit = (e * e + n * n <= radius_m * radius_m).any(axis=0)
+        hit = near_any([tw.lat for tw in mine], [tw.lon for tw in mine],
+                       [tw.lat for tw in pending], [tw.lon for tw in pending], radius_m)
         return {tw.drone for tw, h in zip(mine, hit, strict=True) if h and tw.drone}
 
-    def cycle(self, registry: RegistryView, now: float, only: set[str] | None = None) -> list[tuple[str, bytes]]:
+    def cycle(self, registry: RegistryView, now: float, only: set[str] | None = None,
+              twins: list[Twin] | None = None) -> list[tuple[str, bytes]]:
         """One pass over every registered drone (or ``only`` these: a fast-lane cycle); returns
-        the (key, payload) puts to make."""
+        the (key, payload) puts to make. ``twins``: :meth:`twins` when the caller has them."""
 
         def failed(drone: str, _exc: Exception) -> None:
             ERRORS.inc()
@@ -134,7 +131,8 @@ class Deconflict:
         puts: list[tuple[str, bytes]] = []
         stats = CycleStats()
         drones = registry.drones if only is None else {d: registry.drones[d] for d in only if d in registry.drones}
-        for o in cycle(self.states, self.twins(now), drones, registry.active_flight,
+        twins = self.twins(now) if twins is None else twins
+        for o in cycle(self.states, twins, drones, registry.active_flight,
                        self.settings.deconflict, now, on_error=failed,
                        fences=list(registry.geofences.values()), stats=stats, stagger=only is None):
             for pair in o.state.pairs:
@@ -152,27 +150,28 @@ class Deconflict:
         PAIRS.set(stats.pairs)
         ACTIVE.set(stats.active)
         PROTECTED.set(stats.protected)
-        puts += self.protection(registry, now)
+        puts += self.protection(registry, now, twins)
         return puts
 
     def fast_cycle(self, registry: RegistryView, now: float) -> list[tuple[str, bytes]]:
         """The drones near fast-lane twins, at once (their regular cycle comes too)."""
         radius = self.settings.tracker.urgent_radius_m
-        near = self.near_urgent(registry, self.twins(now), radius)
+        twins = self.twins(now)
+        near = self.near_urgent(registry, twins, radius)
         if not near:
             return []
         FAST.inc()
-        puts = self.cycle(registry, now, only=near)
+        puts = self.cycle(registry, now, only=near, twins=twins)
         logger.debug("fast cycle", extra={"fields": {"drones": ",".join(sorted(near)), "puts": len(puts),
                                                       "commands": sum(1 for k, _p in puts if "/cmd/" in k)}})
         return puts
 
-    def protection(self, registry: RegistryView, now: float) -> list[tuple[str, bytes]]:
+    def protection(self, registry: RegistryView, now: float, twins: list[Twin]) -> list[tuple[str, bytes]]:
         """Alerts for drones that lost (or regained) protection; the status twice a second."""
         cfg = self.settings.deconflict
         flying = {d for d in registry.drones if registry.active_flight(d) is not None}
         assessed = set()
-        for tw in self.twins(now):
+        for tw in twins:
             if tw.drone in flying:
                 self.regions[tw.drone] = tw.region
                 if now - tw.t_meas <= cfg.protect_max_age_s:

@@ -15,7 +15,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from services.common.config import TrackerConfig
-from services.common.geodesy import EARTH_RADIUS_M, from_enu, region_of, to_enu, velocity_enu
+from services.common.geodesy import (
+    EARTH_RADIUS_M,
+    from_enu,
+    near_any,
+    region_of,
+    to_enu,
+    velocity_enu,
+)
 from services.common.schemas import Observation, SyncOffset, Telemetry, Twin, TwinHandoff
 from services.tracker import batch
 
@@ -400,21 +407,17 @@ class TwinTable:
     def near_drones(self, idents: set[str], radius_m: float, now: float) -> list[Twin]:
         """The twins among ``idents`` (predicted to ``now``) within ``radius_m`` of a registered
         drone's twin, the drones' own excluded: what the fast lane publishes at once."""
-        rows = np.array([self.index[i] for i in idents if i in self.index], dtype=np.int64)
-        drones = np.flatnonzero(self.live & np.array([d is not None for d in self.drone[:self.capacity]]))
+        rows = np.array([r for r in (self.index.get(i, -1) for i in idents) if r >= 0 and self.drone[r] is None],
+                        dtype=np.int64)
+        # A registered drone's twin is its transponder's or, from its telemetry, "drone:ID".
+        mine = {self.index.get(ident, -1) for drone, transponder in self.transponder_of_drone.items()
+                for ident in (transponder, f"drone:{drone}")}
+        drones = np.array([r for r in mine if r >= 0 and self.drone[r] is not None], dtype=np.int64)
         if not len(rows) or not len(drones):
-            return []
-        rows = rows[[self.drone[r] is None for r in rows]]
-        if not len(rows):
             return []
         _x, _P, lat, lon, _alt = self._predicted(rows, now)
         _x, _P, dlat, dlon, _alt = self._predicted(drones, now)
-        near = np.zeros(len(rows), dtype=bool)
-        for start in range(0, len(drones), 256):  # bounded memory: rows x 256 at a time
-            e = np.radians(lon[:, None] - dlon[None, start:start + 256]) * EARTH_RADIUS_M * np.cos(np.radians(lat))[:, None]
-            n = np.radians(lat[:, None] - dlat[None, start:start + 256]) * EARTH_RADIUS_M
-            near |= (e * e + n * n <= radius_m * radius_m).any(axis=1)
-        return self._twins(rows[near], now)
+        return self._twins(rows[near_any(lat, lon, dlat, dlon, radius_m)], now)
 
     def twin(self, ident: str, now: float) -> Twin:
         """One twin predicted to ``now``; KeyError for an unknown one."""
