@@ -106,3 +106,17 @@ def test_fast_plane_helpers_agree_with_to_enu() -> None:
     want = to_enu(pts[:, 0], pts[:, 1], pts[:, 2], 47.40, 8.50, 100.0)
     assert np.allclose(points_to_enu(pts, (47.40, 8.50, 100.0)), want, atol=1e-6)
     assert np.allclose(plane_offset_m(47.41, 8.52, 47.40, 8.50), want[0, :2], atol=1e-6)
+
+
+def test_near_any_matches_haversine_within_a_radius() -> None:
+    from services.common.geodesy import near_any
+
+    rng = np.random.default_rng(5)
+    lat, lon = 47.0 + rng.uniform(0, 0.2, 300), 8.0 + rng.uniform(0, 0.3, 300)
+    plat, plon = 47.0 + rng.uniform(0, 0.2, 700), 8.0 + rng.uniform(0, 0.3, 700)
+    d = haversine_m(lat[:, None], lon[:, None], plat[None, :], plon[None, :])
+    got = near_any(lat, lon, plat, plon, 800.0, chunk=64)
+    sure = (d < 799.0).any(axis=1)
+    never = (d > 801.0).all(axis=1)
+    assert got[sure].all() and not got[never].any() and 0 < got.sum() < len(got)
+    assert not near_any(lat, lon, [], [], 800.0).any()
