@@ -91,7 +91,8 @@ def rss_mb(pid: int) -> float:
 
 
 class Bench:
-    def __init__(self, work: Path) -> None:
+    def __init__(self, work: Path, probe_obs: bool = False) -> None:
+        self.probe_obs = probe_obs
         self.stack = Stack(work)
         self.keys = Keys()
         self.inbox: queue.Queue = queue.Queue()
@@ -103,8 +104,22 @@ class Bench:
         self.cmd_t: dict[str, float] = {}
         self.urgent_rx: dict[str, float] = {}
         """When the bench first saw each intruder in the fast lane, and each command."""
-        self.stages: list[tuple[float, float, float]] = []
-        """Per measured trial: record -> fast lane, fast lane -> command, command -> MAVLink (s)."""
+        self.last_cmd: dict[str, float] = {}
+        self.headings: dict[str, list[tuple[float, float]]] = {}
+        """Per drone: when it was last commanded; its telemetry headings of the last seconds."""
+        self.first_alert: dict[str, str] = {}
+        """Per intruder: the level of the first alert that named it."""
+        self.first_levels: list[str] = []
+        """Per trial: that level (``manoeuvring``: the first assessment already resolved it)."""
+        self.stages: list[tuple[float, float, float, float]] = []
+        """Per measured trial, seconds: record -> observation batch (ingest; with ``probe_obs``),
+        record -> fast lane (ingest and tracker), fast lane -> command (deconflict), command ->
+        MAVLink (link agent)."""
+        self.probe: bytes = b""
+        self.obs_rx: dict[bytes, float] = {}
+        """The intruder whose observation batch is awaited (its id as it appears in the JSON),
+        and when it was seen: found by a byte search in the callback, as decoding every batch
+        at 20,000 records/s would load the machine the bench measures."""
 
     def start(self) -> None:
         s = self.stack
@@ -138,8 +153,15 @@ class Bench:
                          self.keys.twin_urgent()):
             session.declare_subscriber(key_expr, lambda x: self.inbox.put_nowait(
                 (str(x.key_expr), x.payload.to_bytes())))
+        if self.probe_obs:
+            session.declare_subscriber(self.keys.obs(), self._on_obs)
         self.udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.here: dict[str, tuple[float, float, float, float]] = {}
+
+    def _on_obs(self, sample) -> None:
+        probe = self.probe
+        if probe and probe not in self.obs_rx and probe in sample.payload.to_bytes():
+            self.obs_rx[probe] = time.time()
 
     def pump(self) -> None:
         from services.common.schemas import Telemetry
@@ -157,16 +179,22 @@ class Bench:
             if kind == "alert":
                 a = decode(payload, Alert)
                 self.levels[a.drone] = a.level
+                if a.other:
+                    self.first_alert.setdefault(a.other, a.level)
             elif kind == "cmd":
                 c = decode(payload, Command)
                 self.cmd_reason[c.id] = (c.drone, c.reason)
                 self.cmd_rx[c.id] = time.time()
                 self.cmd_t[c.id] = c.t
+                self.last_cmd[c.drone] = time.time()
             elif kind == "cmd_ack":
                 self.acks.append(decode(payload, CommandAck))
             elif kind == "telemetry":
                 t = decode(payload, Telemetry)
                 self.here[t.drone] = (t.lat, t.lon, t.alt_m, t.heading_deg)
+                seen = self.headings.setdefault(t.drone, [])
+                seen.append((time.time(), t.heading_deg))
+                del seen[:-50]
 
     def wait(self, seconds: float, until=None) -> bool:
         end = time.time() + seconds
@@ -177,14 +205,28 @@ class Bench:
             time.sleep(0.01)
         return False
 
+    def steady(self, drone: str) -> bool:
+        """Clear, not commanded for 3 s, and its heading steady (within 2 deg) for the last second:
+        back on its route, so an intruder head-on along its heading is on a collision course
+        with the path it intends. (Started just after a resume, while the drone still turns
+        onto its route, the intruder only passes it at ~120 m: an advisory, rightly, and the
+        command comes only once the turn makes it a conflict, which is not latency.)"""
+        now = time.time()
+        recent = [h for t, h in self.headings.get(drone, []) if now - t <= 1.0]
+        if self.levels.get(drone, "clear") != "clear" or now - self.last_cmd.get(drone, 0.0) < 3.0 \
+                or len(recent) < 3:
+            return False
+        spread = max(abs((h - recent[0] + 180.0) % 360.0 - 180.0) for h in recent)
+        return spread <= 2.0
+
     def trial(self, n: int, drone: dict) -> float | None:
         """One intruder for one drone: seconds from its first record to the first MAVLink command."""
-        if not self.wait(40.0, lambda: self.levels.get(drone["id"], "clear") == "clear"
-                         and drone["id"] in self.here):
+        if not self.wait(60.0, lambda: self.steady(drone["id"])):
             return None
         lat, lon, alt, heading = self.here[drone["id"]]
         ilat, ilon = destination(lat, lon, heading, 450.0)
         ident = f"T{n:05X}"
+        self.probe = f'"{ident}"'.encode()
         track, speed = (heading + 180.0) % 360.0, 20.0
         first = None
         acked: float | None = None
@@ -209,8 +251,10 @@ class Bench:
                         acked = ack.sent_t
                         lane = self.urgent_rx.get(ident, math.nan)
                         cmd_at = self.cmd_rx.get(ack.id, math.nan)
-                        self.stages.append((lane - first, cmd_at - lane, acked - cmd_at))
+                        obs_at = self.obs_rx.get(self.probe, math.nan)
+                        self.stages.append((obs_at - first, lane - first, cmd_at - lane, acked - cmd_at))
                 time.sleep(0.002)
+        self.first_levels.append(self.first_alert.get(ident, "none"))
         return None if acked is None else acked - first
 
     def trials(self, count: int, label: str) -> list[float]:
@@ -247,9 +291,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--load", type=float, default=20_000.0, help="background records/s")
     ap.add_argument("--warm", type=float, default=20.0, help="seconds of load before the first memory reading")
     ap.add_argument("--soak", type=float, default=60.0, help="more seconds under load before the last reading")
+    ap.add_argument("--probe-obs", action="store_true",
+                    help="also time ingest's observation batch (the bench then takes every batch too)")
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
-        b = Bench(Path(tmp))
+        b = Bench(Path(tmp), args.probe_obs)
         load = None
         try:
             b.start()
@@ -262,6 +308,7 @@ def main(argv: list[str] | None = None) -> int:
             services = {n: p.pid for n, p in b.stack.procs.items() if not n.startswith("vehicle")}
             before = {n: rss_mb(pid) for n, pid in services.items()}
             b.stages.clear()
+            b.first_levels.clear()
             loaded = b.trials(args.trials, f"{args.load:.0f} rec/s")
             stages = np.array(b.stages) * 1e3
             b.wait(args.soak)
@@ -279,15 +326,17 @@ def main(argv: list[str] | None = None) -> int:
     print(f"no load:   {summary(base)}")
     print(f"{args.load:.0f} rec/s: {summary(loaded)}")
     print(f"  trials without a command in 6 s: {args.trials - len(loaded)} of {args.trials}")
+    levels = {lv: b.first_levels.count(lv) for lv in sorted(set(b.first_levels))}
+    print("  first alert naming the intruder: " + ", ".join(f"{lv} {n}" for lv, n in levels.items()))
     if len(stages):
-        for k, name in enumerate(("record -> fast lane (ingest, tracker)", "fast lane -> command (deconflict)",
-                                  "command -> MAVLink out (link agent)")):
+        for k, name in enumerate(("record -> observation batch (ingest)", "record -> fast lane (ingest, tracker)",
+                                  "fast lane -> command (deconflict)", "command -> MAVLink (link agent)")):
             col = stages[:, k][np.isfinite(stages[:, k])]
             if len(col):
                 print(f"  {name:40s} p50 {np.percentile(col, 50):6.1f} ms  p99 {np.percentile(col, 99):6.1f} ms")
-        slow = stages[np.nansum(stages, axis=1) > 100]
-        for row in slow:
-            print(f"  slow trial: {row[0]:.0f} + {row[1]:.0f} + {row[2]:.0f} ms")
+        for row in stages[np.nansum(stages[:, 1:], axis=1) > 100]:
+            print(f"  slow trial: ingest {row[0]:.0f}, to the fast lane {row[1]:.0f}, deconflict {row[2]:.0f}, "
+                  f"link {row[3]:.0f} ms")
     print("memory after warm-up -> after trials and soak (MB):")
     for name in before:
         print(f"  {name:12s} {before[name]:7.1f} -> {after[name]:7.1f}  ({after[name] - before[name]:+.1f})")

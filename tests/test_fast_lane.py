@@ -3,6 +3,12 @@ cycles the drones near them at once, without waiting for the stagger slot."""
 
 from __future__ import annotations
 
+import queue
+import time
+
+import numpy as np
+import pytest
+
 from services.common.config import DeconflictConfig, Settings, TrackerConfig
 from services.common.geodesy import destination
 from services.common.keys import Keys
@@ -10,17 +16,22 @@ from services.common.registry import RegistryView
 from services.common.schemas import (
     DroneInfo,
     FlightInfo,
+    ObsBatch,
     Observation,
     Telemetry,
     Twin,
     TwinBatch,
     Waypoint,
+    decode,
     encode,
 )
+from services.common.session import to_queue
 from services.deconflict.cycle import cycle
 from services.deconflict.policy import DroneState
 from services.deconflict.service import Deconflict
-from services.tracker.twins import TwinTable
+from services.tracker.service import Tracker
+from services.tracker.twins import TwinTable, nearest_first
+from tests.stack import Stack
 
 T = 1_000.0
 
@@ -88,3 +99,47 @@ def test_deconflict_merges_newer_fast_lane_twins_and_finds_the_drones_near_them(
     d.handle(keys.twin("n47e008"), encode(TwinBatch(t=T + 0.2, region="n47e008", twins=[
         twin("drone:d1", 47.4, 8.5, 8.0, T + 0.2, "d1"), twin("INTR01", 47.4, 8.518, -20.0, T + 0.2)])))
     assert {tw.id: tw.t_meas for tw in d.twins(T + 0.3)}["INTR01"] == T + 0.2 and "INTR01" not in d.urgent
+
+
+def test_nearest_first_takes_every_report_of_an_aircraft_near_a_drone_first_in_order() -> None:
+    near_lat, near_lon = (float(v) for v in destination(47.4, 8.5, 90.0, 2_000.0))
+    far_lat, far_lon = (float(v) for v in destination(47.4, 8.5, 90.0, 9_000.0))
+    reports = [obs("FAR001", far_lat, far_lon, T), obs("NEAR01", far_lat, far_lon + 0.001, T),  # far now,
+               obs("FAR002", far_lat, far_lon, T + 0.1), obs("NEAR01", near_lat, near_lon, T + 0.2)]  # near later
+    near, rest = nearest_first(reports, np.array([47.4]), np.array([8.5]), 3_000.0)
+    assert [(o.id, o.t) for o in near] == [("NEAR01", T), ("NEAR01", T + 0.2)]
+    assert [o.id for o in rest] == ["FAR001", "FAR002"]
+    assert nearest_first(reports, np.empty(0), np.empty(0), 3_000.0) == ([], reports)
+
+
+def test_tracker_holds_queued_batches_and_sends_the_near_twins_through_the_fast_lane(stack: Stack) -> None:
+    """A shard's held batches are fused together, the reports near a drone first and
+    published at once on the fast lane (only those); a telemetry message that arrives after
+    held batches is fused after them. A real router and sessions."""
+    stack.start("router", "router")
+    t0 = time.time()  # the shard predicts its twins to the clock
+    settings = Settings(zenoh={"connect": [stack.endpoint]})
+    tracker = Tracker(settings)
+    tracker.table.register_drone("d1", "EC0001")
+    tracker.handle(Keys().telemetry("d1"), encode(
+        Telemetry(t=t0, drone="d1", lat=47.4, lon=8.5, alt_m=600.0, ve=8.0, vn=0.0, vu=0.0)))
+    got: queue.Queue = queue.Queue()
+    with stack.session() as pub, stack.session() as sub, \
+            sub.declare_subscriber(Keys().twin_urgent(), to_queue(got)):
+        time.sleep(0.5)
+        tracker.session, tracker.was_active = pub, True
+        far = [obs(f"F{i:05d}", 47.4 + 0.001 * (i % 50), 8.7 + 0.001 * (i // 50), t0 + 0.1) for i in range(1500)]
+        near_lat, near_lon = (float(v) for v in destination(47.4, 8.5, 90.0, 1_500.0))
+        keys = Keys()
+        tracker.handle(keys.obs("n47e008"), encode(ObsBatch(t=t0 + 0.1, region="n47e008", obs=far[:1000])))
+        tracker.handle(keys.obs("n47e008"), encode(ObsBatch(t=t0 + 0.1, region="n47e008", obs=[
+            *far[1000:], obs("INTR01", near_lat, near_lon, t0 + 0.1)])))
+        assert len(tracker.table) == 1 and tracker.pending_obs == 1501     # held, not fused yet
+        assert tracker.pending_due()                                        # the inbox is empty
+        tracker.handle(keys.telemetry("d1"), encode(            # flushes what was held first
+            Telemetry(t=t0 + 0.2, drone="d1", lat=47.4, lon=8.5001, alt_m=600.0, ve=8.0, vn=0.0, vu=0.0)))
+        assert len(tracker.table) == 1502 and tracker.pending == []
+        _k, payload, _kind = got.get(timeout=5)
+        assert [tw.id for tw in decode(payload, TwinBatch).twins] == ["INTR01"]
+        with pytest.raises(queue.Empty):
+            got.get(timeout=0.5)

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.common.config import DeconflictConfig
-from services.common.geodesy import to_enu
+from services.common.geodesy import near_any, to_enu
 from services.common.schemas import DroneInfo, FlightInfo, GeofenceInfo, Twin
 from services.deconflict.intent import Intent, next_leg
 from services.deconflict.picture import (
@@ -34,6 +34,7 @@ from services.deconflict.picture import (
     assess_pairs,
     build_picture,
     neighbours,
+    reach_m,
     urgent_rows,
 )
 from services.deconflict.policy import (
@@ -74,6 +75,33 @@ class CycleStats:
 def fresh_twins(twins: list[Twin], cfg: DeconflictConfig, now: float) -> list[Twin]:
     """Twins measured recently enough to act on."""
     return [tw for tw in twins if now - tw.t_meas <= cfg.twin_max_age_s]
+
+
+REACH_SLACK_M = 1_000.0
+"""Added to the reach in :func:`within_reach`: the picture's flat frame differs from the
+tangent planes it is checked in by far less."""
+
+
+def within_reach(twins: list[Twin], near: set[str], drones: dict[str, DroneInfo], cfg: DeconflictConfig,
+                 now: float) -> list[Twin]:
+    """The twins that can matter to the drones ``near`` this cycle: every twin within the
+    farthest reach a pair of theirs can have (from the fastest twin and the registered
+    drones' top speed), plus how far a twin moves while it is predicted to ``now``.
+
+    A cycle of a few drones (the fast lane's) then builds the picture of their
+    surroundings, not of the whole region: the same pairs, a fraction of the work.
+    """
+    mine = [tw for tw in twins if tw.drone in near]
+    if not mine or not twins:
+        return []
+    cols = np.array([(tw.lat, tw.lon, tw.ve, tw.vn, tw.t) for tw in twins], dtype=float)
+    top = max((d.max_speed_ms for d in drones.values()), default=0.0)
+    vmax = max(float(np.hypot(cols[:, 2], cols[:, 3]).max()), top)
+    mine_speed = max(float(np.hypot(tw.ve, tw.vn)) for tw in mine)
+    ahead = max(0.0, now - float(cols[:, 4].min()))
+    radius = float(reach_m(np.array([max(top, mine_speed)]), vmax, cfg)[0]) + vmax * ahead + REACH_SLACK_M
+    keep = near_any(cols[:, 0], cols[:, 1], [tw.lat for tw in mine], [tw.lon for tw in mine], radius)
+    return [tw for tw, k in zip(twins, keep.tolist(), strict=True) if k]
 
 
 class Plans:

@@ -30,7 +30,7 @@ from services.common.schemas import (
     encode,
 )
 from services.common.session import is_delete, open_session, to_queue
-from services.deconflict.cycle import CycleStats, cycle, fresh_twins
+from services.deconflict.cycle import CycleStats, cycle, fresh_twins, within_reach
 from services.deconflict.policy import RISK_NAMES, DroneState, Response, Transition
 from services.deconflict.protection import ProtectionEvent, ProtectionWatch
 
@@ -74,6 +74,8 @@ class Deconflict:
         self.urgent_pending: list[Twin] = []
         """Fast-lane twins not yet looked at by a fast cycle."""
         self.next_status = 0.0
+        self.urgent_since = (0.0, 0.0)
+        """When the oldest pending fast-lane batch was published and received (for DEBUG logs)."""
 
     def handle(self, key: str, payload: bytes) -> None:
         kind = self.keys.chunk(key, 0)
@@ -83,7 +85,10 @@ class Deconflict:
             return
         try:
             if kind == "twin" and key.endswith("/urgent"):
-                for tw in decode(payload, TwinBatch).twins:
+                urgent = decode(payload, TwinBatch)
+                if not self.urgent_pending:
+                    self.urgent_since = (urgent.t, time.time())
+                for tw in urgent.twins:
                     self.urgent[tw.id] = tw
                     self.urgent_pending.append(tw)
             elif kind == "twin":
@@ -132,9 +137,10 @@ class Deconflict:
         stats = CycleStats()
         drones = registry.drones if only is None else {d: registry.drones[d] for d in only if d in registry.drones}
         twins = self.twins(now) if twins is None else twins
-        for o in cycle(self.states, twins, drones, registry.active_flight,
-                       self.settings.deconflict, now, on_error=failed,
-                       fences=list(registry.geofences.values()), stats=stats, stagger=only is None):
+        outcomes = cycle(self.states, twins, drones, registry.active_flight,
+                         self.settings.deconflict, now, on_error=failed,
+                         fences=list(registry.geofences.values()), stats=stats, stagger=only is None)
+        for o in outcomes:
             for pair in o.state.pairs:
                 if pair.risk:
                     zone = Zone(t=now, drone=o.drone, track=pair.other, ictd_m=pair.other_ictd,
@@ -146,6 +152,14 @@ class Deconflict:
             for resp in o.responses:
                 puts.append(self._command(o.drone, resp, now))
         if only is not None:
+            if logger.isEnabledFor(logging.DEBUG):
+                for o in outcomes:
+                    logger.debug("fast outcome", extra={"fields": {
+                        "drone": o.drone, "level": o.state.level,
+                        "transitions": ",".join(t.level for t in o.transitions),
+                        "responses": ",".join(r.type for r in o.responses),
+                        "pairs": ";".join(f"{p.other}:r{p.risk}:tc{p.t_conflict_s:.1f}:cpa{p.cpa_h_m:.0f}@{p.t_cpa_s:.1f}"
+                                          f":d{p.distance_m:.0f}" for p in o.state.pairs)}})
             return puts
         PAIRS.set(stats.pairs)
         ACTIVE.set(stats.active)
@@ -156,14 +170,24 @@ class Deconflict:
     def fast_cycle(self, registry: RegistryView, now: float) -> list[tuple[str, bytes]]:
         """The drones near fast-lane twins, at once (their regular cycle comes too)."""
         radius = self.settings.tracker.urgent_radius_m
+        published, received = self.urgent_since
+        started = time.time()
         twins = self.twins(now)
+        merged = time.time()
         near = self.near_urgent(registry, twins, radius)
         if not near:
             return []
         FAST.inc()
-        puts = self.cycle(registry, now, only=near, twins=twins)
-        logger.debug("fast cycle", extra={"fields": {"drones": ",".join(sorted(near)), "puts": len(puts),
-                                                      "commands": sum(1 for k, _p in puts if "/cmd/" in k)}})
+        local = within_reach(twins, near, registry.drones, self.settings.deconflict, now)
+        puts = self.cycle(registry, now, only=near, twins=local)
+        if logger.isEnabledFor(logging.DEBUG):  # where the fast lane's time goes
+            logger.debug("fast cycle", extra={"fields": {
+                "drones": ",".join(sorted(near)), "puts": len(puts),
+                "commands": sum(1 for k, _p in puts if "/cmd/" in k), "twins": len(local),
+                "delivered_ms": round((received - published) * 1e3, 1),
+                "waited_ms": round((started - received) * 1e3, 1),
+                "merged_ms": round((merged - started) * 1e3, 1),
+                "cycle_ms": round((time.time() - merged) * 1e3, 1)}})
         return puts
 
     def protection(self, registry: RegistryView, now: float, twins: list[Twin]) -> list[tuple[str, bytes]]:

@@ -28,6 +28,7 @@ from services.common.runtime import handle_until
 from services.common.schemas import (
     DecodeError,
     ObsBatch,
+    Observation,
     Telemetry,
     TwinBatch,
     TwinHandoff,
@@ -36,7 +37,7 @@ from services.common.schemas import (
 )
 from services.common.session import is_delete, open_session, to_queue
 from services.tracker.shards import Election, Ownership
-from services.tracker.twins import TwinTable
+from services.tracker.twins import TwinTable, nearest_first
 
 logger = logging.getLogger("dacm.tracker")
 
@@ -52,6 +53,8 @@ HANDOFFS = Counter("dacm_tracker_handoffs_total", "Twins handed over at region b
 ELECTION_GRACE_S = 1.0
 """A shard that has just started stands by this long: the liveliness history of the
 group's other members reaches it first, so it does not publish beside the active one."""
+PENDING_MAX_OBS = 4_000
+"""Observations decoded and held before they are fused even though more messages wait."""
 HANDOFF_WAIT_S = 1.0
 """A twin born near a tile edge waits this long for the handoff of its filter state
 before it is published (publish period plus delivery, with margin)."""
@@ -73,19 +76,22 @@ class Tracker:
         self.was_active = False
         self.started = time.time()
         self.session: zenoh.Session | None = None
+        self.pending: list[tuple[float, ObsBatch]] = []
+        """Observation batches decoded, not yet fused (with when each was received)."""
+        self.pending_obs = 0
 
     def handle(self, key: str, payload: bytes) -> None:
         kind = self.keys.chunk(key, 0)
         try:
             if kind == "obs":
+                received = time.time()
                 obs_batch = decode(payload, ObsBatch)
-                if not self.own.owns(obs_batch.region):
-                    return
-                before = self.table.rejected
-                UPDATES.inc(self.table.observe_batch(obs_batch.obs))
-                REJECTED.labels("older_than_twin").inc(self.table.rejected - before)
-                self.fast_lane(obs_batch)
-            elif kind == "telemetry":
+                if self.own.owns(obs_batch.region):
+                    self.pending.append((received, obs_batch))
+                    self.pending_obs += len(obs_batch.obs)
+                return
+            self.fuse_pending()  # what came before this message is fused before it
+            if kind == "telemetry":
                 tel = decode(payload, Telemetry)
                 ident = self.table.transponder_of_drone.get(tel.drone, f"drone:{tel.drone}")
                 if ident not in self.table.index and not self.own.owns(
@@ -103,18 +109,57 @@ class Tracker:
             REJECTED.labels("malformed").inc()
             log(logger, logging.WARNING, "malformed message", key=key, error=str(err)[:200])
 
-    def fast_lane(self, obs_batch: ObsBatch) -> None:
-        """Twins this batch updated near a registered drone go out now, not with the next
+    def pending_due(self) -> bool:
+        """Fuse what is held once the inbox is empty, or once enough is held."""
+        return bool(self.pending) and (self.inbox.empty() or self.pending_obs >= PENDING_MAX_OBS)
+
+    def fuse_pending(self) -> None:
+        """Fuse the held observation batches, those near a registered drone first.
+
+        The batches that queued while the shard was busy (a snapshot, a burst of
+        reports) are fused together, and the reports within ``urgent_radius_m`` of a
+        drone (every report of those aircraft, so each one's stay in time order)
+        go first and out through the fast lane before the rest is fused: a new
+        threat does not wait behind a region's worth of far traffic.
+        """
+        if not self.pending:
+            return
+        batches, self.pending, self.pending_obs = self.pending, [], 0
+        received, sent = batches[0][0], min(b.t for _r, b in batches)
+        obs = [o for _r, b in batches for o in b.obs]
+        radius = self.settings.tracker.urgent_radius_m
+        near: list[Observation] = []
+        if radius:
+            near, obs = nearest_first(obs, *self.table.drone_positions(time.time()), radius)
+        for group in (near, obs):
+            if not group:
+                continue
+            before = self.table.rejected
+            UPDATES.inc(self.table.observe_batch(group))
+            REJECTED.labels("older_than_twin").inc(self.table.rejected - before)
+            if group is near:
+                self.fast_lane({o.id for o in near}, sent, received, len(batches))
+
+    def fast_lane(self, idents: set[str], sent: float, received: float, batches: int) -> None:
+        """Twins just updated near a registered drone go out now, not with the next
         batch (up to 1 / publish_hz later): a new threat reaches deconflict at once."""
         radius = self.settings.tracker.urgent_radius_m
         if not radius or not self.was_active or self.session is None:
             return
         now = time.time()
-        urgent = self.table.near_drones({o.id for o in obs_batch.obs}, radius, now)
-        if urgent:
-            self.session.put(self.keys.twin_urgent(obs_batch.region),
-                             encode(TwinBatch(t=now, region=obs_batch.region, twins=urgent)))
-            URGENT.inc(len(urgent))
+        urgent = self.table.near_drones(idents, radius, now)
+        by_region: dict[str, list] = {}
+        for tw in urgent:
+            by_region.setdefault(tw.region, []).append(tw)
+        for region, twins in by_region.items():
+            self.session.put(self.keys.twin_urgent(region), encode(TwinBatch(t=now, region=region, twins=twins)))
+        URGENT.inc(len(urgent))
+        if urgent and logger.isEnabledFor(logging.DEBUG):  # where the fast lane's time goes
+            logger.debug("fast lane", extra={"fields": {
+                "twins": len(urgent), "batches": batches,
+                "delivered_ms": round((received - sent) * 1e3, 1),
+                "fused_ms": round((now - received) * 1e3, 1),
+                "published_ms": round((time.time() - now) * 1e3, 1)}})
 
     def on_member(self, key: str, deleted: bool) -> None:
         member = self.keys.last_chunk(key)
@@ -194,7 +239,10 @@ class Tracker:
                 while not stop.is_set():
                     if registry.poll():
                         self.sync_registry(registry)
-                    handle_until(self.inbox, next_publish, self.handle, stop)
+                    handle_until(self.inbox, next_publish, self.handle, stop, wake=self.pending_due)
+                    self.fuse_pending()
+                    if time.time() < next_publish:
+                        continue
                     while not self.members.empty():
                         key, _payload, kind = self.members.get_nowait()
                         self.on_member(key, is_delete(kind))

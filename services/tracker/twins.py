@@ -91,6 +91,20 @@ class Measurements:
     callsign: list[str]
 
 
+def nearest_first(obs: list[Observation], lat_pts: np.ndarray, lon_pts: np.ndarray, radius_m: float
+                  ) -> tuple[list[Observation], list[Observation]]:
+    """(near, rest): every report of an aircraft with a report within ``radius_m`` of one of
+    the points (the registered drones), then the others, each in the order given. An
+    aircraft's reports stay together so that it is fused in time order."""
+    if not obs or not len(lat_pts):
+        return [], obs
+    hit = near_any([o.lat for o in obs], [o.lon for o in obs], lat_pts, lon_pts, radius_m)
+    ids = {o.id for o, h in zip(obs, hit.tolist(), strict=True) if h}
+    if not ids:
+        return [], obs
+    return [o for o in obs if o.id in ids], [o for o in obs if o.id not in ids]
+
+
 @dataclass
 class TwinTable:
     cfg: TrackerConfig
@@ -362,23 +376,34 @@ class TwinTable:
         return x, P, lat, lon, alt
 
     def _twins(self, rows: np.ndarray, now: float) -> list[Twin]:
-        """The twins of these rows predicted to ``now``."""
+        """The twins of these rows predicted to ``now``.
+
+        Column by column (``tolist`` and one region name per tile, not per twin): the
+        snapshot of every twin runs five times a second and holds up the fast lane while
+        it runs."""
         if not len(rows):
             return []
         x, P, lat, lon, alt = self._predicted(rows, now)
-        sig_h = np.sqrt(np.maximum(P[:, 0, 0], P[:, 1, 0]))
-        sig_v = np.sqrt(P[:, 2, 0])
-        coast = now - self.t[rows] > self.cfg.coast_s
+        sig_h = np.sqrt(np.maximum(P[:, 0, 0], P[:, 1, 0])).tolist()
+        sig_v = np.sqrt(P[:, 2, 0]).tolist()
+        coast = (now - self.t[rows] > self.cfg.coast_s).tolist()
+        tile = self.tile_deg
+        tiles = np.stack([np.floor(lat / tile), np.floor(((lon + 180.0) % 360.0 - 180.0) / tile)], axis=1)
+        names: dict[tuple[float, float], str] = {}
+        ids, callsign, drone = self.ids, self.callsign, self.drone
+        t_meas, updates, source = self.t[rows].tolist(), self.updates[rows].tolist(), self.source[rows].tolist()
+        lat_l, lon_l, alt_l = lat.tolist(), lon.tolist(), alt.tolist()
+        ve, vn, vu = x[:, 0, 1].tolist(), x[:, 1, 1].tolist(), x[:, 2, 1].tolist()
         out = []
-        for k, row in enumerate(rows):
-            la, lo = float(lat[k]), float(lon[k])
+        for k, (row, cell) in enumerate(zip(rows.tolist(), map(tuple, tiles.tolist()), strict=True)):
+            region = names.get(cell)
+            if region is None:
+                region = names[cell] = region_of(lat_l[k], lon_l[k], tile)
             out.append(Twin(
-                t=now, id=self.ids[row], lat=la, lon=lo, alt_m=float(alt[k]),
-                ve=float(x[k, 0, 1]), vn=float(x[k, 1, 1]), vu=float(x[k, 2, 1]),
-                sigma_h_m=float(sig_h[k]), sigma_v_m=float(sig_v[k]), t_meas=float(self.t[row]),
-                source=KINDS[self.source[row]], region=region_of(la, lo, self.tile_deg),
-                callsign=self.callsign[row], drone=self.drone[row],
-                updates=int(self.updates[row]), coasting=bool(coast[k])))
+                t=now, id=ids[row], lat=lat_l[k], lon=lon_l[k], alt_m=alt_l[k],
+                ve=ve[k], vn=vn[k], vu=vu[k], sigma_h_m=sig_h[k], sigma_v_m=sig_v[k], t_meas=t_meas[k],
+                source=KINDS[source[k]], region=region, callsign=callsign[row], drone=drone[row],
+                updates=updates[k], coasting=coast[k]))
         return out
 
     def snapshot(self, now: float) -> dict[str, list[Twin]]:
@@ -409,15 +434,22 @@ class TwinTable:
         drone's twin, the drones' own excluded: what the fast lane publishes at once."""
         rows = np.array([r for r in (self.index.get(i, -1) for i in idents) if r >= 0 and self.drone[r] is None],
                         dtype=np.int64)
+        dlat, dlon = self.drone_positions(now)
+        if not len(rows) or not len(dlat):
+            return []
+        _x, _P, lat, lon, _alt = self._predicted(rows, now)
+        return self._twins(rows[near_any(lat, lon, dlat, dlon, radius_m)], now)
+
+    def drone_positions(self, now: float) -> tuple[np.ndarray, np.ndarray]:
+        """Where the registered drones' twins are predicted at ``now`` (lat, lon arrays)."""
         # A registered drone's twin is its transponder's or, from its telemetry, "drone:ID".
         mine = {self.index.get(ident, -1) for drone, transponder in self.transponder_of_drone.items()
                 for ident in (transponder, f"drone:{drone}")}
         drones = np.array([r for r in mine if r >= 0 and self.drone[r] is not None], dtype=np.int64)
-        if not len(rows) or not len(drones):
-            return []
-        _x, _P, lat, lon, _alt = self._predicted(rows, now)
+        if not len(drones):
+            return np.empty(0), np.empty(0)
         _x, _P, dlat, dlon, _alt = self._predicted(drones, now)
-        return self._twins(rows[near_any(lat, lon, dlat, dlon, radius_m)], now)
+        return dlat, dlon
 
     def twin(self, ident: str, now: float) -> Twin:
         """One twin predicted to ``now``; KeyError for an unknown one."""
