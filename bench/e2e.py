@@ -152,7 +152,7 @@ class Bench:
         for key_expr in (self.keys.alert(), self.keys.cmd(), self.keys.cmd_ack(), self.keys.telemetry(),
                          self.keys.twin_urgent()):
             session.declare_subscriber(key_expr, lambda x: self.inbox.put_nowait(
-                (str(x.key_expr), x.payload.to_bytes())))
+                (str(x.key_expr), x.payload.to_bytes(), time.time())))  # stamped on arrival
         if self.probe_obs:
             session.declare_subscriber(self.keys.obs(), self._on_obs)
         self.udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -168,13 +168,13 @@ class Bench:
 
         while True:
             try:
-                key, payload = self.inbox.get_nowait()
+                key, payload, rx = self.inbox.get_nowait()
             except queue.Empty:
                 return
             kind = self.keys.chunk(key, 0)
             if kind == "twin":
                 for tw in decode(payload, TwinBatch).twins:
-                    self.urgent_rx.setdefault(tw.id, time.time())
+                    self.urgent_rx.setdefault(tw.id, rx)
                 continue
             if kind == "alert":
                 a = decode(payload, Alert)
@@ -184,7 +184,7 @@ class Bench:
             elif kind == "cmd":
                 c = decode(payload, Command)
                 self.cmd_reason[c.id] = (c.drone, c.reason)
-                self.cmd_rx[c.id] = time.time()
+                self.cmd_rx[c.id] = rx
                 self.cmd_t[c.id] = c.t
                 self.last_cmd[c.drone] = time.time()
             elif kind == "cmd_ack":
@@ -289,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--trials", type=int, default=30)
     ap.add_argument("--baseline-trials", type=int, default=10)
     ap.add_argument("--load", type=float, default=20_000.0, help="background records/s")
-    ap.add_argument("--warm", type=float, default=20.0, help="seconds of load before the first memory reading")
+    ap.add_argument("--warm", type=float, default=30.0, help="seconds of load before the first memory reading")
     ap.add_argument("--soak", type=float, default=60.0, help="more seconds under load before the last reading")
     ap.add_argument("--probe-obs", action="store_true",
                     help="also time ingest's observation batch (the bench then takes every batch too)")

@@ -98,8 +98,9 @@ class IngestConfig(Section):
     max_age_s: float = Field(30.0, gt=0)
     """Reports older than this on arrival are stale and dropped."""
     max_future_s: float = Field(5.0, ge=0)
-    batch_interval_s: float = Field(0.02, gt=0)
-    """Observations are published this often (per region, up to 1000 a message)."""
+    batch_interval_s: float = Field(0.01, gt=0)
+    """Observations are published this often (per region, up to 1000 a message): half of it
+    is, on average, what a report waits in ingest."""
     tcp_port: int = Field(0, ge=0, le=65535)
     """Port where TCP stations (ATOM-GRID or SBS lines) connect to ingest; 0: none."""
     tcp_host: str = "127.0.0.1"

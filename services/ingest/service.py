@@ -43,8 +43,10 @@ DELAY = Gauge("dacm_ingest_station_delay_seconds", "Estimated delay D_t per stat
 LAST_SEEN = Gauge("dacm_ingest_station_last_seen_seconds", "Epoch of the last record", ["station"])
 RATE = Gauge("dacm_ingest_station_rate_hz", "Records per second per station", ["station"])
 QUARANTINED = Gauge("dacm_ingest_station_quarantined", "1 while a station is quarantined", ["station"])
-DRAIN_BUDGET = 200
-"""Queue entries (datagrams, reads) taken per pass, round robin over the stations."""
+DRAIN_BUDGET = 16
+"""Queue entries (datagrams, reads) taken per pass, round robin over the stations. Small,
+so that a burst (a station's whole picture in one go) is merged between flushes rather
+than holding them up: what was merged before it goes out on time."""
 MAX_TCP_LINE = 4096
 
 
