@@ -311,7 +311,11 @@ def main(argv: list[str] | None = None) -> int:
             b.first_levels.clear()
             loaded = b.trials(args.trials, f"{args.load:.0f} rec/s")
             stages = np.array(b.stages) * 1e3
-            b.wait(args.soak)
+            mid = {n: rss_mb(pid) for n, pid in services.items()}
+            soak = [sum(mid.values())]
+            for _ in range(max(1, int(args.soak // 10))):  # the soak, read every 10 s
+                b.wait(args.soak / max(1, int(args.soak // 10)))
+                soak.append(sum(rss_mb(pid) for pid in services.values()))
             after = {n: rss_mb(pid) for n, pid in services.items()}
             for name, proc in b.stack.procs.items():
                 if proc.poll() is not None:
@@ -337,9 +341,11 @@ def main(argv: list[str] | None = None) -> int:
         for row in stages[np.nansum(stages[:, 1:], axis=1) > 100]:
             print(f"  slow trial: ingest {row[0]:.0f}, to the fast lane {row[1]:.0f}, deconflict {row[2]:.0f}, "
                   f"link {row[3]:.0f} ms")
-    print("memory after warm-up -> after trials and soak (MB):")
+    print("memory after warm-up -> after the trials -> after the soak (MB):")
     for name in before:
-        print(f"  {name:12s} {before[name]:7.1f} -> {after[name]:7.1f}  ({after[name] - before[name]:+.1f})")
+        print(f"  {name:12s} {before[name]:7.1f} -> {mid[name]:7.1f} -> {after[name]:7.1f}  "
+              f"({after[name] - before[name]:+.1f})")
+    print("  all services during the soak, every 10 s: " + " ".join(f"{v:.1f}" for v in soak))
     dropped = [line for line in ingest_log.splitlines() if "dropped" in line][-1:]
     if dropped:
         print(f"ingest: {dropped[0][:200]}")
@@ -347,10 +353,11 @@ def main(argv: list[str] | None = None) -> int:
         print("e2e: not enough samples")
         return 1
     growth = sum(after.values()) - sum(before.values())
+    in_soak = sum(after.values()) - sum(mid.values())
     p50, p99 = np.percentile(loaded, 50) * 1e3, np.percentile(loaded, 99) * 1e3
     print(f"e2e: p50 {p50:.0f} ms, p99 {p99:.0f} ms at {args.load:.0f} rec/s "
           f"({p50 / (np.median(base) * 1e3):.2f}x the unloaded p50); services' memory {growth:+.1f} MB "
-          f"over {args.trials} trials + {args.soak:.0f} s soak")
+          f"over {args.trials} trials + {args.soak:.0f} s soak ({in_soak:+.1f} MB in the soak)")
     return 0
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 import queue
@@ -12,12 +13,45 @@ import time
 import uuid
 from collections.abc import Callable
 
-from prometheus_client import start_http_server
+from prometheus_client import Histogram, start_http_server
 
 from services.common.config import Settings
 from services.common.logs import log, setup_logging
 
 logger = logging.getLogger("dacm.runtime")
+
+GC_PAUSE = Histogram("dacm_gc_pause_seconds", "Python garbage-collector pauses", ["generation"],
+                     buckets=(0.001, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25))
+SLOW_GC_S = 0.01
+"""Collections longer than this are logged at DEBUG (they hold up the fast lane)."""
+
+
+def watch_gc() -> None:
+    """Time every garbage collection into ``dacm_gc_pause_seconds`` (and DEBUG-log long ones)."""
+    started: list[float] = [0.0]
+
+    def on_gc(phase: str, info: dict) -> None:
+        if phase == "start":
+            started[0] = time.perf_counter()
+            return
+        took = time.perf_counter() - started[0]
+        GC_PAUSE.labels(str(info.get("generation", -1))).observe(took)
+        if took >= SLOW_GC_S and logger.isEnabledFor(logging.DEBUG):
+            logger.debug("slow gc", extra={"fields": {"generation": info.get("generation"),
+                                                       "ms": round(took * 1e3, 1),
+                                                       "collected": info.get("collected")}})
+
+    gc.callbacks.append(on_gc)
+
+
+def settle_gc() -> None:
+    """Collect once, then freeze what is alive (modules, sessions, the service's own setup):
+    the collector no longer scans it. Without it the full collections of a service with
+    everything imported took 20-30 ms every few seconds, with nothing to collect, and a
+    report waiting behind one waited that long. Called once a service is set up."""
+    gc.collect()
+    gc.freeze()
+    log(logger, logging.DEBUG, "gc settled", frozen=gc.get_freeze_count())
 
 
 def instance_id() -> str:
@@ -39,6 +73,7 @@ def stop_event() -> threading.Event:
 def start_service(name: str, settings: Settings) -> threading.Event:
     """Logging, the Prometheus endpoint and the stop event of one service process."""
     setup_logging(settings.log.level, settings.log.as_json)
+    watch_gc()
     if settings.metrics.port:
         start_http_server(settings.metrics.port, addr=settings.metrics.host)
     log(logger, logging.INFO, "service starting", service=name, pid=os.getpid(),

@@ -16,7 +16,7 @@ from services.common.geodesy import near_any, region_of
 from services.common.keys import Keys
 from services.common.logs import log
 from services.common.registry import RegistryView
-from services.common.runtime import handle_until, instance_id
+from services.common.runtime import handle_until, instance_id, settle_gc
 from services.common.schemas import (
     Alert,
     Command,
@@ -257,6 +257,7 @@ class Deconflict:
             registry.start(session)
             token = session.liveliness().declare_token(self.keys.alive("deconflict", self.instance))
             log(logger, logging.INFO, "deconflict running", drones=len(registry.drones))
+            settle_gc()
             next_cycle = time.time()
             last_fast = 0.0
             fast_gap = self.settings.deconflict.fast_interval_s

@@ -25,7 +25,7 @@ from prometheus_client import Counter, Gauge
 from services.common.config import Settings, StationConfig
 from services.common.keys import Keys
 from services.common.logs import log
-from services.common.runtime import instance_id
+from services.common.runtime import instance_id, settle_gc
 from services.common.schemas import ObsBatch, encode
 from services.common.session import open_session
 from services.ingest.aircraft_json import parse_document
@@ -295,6 +295,7 @@ class Ingest:
                     self.spawn(self.poll_json, station, stop)
             if ready:
                 ready.set()
+            settle_gc()
             next_flush = time.time() + cfg.batch_interval_s
             try:
                 while not stop.is_set():

@@ -24,7 +24,7 @@ from services.common.geodesy import region_of
 from services.common.keys import Keys
 from services.common.logs import log
 from services.common.registry import RegistryView
-from services.common.runtime import handle_until
+from services.common.runtime import handle_until, settle_gc
 from services.common.schemas import (
     DecodeError,
     ObsBatch,
@@ -234,6 +234,7 @@ class Tracker:
             alive = session.liveliness().declare_token(self.keys.alive("tracker", self.instance))
             log(logger, logging.INFO, "tracker running", group=self.group, instance=self.instance,
                 regions=",".join(sorted(self.own.regions)) or self.settings.tracker.shard)
+            settle_gc()
             next_publish = time.time()
             try:
                 while not stop.is_set():
