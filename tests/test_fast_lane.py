@@ -143,3 +143,22 @@ def test_tracker_holds_queued_batches_and_sends_the_near_twins_through_the_fast_
         assert [tw.id for tw in decode(payload, TwinBatch).twins] == ["INTR01"]
         with pytest.raises(queue.Empty):
             got.get(timeout=0.5)
+
+
+def test_a_report_the_filter_refuses_costs_only_itself() -> None:
+    """Held batches are fused together; should one report raise, the others are fused one
+    by one and only that one is counted and dropped (the shard goes on)."""
+    tracker = Tracker(Settings())
+    fuse = tracker.table.observe_batch
+
+    def refusing(group: list[Observation]) -> int:
+        if any(o.id == "BAD001" for o in group):
+            raise ValueError("refused")
+        return fuse(group)
+
+    tracker.table.observe_batch = refusing  # type: ignore[method-assign]
+    keys = Keys()
+    for ident in ("GOOD01", "BAD001", "GOOD02"):
+        tracker.handle(keys.obs("n47e008"), encode(ObsBatch(t=T, region="n47e008", obs=[obs(ident, 47.4, 8.6)])))
+    tracker.fuse_pending()
+    assert set(tracker.table.index) == {"GOOD01", "GOOD02"} and tracker.pending == []

@@ -134,11 +134,22 @@ class Tracker:
         for group in (near, obs):
             if not group:
                 continue
-            before = self.table.rejected
-            UPDATES.inc(self.table.observe_batch(group))
-            REJECTED.labels("older_than_twin").inc(self.table.rejected - before)
+            self._fuse(group)
             if group is near:
                 self.fast_lane({o.id for o in near}, sent, received, len(batches))
+
+    def _fuse(self, group: list[Observation]) -> None:
+        before = self.table.rejected
+        try:
+            UPDATES.inc(self.table.observe_batch(group))
+        except ValueError:  # one bad report must not cost the others: one at a time, once
+            for o in group:
+                try:
+                    UPDATES.inc(self.table.observe_batch([o]))
+                except ValueError as err:
+                    REJECTED.labels("malformed").inc()
+                    log(logger, logging.WARNING, "malformed observation", id=o.id, error=str(err)[:200])
+        REJECTED.labels("older_than_twin").inc(self.table.rejected - before)
 
     def fast_lane(self, idents: set[str], sent: float, received: float, batches: int) -> None:
         """Twins just updated near a registered drone go out now, not with the next
