@@ -14,6 +14,7 @@ from services.common.geodesy import destination
 from services.common.keys import Keys
 from services.common.registry import RegistryView
 from services.common.schemas import (
+    DecodeError,
     DroneInfo,
     FlightInfo,
     ObsBatch,
@@ -162,3 +163,17 @@ def test_a_report_the_filter_refuses_costs_only_itself() -> None:
         tracker.handle(keys.obs("n47e008"), encode(ObsBatch(t=T, region="n47e008", obs=[obs(ident, 47.4, 8.6)])))
     tracker.fuse_pending()
     assert set(tracker.table.index) == {"GOOD01", "GOOD02"} and tracker.pending == []
+
+
+def test_a_batch_with_a_report_out_of_range_is_refused_whole_and_counted() -> None:
+    """The schema bounds latitude, longitude and time: such a batch (ingest never makes one)
+    is refused at decoding, naming the field, and the shard fuses nothing of it."""
+    tracker = Tracker(Settings())
+    bad = obs("BAD001", 47.4, 8.6)
+    bad.lat = 95.0
+    payload = encode(ObsBatch(t=T, region="n47e008", obs=[obs("GOOD01", 47.4, 8.6), bad]))
+    with pytest.raises(DecodeError, match=r"obs\[1\]\.lat"):
+        decode(payload, ObsBatch)
+    tracker.handle(Keys().obs("n47e008"), payload)
+    tracker.fuse_pending()
+    assert tracker.pending == [] and len(tracker.table) == 0

@@ -9,7 +9,7 @@ version ``v`` and its source time ``t`` in epoch seconds (UTC); units are SI
 from __future__ import annotations
 
 import math
-from typing import Literal, TypeVar
+from typing import Annotated, Literal, TypeVar
 
 import msgspec
 
@@ -33,6 +33,12 @@ AlertLevel = Literal["clear", "advisory", "manoeuvring", "probable", "imminent",
 for longer than ``deconflict.unprotected_after_s``; ``protected``: it is protected again."""
 
 
+Latitude = Annotated[float, msgspec.Meta(ge=-90.0, le=90.0)]
+Longitude = Annotated[float, msgspec.Meta(ge=-180.0, le=180.0)]
+"""Checked where a message is decoded: a report out of range never reaches a filter
+(JSON carries no NaN or infinity; msgspec writes them as null, which a float refuses)."""
+
+
 class Message(msgspec.Struct, kw_only=True, omit_defaults=False):
     v: int = SCHEMA_VERSION
 
@@ -40,11 +46,11 @@ class Message(msgspec.Struct, kw_only=True, omit_defaults=False):
 class Observation(Message, kw_only=True):
     """One merged position report of one transponder at one time step."""
 
-    t: float
+    t: Annotated[float, msgspec.Meta(gt=0)]
     id: str
     source: SourceKind
-    lat: float
-    lon: float
+    lat: Latitude
+    lon: Longitude
     alt_m: float
     gs_ms: float
     track_deg: float
