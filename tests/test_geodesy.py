@@ -15,6 +15,7 @@ from services.common.geodesy import (
     haversine_m,
     initial_bearing_deg,
     region_of,
+    regions_of,
     regions_within,
     speed_track,
     to_enu,
@@ -120,3 +121,13 @@ def test_near_any_matches_haversine_within_a_radius() -> None:
     never = (d > 801.0).all(axis=1)
     assert got[sure].all() and not got[never].any() and 0 < got.sum() < len(got)
     assert not near_any(lat, lon, [], [], 800.0).any()
+
+
+@pytest.mark.parametrize("tile_deg", [1.0, 0.5, 0.1, 2.0])
+def test_regions_of_names_every_point_as_region_of_does(tile_deg: float) -> None:
+    rng = np.random.default_rng(7)
+    lat = np.concatenate([[0.0, -0.0, 45.0, -45.0, 89.5, -89.5], rng.uniform(-89.9, 89.9, 5000)])
+    lon = np.concatenate([[180.0, -180.0, 0.0, 359.9, -0.0, -200.0], rng.uniform(-200.0, 200.0, 5000)])
+    one_by_one = [region_of(a, b, tile_deg) for a, b in zip(lat.tolist(), lon.tolist(), strict=True)]
+    assert regions_of(lat, lon, tile_deg) == one_by_one
+    assert regions_of(np.empty(0), np.empty(0), tile_deg) == []

@@ -147,13 +147,27 @@ def _tile_label(value: float, positive: str, negative: str, width: int) -> str:
     return f"{sign}{int(head):0{width}d}p{tail}"
 
 
+def _tile_name(i: int, j: int, tile_deg: float) -> str:
+    """Name of tile (i, j): its south-west corner is (i, j) * tile_deg."""
+    return _tile_label(round(i * tile_deg, 6), "n", "s", 2) + _tile_label(round(j * tile_deg, 6), "e", "w", 3)
+
+
 def region_of(lat: float, lon: float, tile_deg: float = 1.0) -> str:
     """Name of the grid tile holding a point, from its south-west corner: ``n46e008``."""
-    lat0 = math.floor(lat / tile_deg) * tile_deg
-    lon0 = math.floor(((lon + 180.0) % 360.0 - 180.0) / tile_deg) * tile_deg
-    lat0 = round(lat0, 6)
-    lon0 = round(lon0, 6)
-    return _tile_label(lat0, "n", "s", 2) + _tile_label(lon0, "e", "w", 3)
+    return _tile_name(math.floor(lat / tile_deg), math.floor(((lon + 180.0) % 360.0 - 180.0) / tile_deg),
+                      tile_deg)
+
+
+def regions_of(lat: ArrayLike, lon: ArrayLike, tile_deg: float = 1.0) -> list[str]:
+    """:func:`region_of` of many points: the tiles as arrays, each tile's name made once."""
+    i = np.floor(np.asarray(lat, dtype=float) / tile_deg).astype(np.int64)
+    j = np.floor(((np.asarray(lon, dtype=float) + 180.0) % 360.0 - 180.0) / tile_deg).astype(np.int64)
+    if not i.size:
+        return []
+    span = int(np.abs(j).max()) * 2 + 1  # one integer per tile
+    cells, first, which = np.unique(i * span + j, return_index=True, return_inverse=True)
+    names = [_tile_name(a, b, tile_deg) for a, b in zip(i[first].tolist(), j[first].tolist(), strict=True)]
+    return [names[k] for k in which.ravel().tolist()]
 
 
 def regions_within(lat: float, lon: float, radius_m: float, tile_deg: float = 1.0) -> set[str]:

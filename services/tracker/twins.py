@@ -19,7 +19,7 @@ from services.common.geodesy import (
     EARTH_RADIUS_M,
     from_enu,
     near_any,
-    region_of,
+    regions_of,
     to_enu,
     velocity_enu,
 )
@@ -387,22 +387,17 @@ class TwinTable:
         sig_h = np.sqrt(np.maximum(P[:, 0, 0], P[:, 1, 0])).tolist()
         sig_v = np.sqrt(P[:, 2, 0]).tolist()
         coast = (now - self.t[rows] > self.cfg.coast_s).tolist()
-        tile = self.tile_deg
-        tiles = np.stack([np.floor(lat / tile), np.floor(((lon + 180.0) % 360.0 - 180.0) / tile)], axis=1)
-        names: dict[tuple[float, float], str] = {}
+        regions = regions_of(lat, lon, self.tile_deg)
         ids, callsign, drone = self.ids, self.callsign, self.drone
         t_meas, updates, source = self.t[rows].tolist(), self.updates[rows].tolist(), self.source[rows].tolist()
         lat_l, lon_l, alt_l = lat.tolist(), lon.tolist(), alt.tolist()
         ve, vn, vu = x[:, 0, 1].tolist(), x[:, 1, 1].tolist(), x[:, 2, 1].tolist()
         out = []
-        for k, (row, cell) in enumerate(zip(rows.tolist(), map(tuple, tiles.tolist()), strict=True)):
-            region = names.get(cell)
-            if region is None:
-                region = names[cell] = region_of(lat_l[k], lon_l[k], tile)
+        for k, row in enumerate(rows.tolist()):
             out.append(Twin(
                 t=now, id=ids[row], lat=lat_l[k], lon=lon_l[k], alt_m=alt_l[k],
                 ve=ve[k], vn=vn[k], vu=vu[k], sigma_h_m=sig_h[k], sigma_v_m=sig_v[k], t_meas=t_meas[k],
-                source=KINDS[source[k]], region=region, callsign=callsign[row], drone=drone[row],
+                source=KINDS[source[k]], region=regions[k], callsign=callsign[row], drone=drone[row],
                 updates=updates[k], coasting=coast[k]))
         return out
 
