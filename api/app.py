@@ -449,7 +449,8 @@ def _scope(store: Store, caller: Operator) -> list[str] | None:
 
 
 def _secrets(settings: Settings, row: dict) -> dict:
-    key = drone_key(settings.security.command_secret, row["id"]).hex() if settings.security.command_secret else ""
+    key = (drone_key(settings.security.command_secret, row["id"], row.get("registration", "")).hex()
+           if settings.security.command_secret else "")
     return {**row, "command_key": key, "signing_key": row.get("signing_key", "")}
 
 

@@ -10,31 +10,46 @@ import logging
 import math
 import queue
 import threading
+import time
+import uuid
 
 import numpy as np
 import zenoh
+from prometheus_client import Counter
 
 from api.events import Broadcaster, Event
 from api.store import Store
 from services.common.config import Settings
+from services.common.geodesy import region_of
 from services.common.keys import Keys
 from services.common.logs import log
 from services.common.runtime import instance_id
 from services.common.schemas import (
+    Alert,
     DroneInfo,
     Extent,
     FlightInfo,
     GeofenceInfo,
+    Protection,
     TwinBatch,
     Waypoint,
     decode,
     encode,
 )
 from services.common.session import get_all, is_delete, open_session, to_queue
+from services.deconflict.protection import silent_deconflict
 from services.deconflict.zones import travel_distances, zone_settings
 
 logger = logging.getLogger("dacm.api.bridge")
+MISFILED = Counter("dacm_api_misfiled_events_total",
+                   "Alerts, commands or acks whose body named another drone than their key (refused)")
 AUDITED = ("alert", "cmd", "cmd_ack")
+DECONFLICT_SILENT_S = 1.25
+"""A flying drone that no deconflict instance has judged (listed in its twice-a-second
+protection status) for this long is alerted ``unprotected`` by the api."""
+WATCH_PERIOD_S = 0.25
+WATCH_GRACE_S = 5.0
+"""After the api starts, deconflict's statuses are waited for this long before judging."""
 
 
 def drone_info(row: dict) -> DroneInfo:
@@ -42,7 +57,9 @@ def drone_info(row: dict) -> DroneInfo:
                      model=row["model"], max_speed_ms=row["max_speed_ms"], climb_ms=row["climb_ms"],
                      descent_ms=row["descent_ms"], diversion_deg=row["diversion_deg"],
                      turn_rate_dps=row["turn_rate_dps"], control=row["control"],
-                     mission=row["mission"], t=row["updated"])
+                     mission=row["mission"], registration=row.get("registration", ""),
+                     safe_state=row.get("safe_state", "hold"), safe_after_s=row.get("safe_after_s", 5.0),
+                     t=row["updated"])
 
 
 def flight_info(row: dict) -> FlightInfo:
@@ -100,6 +117,11 @@ class Bridge:
         """The last twin batch of each region (raw: decoded only by the 1 Hz frame loop)."""
         self.zones: dict[tuple[str, str], dict] = {}
         self._zones_lock = threading.Lock()
+        self.judged: dict[str, float] = {}
+        """Drone -> when a deconflict protection status last listed it (local clock)."""
+        self.silent: dict[str, float] = {}
+        """Drones alerted unprotected by the watchdog, with when they were last judged."""
+        self.regions: dict[str, str] = {}
 
     def start(self) -> None:
         """Opens the session (blocking until a router answers), then serves."""
@@ -115,10 +137,11 @@ class Bridge:
             s.declare_subscriber(self.keys.registry_all(), to_queue(self.events)),
             s.declare_subscriber(self.keys.twin(), self._on_twins),
             s.declare_subscriber(self.keys.zones(), self._on_zone),
+            s.declare_subscriber(self.keys.protection(), self._on_protection),
         ]
         self.declared.append(s.liveliness().declare_token(self.keys.alive("api", instance_id())))
         self.session = s
-        for target in (self._serve_queries, self._handle_events, self._frames):
+        for target in (self._serve_queries, self._handle_events, self._frames, self._watch_deconflict):
             t = threading.Thread(target=target, daemon=True)
             t.start()
             self.threads.append(t)
@@ -187,6 +210,55 @@ class Bridge:
     def _on_twins(self, sample: zenoh.Sample) -> None:
         """zenoh callback: keep the newest batch of the region, nothing more (no decoding here)."""
         self.latest_twins[self.keys.last_chunk(str(sample.key_expr))] = sample.payload.to_bytes()
+
+    def _on_protection(self, sample: zenoh.Sample) -> None:
+        """zenoh callback: note who deconflict judged (dict writes only)."""
+        try:
+            status = decode(sample.payload.to_bytes(), Protection)
+        except Exception:  # a bad status is no status
+            return
+        now = time.time()
+        for drone in (*status.protected, *status.unprotected):
+            self.judged[drone] = now
+
+    def _watch_deconflict(self) -> None:
+        """Deconflict cannot report its own death: a flying drone it stops judging is alerted
+        ``unprotected`` here (and ``protected`` when it is judged again)."""
+        started = time.time()
+        while not self.stop.wait(WATCH_PERIOD_S):
+            now = time.time()
+            if now - started < WATCH_GRACE_S:
+                continue
+            try:
+                flying = {f["drone_id"]: f for f in self.store.list_flights(limit=100_000)
+                          if f["state"] in ("Activated", "Nonconforming", "Contingent")}
+            except Exception as exc:  # the store is down: say so, try again
+                log(logger, logging.ERROR, "watchdog cannot read flights", error=str(exc))
+                continue
+            silent = silent_deconflict(now, set(flying), self.judged, DECONFLICT_SILENT_S)
+            for drone in sorted(silent - set(self.silent)):
+                last = self.judged.get(drone)
+                self.silent[drone] = last or now
+                said = (f"no deconflict has judged it for {now - last:.1f} s" if last
+                        else "no deconflict has judged it since its flight began")
+                self._watchdog_alert(drone, flying[drone], "unprotected", "protected",
+                                     f"{said} (deconflict dead, frozen or cut off): not protected")
+            for drone in sorted(set(self.silent) - silent):
+                since = self.silent.pop(drone)
+                if drone in flying:
+                    self._watchdog_alert(drone, flying[drone], "protected", "unprotected",
+                                         f"deconflict judges it again after {now - since:.1f} s")
+
+    def _watchdog_alert(self, drone: str, flight: dict, level: str, previous: str, reason: str) -> None:
+        route = flight.get("route") or []
+        region = self.regions.get(drone) or (
+            region_of(route[0]["lat"], route[0]["lon"], self.settings.grid.tile_deg) if route else "unknown")
+        alert = Alert(t=time.time(), id=uuid.uuid4().hex, drone=drone, region=region, level=level,
+                      previous=previous, reason=reason)
+        log(logger, logging.WARNING if level == "unprotected" else logging.INFO, "alert",
+            drone=drone, level=level, reason=reason, by="api watchdog")
+        if self.session is not None:  # to the audit and the stream through the fabric, as any alert
+            self.session.put(self.keys.alert(region, drone), encode(alert))
 
     def _on_zone(self, sample: zenoh.Sample) -> None:
         try:
@@ -265,7 +337,20 @@ class Bridge:
                     body = json.loads(payload)
                 except ValueError:
                     continue
-                drone = str(body.get("drone", ""))
+                if not isinstance(body, dict):
+                    continue
+                if topic == "cmd" and body.get("type") == "heartbeat":
+                    continue  # deconflict's twice-a-second "still protected": not history
+                # Filed under the drone the key expression names (the access control proves
+                # the sender may publish there), never under a name in the body.
+                drone = self.keys.last_chunk(key)
+                if str(body.get("drone", "")) != drone:
+                    MISFILED.inc()
+                    log(logger, logging.WARNING, "event naming another drone refused", key=key,
+                        drone=str(body.get("drone", ""))[:64])
+                    continue
+                if topic == "alert":
+                    self.regions[drone] = str(body.get("region", ""))
                 entries.append((float(body.get("t", 0.0)), topic, drone, json.dumps(body), digest(topic, body)))
                 self.broadcaster.publish(Event(topic, body, drone, self.owner(drone)))
             if entries:

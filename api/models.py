@@ -142,6 +142,10 @@ class DroneFields(Body):
     control: Literal["PC", "FA"] = Field("FA", description="pilot-controlled or fully autonomous")
     mission: Literal["ground", "air"] = Field("air", description="ground- or air-based mission")
     mavlink: str = Field("", max_length=200, description="MAVLink connection of the drone's link agent")
+    safe_state: Literal["continue", "hold", "rtl"] = Field(
+        "hold", description="what the drone does once unprotected for safe_after_s: go on, hold "
+                            "position and altitude, or return to launch")
+    safe_after_s: float = Field(5.0, ge=1, le=120, description="seconds unprotected before the safe state")
 
 
 class DroneIn(DroneFields):
@@ -166,6 +170,8 @@ class DroneUpdate(Body):
     mission: Literal["ground", "air"] | None = None
     mavlink: str | None = Field(None, max_length=200)
     transponder: str | None = Field(None, pattern=r"^[A-Za-z0-9_.:-]{1,24}$")
+    safe_state: Literal["continue", "hold", "rtl"] | None = None
+    safe_after_s: float | None = Field(None, ge=1, le=120)
 
 
 class DroneOut(BaseModel):
@@ -181,6 +187,8 @@ class DroneOut(BaseModel):
     control: str
     mission: str
     mavlink: str
+    safe_state: str = "hold"
+    safe_after_s: float = 5.0
     created: float
     updated: float
 

@@ -173,6 +173,7 @@ class Store:
         if owner != operator.id and operator.role != "admin":
             raise NotFound(owner)
         fields["signing_key"] = fields.get("signing_key") or secrets.token_hex(32)
+        fields["registration"] = secrets.token_hex(16)
         row = {"id": drone_id, "operator_id": owner, **fields, "created": now, "updated": now}
         cols = ", ".join(row)
         marks = ", ".join("?" for _ in row)
@@ -499,6 +500,10 @@ class Store:
         if drones is not None:
             sql += f" AND drone IN ({', '.join('?' for _ in drones)})"
             args += drones
+        if not set(kinds) & {"change", "alert_ack"}:
+            # A drone's history belongs to its registration: what was filed under the same id
+            # before this registration (a deleted drone's, another owner's) is not its own.
+            sql += " AND t >= COALESCE((SELECT created FROM drones WHERE drones.id = audit.drone), 0)"
         sql += " ORDER BY seq DESC LIMIT ?"
         args.append(limit)
         return [{**r, "body": json.loads(r["body"])} for r in self.db.rows(sql, args)]

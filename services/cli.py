@@ -80,6 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--prearm", type=float, default=0.0,
                    help="seconds after start during which arming is refused")
     v.add_argument("--signing-key", help="MAVLink 2 signing key (64 hex digits)")
+    v.add_argument("--seal", type=_seal, help="ID:HEXKEY: authenticate every datagram as ingest's station ID")
     v.add_argument("--station", action="append", default=[],
                    help="ID,lat,lon,range_m,drop_rate,latency_s,noise_m: a station hearing the grid reports "
                         "(repeatable; default one perfect station)")
@@ -118,6 +119,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "(repeatable; default one perfect station)")
     f.add_argument("--duration", type=float, help="stop after this many seconds")
     f.add_argument("--window", help="START,END epoch when intruders report")
+    f.add_argument("--seal", type=_seal, help="ID:HEXKEY: authenticate every datagram as ingest's station ID")
 
     u = sub.add_parser("up", parents=[common], help="everything on this machine")
     u.add_argument("--demo", action="store_true", help="add simulated drones and traffic")
@@ -346,6 +348,15 @@ def _simulate(args: argparse.Namespace, settings) -> int:
         return 2
 
 
+def _seal(text: str) -> tuple[str, bytes]:
+    """``ID:HEXKEY`` of ``--seal``."""
+    ident, _, key = text.partition(":")
+    try:
+        return ident, bytes.fromhex(key)
+    except ValueError:
+        raise argparse.ArgumentTypeError("--seal needs ID:HEXKEY (the station's key in hex)") from None
+
+
 def _vehicle(args: argparse.Namespace, stop: threading.Event) -> int:
     from services.common.autopilots import ARDUCOPTER, ARDUPLANE, PX4
     from services.common.routes import parse_route
@@ -365,7 +376,7 @@ def _vehicle(args: argparse.Namespace, stop: threading.Event) -> int:
     key = bytes.fromhex(args.signing_key) if args.signing_key else None
     VehicleSim(args.mavlink, logic, args.system_id, feed, args.transponder, start_at,
                signing_key=key, stations=[StationModel.parse(x) for x in args.station],
-               truth_log=args.truth_log, airborne=args.airborne).run(stop)
+               truth_log=args.truth_log, airborne=args.airborne, sealed_as=args.seal).run(stop)
     return 0
 
 
@@ -384,7 +395,8 @@ def _feed(args: argparse.Namespace, stop: threading.Event) -> int:
         recording, origin = select_recording(recording, args.replay_offset, area)
     window = tuple(float(x) for x in args.window.split(",")) if args.window else None
     run_feed(_hostport(args.ingest), intruders, recording, stop, args.rate, args.duration,
-             args.speedup, window, [StationModel.parse(x) for x in args.station], origin, args.replay_at)
+             args.speedup, window, [StationModel.parse(x) for x in args.station], origin, args.replay_at,
+             sealed_as=args.seal)
     return 0
 
 

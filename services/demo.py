@@ -3,6 +3,7 @@ intruder for the first drone, and replayed real traffic."""
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 
@@ -18,6 +19,14 @@ logger = logging.getLogger("dacm.demo")
 ENCOUNTER_S = 45.0
 
 
+def demo_seal(env: dict[str, str]) -> list[str]:
+    """``--seal ID:KEY`` for the simulated stations, from the first keyed station configured."""
+    for station in json.loads(env.get("DACM_INGEST__STATIONS", "[]")):
+        if station.get("key"):
+            return ["--seal", f"{station['id']}:{station['key']}"]
+    return []
+
+
 def start_demo(sup: Supervisor, settings: Settings, env: dict[str, str], api_url: str,
                common: list[str], mavlink_base: int = 14561) -> None:
     store = Store(settings.api.database())
@@ -31,6 +40,7 @@ def start_demo(sup: Supervisor, settings: Settings, env: dict[str, str], api_url
     far = head_on(t0, lat=47.42, lon=8.52, encounter_s=ENCOUNTER_S, intruder_id="UNUSED")
     drones.append(("demo-2", "DEMO02", far.route, far.cruise_ms, mavlink_base + 1))
     suffix = int(time.time()) % 100000
+    seal = demo_seal(env)
     for name, transponder, route, cruise, port in drones:
         drone_id = f"{name}-{suffix}"
         transponder = f"{transponder}{suffix:05d}"
@@ -45,12 +55,12 @@ def start_demo(sup: Supervisor, settings: Settings, env: dict[str, str], api_url
             "sim", "vehicle", *common, "--mavlink", f"udpin:127.0.0.1:{port}",
             "--lat", str(lat), "--lon", str(lon), "--alt", str(alt), "--route", route_arg(route),
             "--speed", str(cruise), "--feed", ingest, "--transponder", transponder,
-            "--start-at", str(t0), "--loop"), env)
+            "--start-at", str(t0), "--loop", *seal), env)
         sup.add(f"link:{name}", dacm("link", *common, "--drone", drone_id,
                                      "--mavlink", f"udpout:127.0.0.1:{port}"), env)
     sup.add("feed", dacm("sim", "feed", *common, "--ingest", ingest,
                          "--intruder", scenario.intruder.spec(), "--replay",
-                         "--window", f"{t0},{t0 + ENCOUNTER_S + 60}"), env)
+                         "--window", f"{t0},{t0 + ENCOUNTER_S + 60}", *seal), env)
     log(logger, logging.INFO, "demo started", drones=len(drones), takeoff_in_s=8,
         head_on_encounter_in_s=round(t0 + ENCOUNTER_S - time.time()),
         watch="alerts and commands appear in the deconflict and link lines")

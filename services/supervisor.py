@@ -150,8 +150,10 @@ def run_up(settings: Settings, args: argparse.Namespace) -> int:
     if args.demo and "DACM_INGEST__STATIONS" not in env and not args.config:
         # The demo's one station, amid its replayed traffic (Switzerland); the dashboard draws
         # its coverage. The range must reach all of that traffic, or ingest would quarantine it.
+        # Its datagrams are authenticated with a key made for this run (datagram_auth).
         env["DACM_INGEST__STATIONS"] = json.dumps([{"id": "local", "source": "127.0.0.1", "lat": 46.8,
-                                                     "lon": 8.2, "range_m": 250_000}])
+                                                     "lon": 8.2, "range_m": 250_000,
+                                                     "key": secrets.token_hex(32)}])
     common = ["--config", args.config] if args.config else []
     sup = Supervisor()
     stop = threading.Event()

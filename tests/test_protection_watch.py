@@ -1,42 +1,108 @@
-"""The protection watch: who is protected, when a lapse is alerted and when it ends (pure)."""
+"""The protection chain: every link judged, each break named, lapses alerted once (pure)."""
 
 from __future__ import annotations
 
-from services.deconflict.protection import ProtectionWatch
+from services.common.schemas import LinkState, StationStatus, Surveillance, Twin
+from services.deconflict.protection import (
+    ChainLimits,
+    CommandPath,
+    ProtectionWatch,
+    chain_breaks,
+    silent_deconflict,
+)
+
+NOW = 1000.0
+LIMITS = ChainLimits()
 
 
-def test_a_drone_never_seen_is_not_alerted_and_a_lapse_is_alerted_once_then_restored() -> None:
-    w = ProtectionWatch(after_s=1.5)
-    assert w.update(0.0, {"d1"}, set(), set()) == []          # on the ground, never protected
-    assert w.update(1.0, {"d1"}, {"d1"}, {"d1"}) == [] and w.now_protected == {"d1"}
-    assert w.update(2.0, {"d1"}, set(), {"d1"}) == []         # 1.0 s without: not yet
-    assert w.now_protected == set()
-    [ev] = w.update(2.6, {"d1"}, set(), {"d1"})
-    assert ev.level == "unprotected" and "no fresh twin for 1.6 s" in ev.reason
-    assert w.update(3.0, {"d1"}, set(), {"d1"}) == []         # said once
-    [ev] = w.update(4.0, {"d1"}, {"d1"}, {"d1"})
+def twin(t_meas: float = NOW - 0.2, lat: float = 47.4, lon: float = 8.5) -> Twin:
+    return Twin(t=NOW, id="EC1", lat=lat, lon=lon, alt_m=600, ve=10, vn=0, vu=0, sigma_h_m=2,
+                sigma_v_m=3, t_meas=t_meas, source="telemetry", region="n47e008", drone="d1")
+
+
+def ingest(received: float = NOW - 0.3, healthy: bool = True, lat: float | None = 47.4,
+           lon: float | None = 8.5, range_m: float = 20_000.0) -> tuple[float, Surveillance]:
+    st = StationStatus(id="s1", healthy=healthy, reason="" if healthy else "silent for 9.0 s",
+                       lat=lat, lon=lon, range_m=range_m)
+    return received, Surveillance(t=received, instance="i1", stations=[st])
+
+
+def link(received: float = NOW - 0.5, connected: bool = True, position_ok: bool = True,
+         problem: str = "") -> tuple[float, LinkState]:
+    return received, LinkState(t=received, drone="d1", connected=connected, heartbeat_age_s=0.4,
+                               position_ok=position_ok, position_problem=problem)
+
+
+def breaks(**kw) -> list[str]:
+    args = dict(twin=twin(), tracker_rx=NOW - 0.2, surveillance=[ingest()], link_token=True,
+                link=link(), path=CommandPath())
+    args.update(kw)
+    return chain_breaks(NOW, LIMITS, **args)
+
+
+def test_a_whole_chain_is_protected() -> None:
+    assert breaks() == []
+
+
+def test_each_broken_link_is_named() -> None:
+    assert breaks(surveillance=[ingest(received=NOW - 2.0)]) == ["ingest silent for 2.0 s"]
+    assert breaks(surveillance=[]) == ["no ingest has ever reported"]
+    assert breaks(surveillance=[ingest(healthy=False)]) == [
+        "no healthy station covers the drone: s1 silent for 9.0 s"]
+    assert breaks(surveillance=[ingest(lat=46.0, lon=7.0)]) == ["no station covers the drone's position"]
+    assert breaks(tracker_rx=NOW - 2.5) == ["tracker of region n47e008 silent for 2.5 s"]
+    assert breaks(tracker_rx=None) == ["no tracker for region n47e008"]
+    assert breaks(twin=twin(t_meas=NOW - 3.0)) == ["no fresh twin of the drone (3.0 s old)"]
+    assert breaks(link_token=False) == ["no command link (link agent gone)"]
+    assert breaks(link=link(received=NOW - 4.0)) == ["link agent silent for 4.0 s"]
+    assert breaks(link=link(connected=False)) == ["autopilot not heard (heartbeat age 0.4 s)"]
+    assert breaks(link=link(position_ok=False, problem="lat 0, lon 0: no position fix yet")) == [
+        "no valid position: lat 0, lon 0: no position fix yet"]
+    assert breaks(twin=None) == ["no twin of the drone"]
+
+
+def test_a_station_without_position_hears_everywhere_and_one_healthy_station_is_enough() -> None:
+    assert breaks(surveillance=[ingest(lat=None, lon=None, range_m=0.0)]) == []
+    bad, good = ingest(healthy=False), ingest()
+    assert breaks(surveillance=[bad, good]) == []
+
+
+def test_the_command_path_breaks_on_an_unanswered_or_refused_command() -> None:
+    path = CommandPath()
+    path.sent("c1", NOW - 4.0)
+    assert breaks(path=path) == ["command path: a command unanswered for 4.0 s"]
+    path.answered("c1", "replayed", NOW - 3.5)
+    assert breaks(path=path) == ["command path: last command replayed"]
+    path.sent("c2", NOW - 1.0)
+    path.answered("c2", "accepted", NOW - 0.5)
+    assert breaks(path=path) == []
+    path.answered("c3", "denied", NOW)  # the autopilot answered: the path works
+    assert breaks(path=path) == []
+
+
+def test_a_drone_never_protected_is_not_alerted_and_a_lapse_is_alerted_once_then_restored() -> None:
+    w = ProtectionWatch(after_s=1.0)
+    assert w.update(0.0, {"d1": ["no twin of the drone"]}) == []  # on the ground, never protected
+    assert w.causes == {"d1": "no twin of the drone"}
+    assert w.update(1.0, {"d1": []}) == [] and w.now_protected == {"d1"}
+    assert w.update(1.5, {"d1": ["ingest silent for 1.6 s"]}) == []   # 0.5 s: not yet
+    [ev] = w.update(2.1, {"d1": ["ingest silent for 2.2 s", "no command link (link agent gone)"]})
+    assert ev.level == "unprotected"
+    assert ev.reason == "ingest silent for 2.2 s; no command link (link agent gone) for 1.1 s: not protected"
+    assert w.update(2.5, {"d1": ["ingest silent for 2.6 s"]}) == []   # said once
+    [ev] = w.update(4.0, {"d1": []})
     assert ev.level == "protected" and ev.previous == "unprotected" and "after 3.0 s" in ev.reason
 
 
-def test_the_command_link_counts_once_it_has_been_seen() -> None:
-    w = ProtectionWatch(after_s=1.0)
-    w.update(0.0, {"d1"}, {"d1"}, set())                      # no link ever: twin alone suffices
-    assert w.now_protected == {"d1"}
-    w.update(1.0, {"d1"}, {"d1"}, {"d1"})
-    w.update(1.5, {"d1"}, {"d1"}, set())                      # link token gone
-    assert w.now_protected == set()
-    [ev] = w.update(2.1, {"d1"}, {"d1"}, set())
-    assert ev.level == "unprotected" and ev.reason.startswith("no command link")
-    assert w.update(2.5, {"d1"}, set(), {"d1"}) == []         # link back, twin now missing: still out
-    [ev] = w.update(2.8, {"d1"}, {"d1"}, {"d1"})
-    assert ev.level == "protected"
-
-
-def test_both_missing_are_named_and_a_landed_flight_is_forgotten() -> None:
+def test_a_landed_flight_is_forgotten() -> None:
     w = ProtectionWatch(after_s=0.5)
-    w.update(0.0, {"d1", "d2"}, {"d1", "d2"}, {"d1", "d2"})
-    events = w.update(1.0, {"d1", "d2"}, {"d2"}, {"d2"})
+    w.update(0.0, {"d1": [], "d2": []})
+    events = w.update(1.0, {"d1": ["no fresh twin of the drone (1.6 s old)"], "d2": []})
     assert [(e.drone, e.level) for e in events] == [("d1", "unprotected")]
-    assert events[0].reason.startswith("no fresh twin and no command link")
-    assert w.update(2.0, {"d2"}, {"d2"}, {"d2"}) == []        # d1's flight ended: no restore, no alert
+    assert w.update(2.0, {"d2": []}) == []  # d1's flight ended: no restore, no alert
     assert "d1" not in w.last_protected and "d1" not in w.lapsed
+
+
+def test_the_api_watchdog_finds_drones_no_deconflict_judges() -> None:
+    seen = {"d1": NOW - 0.5, "d2": NOW - 1.6}
+    assert silent_deconflict(NOW, {"d1", "d2", "d3"}, seen, 1.25) == {"d2", "d3"}

@@ -47,10 +47,11 @@ def service_roles(keys: Keys) -> list[Role]:
     """The fixed services and what each one publishes."""
     p = keys.prefix
     return [
-        Role("ingest", (f"{p}/obs/**", keys.ingest_status(), keys.alive("ingest"))),
+        Role("ingest", (f"{p}/obs/**", keys.ingest_status(), keys.surveillance(), keys.alive("ingest"))),
         Role("tracker", (f"{p}/twin/**", keys.handoff(), keys.sync(), f"{p}/shard/**", keys.alive("tracker"))),
         Role("deconflict", (keys.cmd(), f"{p}/zones/**", keys.alert(), keys.protection(), keys.alive("deconflict"))),
-        Role("api", (keys.registry_all(), keys.alive("api"))),
+        # The api raises ``unprotected`` for drones that no deconflict judges any more.
+        Role("api", (keys.registry_all(), keys.alert(), keys.alive("api"))),
         Role("monitor", ()),
     ]
 

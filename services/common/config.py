@@ -74,6 +74,12 @@ class StationConfig(Section):
     """IP address the station's datagrams or connections come from ("" : any, with a credential)."""
     credential: str = ""
     """A token a TCP station sends as its first line, ``AUTH <token>``, instead of a known address."""
+    key: str = Field("", pattern=r"^([0-9a-fA-F]{32,128})?$")
+    """Hex key of the station's authenticated datagrams (services/ingest/datagram_auth.py): every
+    UDP datagram carries its HMAC and counter; without it the station must be ``insecure``."""
+    insecure: bool = False
+    """Accept this station's UDP datagrams by source address alone. Anyone who can forge the
+    address can then feed it, and quarantine it with forged nonsense: test rigs only."""
     connect: str = ""
     """sbs: HOST:PORT of the station's own port-30003 server, which ingest connects to."""
     url: str = ""
@@ -92,12 +98,22 @@ class StationConfig(Section):
 class IngestConfig(Section):
     udp_host: str = "127.0.0.1"
     udp_port: int = Field(30010, ge=0, le=65535)
-    stations: list[StationConfig] = [StationConfig(id="local", source="127.0.0.1")]
+    stations: list[StationConfig] = [StationConfig(id="local", source="127.0.0.1", insecure=True)]
+    """The embedded default: one station on this machine, known by its address (insecure)."""
+    station_silent_s: float = Field(3.0, gt=0)
+    """A station heard nothing from (no record, no ``!STATUS`` line) for this long is not healthy,
+    and covers no drone's protection."""
+    late_s: float = Field(5.0, gt=0)
+    """A report older than this on arrival is late (a live feed delivers within a second or two):
+    dropped and counted against its station, so a station replaying old data is flagged."""
     duplicate_window_s: float = Field(0.5, ge=0)
     """Reports of one transponder closer in time than this are one time step."""
     max_age_s: float = Field(30.0, gt=0)
     """Reports older than this on arrival are stale and dropped."""
-    max_future_s: float = Field(5.0, ge=0)
+    max_future_s: float = Field(0.5, ge=0)
+    """Stations stamp reports with GPS-disciplined time: one stamped further ahead of ingest's
+    clock than this is refused and counted against the station (a future stamp would otherwise
+    win the merge over every honest station's report of the same aircraft)."""
     batch_interval_s: float = Field(0.01, gt=0)
     """Observations are published this often (per region, up to 1000 a message): half of it
     is, on average, what a report waits in ingest."""
@@ -164,9 +180,19 @@ class DeconflictConfig(Section):
     """Urgent twins (the tracker's fast lane) start an immediate cycle of the drones near them,
     at most this often; 0 cycles on every one."""
     protect_max_age_s: float = Field(1.5, gt=0)
-    """A flying drone counts as protected while its twin was measured this recently and its link is up..."""
-    unprotected_after_s: float = Field(1.5, ge=0)
-    """...and is alerted ``unprotected`` when it has not been for this long."""
+    """A flying drone is protected only while its twin was measured this recently (and every other
+    link of its chain is whole: services/deconflict/protection.py) ..."""
+    surveillance_max_age_s: float = Field(1.5, gt=0)
+    """... an ingest instance reported (``surveillance``, twice a second) this recently ..."""
+    tracker_max_age_s: float = Field(1.5, gt=0)
+    """... the tracker of its region published this recently ..."""
+    link_state_max_age_s: float = Field(3.0, gt=0)
+    """... its link agent's state (once a second) arrived this recently ..."""
+    ack_deadline_s: float = Field(3.0, gt=0)
+    """... and no command to it has gone unanswered for longer than this."""
+    unprotected_after_s: float = Field(1.0, ge=0)
+    """A chain broken for this long is alerted ``unprotected`` (with the detection above, within 2 s
+    of the break for a frozen or killed ingest, tracker or link agent)."""
     lookahead_s: float = Field(60.0, ge=0)
     """State-based closest point of approach this far ahead: an advisory before any zone meets."""
     advisory_h_m: float = Field(100.0, ge=0)
@@ -233,6 +259,16 @@ class LinkConfig(Section):
     arm_window_s: float = Field(45.0, gt=0)
     """Arming is retried while pre-arm checks refuse it, for this long."""
     arm_retry_s: float = Field(2.0, gt=0)
+    safe_state: Literal["continue", "hold", "rtl"] = "hold"
+    safe_after_s: float = Field(5.0, gt=0)
+    """The dead-man's switch: a flying drone that hears no deconflict heartbeat for this long is
+    put in this safe state by its link agent. Deconflict's heartbeats carry the registration's
+    own choice, which replaces these from the first one on."""
+    max_clock_skew_s: float = Field(2.0, gt=0)
+    """A command stamped (``t``, and its ``seq`` in microseconds) further ahead of this agent's
+    clock than this is refused: a forged far-future sequence cannot poison the replay guard."""
+    max_speed_ms: float = Field(120.0, gt=0)
+    """A position implying more than this speed since the last good one is implausible."""
 
 
 class SecurityConfig(Section):

@@ -28,6 +28,10 @@ class Keys:
     def ingest_status(self) -> str:
         return f"{self.prefix}/status/ingest"
 
+    def surveillance(self, instance: str = "*") -> str:
+        """Ingest's status: alive, and which stations feed it (twice a second)."""
+        return f"{self.prefix}/surveillance/{instance}"
+
     def obs(self, region: str = "*") -> str:
         return f"{self.prefix}/obs/{region}"
 

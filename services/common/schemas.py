@@ -19,18 +19,27 @@ SCHEMA_VERSION = 1
 
 SourceKind = Literal["adsb", "mlat", "ec", "telemetry", "other"]
 Level = Literal["clear", "advisory", "manoeuvring", "probable", "imminent", "returning"]
-CommandType = Literal["reposition", "altitude", "speed", "hold", "resume", "return_to_start", "rtl", "arm"]
+CommandType = Literal["reposition", "altitude", "speed", "hold", "resume", "return_to_start", "rtl", "arm",
+                      "heartbeat"]
 """``return_to_start``: back to where the avoidance began (a ground-based mission's return),
-carried out like a reposition to ``lat``, ``lon``, ``alt_m``."""
+carried out like a reposition to ``lat``, ``lon``, ``alt_m``. ``heartbeat``: deconflict still
+protects this drone (the link agent's dead-man's switch; never sent to the autopilot)."""
+SafeState = Literal["continue", "hold", "rtl"]
+"""What a drone does once unprotected for its ``safe_after_s``: go on (the operator flies it),
+hold its position and altitude, or return to launch."""
 AckResult = Literal[
     "accepted", "denied", "failed", "timeout", "link_down",
-    "bad_tag", "expired", "replayed", "unsupported", "superseded", "acknowledged",
+    "bad_tag", "expired", "replayed", "future", "unsupported", "superseded", "acknowledged",
+    "safe_state",
 ]
-"""``acknowledged``: the autopilot acked, the effect check is still open (not final)."""
+"""``acknowledged``: the autopilot acked, the effect check is still open (not final);
+``future``: stamped ahead of the agent's clock, or its ``seq`` is not its time; ``safe_state``:
+the link agent's own command (its dead-man's switch), carried out as the ack's detail says."""
 AlertLevel = Literal["clear", "advisory", "manoeuvring", "probable", "imminent", "returning",
                      "link_lost", "link_restored", "unprotected", "protected"]
-"""``unprotected``: a flying registered drone has gone without a fresh twin or a command link
-for longer than ``deconflict.unprotected_after_s``; ``protected``: it is protected again."""
+"""``unprotected``: a link of a flying registered drone's protection chain (surveillance,
+ingest, tracker, deconflict, its own position, its command path) has been broken for longer
+than ``deconflict.unprotected_after_s``, the cause in ``reason``; ``protected``: whole again."""
 
 
 Latitude = Annotated[float, msgspec.Meta(ge=-90.0, le=90.0)]
@@ -72,14 +81,14 @@ class ObsBatch(Message, kw_only=True):
 class Telemetry(Message, kw_only=True):
     """A registered drone's own position from its autopilot."""
 
-    t: float
+    t: Annotated[float, msgspec.Meta(gt=0)]
     drone: str
-    lat: float
-    lon: float
-    alt_m: float
-    ve: float
-    vn: float
-    vu: float
+    lat: Latitude
+    lon: Longitude
+    alt_m: Annotated[float, msgspec.Meta(ge=-1_000.0, le=30_000.0)]
+    ve: Annotated[float, msgspec.Meta(ge=-400.0, le=400.0)]
+    vn: Annotated[float, msgspec.Meta(ge=-400.0, le=400.0)]
+    vu: Annotated[float, msgspec.Meta(ge=-200.0, le=200.0)]
     heading_deg: float = 0.0
     relative_alt_m: float = 0.0
     mode: str = ""
@@ -175,6 +184,13 @@ class DroneInfo(Message, kw_only=True):
     turn_rate_dps: float = 90.0
     control: Literal["PC", "FA"] = "FA"
     mission: Literal["ground", "air"] = "air"
+    registration: str = ""
+    """This registration's own random id: the command key is derived from it, so a later
+    registration of the same drone id gets another key and none of this one's history."""
+    safe_state: SafeState = "hold"
+    safe_after_s: float = 5.0
+    """Unprotected for this long: deconflict (or, with deconflict silent, the link agent)
+    puts the drone in ``safe_state``."""
     t: float = 0.0
 
 
@@ -252,12 +268,37 @@ class Zone(Message, kw_only=True):
 
 
 class Protection(Message, kw_only=True):
-    """Which flying registered drones a deconflict instance protects now (fresh twin, link up)."""
+    """Which flying registered drones a deconflict instance protects now: every link of their
+    chain is whole (see :mod:`services.deconflict.protection`); ``causes``: why each
+    unprotected one is not."""
 
     t: float
     instance: str
     protected: list[str]
     unprotected: list[str]
+    causes: dict[str, str] = {}
+
+
+class StationStatus(msgspec.Struct, kw_only=True):
+    """One station as ingest judges it now."""
+
+    id: str
+    healthy: bool
+    reason: str = ""
+    """Why not healthy: silent, quarantined, on probation, clock."""
+    lat: float | None = None
+    lon: float | None = None
+    range_m: float = 0.0
+    """Where it hears (0 with no position: everywhere, as configured)."""
+
+
+class Surveillance(Message, kw_only=True):
+    """Ingest's own word that it runs and which stations feed it, twice a second: the first
+    links of every drone's protection chain."""
+
+    t: float
+    instance: str
+    stations: list[StationStatus]
 
 
 class Command(Message, kw_only=True):
@@ -266,6 +307,8 @@ class Command(Message, kw_only=True):
     id: str
     drone: str
     seq: int
+    """The sender's clock at ``t`` in microseconds (:func:`services.common.auth.command_seq`):
+    increasing, and bound to the time, so a far-ahead value is refused rather than remembered."""
     t: float
     expires: float
     type: CommandType
@@ -276,6 +319,9 @@ class Command(Message, kw_only=True):
     waypoint: int = -1
     """Route index (0-based) to resume at; the autopilot's mission item is ``waypoint + 1``."""
     reason: str = ""
+    safe_state: SafeState = "continue"
+    safe_after_s: float = 0.0
+    """On a ``heartbeat``: what the link agent does if no heartbeat comes for this long."""
     tag: str = ""
 
 
@@ -298,6 +344,9 @@ class LinkState(Message, kw_only=True):
     mode: str = ""
     armed: bool = False
     autopilot: str = ""
+    position_ok: bool = False
+    """The autopilot's position is usable (a fix, in range, plausible); else ``position_problem``."""
+    position_problem: str = ""
 
 
 M = TypeVar("M")

@@ -1,17 +1,144 @@
-"""Is every flying registered drone protected? A watch over the deconfliction cycles (pure).
+"""Is every flying registered drone protected? The chain of its protection, link by link (pure).
 
-A drone is protected in a cycle when deconflict assessed it against fresh
-traffic *and* its command path is up (its link agent's liveliness token is
-visible). A drone with an active flight that has been protected once and then
-is not for longer than ``after_s`` gets an ``unprotected`` alert with the
-reason (no fresh twin, no link, or both); when it is protected again, a
-``protected`` alert with how long the lapse lasted. Drones not yet seen (on
-the ground before take-off) are not alerted on: they were never protected.
+A drone is ``protected`` only while every link of the chain that protects it
+is whole for the airspace around it, as seen by deconflict in this cycle:
+
+1. **surveillance**: an ingest instance has said within ``surveillance_max_age_s``
+   that it runs (its main loop publishes :class:`Surveillance` twice a second,
+   so a frozen or dead ingest goes silent), and one of the healthy stations it
+   lists covers the drone's position (the station's position and range;
+   a station configured without them is taken to hear everywhere);
+2. **tracker**: the tracker shard of the drone's region published its twins
+   within ``tracker_max_age_s``;
+3. **the drone's own position**: its twin was measured within
+   ``protect_max_age_s``, and its link agent does not report the autopilot's
+   position unusable (no fix, out of range, implausible: see the link agent);
+4. **the command path**: the link agent's liveliness token is up, its link
+   state is fresh and says the autopilot's heartbeat is heard, and the last
+   command sent to it was answered (no result within ``ack_deadline_s``, or a
+   result of ``timeout``, ``link_down``, ``replayed``, ``bad_tag`` or
+   ``expired`` after the last good one, breaks it);
+5. **deconflict's own cycle**: this runs in the cycle, so it cannot see its
+   own death; the api watches deconflict's protection status instead
+   (:func:`silent_deconflict`), and the link agent's dead-man's switch
+   watches deconflict's heartbeats.
+
+A broken link for longer than ``unprotected_after_s`` raises one
+``unprotected`` alert naming every cause; a whole chain again, ``protected``
+with how long the lapse lasted. A drone not yet seen protected (on the ground
+before take-off) is listed unprotected in the status but not alerted on.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+
+from services.common.geodesy import haversine_scalar_m
+from services.common.schemas import LinkState, StationStatus, Surveillance, Twin
+
+BAD_RESULTS = frozenset({"timeout", "link_down", "replayed", "bad_tag", "expired"})
+"""Command results that say the command path does not work (the others are the autopilot's
+own answers: it is there and talking)."""
+
+
+@dataclass(frozen=True)
+class ChainLimits:
+    surveillance_max_age_s: float = 1.5
+    tracker_max_age_s: float = 1.5
+    protect_max_age_s: float = 1.5
+    link_state_max_age_s: float = 3.0
+    ack_deadline_s: float = 3.0
+
+
+@dataclass
+class CommandPath:
+    """What deconflict knows of one drone's command path from its own commands and their results."""
+
+    unanswered: dict[str, float] = field(default_factory=dict)
+    """Commands sent and not answered yet: id -> when sent."""
+    last_good: float = 0.0
+    last_bad: float = 0.0
+    last_bad_result: str = ""
+
+    def sent(self, ident: str, now: float) -> None:
+        self.unanswered[ident] = now
+
+    def answered(self, ident: str, result: str, now: float) -> None:
+        self.unanswered.pop(ident, None)
+        if result in BAD_RESULTS:
+            self.last_bad, self.last_bad_result = now, result
+        else:
+            self.last_good = now
+
+    def problem(self, now: float, deadline_s: float) -> str:
+        oldest = min(self.unanswered.values(), default=None)
+        if oldest is not None and now - oldest > deadline_s:
+            return f"a command unanswered for {now - oldest:.1f} s"
+        if self.last_bad > self.last_good:
+            return f"last command {self.last_bad_result}"
+        return ""
+
+
+def covers(station: StationStatus, lat: float, lon: float) -> bool:
+    if station.lat is None or station.lon is None or station.range_m <= 0:
+        return True
+    return haversine_scalar_m(station.lat, station.lon, lat, lon) <= station.range_m
+
+
+def surveillance_break(now: float, lat: float, lon: float,
+                       reports: list[tuple[float, Surveillance]], max_age_s: float) -> str:
+    """'' when a live ingest has a healthy station covering (lat, lon), else the cause."""
+    live = [s for received, s in reports if now - received <= max_age_s]
+    if not live:
+        newest = max((received for received, _s in reports), default=None)
+        return ("no ingest has ever reported" if newest is None
+                else f"ingest silent for {now - newest:.1f} s")
+    near = [st for s in live for st in s.stations if covers(st, lat, lon)]
+    if any(st.healthy for st in near):
+        return ""
+    if not near:
+        return "no station covers the drone's position"
+    return "no healthy station covers the drone: " + ", ".join(
+        f"{st.id} {st.reason}" for st in near[:4])
+
+
+def chain_breaks(now: float, limits: ChainLimits, twin: Twin | None, tracker_rx: float | None,
+                 surveillance: list[tuple[float, Surveillance]], link_token: bool,
+                 link: tuple[float, LinkState] | None, path: CommandPath | None) -> list[str]:
+    """Every broken link of one flying drone's protection chain, as causes ('' none: protected).
+
+    ``tracker_rx``: when the tracker's last batch of the drone's region arrived;
+    ``link``: the link agent's last :class:`LinkState` with when it arrived."""
+    causes: list[str] = []
+    if twin is None:
+        causes.append("no twin of the drone")
+    else:
+        age = now - twin.t_meas
+        if age > limits.protect_max_age_s:
+            causes.append(f"no fresh twin of the drone ({age:.1f} s old)")
+        if tracker_rx is None:
+            causes.append(f"no tracker for region {twin.region}")
+        elif now - tracker_rx > limits.tracker_max_age_s:
+            causes.append(f"tracker of region {twin.region} silent for {now - tracker_rx:.1f} s")
+        cause = surveillance_break(now, twin.lat, twin.lon, surveillance, limits.surveillance_max_age_s)
+        if cause:
+            causes.append(cause)
+    if not link_token:
+        causes.append("no command link (link agent gone)")
+    if link is None:
+        causes.append("no link state from the link agent")
+    else:
+        received, state = link
+        if now - received > limits.link_state_max_age_s:
+            causes.append(f"link agent silent for {now - received:.1f} s")
+        elif not state.connected:
+            causes.append(f"autopilot not heard (heartbeat age {state.heartbeat_age_s:.1f} s)")
+        if not state.position_ok:
+            causes.append(f"no valid position: {state.position_problem or 'none yet'}")
+    problem = path.problem(now, limits.ack_deadline_s) if path is not None else ""
+    if problem:
+        causes.append(f"command path: {problem}")
+    return causes
 
 
 @dataclass(frozen=True)
@@ -25,26 +152,25 @@ class ProtectionEvent:
 
 @dataclass
 class ProtectionWatch:
-    after_s: float = 2.0
+    """Turns each cycle's chain breaks into alerts, once per lapse and once per recovery."""
+
+    after_s: float = 1.5
     last_protected: dict[str, float] = field(default_factory=dict)
     lapsed: dict[str, float] = field(default_factory=dict)
     """Drones alerted unprotected, with when they were last protected."""
-    links_seen: set[str] = field(default_factory=set)
-    """Drones whose link has been seen once: from then on their protection needs it."""
     now_protected: set[str] = field(default_factory=set)
     """Drones protected in the last update."""
+    causes: dict[str, str] = field(default_factory=dict)
+    """The causes of each flying drone not protected in the last update."""
 
-    def update(self, now: float, flying: set[str], assessed: set[str], links: set[str]
-               ) -> list[ProtectionEvent]:
-        """``flying``: drones with an active flight; ``assessed``: drones with a fresh twin this
-        cycle; ``links``: drones whose link token is up."""
-        self.links_seen |= links
+    def update(self, now: float, breaks: dict[str, list[str]]) -> list[ProtectionEvent]:
+        """``breaks``: every flying drone, with the causes its chain is broken ([] when whole)."""
         self.now_protected = set()
+        self.causes = {}
         events = []
-        for drone in sorted(flying):
-            link_ok = drone in links or drone not in self.links_seen
-            ok = drone in assessed and link_ok
-            if ok:
+        for drone in sorted(breaks):
+            causes = breaks[drone]
+            if not causes:
                 if drone in self.lapsed:
                     gap = now - self.lapsed.pop(drone)
                     events.append(ProtectionEvent(drone, "protected", "unprotected",
@@ -52,15 +178,22 @@ class ProtectionWatch:
                 self.last_protected[drone] = now
                 self.now_protected.add(drone)
                 continue
+            self.causes[drone] = "; ".join(causes)
             since = self.last_protected.get(drone)
             if since is None or drone in self.lapsed or now - since <= self.after_s:
                 continue
-            missing = [what for what, bad in (("no fresh twin", drone not in assessed),
-                                              ("no command link", not link_ok)) if bad]
             self.lapsed[drone] = since
             events.append(ProtectionEvent(drone, "unprotected", "protected",
-                                          f"{' and '.join(missing)} for {now - since:.1f} s: not protected"))
-        for drone in set(self.last_protected) - flying:
+                                          f"{self.causes[drone]} for {now - since:.1f} s: not protected"))
+        for drone in set(self.last_protected) - set(breaks):
             self.last_protected.pop(drone, None)
             self.lapsed.pop(drone, None)
         return events
+
+
+def silent_deconflict(now: float, flying: set[str], seen: dict[str, float], max_age_s: float
+                      ) -> set[str]:
+    """The flying drones that no deconflict instance has listed as protected within
+    ``max_age_s`` (``seen``: drone -> when a protection status last listed it protected).
+    Run by the api: deconflict cannot report its own death."""
+    return {d for d in flying if now - seen.get(d, -1e18) > max_age_s}

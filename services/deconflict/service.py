@@ -10,7 +10,7 @@ import uuid
 
 from prometheus_client import Counter, Gauge, Histogram
 
-from services.common.auth import drone_key, sign
+from services.common.auth import command_seq, drone_key, sign
 from services.common.config import Settings
 from services.common.geodesy import near_any, region_of
 from services.common.keys import Keys
@@ -22,7 +22,10 @@ from services.common.schemas import (
     Command,
     CommandAck,
     DecodeError,
+    DroneInfo,
+    LinkState,
     Protection,
+    Surveillance,
     Twin,
     TwinBatch,
     Zone,
@@ -32,7 +35,13 @@ from services.common.schemas import (
 from services.common.session import is_delete, open_session, to_queue
 from services.deconflict.cycle import CycleStats, cycle, fresh_twins, within_reach
 from services.deconflict.policy import RISK_NAMES, DroneState, Response, Transition
-from services.deconflict.protection import ProtectionEvent, ProtectionWatch
+from services.deconflict.protection import (
+    ChainLimits,
+    CommandPath,
+    ProtectionEvent,
+    ProtectionWatch,
+    chain_breaks,
+)
 
 logger = logging.getLogger("dacm.deconflict")
 
@@ -65,15 +74,25 @@ class Deconflict:
         self.states: dict[str, DroneState] = {}
         self.inbox: queue.Queue = queue.Queue()
         self.instance = instance_id()
-        self.watch = ProtectionWatch(settings.deconflict.unprotected_after_s)
+        cfg = settings.deconflict
+        self.watch = ProtectionWatch(cfg.unprotected_after_s)
+        self.limits = ChainLimits(cfg.surveillance_max_age_s, cfg.tracker_max_age_s,
+                                  cfg.protect_max_age_s, cfg.link_state_max_age_s, cfg.ack_deadline_s)
         self.links: set[str] = set()
         """Drones whose link agent's liveliness token is up (their command path)."""
+        self.link_states: dict[str, tuple[float, LinkState]] = {}
+        self.paths: dict[str, CommandPath] = {}
+        self.surveillance: dict[str, tuple[float, Surveillance]] = {}
+        """Each ingest instance's last status, with when it arrived (local clock)."""
+        self.batch_rx: dict[str, float] = {}
+        """When each region's last twin batch arrived (local clock)."""
         self.regions: dict[str, str] = {}
         self.urgent: dict[str, Twin] = {}
         """Fast-lane twins newer than the batches' (by id)."""
         self.urgent_pending: list[Twin] = []
         """Fast-lane twins not yet looked at by a fast cycle."""
         self.next_status = 0.0
+        self.last_seq = 0
         self.urgent_since = (0.0, 0.0)
         """When the oldest pending fast-lane batch was published and received (for DEBUG logs)."""
 
@@ -94,8 +113,20 @@ class Deconflict:
             elif kind == "twin":
                 batch = decode(payload, TwinBatch)
                 self.batches[batch.region] = batch
+                self.batch_rx[batch.region] = time.time()
+            elif kind == "surveillance":
+                status = decode(payload, Surveillance)
+                self.surveillance[status.instance] = (time.time(), status)
+            elif kind == "link":
+                state = decode(payload, LinkState)
+                if state.drone == self.keys.last_chunk(key):  # the sender the key proves
+                    self.link_states[state.drone] = (time.time(), state)
             elif kind == "cmd_ack":
                 ack = decode(payload, CommandAck)
+                if ack.drone != self.keys.last_chunk(key):
+                    log(logger, logging.WARNING, "ack for another drone refused", key=key, drone=ack.drone)
+                    return
+                self.paths.setdefault(ack.drone, CommandPath()).answered(ack.id, ack.result, time.time())
                 ACKS.labels(ack.result).inc()
                 log(logger, logging.INFO, "command result", drone=ack.drone, id=ack.id,
                     result=ack.result, detail=ack.detail)
@@ -150,7 +181,7 @@ class Deconflict:
             for tr in o.transitions:
                 puts.append(self._alert(o.drone, o.me.region, tr, now))
             for resp in o.responses:
-                puts.append(self._command(o.drone, resp, now))
+                puts.append(self._command(drones[o.drone], resp, now))
         if only is not None:
             if logger.isEnabledFor(logging.DEBUG):
                 for o in outcomes:
@@ -191,26 +222,51 @@ class Deconflict:
         return puts
 
     def protection(self, registry: RegistryView, now: float, twins: list[Twin]) -> list[tuple[str, bytes]]:
-        """Alerts for drones that lost (or regained) protection; the status twice a second."""
-        cfg = self.settings.deconflict
+        """Alerts for drones that lost (or regained) protection; twice a second the status, and
+        a signed heartbeat to each drone protected now (its link agent's dead-man's switch)."""
         flying = {d for d in registry.drones if registry.active_flight(d) is not None}
-        assessed = set()
+        mine: dict[str, Twin] = {}
         for tw in twins:
-            if tw.drone in flying:
-                self.regions[tw.drone] = tw.region
-                if now - tw.t_meas <= cfg.protect_max_age_s:
-                    assessed.add(tw.drone)
-        puts = [self._protection_alert(ev, registry, now)
-                for ev in self.watch.update(now, flying, assessed, self.links & flying)]
+            if tw.drone in flying and (tw.drone not in mine or tw.t_meas > mine[tw.drone].t_meas):
+                mine[tw.drone] = tw
+        surveillance = list(self.surveillance.values())
+        breaks = {}
+        for drone in flying:
+            tw = mine.get(drone)
+            if tw is not None:
+                self.regions[drone] = tw.region
+            breaks[drone] = chain_breaks(now, self.limits, tw, self.batch_rx.get(tw.region) if tw else None,
+                                         surveillance, drone in self.links, self.link_states.get(drone),
+                                         self.paths.get(drone))
+        puts = [self._protection_alert(ev, registry, now) for ev in self.watch.update(now, breaks)]
         protected = sorted(self.watch.now_protected)
         unprotected = sorted(flying - self.watch.now_protected)
-        UNPROTECTED.set(len(self.watch.lapsed))
+        UNPROTECTED.set(len(unprotected))
         if now >= self.next_status:
             self.next_status = now + STATUS_PERIOD_S
             puts.append((self.keys.protection(self.instance),
                          encode(Protection(t=now, instance=self.instance, protected=protected,
-                                           unprotected=unprotected))))
+                                           unprotected=unprotected, causes=dict(self.watch.causes)))))
+            for drone in protected:
+                puts.append(self._heartbeat(registry.drones[drone], now))
+        for drone in set(self.paths) - set(registry.drones):
+            del self.paths[drone]
         return puts
+
+    def _heartbeat(self, info: DroneInfo, now: float) -> tuple[str, bytes]:
+        """'Still protected': the link agent puts the drone in its safe state when these stop."""
+        cmd = Command(id=uuid.uuid4().hex, drone=info.id, seq=self._seq(now), t=now,
+                      expires=now + self.settings.deconflict.command_ttl_s, type="heartbeat",
+                      safe_state=info.safe_state, safe_after_s=info.safe_after_s)
+        return self.keys.cmd(info.id), encode(sign(cmd, self._key(info)))
+
+    def _seq(self, now: float) -> int:
+        """Strictly increasing (two commands to one drone in one cycle), and bound to the time."""
+        self.last_seq = max(self.last_seq + 1, command_seq(now))
+        return self.last_seq
+
+    def _key(self, info: DroneInfo) -> bytes:
+        return drone_key(self.settings.security.command_secret, info.id, info.registration)
 
     def _protection_alert(self, ev: ProtectionEvent, registry: RegistryView, now: float) -> tuple[str, bytes]:
         region = self.regions.get(ev.drone)
@@ -229,12 +285,14 @@ class Deconflict:
             other=tr.other, p_c=round(tr.p_c, 3), distance_m=round(tr.distance_m, 1), reason=tr.reason)
         return self.keys.alert(region, drone), encode(alert)
 
-    def _command(self, drone: str, resp: Response, now: float) -> tuple[str, bytes]:
-        cmd = Command(id=uuid.uuid4().hex, drone=drone, seq=time.time_ns() // 1000, t=now,
+    def _command(self, info: DroneInfo, resp: Response, now: float) -> tuple[str, bytes]:
+        drone = info.id
+        cmd = Command(id=uuid.uuid4().hex, drone=drone, seq=self._seq(now), t=now,
                       expires=now + self.settings.deconflict.command_ttl_s, type=resp.type,
                       lat=resp.lat, lon=resp.lon, alt_m=resp.alt_m, speed_ms=resp.speed_ms,
                       waypoint=resp.waypoint, reason=resp.reason)
-        cmd = sign(cmd, drone_key(self.settings.security.command_secret, drone))
+        cmd = sign(cmd, self._key(info))
+        self.paths.setdefault(drone, CommandPath()).sent(cmd.id, now)
         COMMANDS.labels(resp.type).inc()
         log(logger, logging.INFO, "command", drone=drone, type=resp.type, id=cmd.id,
             lat=round(resp.lat, 6), lon=round(resp.lon, 6), alt_m=round(resp.alt_m, 1),
@@ -251,6 +309,8 @@ class Deconflict:
             subs = [session.declare_subscriber(self.keys.twin(), to_queue(self.inbox)),
                     session.declare_subscriber(self.keys.twin_urgent(), to_queue(self.inbox)),
                     session.declare_subscriber(self.keys.cmd_ack(), to_queue(self.inbox)),
+                    session.declare_subscriber(self.keys.link(), to_queue(self.inbox)),
+                    session.declare_subscriber(self.keys.surveillance(), to_queue(self.inbox)),
                     session.liveliness().declare_subscriber(self.keys.alive("link"), self._on_link,
                                                             history=True)]
             registry = RegistryView(self.keys)

@@ -27,13 +27,14 @@ from dataclasses import dataclass
 
 from prometheus_client import Counter, Histogram
 
-from services.common.auth import drone_key, verify
+from services.common.auth import command_seq, drone_key, seq_bound_to_time, verify
 from services.common.autopilots import ARDUCOPTER, Autopilot, from_heartbeat
 from services.common.config import Settings
 from services.common.geodesy import region_of
 from services.common.keys import Keys
 from services.common.logs import log
 from services.common.mavlink import RESULT_NAMES, close_quietly, connect, mavlink
+from services.common.registry import RegistryView
 from services.common.schemas import (
     Alert,
     Command,
@@ -45,17 +46,22 @@ from services.common.schemas import (
     encode,
 )
 from services.common.session import open_session, to_queue
+from services.drone_link.position import PositionCheck
 from services.drone_link.translate import Plan, plan_for
 
 logger = logging.getLogger("dacm.link")
 
 RESULTS = Counter("dacm_link_command_results_total", "Command results", ["result"])
 TELEMETRY = Counter("dacm_link_telemetry_total", "Telemetry messages published")
+REFUSED = Counter("dacm_link_positions_refused_total", "Autopilot positions not published", ["problem"])
+SAFE_STATES = Counter("dacm_link_safe_states_total", "Safe states the dead-man's switch carried out", ["state"])
+HEARTBEATS = Counter("dacm_link_heartbeats_total", "Deconflict heartbeats, by verdict", ["result"])
 ROUND_TRIP = Histogram("dacm_link_command_seconds", "Command receipt to result",
                        buckets=(0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.0, 5.0))
 RECONNECT_S = 1.0
 LOOP_S = 0.02
 """Longest sleep of the loop; MAVLink data and commands wake it at once."""
+POSITION_STALE_S = 2.0
 MOTION = {"reposition", "altitude", "hold", "resume", "return_to_start", "rtl"}
 """Commands that say where the drone goes: a newer one supersedes an older one."""
 
@@ -76,23 +82,63 @@ class InFlight:
 
 
 class CommandGate:
-    """Authentication, expiry and replay checks of incoming commands (pure)."""
+    """Authentication, time, expiry and replay checks of incoming commands (pure).
 
-    def __init__(self, drone: str, key: bytes) -> None:
+    A command's ``seq`` is its time in microseconds (``auth.command_seq``). One
+    stamped ahead of this agent's clock by more than ``max_skew_s``, or whose
+    seq is not its time, is refused as ``future`` and not remembered, so a
+    validly signed far-future seq (or a forward clock jump on the sender)
+    cannot make every later command look replayed. The replay guard starts at
+    the agent's own start time: a command captured before a restart is older
+    than that and is refused, with no state kept on disk.
+    """
+
+    def __init__(self, drone: str, key: bytes, started: float = 0.0, max_skew_s: float = 2.0) -> None:
         self.drone = drone
         self.key = key
-        self.last_seq = -1
+        self.max_skew_s = max_skew_s
+        self.last_seq = command_seq(started) if started else -1
 
     def check(self, cmd: Command, now: float) -> str | None:
         """None when the command may run, else the refusal."""
         if cmd.drone != self.drone or not verify(cmd, self.key):
             return "bad_tag"
+        if not seq_bound_to_time(cmd) or cmd.t > now + self.max_skew_s:
+            return "future"
         if now > cmd.expires:
             return "expired"
         if cmd.seq <= self.last_seq:
             return "replayed"
         self.last_seq = cmd.seq
         return None
+
+
+@dataclass
+class DeadMan:
+    """The dead-man's switch (pure): deconflict sends a signed heartbeat to each drone it
+    protects, twice a second; when they stop for ``after_s`` while the drone flies, the agent
+    puts it in ``safe_state`` itself. Armed by the first heartbeat (each carries the
+    registration's safe state and time), so a drone flown with no deconflict at all is not
+    stopped by its agent (the api's watchdog reports it unprotected instead)."""
+
+    safe_state: str = "hold"
+    after_s: float = 5.0
+    last_beat: float = 0.0
+    tripped_at: float = 0.0
+
+    def beat(self, now: float, safe_state: str, after_s: float) -> float:
+        """A heartbeat; returns for how long the switch had been tripped (0: it was not)."""
+        was = now - self.tripped_at if self.tripped_at else 0.0
+        self.last_beat, self.tripped_at = now, 0.0
+        self.safe_state, self.after_s = safe_state, after_s if after_s > 0 else self.after_s
+        return was
+
+    def due(self, now: float, flying: bool) -> bool:
+        """True once, when the switch trips."""
+        if not self.last_beat or self.tripped_at or not flying or now - self.last_beat <= self.after_s:
+            return False
+        self.tripped_at = now
+        return True
 
 
 class LinkAgent:
@@ -104,7 +150,12 @@ class LinkAgent:
         self.drone = drone
         self.uri = uri
         self.keys = Keys(settings.zenoh.prefix)
-        self.gate = CommandGate(drone, key or drone_key(settings.security.command_secret, drone))
+        self.fixed_key = key is not None
+        self.registration = ""
+        self.gate = CommandGate(drone, key or drone_key(settings.security.command_secret, drone),
+                                started=time.time(), max_skew_s=self.cfg.max_clock_skew_s)
+        self.deadman = DeadMan(self.cfg.safe_state, self.cfg.safe_after_s)
+        self.position = PositionCheck(self.cfg.max_speed_ms)
         self.signing_key = signing_key
         self.route = route
         self.inbox: queue.Queue = queue.Queue()
@@ -154,7 +205,14 @@ class LinkAgent:
             self.check_effects(session, now)
         elif msg.get_srcSystem() != self.target_system:
             return
+        elif kind == "GPS_RAW_INT":
+            self.position.fix_type = int(msg.fix_type)
+        elif kind == "EKF_STATUS_REPORT":
+            self.position.ekf_flags = int(msg.flags)
         elif kind == "GLOBAL_POSITION_INT":
+            if not self.position.check(now, msg.lat, msg.lon, msg.alt, msg.vx, msg.vy, msg.vz):
+                REFUSED.labels(self.position.problem.split(":")[0][:40]).inc()
+                return  # never published: the twin and deconflict see no position, not a wrong one
             tel = Telemetry(t=now, drone=self.drone, lat=msg.lat / 1e7, lon=msg.lon / 1e7,
                             alt_m=msg.alt / 1000.0, ve=msg.vy / 100.0, vn=msg.vx / 100.0,
                             vu=-msg.vz / 100.0,
@@ -238,7 +296,9 @@ class LinkAgent:
         fast = 1e6 / self.cfg.telemetry_hz
         for msg_id, interval in ((mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, fast),
                                  (mavlink.MAVLINK_MSG_ID_MISSION_CURRENT, fast),
-                                 (mavlink.MAVLINK_MSG_ID_SYS_STATUS, 1e6)):
+                                 (mavlink.MAVLINK_MSG_ID_SYS_STATUS, 1e6),
+                                 (mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, 1e6),
+                                 (mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 1e6)):
             conn.mav.command_long_send(self.target_system, self.target_component,
                                        mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                                        msg_id, interval, 0, 0, 0, 0, 0)
@@ -289,11 +349,11 @@ class LinkAgent:
         log(logger, logging.INFO if result == "accepted" else logging.WARNING, "command result",
             drone=self.drone, id=cmd.id, type=cmd.type, result=result, detail=detail)
 
-    def link_alert(self, session, level: str, previous: str, now: float) -> None:
+    def link_alert(self, session, level: str, previous: str, now: float, reason: str = "") -> None:
         region = region_of(self.here.lat, self.here.lon, self.settings.grid.tile_deg) if self.here else "unknown"
         age = now - self.last_heartbeat if self.last_heartbeat else -1.0
         alert = Alert(t=now, id=uuid.uuid4().hex, drone=self.drone, region=region, level=level,
-                      previous=previous, reason=f"MAVLink heartbeat age {age:.1f} s")
+                      previous=previous, reason=reason or f"MAVLink heartbeat age {age:.1f} s")
         session.put(self.keys.alert(region, self.drone), encode(alert))
         log(logger, logging.WARNING if level == "link_lost" else logging.INFO, "alert",
             drone=self.drone, level=level, reason=alert.reason)
@@ -307,9 +367,23 @@ class LinkAgent:
             log(logger, logging.WARNING, "malformed command", error=str(err)[:200])
             return
         refusal = self.gate.check(cmd, now)
+        if cmd.type == "heartbeat":
+            if refusal:
+                HEARTBEATS.labels(refusal).inc()  # not acked: twice a second would flood
+                return
+            HEARTBEATS.labels("accepted").inc()
+            tripped = self.deadman.beat(now, cmd.safe_state, cmd.safe_after_s)
+            if tripped:
+                self.link_alert(session, "protected", "unprotected", now,
+                                f"deconflict heartbeats again after {tripped:.1f} s in the safe state; "
+                                "the drone stays in it until its operator or deconflict moves it")
+            return
         if refusal:
             self.publish_ack(session, cmd, refusal, "refused by the link agent", now)
             return
+        self.enqueue_motion(session, cmd, now)
+
+    def enqueue_motion(self, session, cmd: Command, now: float) -> None:
         if cmd.type in MOTION:
             # A newer motion command supersedes queued ones, and confirms that older
             # acknowledged ones are past (their effect is no longer expected).
@@ -326,8 +400,27 @@ class LinkAgent:
                                  f"acknowledged; superseded by {cmd.id} before its effect was seen", now)
         self.pending.append((cmd, now))
 
+    def check_deadman(self, session, now: float) -> None:
+        """No deconflict heartbeat for too long while flying: the safe state, by the agent itself."""
+        flying = self.armed and self.here is not None and self.here.relative_alt_m > 1.0
+        if not self.deadman.due(now, flying):
+            return
+        state, silent = self.deadman.safe_state, now - self.deadman.last_beat
+        said = f"no deconflict heartbeat for {silent:.1f} s"
+        if state == "continue":
+            self.link_alert(session, "unprotected", "protected", now,
+                            f"{said}: safe state 'continue', the drone flies on unprotected")
+            return
+        SAFE_STATES.labels(state).inc()
+        cmd = Command(id=f"deadman-{uuid.uuid4().hex[:12]}", drone=self.drone, seq=0, t=now,
+                      expires=now + 30.0, type=state, reason=f"dead-man's switch: {said}")
+        self.link_alert(session, "unprotected", "protected", now,
+                        f"{said}: the link agent puts the drone in its safe state ({state})")
+        self.enqueue_motion(session, cmd, now)
+
     def tick(self, conn, session, now: float) -> None:
         """Start the next command, retransmit or time out the one in flight, link state."""
+        self.check_deadman(session, now)
         was = self.connected
         self.connected = self.connected and now - self.last_heartbeat <= self.cfg.link_timeout_s
         if was and not self.connected:
@@ -384,6 +477,11 @@ class LinkAgent:
                     wake_w.send(b"!")  # wake the loop: commands go out at once
 
             sub = session.declare_subscriber(self.keys.cmd(self.drone), on_sample)
+            registry = None
+            if not self.fixed_key:  # the key is derived from the registration: follow it
+                registry = RegistryView(self.keys)
+                registry.start(session)
+                self.follow_registration(registry)
             token = session.liveliness().declare_token(self.keys.alive("link", self.drone))
             log(logger, logging.INFO, "link agent running", drone=self.drone, mavlink=self.uri,
                 signing=bool(self.signing_key))
@@ -398,6 +496,8 @@ class LinkAgent:
                             next_connect = now + RECONNECT_S
                             log(logger, logging.WARNING, "MAVLink connection failed; retrying",
                                 drone=self.drone, error=str(err))
+                    if registry is not None and registry.poll():
+                        self.follow_registration(registry)
                     try:
                         if now >= next_hb:
                             if conn is not None:
@@ -433,14 +533,29 @@ class LinkAgent:
             finally:
                 token.undeclare()
                 sub.undeclare()
+                if registry is not None:
+                    registry.close()
                 wake_r.close()
                 wake_w.close()
                 if conn is not None:
                     close_quietly(conn)
 
+    def follow_registration(self, registry: RegistryView) -> None:
+        """The command key of the drone's current registration (master secret, id, registration)."""
+        info = registry.drones.get(self.drone)
+        registration = info.registration if info is not None else ""
+        if registration != self.registration:
+            self.registration = registration
+            self.gate.key = drone_key(self.settings.security.command_secret, self.drone, registration)
+            log(logger, logging.INFO, "command key follows the registration", drone=self.drone,
+                registration=registration[:8])
+
     def publish_state(self, session, now: float) -> None:
+        fresh = self.here is not None and now - self.here.t <= POSITION_STALE_S
         state = LinkState(t=now, drone=self.drone, connected=self.connected,
                           heartbeat_age_s=now - self.last_heartbeat if self.last_heartbeat else -1.0,
                           mode=self.mode, armed=self.armed,
-                          autopilot=self.family.name if self.ever_connected else "")
+                          autopilot=self.family.name if self.ever_connected else "",
+                          position_ok=fresh and not self.position.problem,
+                          position_problem=self.position.problem or ("" if fresh else "no position for a while"))
         session.put(self.keys.link(self.drone), encode(state))

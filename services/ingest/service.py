@@ -26,9 +26,10 @@ from services.common.config import Settings, StationConfig
 from services.common.keys import Keys
 from services.common.logs import log
 from services.common.runtime import instance_id, settle_gc
-from services.common.schemas import ObsBatch, encode
+from services.common.schemas import ObsBatch, StationStatus, Surveillance, encode
 from services.common.session import open_session
 from services.ingest.aircraft_json import parse_document
+from services.ingest.datagram_auth import AuthError, Verifier
 from services.ingest.merge import Merger, MergeSettings
 from services.ingest.parse import RecordError, parse_record, split_datagram
 from services.ingest.sbs import SbsDecoder
@@ -48,6 +49,11 @@ DRAIN_BUDGET = 16
 so that a burst (a station's whole picture in one go) is merged between flushes rather
 than holding them up: what was merged before it goes out on time."""
 MAX_TCP_LINE = 4096
+SURVEILLANCE_PERIOD_S = 0.5
+"""Ingest says it runs, and how its stations are, this often (from its main loop: a frozen
+ingest goes silent)."""
+STATUS_LINE = "!STATUS"
+"""``!STATUS <epoch>``: a station's keep-alive line, sent while it hears no aircraft."""
 
 
 class Ingest:
@@ -64,6 +70,12 @@ class Ingest:
         self.threads: list[threading.Thread] = []
         self.udp_port = 0
         self.tcp_port = 0
+        self.verifier = Verifier()
+        self.instance = instance_id()
+        for c in cfg.stations:
+            if c.format == "atom" and c.insecure:
+                log(logger, logging.WARNING, "station known by its source address only (insecure): "
+                    "forged datagrams can feed it or get it quarantined", station=c.id, source=c.source)
 
     # -- intake (reader threads) ---------------------------------------------------------
     def drop(self, reason: str, n: int = 1) -> None:
@@ -87,10 +99,29 @@ class Ingest:
         except RecordError as err:
             self.drop(err.reason)
             return
-        self.take(station, "atom", lines, now)
+        if lines and lines[0].startswith(STATUS_LINE):  # keep-alives lead, records follow
+            with self.lock:
+                self.stations.heard(station.id, now)
+            lines = [ln for ln in lines if not ln.startswith(STATUS_LINE)]
+        if lines:
+            self.take(station, "atom", lines, now)
 
     def handle_datagram(self, data: bytes, source_ip: str, now: float) -> None:
-        self.take_records(self.stations.by_address(source_ip, "atom"), data, now)
+        """A sealed datagram names its station and proves it (datagram_auth); a plain one is
+        known by its source address, for ``insecure`` stations only."""
+        if data.startswith(b"#DACM1 "):
+            try:
+                opened = self.verifier.open(data, self.stations.key_of, now)
+            except AuthError as err:
+                self.drop(err.reason)  # never counted against the station it claims to be
+                return
+            self.take_records(self.stations.by_id[opened.station], opened.body, now)
+            return
+        station = self.stations.by_address(source_ip, "atom", datagram=True)
+        if station is None and self.stations.by_address(source_ip, "atom") is not None:
+            self.drop("unauthenticated")
+            return
+        self.take_records(station, data, now)
 
     def handle_feed(self, key: str, payload: bytes, now: float) -> None:
         self.take_records(self.stations.by_feed_key(self.keys.last_chunk(key)), payload, now)
@@ -202,6 +233,7 @@ class Ingest:
         def drop(reason: str, count: int = 1) -> None:
             dropped[reason] = dropped.get(reason, 0) + count
 
+        late_s = self.settings.ingest.late_s
         for station_id, (kind, items, rx_t) in entries:
             n += len(items)
             if stations.quarantined(station_id, now):
@@ -209,6 +241,8 @@ class Ingest:
                 continue
             cfg = stations.by_id[station_id]
             at = (cfg.lat, cfg.lon) if cfg.lat is not None and cfg.lon is not None else None
+            # aircraft.json lists aircraft last heard a while ago as a matter of course.
+            late = late_s if kind != "json" else float("inf")
             for payload in items:
                 try:
                     if kind == "atom":
@@ -236,7 +270,7 @@ class Ingest:
                     drop(err.reason)
                     continue
                 for obs in observations:
-                    outcome = merger.offer(obs, now, at, cfg.range_m)
+                    outcome = "late" if rx_t - obs.t > late else merger.offer(obs, now, at, cfg.range_m)
                     stations.judged(station_id, outcome, rx_t - obs.t, now)
                     if outcome != "accepted":
                         drop(outcome)
@@ -256,6 +290,17 @@ class Ingest:
             LAST_SEEN.labels(st["id"]).set(st["last_seen"])
             RATE.labels(st["id"]).set(st["rate_hz"])
             QUARANTINED.labels(st["id"]).set(1 if st["quarantined"] else 0)
+
+    def surveillance(self, now: float) -> bytes:
+        """This ingest's word that it runs, with each station's health and coverage."""
+        silent = self.settings.ingest.station_silent_s
+        out = []
+        with self.lock:
+            for c in self.settings.ingest.stations:
+                healthy, why = self.stations.judge_health(c.id, now, silent)
+                out.append(StationStatus(id=c.id, healthy=healthy, reason=why, lat=c.lat, lon=c.lon,
+                                         range_m=c.range_m))
+        return encode(Surveillance(t=now, instance=self.instance, stations=out))
 
     def status(self, now: float) -> bytes:
         with self.lock:
@@ -280,7 +325,7 @@ class Ingest:
         log(logger, logging.INFO, "ingest listening", udp=f"{cfg.udp_host}:{self.udp_port}",
             tcp=f"{cfg.tcp_host}:{self.tcp_port}" if tcp else "", stations=len(cfg.stations))
         with open_session(self.settings.zenoh) as session:
-            token = session.liveliness().declare_token(self.keys.alive("ingest", instance_id()))
+            token = session.liveliness().declare_token(self.keys.alive("ingest", self.instance))
             feed = session.declare_subscriber(
                 self.keys.feed("*"), lambda s: self.handle_feed(str(s.key_expr), s.payload.to_bytes(), time.time()))
             status_q: list[zenoh.Query] = []
@@ -297,9 +342,13 @@ class Ingest:
                 ready.set()
             settle_gc()
             next_flush = time.time() + cfg.batch_interval_s
+            next_status = 0.0
             try:
                 while not stop.is_set():
                     now = time.time()
+                    if now >= next_status:
+                        session.put(self.keys.surveillance(self.instance), self.surveillance(now))
+                        next_status = now + SURVEILLANCE_PERIOD_S
                     if not self.process(now):
                         stop.wait(min(0.01, max(0.0, next_flush - now)))
                     now = time.time()

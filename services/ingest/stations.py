@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 from services.common.config import StationConfig
 
 RATE_SMOOTHING_S = 10.0
+COUNTED = frozenset({"out_of_range", "future", "late"})
+"""Merge verdicts, besides ``implausible_*``, that count against the station that sent the report."""
 
 
 @dataclass
@@ -73,10 +75,22 @@ class Stations:
             self.queued[c.id] = 0
 
     # -- who -----------------------------------------------------------------------------
-    def by_address(self, ip: str, kind: str) -> StationConfig | None:
-        """The station that a datagram or connection from ``ip`` in format ``kind`` belongs to."""
+    def by_address(self, ip: str, kind: str, datagram: bool = False) -> StationConfig | None:
+        """The station that a datagram or connection from ``ip`` in format ``kind`` belongs to.
+        A datagram's source address can be forged: only ``insecure`` stations are known by it."""
         c = self.by_source.get(ip)
-        return c if c is not None and c.format == kind else None
+        if c is None or c.format != kind or (datagram and not c.insecure):
+            return None
+        return c
+
+    def key_of(self, station: str) -> bytes | None:
+        """The datagram key of a keyed station (None: unknown or not keyed)."""
+        c = self.by_id.get(station)
+        return bytes.fromhex(c.key) if c is not None and c.key else None
+
+    def heard(self, station: str, now: float) -> None:
+        """A station's own ``!STATUS`` line: alive, even while it hears no aircraft."""
+        self.health[station].last_seen = now
 
     def by_credential(self, token: str, kind: str) -> StationConfig | None:
         for c in self.configs:
@@ -132,7 +146,7 @@ class Stations:
     def judged(self, station: str, outcome: str, delay_s: float, now: float) -> None:
         """Record the merge's verdict on one of the station's reports."""
         h = self.health[station]
-        bad = outcome.startswith("implausible") or outcome == "out_of_range"
+        bad = outcome.startswith("implausible") or outcome in COUNTED
         if len(h.recent) == h.recent.maxlen:
             h.recent_bad -= h.recent[0]
         h.recent.append(1 if bad else 0)
@@ -149,6 +163,17 @@ class Stations:
             h.quarantines += 1
             h.recent.clear()
             h.recent_bad = 0
+
+    def judge_health(self, station: str, now: float, silent_s: float) -> tuple[bool, str]:
+        """(healthy, why not): heard within ``silent_s`` and not quarantined."""
+        h = self.health[station]
+        if now < h.quarantined_until:
+            return False, "quarantined"
+        if not h.last_seen:
+            return False, "never heard"
+        if now - h.last_seen > silent_s:
+            return False, f"silent for {now - h.last_seen:.1f} s"
+        return True, ""
 
     def status(self, now: float) -> list[dict]:
         """Each station's health, with where it is and its range when configured."""

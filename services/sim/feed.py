@@ -141,13 +141,13 @@ def run_feed(target: tuple[str, int], intruders: list[Intruder], recording: list
              stop: threading.Event, rate_hz: float = 2.0, duration_s: float | None = None,
              speedup: float = 1.0, t_window: tuple[float, float] | None = None,
              stations: list[StationModel] | None = None, replay_origin: float | None = None,
-             replay_at: float | None = None) -> int:
+             replay_at: float | None = None, sealed_as: tuple[str, bytes] | None = None) -> int:
     """Send until stopped (or ``duration_s``); returns the number of records sent.
 
     Intruders report only inside ``t_window`` (epoch seconds) when it is given,
     through the simulated ``stations`` (range, drop rate, latency, noise).
     """
-    station = SimulatedStations(target, stations or [])
+    station = SimulatedStations(target, stations or [], sealed_as=sealed_as)
     start = time.time()
     replay = (item for item in replay_lines(recording, replay_at or start, speedup, replay_origin)
               if item[0] >= start - 1.0)  # what would already be stale is not sent in a burst
@@ -176,7 +176,7 @@ def run_feed(target: tuple[str, int], intruders: list[Intruder], recording: list
                 lines.append(pending[1])
                 pending = next(replay, None)
             for datagram in pack(lines):
-                station.sock.sendto(datagram, target)
+                station.send(datagram, now)
             sent += len(lines)
             due = [next_tick] + ([pending[0]] if pending else []) + ([station.next_due()] if station.queue else [])
             stop.wait(max(0.0, min(due) - time.time()))

@@ -16,6 +16,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from services.common.geodesy import from_enu, haversine_scalar_m
+from services.ingest.datagram_auth import seal
+
+STATUS_EVERY_S = 1.0
+"""A sealed station sends its ``!STATUS`` keep-alive this often, heard aircraft or not."""
 
 
 @dataclass(frozen=True)
@@ -45,13 +49,24 @@ class StationModel:
 class SimulatedStations:
     """A set of stations sending to one ingest address."""
 
-    def __init__(self, target: tuple[str, int], models: list[StationModel], seed: int | None = None) -> None:
+    def __init__(self, target: tuple[str, int], models: list[StationModel], seed: int | None = None,
+                 sealed_as: tuple[str, bytes] | None = None) -> None:
+        """``sealed_as``: (ingest station id, key): every datagram is authenticated as that
+        station (services/ingest/datagram_auth.py), with its keep-alive once a second."""
         self.target = target
         self.models = models or [StationModel()]
         self.rng = random.Random(seed)
         self.queue: list[tuple[float, int, bytes]] = []
         self.seq = 0
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sealed_as = sealed_as
+        self.next_status = 0.0
+
+    def send(self, body: bytes, now: float) -> None:
+        """One datagram of records to ingest, sealed when this station has a key."""
+        if self.sealed_as is not None:
+            body = seal(self.sealed_as[0], self.sealed_as[1], body, now)
+        self.sock.sendto(body, self.target)
 
     def hear(self, lat: float, lon: float) -> list[tuple[StationModel, float, float]]:
         """The stations that hear a report from here, each with the position it reports."""
@@ -80,7 +95,10 @@ class SimulatedStations:
     def flush(self, now: float) -> None:
         while self.queue and self.queue[0][0] <= now:
             _due, _s, datagram = heapq.heappop(self.queue)
-            self.sock.sendto(datagram, self.target)
+            self.send(datagram, now)
+        if self.sealed_as is not None and now >= self.next_status:
+            self.next_status = now + STATUS_EVERY_S
+            self.send(f"!STATUS {now:.3f}".encode(), now)
 
     def next_due(self) -> float | None:
         return self.queue[0][0] if self.queue else None

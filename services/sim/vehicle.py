@@ -176,8 +176,10 @@ class VehicleSim:
                  feed: tuple[str, int] | None = None, transponder: str = "",
                  start_at: float | None = None, rate_hz: float = 20.0,
                  signing_key: bytes | None = None, stations: list[StationModel] | None = None,
-                 truth_log: str | None = None, airborne: bool = False) -> None:
+                 truth_log: str | None = None, airborne: bool = False,
+                 sealed_as: tuple[str, bytes] | None = None) -> None:
         self.uri = uri
+        self.sealed_as = sealed_as
         self.ap = logic
         self.system_id = system_id
         self.feed = feed
@@ -335,7 +337,7 @@ class VehicleSim:
                 return True
 
             conn.setup_signing(self.signing_key, sign_outgoing=True, allow_unsigned_callback=unsigned)
-        station = SimulatedStations(self.feed, self.stations) if self.feed else None
+        station = SimulatedStations(self.feed, self.stations, sealed_as=self.sealed_as) if self.feed else None
         truth = open(self.truth_log, "a", buffering=1) if self.truth_log else None  # noqa: SIM115
         next_truth = 0.0
         log(logger, logging.INFO, "vehicle running", mavlink=self.uri, system_id=self.system_id,

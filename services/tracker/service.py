@@ -139,7 +139,7 @@ class Tracker:
                 self.fast_lane({o.id for o in near}, sent, received, len(batches))
 
     def _fuse(self, group: list[Observation]) -> None:
-        before = self.table.rejected
+        before, gated = self.table.rejected, self.table.gated
         try:
             UPDATES.inc(self.table.observe_batch(group))
         except ValueError:  # one bad report must not cost the others: one at a time, once
@@ -150,6 +150,7 @@ class Tracker:
                     REJECTED.labels("malformed").inc()
                     log(logger, logging.WARNING, "malformed observation", id=o.id, error=str(err)[:200])
         REJECTED.labels("older_than_twin").inc(self.table.rejected - before)
+        REJECTED.labels("gated").inc(self.table.gated - gated)
 
     def fast_lane(self, idents: set[str], sent: float, received: float, batches: int) -> None:
         """Twins just updated near a registered drone go out now, not with the next

@@ -37,6 +37,18 @@ CALLSIGN_EVERY = 16
 MANOEUVRE_NIS = 16.27
 """Chi-square, 3 degrees of freedom, 99.9%: a position innovation past it is a manoeuvre."""
 MANOEUVRE_GAIN = 5.0
+GATE_NIS = 400.0
+"""20 standard deviations (NIS over 3 axes): a position innovation past it, even with the
+manoeuvre's process noise, is not this twin's (a lying station, a glitch, a corrupt message):
+the report is refused and counted, so one outlier cannot move the twin. Set on the recorded
+OpenSky traffic resampled to 1 Hz (tests/test_tracker_accuracy.py): at 100 its turns were
+refused too (RMSE 21.7 m against 16.9 m); from 400 up no honest report is refused."""
+GATE_RESET = 3
+GATE_RESET_S = 1.0
+"""Refused this many times in a row over at least this long, the twin starts again from the
+reports (it really is elsewhere: the refused reports are time steps, not copies). A twin
+still tentative (one report so far) starts again from the first report that disagrees, so a
+faulty station that hears an aircraft first does not own its twin."""
 RECENT_FIELDS = 13
 """t, lat, lon, alt, ve, vn, vu, has_vel, sigma_h, sigma_v, sigma_vel, accel, source."""
 EPU_TO_SIGMA = 1.0 / 2.4477
@@ -116,6 +128,9 @@ class TwinTable:
     offsets: dict[str, SyncOffset] = field(default_factory=dict)
     """The newest grid-versus-telemetry offset of each registered drone."""
     rejected: int = 0
+    gated: int = 0
+    """Reports refused by the gate (innovation past GATE_NIS)."""
+    restarted: int = 0
 
     def __post_init__(self) -> None:
         self.noise = noise_table(self.cfg)
@@ -127,6 +142,8 @@ class TwinTable:
         self.origin = np.zeros((c, 3))
         self.accel = np.zeros(c)
         self.updates = np.zeros(c, dtype=np.int64)
+        self.gate_run = np.zeros(c, dtype=np.int64)
+        self.gate_since = np.zeros(c)
         self.live = np.zeros(c, dtype=bool)
         self.ids: list[str | None] = [None] * c
         self.source = np.full(c, KIND_CODE["other"], dtype=np.int8)
@@ -144,7 +161,7 @@ class TwinTable:
         old = self.capacity
         new = old * 2
         for name in ("x", "P", "t", "first_t", "origin", "accel", "updates", "live", "source",
-                     "recent"):
+                     "recent", "gate_run", "gate_since"):
             arr = getattr(self, name)
             grown = np.zeros((new,) + arr.shape[1:], dtype=arr.dtype)
             grown[:old] = arr
@@ -162,6 +179,7 @@ class TwinTable:
         self.ids[row] = ident
         self.live[row] = True
         self.updates[row] = 0
+        self.gate_run[row] = 0
         self.recent[row] = 0.0
         self.drone[row] = self.drone_of_transponder.get(ident)
         return row
@@ -304,17 +322,35 @@ class TwinTable:
         h2, v2 = m.sigma_h * m.sigma_h, m.sigma_v * m.sigma_v
         r_pos = np.stack([h2, h2, v2], axis=1)
         r_vel = np.repeat((m.sigma_vel * m.sigma_vel)[:, None], 3, axis=1)
-        if new.any():
-            x0, p0 = batch.initial(z[new], r_pos[new], r_vel[new], m.has_vel[new])
-            self.x[rows[new]], self.P[rows[new]] = x0, p0
-        if upd.all():  # the steady state: no masks to copy through
-            self.x[rows], self.P[rows] = self._step(self.x[rows], self.P[rows], m.t - self.t[rows],
-                                                    m.accel, z, r_pos, r_vel, m.has_vel)
-        elif upd.any():
-            r = rows[upd]
-            self.x[r], self.P[r] = self._step(self.x[r], self.P[r], m.t[upd] - self.t[r],
-                                              m.accel[upd], z[upd], r_pos[upd], r_vel[upd],
-                                              m.has_vel[upd])
+        start = new.copy()
+        if upd.any():
+            idx = np.flatnonzero(upd)
+            r = rows[idx]
+            xn, Pn, nis = self._step(self.x[r], self.P[r], m.t[idx] - self.t[r], m.accel[idx], z[idx],
+                                     r_pos[idx], r_vel[idx], m.has_vel[idx])
+            bad = nis > GATE_NIS
+            if bad.any():
+                run = self.gate_run[r]
+                again = bad & ((self.updates[r] < 2) | ((run + 1 >= GATE_RESET)
+                                                        & (m.t[idx] - self.gate_since[r] >= GATE_RESET_S)))
+                refuse = bad & ~again
+                first = refuse & (run == 0)
+                self.gate_since[r[first]] = m.t[idx][first]
+                self.gate_run[r[refuse]] += 1
+                self.gate_run[r[~refuse]] = 0
+                self.gated += int(refuse.sum())
+                self.restarted += int(again.sum())
+                fresh[idx[refuse]] = False
+                start[idx[again]] = True
+                self.updates[r[again]] = 0  # tentative again
+                keep = ~bad
+                self.x[r[keep]], self.P[r[keep]] = xn[keep], Pn[keep]
+            else:
+                self.x[r], self.P[r] = xn, Pn
+                self.gate_run[r] = 0
+        if start.any():
+            x0, p0 = batch.initial(z[start], r_pos[start], r_vel[start], m.has_vel[start])
+            self.x[rows[start]], self.P[rows[start]] = x0, p0
         ok = rows[fresh]
         self.t[ok] = m.t[fresh]
         self.accel[ok] = m.accel[fresh]
@@ -345,7 +381,8 @@ class TwinTable:
         """Predict and update; a twin whose position innovation is implausible for its
         process noise is manoeuvring, and is predicted again with MANOEUVRE_GAIN times the
         acceleration noise (an adaptive-Q step: a constant-velocity model otherwise lags
-        every turn)."""
+        every turn). Returns the updated x, P and each row's position NIS (with the manoeuvre's
+        noise where it was turning), for the gate."""
         xp, Pp = batch.predict(x, P, dt, accel)
         innov = z[..., 0] - xp[..., 0]
         nis = np.sum(innov * innov / (Pp[..., 0] + r_pos), axis=1)
@@ -353,7 +390,10 @@ class TwinTable:
         if turning.any():
             xt, Pt = batch.predict(x[turning], P[turning], dt[turning], accel[turning] * MANOEUVRE_GAIN)
             xp[turning], Pp[turning] = xt, Pt
-        return batch.update(xp, Pp, z, r_pos, r_vel, has_vel)
+            it = z[turning, :, 0] - xt[..., 0]
+            nis[turning] = np.sum(it * it / (Pt[..., 0] + r_pos[turning]), axis=1)
+        xu, Pu = batch.update(xp, Pp, z, r_pos, r_vel, has_vel)
+        return xu, Pu, nis
 
     def _recentre(self, rows: np.ndarray) -> None:
         lat, lon, alt = from_enu(self.x[rows, :, 0], self.origin[rows, 0], self.origin[rows, 1],
