@@ -29,7 +29,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from services.common.auth import drone_key, sign  # noqa: E402
+from services.common.auth import command_seq, drone_key, sign  # noqa: E402
 from services.common.config import ZenohConfig  # noqa: E402
 from services.common.keys import Keys  # noqa: E402
 from services.common.mavlink import connect, mavlink  # noqa: E402
@@ -73,10 +73,10 @@ def main() -> None:
                 Keys().cmd_ack(DRONE), lambda s: acks.put_nowait((time.perf_counter(), s.payload.to_bytes())))
             time.sleep(4.0)
             to_ack, to_effect = [], []
-            seq = time.time_ns()
+            seq = 0
             for i in range(n):
-                seq += 1
                 now = time.time()
+                seq = max(seq + 1, command_seq(now))
                 cmd = sign(Command(id=uuid.uuid4().hex, drone=DRONE, seq=seq, t=now, expires=now + 30,
                                    type="hold" if i % 2 == 0 else "speed", speed_ms=5.0), key)
                 sent = time.perf_counter()

@@ -91,7 +91,8 @@ def test_hold_on_ardupilot_is_guided_at_the_current_point_not_loiter() -> None:
     """LOITER follows the pilot's throttle: with no pilot the SITL copter sank 18 m in 8 s."""
     from services.common.schemas import Telemetry
 
-    here = Telemetry(t=1.0, drone="d1", lat=47.4, lon=8.5, alt_m=630.0, ve=0, vn=0, vu=0)
+    here = Telemetry(t=1.0, drone="d1", lat=47.4, lon=8.5, alt_m=630.0, ve=0, vn=0, vu=0, armed=True,
+                     relative_alt_m=30.0)
     (step,) = plan_for(cmd(type="hold"), ARDUCOPTER, here).steps
     assert step.command == mavlink.MAV_CMD_DO_REPOSITION
     assert step.params[4:] == (474000000, 85000000, 630.0)

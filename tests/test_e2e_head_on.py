@@ -153,6 +153,10 @@ def test_head_on_is_avoided_and_drone_returns_to_route(stack: Stack) -> None:
 @pytest.mark.timeout(180)
 def test_without_deconflict_the_same_encounter_comes_closer(stack: Stack) -> None:
     out = fly_encounter(stack, with_deconflict=False)
-    assert not out["cmd"] and not out["alert"]
+    assert not out["cmd"]
+    # Nobody protects it, and the api's watchdog says so (deconflict cannot report its own
+    # absence): unprotected, once, naming deconflict.
+    [alert] = out["alert"]
+    assert alert.level == "unprotected" and "no deconflict has judged it" in alert.reason, out["alert"]
     assert out["min_sep"] < EMERGENCY_M, f"closest approach {out['min_sep']:.1f} m"
     print(f"closest approach without deconflict: {out['min_sep']:.1f} m")

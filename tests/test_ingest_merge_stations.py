@@ -35,13 +35,56 @@ def test_implied_speed_and_altitude_jumps_are_implausible() -> None:
     assert m.offer(obs(104.0, float(lat2), float(lon2)), 104.0) == "accepted"
 
 
-def test_a_track_recovers_after_repeated_refusals() -> None:
-    """If the accepted report was the bad one, the track moves on after RESET_AFTER refusals."""
+def test_a_wild_first_report_does_not_own_the_track() -> None:
+    """A faulty station that hears an aircraft first: the next report that disagrees with the
+    tentative first one replaces it (nothing confirmed it)."""
     m = Merger(MergeSettings())
-    m.offer(obs(100.0, 10.0, 10.0), 100.0)  # a wild first report
-    for k in range(RESET_AFTER):
-        assert m.offer(obs(101.0 + k, 47.0, 8.0), 101.0 + k) == "implausible_speed"
-    assert m.offer(obs(105.0, 47.0, 8.0), 105.0) == "accepted"
+    assert m.offer(obs(100.0, 10.0, 10.0, station="bad"), 100.0) == "accepted"  # tentative
+    assert m.offer(obs(101.0, 47.0, 8.0), 101.0) == "accepted"
+    assert m.offer(obs(102.0, 47.0, 8.00132), 102.0) == "accepted"  # confirmed now
+    assert m.offer(obs(103.0, 10.0, 10.0, station="bad"), 103.0) == "implausible_speed"
+
+
+def test_a_track_moves_on_after_refused_time_steps_not_copies() -> None:
+    """The rule counted refused copies: with 4 stations the 4th copy of one glitch was accepted
+    and the good reports after it were blamed. It counts time steps that agree now."""
+    m = Merger(MergeSettings())
+    m.offer(obs(100.0, 47.0, 8.0), 100.0)
+    m.offer(obs(101.0, 47.0, 8.00132), 101.0)  # confirmed
+    glitch = obs(102.0, 47.0, 8.00264, alt=3000.0 + 11_600.0)  # a 38,000 ft altitude glitch
+    for station in ("s1", "s2", "s3", "s4"):
+        assert m.offer(obs(102.0, glitch.lat, glitch.lon, alt=glitch.alt_m, station=station),
+                       102.0) == "implausible_altitude"
+    assert m.offer(obs(103.0, 47.0, 8.00396), 103.0) == "accepted"  # the good one is taken
+    far = [obs(104.0 + k, 47.5, 8.0 + 0.00132 * k) for k in range(RESET_AFTER)]
+    assert [m.offer(o, o.t) for o in far] == ["implausible_speed"] * (RESET_AFTER - 1) + ["accepted"]
+
+
+def test_a_station_the_others_disagree_with_is_outvoted_whatever_its_time_stamp() -> None:
+    """The rogue found: stamped a few seconds ahead, it won the merge (12 of 13 reports, the
+    twin 4.2 km off). Now a future stamp is refused, and a lie that two others contradict is
+    outvoted."""
+    m = Merger(MergeSettings())
+    assert m.offer(obs(100.0, 47.0, 8.0, station="s1"), 100.2) == "accepted"
+    assert m.offer(obs(100.1, 47.0, 8.0, station="s2"), 100.3) == "duplicate"
+    assert m.offer(obs(103.0, 47.0, 8.004, station="rogue"), 100.3) == "future"
+    assert m.offer(obs(101.0, 47.0, 8.057, station="rogue"), 101.1) == "outvoted"  # 4.2 km off
+    assert m.offer(obs(101.0, 47.0, 8.00132, station="s3"), 101.2) == "accepted"
+    # Two stations only: no majority, the plausibility check decides.
+    m2 = Merger(MergeSettings())
+    m2.offer(obs(100.0, 47.0, 8.0, station="s1"), 100.0)
+    assert m2.offer(obs(101.0, 47.0, 8.057, station="rogue"), 101.0) == "accepted"  # tentative
+
+
+def test_a_velocity_not_yet_heard_does_not_make_a_fast_aircraft_implausible() -> None:
+    m = Merger(MergeSettings())
+    a = obs(100.0, 47.0, 8.0, gs=0.0)
+    a.velocity_known = False
+    m.offer(a, 100.0)
+    lat, lon = destination(47.0, 8.0, 90.0, 250.0)  # 250 m/s
+    b = obs(101.0, float(lat), float(lon), gs=0.0)
+    b.velocity_known = False
+    assert m.offer(b, 101.0) == "accepted"
 
 
 def test_source_priority_adsb_over_mlat_over_others() -> None:
@@ -60,7 +103,8 @@ def test_reports_beyond_a_stations_range_are_implausible() -> None:
 
 
 def stations(**kw) -> Stations:
-    return Stations([StationConfig(id="a", source="10.0.0.1"), StationConfig(id="b", source="10.0.0.2"),
+    return Stations([StationConfig(id="a", source="10.0.0.1", insecure=True),
+                     StationConfig(id="b", source="10.0.0.2", insecure=True),
                      StationConfig(id="c", source="", credential="s3cret", format="sbs")], **kw)
 
 
@@ -97,6 +141,23 @@ def test_too_many_implausible_reports_quarantine_a_station() -> None:
     status = {s["id"]: s for s in st.status(20.0)}
     assert status["a"]["quarantined"] and status["a"]["implausible"] == 5
     assert status["a"]["delay_s"] == pytest.approx(1.0) and not status["b"]["quarantined"]
+
+
+def test_a_released_station_is_on_probation_and_quarantined_again_for_longer() -> None:
+    st = stations(quarantine_ratio=0.2, quarantine_min=20, quarantine_s=60.0)
+    for k in range(20):
+        st.judged("a", "implausible_speed" if k % 2 else "accepted", 1.0, float(k))
+    assert st.quarantined("a", 20.0) and st.judge_health("a", 20.0, 3.0) == (False, "quarantined")
+    st.heard("a", 80.0)
+    assert not st.quarantined("a", 80.0) and st.on_probation("a", 80.0)
+    assert st.judge_health("a", 80.0, 3.0) == (False, "on probation")
+    for k in range(5):  # a few bad reports suffice now, and the next quarantine is twice as long
+        st.judged("a", "outvoted", 1.0, 80.0 + k)
+    h = st.health["a"]
+    assert st.quarantined("a", 85.0) and h.quarantined_until == pytest.approx(84.0 + 120.0)
+    assert h.quarantines == 2 and st.status(85.0)[0]["quarantines"] == 2
+    st.heard("a", 400.0)
+    assert st.judge_health("a", 400.0, 3.0) == (True, "")
 
 
 def test_replay_as_four_overlapping_stations_gives_one_track_per_aircraft() -> None:

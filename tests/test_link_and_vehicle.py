@@ -10,7 +10,7 @@ import uuid
 
 import pytest
 
-from services.common.auth import drone_key, sign
+from services.common.auth import command_seq, drone_key, sign
 from services.common.keys import Keys
 from services.common.mavlink import connect, mavlink
 from services.common.schemas import Command, CommandAck, LinkState, Telemetry, encode
@@ -20,9 +20,10 @@ from tests.stack import next_of as stack_next_of
 DRONE = "v1"
 
 
-def command(stack: Stack, seq: int, **kw) -> Command:
+def command(stack: Stack, _n: int, **kw) -> Command:
+    """A signed command stamped now (its seq is its time: auth.command_seq)."""
     now = time.time()
-    base = dict(id=uuid.uuid4().hex, drone=DRONE, seq=seq, t=now, expires=now + 5,
+    base = dict(id=uuid.uuid4().hex, drone=DRONE, seq=command_seq(now), t=now, expires=now + 5,
                 type="reposition", lat=47.4005, lon=8.5, alt_m=610.0, speed_ms=8.0)
     base.update(kw)
     return sign(Command(**base), drone_key(stack.secret, DRONE))

@@ -12,7 +12,7 @@ import uuid
 
 import pytest
 
-from services.common.auth import drone_key, sign
+from services.common.auth import command_seq, drone_key, sign
 from services.common.geodesy import haversine_m
 from services.common.keys import Keys
 from services.common.mavlink import connect, mavlink
@@ -29,7 +29,7 @@ class Rig:
     def __init__(self, stack: Stack, vehicle: list[str] = (), link: list[str] = (),
                  transport: str = "udp", start_vehicle: bool = True) -> None:
         self.stack = stack
-        self.seq = int(time.time() * 1000)
+        self.seq = 0
         kind = socket.SOCK_DGRAM if transport == "udp" else socket.SOCK_STREAM
         self.port = free_port(kind)
         self.vehicle_uri = (f"udpin:127.0.0.1:{self.port}" if transport == "udp"
@@ -63,8 +63,8 @@ class Rig:
         return next_of(self.link, LinkState, timeout, where=lambda s: s.connected)
 
     def send(self, type_: str, key: bytes | None = None, **kw) -> Command:
-        self.seq += 1
         now = time.time()
+        self.seq = max(self.seq + 1, command_seq(now))  # increasing, and bound to the time
         cmd = Command(**{"id": uuid.uuid4().hex, "drone": DRONE, "seq": self.seq, "t": now,
                          "expires": now + 60, "type": type_, **kw})
         cmd = sign(cmd, key or drone_key(self.stack.secret, DRONE))

@@ -70,6 +70,9 @@ class Observation(Message, kw_only=True):
     """Arrival at ingest; ``rx_t - t`` is the delay D_t."""
     accuracy_m: float = 0.0
     """95% horizontal position bound when the source gives one (ADS-B NACp EPU); 0: unknown."""
+    velocity_known: bool = True
+    """False: the source has not given a velocity yet (an SBS position before any velocity
+    message): ``gs_ms``, ``track_deg`` and ``vs_ms`` mean nothing, the tracker measures position only."""
 
 
 class ObsBatch(Message, kw_only=True):

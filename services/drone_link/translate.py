@@ -63,7 +63,7 @@ def plan_for(cmd: Command, ap: Autopilot, here: Telemetry | None = None) -> Plan
             raise ValueError("speed must be positive (ArduPilot denies 0): use hold to stop")
         return Plan([Step(mavlink.MAV_CMD_DO_CHANGE_SPEED, False, (1, cmd.speed_ms, -1, 0, 0, 0, 0))])
     if cmd.type == "hold":
-        if ap.name != "px4" and here is not None:
+        if ap.name != "px4" and here is not None and here.armed and here.relative_alt_m > 1.0:
             # ArduPilot's LOITER follows the pilot's throttle stick: with no pilot a copter
             # sank 30 m to 12 m in 8 s in SITL (the drone-link issue). GUIDED holds the point
             # and altitude it is given (ArduPilot, "Guided Mode"), so hold is a reposition to

@@ -5,10 +5,11 @@ A pure state machine: the caller passes the arrival time, nothing reads a clock.
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from dataclasses import dataclass, field
 
-from services.common.geodesy import haversine_scalar_m, region_of
+from services.common.geodesy import EARTH_RADIUS_M, haversine_scalar_m, region_of
 from services.common.schemas import Observation
 
 SOURCE_RANK = {"adsb": 0, "telemetry": 0, "mlat": 1, "ec": 2, "other": 3}
@@ -19,7 +20,7 @@ SOURCE_RANK = {"adsb": 0, "telemetry": 0, "mlat": 1, "ec": 2, "other": 3}
 class MergeSettings:
     duplicate_window_s: float = 0.5
     max_age_s: float = 30.0
-    max_future_s: float = 5.0
+    max_future_s: float = 0.5
     tile_deg: float = 1.0
     priority_window_s: float = 3.0
     """A lower-priority source is dropped while a higher one reported within this."""
@@ -35,8 +36,13 @@ class MergeSettings:
 @dataclass
 class _Last:
     obs: Observation
-    implausible: int = 0
-    """Reports refused in a row against this one; past RESET_AFTER the last one was the bad one."""
+    confirmed: bool = False
+    """A second report agreed with it (or it came after a refused run): not tentative."""
+    refused: list[Observation] = field(default_factory=list)
+    """Reports refused against this one, one per time step: RESET_AFTER of them that agree with
+    each other are the truth (the aircraft is really there, this one was the bad one)."""
+    heard: dict[str, Observation] = field(default_factory=dict)
+    """Each station's last report of this aircraft, accepted or not: the consensus."""
 
     @property
     def t(self) -> float:
@@ -44,6 +50,35 @@ class _Last:
 
 
 RESET_AFTER = 3
+UNKNOWN_SPEED_MS = 340.0
+"""Implied-speed bound when neither report gives a velocity (an SBS position before its velocity)."""
+CONSENSUS_WINDOW_S = 2.5
+"""Other stations' reports this recent take part in the vote on a report."""
+CONSENSUS_REFRESH_S = 1.5
+"""A station's copy of a time step already merged is still parsed and heard when its last heard
+report of the aircraft is this old: every station keeps a say in the vote."""
+CONSENSUS_TOLERANCE_M = 300.0
+CONSENSUS_TOLERANCE_V_M = 150.0
+"""Two stations' reports of one aircraft, brought to one time, agree within these (ADS-B
+position and altitude errors, the dead reckoning over the window, MLAT's larger error)."""
+
+
+def _dead_reckon(o: Observation, t: float) -> tuple[float, float, float]:
+    """Where report ``o`` puts the aircraft at ``t`` (its own velocity, when it gave one)."""
+    dt = t - o.t
+    if not o.velocity_known or dt == 0:
+        return o.lat, o.lon, o.alt_m
+    trk = math.radians(o.track_deg)
+    dn, de = o.gs_ms * dt * math.cos(trk), o.gs_ms * dt * math.sin(trk)
+    lat = o.lat + math.degrees(dn / EARTH_RADIUS_M)
+    lon = o.lon + math.degrees(de / (EARTH_RADIUS_M * max(math.cos(math.radians(o.lat)), 1e-6)))
+    return lat, lon, o.alt_m + o.vs_ms * dt
+
+
+def agree(a: Observation, b: Observation) -> bool:
+    lat, lon, alt = _dead_reckon(b, a.t)
+    return (haversine_scalar_m(a.lat, a.lon, lat, lon) <= CONSENSUS_TOLERANCE_M
+            and abs(a.alt_m - alt) <= CONSENSUS_TOLERANCE_V_M)
 
 
 @dataclass
@@ -57,11 +92,12 @@ class Merger:
     accepted: int = 0
 
     def offer(self, obs: Observation, now: float, station_at: tuple[float, float] | None = None,
-              station_range_m: float = 0.0) -> str:
+              station_range_m: float = 0.0, may_start: bool = True) -> str:
         """Merge one report; returns ``accepted`` or the reason it was dropped.
 
-        Reasons starting ``implausible`` or ``out_of_range`` count against the
-        station that sent the report (its health, and quarantine).
+        Reasons starting ``implausible``, and ``out_of_range``, ``future``, ``outvoted``,
+        count against the station that sent the report (its health, and quarantine).
+        ``may_start``: False for a station on probation, whose word alone starts no aircraft.
         """
         s = self.settings
         if now - obs.t > s.max_age_s:
@@ -73,31 +109,81 @@ class Merger:
             if reach > station_range_m:
                 return self._drop("out_of_range")
         prev = self.last.get(obs.id)
-        if prev is not None:
-            if abs(obs.t - prev.t) < s.duplicate_window_s:
-                for station in obs.stations:
-                    if station not in prev.obs.stations:
-                        prev.obs.stations.append(station)
-                return self._drop("duplicate")
-            if obs.t < prev.t:
-                return self._drop("out_of_order")
-            dt = obs.t - prev.t
-            rank, prev_rank = SOURCE_RANK.get(obs.source, 3), SOURCE_RANK.get(prev.obs.source, 3)
-            if rank > prev_rank and dt < s.priority_window_s:
-                return self._drop("lower_priority")
-            if dt >= s.min_check_s and prev.implausible < RESET_AFTER:
-                ground = haversine_scalar_m(prev.obs.lat, prev.obs.lon, obs.lat, obs.lon)
-                allowed = max(obs.gs_ms, prev.obs.gs_ms) * s.speed_factor + s.speed_margin_ms
-                if ground / dt > allowed:
-                    prev.implausible += 1
-                    return self._drop("implausible_speed")
-                if abs(obs.alt_m - prev.obs.alt_m) / dt > s.max_vertical_ms:
-                    prev.implausible += 1
-                    return self._drop("implausible_altitude")
-        self.last[obs.id] = _Last(obs)
-        self.pending.setdefault(region_of(obs.lat, obs.lon, s.tile_deg), []).append(obs)
+        if prev is None:
+            if not may_start:
+                return self._drop("probation")
+            return self._accept(_Last(obs, heard={st: obs for st in obs.stations}))
+        station = obs.stations[0] if obs.stations else ""
+        if self._outvoted(prev, obs, station):
+            return self._drop("outvoted")
+        outcome = self._judge(prev, obs)
+        if outcome in ("accepted", "duplicate"):  # only what was taken has a say in the vote
+            self.last[obs.id].heard[station] = obs
+        return outcome
+
+    def _judge(self, prev: _Last, obs: Observation) -> str:
+        s = self.settings
+        if abs(obs.t - prev.t) < s.duplicate_window_s:
+            for st in obs.stations:
+                if st not in prev.obs.stations:
+                    prev.obs.stations.append(st)
+            return self._drop("duplicate")
+        if obs.t < prev.t:
+            return self._drop("out_of_order")
+        dt = obs.t - prev.t
+        rank, prev_rank = SOURCE_RANK.get(obs.source, 3), SOURCE_RANK.get(prev.obs.source, 3)
+        if rank > prev_rank and dt < s.priority_window_s:
+            return self._drop("lower_priority")
+        if dt >= s.min_check_s:
+            why = self._implausible(prev.obs, obs, dt)
+            if why:
+                if not prev.confirmed:  # a tentative first report: it may be the bad one
+                    return self._accept(_Last(obs, heard=prev.heard), reason="accepted")
+                return self._refuse(prev, obs, why)
+        prev.refused = []
+        return self._accept(_Last(obs, confirmed=True, heard=prev.heard))
+
+    def _implausible(self, a: Observation, b: Observation, dt: float) -> str:
+        s = self.settings
+        speeds = [o.gs_ms for o in (a, b) if o.velocity_known]
+        allowed = (max(speeds) if speeds else UNKNOWN_SPEED_MS) * s.speed_factor + s.speed_margin_ms
+        if haversine_scalar_m(a.lat, a.lon, b.lat, b.lon) / dt > allowed:
+            return "implausible_speed"
+        if abs(b.alt_m - a.alt_m) / dt > s.max_vertical_ms:
+            return "implausible_altitude"
+        return ""
+
+    def _refuse(self, prev: _Last, obs: Observation, why: str) -> str:
+        """Refused against the last accepted report; RESET_AFTER refused time steps that agree with
+        each other (not copies of one: each must be a step later) replace it."""
+        run = prev.refused
+        if run and obs.t - run[-1].t < self.settings.duplicate_window_s:
+            return self._drop(why)  # another copy of a time step already refused
+        if run and (self._implausible(run[-1], obs, obs.t - run[-1].t) or not agree(obs, run[-1])):
+            run.clear()
+        run.append(obs)
+        if len(run) < RESET_AFTER:
+            return self._drop(why)
+        return self._accept(_Last(obs, confirmed=True, heard=prev.heard))
+
+    def _outvoted(self, prev: _Last, obs: Observation, station: str) -> bool:
+        """Two or more other stations heard this aircraft lately, and agree with each other but
+        not with this report: the report is wrong, whatever its time stamp says."""
+        others = [o for st, o in prev.heard.items()
+                  if st != station and abs(obs.t - o.t) <= CONSENSUS_WINDOW_S]
+        if len(others) < 2:
+            return False
+        against = [o for o in others if not agree(obs, o)]
+        if len(against) * 2 <= len(others):
+            return False
+        return any(agree(a, b) for i, a in enumerate(against) for b in against[i + 1:])
+
+    def _accept(self, entry: _Last, reason: str = "accepted") -> str:
+        obs = entry.obs
+        self.last[obs.id] = entry
+        self.pending.setdefault(region_of(obs.lat, obs.lon, self.settings.tile_deg), []).append(obs)
         self.accepted += 1
-        return "accepted"
+        return reason
 
     def duplicate(self, ident: str, t: float, station: str) -> bool:
         """The cheap check before a full parse: a report of a time step already merged.
@@ -108,6 +194,9 @@ class Merger:
         prev = self.last.get(ident)
         if prev is None or abs(t - prev.t) >= self.settings.duplicate_window_s:
             return False
+        heard = prev.heard.get(station)
+        if heard is None or t - heard.t >= CONSENSUS_REFRESH_S:
+            return False  # parse it: this station's word is due in the vote
         if station not in prev.obs.stations:
             prev.obs.stations.append(station)
         self.dropped["duplicate"] += 1

@@ -40,6 +40,8 @@ class _Aircraft:
     track_deg: float = 0.0
     vs_ms: float = 0.0
     has_velocity: bool = False
+    alt_ft: float | None = None
+    """The last altitude heard (MSG,3 often comes without one): unknown until then, never 0."""
 
 
 @dataclass
@@ -86,14 +88,23 @@ class SbsDecoder:
             raise RecordError("latitude", "out of range")
         if not -180 <= lon <= 180:
             raise RecordError("longitude", "out of range")
-        alt_ft = number(f[11], "altitude") if f[11] else 0.0
-        if not -2000 <= alt_ft <= 100_000:
-            raise RecordError("altitude", "out of range")
+        if f[11]:
+            alt_ft = number(f[11], "altitude")
+            if not -2000 <= alt_ft <= 100_000:
+                raise RecordError("altitude", "out of range")
+            ac.alt_ft = alt_ft
+        elif ac.alt_ft is None:
+            raise RecordError("altitude", "no altitude heard yet")  # unknown, not 0 ft
+        else:
+            alt_ft = ac.alt_ft
         t = _epoch(f[6], f[7]) if f[6] and f[7] else rx_t
         if kind == "2" and len(f) > 13 and f[12] and f[13]:  # surface position with movement
             ac.gs_ms = number(f[12], "speed") * KT
             ac.track_deg = number(f[13], "heading") % 360.0
             ac.has_velocity = True
+        # No velocity message yet: the velocity is unknown (the tracker measures position only),
+        # not a ground speed of 0.
         return Observation(t=t, id=ident, source="adsb", lat=lat, lon=lon, alt_m=alt_ft * FT,
                            gs_ms=ac.gs_ms, track_deg=ac.track_deg, vs_ms=ac.vs_ms,
-                           callsign=ac.callsign, stations=[self.station], rx_t=rx_t)
+                           callsign=ac.callsign, stations=[self.station], rx_t=rx_t,
+                           velocity_known=ac.has_velocity)

@@ -240,6 +240,7 @@ class Ingest:
                 drop("quarantined", len(items))
                 continue
             cfg = stations.by_id[station_id]
+            may_start = not stations.on_probation(station_id, now)
             at = (cfg.lat, cfg.lon) if cfg.lat is not None and cfg.lon is not None else None
             # aircraft.json lists aircraft last heard a while ago as a matter of course.
             late = late_s if kind != "json" else float("inf")
@@ -270,7 +271,7 @@ class Ingest:
                     drop(err.reason)
                     continue
                 for obs in observations:
-                    outcome = "late" if rx_t - obs.t > late else merger.offer(obs, now, at, cfg.range_m)
+                    outcome = "late" if rx_t - obs.t > late else merger.offer(obs, now, at, cfg.range_m, may_start)
                     stations.judged(station_id, outcome, rx_t - obs.t, now)
                     if outcome != "accepted":
                         drop(outcome)

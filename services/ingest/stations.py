@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from services.common.config import StationConfig
 
 RATE_SMOOTHING_S = 10.0
-COUNTED = frozenset({"out_of_range", "future", "late"})
+COUNTED = frozenset({"out_of_range", "future", "late", "outvoted"})
 """Merge verdicts, besides ``implausible_*``, that count against the station that sent the report."""
 
 
@@ -33,7 +33,12 @@ class Health:
     last_seen: float = 0.0
     delay_s: float = 0.0
     quarantined_until: float = 0.0
+    probation_until: float = 0.0
+    """After a quarantine the station comes back on probation: its word alone starts no aircraft,
+    a few bad reports quarantine it again (for twice as long), and it covers no drone."""
     quarantines: int = 0
+    streak: int = 0
+    """Quarantines in a row, each begun while on probation after the one before."""
     recent: deque = field(default_factory=lambda: deque(maxlen=100))
     """1 for each recent implausible report, 0 for each plausible one."""
     recent_bad: int = 0
@@ -52,7 +57,8 @@ class Health:
                 "rate_hz": round(self.rate_hz, 2), "last_seen": self.last_seen,
                 "age_s": round(now - self.last_seen, 2) if self.last_seen else None,
                 "delay_s": round(self.delay_s, 3), "quarantined": now < self.quarantined_until,
-                "quarantined_until": self.quarantined_until, "quarantines": self.quarantines}
+                "quarantined_until": self.quarantined_until, "quarantines": self.quarantines,
+                "probation": self.quarantined_until <= now < self.probation_until}
 
 
 @dataclass
@@ -143,6 +149,10 @@ class Stations:
     def quarantined(self, station: str, now: float) -> bool:
         return now < self.health[station].quarantined_until
 
+    def on_probation(self, station: str, now: float) -> bool:
+        h = self.health[station]
+        return h.quarantined_until <= now < h.probation_until
+
     def judged(self, station: str, outcome: str, delay_s: float, now: float) -> None:
         """Record the merge's verdict on one of the station's reports."""
         h = self.health[station]
@@ -156,11 +166,17 @@ class Stations:
         elif outcome == "accepted":
             h.accepted += 1
             h.delay_s += 0.05 * (delay_s - h.delay_s) if h.accepted > 1 else delay_s - h.delay_s
-        if (bad and len(h.recent) >= self.quarantine_min
+        probation = self.on_probation(station, now)
+        needed = max(3, self.quarantine_min // 4) if probation else self.quarantine_min
+        if (bad and len(h.recent) >= needed
                 and h.recent_bad / len(h.recent) > self.quarantine_ratio
                 and now >= h.quarantined_until):
-            h.quarantined_until = now + self.quarantine_s
+            # Each quarantine in a row (on probation) lasts twice the one before, up to an hour.
+            h.streak = h.streak + 1 if probation else 1
+            span = min(self.quarantine_s * 2 ** (h.streak - 1), 3600.0)
             h.quarantines += 1
+            h.quarantined_until = now + span
+            h.probation_until = h.quarantined_until + self.quarantine_s
             h.recent.clear()
             h.recent_bad = 0
 
@@ -169,6 +185,8 @@ class Stations:
         h = self.health[station]
         if now < h.quarantined_until:
             return False, "quarantined"
+        if now < h.probation_until:
+            return False, "on probation"
         if not h.last_seen:
             return False, "never heard"
         if now - h.last_seen > silent_s:

@@ -218,7 +218,7 @@ class TwinTable:
             alt=np.array([o.alt_m for o in obs]),
             vel=velocity_enu(np.array([o.gs_ms for o in obs]), np.array([o.track_deg for o in obs]),
                              np.array([o.vs_ms for o in obs])).reshape(n, 3),
-            has_vel=np.array([o.source != "mlat" for o in obs], dtype=bool),
+            has_vel=np.array([o.source != "mlat" and o.velocity_known for o in obs], dtype=bool),
             sigma_h=sigma_h, sigma_v=np.array([nz.sigma_v_m for nz in noise]),
             sigma_vel=np.array([nz.sigma_vel_ms for nz in noise]),
             accel=np.array([nz.accel_ms2 for nz in noise]),
