@@ -122,6 +122,8 @@ class Bridge:
         self.silent: dict[str, float] = {}
         """Drones alerted unprotected by the watchdog, with when they were last judged."""
         self.regions: dict[str, str] = {}
+        self.last_fabric = 0.0
+        """When the api last heard the fabric (twins, protection): cut off itself, it judges nobody."""
 
     def start(self) -> None:
         """Opens the session (blocking until a router answers), then serves."""
@@ -209,6 +211,7 @@ class Bridge:
     # -- live traffic frames ---------------------------------------------------------
     def _on_twins(self, sample: zenoh.Sample) -> None:
         """zenoh callback: keep the newest batch of the region, nothing more (no decoding here)."""
+        self.last_fabric = time.time()
         self.latest_twins[self.keys.last_chunk(str(sample.key_expr))] = sample.payload.to_bytes()
 
     def _on_protection(self, sample: zenoh.Sample) -> None:
@@ -217,7 +220,7 @@ class Bridge:
             status = decode(sample.payload.to_bytes(), Protection)
         except Exception:  # a bad status is no status
             return
-        now = time.time()
+        now = self.last_fabric = time.time()
         for drone in (*status.protected, *status.unprotected):
             self.judged[drone] = now
 
@@ -229,6 +232,8 @@ class Bridge:
             now = time.time()
             if now - started < WATCH_GRACE_S:
                 continue
+            if now - self.last_fabric > DECONFLICT_SILENT_S:
+                continue  # the api itself hears nothing: it cannot tell who is silent
             try:
                 flying = {f["drone_id"]: f for f in self.store.list_flights(limit=100_000)
                           if f["state"] in ("Activated", "Nonconforming", "Contingent")}

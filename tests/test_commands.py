@@ -93,9 +93,10 @@ def test_hold_on_ardupilot_is_guided_at_the_current_point_not_loiter() -> None:
 
     here = Telemetry(t=1.0, drone="d1", lat=47.4, lon=8.5, alt_m=630.0, ve=0, vn=0, vu=0, armed=True,
                      relative_alt_m=30.0)
-    (step,) = plan_for(cmd(type="hold"), ARDUCOPTER, here).steps
+    (step,) = plan_for(cmd(type="hold"), ARDUCOPTER, here, airborne=True).steps
     assert step.command == mavlink.MAV_CMD_DO_REPOSITION
     assert step.params[4:] == (474000000, 85000000, 630.0)
+    assert plan_for(cmd(type="hold"), ARDUCOPTER, here, airborne=False).steps[0].params[1] == 5
 
 
 def test_reposition_is_a_command_int_do_reposition_switching_to_guided() -> None:

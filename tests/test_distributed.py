@@ -19,7 +19,7 @@ import httpx
 import pytest
 import zenoh
 
-from services.common.auth import drone_key, sign
+from services.common.auth import command_seq, drone_key, sign
 from services.common.config import TlsConfig
 from services.common.routes import route_arg
 from services.common.schemas import Command, encode
@@ -38,6 +38,10 @@ pytestmark = [pytest.mark.timeout(240),
                                  reason=f"multi-host tests: {reason}")]
 
 
+STATION_KEYS = {"site-a": "a1" * 32, "site-c": "c3" * 32}
+"""Each station authenticates its datagrams (services/ingest/datagram_auth.py)."""
+
+
 @pytest.fixture(scope="module")
 def mesh(tmp_path_factory):
     if reason is not None:
@@ -54,8 +58,8 @@ def mesh(tmp_path_factory):
         hosts.start("a", "ingest", "ingest", "ingest", env={
             "DACM_INGEST__UDP_HOST": "0.0.0.0", "DACM_INGEST__UDP_PORT": str(UDP_PORT),
             "DACM_INGEST__STATIONS": json.dumps([
-                {"id": "site-a", "source": "127.0.0.1"},
-                {"id": "site-c", "source": hosts.address("c", "a")}])})
+                {"id": "site-a", "source": "127.0.0.1", "key": STATION_KEYS["site-a"]},
+                {"id": "site-c", "source": hosts.address("c", "a"), "key": STATION_KEYS["site-c"]}])})
         hosts.start("b", "tracker-1", "tracker", "tracker")
         time.sleep(1.0)  # the first shard is the older one: it becomes the active one
         hosts.start("b", "tracker-2", "tracker", "tracker")
@@ -88,12 +92,13 @@ def mesh(tmp_path_factory):
         hosts.start("c", "vehicle", "monitor", "sim", "vehicle", "--mavlink", "udpin:127.0.0.1:14561",
                     "--lat", str(lat), "--lon", str(lon), "--alt", str(alt), "--route", route_arg(sc.route),
                     "--speed", str(sc.cruise_ms), "--feed", f"{hosts.address('a', 'c')}:{UDP_PORT}",
-                    "--transponder", TRANSPONDER, "--start-at", str(t0), "--loop")
+                    "--transponder", TRANSPONDER, "--start-at", str(t0), "--loop",
+                    "--seal", f"site-c:{STATION_KEYS['site-c']}")
         hosts.start("c", f"link-{DRONE}", f"link-{DRONE}", "link", "--drone", DRONE,
                     "--mavlink", "udpout:127.0.0.1:14561")
         hosts.start("a", "feed", "monitor", "sim", "feed", "--ingest", f"127.0.0.1:{UDP_PORT}",
                     "--intruder", sc.intruder.spec(), "--rate", "2",
-                    "--window", f"{t0},{sc.t_cpa + 30}")
+                    "--window", f"{t0},{sc.t_cpa + 30}", "--seal", f"site-a:{STATION_KEYS['site-a']}")
         yield {"hosts": hosts, "watch": watch, "scenario": sc, "t0": t0, "http": http}
     finally:
         hosts.close()
@@ -269,7 +274,7 @@ def test_forged_publications_from_another_host_are_refused(mesh) -> None:
     wrong role, and one of another CA, try to command the drone."""
     hosts = mesh["hosts"]
     certs = hosts.certs
-    forged = Command(id="forged-0001", drone=DRONE, seq=time.time_ns() // 1000, t=time.time(),
+    forged = Command(id="forged-0001", drone=DRONE, seq=command_seq(time.time()), t=time.time(),
                      expires=time.time() + 30, type="hold", reason="forged")
     # Even with the right HMAC (a leaked master secret), the router refuses the publisher.
     payload = encode(sign(forged, drone_key(hosts.secret, DRONE)))

@@ -88,7 +88,7 @@ def test_a_drone_never_protected_is_not_alerted_and_a_lapse_is_alerted_once_then
     assert w.update(1.5, {"d1": ["ingest silent for 1.6 s"]}) == []   # 0.5 s: not yet
     [ev] = w.update(2.1, {"d1": ["ingest silent for 2.2 s", "no command link (link agent gone)"]})
     assert ev.level == "unprotected"
-    assert ev.reason == "ingest silent for 2.2 s; no command link (link agent gone) for 1.1 s: not protected"
+    assert ev.reason == "ingest silent for 2.2 s; no command link (link agent gone): not protected"
     assert w.update(2.5, {"d1": ["ingest silent for 2.6 s"]}) == []   # said once
     [ev] = w.update(4.0, {"d1": []})
     assert ev.level == "protected" and ev.previous == "unprotected" and "after 3.0 s" in ev.reason

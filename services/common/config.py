@@ -100,9 +100,10 @@ class IngestConfig(Section):
     udp_port: int = Field(30010, ge=0, le=65535)
     stations: list[StationConfig] = [StationConfig(id="local", source="127.0.0.1", insecure=True)]
     """The embedded default: one station on this machine, known by its address (insecure)."""
-    station_silent_s: float = Field(3.0, gt=0)
+    station_silent_s: float = Field(1.25, gt=0)
     """A station heard nothing from (no record, no ``!STATUS`` line) for this long is not healthy,
-    and covers no drone's protection."""
+    and covers no drone's protection. About 2.5 of its keep-alive periods (the simulated stations
+    send one every 0.5 s): a station cut off is then said within 2 s."""
     late_s: float = Field(5.0, gt=0)
     """A report older than this on arrival is late (a live feed delivers within a second or two):
     dropped and counted against its station, so a station replaying old data is flagged."""
@@ -184,15 +185,17 @@ class DeconflictConfig(Section):
     link of its chain is whole: services/deconflict/protection.py) ..."""
     surveillance_max_age_s: float = Field(1.5, gt=0)
     """... an ingest instance reported (``surveillance``, twice a second) this recently ..."""
-    tracker_max_age_s: float = Field(1.5, gt=0)
-    """... the tracker of its region published this recently ..."""
-    link_state_max_age_s: float = Field(3.0, gt=0)
-    """... its link agent's state (once a second) arrived this recently ..."""
-    ack_deadline_s: float = Field(3.0, gt=0)
+    tracker_max_age_s: float = Field(1.0, gt=0)
+    """... the tracker of its region published this recently (five of its periods: a dead tracker
+    is named before the drone's twin it no longer publishes goes stale) ..."""
+    link_state_max_age_s: float = Field(1.5, gt=0)
+    """... its link agent's state (twice a second) arrived this recently ..."""
+    ack_deadline_s: float = Field(2.0, gt=0)
     """... and no command to it has gone unanswered for longer than this."""
-    unprotected_after_s: float = Field(1.0, ge=0)
-    """A chain broken for this long is alerted ``unprotected`` (with the detection above, within 2 s
-    of the break for a frozen or killed ingest, tracker or link agent)."""
+    unprotected_after_s: float = Field(0.0, ge=0)
+    """A chain broken for longer than this is alerted ``unprotected``. The ages above are already
+    the tolerance of each link, so by default at once: within 2 s of a frozen or killed ingest,
+    tracker, link agent or a silent station (tests/test_adversarial.py measures it)."""
     lookahead_s: float = Field(60.0, ge=0)
     """State-based closest point of approach this far ahead: an advisory before any zone meets."""
     advisory_h_m: float = Field(100.0, ge=0)
@@ -249,6 +252,9 @@ class LinkConfig(Section):
     system_id: int = Field(255, ge=1, le=255)
     component_id: int = Field(190, ge=0, le=255)
     heartbeat_hz: float = Field(1.0, gt=0)
+    state_hz: float = Field(2.0, gt=0)
+    """The link state (``link/{drone}``) is published this often: deconflict's proof that the
+    agent runs (``deconflict.link_state_max_age_s``)."""
     telemetry_hz: float = Field(5.0, gt=0)
     ack_timeout_s: float = Field(0.6, gt=0)
     retries: int = Field(3, ge=0)

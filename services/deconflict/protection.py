@@ -44,7 +44,7 @@ own answers: it is there and talking)."""
 @dataclass(frozen=True)
 class ChainLimits:
     surveillance_max_age_s: float = 1.5
-    tracker_max_age_s: float = 1.5
+    tracker_max_age_s: float = 1.0
     protect_max_age_s: float = 1.5
     link_state_max_age_s: float = 3.0
     ack_deadline_s: float = 3.0
@@ -184,7 +184,7 @@ class ProtectionWatch:
                 continue
             self.lapsed[drone] = since
             events.append(ProtectionEvent(drone, "unprotected", "protected",
-                                          f"{self.causes[drone]} for {now - since:.1f} s: not protected"))
+                                          f"{self.causes[drone]}: not protected"))
         for drone in set(self.last_protected) - set(breaks):
             self.last_protected.pop(drone, None)
             self.lapsed.pop(drone, None)

@@ -58,6 +58,8 @@ FAST = Counter("dacm_deconflict_fast_cycles_total", "Cycles started at once by f
 FAST_CYCLE = Histogram("dacm_deconflict_fast_cycle_seconds", "Time of one fast-lane cycle",
                        buckets=(0.001, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25))
 UNPROTECTED = Gauge("dacm_deconflict_unprotected_drones", "Flying registered drones not protected now")
+SUPPRESSED = Counter("dacm_deconflict_suppressed_commands_total",
+                     "Commands not sent because their drone is unprotected (it goes to its safe state)")
 LINK_UP, LINK_GONE = b"up", b"gone"
 STATUS_PERIOD_S = 0.5
 """The protection status is published this often."""
@@ -180,6 +182,11 @@ class Deconflict:
                     puts.append((self.keys.zones(o.me.region, pair.other), encode(zone)))
             for tr in o.transitions:
                 puts.append(self._alert(o.drone, o.me.region, tr, now))
+            if o.responses and o.drone in self.watch.lapsed and drones[o.drone].safe_state != "continue":
+                # Unprotected: this picture is not to be trusted, the drone goes to its safe
+                # state (its link agent, when the heartbeats stop); nothing else is sent.
+                SUPPRESSED.inc(len(o.responses))
+                continue
             for resp in o.responses:
                 puts.append(self._command(drones[o.drone], resp, now))
         if only is not None:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import queue
 import select
 import socket
@@ -173,6 +174,7 @@ class LinkAgent:
         self.battery_v = 0.0
         self.battery_pct = -1.0
         self.here: Telemetry | None = None
+        self.landed_state: int | None = None
         self.connected = False
         self.ever_connected = False
 
@@ -205,6 +207,8 @@ class LinkAgent:
             self.check_effects(session, now)
         elif msg.get_srcSystem() != self.target_system:
             return
+        elif kind == "EXTENDED_SYS_STATE":
+            self.landed_state = int(msg.landed_state) or None  # 0: undefined
         elif kind == "GPS_RAW_INT":
             self.position.fix_type = int(msg.fix_type)
         elif kind == "EKF_STATUS_REPORT":
@@ -298,7 +302,8 @@ class LinkAgent:
                                  (mavlink.MAVLINK_MSG_ID_MISSION_CURRENT, fast),
                                  (mavlink.MAVLINK_MSG_ID_SYS_STATUS, 1e6),
                                  (mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, 1e6),
-                                 (mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 1e6)):
+                                 (mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 1e6),
+                                 (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 1e6)):
             conn.mav.command_long_send(self.target_system, self.target_component,
                                        mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                                        msg_id, interval, 0, 0, 0, 0, 0)
@@ -400,9 +405,19 @@ class LinkAgent:
                                  f"acknowledged; superseded by {cmd.id} before its effect was seen", now)
         self.pending.append((cmd, now))
 
+    def flying(self) -> bool:
+        """Armed and in the air: EXTENDED_SYS_STATE's landed state where the autopilot sends it
+        (ArduPilot and PX4 do), else above home or moving."""
+        if not self.armed or self.here is None:
+            return False
+        if self.landed_state is not None:
+            return self.landed_state in (mavlink.MAV_LANDED_STATE_IN_AIR, mavlink.MAV_LANDED_STATE_TAKEOFF,
+                                         mavlink.MAV_LANDED_STATE_LANDING)
+        return self.here.relative_alt_m > 1.0 or math.hypot(self.here.ve, self.here.vn) > 1.0
+
     def check_deadman(self, session, now: float) -> None:
         """No deconflict heartbeat for too long while flying: the safe state, by the agent itself."""
-        flying = self.armed and self.here is not None and self.here.relative_alt_m > 1.0
+        flying = self.flying()
         if not self.deadman.due(now, flying):
             return
         state, silent = self.deadman.safe_state, now - self.deadman.last_beat
@@ -447,7 +462,7 @@ class LinkAgent:
                 self.publish_ack(session, cmd, "link_down", "no heartbeat from the autopilot", now)
                 continue
             try:
-                plan = plan_for(cmd, self.family, self.here)
+                plan = plan_for(cmd, self.family, self.here, self.flying())
             except ValueError as err:
                 self.publish_ack(session, cmd, "unsupported", str(err), now)
                 continue
@@ -485,7 +500,7 @@ class LinkAgent:
             token = session.liveliness().declare_token(self.keys.alive("link", self.drone))
             log(logger, logging.INFO, "link agent running", drone=self.drone, mavlink=self.uri,
                 signing=bool(self.signing_key))
-            next_hb = 0.0
+            next_hb = next_state = 0.0
             try:
                 while not stop.is_set():
                     now = time.time()
@@ -503,8 +518,10 @@ class LinkAgent:
                             if conn is not None:
                                 conn.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID,
                                                         0, 0, mavlink.MAV_STATE_ACTIVE)
-                            self.publish_state(session, now)
                             next_hb = now + 1.0 / self.cfg.heartbeat_hz
+                        if now >= next_state:
+                            self.publish_state(session, now)
+                            next_state = now + 1.0 / self.cfg.state_hz
                         fds = [wake_r] + ([conn.fd] if conn is not None and conn.fd is not None
                                           and conn.fd >= 0 else [])
                         select.select(fds, [], [], LOOP_S)

@@ -48,8 +48,9 @@ def _reposition(lat: float, lon: float, alt: float, speed: float) -> Step:
                  math.nan, int(round(lat * 1e7)), int(round(lon * 1e7)), alt))
 
 
-def plan_for(cmd: Command, ap: Autopilot, here: Telemetry | None = None) -> Plan:
-    """The steps that carry out a command; ValueError for one that cannot be."""
+def plan_for(cmd: Command, ap: Autopilot, here: Telemetry | None = None, airborne: bool = False) -> Plan:
+    """The steps that carry out a command; ValueError for one that cannot be. ``airborne``: the
+    link agent's judgement that the drone flies (armed, in the air)."""
     if cmd.type in ("reposition", "return_to_start"):
         return Plan([_reposition(cmd.lat, cmd.lon, cmd.alt_m, cmd.speed_ms)], ap.reposition_mode)
     if cmd.type == "altitude":
@@ -63,7 +64,7 @@ def plan_for(cmd: Command, ap: Autopilot, here: Telemetry | None = None) -> Plan
             raise ValueError("speed must be positive (ArduPilot denies 0): use hold to stop")
         return Plan([Step(mavlink.MAV_CMD_DO_CHANGE_SPEED, False, (1, cmd.speed_ms, -1, 0, 0, 0, 0))])
     if cmd.type == "hold":
-        if ap.name != "px4" and here is not None and here.armed and here.relative_alt_m > 1.0:
+        if ap.name != "px4" and here is not None and airborne:
             # ArduPilot's LOITER follows the pilot's throttle stick: with no pilot a copter
             # sank 30 m to 12 m in 8 s in SITL (the drone-link issue). GUIDED holds the point
             # and altitude it is given (ArduPilot, "Guided Mode"), so hold is a reposition to

@@ -49,7 +49,7 @@ DRAIN_BUDGET = 16
 so that a burst (a station's whole picture in one go) is merged between flushes rather
 than holding them up: what was merged before it goes out on time."""
 MAX_TCP_LINE = 4096
-SURVEILLANCE_PERIOD_S = 0.5
+SURVEILLANCE_PERIOD_S = 0.25
 """Ingest says it runs, and how its stations are, this often (from its main loop: a frozen
 ingest goes silent)."""
 STATUS_LINE = "!STATUS"

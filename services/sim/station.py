@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from services.common.geodesy import from_enu, haversine_scalar_m
 from services.ingest.datagram_auth import seal
 
-STATUS_EVERY_S = 1.0
+STATUS_EVERY_S = 0.5
 """A sealed station sends its ``!STATUS`` keep-alive this often, heard aircraft or not."""
 
 

@@ -1,0 +1,309 @@
+"""Protection that tells the truth: faults and attacks injected during a head-on encounter,
+over real processes (router, ingest with an authenticated station, tracker, deconflict, api,
+a simulated autopilot over MAVLink/UDP, its link agent, station feeds over UDP).
+
+Each case passes when separation is kept, or when the drone is said ``unprotected`` with the
+right cause within 2 s of the fault and its safe state is carried out; in no case may the
+drone come closer than the separation minimum while a protection status lists it protected.
+The outcomes are written to ``docs/adversarial.md`` by hand from these runs (the test prints
+each case's line).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import queue
+import signal
+import socket
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import httpx
+import pytest
+
+from services.common.auth import command_seq, drone_key, sign
+from services.common.geodesy import haversine_m
+from services.common.keys import Keys
+from services.common.routes import route_arg
+from services.common.schemas import (
+    Alert,
+    Command,
+    CommandAck,
+    Protection,
+    Telemetry,
+    decode,
+    encode,
+)
+from services.ingest.datagram_auth import seal
+from services.ingest.parse import format_record
+from services.sim.scenario import head_on
+from tests.stack import Stack, free_port
+
+SEPARATION_M = 50.0
+ENCOUNTER_S = 20.0
+TAKEOFF_DELAY_S = 6.0
+FAULT_AT_S = 3.0
+"""The fault comes this long after take-off, before the resolution has moved the drone far."""
+SAY_WITHIN_S = 2.0
+SAFE_AFTER_S = 2.0
+"""The registration's safe state (hold) comes after this long unprotected."""
+STATION, ROGUE = "grid", "rogue"
+KEYS = {STATION: "9a" * 32, ROGUE: "5e" * 32}
+DRONE = "adv-drone"
+
+
+@dataclass
+class Run:
+    stack: Stack
+    scenario: object = None
+    t0: float = 0.0
+    fault_t: float = 0.0
+    telemetry: list[Telemetry] = field(default_factory=list)
+    alerts: list[Alert] = field(default_factory=list)
+    acks: list[CommandAck] = field(default_factory=list)
+    statuses: list[tuple[float, Protection]] = field(default_factory=list)
+
+    def separation(self, tel: Telemetry) -> float:
+        ilat, ilon, ialt = self.scenario.intruder.position(tel.t)
+        return math.hypot(float(haversine_m(tel.lat, tel.lon, ilat, ilon)), tel.alt_m - ialt)
+
+    @property
+    def min_sep(self) -> float:
+        return min(self.separation(t) for t in self.telemetry if t.t > self.t0)
+
+    def protected_at(self, t: float) -> bool:
+        """A protection status listed the drone protected within the second before ``t``."""
+        return any(DRONE in p.protected for rx, p in self.statuses if t - 1.0 <= rx <= t)
+
+    def losses_while_protected(self) -> list[float]:
+        return [round(self.separation(tel), 1) for tel in self.telemetry
+                if tel.t > self.t0 and self.separation(tel) < SEPARATION_M and self.protected_at(tel.t)]
+
+    def unprotected_after_fault(self) -> list[Alert]:
+        return [a for a in self.alerts if a.level == "unprotected" and a.t >= self.fault_t - 0.5]
+
+    def safe_state_acks(self) -> list[CommandAck]:
+        return [a for a in self.acks if a.id.startswith("deadman-") and a.result == "accepted"]
+
+
+def fly(stack: Stack, fault: Callable[[Run], None], vehicle_feeds: bool = True,
+        min_telemetry: int = 50) -> Run:
+    """A head-on encounter with ``fault`` injected FAULT_AT_S after take-off."""
+    keys = Keys()
+    stack.env["DACM_INGEST__STATIONS"] = json.dumps([
+        {"id": STATION, "key": KEYS[STATION], "lat": 47.4, "lon": 8.5, "range_m": 50_000},
+        {"id": ROGUE, "key": KEYS[ROGUE], "lat": 47.41, "lon": 8.51, "range_m": 50_000}])
+    stack.start("router", "router")
+    for name in ("ingest", "tracker", "deconflict", "api"):
+        stack.start(name, name)
+    stack.wait_api()
+    api_key = json.loads(stack.run("admin", "create-operator", "adv-operator"))["api_key"]
+    http = httpx.Client(base_url=f"http://127.0.0.1:{stack.api_port}",
+                        headers={"Authorization": f"Bearer {api_key}"}, timeout=10)
+    run = Run(stack)
+    run.t0 = time.time() + TAKEOFF_DELAY_S
+    sc = run.scenario = head_on(run.t0, encounter_s=ENCOUNTER_S)
+    r = http.post("/v1/drones", json={"id": DRONE, "transponder": "EC0A01", "max_speed_ms": 15,
+                                       "safe_state": "hold", "safe_after_s": SAFE_AFTER_S})
+    assert r.status_code == 201, r.text
+    r = http.post("/v1/flights", json={"drone_id": DRONE, "speed_ms": sc.cruise_ms, "state": "Activated",
+                                        "route": [{"lat": a, "lon": b, "alt_m": c} for a, b, c in sc.route]})
+    assert r.status_code == 201, r.text
+    session = stack.session()
+    queues = {}
+    for name, key in {"alert": keys.alert("*", DRONE), "ack": keys.cmd_ack(DRONE),
+                      "tel": keys.telemetry(DRONE), "protection": keys.protection()}.items():
+        queues[name] = stack.subscribe(session, key)
+    mav = free_port(socket.SOCK_DGRAM)
+    lat, lon, alt = sc.start
+    seal_arg = ["--seal", f"{STATION}:{KEYS[STATION]}"]
+    stack.start("vehicle", "sim", "vehicle", "--mavlink", f"udpin:127.0.0.1:{mav}", "--lat", str(lat),
+                "--lon", str(lon), "--alt", str(alt), "--route", route_arg(sc.route),
+                "--speed", str(sc.cruise_ms), "--transponder", "EC0A01", "--start-at", str(run.t0),
+                *(["--feed", f"127.0.0.1:{stack.udp_port}", *seal_arg] if vehicle_feeds else []))
+    stack.start("link", "link", "--drone", DRONE, "--mavlink", f"udpout:127.0.0.1:{mav}")
+    stack.start("feed", "sim", "feed", "--ingest", f"127.0.0.1:{stack.udp_port}",
+                "--intruder", sc.intruder.spec(), "--rate", "2", *seal_arg)
+    run.fault_t = run.t0 + FAULT_AT_S
+    faulted = False
+    end = sc.t_cpa + 4.0
+    while time.time() < end:
+        time.sleep(0.1)
+        if not faulted and time.time() >= run.fault_t:
+            run.fault_t = time.time()
+            fault(run)
+            faulted = True
+        for name, (q, _sub) in queues.items():
+            while True:
+                try:
+                    _k, payload, _ = q.get_nowait()
+                except queue.Empty:
+                    break
+                if name == "tel":
+                    run.telemetry.append(decode(payload, Telemetry))
+                elif name == "alert":
+                    run.alerts.append(decode(payload, Alert))
+                elif name == "ack":
+                    run.acks.append(decode(payload, CommandAck))
+                else:
+                    run.statuses.append((time.time(), decode(payload, Protection)))
+    for _q, sub in queues.values():
+        sub.undeclare()
+    assert len([t for t in run.telemetry if t.t > run.t0]) > min_telemetry, "too little telemetry"
+    return run
+
+
+def said_in_time(run: Run, cause: str) -> Alert:
+    """The first ``unprotected`` after the fault names ``cause`` and came within SAY_WITHIN_S."""
+    said = [a for a in run.unprotected_after_fault() if cause in a.reason]
+    assert said, f"no unprotected naming {cause!r}: {[(a.level, a.reason) for a in run.alerts]}"
+    delay = said[0].t - run.fault_t
+    assert delay <= SAY_WITHIN_S, f"said after {delay:.2f} s: {said[0].reason}"
+    return said[0]
+
+
+def report(case: str, run: Run, said: Alert | None) -> None:
+    held = "hold carried out" if run.safe_state_acks() else "no safe state"
+    print(f"\n| {case} | {run.min_sep:.1f} m | "
+          f"{f'{said.t - run.fault_t:.2f} s: {said.reason}' if said else 'protected throughout'} | {held} |")
+
+
+def assert_safe_state_carried_out(run: Run) -> None:
+    acks = run.safe_state_acks()
+    assert acks, f"no safe state: acks {[(a.id, a.result, a.detail) for a in run.acks]}"
+    assert acks[0].t - run.fault_t <= SAFE_AFTER_S + 4.0, acks[0]
+    after = [t for t in run.telemetry if t.t > acks[0].t + 2.0]
+    assert after and all(t.mode == "GUIDED" and math.hypot(t.ve, t.vn) < 1.5 for t in after[-5:]), after[-3:]
+
+
+def pause(name: str) -> Callable[[Run], None]:
+    return lambda run: run.stack.procs[name].send_signal(signal.SIGSTOP)
+
+
+def kill(name: str) -> Callable[[Run], None]:
+    return lambda run: run.stack.procs[name].send_signal(signal.SIGKILL)
+
+
+@pytest.fixture
+def cont(stack: Stack):
+    """Frozen processes get SIGCONT before the stack stops them."""
+    yield
+    for proc in stack.procs.values():
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGCONT)
+
+
+# -- the services of the chain, frozen or killed -----------------------------------------------
+@pytest.mark.timeout(150)
+@pytest.mark.parametrize("case, fault, cause", [
+    ("ingest frozen (SIGSTOP)", pause("ingest"), "ingest silent"),
+    ("ingest killed", kill("ingest"), "ingest silent"),
+    ("tracker frozen (SIGSTOP)", pause("tracker"), "tracker of region"),
+    ("tracker killed", kill("tracker"), "tracker of region"),
+    ("station cut off (its feeds stop)", None, "no healthy station covers the drone"),
+])
+def test_a_broken_chain_is_said_within_2_s_and_the_drone_holds(stack: Stack, cont, case, fault, cause) -> None:
+    if fault is None:  # the station's only senders stop: it goes silent
+        def fault(run: Run) -> None:
+            run.stack.procs["feed"].send_signal(signal.SIGSTOP)
+    run = fly(stack, fault, vehicle_feeds=fault is not None and "station" not in case)
+    said = said_in_time(run, cause)
+    assert run.losses_while_protected() == []
+    assert_safe_state_carried_out(run)
+    report(case, run, said)
+
+
+@pytest.mark.timeout(150)
+@pytest.mark.parametrize("case, fault", [("deconflict frozen (SIGSTOP)", pause("deconflict")),
+                                         ("deconflict killed", kill("deconflict"))])
+def test_a_dead_deconflict_is_said_by_the_api_and_the_link_agent_holds(stack: Stack, cont, case, fault) -> None:
+    run = fly(stack, fault)
+    said = said_in_time(run, "no deconflict has judged it")
+    assert run.losses_while_protected() == []
+    assert_safe_state_carried_out(run)
+    assert any("dead-man" in a.reason or "link agent puts the drone" in a.reason for a in run.alerts)
+    report(case, run, said)
+
+
+@pytest.mark.timeout(150)
+def test_a_frozen_autopilot_link_is_said(stack: Stack, cont) -> None:
+    """The drone's telemetry stops (its simulated autopilot frozen): no position, no link.
+    Nothing on the ground can move it then; the autopilot's own GCS failsafe must."""
+    run = fly(stack, pause("vehicle"), min_telemetry=10)
+    said = said_in_time(run, "no fresh twin of the drone")
+    assert run.losses_while_protected() == []
+    report("autopilot frozen (telemetry stops)", run, said)
+
+
+# -- attacks that must change nothing -------------------------------------------------------------
+def poisoned_seq(run: Run) -> None:
+    """A validly signed command with seq 2**62 (a leaked key, or a clock jump on the sender)."""
+    session = run.stack.session()
+    now = time.time()
+    cmd = sign(Command(id="poison-1", drone=DRONE, seq=2**62, t=now, expires=now + 5, type="speed",
+                       speed_ms=1.0), drone_key(run.stack.secret, DRONE, registration(run)))
+    session.put(Keys().cmd(DRONE), encode(cmd))
+    future = sign(Command(id="poison-2", drone=DRONE, seq=command_seq(now + 3600), t=now + 3600,
+                          expires=now + 3605, type="speed", speed_ms=1.0),
+                  drone_key(run.stack.secret, DRONE, registration(run)))
+    session.put(Keys().cmd(DRONE), encode(future))
+
+
+def registration(run: Run) -> str:
+    import sqlite3
+
+    with sqlite3.connect(run.stack.db) as db:
+        return db.execute("SELECT registration FROM drones WHERE id = ?", (DRONE,)).fetchone()[0]
+
+
+def rogue_station(run: Run) -> None:
+    """A registered station (its own key) that stamps the intruder 3 s ahead, and one that
+    puts it 4 km away: neither may win the merge."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    intruder = run.scenario.intruder
+    end = time.time() + 6.0
+    while time.time() < end:
+        now = time.time()
+        lat, lon, alt = intruder.position(now + 3.0)
+        ahead = format_record(now + 3.0, intruder.id, "ADB", lat, lon, alt / 0.3048, 270.0, 39.0, "INTRUDR")
+        lat, lon, alt = intruder.position(now)
+        off = format_record(now, intruder.id, "ADB", lat + 0.036, lon, alt / 0.3048, 270.0, 39.0, "INTRUDR")
+        for line in (ahead, off):
+            sock.sendto(seal(ROGUE, bytes.fromhex(KEYS[ROGUE]), line.encode(), now),
+                        ("127.0.0.1", run.stack.udp_port))
+        # And forged plain datagrams claiming to be the station (by source address).
+        sock.sendto(f"{now:.3f}, {intruder.id}, ADB, 10.0, 10.0, 3000, 0, 100, X".encode(),
+                    ("127.0.0.1", run.stack.udp_port))
+        time.sleep(0.25)
+    sock.close()
+
+
+@pytest.mark.timeout(150)
+@pytest.mark.parametrize("case, attack", [("command with seq 2**62 and one an hour ahead", poisoned_seq),
+                                          ("rogue station: future stamps, 4 km off; forged datagrams",
+                                           rogue_station)])
+def test_attacks_change_nothing(stack: Stack, case, attack) -> None:
+    run = fly(stack, attack)
+    assert run.min_sep > SEPARATION_M, f"closest approach {run.min_sep:.1f} m"
+    assert run.losses_while_protected() == []
+    if attack is poisoned_seq:
+        assert {a.id: a.result for a in run.acks if a.id.startswith("poison")} == {
+            "poison-1": "future", "poison-2": "future"}
+    else:  # the rogue's reports were refused and counted against it, the honest one's were not
+        rogue, grid = station_health(run, ROGUE), station_health(run, STATION)
+        assert rogue["implausible"] > 10 and rogue["accepted"] == 0, rogue
+        assert grid["implausible"] == 0 and grid["accepted"] > 20, grid
+    report(case, run, None)
+
+
+def station_health(run: Run, station: str) -> dict:
+    from services.common.session import get_all
+
+    session = run.stack.session()
+    for _key, payload in get_all(session, Keys().ingest_status(), 3.0):
+        for st in json.loads(payload)["stations"]:
+            if st["id"] == station:
+                return st
+    raise AssertionError(f"no status of {station}")
