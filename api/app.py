@@ -9,6 +9,7 @@ and in :mod:`services.common.extents`.
 from __future__ import annotations
 
 import asyncio
+import math
 import threading
 import time
 from contextlib import asynccontextmanager
@@ -143,7 +144,9 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
               responses={**AUTH, **MISSING, **CONFLICT}, tags=["drones"])
     def create_drone(body: DroneIn, caller: OperatorOrAdmin) -> dict:
         """Register a drone owned by the caller (admins may name the owner). The answer
-        carries the drone's command-authentication and MAVLink signing keys."""
+        carries the drone's command-authentication and MAVLink signing keys. A transponder the
+        grid hears now as a manned aircraft (or faster than the drone can fly) is refused (409)."""
+        _check_transponder(bridge, body.transponder, body.max_speed_ms, caller)
         try:
             row = store.create_drone(caller, body.model_dump())
         except NotFound as exc:
@@ -176,7 +179,10 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
     @app.patch("/v1/drones/{drone_id}", response_model=DroneOut,
                responses={**AUTH, **MISSING, **CONFLICT}, tags=["drones"])
     def update_drone(drone_id: str, body: DroneUpdate, caller: OperatorOrAdmin) -> dict:
-        """The owner and admins: change the fields given."""
+        """The owner and admins: change the fields given (a new transponder is checked as at
+        registration)."""
+        if body.transponder is not None:
+            _check_transponder(bridge, body.transponder, body.max_speed_ms or 100.0, caller)
         try:
             row = store.update_drone(drone_id, caller, body.model_dump(exclude_unset=True))
         except NotFound as exc:
@@ -199,7 +205,10 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
     def create_flight(body: FlightIn, caller: OperatorOrAdmin) -> dict:
         """The drone's owner: submit a flight. Strategic deconfliction runs first: volumes
         that meet an accepted flight of equal or higher priority, or a geofence, get 409
-        with their ids (as ASTM F3548)."""
+        with their ids (as ASTM F3548). A drone whose transponder the grid hears now as another
+        aircraft is refused (409), as at registration."""
+        drone = _found(lambda: store.get_drone(body.drone_id, caller), "drone", body.drone_id)
+        _check_transponder(bridge, drone["transponder"], drone["max_speed_ms"], caller)
         return _plan(store, bridge, caller, body.drone_id, body, body.state, None)
 
     @app.get("/v1/flights", response_model=list[FlightOut], responses=AUTH, tags=["flights"])
@@ -446,6 +455,26 @@ def _scope(store: Store, caller: Operator) -> list[str] | None:
     if caller.role == "traffic":
         return sorted({f["drone_id"] for f in store.list_flights(caller, limit=100_000) if f["state"] != "Ended"})
     return [d["id"] for d in store.list_drones(caller)]
+
+
+MANNED_SOURCES = ("adsb", "mlat")
+
+
+def _check_transponder(bridge: Bridge, transponder: str, max_speed_ms: float, caller: Operator) -> None:
+    """Refuse a transponder the grid hears as a manned aircraft, or as something faster than the
+    drone registered for it: a hostile operator would otherwise get that aircraft predicted along
+    a route of their choosing (the integrity issue)."""
+    tw = bridge.heard_as(transponder.upper())
+    if tw is None:
+        return
+    speed = math.hypot(tw.ve, tw.vn)
+    if tw.source in MANNED_SOURCES or speed > max_speed_ms * 1.25:
+        detail = f"{tw.source}, {speed:.0f} m/s at {tw.alt_m:.0f} m"
+        bridge.flag("transponder_refused", {"transponder": transponder, "operator": caller.id,
+                                             "heard_as": detail})
+        raise HTTPException(409, {"message": f"transponder {transponder} is heard by the grid now as "
+                                             f"another aircraft ({detail}): not registered",
+                                  "field": "transponder"})
 
 
 def _secrets(settings: Settings, row: dict) -> dict:

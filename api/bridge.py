@@ -31,6 +31,7 @@ from services.common.schemas import (
     FlightInfo,
     GeofenceInfo,
     Protection,
+    Twin,
     TwinBatch,
     Waypoint,
     decode,
@@ -207,6 +208,24 @@ class Bridge:
             except (ValueError, AttributeError):
                 continue
         return out
+
+    def heard_as(self, transponder: str) -> Twin | None:
+        """The live twin of ``transponder`` when the grid hears it now and it is no registered
+        drone's (a registration check: rare, so the batches are decoded here)."""
+        for payload in list(self.latest_twins.values()):
+            try:
+                batch = decode(payload, TwinBatch)
+            except Exception:  # a bad batch is skipped, not fatal
+                continue
+            for tw in batch.twins:
+                if tw.id == transponder and tw.drone is None:
+                    return tw
+        return None
+
+    def flag(self, what: str, body: dict) -> None:
+        """Tell the traffic operators (the event stream) of a registration refused or suspect."""
+        log(logger, logging.WARNING, "registration flagged", what=what, **{k: str(v) for k, v in body.items()})
+        self.broadcaster.publish(Event("flag", {"what": what, "t": time.time(), **body}))
 
     # -- live traffic frames ---------------------------------------------------------
     def _on_twins(self, sample: zenoh.Sample) -> None:

@@ -133,6 +133,11 @@ def test_route_intent_turns_at_the_waypoint_and_legs_advance() -> None:
     assert p[1] == pytest.approx([100.0, 0.0, 0.0], abs=0.5)  # at the corner after 10 s
     assert p[2] == pytest.approx([100.0, 100.0, 0.0], abs=0.5)  # then north
     assert route_intent(f, 1, (*at(100, 80), 100.0), 10.0, 60.0) is None, "80 m off the route"
+    # Conformance: along the leg, no faster than the registration allows.
+    assert route_intent(f, 1, here, 10.0, 60.0, (10.0, 0.0), 15.0) is not None
+    assert route_intent(f, 1, here, 10.0, 60.0, (0.0, -10.0), 15.0) is None, "flying across the leg"
+    assert route_intent(f, 1, here, 10.0, 60.0, (-10.0, 0.0), 15.0) is None, "flying against it"
+    assert route_intent(f, 1, here, 80.0, 60.0, (80.0, 0.0), 15.0) is None, "a manned aircraft's speed"
     assert next_leg(f.route, 1, *at(150, 0), 8.0) == 1
     assert next_leg(f.route, 1, *at(205, 5), 8.0) == 2, "reached"
     assert next_leg(f.route, 1, *at(230, 40), 8.0) == 2, "passed"

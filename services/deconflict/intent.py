@@ -108,11 +108,30 @@ def cross_track_m(route: list[Waypoint], leg: int, lat: float, lon: float) -> fl
     return math.hypot(ape - abe * frac, apn - abn * frac)
 
 
+CONFORM_HEADING_DEG = 45.0
+CONFORM_SPEED_FACTOR = 1.25
+"""A track conforms to its flight while it is near the route, flies along the leg (within this
+angle) and no faster than its registration allows (by this factor): only then is the route its
+intent. An operator who registers a manned aircraft's or an intruder's transponder as a drone
+and files a route elsewhere does not get that aircraft predicted along the route (found: closest
+approach 38 m instead of 110 m)."""
+
+
 def route_intent(flight: FlightInfo | None, leg: int, here: tuple[float, float, float],
-                 speed: float, on_route_m: float) -> Intent | None:
-    """Along the rest of the route from ``leg`` at ``speed``; None when the drone is off it."""
+                 speed: float, on_route_m: float, vel: tuple[float, float] | None = None,
+                 max_speed_ms: float = math.inf) -> Intent | None:
+    """Along the rest of the route from ``leg`` at ``speed``; None when the track does not
+    conform to it (off the route, across it, or faster than the drone can fly)."""
     if flight is None or len(flight.route) < 2 or leg < 1:
         return None
     if cross_track_m(flight.route, leg, here[0], here[1]) > on_route_m:
         return None
+    if speed > max_speed_ms * CONFORM_SPEED_FACTOR:
+        return None
+    if vel is not None and speed > 1.0:
+        a, b = flight.route[leg - 1], flight.route[leg]
+        abe, abn = plane_offset_m(b.lat, b.lon, a.lat, a.lon)
+        norm = math.hypot(abe, abn) * speed
+        if norm > 0 and (abe * vel[0] + abn * vel[1]) / norm < math.cos(math.radians(CONFORM_HEADING_DEG)):
+            return None
     return along(flight.route[leg:], here, speed, "route")

@@ -300,7 +300,8 @@ def intent_of(state: DroneState, here: tuple[float, float, float], vel: np.ndarr
     if state.level in ("clear", "advisory", "probable"):
         if speed < HOVER_MS:
             return Intent(np.array([here]), 0.0, "hover")
-        planned = route_intent(flight, state.leg, here, speed, cfg.on_route_m)
+        planned = route_intent(flight, state.leg, here, speed, cfg.on_route_m, (float(vel[0]), float(vel[1])),
+                               drone.max_speed_ms)
         if planned is not None:
             return planned
     return straight(*here, vel)
