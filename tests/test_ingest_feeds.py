@@ -42,6 +42,7 @@ station_queue = 500
 [[ingest.stations]]
 id = "udp1"
 source = "127.0.0.1"
+key = "{UDP1_KEY}"
 [[ingest.stations]]
 id = "tcp-atom"
 source = ""
@@ -75,6 +76,7 @@ source = ""
 [[ingest.stations]]
 id = "flood"
 source = "127.0.0.3"
+insecure = true
 """)
     doc = {"now": time.time(), "aircraft": []}
 
@@ -120,13 +122,26 @@ def collect(q, seconds: float) -> dict[str, list]:
     return seen
 
 
+UDP1_KEY = "0d" * 32
+
+
+def sealed(body: str | bytes) -> bytes:
+    """A datagram of station udp1, authenticated (services/ingest/datagram_auth.py)."""
+    from services.ingest.datagram_auth import seal
+
+    return seal("udp1", bytes.fromhex(UDP1_KEY), body.encode() if isinstance(body, str) else body, time.time())
+
+
 @pytest.mark.timeout(60)
 def test_every_feed_kind_reaches_the_obs_keys(feeds) -> None:
     stack, session, q, sbs_server, tcp_port, json_file = feeds
     now = time.time()
-    # ATOM-GRID over UDP from a known address.
+    # ATOM-GRID over UDP, each datagram authenticated with the station's key ...
     udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    udp.sendto(format_record(now, "AB0001", "ADB", 47.1, 8.1, 5000, 90, 200, "UDP1").encode(),
+    udp.sendto(sealed(format_record(now, "AB0001", "ADB", 47.1, 8.1, 5000, 90, 200, "UDP1")),
+               ("127.0.0.1", stack.udp_port))
+    # ... so a plain datagram from its address is not its (anyone can forge the address).
+    udp.sendto(format_record(now, "BAD004", "ADB", 47.1, 8.1, 5000, 90, 200, "UDP1").encode(),
                ("127.0.0.1", stack.udp_port))
     # ATOM-GRID over TCP, authenticated by a credential.
     atom = socket.create_connection(("127.0.0.1", tcp_port))
@@ -156,7 +171,7 @@ def test_every_feed_kind_reaches_the_obs_keys(feeds) -> None:
     for sock in (udp, atom, sbs_in, conn, bad, stranger):
         sock.close()
     assert {"AB0001", "AB0002", "AB0003", "AB0004", "AB0005", "AA0001", "AA0002"} <= set(seen), seen.keys()
-    assert "BAD001" not in seen and "BAD002" not in seen and "BAD003" not in seen
+    assert not {"BAD001", "BAD002", "BAD003", "BAD004"} & set(seen)
     assert seen["AB0002"][0].stations == ["tcp-atom"]
     assert seen["AB0003"][0].callsign == "SBS1" and seen["AB0003"][0].gs_ms > 150
     assert seen["AA0001"][0].accuracy_m == 10.0 and seen["AA0002"][0].source == "mlat"
@@ -179,8 +194,8 @@ def test_a_flooding_station_does_not_starve_the_others(feeds) -> None:
     for k in range(300):  # 30,000 records as fast as possible
         flood.sendto(junk, ("127.0.0.1", stack.udp_port))
         if k % 30 == 0:
-            good.sendto(format_record(time.time(), f"C{k:05X}", "ADB", 47.6, 8.6, 5000, 90, 200,
-                                      "GOOD").encode(), ("127.0.0.1", stack.udp_port))
+            good.sendto(sealed(format_record(time.time(), f"C{k:05X}", "ADB", 47.6, 8.6, 5000, 90, 200,
+                                             "GOOD")), ("127.0.0.1", stack.udp_port))
     seen = collect(q, 4.0)
     flood.close()
     good.close()
@@ -202,7 +217,7 @@ def test_100k_fuzz_lines_per_stream_format_never_crash_the_service(feeds) -> Non
     udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     lines = [junk_line(rng, atom_good) for _ in range(FUZZ_LINES)]
     for i in range(0, FUZZ_LINES, 50):
-        udp.sendto("\n".join(lines[i:i + 50]).encode("utf-8", "surrogatepass"),
+        udp.sendto(sealed("\n".join(lines[i:i + 50]).encode("utf-8", "surrogatepass")),
                    ("127.0.0.1", stack.udp_port))
         if i % 5000 == 0:
             time.sleep(0.05)

@@ -127,7 +127,10 @@ def test_every_command_on_arducopter(rig_factory) -> None:
     refused = rig.result(rig.send("speed", speed_ms=0.0))
     assert refused.result == "unsupported" and "hold" in refused.detail
     assert rig.result(rig.send("hold")).result == "accepted"
-    rig.telemetry(5, lambda t: t.mode == "LOITER")
+    # In the air, hold is GUIDED at the point where the drone is (LOITER would follow a
+    # pilot's throttle stick and sink with none: see translate.plan_for).
+    held = rig.telemetry(10, lambda t: t.mode == "GUIDED" and math.hypot(t.ve, t.vn) < 0.3)
+    assert abs(held.alt_m - 620.0) < 1.0
     resume = rig.result(rig.send("resume", waypoint=1))
     assert resume.result == "accepted", resume
     tel = rig.telemetry(5, lambda t: t.mode == "AUTO" and t.mission_item == 2)
