@@ -48,6 +48,9 @@ AUDITED = ("alert", "cmd", "cmd_ack")
 DECONFLICT_SILENT_S = 1.25
 """A flying drone that no deconflict instance has judged (listed in its twice-a-second
 protection status) for this long is alerted ``unprotected`` by the api."""
+FABRIC_SILENT_S = 0.6
+"""The api itself heard nothing (twins come five times a second per region) for this long: it is
+the one cut off, and judges nobody."""
 WATCH_PERIOD_S = 0.25
 WATCH_GRACE_S = 5.0
 """After the api starts, deconflict's statuses are waited for this long before judging."""
@@ -251,7 +254,7 @@ class Bridge:
             now = time.time()
             if now - started < WATCH_GRACE_S:
                 continue
-            if now - self.last_fabric > DECONFLICT_SILENT_S:
+            if now - self.last_fabric > FABRIC_SILENT_S:
                 continue  # the api itself hears nothing: it cannot tell who is silent
             try:
                 flying = {f["drone_id"]: f for f in self.store.list_flights(limit=100_000)

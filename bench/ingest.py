@@ -6,7 +6,11 @@ of aircraft, each report heard by the four overlapping stations (so 3 of 4 are
 duplicates). A real subscriber counts the published observations and the
 receipt-to-publish latency (observation's arrival at ingest to its delivery,
 same clock). The baseline, in the same run, is the plain in-process parse and
-merge loop on the same records. Last line: records/s through the process.
+merge loop on the same records, with this merge (consensus vote, time-step refusals) and with
+the previous one (before the integrity issue, read from this repository's history), and the
+process is run twice: stations known by address (insecure) and stations whose every datagram
+is authenticated (datagram_auth). Last line: records/s through the process with authenticated
+datagrams, and its ratio to the insecure run.
 
     python bench/ingest.py [AIRCRAFT] [STEPS] [RATE]
 
@@ -43,6 +47,34 @@ from services.ingest.merge import Merger, MergeSettings  # noqa: E402
 from services.ingest.parse import format_record, parse_record  # noqa: E402
 
 STATIONS = ["127.0.0.2", "127.0.0.3", "127.0.0.4", "127.0.0.5"]
+KEYS = [f"{i + 1:02x}" * 32 for i in range(len(STATIONS))]
+PREVIOUS = "25f73b0"
+"""The last commit before the integrity issue's merge."""
+
+
+def previous_merger():
+    """The merge as it was at PREVIOUS, from this repository's own history (None without git)."""
+    import types
+
+    try:
+        src = subprocess.run(["git", "show", f"{PREVIOUS}:services/ingest/merge.py"], cwd=ROOT,
+                             capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    module = types.ModuleType("previous_merge")
+    sys.modules["previous_merge"] = module  # dataclasses look their module up
+    exec(compile(src, "previous_merge.py", "exec"), module.__dict__)  # noqa: S102 - our own history
+    return module
+
+
+def loop_rate(records: list[list[str]], merger, t0: float) -> float:
+    total = sum(len(step) for step in records) * len(STATIONS)
+    start = time.perf_counter()
+    for step in records:
+        for st in range(len(STATIONS)):
+            for line in step:
+                merger.offer(parse_record(line, f"s{st}", t0), t0)
+    return total / (time.perf_counter() - start)
 
 
 def port(kind: int = socket.SOCK_STREAM) -> int:
@@ -77,20 +109,36 @@ def main() -> None:
     records = replay(aircraft, steps, t0)
     total = aircraft * steps * len(STATIONS)
 
-    # Baseline: the plain parse-and-merge loop, in process.
-    merger = Merger(MergeSettings(max_age_s=1e9, max_future_s=1e9))
-    start = time.perf_counter()
-    for step in records:
-        for st in range(len(STATIONS)):
-            for line in step:
-                merger.offer(parse_record(line, f"s{st}", t0), t0)
-    base = total / (time.perf_counter() - start)
+    # Baselines: the plain parse-and-merge loop, in process, this merge and the previous one.
+    base = loop_rate(records, Merger(MergeSettings(max_age_s=1e9, max_future_s=1e9)), t0)
+    old = previous_merger()
+    before = (loop_rate(records, old.Merger(old.MergeSettings(max_age_s=1e9, max_future_s=1e9)), t0)
+              if old is not None else float("nan"))
+    print(f"in-process parse+merge loop: this merge {base:,.0f} records/s, the previous one "
+          f"{before:,.0f} records/s ({base / before:.2f}x)")
+    insecure = run_process(records, time.time() + 3.0, total, aircraft, steps, rate, sealed=False)
+    sealed = run_process(records, time.time() + 3.0, total, aircraft, steps, rate, sealed=True)
+    print(f"ingest process, authenticated datagrams: {sealed:,.0f} records/s "
+          f"({sealed / insecure:.2f}x the insecure run, {sealed / base:.2f}x the loop)")
 
+
+def run_process(records: list[list[str]], t0: float, total: int, aircraft: int, steps: int,
+                rate: float, sealed: bool) -> float:
+    """One run of router and ingest; returns the records per second ingest took."""
+    from services.ingest.datagram_auth import seal
+
+    shift = t0 - float(records[0][0].split(",", 1)[0])
+    if shift:  # the same records, stamped for this run's time
+        records = [[f"{float(r.split(',', 1)[0]) + shift:.3f},{r.split(',', 1)[1]}" for r in step]
+                   for step in records]
     endpoint = f"tcp/127.0.0.1:{port()}"
     udp_port, metrics_port = port(socket.SOCK_DGRAM), port()
     config = Path(tempfile.mkdtemp()) / "bench.toml"
-    config.write_text("[ingest]\nstation_queue = 2000000\n" + "".join(
-        f'[[ingest.stations]]\nid = "s{i}"\nsource = "{ip}"\n' for i, ip in enumerate(STATIONS)))
+    # The replay plays STEPS seconds of traffic as fast as ingest takes it: its later steps are
+    # stamped ahead of the clock, so the future bound is opened for the bench.
+    config.write_text("[ingest]\nstation_queue = 2000000\nmax_future_s = 60.0\n" + "".join(
+        f'[[ingest.stations]]\nid = "s{i}"\nsource = "{ip}"\n'
+        + (f'key = "{KEYS[i]}"\n' if sealed else "insecure = true\n") for i, ip in enumerate(STATIONS)))
     env = {**os.environ, "DACM_ZENOH__CONNECT": json.dumps([endpoint]),
            "DACM_ROUTER__LISTEN": json.dumps([endpoint])}
     cli = [sys.executable, "-m", "services.cli"]
@@ -116,9 +164,12 @@ def main() -> None:
                 # Each station's datagrams for this time step, interleaved.
                 grams = ["\n".join(step[i:i + 80]).encode() for i in range(0, len(step), 80)]
                 for g in grams:
-                    for s in socks:
+                    for j, s in enumerate(socks):
+                        n = g.count(b"\n") + 1
+                        if sealed:
+                            g = seal(f"s{j}", bytes.fromhex(KEYS[j]), g, time.time())
                         s.sendto(g, ("127.0.0.1", udp_port))
-                        sent += g.count(b"\n") + 1
+                        sent += n
                     if rate:
                         ahead = sent / rate - (time.time() - started)
                         if ahead > 0:
@@ -152,13 +203,14 @@ def main() -> None:
         for p in procs:
             p.wait(timeout=10)
     a = np.array(lat) * 1000
+    print(f"-- {'authenticated datagrams' if sealed else 'insecure (by source address)'}")
     print(f"records sent: {sent:,} ({len(STATIONS)} stations x {aircraft:,} aircraft x {steps} steps)"
           + (f", paced at {rate:,.0f}/s" if rate else ", unpaced"))
     print(f"records taken by ingest: {taken:,.0f} (lost in the socket buffer: {sent - taken:,.0f})")
     print(f"observations published: {unique:,}; dedup ratio {taken / max(unique, 1):.2f} : 1")
     print(f"receipt-to-publish latency: p50 {np.percentile(a, 50):.1f} ms, p99 {np.percentile(a, 99):.1f} ms")
-    print(f"baseline in-process parse+merge loop: {base:,.0f} records/s")
-    print(f"ingest process: {taken / elapsed:,.0f} records/s ({taken / elapsed / base:.2f}x the loop)")
+    print(f"ingest process: {taken / elapsed:,.0f} records/s")
+    return taken / elapsed
 
 
 if __name__ == "__main__":

@@ -223,7 +223,7 @@ def test_a_dead_deconflict_is_said_by_the_api_and_the_link_agent_holds(stack: St
     said = said_in_time(run, "no deconflict has judged it")
     assert run.losses_while_protected() == []
     assert_safe_state_carried_out(run)
-    assert any("dead-man" in a.reason or "link agent puts the drone" in a.reason for a in run.alerts)
+    assert any(a.level == "safe_state" and "link agent puts the drone" in a.reason for a in run.alerts)
     report(case, run, said)
 
 
@@ -235,6 +235,17 @@ def test_a_frozen_autopilot_link_is_said(stack: Stack, cont) -> None:
     said = said_in_time(run, "no fresh twin of the drone")
     assert run.losses_while_protected() == []
     report("autopilot frozen (telemetry stops)", run, said)
+
+
+@pytest.mark.timeout(150)
+def test_an_autopilot_that_loses_its_position_is_said(stack: Stack, cont) -> None:
+    """As in a reboot: GLOBAL_POSITION_INT says lat 0, lon 0 for 6 s. The agent publishes none of
+    it (the twin was dragged across 70 tiles before), and the drone is unprotected for it."""
+    run = fly(stack, lambda r: r.stack.procs["vehicle"].send_signal(signal.SIGUSR1))
+    said = said_in_time(run, "no valid position: lat 0, lon 0")
+    assert all(abs(t.lat - 47.4) < 0.1 for t in run.telemetry), "a 0/0 position was published"
+    assert run.losses_while_protected() == []
+    report("autopilot position lost (lat 0, lon 0)", run, said)
 
 
 # -- attacks that must change nothing -------------------------------------------------------------

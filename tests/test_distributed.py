@@ -151,10 +151,17 @@ def report(fault: str, mesh, start: float, end: float) -> float:
 
 
 def assert_alerts_paired(alerts: list[dict]) -> None:
-    """Every ``unprotected`` is followed by its ``protected`` (the fault healed)."""
-    levels = [a["level"] for a in alerts if a["level"] in ("unprotected", "protected")]
-    assert levels.count("unprotected") == levels.count("protected"), alerts
-    assert all(a != b for a, b in zip(levels, levels[1:], strict=False)), levels
+    """Every ``unprotected`` is followed by its ``protected`` (the fault healed), for each of
+    the two that say it: deconflict, and the api's watchdog over deconflict. (The watchdog on
+    host c may say ``protected`` alone: its ``unprotected`` went out while c was cut off, and
+    only its own stream and audit had it.)"""
+    for watchdog in (False, True):
+        levels = [a["level"] for a in alerts if a["level"] in ("unprotected", "protected")
+                  and ("deconflict" in a["reason"]) == watchdog]
+        if levels and levels[0] == "protected" and watchdog:
+            levels = levels[1:]
+        assert levels.count("unprotected") == levels.count("protected"), alerts
+        assert all(a != b for a, b in zip(levels, levels[1:], strict=False)), levels
 
 
 def test_end_to_end_deconfliction_across_three_hosts(mesh) -> None:
@@ -251,7 +258,8 @@ def test_sigstop_of_the_active_tracker_the_standby_takes_over_after_the_lease(me
 
 
 def test_a_long_outage_is_alerted_unprotected_then_protected(mesh) -> None:
-    """Both shards frozen for 6 s: no fresh twin, so the drone is unprotected, and said so."""
+    """Both shards frozen for 6 s: the region's tracker is silent, so the drone is unprotected,
+    and said so with that cause."""
     hosts = mesh["hosts"]
     start = wait_protected(mesh)
     trackers = [n for n in ("tracker-1", "tracker-2") if n in hosts.procs]
@@ -264,7 +272,7 @@ def test_a_long_outage_is_alerted_unprotected_then_protected(mesh) -> None:
     time.sleep(1.0)
     alerts = [a for a in drone_alerts(mesh, start) if a["level"] in ("unprotected", "protected")]
     assert [a["level"] for a in alerts][:2] == ["unprotected", "protected"], alerts
-    assert "no fresh twin" in alerts[0]["reason"], alerts[0]
+    assert "tracker of region n47e008 silent" in alerts[0]["reason"], alerts[0]
     print(f"\nboth trackers frozen 6 s: longest without protection "
           f"{longest_unprotected(mesh, start, time.time()):.2f} s; alerts {[a['reason'] for a in alerts]}")
 

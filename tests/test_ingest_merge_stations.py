@@ -160,6 +160,19 @@ def test_a_released_station_is_on_probation_and_quarantined_again_for_longer() -
     assert st.judge_health("a", 400.0, 3.0) == (True, "")
 
 
+def test_a_station_stamping_ahead_of_its_own_measured_delay_is_caught() -> None:
+    """Per station: the lower envelope of arrival minus stamp (clock offset and least delay)."""
+    st = stations()
+    for k in range(50):
+        st.judged("a", "accepted", 1.0 + 0.1 * (k % 3), float(k))  # 1.0-1.2 s late: its habit
+    assert st.health["a"].delay_floor == pytest.approx(1.0, abs=0.01)
+    assert not st.stamped_ahead("a", 0.8)       # within the jitter
+    assert st.stamped_ahead("a", 0.3)           # 0.7 s ahead of what this station does
+    assert not st.stamped_ahead("b", -0.3)      # no habit measured yet: the global bound decides
+    st.judged("a", "future", 0.3, 51.0)
+    assert st.health["a"].implausible == 1       # held against the station
+
+
 def test_replay_as_four_overlapping_stations_gives_one_track_per_aircraft() -> None:
     """The bundled real traffic heard by four overlapping stations with drops, jitter and
     duplicates: one track per aircraft, one observation per time step, positions exact."""

@@ -36,10 +36,11 @@ AckResult = Literal[
 ``future``: stamped ahead of the agent's clock, or its ``seq`` is not its time; ``safe_state``:
 the link agent's own command (its dead-man's switch), carried out as the ack's detail says."""
 AlertLevel = Literal["clear", "advisory", "manoeuvring", "probable", "imminent", "returning",
-                     "link_lost", "link_restored", "unprotected", "protected"]
+                     "link_lost", "link_restored", "unprotected", "protected", "safe_state"]
 """``unprotected``: a link of a flying registered drone's protection chain (surveillance,
 ingest, tracker, deconflict, its own position, its command path) has been broken for longer
-than ``deconflict.unprotected_after_s``, the cause in ``reason``; ``protected``: whole again."""
+than ``deconflict.unprotected_after_s``, the cause in ``reason``; ``protected``: whole again; ``safe_state``: the link agent's
+dead-man's switch put the drone in its safe state (no deconflict heartbeat)."""
 
 
 Latitude = Annotated[float, msgspec.Meta(ge=-90.0, le=90.0)]
@@ -350,6 +351,9 @@ class LinkState(Message, kw_only=True):
     position_ok: bool = False
     """The autopilot's position is usable (a fix, in range, plausible); else ``position_problem``."""
     position_problem: str = ""
+    safe_state: str = ""
+    """The safe state the dead-man's switch carried out and is in now ("" : none): said in every
+    state message, so an alert lost on the way is not the only word of it."""
 
 
 M = TypeVar("M")

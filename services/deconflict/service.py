@@ -86,6 +86,8 @@ class Deconflict:
         self.paths: dict[str, CommandPath] = {}
         self.surveillance: dict[str, tuple[float, Surveillance]] = {}
         """Each ingest instance's last status, with when it arrived (local clock)."""
+        self.failed: dict[str, str] = {}
+        """Drones whose deconfliction raised in this cycle: not protected, whatever else holds."""
         self.batch_rx: dict[str, float] = {}
         """When each region's last twin batch arrived (local clock)."""
         self.regions: dict[str, str] = {}
@@ -162,12 +164,15 @@ class Deconflict:
         """One pass over every registered drone (or ``only`` these: a fast-lane cycle); returns
         the (key, payload) puts to make. ``twins``: :meth:`twins` when the caller has them."""
 
-        def failed(drone: str, _exc: Exception) -> None:
+        def failed(drone: str, exc: Exception) -> None:
             ERRORS.inc()
+            self.failed[drone] = f"{type(exc).__name__}: {str(exc)[:80]}"
             logger.exception("deconfliction failed for one drone", extra={"fields": {"drone": drone}})
 
         puts: list[tuple[str, bytes]] = []
         stats = CycleStats()
+        if only is None:
+            self.failed = {}
         drones = registry.drones if only is None else {d: registry.drones[d] for d in only if d in registry.drones}
         twins = self.twins(now) if twins is None else twins
         outcomes = cycle(self.states, twins, drones, registry.active_flight,
@@ -245,7 +250,13 @@ class Deconflict:
             breaks[drone] = chain_breaks(now, self.limits, tw, self.batch_rx.get(tw.region) if tw else None,
                                          surveillance, drone in self.links, self.link_states.get(drone),
                                          self.paths.get(drone))
-        puts = [self._protection_alert(ev, registry, now) for ev in self.watch.update(now, breaks)]
+            if drone in self.failed:
+                breaks[drone].append(f"its deconfliction failed ({self.failed[drone]})")
+        events = self.watch.update(now, breaks)
+        puts = [self._protection_alert(ev, registry, now) for ev in events]
+        for ev in events:  # back from the safe state: on along the route
+            if ev.level == "protected":
+                puts += self._leave_safe_state(registry.drones[ev.drone], now)
         protected = sorted(self.watch.now_protected)
         unprotected = sorted(flying - self.watch.now_protected)
         UNPROTECTED.set(len(unprotected))
@@ -259,6 +270,16 @@ class Deconflict:
         for drone in set(self.paths) - set(registry.drones):
             del self.paths[drone]
         return puts
+
+    def _leave_safe_state(self, info: DroneInfo, now: float) -> list[tuple[str, bytes]]:
+        """A drone its link agent put in hold while it was unprotected goes on along its route once
+        it is protected again (an RTL is left alone: the drone is on its way home)."""
+        link = self.link_states.get(info.id)
+        state = self.states.get(info.id)
+        if link is None or link[1].safe_state != "hold" or state is None or state.leg < 0:
+            return []
+        return [self._command(info, Response(type="resume", waypoint=state.leg,
+                                             reason="protected again: on from the safe state"), now)]
 
     def _heartbeat(self, info: DroneInfo, now: float) -> tuple[str, bytes]:
         """'Still protected': the link agent puts the drone in its safe state when these stop."""

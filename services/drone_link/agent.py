@@ -175,6 +175,8 @@ class LinkAgent:
         self.battery_pct = -1.0
         self.here: Telemetry | None = None
         self.landed_state: int | None = None
+        self.active_safe_state = ""
+        """The safe state carried out, until another motion command moves the drone."""
         self.connected = False
         self.ever_connected = False
 
@@ -379,9 +381,8 @@ class LinkAgent:
             HEARTBEATS.labels("accepted").inc()
             tripped = self.deadman.beat(now, cmd.safe_state, cmd.safe_after_s)
             if tripped:
-                self.link_alert(session, "protected", "unprotected", now,
-                                f"deconflict heartbeats again after {tripped:.1f} s in the safe state; "
-                                "the drone stays in it until its operator or deconflict moves it")
+                log(logger, logging.INFO, "deconflict heartbeats again", drone=self.drone,
+                    after_s=round(tripped, 1), safe_state=self.active_safe_state)
             return
         if refusal:
             self.publish_ack(session, cmd, refusal, "refused by the link agent", now)
@@ -389,6 +390,8 @@ class LinkAgent:
         self.enqueue_motion(session, cmd, now)
 
     def enqueue_motion(self, session, cmd: Command, now: float) -> None:
+        if cmd.type in MOTION and not cmd.id.startswith("deadman-"):
+            self.active_safe_state = ""
         if cmd.type in MOTION:
             # A newer motion command supersedes queued ones, and confirms that older
             # acknowledged ones are past (their effect is no longer expected).
@@ -423,14 +426,15 @@ class LinkAgent:
         state, silent = self.deadman.safe_state, now - self.deadman.last_beat
         said = f"no deconflict heartbeat for {silent:.1f} s"
         if state == "continue":
-            self.link_alert(session, "unprotected", "protected", now,
+            self.link_alert(session, "safe_state", "unprotected", now,
                             f"{said}: safe state 'continue', the drone flies on unprotected")
             return
         SAFE_STATES.labels(state).inc()
         cmd = Command(id=f"deadman-{uuid.uuid4().hex[:12]}", drone=self.drone, seq=0, t=now,
                       expires=now + 30.0, type=state, reason=f"dead-man's switch: {said}")
-        self.link_alert(session, "unprotected", "protected", now,
+        self.link_alert(session, "safe_state", "unprotected", now,
                         f"{said}: the link agent puts the drone in its safe state ({state})")
+        self.active_safe_state = state
         self.enqueue_motion(session, cmd, now)
 
     def tick(self, conn, session, now: float) -> None:
@@ -574,5 +578,6 @@ class LinkAgent:
                           mode=self.mode, armed=self.armed,
                           autopilot=self.family.name if self.ever_connected else "",
                           position_ok=fresh and not self.position.problem,
-                          position_problem=self.position.problem or ("" if fresh else "no position for a while"))
+                          position_problem=self.position.problem or ("" if fresh else "no position for a while"),
+                          safe_state=self.active_safe_state)
         session.put(self.keys.link(self.drone), encode(state))

@@ -271,8 +271,11 @@ class Ingest:
                     drop(err.reason)
                     continue
                 for obs in observations:
-                    outcome = "late" if rx_t - obs.t > late else merger.offer(obs, now, at, cfg.range_m, may_start)
-                    stations.judged(station_id, outcome, rx_t - obs.t, now)
+                    delay = rx_t - obs.t
+                    outcome = ("late" if delay > late else
+                               "future" if stations.stamped_ahead(station_id, delay) else
+                               merger.offer(obs, now, at, cfg.range_m, may_start))
+                    stations.judged(station_id, outcome, delay, now)
                     if outcome != "accepted":
                         drop(outcome)
         for reason, count in dropped.items():  # one metric update per reason and pass

@@ -18,6 +18,10 @@ from dataclasses import dataclass, field
 from services.common.config import StationConfig
 
 RATE_SMOOTHING_S = 10.0
+AHEAD_TOLERANCE_S = 0.5
+"""A report whose delay is this far below its station's measured floor is stamped ahead."""
+FLOOR_RISE = 0.002
+"""The floor follows a delay that grows for good (a slower path) this slowly, per report."""
 COUNTED = frozenset({"out_of_range", "future", "late", "outvoted"})
 """Merge verdicts, besides ``implausible_*``, that count against the station that sent the report."""
 
@@ -32,6 +36,10 @@ class Health:
     rate_hz: float = 0.0
     last_seen: float = 0.0
     delay_s: float = 0.0
+    delay_floor: float | None = None
+    """The lower envelope of (arrival - stamp): the station's clock offset plus its least delay,
+    measured from its accepted reports. A report far below it was stamped ahead of the station's
+    own habit (a clock jump, or a lie to win the merge)."""
     quarantined_until: float = 0.0
     probation_until: float = 0.0
     """After a quarantine the station comes back on probation: its word alone starts no aircraft,
@@ -56,7 +64,9 @@ class Health:
                 "implausible": self.implausible, "dropped_flow": self.dropped_flow,
                 "rate_hz": round(self.rate_hz, 2), "last_seen": self.last_seen,
                 "age_s": round(now - self.last_seen, 2) if self.last_seen else None,
-                "delay_s": round(self.delay_s, 3), "quarantined": now < self.quarantined_until,
+                "delay_s": round(self.delay_s, 3),
+                "delay_floor_s": round(self.delay_floor, 3) if self.delay_floor is not None else None,
+                "quarantined": now < self.quarantined_until,
                 "quarantined_until": self.quarantined_until, "quarantines": self.quarantines,
                 "probation": self.quarantined_until <= now < self.probation_until}
 
@@ -149,6 +159,11 @@ class Stations:
     def quarantined(self, station: str, now: float) -> bool:
         return now < self.health[station].quarantined_until
 
+    def stamped_ahead(self, station: str, delay_s: float) -> bool:
+        """Stamped further ahead than this station's measured delay allows."""
+        floor = self.health[station].delay_floor
+        return floor is not None and delay_s < floor - AHEAD_TOLERANCE_S
+
     def on_probation(self, station: str, now: float) -> bool:
         h = self.health[station]
         return h.quarantined_until <= now < h.probation_until
@@ -166,6 +181,10 @@ class Stations:
         elif outcome == "accepted":
             h.accepted += 1
             h.delay_s += 0.05 * (delay_s - h.delay_s) if h.accepted > 1 else delay_s - h.delay_s
+            if h.delay_floor is None or delay_s < h.delay_floor:
+                h.delay_floor = delay_s
+            else:
+                h.delay_floor += FLOOR_RISE * (delay_s - h.delay_floor)
         probation = self.on_probation(station, now)
         needed = max(3, self.quarantine_min // 4) if probation else self.quarantine_min
         if (bad and len(h.recent) >= needed

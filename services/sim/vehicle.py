@@ -19,6 +19,7 @@ import contextlib
 import logging
 import math
 import select
+import signal
 import threading
 import time
 from dataclasses import dataclass, field, replace
@@ -169,6 +170,9 @@ class MissionUpload:
     active: bool = False
 
 
+NO_FIX_S = 6.0
+
+
 class VehicleSim:
     """The I/O shell: MAVLink on one side, grid-feed datagrams on the other."""
 
@@ -180,6 +184,8 @@ class VehicleSim:
                  sealed_as: tuple[str, bytes] | None = None) -> None:
         self.uri = uri
         self.sealed_as = sealed_as
+        self.no_fix_until = 0.0
+        """SIGUSR1: report lat 0, lon 0 for NO_FIX_S (a position lost, as in a reboot)."""
         self.ap = logic
         self.system_id = system_id
         self.feed = feed
@@ -304,7 +310,11 @@ class VehicleSim:
 
     def stream(self, conn, msg_id: int) -> None:
         s = self.ap.state
-        if msg_id == mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+        if msg_id == mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT and time.time() < self.no_fix_until:
+            # As a rebooting ArduCopter does before its EKF has a position: lat 0, lon 0.
+            conn.mav.global_position_int_send(int((time.monotonic() - self.boot) * 1000) & 0xFFFFFFFF,
+                                              0, 0, 0, 0, 0, 0, 0, 65535)
+        elif msg_id == mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
             conn.mav.global_position_int_send(
                 int((time.monotonic() - self.boot) * 1000) & 0xFFFFFFFF,
                 int(round(s.lat * 1e7)), int(round(s.lon * 1e7)), int(round(s.alt_m * 1000)),
@@ -337,6 +347,8 @@ class VehicleSim:
                 return True
 
             conn.setup_signing(self.signing_key, sign_outgoing=True, allow_unsigned_callback=unsigned)
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGUSR1, lambda *_: setattr(self, "no_fix_until", time.time() + NO_FIX_S))
         station = SimulatedStations(self.feed, self.stations, sealed_as=self.sealed_as) if self.feed else None
         truth = open(self.truth_log, "a", buffering=1) if self.truth_log else None  # noqa: SIM115
         next_truth = 0.0
