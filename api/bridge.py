@@ -366,8 +366,6 @@ class Bridge:
                     continue
                 if not isinstance(body, dict):
                     continue
-                if topic == "cmd" and body.get("type") == "heartbeat":
-                    continue  # deconflict's twice-a-second "still protected": not history
                 # Filed under the drone the key expression names (the access control proves
                 # the sender may publish there), never under a name in the body.
                 drone = self.keys.last_chunk(key)

@@ -64,6 +64,7 @@ class Run:
     alerts: list[Alert] = field(default_factory=list)
     acks: list[CommandAck] = field(default_factory=list)
     statuses: list[tuple[float, Protection]] = field(default_factory=list)
+    healed_t: float = 0.0
 
     def separation(self, tel: Telemetry) -> float:
         ilat, ilon, ialt = self.scenario.intruder.position(tel.t)
@@ -89,8 +90,9 @@ class Run:
 
 
 def fly(stack: Stack, fault: Callable[[Run], None], vehicle_feeds: bool = True,
-        min_telemetry: int = 50) -> Run:
-    """A head-on encounter with ``fault`` injected FAULT_AT_S after take-off."""
+        min_telemetry: int = 50, heal: tuple[float, Callable[[Run], None]] | None = None) -> Run:
+    """A head-on encounter with ``fault`` injected FAULT_AT_S after take-off (and ``heal``'s
+    action that many seconds after the fault)."""
     keys = Keys()
     stack.env["DACM_INGEST__STATIONS"] = json.dumps([
         {"id": STATION, "key": KEYS[STATION], "lat": 47.4, "lon": 8.5, "range_m": 50_000},
@@ -135,6 +137,10 @@ def fly(stack: Stack, fault: Callable[[Run], None], vehicle_feeds: bool = True,
             run.fault_t = time.time()
             fault(run)
             faulted = True
+        if faulted and heal is not None and time.time() >= run.fault_t + heal[0]:
+            run.healed_t = time.time()
+            heal[1](run)
+            heal = None
         for name, (q, _sub) in queues.items():
             while True:
                 try:
@@ -216,15 +222,29 @@ def test_a_broken_chain_is_said_within_2_s_and_the_drone_holds(stack: Stack, con
 
 
 @pytest.mark.timeout(150)
-@pytest.mark.parametrize("case, fault", [("deconflict frozen (SIGSTOP)", pause("deconflict")),
-                                         ("deconflict killed", kill("deconflict"))])
-def test_a_dead_deconflict_is_said_by_the_api_and_the_link_agent_holds(stack: Stack, cont, case, fault) -> None:
-    run = fly(stack, fault)
+def test_a_killed_deconflict_is_said_by_the_api_and_the_link_agent_holds(stack: Stack, cont) -> None:
+    run = fly(stack, kill("deconflict"))
     said = said_in_time(run, "no deconflict has judged it")
     assert run.losses_while_protected() == []
     assert_safe_state_carried_out(run)
     assert any(a.level == "safe_state" and "link agent puts the drone" in a.reason for a in run.alerts)
-    report(case, run, said)
+    report("deconflict killed", run, said)
+
+
+@pytest.mark.timeout(150)
+def test_a_frozen_deconflict_holds_the_drone_and_sends_it_on_when_it_thaws(stack: Stack, cont) -> None:
+    run = fly(stack, pause("deconflict"),
+              heal=(7.0, lambda r: r.stack.procs["deconflict"].send_signal(signal.SIGCONT)))
+    said = said_in_time(run, "no deconflict has judged it")
+    assert run.losses_while_protected() == []
+    acks = run.safe_state_acks()
+    assert acks and acks[0].t < run.healed_t, "held before deconflict came back"
+    # Back: protected again, and on along the route (a resume, then AUTO).
+    back = [a for a in run.alerts if a.level == "protected" and a.t > run.healed_t]
+    assert back, [(a.level, a.reason) for a in run.alerts]
+    resumed = [t for t in run.telemetry if t.t > run.healed_t + 1.0 and t.mode == "AUTO"]
+    assert resumed, "the held drone was not sent on"
+    report("deconflict frozen (SIGSTOP), thawed 7 s later", run, said)
 
 
 @pytest.mark.timeout(150)
@@ -299,6 +319,7 @@ def test_attacks_change_nothing(stack: Stack, case, attack) -> None:
     run = fly(stack, attack)
     assert run.min_sep > SEPARATION_M, f"closest approach {run.min_sep:.1f} m"
     assert run.losses_while_protected() == []
+    assert not run.unprotected_after_fault() and not run.safe_state_acks(), run.alerts
     if attack is poisoned_seq:
         assert {a.id: a.result for a in run.acks if a.id.startswith("poison")} == {
             "poison-1": "future", "poison-2": "future"}

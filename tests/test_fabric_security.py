@@ -137,6 +137,8 @@ def test_acl_rules_name_every_role_and_deny_by_default() -> None:
     assert writes["write station-s1"] == [KEYS.feed("s1")]
     assert KEYS.telemetry("d1") in writes["write link-d1"]
     assert not any(KEYS.cmd() in keys for rid, keys in writes.items() if rid != "write deconflict")
+    assert not any(KEYS.heartbeat() in keys for rid, keys in writes.items() if rid != "write deconflict")
+    assert not any(KEYS.surveillance() in keys for rid, keys in writes.items() if rid != "write ingest")
     assert not any(f"{KEYS.prefix}/obs/**" in keys for rid, keys in writes.items() if rid != "write ingest")
     with pytest.raises(ValueError):
         access_control(KEYS, ["bad/station"], [], ["a"])

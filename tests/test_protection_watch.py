@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from services.common.config import DeconflictConfig
 from services.common.schemas import LinkState, StationStatus, Surveillance, Twin
 from services.deconflict.protection import (
     ChainLimits,
@@ -12,7 +13,7 @@ from services.deconflict.protection import (
 )
 
 NOW = 1000.0
-LIMITS = ChainLimits()
+LIMITS = ChainLimits.of(DeconflictConfig())
 
 
 def twin(t_meas: float = NOW - 0.2, lat: float = 47.4, lon: float = 8.5) -> Twin:
@@ -76,8 +77,25 @@ def test_the_command_path_breaks_on_an_unanswered_or_refused_command() -> None:
     path.sent("c2", NOW - 1.0)
     path.answered("c2", "accepted", NOW - 0.5)
     assert breaks(path=path) == []
+    path.sent("c3", NOW - 0.4)
     path.answered("c3", "denied", NOW)  # the autopilot answered: the path works
     assert breaks(path=path) == []
+    path.answered("forged", "future", NOW)  # someone else's refused command: the gate works
+    assert breaks(path=path) == []
+
+
+def test_the_heartbeat_echo_proves_the_path_and_lets_a_lost_command_go() -> None:
+    path = CommandPath()
+    path.beat(NOW - 5.0)
+    assert breaks(path=path) == ["command path: the link agent echoes no heartbeat"]
+    path.echoed(NOW - 3.0)
+    assert breaks(path=path) == ["command path: the link agent echoed no heartbeat for 3.0 s"]
+    path.echoed(NOW - 0.5)
+    assert breaks(path=path) == []
+    path.sent("lost", NOW - 2.5)  # sent before the agent heard anything: no answer will come
+    assert breaks(path=path) == ["command path: a command unanswered for 2.5 s"]
+    path.echoed(NOW)  # ... but a heartbeat sent after its deadline came back: the path works
+    assert breaks(path=path) == [] and path.lost == 1
 
 
 def test_a_drone_never_protected_is_not_alerted_and_a_lapse_is_alerted_once_then_restored() -> None:
@@ -106,3 +124,63 @@ def test_a_landed_flight_is_forgotten() -> None:
 def test_the_api_watchdog_finds_drones_no_deconflict_judges() -> None:
     seen = {"d1": NOW - 0.5, "d2": NOW - 1.6}
     assert silent_deconflict(NOW, {"d1", "d2", "d3"}, seen, 1.25) == {"d2", "d3"}
+
+
+def test_deconflict_judges_the_chain_from_what_it_hears_and_heartbeats_say_so() -> None:
+    """The service's shell around the chain (no fabric: its handler and cycle called directly):
+    statuses name the causes, every flying drone gets a signed heartbeat saying whether it is
+    protected, and a link state or ack published under another drone's key is not believed."""
+    import time as clock
+
+    from services.common.auth import drone_key, verify
+    from services.common.config import Settings
+    from services.common.keys import Keys
+    from services.common.registry import RegistryView
+    from services.common.schemas import (
+        Command,
+        CommandAck,
+        DroneInfo,
+        FlightInfo,
+        Protection,
+        TwinBatch,
+        Waypoint,
+        decode,
+        encode,
+    )
+    from services.deconflict.service import LINK_UP, Deconflict
+
+    keys = Keys()
+    d = Deconflict(Settings(security={"command_secret": "s" * 32}))
+    registry = RegistryView(keys)
+    registry.drones["d1"] = DroneInfo(id="d1", operator="o", transponder="EC1", registration="r1")
+    registry.flights["f1"] = FlightInfo(id="f1", drone="d1", operator="o",
+                                        route=[Waypoint(lat=47.4, lon=8.5, alt_m=600), Waypoint(lat=47.4, lon=8.51, alt_m=600)])
+    now = clock.time()
+
+    def hear(t: float) -> None:
+        tw = twin(t_meas=t - 0.1)
+        d.handle(keys.twin("n47e008"), encode(TwinBatch(t=t, region="n47e008", twins=[tw])))
+        _rx, status = ingest(received=t)
+        d.handle(keys.surveillance("i1"), encode(status))
+        d.handle(keys.link("d1"), encode(link(received=t)[1]))
+
+    hear(now)
+    d.handle(keys.alive("link", "d1"), LINK_UP)
+    d.next_status = 0.0
+    puts = dict(d.protection(registry, now, d.twins(now)))
+    status = decode(puts[keys.protection(d.instance)], Protection)
+    assert status.protected == ["d1"] and status.causes == {}
+    beat = decode(puts[keys.heartbeat("d1")], Command)
+    assert beat.type == "heartbeat" and beat.protected and verify(beat, drone_key("s" * 32, "d1", "r1"))
+    # A link state for d1 published under d2's key, and an ack likewise: neither believed.
+    d.handle(keys.link("d2"), encode(link(connected=False)[1]))
+    d.handle(keys.cmd_ack("d2"), encode(CommandAck(t=now, id="x", drone="d1", result="timeout")))
+    assert d.link_states["d1"][1].connected and "d2" not in d.link_states
+    # The link agent goes: unprotected, said once with the cause, and the heartbeat says so.
+    d.links.discard("d1")
+    d.next_status = 0.0
+    puts = d.protection(registry, now + 0.5, d.twins(now + 0.5))
+    alert = next(p for k, p in puts if "/alert/" in k)
+    assert b'"level":"unprotected"' in alert and b"no command link" in alert
+    beat = decode(dict(puts)[keys.heartbeat("d1")], Command)
+    assert not beat.protected

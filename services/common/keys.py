@@ -70,6 +70,11 @@ class Keys:
     def cmd(self, drone: str = "*") -> str:
         return f"{self.prefix}/cmd/{drone}"
 
+    def heartbeat(self, drone: str = "*") -> str:
+        """Deconflict's signed 'still protected' to one drone, twice a second (its dead-man's
+        switch); apart from ``cmd`` so that nobody who follows commands has to skip them."""
+        return f"{self.prefix}/heartbeat/{drone}"
+
     def cmd_ack(self, drone: str = "*") -> str:
         return f"{self.prefix}/cmd_ack/{drone}"
 

@@ -325,7 +325,12 @@ class Command(Message, kw_only=True):
     reason: str = ""
     safe_state: SafeState = "continue"
     safe_after_s: float = 0.0
-    """On a ``heartbeat``: what the link agent does if no heartbeat comes for this long."""
+    """On a ``heartbeat``: what the link agent does if no heartbeat saying ``protected`` comes for
+    this long."""
+    protected: bool = True
+    """On a ``heartbeat``: whether deconflict protects the drone now. Heartbeats go to every flying
+    drone either way, so the link agent's echo (``LinkState.heartbeat_t``) proves the command
+    path in both states."""
     tag: str = ""
 
 
@@ -351,6 +356,9 @@ class LinkState(Message, kw_only=True):
     position_ok: bool = False
     """The autopilot's position is usable (a fix, in range, plausible); else ``position_problem``."""
     position_problem: str = ""
+    heartbeat_t: float = 0.0
+    """``t`` of the last deconflict heartbeat this agent accepted: deconflict's proof that its
+    signed messages reach the agent and pass its gate (the command path, round trip)."""
     safe_state: str = ""
     """The safe state the dead-man's switch carried out and is in now ("" : none): said in every
     state message, so an alert lost on the way is not the only word of it."""

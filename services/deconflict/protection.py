@@ -14,10 +14,14 @@ is whole for the airspace around it, as seen by deconflict in this cycle:
    ``protect_max_age_s``, and its link agent does not report the autopilot's
    position unusable (no fix, out of range, implausible: see the link agent);
 4. **the command path**: the link agent's liveliness token is up, its link
-   state is fresh and says the autopilot's heartbeat is heard, and the last
-   command sent to it was answered (no result within ``ack_deadline_s``, or a
-   result of ``timeout``, ``link_down``, ``replayed``, ``bad_tag`` or
-   ``expired`` after the last good one, breaks it);
+   state is fresh and says the autopilot's heartbeat is heard, it echoes
+   deconflict's signed heartbeats (so they reach it and pass its gate: a
+   wrong key or a poisoned replay guard shows here), and the last command
+   sent to it was answered (no result within ``ack_deadline_s``, or a result
+   of ``timeout``, ``link_down``, ``replayed``, ``future``, ``bad_tag`` or
+   ``expired`` after the last good one, breaks it; a command still without
+   an answer when heartbeats sent after its deadline come back was lost on
+   the way, and is counted and let go);
 5. **deconflict's own cycle**: this runs in the cycle, so it cannot see its
    own death; the api watches deconflict's protection status instead
    (:func:`silent_deconflict`), and the link agent's dead-man's switch
@@ -36,34 +40,66 @@ from dataclasses import dataclass, field
 from services.common.geodesy import haversine_scalar_m
 from services.common.schemas import LinkState, StationStatus, Surveillance, Twin
 
-BAD_RESULTS = frozenset({"timeout", "link_down", "replayed", "bad_tag", "expired"})
+BAD_RESULTS = frozenset({"timeout", "link_down", "replayed", "future", "bad_tag", "expired"})
 """Command results that say the command path does not work (the others are the autopilot's
 own answers: it is there and talking)."""
 
 
 @dataclass(frozen=True)
 class ChainLimits:
-    surveillance_max_age_s: float = 1.5
-    tracker_max_age_s: float = 1.0
-    protect_max_age_s: float = 1.5
-    link_state_max_age_s: float = 3.0
-    ack_deadline_s: float = 3.0
+    """Each link's tolerance (``deconflict.*`` in the configuration: their one home)."""
+
+    surveillance_max_age_s: float
+    tracker_max_age_s: float
+    protect_max_age_s: float
+    link_state_max_age_s: float
+    ack_deadline_s: float
+
+    @classmethod
+    def of(cls, cfg) -> ChainLimits:
+        """From a :class:`services.common.config.DeconflictConfig`."""
+        return cls(cfg.surveillance_max_age_s, cfg.tracker_max_age_s, cfg.protect_max_age_s,
+                   cfg.link_state_max_age_s, cfg.ack_deadline_s)
 
 
 @dataclass
 class CommandPath:
-    """What deconflict knows of one drone's command path from its own commands and their results."""
+    """What deconflict knows of one drone's command path: its heartbeats echoed back by the link
+    agent (the round trip, gate included), its commands and their results."""
 
     unanswered: dict[str, float] = field(default_factory=dict)
     """Commands sent and not answered yet: id -> when sent."""
     last_good: float = 0.0
     last_bad: float = 0.0
     last_bad_result: str = ""
+    first_beat: float = 0.0
+    """When the first heartbeat went to the drone (the echo is awaited from then on)."""
+    echo: float = 0.0
+    """``t`` of the newest heartbeat the link agent says it accepted."""
+    lost: int = 0
+    """Commands never answered although later heartbeats came back: lost on the way."""
+    mine: dict[str, float] = field(default_factory=dict)
+    """Ids of the commands sent (the newest 256), to tell deconflict's results from others'."""
 
     def sent(self, ident: str, now: float) -> None:
         self.unanswered[ident] = now
+        self.mine[ident] = now
+        if len(self.mine) > 256:  # bounded: the oldest ids go
+            for old in sorted(self.mine, key=self.mine.get)[:128]:
+                del self.mine[old]
+
+    def beat(self, now: float) -> None:
+        if not self.first_beat:
+            self.first_beat = now
+
+    def echoed(self, t: float) -> None:
+        self.echo = max(self.echo, t)
 
     def answered(self, ident: str, result: str, now: float) -> None:
+        """A result for a command; only deconflict's own count (anyone's refused forgery, say a
+        far-future seq, is the gate working, not the path failing)."""
+        if ident not in self.mine:
+            return
         self.unanswered.pop(ident, None)
         if result in BAD_RESULTS:
             self.last_bad, self.last_bad_result = now, result
@@ -71,6 +107,14 @@ class CommandPath:
             self.last_good = now
 
     def problem(self, now: float, deadline_s: float) -> str:
+        """'' when the path works, else why not. Lets go of lost commands (counted in ``lost``)."""
+        if self.first_beat and now - self.first_beat > deadline_s and now - self.echo > deadline_s:
+            return ("the link agent echoes no heartbeat" if not self.echo else
+                    f"the link agent echoed no heartbeat for {now - self.echo:.1f} s")
+        for ident, sent in list(self.unanswered.items()):
+            if self.echo > sent + deadline_s:  # the path works again since: this one is gone
+                del self.unanswered[ident]
+                self.lost += 1
         oldest = min(self.unanswered.values(), default=None)
         if oldest is not None and now - oldest > deadline_s:
             return f"a command unanswered for {now - oldest:.1f} s"

@@ -23,6 +23,7 @@ from services.common.schemas import (
     CommandAck,
     DecodeError,
     DroneInfo,
+    FlightInfo,
     LinkState,
     Protection,
     Surveillance,
@@ -34,7 +35,13 @@ from services.common.schemas import (
 )
 from services.common.session import is_delete, open_session, to_queue
 from services.deconflict.cycle import CycleStats, cycle, fresh_twins, within_reach
-from services.deconflict.policy import RISK_NAMES, DroneState, Response, Transition
+from services.deconflict.policy import (
+    RISK_NAMES,
+    DroneState,
+    Response,
+    Transition,
+    nearest_route_index,
+)
 from services.deconflict.protection import (
     ChainLimits,
     CommandPath,
@@ -59,7 +66,8 @@ FAST_CYCLE = Histogram("dacm_deconflict_fast_cycle_seconds", "Time of one fast-l
                        buckets=(0.001, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25))
 UNPROTECTED = Gauge("dacm_deconflict_unprotected_drones", "Flying registered drones not protected now")
 SUPPRESSED = Counter("dacm_deconflict_suppressed_commands_total",
-                     "Commands not sent because their drone is unprotected (it goes to its safe state)")
+                     "Commands not sent: no link agent to hear them, or the drone is unprotected "
+                     "(it goes to its safe state)", ["reason"])
 LINK_UP, LINK_GONE = b"up", b"gone"
 STATUS_PERIOD_S = 0.5
 """The protection status is published this often."""
@@ -78,8 +86,7 @@ class Deconflict:
         self.instance = instance_id()
         cfg = settings.deconflict
         self.watch = ProtectionWatch(cfg.unprotected_after_s)
-        self.limits = ChainLimits(cfg.surveillance_max_age_s, cfg.tracker_max_age_s,
-                                  cfg.protect_max_age_s, cfg.link_state_max_age_s, cfg.ack_deadline_s)
+        self.limits = ChainLimits.of(cfg)
         self.links: set[str] = set()
         """Drones whose link agent's liveliness token is up (their command path)."""
         self.link_states: dict[str, tuple[float, LinkState]] = {}
@@ -125,6 +132,7 @@ class Deconflict:
                 state = decode(payload, LinkState)
                 if state.drone == self.keys.last_chunk(key):  # the sender the key proves
                     self.link_states[state.drone] = (time.time(), state)
+                    self.paths.setdefault(state.drone, CommandPath()).echoed(state.heartbeat_t)
             elif kind == "cmd_ack":
                 ack = decode(payload, CommandAck)
                 if ack.drone != self.keys.last_chunk(key):
@@ -187,10 +195,13 @@ class Deconflict:
                     puts.append((self.keys.zones(o.me.region, pair.other), encode(zone)))
             for tr in o.transitions:
                 puts.append(self._alert(o.drone, o.me.region, tr, now))
+            if o.responses and o.drone not in self.links:
+                SUPPRESSED.labels("no_link").inc(len(o.responses))  # nobody would hear it
+                continue
             if o.responses and o.drone in self.watch.lapsed and drones[o.drone].safe_state != "continue":
                 # Unprotected: this picture is not to be trusted, the drone goes to its safe
-                # state (its link agent, when the heartbeats stop); nothing else is sent.
-                SUPPRESSED.inc(len(o.responses))
+                # state (its link agent, when no heartbeat says protected); nothing else is sent.
+                SUPPRESSED.labels("unprotected").inc(len(o.responses))
                 continue
             for resp in o.responses:
                 puts.append(self._command(drones[o.drone], resp, now))
@@ -256,7 +267,8 @@ class Deconflict:
         puts = [self._protection_alert(ev, registry, now) for ev in events]
         for ev in events:  # back from the safe state: on along the route
             if ev.level == "protected":
-                puts += self._leave_safe_state(registry.drones[ev.drone], now)
+                puts += self._leave_safe_state(registry.drones[ev.drone], registry.active_flight(ev.drone),
+                                               mine.get(ev.drone), now)
         protected = sorted(self.watch.now_protected)
         unprotected = sorted(flying - self.watch.now_protected)
         UNPROTECTED.set(len(unprotected))
@@ -265,28 +277,32 @@ class Deconflict:
             puts.append((self.keys.protection(self.instance),
                          encode(Protection(t=now, instance=self.instance, protected=protected,
                                            unprotected=unprotected, causes=dict(self.watch.causes)))))
-            for drone in protected:
-                puts.append(self._heartbeat(registry.drones[drone], now))
+            for drone in sorted(flying):
+                puts.append(self._heartbeat(registry.drones[drone], now, drone in self.watch.now_protected))
         for drone in set(self.paths) - set(registry.drones):
             del self.paths[drone]
         return puts
 
-    def _leave_safe_state(self, info: DroneInfo, now: float) -> list[tuple[str, bytes]]:
+    def _leave_safe_state(self, info: DroneInfo, flight: FlightInfo | None, twin: Twin | None,
+                          now: float) -> list[tuple[str, bytes]]:
         """A drone its link agent put in hold while it was unprotected goes on along its route once
-        it is protected again (an RTL is left alone: the drone is on its way home)."""
+        it is protected again, at the route point ahead of it (an RTL is left alone: the drone is
+        on its way home)."""
         link = self.link_states.get(info.id)
-        state = self.states.get(info.id)
-        if link is None or link[1].safe_state != "hold" or state is None or state.leg < 0:
+        if link is None or link[1].safe_state != "hold" or flight is None or len(flight.route) < 2 or twin is None:
             return []
-        return [self._command(info, Response(type="resume", waypoint=state.leg,
+        ahead = nearest_route_index(flight.route, twin.lat, twin.lon)
+        return [self._command(info, Response(type="resume", waypoint=ahead,
                                              reason="protected again: on from the safe state"), now)]
 
-    def _heartbeat(self, info: DroneInfo, now: float) -> tuple[str, bytes]:
-        """'Still protected': the link agent puts the drone in its safe state when these stop."""
+    def _heartbeat(self, info: DroneInfo, now: float, protected: bool) -> tuple[str, bytes]:
+        """'Protected now' (or not): the link agent puts the drone in its safe state when none saying
+        so comes for its time, and echoes each one (the command path's round trip)."""
+        self.paths.setdefault(info.id, CommandPath()).beat(now)
         cmd = Command(id=uuid.uuid4().hex, drone=info.id, seq=self._seq(now), t=now,
                       expires=now + self.settings.deconflict.command_ttl_s, type="heartbeat",
-                      safe_state=info.safe_state, safe_after_s=info.safe_after_s)
-        return self.keys.cmd(info.id), encode(sign(cmd, self._key(info)))
+                      safe_state=info.safe_state, safe_after_s=info.safe_after_s, protected=protected)
+        return self.keys.heartbeat(info.id), encode(sign(cmd, self._key(info)))
 
     def _seq(self, now: float) -> int:
         """Strictly increasing (two commands to one drone in one cycle), and bound to the time."""

@@ -116,9 +116,9 @@ class CommandGate:
 
 @dataclass
 class DeadMan:
-    """The dead-man's switch (pure): deconflict sends a signed heartbeat to each drone it
-    protects, twice a second; when they stop for ``after_s`` while the drone flies, the agent
-    puts it in ``safe_state`` itself. Armed by the first heartbeat (each carries the
+    """The dead-man's switch (pure): deconflict sends a signed heartbeat to each flying drone twice
+    a second, saying whether it protects it; when none saying so comes for ``after_s`` while the
+    drone flies, the agent puts it in ``safe_state`` itself. Armed by the first heartbeat (each carries the
     registration's safe state and time), so a drone flown with no deconflict at all is not
     stopped by its agent (the api's watchdog reports it unprotected instead)."""
 
@@ -177,6 +177,7 @@ class LinkAgent:
         self.landed_state: int | None = None
         self.active_safe_state = ""
         """The safe state carried out, until another motion command moves the drone."""
+        self.heartbeat_t = 0.0
         self.connected = False
         self.ever_connected = False
 
@@ -378,10 +379,14 @@ class LinkAgent:
             if refusal:
                 HEARTBEATS.labels(refusal).inc()  # not acked: twice a second would flood
                 return
-            HEARTBEATS.labels("accepted").inc()
+            HEARTBEATS.labels("accepted" if cmd.protected else "unprotected").inc()
+            self.heartbeat_t = cmd.t  # echoed in the link state: the command path works
+            if not cmd.protected:  # deconflict is there but cannot protect: the switch runs on
+                self.deadman.safe_state, self.deadman.after_s = cmd.safe_state, cmd.safe_after_s
+                return
             tripped = self.deadman.beat(now, cmd.safe_state, cmd.safe_after_s)
             if tripped:
-                log(logger, logging.INFO, "deconflict heartbeats again", drone=self.drone,
+                log(logger, logging.INFO, "deconflict protects again", drone=self.drone,
                     after_s=round(tripped, 1), safe_state=self.active_safe_state)
             return
         if refusal:
@@ -496,6 +501,7 @@ class LinkAgent:
                     wake_w.send(b"!")  # wake the loop: commands go out at once
 
             sub = session.declare_subscriber(self.keys.cmd(self.drone), on_sample)
+            beats = session.declare_subscriber(self.keys.heartbeat(self.drone), on_sample)
             registry = None
             if not self.fixed_key:  # the key is derived from the registration: follow it
                 registry = RegistryView(self.keys)
@@ -554,6 +560,7 @@ class LinkAgent:
             finally:
                 token.undeclare()
                 sub.undeclare()
+                beats.undeclare()
                 if registry is not None:
                     registry.close()
                 wake_r.close()
@@ -579,5 +586,5 @@ class LinkAgent:
                           autopilot=self.family.name if self.ever_connected else "",
                           position_ok=fresh and not self.position.problem,
                           position_problem=self.position.problem or ("" if fresh else "no position for a while"),
-                          safe_state=self.active_safe_state)
+                          heartbeat_t=self.heartbeat_t, safe_state=self.active_safe_state)
         session.put(self.keys.link(self.drone), encode(state))
