@@ -66,6 +66,14 @@ def test_a_far_future_seq_is_refused_and_not_remembered() -> None:
     assert gate.check(cmd(t=102.1), now=100.6) is None               # and later ones still pass
 
 
+def test_heartbeats_and_commands_have_a_guard_each() -> None:
+    """They come on two keys: a heartbeat overtaking a command must not make it 'replayed'."""
+    gate = CommandGate("d1", KEY)
+    assert gate.check(cmd(t=100.2, type="heartbeat"), now=100.3) is None
+    assert gate.check(cmd(t=100.1), now=100.3) is None
+    assert gate.check(cmd(t=100.1, type="heartbeat"), now=100.3) == "replayed"
+
+
 def test_the_replay_guard_survives_a_restart() -> None:
     """A restarted agent starts its guard at its own start: what was captured before is old."""
     captured = cmd(t=100.0)

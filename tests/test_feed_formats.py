@@ -28,6 +28,33 @@ def test_sbs_velocity_then_position_makes_one_observation() -> None:
     assert obs.track_deg == 275 and obs.vs_ms < 0 and (obs.lat, obs.lon) == (47.123, 8.456)
 
 
+def test_sbs_unknowns_stay_unknown() -> None:
+    """A position before any velocity is a position only (it was fused as ground speed 0: speed
+    error p50 83 m/s); an empty altitude is the last one heard, or no report (it was 0 ft)."""
+    from services.ingest.parse import RecordError
+
+    dec = SbsDecoder("st")
+    with pytest.raises(RecordError, match="no altitude heard yet"):
+        dec.feed("MSG,3,1,1,4CA2D6,1,2024/05/01,12:00:00.000,2024/05/01,12:00:00.000,,,,,47.1,8.4,,,0,0,0,0", 1.0)
+    obs = dec.feed("MSG,3,1,1,4CA2D6,1,2024/05/01,12:00:01.000,2024/05/01,12:00:01.000,,36000,,,47.1,8.4,,,0,0,0,0", 2.0)
+    assert obs is not None and not obs.velocity_known and obs.alt_m == pytest.approx(36000 * FT)
+    dec.feed("MSG,4,1,1,4CA2D6,1,2024/05/01,12:00:01.500,2024/05/01,12:00:01.500,,,420,275,,,-640,,,,,0", 2.0)
+    obs = dec.feed("MSG,3,1,1,4CA2D6,1,2024/05/01,12:00:02.000,2024/05/01,12:00:02.000,,,,,47.1,8.39,,,0,0,0,0", 3.0)
+    assert obs.velocity_known and obs.gs_ms == pytest.approx(420 * KT)
+    assert obs.alt_m == pytest.approx(36000 * FT)  # the last altitude, not 0 ft
+
+
+def test_a_position_only_report_is_fused_as_position_only() -> None:
+    from services.common.config import TrackerConfig
+    from services.common.schemas import Observation
+    from services.tracker.twins import TwinTable
+
+    table = TwinTable(TrackerConfig())
+    o = Observation(t=1.0, id="A", source="adsb", lat=47.0, lon=8.0, alt_m=10_000.0, gs_ms=0.0,
+                    track_deg=0.0, velocity_known=False)
+    assert not table.measurements([o]).has_vel[0]
+
+
 def test_aircraft_json_document() -> None:
     doc = {"now": 1714564801.5, "aircraft": [
         {"hex": "4ca2d6", "flight": "RYR12AB ", "lat": 47.1, "lon": 8.4, "alt_baro": 36000,

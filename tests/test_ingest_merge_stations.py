@@ -213,3 +213,62 @@ def test_replay_as_four_overlapping_stations_gives_one_track_per_aircraft() -> N
     refused = sum(v for k, v in m.dropped.items() if k.startswith("implausible"))
     assert steps + refused >= len(heard_by) and refused <= 0.01 * len(heard_by), dict(m.dropped)
     assert m.dropped["duplicate"] > 1000
+
+
+def test_a_faulty_fifth_station_does_not_move_the_twins() -> None:
+    """The replay again (20% drop, 0.3-0.5 s latency), with a fifth station beside the first that
+    puts one report in five 2-4 km off or 11,000 m high. Found before: such glitches put a twin
+    3.3 km off in altitude for 20 s and others 0.9-2 km off for seconds. Through the merge and
+    the tracker's gate now, no twin is ever 500 m off the truth, the faulty station is held to
+    account (outvoted, overturned, implausible) and the honest ones are not."""
+    from services.common.config import TrackerConfig
+    from services.tracker.twins import TwinTable
+
+    from services.sim.tracking_accuracy import resample
+
+    rng = random.Random(11)
+    recording = read_recording(None)
+    start = min(p.t for p in recording)
+    points = resample([p for p in recording if p.t < start + 400], 1.0)  # 400 s at 1 Hz, as heard
+    sites = [(47.8, 7.3), (47.8, 9.2), (46.4, 7.3), (46.4, 9.2), (47.8, 7.3)]
+    arrivals = []
+    for p in points:
+        for k, (slat, slon) in enumerate(sites):
+            if float(haversine_m(slat, slon, p.lat, p.lon)) > 160_000.0 or rng.random() < 0.2:
+                continue
+            lat, lon, alt = p.lat, p.lon, p.alt_ft
+            if k == 4 and rng.random() < 0.2:
+                if rng.random() < 0.5:
+                    lat, lon = (float(v) for v in destination(p.lat, p.lon, rng.uniform(0, 360),
+                                                              rng.uniform(2000, 4000)))
+                else:
+                    alt += 36_000
+            line = format_record(p.t, p.icao24, "ADB", lat, lon, alt, p.track_deg, p.gs_kt,
+                                 p.callsign or "NONE", p.vrate_fpm)
+            arrivals.append((p.t + 0.3 + rng.uniform(0, 0.2), f"st{k}", line))
+    arrivals.sort()
+    m = Merger(MergeSettings(duplicate_window_s=0.5, max_age_s=30.0))
+    st = Stations([StationConfig(id=f"st{k}", source=f"10.0.0.{k}", insecure=True) for k in range(5)])
+    table = TwinTable(TrackerConfig())
+    truth = {(p.icao24, p.t): p for p in points}
+    worst_h = worst_v = 0.0
+    for rx_t, station, line in arrivals:
+        o = parse_record(line, station, rx_t)
+        outcome = m.offer(o, rx_t)
+        st.judged(station, outcome, rx_t - o.t, rx_t)
+        for blamed in m.overturned:
+            st.judged(blamed, "outvoted", 0.0, rx_t)
+        m.overturned.clear()
+        if outcome != "accepted":
+            continue
+        table.observe(o)
+        tw, p = table.twin(o.id, o.t), truth[(o.id, o.t)]
+        if tw.updates >= 3:  # the twin of an aircraft heard a few times
+            worst_h = max(worst_h, float(haversine_m(tw.lat, tw.lon, p.lat, p.lon)))
+            worst_v = max(worst_v, abs(tw.alt_m - p.alt_ft * 0.3048))
+    print(f"\nworst twin error with a faulty station: {worst_h:.0f} m horizontal, {worst_v:.0f} m vertical; "
+          f"gated {table.gated}, restarted {table.restarted}, merge {dict(m.dropped)}")
+    assert worst_h < 500 and worst_v < 300, (worst_h, worst_v)
+    faulty, honest = st.health["st4"], [st.health[f"st{k}"] for k in range(4)]
+    assert faulty.implausible > 50 and all(h.implausible * 10 < faulty.implausible for h in honest), (
+        faulty.implausible, [h.implausible for h in honest])

@@ -98,7 +98,10 @@ class CommandGate:
         self.drone = drone
         self.key = key
         self.max_skew_s = max_skew_s
-        self.last_seq = command_seq(started) if started else -1
+        floor = command_seq(started) if started else -1
+        self.last_seq = {"command": floor, "heartbeat": floor}
+        """One guard for heartbeats and one for commands: they come on two keys, and nothing
+        orders one key's messages against the other's on the way."""
 
     def check(self, cmd: Command, now: float) -> str | None:
         """None when the command may run, else the refusal."""
@@ -108,9 +111,10 @@ class CommandGate:
             return "future"
         if now > cmd.expires:
             return "expired"
-        if cmd.seq <= self.last_seq:
+        stream = "heartbeat" if cmd.type == "heartbeat" else "command"
+        if cmd.seq <= self.last_seq[stream]:
             return "replayed"
-        self.last_seq = cmd.seq
+        self.last_seq[stream] = cmd.seq
         return None
 
 

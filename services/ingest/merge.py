@@ -42,7 +42,9 @@ class _Last:
     """Reports refused against this one, one per time step: RESET_AFTER of them that agree with
     each other are the truth (the aircraft is really there, this one was the bad one)."""
     heard: dict[str, Observation] = field(default_factory=dict)
-    """Each station's last report of this aircraft, accepted or not: the consensus."""
+    """Each station's last taken report of this aircraft: the consensus."""
+    contested: list[Observation] = field(default_factory=list)
+    """Copies of this time step that disagree with the accepted one."""
 
     @property
     def t(self) -> float:
@@ -51,6 +53,11 @@ class _Last:
 
 RESET_AFTER = 3
 UNKNOWN_SPEED_MS = 340.0
+MAX_ACCEL_MS2 = 30.0
+"""3 g: more than airliners, light aircraft and drones manoeuvre."""
+VELOCITY_ERROR_MS = 10.0
+POSITION_ERROR_M = 150.0
+"""What two reports' velocity and positions may be off by (ADS-B NACv/NACp classes, MLAT)."""
 """Implied-speed bound when neither report gives a velocity (an SBS position before its velocity)."""
 CONSENSUS_WINDOW_S = 2.5
 """Other stations' reports this recent take part in the vote on a report."""
@@ -90,6 +97,9 @@ class Merger:
     pending: dict[str, list[Observation]] = field(default_factory=dict)
     dropped: Counter = field(default_factory=Counter)
     accepted: int = 0
+    overturned: list[str] = field(default_factory=list)
+    """Stations whose accepted report the later copies of its time step outvoted: the caller
+    holds each against its station (``outvoted``) and clears the list."""
 
     def offer(self, obs: Observation, now: float, station_at: tuple[float, float] | None = None,
               station_range_m: float = 0.0, may_start: bool = True) -> str:
@@ -124,6 +134,8 @@ class Merger:
     def _judge(self, prev: _Last, obs: Observation) -> str:
         s = self.settings
         if abs(obs.t - prev.t) < s.duplicate_window_s:
+            if not agree(obs, prev.obs):
+                self._contest(prev, obs)
             for st in obs.stations:
                 if st not in prev.obs.stations:
                     prev.obs.stations.append(st)
@@ -149,6 +161,14 @@ class Merger:
         allowed = (max(speeds) if speeds else UNKNOWN_SPEED_MS) * s.speed_factor + s.speed_margin_ms
         if haversine_scalar_m(a.lat, a.lon, b.lat, b.lon) / dt > allowed:
             return "implausible_speed"
+        if a.velocity_known and a.source != "mlat":
+            # Where the earlier report's own velocity puts the aircraft now: no aircraft strays
+            # further from that than MAX_ACCEL allows, beyond the reports' errors (over a 10 s gap
+            # the implied-speed rule alone let a 2-4 km glitch through).
+            lat, lon, _alt = _dead_reckon(a, b.t)
+            reach = 0.5 * MAX_ACCEL_MS2 * dt * dt + VELOCITY_ERROR_MS * dt + POSITION_ERROR_M
+            if haversine_scalar_m(lat, lon, b.lat, b.lon) > reach:
+                return "implausible_track"
         if abs(b.alt_m - a.alt_m) / dt > s.max_vertical_ms:
             return "implausible_altitude"
         return ""
@@ -165,6 +185,22 @@ class Merger:
         if len(run) < RESET_AFTER:
             return self._drop(why)
         return self._accept(_Last(obs, confirmed=True, heard=prev.heard))
+
+    def _contest(self, prev: _Last, obs: Observation) -> None:
+        """A copy of the accepted report's time step that disagrees with it. Two from other
+        stations that agree with each other overturn it: the track goes on from theirs (so the
+        reports after a glitch are not blamed for it) and its station is held to account. The
+        accepted one is already published; the tracker's gate is what keeps it out of a twin."""
+        prev.contested.append(obs)
+        accepted_by = prev.obs.stations[0] if prev.obs.stations else ""
+        for i, a in enumerate(prev.contested):
+            for b in prev.contested[i + 1:]:
+                if a.stations[:1] != b.stations[:1] and agree(a, b):
+                    self.overturned.append(accepted_by)
+                    self.dropped["overturned"] += 1
+                    heard = {k: v for k, v in prev.heard.items() if k != accepted_by}
+                    self.last[obs.id] = _Last(obs, confirmed=prev.confirmed, heard=heard)
+                    return
 
     def _outvoted(self, prev: _Last, obs: Observation, station: str) -> bool:
         """Two or more other stations heard this aircraft lately, and agree with each other but

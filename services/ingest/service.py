@@ -278,6 +278,10 @@ class Ingest:
                     stations.judged(station_id, outcome, delay, now)
                     if outcome != "accepted":
                         drop(outcome)
+        for station_id in merger.overturned:  # its accepted report was outvoted by later copies
+            if station_id in stations.health:
+                stations.judged(station_id, "outvoted", 0.0, now)
+        merger.overturned.clear()
         for reason, count in dropped.items():  # one metric update per reason and pass
             self.drop(reason, count)
         return n

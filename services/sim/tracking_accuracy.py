@@ -9,12 +9,13 @@ recording). Fast-time and deterministic for a seed.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from services.common.config import TrackerConfig
-from services.common.geodesy import FPM, FT, KT, destination, haversine_m
+from services.common.geodesy import FPM, FT, KT, destination, haversine_m, plane_offset_m
 from services.common.schemas import Observation
 from services.sim.feed import RecordedPoint
 from services.tracker.twins import TwinTable
@@ -39,11 +40,18 @@ def resample(points: list[RecordedPoint], step_s: float) -> list[RecordedPoint]:
         for a, b in zip(track, track[1:], strict=False):
             if b.t - a.t > 30.0:
                 continue
+            # The velocity of the interpolated leg itself (the recorded one is a's, which does
+            # not match the displacement to b: a report's velocity must agree with its motion).
+            de, dn = plane_offset_m(b.lat, b.lon, a.lat, a.lon)
+            dt = b.t - a.t
+            gs_kt = math.hypot(de, dn) / dt / KT
+            track = math.degrees(math.atan2(de, dn)) % 360.0 if gs_kt > 0 else a.track_deg
+            vrate = (b.alt_ft - a.alt_ft) / dt * 60.0
             for t in np.arange(a.t, b.t, step_s):
-                f = (t - a.t) / (b.t - a.t)
+                f = (t - a.t) / dt
                 out.append(RecordedPoint(float(t), a.icao24, a.callsign, a.lat + f * (b.lat - a.lat),
                                          a.lon + f * (b.lon - a.lon), a.alt_ft + f * (b.alt_ft - a.alt_ft),
-                                         a.gs_kt, a.track_deg, a.vrate_fpm))
+                                         gs_kt, track, vrate))
     return out
 
 

@@ -382,11 +382,14 @@ class TwinTable:
         process noise is manoeuvring, and is predicted again with MANOEUVRE_GAIN times the
         acceleration noise (an adaptive-Q step: a constant-velocity model otherwise lags
         every turn). Returns the updated x, P and each row's position NIS (with the manoeuvre's
-        noise where it was turning), for the gate."""
+        noise where it was turning), for the gate: against the plain model, real turns in the
+        recording's 10 s steps were refused. Over such gaps the merge's dead-reckoning check
+        (services/ingest/merge.py) is what keeps a 2-4 km glitch out."""
         xp, Pp = batch.predict(x, P, dt, accel)
         innov = z[..., 0] - xp[..., 0]
         nis = np.sum(innov * innov / (Pp[..., 0] + r_pos), axis=1)
         turning = nis > MANOEUVRE_NIS
+
         if turning.any():
             xt, Pt = batch.predict(x[turning], P[turning], dt[turning], accel[turning] * MANOEUVRE_GAIN)
             xp[turning], Pp[turning] = xt, Pt
