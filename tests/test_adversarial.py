@@ -239,11 +239,16 @@ def test_a_frozen_deconflict_holds_the_drone_and_sends_it_on_when_it_thaws(stack
     assert run.losses_while_protected() == []
     acks = run.safe_state_acks()
     assert acks and acks[0].t < run.healed_t, "held before deconflict came back"
-    # Back: protected again, and on along the route (a resume, then AUTO).
+    # Back: protected again, and sent on (a resume to its route, or the avoidance the intruder
+    # now needs), never from the stale picture of the first cycle after the thaw.
     back = [a for a in run.alerts if a.level == "protected" and a.t > run.healed_t]
     assert back, [(a.level, a.reason) for a in run.alerts]
-    resumed = [t for t in run.telemetry if t.t > run.healed_t + 1.0 and t.mode == "AUTO"]
-    assert resumed, "the held drone was not sent on"
+    moved = [a for a in run.acks if a.t > run.healed_t and a.result == "accepted" and not a.id.startswith("deadman-")]
+    assert moved, "the held drone was not sent on"
+    lines = run.stack.log("deconflict").splitlines()
+    lapse = max(i for i, line in enumerate(lines) if "level_=unprotected" in line)
+    restored = next(i for i, line in enumerate(lines) if i > lapse and "level_=protected" in line)
+    assert not [line for line in lines[lapse:restored] if "msg=command " in line], "sent from a stale picture"
     report("deconflict frozen (SIGSTOP), thawed 7 s later", run, said)
 
 

@@ -222,9 +222,8 @@ def test_a_faulty_fifth_station_does_not_move_the_twins() -> None:
     the tracker's gate now, no twin is ever 500 m off the truth, the faulty station is held to
     account (outvoted, overturned, implausible) and the honest ones are not."""
     from services.common.config import TrackerConfig
-    from services.tracker.twins import TwinTable
-
     from services.sim.tracking_accuracy import resample
+    from services.tracker.twins import TwinTable
 
     rng = random.Random(11)
     recording = read_recording(None)

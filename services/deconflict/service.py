@@ -94,7 +94,7 @@ class Deconflict:
         self.surveillance: dict[str, tuple[float, Surveillance]] = {}
         """Each ingest instance's last status, with when it arrived (local clock)."""
         self.failed: dict[str, str] = {}
-        """Drones whose deconfliction raised in this cycle: not protected, whatever else holds."""
+        """Drones whose deconfliction raised in the last cycle: not protected, whatever else holds."""
         self.batch_rx: dict[str, float] = {}
         """When each region's last twin batch arrived (local clock)."""
         self.regions: dict[str, str] = {}
@@ -179,10 +179,13 @@ class Deconflict:
 
         puts: list[tuple[str, bytes]] = []
         stats = CycleStats()
-        if only is None:
-            self.failed = {}
         drones = registry.drones if only is None else {d: registry.drones[d] for d in only if d in registry.drones}
         twins = self.twins(now) if twins is None else twins
+        if only is None:
+            # The chain is judged before anything is commanded: after a freeze, this cycle's
+            # picture is stale, and an unprotected drone is sent nothing from it.
+            puts += self.protection(registry, now, twins)
+            self.failed = {}
         outcomes = cycle(self.states, twins, drones, registry.active_flight,
                          self.settings.deconflict, now, on_error=failed,
                          fences=list(registry.geofences.values()), stats=stats, stagger=only is None)
@@ -218,7 +221,6 @@ class Deconflict:
         PAIRS.set(stats.pairs)
         ACTIVE.set(stats.active)
         PROTECTED.set(stats.protected)
-        puts += self.protection(registry, now, twins)
         return puts
 
     def fast_cycle(self, registry: RegistryView, now: float) -> list[tuple[str, bytes]]:
