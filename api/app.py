@@ -68,7 +68,7 @@ AUTH = {401: {"model": Problem, "description": "no valid API key"},
         403: {"model": Problem, "description": "the caller's role may not call this"}}
 MISSING = {404: {"model": Problem, "description": "no such thing visible to the caller"}}
 CONFLICT = {409: {"model": ConflictProblem, "description": "conflict; the ids of what conflicts"}}
-EVENT_KINDS = ("alert", "cmd", "cmd_ack", "drone", "flight", "geofence", "traffic")
+EVENT_KINDS = ("alert", "cmd", "cmd_ack", "drone", "flight", "geofence", "flag", "traffic")
 DEFAULT_KINDS = tuple(k for k in EVENT_KINDS if k != "traffic")
 """``traffic`` (a frame of every twin of a region each second) only when asked for."""
 DASHBOARD = Path(__file__).parent / "dashboard" / "static"
@@ -333,7 +333,7 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
     def audit(_caller: AdminOnly, kind: Annotated[list[str] | None, Query()] = None, since: float = 0.0,
               limit: Annotated[int, Query(ge=1, le=1000)] = 100) -> list[dict]:
         """Admins: the append-only log (alerts, commands, acknowledgements, changes)."""
-        kinds = kind or ["alert", "cmd", "cmd_ack", "alert_ack", "change"]
+        kinds = kind or ["alert", "cmd", "cmd_ack", "alert_ack", "change", "flag"]
         return [{"seq": r["seq"], "t": r["t"], "kind": r["kind"], "drone": r["drone"], "body": r["body"]}
                 for r in store.audit(kinds, None, limit, since)]
 
@@ -364,7 +364,7 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
                 if event.kind == "flight":
                     route = event.body.get("route") or []
                     return caller.oversees({region_of(w["lat"], w["lon"], settings.grid.tile_deg) for w in route})
-                return event.kind in ("drone", "geofence") or event.drone in drones
+                return event.kind in ("drone", "geofence", "flag") or event.drone in drones
             return event.operator in ("", caller.id)
 
         return StreamingResponse(broadcaster.stream(wants), media_type="text/event-stream",

@@ -228,7 +228,12 @@ class Bridge:
     def flag(self, what: str, body: dict) -> None:
         """Tell the traffic operators (the event stream) of a registration refused or suspect."""
         log(logger, logging.WARNING, "registration flagged", what=what, **{k: str(v) for k, v in body.items()})
-        self.broadcaster.publish(Event("flag", {"what": what, "t": time.time(), **body}))
+        event = {"what": what, "t": time.time(), **body}
+        self.broadcaster.publish(Event("flag", event, operator="?"))  # traffic operators and admins
+        try:  # and in the audit log, for the traffic operators and admins
+            self.store.append_audit([(event["t"], "flag", "", json.dumps(event), None)])
+        except Exception as exc:  # the store is down: the log and the stream have it
+            log(logger, logging.ERROR, "audit write failed", error=str(exc))
 
     # -- live traffic frames ---------------------------------------------------------
     def _on_twins(self, sample: zenoh.Sample) -> None:

@@ -54,6 +54,9 @@ def test_a_transponder_heard_as_a_manned_aircraft_is_refused(api: Api) -> None:
     assert refused is not None, "the grid never heard the aircraft"
     detail = refused.json()["detail"]
     assert detail["field"] == "transponder" and "adsb" in detail["message"], detail
+    # ... and the traffic operators are told (the audit keeps it).
+    flags = [r for r in api.admin.get("/v1/audit", params={"kind": "flag"}).json()]
+    assert flags and flags[0]["body"]["transponder"] == "4CA123", flags
     # A transponder nobody hears registers as before.
     assert api.alice.post("/v1/drones", json={"id": "real-drone", "transponder": "EC7777"}).status_code == 201
 

@@ -146,3 +146,17 @@ def test_election_oldest_live_member_is_active() -> None:
     assert b.active
     b.join("0000-x")
     assert not b.active
+
+
+def test_a_deleted_registration_leaves_its_transponders_twin_unregistered() -> None:
+    from services.common.config import TrackerConfig
+    from services.common.schemas import Observation
+    from services.tracker.twins import TwinTable
+
+    table = TwinTable(TrackerConfig())
+    table.register_drone("d1", "EC0009")
+    table.observe(Observation(t=1.0, id="EC0009", source="ec", lat=47.0, lon=8.0, alt_m=600.0,
+                              gs_ms=5.0, track_deg=0.0))
+    assert table.twin("EC0009", 1.0).drone == "d1"
+    table.forget_drone("d1")
+    assert table.twin("EC0009", 1.0).drone is None

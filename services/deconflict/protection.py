@@ -137,9 +137,9 @@ def surveillance_break(now: float, lat: float, lon: float,
         newest = max((received for received, _s in reports), default=None)
         return ("no ingest has ever reported" if newest is None
                 else f"ingest silent for {now - newest:.1f} s")
+    if any(st.healthy and covers(st, lat, lon) for s in live for st in s.stations):
+        return ""  # the common case, at the first covering healthy station
     near = [st for s in live for st in s.stations if covers(st, lat, lon)]
-    if any(st.healthy for st in near):
-        return ""
     if not near:
         return "no station covers the drone's position"
     return "no healthy station covers the drone: " + ", ".join(

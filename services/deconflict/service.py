@@ -247,8 +247,9 @@ class Deconflict:
         return puts
 
     def protection(self, registry: RegistryView, now: float, twins: list[Twin]) -> list[tuple[str, bytes]]:
-        """Alerts for drones that lost (or regained) protection; twice a second the status, and
-        a signed heartbeat to each drone protected now (its link agent's dead-man's switch)."""
+        """Alerts for drones that lost (or regained) protection; twice a second the status, and a
+        signed heartbeat to each flying drone saying whether it is protected (its link agent's
+        dead-man's switch, and the command path's echo)."""
         flying = {d for d in registry.drones if registry.active_flight(d) is not None}
         mine: dict[str, Twin] = {}
         for tw in twins:

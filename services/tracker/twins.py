@@ -195,15 +195,22 @@ class TwinTable:
         old = self.transponder_of_drone.pop(drone, None)
         if old:
             self.drone_of_transponder.pop(old, None)
+            row = self.index.get(old)
+            if row is not None and self.drone[row] == drone:
+                self.drone[row] = None
         self.drone_of_transponder[transponder] = drone
         self.transponder_of_drone[drone] = transponder
         if transponder in self.index:
             self.drone[self.index[transponder]] = drone
 
     def forget_drone(self, drone: str) -> None:
+        """A registration gone: its transponder's twin is no registered drone's any more."""
         transponder = self.transponder_of_drone.pop(drone, None)
         if transponder:
             self.drone_of_transponder.pop(transponder, None)
+            row = self.index.get(transponder)
+            if row is not None and self.drone[row] == drone:
+                self.drone[row] = None
 
     # -- measurements ----------------------------------------------------------------------
     def measurements(self, obs: list[Observation]) -> Measurements:
