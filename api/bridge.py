@@ -254,13 +254,17 @@ class Bridge:
     def _watch_deconflict(self) -> None:
         """Deconflict cannot report its own death: a flying drone it stops judging is alerted
         ``unprotected`` here (and ``protected`` when it is judged again)."""
-        started = time.time()
+        seeing_since = time.time() + WATCH_GRACE_S - DECONFLICT_SILENT_S
         while not self.stop.wait(WATCH_PERIOD_S):
             now = time.time()
-            if now - started < WATCH_GRACE_S:
-                continue
             if now - self.last_fabric > FABRIC_SILENT_S:
-                continue  # the api itself hears nothing: it cannot tell who is silent
+                # The api itself hears nothing: it cannot tell who is silent. Back on the
+                # fabric, it waits as long as it would for deconflict's statuses before judging
+                # (the twins come back first; the statuses would look late).
+                seeing_since = now
+                continue
+            if now - seeing_since < DECONFLICT_SILENT_S:
+                continue
             try:
                 flying = {f["drone_id"]: f for f in self.store.list_flights(limit=100_000)
                           if f["state"] in ("Activated", "Nonconforming", "Contingent")}

@@ -164,11 +164,10 @@ def run_process(records: list[list[str]], t0: float, total: int, aircraft: int, 
                 # Each station's datagrams for this time step, interleaved.
                 grams = ["\n".join(step[i:i + 80]).encode() for i in range(0, len(step), 80)]
                 for g in grams:
+                    n = g.count(b"\n") + 1
                     for j, s in enumerate(socks):
-                        n = g.count(b"\n") + 1
-                        if sealed:
-                            g = seal(f"s{j}", bytes.fromhex(KEYS[j]), g, time.time())
-                        s.sendto(g, ("127.0.0.1", udp_port))
+                        data = seal(f"s{j}", bytes.fromhex(KEYS[j]), g, time.time()) if sealed else g
+                        s.sendto(data, ("127.0.0.1", udp_port))
                         sent += n
                     if rate:
                         ahead = sent / rate - (time.time() - started)

@@ -89,10 +89,19 @@ class Run:
         return [a for a in self.acks if a.id.startswith("deadman-") and a.result == "accepted"]
 
 
+def held_and_unprotected(run: Run) -> bool:
+    """Done early: the safe state is carried out and held for 3 s, and the drone is still listed
+    unprotected (from here it cannot lose separation while listed protected)."""
+    acks = run.safe_state_acks()
+    latest = run.statuses[-1][1] if run.statuses else None
+    return bool(acks) and time.time() > acks[0].t + 3.0 and latest is not None and DRONE in latest.unprotected
+
+
 def fly(stack: Stack, fault: Callable[[Run], None], vehicle_feeds: bool = True,
-        min_telemetry: int = 50, heal: tuple[float, Callable[[Run], None]] | None = None) -> Run:
+        min_telemetry: int = 50, heal: tuple[float, Callable[[Run], None]] | None = None,
+        done: Callable[[Run], bool] | None = None) -> Run:
     """A head-on encounter with ``fault`` injected FAULT_AT_S after take-off (and ``heal``'s
-    action that many seconds after the fault)."""
+    action that many seconds after the fault), until past the closest approach or ``done``."""
     keys = Keys()
     stack.env["DACM_INGEST__STATIONS"] = json.dumps([
         {"id": STATION, "key": KEYS[STATION], "lat": 47.4, "lon": 8.5, "range_m": 50_000},
@@ -131,7 +140,7 @@ def fly(stack: Stack, fault: Callable[[Run], None], vehicle_feeds: bool = True,
     run.fault_t = run.t0 + FAULT_AT_S
     faulted = False
     end = sc.t_cpa + 4.0
-    while time.time() < end:
+    while time.time() < end and not (faulted and done is not None and done(run)):
         time.sleep(0.1)
         if not faulted and time.time() >= run.fault_t:
             run.fault_t = time.time()
@@ -158,6 +167,7 @@ def fly(stack: Stack, fault: Callable[[Run], None], vehicle_feeds: bool = True,
     for _q, sub in queues.values():
         sub.undeclare()
     assert len([t for t in run.telemetry if t.t > run.t0]) > min_telemetry, "too little telemetry"
+    assert run.statuses, "no protection status at all"
     return run
 
 
@@ -214,7 +224,8 @@ def test_a_broken_chain_is_said_within_2_s_and_the_drone_holds(stack: Stack, con
     if fault is None:  # the station's only senders stop: it goes silent
         def fault(run: Run) -> None:
             run.stack.procs["feed"].send_signal(signal.SIGSTOP)
-    run = fly(stack, fault, vehicle_feeds=fault is not None and "station" not in case)
+    run = fly(stack, fault, vehicle_feeds=fault is not None and "station" not in case,
+              done=held_and_unprotected)
     said = said_in_time(run, cause)
     assert run.losses_while_protected() == []
     assert_safe_state_carried_out(run)
@@ -223,7 +234,9 @@ def test_a_broken_chain_is_said_within_2_s_and_the_drone_holds(stack: Stack, con
 
 @pytest.mark.timeout(150)
 def test_a_killed_deconflict_is_said_by_the_api_and_the_link_agent_holds(stack: Stack, cont) -> None:
-    run = fly(stack, kill("deconflict"))
+    # No deconflict, no status saying protected: done once the hold has held for 3 s.
+    run = fly(stack, kill("deconflict"),
+              done=lambda r: bool(r.safe_state_acks()) and time.time() > r.safe_state_acks()[0].t + 3.0)
     said = said_in_time(run, "no deconflict has judged it")
     assert run.losses_while_protected() == []
     assert_safe_state_carried_out(run)
