@@ -271,10 +271,12 @@ class Bridge:
             except Exception as exc:  # the store is down: say so, try again
                 log(logger, logging.ERROR, "watchdog cannot read flights", error=str(exc))
                 continue
-            silent = silent_deconflict(now, set(flying), self.judged, DECONFLICT_SILENT_S)
+            # A flight just activated is given as long as anyone to be judged first.
+            seen = {d: max(self.judged.get(d, 0.0), float(f.get("updated") or 0.0)) for d, f in flying.items()}
+            silent = silent_deconflict(now, set(flying), seen, DECONFLICT_SILENT_S)
             for drone in sorted(silent - set(self.silent)):
                 last = self.judged.get(drone)
-                self.silent[drone] = last or now
+                self.silent[drone] = last or seen[drone]
                 said = (f"no deconflict has judged it for {now - last:.1f} s" if last
                         else "no deconflict has judged it since its flight began")
                 self._watchdog_alert(drone, flying[drone], "unprotected", "protected",
