@@ -45,6 +45,8 @@ class _Last:
     """Each station's last taken report of this aircraft: the consensus."""
     contested: list[Observation] = field(default_factory=list)
     """Copies of this time step that disagree with the accepted one."""
+    raw: str = ""
+    """The accepted record's text after its time, id and receiver: a copy saying the same agrees."""
 
     @property
     def t(self) -> float:
@@ -61,9 +63,6 @@ POSITION_ERROR_M = 150.0
 """Implied-speed bound when neither report gives a velocity (an SBS position before its velocity)."""
 CONSENSUS_WINDOW_S = 2.5
 """Other stations' reports this recent take part in the vote on a report."""
-CONSENSUS_REFRESH_S = 1.5
-"""A station's copy of a time step already merged is still parsed and heard when its last heard
-report of the aircraft is this old: every station keeps a say in the vote."""
 CONSENSUS_TOLERANCE_M = 300.0
 CONSENSUS_TOLERANCE_V_M = 150.0
 """Two stations' reports of one aircraft, brought to one time, agree within these (ADS-B
@@ -82,10 +81,20 @@ def _dead_reckon(o: Observation, t: float) -> tuple[float, float, float]:
     return lat, lon, o.alt_m + o.vs_ms * dt
 
 
+DEG_M = math.pi / 180.0 * EARTH_RADIUS_M
+
+
 def agree(a: Observation, b: Observation) -> bool:
+    """Whether two reports of one aircraft, ``b`` brought to ``a``'s time, are within the
+    tolerances (flat-earth distance: they are a few hundred metres apart at most when they do)."""
+    if a.lat == b.lat and a.lon == b.lon and a.alt_m == b.alt_m:
+        return True  # copies of one broadcast: most of a grid's reports
     lat, lon, alt = _dead_reckon(b, a.t)
-    return (haversine_scalar_m(a.lat, a.lon, lat, lon) <= CONSENSUS_TOLERANCE_M
-            and abs(a.alt_m - alt) <= CONSENSUS_TOLERANCE_V_M)
+    if abs(a.alt_m - alt) > CONSENSUS_TOLERANCE_V_M:
+        return False
+    dn = (a.lat - lat) * DEG_M
+    de = (a.lon - lon) * DEG_M * math.cos(math.radians(a.lat))
+    return dn * dn + de * de <= CONSENSUS_TOLERANCE_M * CONSENSUS_TOLERANCE_M
 
 
 @dataclass
@@ -102,12 +111,13 @@ class Merger:
     holds each against its station (``outvoted``) and clears the list."""
 
     def offer(self, obs: Observation, now: float, station_at: tuple[float, float] | None = None,
-              station_range_m: float = 0.0, may_start: bool = True) -> str:
+              station_range_m: float = 0.0, may_start: bool = True, raw: str = "") -> str:
         """Merge one report; returns ``accepted`` or the reason it was dropped.
 
         Reasons starting ``implausible``, and ``out_of_range``, ``future``, ``outvoted``,
         count against the station that sent the report (its health, and quarantine).
-        ``may_start``: False for a station on probation, whose word alone starts no aircraft.
+        ``may_start``: False for a station on probation, whose word alone starts no aircraft;
+        ``raw``: the record's text after time, id and receiver, for the cheap duplicate check.
         """
         s = self.settings
         if now - obs.t > s.max_age_s:
@@ -122,19 +132,23 @@ class Merger:
         if prev is None:
             if not may_start:
                 return self._drop("probation")
-            return self._accept(_Last(obs, heard={st: obs for st in obs.stations}))
+            return self._accept(_Last(obs, heard={st: obs for st in obs.stations}, raw=raw))
         station = obs.stations[0] if obs.stations else ""
-        if self._outvoted(prev, obs, station):
+        on_track = agree(obs, prev.obs)
+        if not on_track and self._outvoted(prev, obs, station):  # a vote only where it disagrees
             return self._drop("outvoted")
-        outcome = self._judge(prev, obs)
+        outcome = self._judge(prev, obs, on_track)
         if outcome in ("accepted", "duplicate"):  # only what was taken has a say in the vote
-            self.last[obs.id].heard[station] = obs
+            entry = self.last[obs.id]
+            entry.heard[station] = obs
+            if outcome == "accepted":
+                entry.raw = raw
         return outcome
 
-    def _judge(self, prev: _Last, obs: Observation) -> str:
+    def _judge(self, prev: _Last, obs: Observation, on_track: bool) -> str:
         s = self.settings
         if abs(obs.t - prev.t) < s.duplicate_window_s:
-            if not agree(obs, prev.obs):
+            if not on_track:
                 self._contest(prev, obs)
             for st in obs.stations:
                 if st not in prev.obs.stations:
@@ -221,18 +235,21 @@ class Merger:
         self.accepted += 1
         return reason
 
-    def duplicate(self, ident: str, t: float, station: str) -> bool:
-        """The cheap check before a full parse: a report of a time step already merged.
+    def duplicate(self, ident: str, t: float, station: str, raw: str = "") -> bool:
+        """The cheap check before a full parse: a report of a time step already merged, saying
+        the very same of the aircraft (``raw``, the record's text after time, id and receiver)
+        as the accepted one.
 
-        Most of a grid's input is the same report from several stations; this
-        lets them go for the price of two fields.
+        Most of a grid's input is the same report from several stations (they decode the same
+        broadcast); this lets them go for the price of a split, and counts each station's word
+        in the vote. A copy that says anything else is parsed and judged in full.
         """
         prev = self.last.get(ident)
         if prev is None or abs(t - prev.t) >= self.settings.duplicate_window_s:
             return False
-        heard = prev.heard.get(station)
-        if heard is None or t - heard.t >= CONSENSUS_REFRESH_S:
-            return False  # parse it: this station's word is due in the vote
+        if raw != prev.raw or not raw:
+            return False
+        prev.heard[station] = prev.obs
         if station not in prev.obs.stations:
             prev.obs.stations.append(station)
         self.dropped["duplicate"] += 1

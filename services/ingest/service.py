@@ -245,13 +245,18 @@ class Ingest:
             # aircraft.json lists aircraft last heard a while ago as a matter of course.
             late = late_s if kind != "json" else float("inf")
             for payload in items:
+                raw = ""
                 try:
                     if kind == "atom":
-                        # Cheap duplicate check on the first two fields before the full parse.
-                        head = payload.split(",", 2)
-                        if len(head) == 3:
+                        # Cheap duplicate check before the full parse: the time step's id and
+                        # time, and the text of all it says of the aircraft (a copy saying the
+                        # very same agrees with the accepted one, and keeps its station's say in
+                        # the vote; stations decode the same broadcast).
+                        head = payload.split(",", 3)
+                        if len(head) == 4:
+                            raw = head[3]  # position, altitude, heading, speed, callsign
                             try:
-                                if merger.duplicate(head[1].strip().upper(), float(head[0]), station_id):
+                                if merger.duplicate(head[1].strip().upper(), float(head[0]), station_id, raw):
                                     stations.judged(station_id, "duplicate", 0.0, now)
                                     drop("duplicate")
                                     continue
@@ -274,7 +279,7 @@ class Ingest:
                     delay = rx_t - obs.t
                     outcome = ("late" if delay > late else
                                "future" if stations.stamped_ahead(station_id, delay) else
-                               merger.offer(obs, now, at, cfg.range_m, may_start))
+                               merger.offer(obs, now, at, cfg.range_m, may_start, raw))
                     stations.judged(station_id, outcome, delay, now)
                     if outcome != "accepted":
                         drop(outcome)
