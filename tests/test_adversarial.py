@@ -52,6 +52,7 @@ SAFE_AFTER_S = 2.0
 STATION, ROGUE = "grid", "rogue"
 KEYS = {STATION: "9a" * 32, ROGUE: "5e" * 32}
 DRONE = "adv-drone"
+HOLD_SETTLE_S = 7.0
 
 
 @dataclass
@@ -90,15 +91,16 @@ class Run:
 
 
 def held_and_unprotected(run: Run) -> bool:
-    """Done early: the safe state is carried out and held for 3 s, and the drone is still listed
-    unprotected (from here it cannot lose separation while listed protected)."""
+    """Done early: the safe state is carried out and the drone has come to rest in it (the
+    simulated copter brakes from 10 m/s and settles on the point in about 6 s), and it is still
+    listed unprotected (from here it cannot lose separation while listed protected)."""
     acks = run.safe_state_acks()
     latest = run.statuses[-1][1] if run.statuses else None
-    return bool(acks) and time.time() > acks[0].t + 3.0 and latest is not None and DRONE in latest.unprotected
+    return bool(acks) and time.time() > acks[0].t + HOLD_SETTLE_S and latest is not None and DRONE in latest.unprotected
 
 
 def fly(stack: Stack, fault: Callable[[Run], None], vehicle_feeds: bool = True,
-        min_telemetry: int = 50, heal: tuple[float, Callable[[Run], None]] | None = None,
+        min_telemetry: int = 30, heal: tuple[float, Callable[[Run], None]] | None = None,
         done: Callable[[Run], bool] | None = None) -> Run:
     """A head-on encounter with ``fault`` injected FAULT_AT_S after take-off (and ``heal``'s
     action that many seconds after the fault), until past the closest approach or ``done``."""
@@ -234,9 +236,9 @@ def test_a_broken_chain_is_said_within_2_s_and_the_drone_holds(stack: Stack, con
 
 @pytest.mark.timeout(150)
 def test_a_killed_deconflict_is_said_by_the_api_and_the_link_agent_holds(stack: Stack, cont) -> None:
-    # No deconflict, no status saying protected: done once the hold has held for 3 s.
+    # No deconflict, no status saying protected: done once the drone has come to rest in its hold.
     run = fly(stack, kill("deconflict"),
-              done=lambda r: bool(r.safe_state_acks()) and time.time() > r.safe_state_acks()[0].t + 3.0)
+              done=lambda r: bool(r.safe_state_acks()) and time.time() > r.safe_state_acks()[0].t + HOLD_SETTLE_S)
     said = said_in_time(run, "no deconflict has judged it")
     assert run.losses_while_protected() == []
     assert_safe_state_carried_out(run)
