@@ -55,12 +55,12 @@ class _Last:
 
 RESET_AFTER = 3
 UNKNOWN_SPEED_MS = 340.0
+"""Implied-speed bound when neither report gives a velocity (an SBS position before its velocity)."""
 MAX_ACCEL_MS2 = 30.0
 """3 g: more than airliners, light aircraft and drones manoeuvre."""
 VELOCITY_ERROR_MS = 10.0
 POSITION_ERROR_M = 150.0
 """What two reports' velocity and positions may be off by (ADS-B NACv/NACp classes, MLAT)."""
-"""Implied-speed bound when neither report gives a velocity (an SBS position before its velocity)."""
 CONSENSUS_WINDOW_S = 2.5
 """Other stations' reports this recent take part in the vote on a report."""
 CONSENSUS_TOLERANCE_M = 300.0
