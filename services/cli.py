@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import threading
 import time
@@ -201,8 +202,38 @@ def _hostport(text: str) -> tuple[str, int]:
     return host or "127.0.0.1", int(port)
 
 
+NEGATIVE_VALUE = re.compile(r"^-[0-9.]")
+
+
+def _valued_options(parser: argparse.ArgumentParser) -> set[str]:
+    """Every option of the parser and its subcommands that takes one value."""
+    names: set[str] = set()
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                names |= _valued_options(sub)
+        elif action.option_strings and action.nargs is None and not isinstance(
+                action, (argparse._StoreConstAction, argparse._HelpAction)):
+            names.update(action.option_strings)
+    return names
+
+
+def joined_values(argv: list[str]) -> list[str]:
+    """``--route -35.36,149.16,614`` as ``--route=-35.36,...``: argparse takes a value that starts
+    with '-' and is not a plain number for an option, and stops with "expected one argument"
+    (a route, a station or an area in the southern or western hemisphere)."""
+    valued = _valued_options(build_parser())
+    out: list[str] = []
+    for arg in argv:
+        if out and out[-1] in valued and NEGATIVE_VALUE.match(arg):
+            out[-1] = f"{out[-1]}={arg}"
+        else:
+            out.append(arg)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = build_parser().parse_args(joined_values(sys.argv[1:] if argv is None else argv))
     try:
         settings = settings_from(args)
     except ConfigError as exc:
@@ -360,9 +391,10 @@ def _seal(text: str) -> tuple[str, bytes]:
 def _vehicle(args: argparse.Namespace, stop: threading.Event) -> int:
     from services.common.autopilots import ARDUCOPTER, ARDUPLANE, PX4
     from services.common.routes import parse_route
+    from services.sim.autopilot import FlightLogic
     from services.sim.kinematics import VehicleModel, VehicleState
     from services.sim.station import StationModel
-    from services.sim.vehicle import FlightLogic, VehicleSim
+    from services.sim.vehicle import VehicleSim
 
     start_at = args.start_at
     if args.start_in is not None:
@@ -372,6 +404,7 @@ def _vehicle(args: argparse.Namespace, stop: threading.Event) -> int:
     logic = FlightLogic(VehicleState(args.lat, args.lon, args.alt), model, parse_route(args.route),
                         family=family, cruise_ms=args.speed, loop=args.loop,
                         prearm_until=time.time() + args.prearm)
+    logic.mission_takeoff = bool(logic.mission)  # a stored mission, as if uploaded with its takeoff
     feed = _hostport(args.feed) if args.feed else None
     key = bytes.fromhex(args.signing_key) if args.signing_key else None
     VehicleSim(args.mavlink, logic, args.system_id, feed, args.transponder, start_at,

@@ -101,34 +101,43 @@ def test_hold_on_ardupilot_is_guided_at_the_current_point_not_loiter() -> None:
 
     here = Telemetry(t=1.0, drone="d1", lat=47.4, lon=8.5, alt_m=630.0, ve=0, vn=0, vu=0, armed=True,
                      relative_alt_m=30.0)
-    (step,) = plan_for(cmd(type="hold"), ARDUCOPTER, here, airborne=True).steps
+    plan = plan_for(cmd(type="hold"), ARDUCOPTER, here, airborne=True)
+    (step,) = plan.steps
     assert step.command == mavlink.MAV_CMD_DO_REPOSITION
     assert step.params[4:] == (474000000, 85000000, 630.0)
+    # Its effect check watches the altitude it must keep, and the autopilot's target.
+    assert plan.expect_alt_m == 630.0 and plan.expect_target == (47.4, 8.5, 630.0)
     assert plan_for(cmd(type="hold"), ARDUCOPTER, here, airborne=False).steps[0].params[1] == 5
 
 
 def test_reposition_is_a_command_int_do_reposition_switching_to_guided() -> None:
     plan = plan_for(cmd(), ARDUCOPTER)
-    (step,) = plan.steps
+    step, speed_step = plan.steps
     assert step.command == mavlink.MAV_CMD_DO_REPOSITION and step.as_int
     speed, flags, _, yaw, x, y, z = step.params
     assert speed == 12.0 and flags == mavlink.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
     assert math.isnan(yaw) and (x, y, z) == (474000000, 85000000, 610.0)
     assert step.frame == mavlink.MAV_FRAME_GLOBAL_INT
-    assert plan.expect_mode == "GUIDED"
-    assert plan_for(cmd(), PX4).expect_mode == "HOLD"  # PX4 flies a reposition in Hold
+    # ArduCopter ignores param1: the speed follows as DO_CHANGE_SPEED, once GUIDED is in.
+    assert speed_step.command == mavlink.MAV_CMD_DO_CHANGE_SPEED and speed_step.params[:2] == (1, 12.0)
+    assert plan.expect_mode == "GUIDED" and plan.expect_target == (47.4, 8.5, 610.0)
+    assert plan.speed_ms == 12.0
+    px4 = plan_for(cmd(), PX4)
+    assert px4.expect_mode == "HOLD" and len(px4.steps) == 1  # PX4 reads param1, flies it in Hold
     with pytest.raises(ValueError):
         plan_for(cmd(lat=95.0), ARDUCOPTER)
 
 
 def test_resume_jumps_to_the_mission_item_then_auto() -> None:
     plan = plan_for(cmd(type="resume", waypoint=2), ARDUCOPTER)
-    jump, mode = plan.steps
-    assert jump.command == mavlink.MAV_CMD_DO_SET_MISSION_CURRENT and jump.params[0] == 3
+    jump, mode, speed = plan.steps  # the command's speed (12) follows the mode change
+    # Items: 0 home, 1 takeoff, so route point 2 is item 4.
+    assert jump.command == mavlink.MAV_CMD_DO_SET_MISSION_CURRENT and jump.params[0] == 4
     assert mode.command == mavlink.MAV_CMD_DO_SET_MODE and mode.params[1] == 3  # AUTO
-    assert plan.expect_mode == "AUTO" and plan.expect_item == 3
+    assert speed.command == mavlink.MAV_CMD_DO_CHANGE_SPEED
+    assert plan.expect_mode == "AUTO" and plan.expect_item == 4
     px4 = plan_for(cmd(type="resume", waypoint=2), PX4)
-    assert px4.steps[0].params[0] == 2  # no home item on PX4
+    assert px4.steps[0].params[0] == 3  # no home item on PX4: 0 is its takeoff
     assert px4.steps[1].params[1:3] == (4, 4)  # main AUTO, sub MISSION
     with pytest.raises(ValueError):
         plan_for(cmd(type="resume", waypoint=-1), ARDUCOPTER)
@@ -145,9 +154,13 @@ def test_altitude_speed_rtl_and_arm() -> None:
 
     here = Telemetry(t=1, drone="d1", lat=47.1, lon=8.2, alt_m=600, ve=0, vn=0, vu=0)
     with pytest.raises(ValueError, match="telemetry"):
-        plan_for(cmd(type="altitude", alt_m=650), ARDUCOPTER)
-    (alt,) = plan_for(cmd(type="altitude", alt_m=650), ARDUCOPTER, here).steps
+        plan_for(cmd(type="altitude", alt_m=650, speed_ms=0), ARDUCOPTER)
+    (alt,) = plan_for(cmd(type="altitude", alt_m=650, speed_ms=0), ARDUCOPTER, here).steps
     assert alt.command == mavlink.MAV_CMD_DO_REPOSITION and alt.params[4:] == (471000000, 82000000, 650)
+    # In transit, an altitude change keeps the horizontal target (it used to stop the drone).
+    (alt,) = plan_for(cmd(type="altitude", alt_m=650, speed_ms=0), ARDUCOPTER, here,
+                      target=(47.2, 8.3, 600.0)).steps
+    assert alt.params[4:] == (472000000, 83000000, 650)
     (speed,) = plan_for(cmd(type="speed", speed_ms=7.5), ARDUCOPTER).steps
     assert speed.command == mavlink.MAV_CMD_DO_CHANGE_SPEED and speed.params[:2] == (1, 7.5)
     with pytest.raises(ValueError, match="positive"):
@@ -164,3 +177,54 @@ def test_families_round_trip_their_mode_numbers() -> None:
             assert family.mode_name(value) == name
             _, p2, p3 = family.set_mode_params(name)
             assert family.mode_from_params(p2, p3) == value
+
+
+def test_takeoff_by_family() -> None:
+    """ArduCopter: GUIDED, arm, NAV_TAKEOFF (height above home, GLOBAL_RELATIVE_ALT), then wait
+    for the altitude, then the route; PX4: arm, NAV_TAKEOFF with an AMSL altitude."""
+    from services.common.schemas import Telemetry
+
+    ground = Telemetry(t=1, drone="d1", lat=47.1, lon=8.2, alt_m=500, ve=0, vn=0, vu=0, relative_alt_m=0)
+    plan = plan_for(cmd(type="takeoff", alt_m=530, waypoint=0), ARDUCOPTER, ground)
+    mode, arm, takeoff, wait, jump, auto = plan.steps
+    assert mode.params[1] == 4 and arm.retry_rejected  # GUIDED, arming retried through pre-arm
+    assert takeoff.command == mavlink.MAV_CMD_NAV_TAKEOFF and takeoff.params[6] == 30
+    assert takeoff.frame == mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT
+    assert wait.wait_alt_m == 529.0 and jump.params[0] == 2 and auto.params[1] == 3
+    assert plan.expect_item == 2 and plan.expect_mode == "AUTO"
+    arm, takeoff, wait = plan_for(cmd(type="takeoff", alt_m=530), PX4, ground).steps
+    assert takeoff.params[6] == 530 and math.isnan(takeoff.params[4])
+    with pytest.raises(ValueError, match="already flying"):
+        plan_for(cmd(type="takeoff", alt_m=530), ARDUCOPTER, ground, airborne=True)
+    with pytest.raises(ValueError, match="outside"):
+        plan_for(cmd(type="takeoff", alt_m=499), ARDUCOPTER, ground)
+
+
+def test_land_by_family() -> None:
+    assert plan_for(cmd(type="land"), ARDUCOPTER).steps[0].params[1] == 9  # LAND
+    assert plan_for(cmd(type="land"), PX4).steps[0].command == mavlink.MAV_CMD_NAV_LAND
+    assert plan_for(cmd(type="land"), ARDUPLANE).steps[0].command == mavlink.MAV_CMD_DO_LAND_START
+
+
+def test_missions_start_with_a_takeoff_item() -> None:
+    from services.drone_link.mission import mission_items
+
+    route = [(47.0, 8.0, 600.0), (47.1, 8.0, 610.0)]
+    items = mission_items(route, ARDUCOPTER)
+    assert [i.command for i in items] == [mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_CMD_NAV_TAKEOFF,
+                                          mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_CMD_NAV_WAYPOINT]
+    assert items[1 + ARDUCOPTER.mission_offset].point == route[1]
+    px4 = mission_items(route, PX4)
+    assert px4[0].command == mavlink.MAV_CMD_NAV_TAKEOFF and px4[PX4.mission_offset].point == route[0]
+
+
+def test_negative_coordinates_on_the_command_line() -> None:
+    """``--route "-35.36,149.16,614"`` stopped with "expected one argument"."""
+    from services.cli import build_parser, joined_values
+
+    args = build_parser().parse_args(joined_values(
+        ["link", "--drone", "d", "--mavlink", "udpout:127.0.0.1:1", "--upload-route", "-35.36,149.16,614"]))
+    assert args.upload_route == "-35.36,149.16,614"
+    args = build_parser().parse_args(joined_values(
+        ["sim", "vehicle", "--mavlink", "udpin:127.0.0.1:1", "--lat", "-35.3", "--route", "-35.3,-149.1,600"]))
+    assert (args.lat, args.route) == (-35.3, "-35.3,-149.1,600")

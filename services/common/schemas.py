@@ -20,8 +20,10 @@ SCHEMA_VERSION = 1
 SourceKind = Literal["adsb", "mlat", "ec", "telemetry", "other"]
 Level = Literal["clear", "advisory", "manoeuvring", "probable", "imminent", "returning"]
 CommandType = Literal["reposition", "altitude", "speed", "hold", "resume", "return_to_start", "rtl", "arm",
-                      "heartbeat"]
-"""``return_to_start``: back to where the avoidance began (a ground-based mission's return),
+                      "takeoff", "land", "heartbeat"]
+"""``takeoff``: arm and climb to ``alt_m`` (AMSL), then fly the route from ``waypoint`` (if >= 0);
+``land``: land where the drone is (ArduPlane: its mission's landing sequence).
+``return_to_start``: back to where the avoidance began (a ground-based mission's return),
 carried out like a reposition to ``lat``, ``lon``, ``alt_m``. ``heartbeat``: deconflict still
 protects this drone (the link agent's dead-man's switch; never sent to the autopilot)."""
 SafeState = Literal["continue", "hold", "rtl"]
@@ -36,11 +38,15 @@ AckResult = Literal[
 ``future``: stamped ahead of the agent's clock, or its ``seq`` is not its time; ``safe_state``:
 the link agent's own command (its dead-man's switch), carried out as the ack's detail says."""
 AlertLevel = Literal["clear", "advisory", "manoeuvring", "probable", "imminent", "returning",
-                     "link_lost", "link_restored", "unprotected", "protected", "safe_state"]
+                     "link_lost", "link_restored", "unprotected", "protected", "safe_state",
+                     "mission_failed", "mission_ok", "rebooted"]
 """``unprotected``: a link of a flying registered drone's protection chain (surveillance,
 ingest, tracker, deconflict, its own position, its command path) has been broken for longer
 than ``deconflict.unprotected_after_s``, the cause in ``reason``; ``protected``: whole again; ``safe_state``: the link agent's
-dead-man's switch put the drone in its safe state (no deconflict heartbeat)."""
+dead-man's switch put the drone in its safe state (no deconflict heartbeat); ``mission_failed``:
+the link agent could not upload the route (it retries; deconflict returns the drone along the
+route by repositions meanwhile), ``mission_ok``: it landed; ``rebooted``: the autopilot
+restarted (its boot clock went back), the agent re-requests its streams and re-uploads."""
 
 
 Latitude = Annotated[float, msgspec.Meta(ge=-90.0, le=90.0)]
@@ -281,6 +287,9 @@ class Protection(Message, kw_only=True):
     protected: list[str]
     unprotected: list[str]
     causes: dict[str, str] = {}
+    on_ground: list[str] = []
+    """Drones with an active flight whose link agent says they are on the ground: neither
+    protected nor unprotected (nothing is avoided with them until they fly)."""
 
 
 class StationStatus(msgspec.Struct, kw_only=True):
@@ -362,6 +371,17 @@ class LinkState(Message, kw_only=True):
     safe_state: str = ""
     """The safe state the dead-man's switch carried out and is in now ("" : none): said in every
     state message, so an alert lost on the way is not the only word of it."""
+    airborne: bool = True
+    """The agent's judgement that the drone flies (armed and in the air: EXTENDED_SYS_STATE where
+    sent). A drone on the ground is not avoided with and not counted protected."""
+    mission: str = ""
+    """The route's upload: "" (none to upload), "uploading", "ok", "failed" (retrying;
+    ``mission_detail`` says why). Without "ok" a resume cannot work."""
+    mission_detail: str = ""
+    reboots: int = 0
+    """Autopilot reboots seen on this link (its boot clock going back)."""
+    speed_ms: float = 0.0
+    """The speed the agent keeps in force (0: the autopilot's own)."""
 
 
 M = TypeVar("M")

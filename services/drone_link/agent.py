@@ -4,12 +4,18 @@ Verifies each command's tag, expiry and sequence, turns it into MAVLink steps
 by the autopilot family's conventions (read from its HEARTBEAT), sends each
 until the autopilot's COMMAND_ACK (retransmitting with the confirmation field
 counted up, retrying arming while pre-arm checks refuse it), then checks the
-effect (the mode in the next HEARTBEAT, the mission item in MISSION_CURRENT)
-before it publishes success. It never reports a success that the autopilot
-did not acknowledge. It publishes the drone's telemetry (GLOBAL_POSITION_INT,
-SYS_STATUS, MISSION_CURRENT), the link state every heartbeat period, and an
-alert when the link is lost or comes back; MAVLink 2 signing when a key is
-given.
+effect (the mode in the next HEARTBEAT, the mission item in MISSION_CURRENT,
+the autopilot's own target in POSITION_TARGET_GLOBAL_INT or its motion, the
+altitude a hold must keep) before it publishes success. It never reports a
+success that the autopilot did not acknowledge. A speed it was told stays in
+force: it is sent again after every mode change (ArduCopter resets it). The
+route is uploaded as a mission without blocking, retried until the autopilot
+takes it, and again after every autopilot reboot (its boot clock going back),
+after which the drone is put back on what it was doing. It publishes the
+drone's telemetry (GLOBAL_POSITION_INT, once the position can be trusted),
+the link state twice a second, and alerts when the link is lost or comes back,
+the mission fails or lands, or the autopilot reboots; MAVLink 2 signing when a
+key is given.
 """
 
 from __future__ import annotations
@@ -31,7 +37,7 @@ from prometheus_client import Counter, Histogram
 from services.common.auth import command_seq, drone_key, seq_bound_to_time, verify
 from services.common.autopilots import ARDUCOPTER, Autopilot, from_heartbeat
 from services.common.config import Settings
-from services.common.geodesy import region_of
+from services.common.geodesy import haversine_scalar_m, initial_bearing_deg, region_of
 from services.common.keys import Keys
 from services.common.logs import log
 from services.common.mavlink import RESULT_NAMES, close_quietly, connect, mavlink
@@ -47,6 +53,7 @@ from services.common.schemas import (
     encode,
 )
 from services.common.session import open_session, to_queue
+from services.drone_link.mission import MissionUpload
 from services.drone_link.position import PositionCheck
 from services.drone_link.translate import Plan, plan_for
 
@@ -63,8 +70,26 @@ RECONNECT_S = 1.0
 LOOP_S = 0.02
 """Longest sleep of the loop; MAVLink data and commands wake it at once."""
 POSITION_STALE_S = 2.0
-MOTION = {"reposition", "altitude", "hold", "resume", "return_to_start", "rtl"}
+MOTION = {"reposition", "altitude", "hold", "resume", "return_to_start", "rtl", "takeoff", "land"}
 """Commands that say where the drone goes: a newer one supersedes an older one."""
+TARGET_MATCH_M = 5.0
+"""The autopilot's target is the commanded one within this (its own rounding, 1e-7 degrees, is
+centimetres; a target another sender set is metres to kilometres away)."""
+TARGET_SETTLE_S = 0.5
+"""The target must still be the commanded one this long after the ack: a reposition replaced
+100 ms later by another is not an accepted reposition."""
+HOLD_ALT_TOLERANCE_M = 2.0
+HOLD_CHECK_S = 1.5
+"""A hold is in effect once the drone has kept its altitude (within the tolerance) this long."""
+MOTION_MIN_MS = 1.0
+"""Without a target message, a reposition shows in motion towards the target (or being there)."""
+STREAMS_STALE_S = 2.0
+"""Heartbeats but no position for this long: the streams are asked for again (a rebooted
+autopilot forgets SET_MESSAGE_INTERVAL)."""
+REBOOT_BACK_MS = 1000
+"""The boot clock went back by more than this: the autopilot restarted."""
+WAIT_LIMIT_S = 90.0
+"""A takeoff's climb that has not reached its altitude by then has failed."""
 
 
 @dataclass
@@ -80,6 +105,10 @@ class InFlight:
     sent_at: float = 0.0
     first_sent: float = 0.0
     acked_at: float = 0.0
+    wait_until: float = 0.0
+    """A wait step's deadline (0: the current step is a command)."""
+    settled_since: float = 0.0
+    """Since when the effect check has held (target, altitude), 0: not yet."""
 
 
 class CommandGate:
@@ -184,6 +213,20 @@ class LinkAgent:
         self.heartbeat_t = 0.0
         self.connected = False
         self.ever_connected = False
+        self.mission = MissionUpload(route, ARDUCOPTER) if route else None
+        self.mission_alerted = ""
+        self.boot_ms = -1
+        self.reboots = 0
+        self.restore: Command | None = None
+        """What the drone was doing when its autopilot rebooted, sent again once the mission is back."""
+        self.position_t = 0.0
+        self.streams_asked = 0.0
+        self.target_seen: tuple[float, float, float, float] | None = None
+        """(t, lat, lon, alt) of the autopilot's last POSITION_TARGET_GLOBAL_INT."""
+        self.last_target: tuple[float, float, float] | None = None
+        """The last target a reposition of ours set (accepted)."""
+        self.speed_ms = 0.0
+        """The speed in force (0: the autopilot's own), sent again after each mode change."""
 
     # -- MAVLink side ------------------------------------------------------------------
     def on_mavlink(self, conn, msg, session, now: float) -> None:
@@ -199,6 +242,7 @@ class LinkAgent:
             self.target_component = msg.get_srcComponent()
             self.last_heartbeat = now
             self.family = from_heartbeat(msg.autopilot, msg.type)
+            previous = self.mode
             self.mode = self.family.mode_name(msg.custom_mode)
             self.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
             if not self.connected:
@@ -208,12 +252,26 @@ class LinkAgent:
                 if self.ever_connected:
                     self.link_alert(session, "link_restored", "link_lost", now)
                 self.ever_connected = True
-                self.request_streams(conn)
-                if self.route:
-                    self.upload_route(conn)
+                self.request_streams(conn, now)
+                if self.mission is not None:
+                    self.mission.family = self.family
+                    self.mission.restart(now)
+            elif previous and previous != self.mode:
+                self.keep_speed(session, now)
+            if now - self.position_t > STREAMS_STALE_S and now - self.streams_asked > STREAMS_STALE_S:
+                self.request_streams(conn, now)
             self.check_effects(session, now)
         elif msg.get_srcSystem() != self.target_system:
             return
+        elif kind in ("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"):
+            if self.mission is not None:
+                ended = self.mission.on_message(conn, msg, self.target_system, self.target_component, now)
+                self.mission_ended(session, ended, now)
+        elif kind == "SYSTEM_TIME":
+            self.check_boot(conn, session, int(msg.time_boot_ms), now)
+        elif kind == "POSITION_TARGET_GLOBAL_INT":
+            self.target_seen = (now, msg.lat_int / 1e7, msg.lon_int / 1e7, float(msg.alt))
+            self.check_effects(session, now)
         elif kind == "EXTENDED_SYS_STATE":
             self.landed_state = int(msg.landed_state) or None  # 0: undefined
         elif kind == "GPS_RAW_INT":
@@ -221,6 +279,8 @@ class LinkAgent:
         elif kind == "EKF_STATUS_REPORT":
             self.position.ekf_flags = int(msg.flags)
         elif kind == "GLOBAL_POSITION_INT":
+            self.position_t = now
+            self.check_boot(conn, session, int(msg.time_boot_ms), now)
             if not self.position.check(now, msg.lat, msg.lon, msg.alt, msg.vx, msg.vy, msg.vz):
                 REFUSED.labels(self.position.problem.split(":")[0][:40]).inc()
                 return  # never published: the twin and deconflict see no position, not a wrong one
@@ -247,26 +307,13 @@ class LinkAgent:
     def on_ack(self, conn, msg, session, now: float) -> None:
         fl = self.inflight
         step = fl.plan.steps[fl.index]
-        if msg.command != step.command:
+        if msg.command != step.command or fl.wait_until:
             return
         if msg.result == mavlink.MAV_RESULT_IN_PROGRESS:
             fl.sent_at = now
             return
         if msg.result == mavlink.MAV_RESULT_ACCEPTED:
-            fl.index += 1
-            fl.attempts = 0
-            if fl.index < len(fl.plan.steps):
-                self.send_step(conn, now)
-                return
-            fl.acked_at = now
-            self.inflight = None
-            plan = fl.plan
-            if plan.expect_mode is None and plan.expect_item is None and plan.expect_armed is None:
-                self.publish_ack(session, fl, "accepted", "", now)
-            else:
-                self.publish_ack(session, fl, "acknowledged", "autopilot acked; checking the effect",
-                                 now, final=False)
-                self.verifying.append(fl)
+            self.advance(conn, session, now)
             return
         name = RESULT_NAMES.get(msg.result, str(msg.result))
         if step.retry_rejected and name in ("temporarily_rejected", "failed") and \
@@ -279,8 +326,67 @@ class LinkAgent:
         self.inflight = None
         self.publish_ack(session, fl, result, f"{self.mav_name(step.command)}: {name}", now)
 
+    def advance(self, conn, session, now: float) -> None:
+        """The current step is done: the next one, or the effect check."""
+        fl = self.inflight
+        fl.index += 1
+        fl.attempts = 0
+        fl.wait_until = 0.0
+        if fl.index < len(fl.plan.steps):
+            self.send_step(conn, now)
+            return
+        fl.acked_at = now
+        self.inflight = None
+        plan = fl.plan
+        if plan.speed_ms is not None:
+            self.speed_ms = plan.speed_ms
+        if plan.expect_target is not None:
+            self.last_target = plan.expect_target
+        elif fl.cmd.type in MOTION:
+            self.last_target = None
+        if all(v is None for v in (plan.expect_mode, plan.expect_item, plan.expect_armed,
+                                   plan.expect_target, plan.expect_alt_m)):
+            self.publish_ack(session, fl, "accepted", "", now)
+        else:
+            self.publish_ack(session, fl, "acknowledged", "autopilot acked; checking the effect",
+                             now, final=False)
+            self.verifying.append(fl)
+
+    def target_problem(self, fl: InFlight, now: float) -> str | None:
+        """'' when the autopilot goes where the plan said, None while it cannot be told yet, else
+        what it does instead: its own target where it sends one, else its motion."""
+        lat, lon, alt = fl.plan.expect_target
+        seen = self.target_seen
+        if seen is not None and seen[0] > fl.acked_at + 0.1:
+            off = haversine_scalar_m(seen[1], seen[2], lat, lon)
+            if off > TARGET_MATCH_M:
+                return f"the autopilot's target is {off:.0f} m from the commanded one"
+            return "" if now - fl.acked_at >= TARGET_SETTLE_S else None
+        here = self.here
+        if seen is not None or here is None or here.t <= fl.acked_at + TARGET_SETTLE_S:
+            return None
+        dist = haversine_scalar_m(here.lat, here.lon, lat, lon)
+        if dist <= TARGET_MATCH_M:
+            return ""
+        speed = math.hypot(here.ve, here.vn)
+        if speed < MOTION_MIN_MS:
+            return None
+        bearing = initial_bearing_deg(here.lat, here.lon, lat, lon)
+        off = abs((math.degrees(math.atan2(here.ve, here.vn)) - float(bearing) + 180) % 360 - 180)
+        return "" if off < 60 else f"moving {off:.0f} degrees away from the commanded target"
+
+    def alt_problem(self, fl: InFlight, now: float) -> str | None:
+        """'' once the drone has kept the hold's altitude for HOLD_CHECK_S, None until then."""
+        here = self.here
+        if here is None or here.t <= fl.acked_at:
+            return None
+        lost = fl.plan.expect_alt_m - here.alt_m
+        if lost > HOLD_ALT_TOLERANCE_M:
+            return f"losing altitude in the hold: {lost:.1f} m below {fl.plan.expect_alt_m:.1f} m"
+        return "" if here.t - fl.acked_at >= HOLD_CHECK_S else None
+
     def check_effects(self, session, now: float) -> None:
-        """Resolve acknowledged commands whose effect a heartbeat (or MISSION_CURRENT) shows."""
+        """Resolve acknowledged commands whose effect the autopilot shows (or fails to)."""
         still = []
         for fl in self.verifying:
             plan = fl.plan
@@ -289,25 +395,39 @@ class LinkAgent:
             armed_ok = plan.expect_armed is None or self.armed == plan.expect_armed
             item_ok = plan.expect_item is None or (
                 self.mission_item == plan.expect_item and self.mission_item_t > fl.acked_at)
-            if seen and mode_ok and armed_ok and item_ok:
+            problems = [plan_problem for plan_problem in (
+                self.target_problem(fl, now) if plan.expect_target is not None else "",
+                self.alt_problem(fl, now) if plan.expect_alt_m is not None else "")]
+            wrong = [p for p in problems if p]
+            if wrong:
+                self.publish_ack(session, fl, "failed", f"acknowledged, but not in effect: {'; '.join(wrong)}",
+                                 now)
+            elif seen and mode_ok and armed_ok and item_ok and all(p == "" for p in problems):
                 self.publish_ack(session, fl, "accepted", "", now)
             elif now - fl.acked_at > self.cfg.effect_timeout_s:
                 wanted = ", ".join(f"{k}={v}" for k, v in (("mode", plan.expect_mode),
                                                            ("mission_item", plan.expect_item),
                                                            ("armed", plan.expect_armed)) if v is not None)
+                if plan.expect_target is not None and problems[0] is None:
+                    wanted += ", and its target or motion towards the commanded point"
+                if plan.expect_alt_m is not None and problems[1] is None:
+                    wanted += f", and altitude kept at {plan.expect_alt_m:.1f} m"
                 self.publish_ack(session, fl, "failed",
-                                 f"acknowledged, but not in effect: wanted {wanted}, autopilot shows "
-                                 f"mode={self.mode} mission_item={self.mission_item} armed={self.armed}", now)
+                                 f"acknowledged, but not in effect: wanted {wanted.lstrip(', ')}, autopilot "
+                                 f"shows mode={self.mode} mission_item={self.mission_item} armed={self.armed}", now)
             else:
                 still.append(fl)
         self.verifying = still
 
-    def request_streams(self, conn) -> None:
-        """ArduPilot streams nothing on a new link until asked."""
+    def request_streams(self, conn, now: float = 0.0) -> None:
+        """ArduPilot streams nothing on a new link, nor after a reboot, until asked."""
+        self.streams_asked = now
         fast = 1e6 / self.cfg.telemetry_hz
         for msg_id, interval in ((mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, fast),
                                  (mavlink.MAVLINK_MSG_ID_MISSION_CURRENT, fast),
+                                 (mavlink.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT, fast),
                                  (mavlink.MAVLINK_MSG_ID_SYS_STATUS, 1e6),
+                                 (mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, 1e6),
                                  (mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, 1e6),
                                  (mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 1e6),
                                  (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 1e6)):
@@ -315,14 +435,80 @@ class LinkAgent:
                                        mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                                        msg_id, interval, 0, 0, 0, 0, 0)
 
-    def upload_route(self, conn) -> None:
-        from services.drone_link.mission import MissionError, upload
+    def check_boot(self, conn, session, boot_ms: int, now: float) -> None:
+        """The autopilot's boot clock going back is a reboot: streams asked for again, the
+        mission uploaded again, what the drone was doing remembered to be restored."""
+        back = self.boot_ms - boot_ms
+        self.boot_ms = boot_ms
+        if back <= REBOOT_BACK_MS:
+            return
+        self.reboots += 1
+        self.restore = self.what_it_was_doing(now)
+        self.request_streams(conn, now)
+        if self.mission is not None:
+            self.mission.restart(now)
+        self.link_alert(session, "rebooted", "link_restored", now,
+                        f"the autopilot rebooted (boot clock {boot_ms} ms, {back / 1000:.0f} s back); "
+                        f"streams and mission again" + (f", then {self.restore.type}" if self.restore else ""))
 
-        try:
-            upload(conn, self.target_system, self.target_component, self.route, self.family)
-            log(logger, logging.INFO, "mission uploaded", drone=self.drone, points=len(self.route))
-        except MissionError as err:
-            log(logger, logging.ERROR, "mission upload failed", drone=self.drone, error=str(err))
+    def what_it_was_doing(self, now: float) -> Command | None:
+        """The motion to restore after a reboot: its mission at the item it flew, or its target."""
+        if not self.flying():
+            return None
+        base = dict(id=f"restore-{uuid.uuid4().hex[:12]}", drone=self.drone, seq=0, t=now, expires=now + 60.0,
+                    reason="restored after an autopilot reboot", speed_ms=self.speed_ms)
+        if self.mode == self.family.mission_mode and self.mission_item >= self.family.mission_offset:
+            return Command(type="resume", waypoint=self.mission_item - self.family.mission_offset, **base)
+        if self.mode == self.family.reposition_mode and self.last_target is not None:
+            lat, lon, alt = self.last_target
+            return Command(type="reposition", lat=lat, lon=lon, alt_m=alt, **base)
+        return None
+
+    def mission_ended(self, session, ended: str | None, now: float) -> None:
+        """An upload attempt's end: alert on the first failure and when it finally lands; once
+        it is there after a reboot, the drone is put back on what it was doing."""
+        if ended is None or self.mission is None:
+            return
+        if ended == "ok":
+            log(logger, logging.INFO, "mission uploaded", drone=self.drone, points=len(self.mission.route),
+                attempts=self.mission.attempts)
+            if self.mission_alerted:
+                self.link_alert(session, "mission_ok", "mission_failed", now,
+                                f"route uploaded after {self.mission.attempts} attempts")
+                self.mission_alerted = ""
+            if self.restore is not None:
+                cmd, self.restore = self.restore, None
+                self.enqueue_motion(session, cmd, now)
+            return
+        log(logger, logging.WARNING, "mission upload failed; retrying", drone=self.drone,
+            error=self.mission.detail, attempt=self.mission.attempts)
+        if not self.mission_alerted:
+            self.mission_alerted = self.mission.detail
+            self.link_alert(session, "mission_failed", "clear", now,
+                            f"route upload failed ({self.mission.detail}); retrying, and until it lands "
+                            f"a return to the route is flown by repositions")
+
+    def keep_speed(self, session, now: float) -> None:
+        """A mode change drops a DO_CHANGE_SPEED on ArduCopter: send the speed in force again."""
+        if self.speed_ms <= 0 or self.mode not in self.family.speed_modes or self.inflight is not None or \
+                any(c.type in MOTION or c.type == "speed" for c, _ in self.pending):
+            return
+        cmd = Command(id=f"speed-{uuid.uuid4().hex[:12]}", drone=self.drone, seq=0, t=now, expires=now + 10.0,
+                      type="speed", speed_ms=self.speed_ms, reason=f"speed kept after the change to {self.mode}")
+        self.pending.append((cmd, now))
+
+    def current_target(self, now: float) -> tuple[float, float, float] | None:
+        """Where the autopilot is going now: its own recent target, else the last one of ours
+        while it is in the guided mode, else its mission's current route point."""
+        seen = self.target_seen
+        if seen is not None and now - seen[0] <= POSITION_STALE_S:
+            return seen[1], seen[2], seen[3]
+        if self.mode == self.family.reposition_mode and self.last_target is not None:
+            return self.last_target
+        index = self.mission_item - self.family.mission_offset
+        if self.mode == self.family.mission_mode and self.mission and 0 <= index < len(self.mission.route):
+            return self.mission.route[index]
+        return None
 
     @staticmethod
     def mav_name(command: int) -> str:
@@ -332,6 +518,10 @@ class LinkAgent:
     def send_step(self, conn, now: float) -> None:
         fl = self.inflight
         step = fl.plan.steps[fl.index]
+        if step.wait_alt_m is not None:  # nothing to send: tick() waits for the altitude
+            fl.wait_until = now + WAIT_LIMIT_S
+            fl.sent_at = now
+            return
         p = step.params
         confirmation = min(fl.attempts, 255)
         if step.as_int:
@@ -401,6 +591,8 @@ class LinkAgent:
     def enqueue_motion(self, session, cmd: Command, now: float) -> None:
         if cmd.type in MOTION and not cmd.id.startswith("deadman-"):
             self.active_safe_state = ""
+        if cmd.type in MOTION and not cmd.id.startswith("restore-"):
+            self.restore = None  # told something newer than what it did before a reboot
         if cmd.type in MOTION:
             # A newer motion command supersedes queued ones, and confirms that older
             # acknowledged ones are past (their effect is no longer expected).
@@ -455,8 +647,22 @@ class LinkAgent:
             log(logger, logging.WARNING, "link lost", drone=self.drone)
             self.link_alert(session, "link_lost", "link_restored", now)
         self.check_effects(session, now)
+        if self.mission is not None and conn is not None and self.connected:
+            self.mission_ended(session, self.mission.tick(now), now)
+            if self.mission.due(now):
+                self.mission.family = self.family
+                self.mission.start(conn, self.target_system, self.target_component, now)
         fl = self.inflight
-        if fl is not None and now - fl.sent_at >= self.cfg.ack_timeout_s:
+        if fl is not None and fl.wait_until:
+            target = fl.plan.steps[fl.index].wait_alt_m
+            if self.here is not None and self.here.alt_m >= target:
+                self.advance(conn, session, now)
+            elif now > fl.wait_until or not self.armed:
+                self.inflight = None
+                self.publish_ack(session, fl, "failed",
+                                 f"climbing to {target:.1f} m: at {self.here.alt_m if self.here else float('nan'):.1f} m "
+                                 f"{'disarmed' if not self.armed else f'after {WAIT_LIMIT_S:.0f} s'}", now)
+        elif fl is not None and now - fl.sent_at >= self.cfg.ack_timeout_s:
             if not self.connected or conn is None:
                 self.inflight = None
                 self.publish_ack(session, fl, "link_down", "no heartbeat from the autopilot", now)
@@ -475,7 +681,7 @@ class LinkAgent:
                 self.publish_ack(session, cmd, "link_down", "no heartbeat from the autopilot", now)
                 continue
             try:
-                plan = plan_for(cmd, self.family, self.here, self.flying())
+                plan = plan_for(cmd, self.family, self.here, self.flying(), self.current_target(now))
             except ValueError as err:
                 self.publish_ack(session, cmd, "unsupported", str(err), now)
                 continue
@@ -590,5 +796,11 @@ class LinkAgent:
                           autopilot=self.family.name if self.ever_connected else "",
                           position_ok=fresh and not self.position.problem,
                           position_problem=self.position.problem or ("" if fresh else "no position for a while"),
-                          heartbeat_t=self.heartbeat_t, safe_state=self.active_safe_state)
+                          heartbeat_t=self.heartbeat_t, safe_state=self.active_safe_state,
+                          airborne=self.flying(),
+                          mission="" if self.mission is None else (
+                              "ok" if self.mission.state == "ok" else
+                              "failed" if self.mission.detail else "uploading"),
+                          mission_detail=self.mission.detail if self.mission is not None else "",
+                          reboots=self.reboots, speed_ms=self.speed_ms)
         session.put(self.keys.link(self.drone), encode(state))

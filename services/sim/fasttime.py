@@ -26,14 +26,16 @@ from services.common.geodesy import (
     speed_track,
     to_enu,
 )
-from services.common.schemas import DroneInfo, FlightInfo, Observation, Telemetry, Waypoint
+from services.common.mavlink import mavlink
+from services.common.schemas import Command, DroneInfo, FlightInfo, Observation, Telemetry, Waypoint
 from services.deconflict.cycle import cycle, fresh_twins
 from services.deconflict.policy import DroneState, Response
+from services.drone_link.translate import plan_for
+from services.sim.autopilot import FlightLogic
 from services.sim.feed import read_recording, select_recording
 from services.sim.intruders import RouteIntruder
 from services.sim.kinematics import VehicleModel, VehicleState
 from services.sim.scenarios import Drone, Resolved
-from services.sim.vehicle import FlightLogic
 from services.tracker.twins import TwinTable
 
 EPU_PER_SIGMA = 2.4477  # 95% horizontal bound of a 2D Gaussian, in sigmas
@@ -80,8 +82,9 @@ def _logic(d: Drone) -> FlightLogic:
     model, family = vehicle_model(d)
     lat, lon, alt = d.route[0]
     logic = FlightLogic(VehicleState(lat, lon, alt), model, list(d.route), family=family,
-                        cruise_ms=d.cruise_ms, armed=True)
-    logic.set_mode(family.hold_mode)
+                        cruise_ms=d.cruise_ms, armed=True, mission_takeoff=True)
+    logic.in_air()
+    logic.set_mode(family.reposition_mode)  # holding its point (LOITER would sink with no pilot)
     return logic
 
 
@@ -269,18 +272,21 @@ def run(sc: Resolved, resolution: bool = True, seed: int | None = None, record_e
 
 
 def apply(logic: FlightLogic, resp: Response) -> None:
-    """What the link agent's MAVLink steps end in, on the autopilot's flight logic."""
-    fam = logic.family
-    if resp.type in ("reposition", "return_to_start"):
-        logic.reposition(resp.lat, resp.lon, resp.alt_m, resp.speed_ms, change_mode=True)
-    elif resp.type == "resume":
-        if resp.waypoint >= 0:
-            logic.set_item(resp.waypoint + fam.mission_offset)
-        logic.set_mode(fam.mission_mode)
-    elif resp.type == "hold":
-        logic.set_mode(fam.hold_mode)
-    elif resp.type == "rtl":
-        logic.set_mode(fam.rtl_mode)
+    """The link agent's own MAVLink plan for the response (:func:`plan_for`), carried out on the
+    autopilot's flight logic: fast time flies what a real autopilot would be told."""
+    s = logic.state
+    here = Telemetry(t=1.0, drone="", lat=s.lat, lon=s.lon, alt_m=s.alt_m, ve=s.ve, vn=s.vn, vu=s.vu,
+                     relative_alt_m=s.alt_m - logic.ground_alt, armed=logic.armed)
+    cmd = Command(id="", drone="", seq=0, t=0.0, expires=0.0, type=resp.type, lat=resp.lat, lon=resp.lon,
+                  alt_m=resp.alt_m, speed_ms=resp.speed_ms, waypoint=resp.waypoint)
+    try:
+        plan = plan_for(cmd, logic.family, here, airborne=not logic.landed, target=logic.position_target())
+    except ValueError:
+        return
+    for step in plan.steps:
+        if step.wait_alt_m is None and logic.command(step.command, step.params, 0.0, as_int=step.as_int,
+                                                     frame=step.frame) != mavlink.MAV_RESULT_ACCEPTED:
+            return
 
 
 def _enu(latlonalt: np.ndarray, origin: tuple[float, float, float]) -> np.ndarray:
