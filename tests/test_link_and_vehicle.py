@@ -72,12 +72,13 @@ def test_telemetry_and_link_state(linked) -> None:
     assert (last - first) / 4 < 0.5
 
 
-def test_reposition_denied_while_disarmed_then_flown_when_armed(linked) -> None:
+def test_reposition_refused_on_the_ground_then_flown_after_takeoff(linked) -> None:
     stack, session, acks, tel, _link, port = linked
     cmd = command(stack, 1)
     put(session, cmd)
     ack = next_of(acks, CommandAck, where=lambda a: a.id == cmd.id)
-    assert ack.result == "denied" and "MAV_RESULT_DENIED" not in ack.detail and "denied" in ack.detail
+    # ArduCopter (SITL) refuses a reposition on the ground with MAV_RESULT_FAILED.
+    assert ack.result == "failed" and "MAV_RESULT_FAILED" not in ack.detail and "failed" in ack.detail
     # Arm it from a second GCS link, as a pilot would.
     gcs = connect(f"udpout:127.0.0.1:{port}", 254, 190)
     gcs.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
@@ -92,11 +93,18 @@ def test_reposition_denied_while_disarmed_then_flown_when_armed(linked) -> None:
     gcs.mav.command_long_send(1, 1, mavlink.MAV_CMD_DO_CHANGE_SPEED, 0, 1, 0, -1, 0, 0, 0, 0)
     assert gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=5).result == \
         mavlink.MAV_RESULT_DENIED
+    # NAV_TAKEOFF outside GUIDED fails (do_user_takeoff needs a mode with a user takeoff).
+    gcs.mav.command_long_send(1, 1, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 10)
+    assert gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=5).result == \
+        mavlink.MAV_RESULT_FAILED
     gcs.close()
-    cmd = command(stack, 2)
+    up = command(stack, 2, type="takeoff", alt_m=605.0, expires=time.time() + 30)
+    put(session, up)
+    assert next_of(acks, CommandAck, 30.0, where=lambda a: a.id == up.id).result == "accepted"
+    cmd = command(stack, 3)
     put(session, cmd)
     ack = next_of(acks, CommandAck, where=lambda a: a.id == cmd.id)
-    assert ack.result == "accepted" and ack.attempts == 1
+    assert ack.result == "accepted" and ack.attempts == 2  # DO_REPOSITION, then DO_CHANGE_SPEED
     # It flies there in GUIDED: 55.6 m north and 10 m up.
     t = next_of(tel, Telemetry, 20.0, where=lambda t: abs(t.lat - 47.4005) < 2e-5 and abs(t.alt_m - 610) < 1)
     assert t.mode == "GUIDED" and t.armed

@@ -110,19 +110,43 @@ def rig_factory(stack: Stack):
         rig.close()
 
 
-@pytest.mark.timeout(120)
+def flown_speed(rig: Rig, target: tuple[float, float], seconds: float) -> list[float]:
+    """Ground speeds over ``seconds``, from samples more than 40 m from the target (cruising)."""
+    speeds = []
+    since = time.time()
+    deadline = since + seconds
+    while time.time() < deadline:
+        t = rig.telemetry(5)
+        if t.t >= since and float(haversine_m(t.lat, t.lon, *target)) > 40.0:
+            speeds.append(math.hypot(t.ve, t.vn))
+    return speeds
+
+
+@pytest.mark.timeout(150)
 def test_every_command_on_arducopter(rig_factory) -> None:
+    """Each command, answered as ArduCopter SITL answered it (the drone-link issue)."""
     rig = rig_factory(vehicle=["--prearm", "4"])
     assert rig.wait_connected().autopilot == "arducopter"
     arm = rig.send("arm")
     ack = rig.result(arm, 20)
     assert ack.result == "accepted" and ack.attempts >= 2, ack  # refused by pre-arm, retried
     assert ack.t >= rig.vehicle_started + 4.0  # and armed only once the pre-arm time was over
-    r = rig.result(rig.send("reposition", lat=47.4004, lon=8.5, alt_m=605.0, speed_ms=6.0))
-    assert r.result == "accepted"
-    rig.telemetry(20, lambda t: t.mode == "GUIDED" and abs(t.lat - 47.4004) < 2e-5)
-    assert rig.result(rig.send("altitude", alt_m=620.0)).result == "accepted"
-    rig.telemetry(20, lambda t: abs(t.alt_m - 620.0) < 0.5)
+    # On the ground a reposition is refused (GUIDED needs a takeoff first), as in SITL.
+    grounded = rig.result(rig.send("reposition", lat=47.4004, lon=8.5, alt_m=605.0, speed_ms=6.0))
+    assert grounded.result == "failed" and "DO_REPOSITION" in grounded.detail, grounded
+    up = rig.result(rig.send("takeoff", alt_m=620.0), 40)
+    assert up.result == "accepted", up
+    assert rig.telemetry(5, lambda t: t.t >= up.t).alt_m >= 619.0
+    # The speed asked is the speed flown (ArduCopter ignores DO_REPOSITION's param1: the agent
+    # follows it with DO_CHANGE_SPEED), within 10%.
+    r = rig.result(rig.send("reposition", lat=47.4020, lon=8.5, alt_m=620.0, speed_ms=6.0))
+    assert r.result == "accepted", r
+    speeds = flown_speed(rig, (47.4020, 8.5), 12)[8:]
+    assert speeds and all(5.4 <= v <= 6.6 for v in speeds), speeds
+    # An altitude change keeps the horizontal target: the drone goes on to 47.4020.
+    assert rig.result(rig.send("altitude", alt_m=630.0)).result == "accepted"
+    there = rig.telemetry(40, lambda t: abs(t.lat - 47.4020) < 2e-5 and abs(t.alt_m - 630.0) < 0.5)
+    assert there.mode == "GUIDED"
     assert rig.result(rig.send("speed", speed_ms=4.0)).result == "accepted"
     refused = rig.result(rig.send("speed", speed_ms=0.0))
     assert refused.result == "unsupported" and "hold" in refused.detail
@@ -130,10 +154,13 @@ def test_every_command_on_arducopter(rig_factory) -> None:
     # In the air, hold is GUIDED at the point where the drone is (LOITER would follow a
     # pilot's throttle stick and sink with none: see translate.plan_for).
     held = rig.telemetry(10, lambda t: t.mode == "GUIDED" and math.hypot(t.ve, t.vn) < 0.3)
-    assert abs(held.alt_m - 620.0) < 1.0
-    resume = rig.result(rig.send("resume", waypoint=1))
+    assert abs(held.alt_m - 630.0) < 1.0
+    resume = rig.result(rig.send("resume", waypoint=1, speed_ms=5.0))
     assert resume.result == "accepted", resume
-    tel = rig.telemetry(5, lambda t: t.mode == "AUTO" and t.mission_item == 2)
+    tel = rig.telemetry(5, lambda t: t.mode == "AUTO" and t.mission_item == 3)
+    # The speed is kept after the change to AUTO (a mode change resets it on ArduCopter).
+    speeds = flown_speed(rig, (47.4, 8.503), 8)[6:]
+    assert speeds and all(4.5 <= v <= 5.5 for v in speeds), speeds
     interim = rig.send("hold")
     first = rig.result(interim, final=False)
     assert first.result == "acknowledged"  # acked, effect not yet seen: not a success yet
@@ -141,21 +168,23 @@ def test_every_command_on_arducopter(rig_factory) -> None:
     assert tel.battery_pct >= 0 and tel.battery_v > 13
     assert rig.result(rig.send("rtl")).result == "accepted"
     rig.telemetry(5, lambda t: t.mode == "RTL")
+    assert rig.result(rig.send("land")).result == "accepted"
+    rig.telemetry(5, lambda t: t.mode == "LAND" and t.vu < -0.5)
 
 
 @pytest.mark.timeout(90)
-def test_mission_upload_then_resume_at_a_waypoint(rig_factory) -> None:
+def test_mission_upload_then_takeoff_into_a_waypoint(rig_factory) -> None:
     route = "47.41,8.5,600;47.41,8.51,600;47.42,8.51,620"
     rig = rig_factory(link=["--upload-route", route])
     rig.wait_connected()
-    deadline = time.time() + 10
-    while "mission uploaded" not in rig.stack.log("link") and time.time() < deadline:
-        time.sleep(0.1)
-    assert "mission uploaded" in rig.stack.log("link")
-    assert rig.result(rig.send("arm")).result == "accepted"
-    assert rig.result(rig.send("resume", waypoint=2)).result == "accepted"
-    # It flies towards the uploaded third point, not the vehicle's own route.
-    first = rig.telemetry(5, lambda t: t.mode == "AUTO" and t.mission_item == 3)
+    # The booting autopilot refuses the first upload (MAV_MISSION_NO_SPACE); it is retried.
+    state = next_of(rig.link, LinkState, 15, where=lambda s: s.mission == "ok")
+    assert "mission upload failed; retrying" in rig.stack.log("link")
+    assert "MAV_MISSION_NO_SPACE" in rig.stack.log("link") and state.mission_detail == ""
+    up = rig.result(rig.send("takeoff", alt_m=610.0, waypoint=2), 40)
+    assert up.result == "accepted", up
+    # It flies towards the uploaded third point (item 4: home, takeoff, then the route).
+    first = rig.telemetry(5, lambda t: t.mode == "AUTO" and t.mission_item == 4)
     later = rig.telemetry(15, lambda t: t.t > first.t + 5)
     d0 = float(haversine_m(first.lat, first.lon, 47.42, 8.51))
     d1 = float(haversine_m(later.lat, later.lon, 47.42, 8.51))
@@ -168,20 +197,22 @@ def test_mission_upload_then_resume_at_a_waypoint(rig_factory) -> None:
 def test_px4_conventions(rig_factory) -> None:
     rig = rig_factory(vehicle=["--autopilot", "px4"])
     assert rig.wait_connected().autopilot == "px4"
-    assert rig.result(rig.send("arm")).result == "accepted"
-    r = rig.result(rig.send("reposition", lat=47.4003, lon=8.5, alt_m=602.0))
-    assert r.result == "accepted"
+    up = rig.result(rig.send("takeoff", alt_m=610.0), 40)  # arm, NAV_TAKEOFF (AMSL)
+    assert up.result == "accepted", up
+    r = rig.result(rig.send("reposition", lat=47.4003, lon=8.5, alt_m=612.0, speed_ms=4.0))
+    assert r.result == "accepted", r
     rig.telemetry(20, lambda t: t.mode == "HOLD" and abs(t.lat - 47.4003) < 2e-5)
     assert rig.result(rig.send("resume", waypoint=0)).result == "accepted"
-    rig.telemetry(5, lambda t: t.mode == "MISSION" and t.mission_item == 0)
+    rig.telemetry(5, lambda t: t.mode == "MISSION" and t.mission_item == 1)
     assert rig.result(rig.send("hold")).result == "accepted"
     assert rig.result(rig.send("rtl")).result == "accepted"
     rig.telemetry(5, lambda t: t.mode == "RTL")
+    assert rig.result(rig.send("land")).result == "accepted"
 
 
 @pytest.mark.timeout(90)
 def test_fixed_wing_circles_its_target_and_never_stalls(rig_factory) -> None:
-    rig = rig_factory(vehicle=["--fixed-wing", "--speed", "18"])
+    rig = rig_factory(vehicle=["--fixed-wing", "--speed", "18", "--airborne"])
     assert rig.wait_connected().autopilot == "arduplane"
     assert rig.result(rig.send("arm")).result == "accepted"
     assert rig.result(rig.send("reposition", lat=47.401, lon=8.5, alt_m=620.0)).result == "accepted"
@@ -272,7 +303,7 @@ def test_link_loss_alert_within_3s_and_recovery_over_tcp(rig_factory, stack: Sta
 
 @pytest.mark.timeout(60)
 def test_a_newer_motion_command_supersedes_a_queued_one(rig_factory) -> None:
-    rig = rig_factory()
+    rig = rig_factory(vehicle=["--airborne"])
     rig.wait_connected()
     assert rig.result(rig.send("arm")).result == "accepted"
     cmds = [rig.send("reposition", lat=47.4 + 0.0001 * i, lon=8.5, alt_m=600.0) for i in range(1, 6)]

@@ -657,7 +657,7 @@ class LinkAgent:
             target = fl.plan.steps[fl.index].wait_alt_m
             if self.here is not None and self.here.alt_m >= target:
                 self.advance(conn, session, now)
-            elif now > fl.wait_until or not self.armed:
+            elif now > fl.wait_until or (not self.armed and self.last_heartbeat > fl.sent_at):
                 self.inflight = None
                 self.publish_ack(session, fl, "failed",
                                  f"climbing to {target:.1f} m: at {self.here.alt_m if self.here else float('nan'):.1f} m "

@@ -137,6 +137,7 @@ class FlightLogic:
         if target_mode == self.family.hold_mode:
             self.hold_target = (lat, lon, alt)  # PX4: Hold flies to the new point
         self.guided_target = (lat, lon, alt)
+        self.takeoff_alt = None  # a destination ends a GUIDED takeoff (ModeGuided wp_control_start)
         if self.family.reposition_reads_speed:
             self.speed_ms = speed if speed > 0 else None
         return mavlink.MAV_RESULT_ACCEPTED
@@ -254,8 +255,8 @@ class FlightLogic:
         """What POSITION_TARGET_GLOBAL_INT reports: ArduCopter sends its waypoint target in
         GUIDED and AUTO (``flightmode->get_wp``), nothing in other modes."""
         f = self.family
-        if not self.armed or self.landed:
-            return None
+        if not self.armed or self.landed or self.takeoff_alt is not None:
+            return None  # (no target in GUIDED's TakeOff submode either)
         if self.mode == f.mission_mode and self.mission:
             return self.mission[self.current]
         if self.mode == f.reposition_mode:

@@ -157,7 +157,10 @@ class VehicleSim:
             self.reboot_requested = True
             return mavlink.MAV_RESULT_ACCEPTED
         p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
-        return self.ap.command(msg.command, p, now, as_int=False)
+        # ArduCopter's mav_frame_for_command_long: a NAV_TAKEOFF as COMMAND_LONG is relative to home.
+        frame = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT if msg.command == mavlink.MAV_CMD_NAV_TAKEOFF \
+            else mavlink.MAV_FRAME_GLOBAL_INT
+        return self.ap.command(msg.command, p, now, as_int=False, frame=frame)
 
     def reboot(self, now: float) -> None:
         """Restart: silent for REBOOT_SILENT_S, a new boot clock, the streams and the mission
