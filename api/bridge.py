@@ -248,7 +248,7 @@ class Bridge:
         except Exception:  # a bad status is no status
             return
         now = self.last_fabric = time.time()
-        for drone in (*status.protected, *status.unprotected):
+        for drone in (*status.protected, *status.unprotected, *status.on_ground):
             self.judged[drone] = now
 
     def _watch_deconflict(self) -> None:

@@ -184,3 +184,56 @@ def test_deconflict_judges_the_chain_from_what_it_hears_and_heartbeats_say_so() 
     assert b'"level":"unprotected"' in alert and b"no command link" in alert
     beat = decode(dict(puts)[keys.heartbeat("d1")], Command)
     assert not beat.protected
+
+
+def test_a_drone_on_the_ground_is_neither_protected_nor_avoided_with_and_a_lost_mission_is_flown_by_repositions() -> None:
+    """Deconflict's shell, no fabric: a drone its link agent says is on the ground is listed
+    ``on_ground`` (not protected, no alert) and still heartbeaten; a resume to a drone whose
+    autopilot has no mission becomes a reposition to the route point, the next point follows
+    once one is reached, and the mission is resumed once the agent says it is back."""
+    import time as clock
+
+    from services.common.config import Settings
+    from services.common.keys import Keys
+    from services.common.registry import RegistryView
+    from services.common.schemas import Command, DroneInfo, FlightInfo, Protection, TwinBatch, Waypoint, decode, encode
+    from services.deconflict.policy import Response
+    from services.deconflict.service import LINK_UP, Deconflict
+
+    keys = Keys()
+    d = Deconflict(Settings(security={"command_secret": "s" * 32}))
+    registry = RegistryView(keys)
+    registry.drones["d1"] = DroneInfo(id="d1", operator="o", transponder="EC1", registration="r1")
+    route = [Waypoint(lat=47.4, lon=8.5, alt_m=600), Waypoint(lat=47.4, lon=8.51, alt_m=600),
+             Waypoint(lat=47.41, lon=8.51, alt_m=600)]
+    registry.flights["f1"] = FlightInfo(id="f1", drone="d1", operator="o", route=route, speed_ms=7.0)
+    now = clock.time()
+
+    def hear(t: float, lat: float = 47.4, lon: float = 8.5, **state) -> None:
+        d.handle(keys.twin("n47e008"), encode(TwinBatch(t=t, region="n47e008", twins=[twin(t - 0.1, lat, lon)])))
+        d.handle(keys.surveillance("i1"), encode(ingest(received=t)[1]))
+        base = link(received=t)[1]
+        d.handle(keys.link("d1"), encode(LinkState(**{**{f: getattr(base, f) for f in LinkState.__struct_fields__},
+                                                      **state})))
+
+    d.handle(keys.alive("link", "d1"), LINK_UP)
+    hear(now, airborne=False)
+    d.next_status = 0.0
+    puts = d.cycle(registry, now)
+    status = decode(dict(puts)[keys.protection(d.instance)], Protection)
+    assert status.on_ground == ["d1"] and status.protected == [] and status.unprotected == []
+    assert decode(dict(puts)[keys.heartbeat("d1")], Command).protected  # its chain is whole
+    assert not any("/alert/" in k or "/cmd/" in k for k, _ in puts)
+    # Flying, with no mission on its autopilot: a resume goes out as a reposition.
+    hear(now + 1, airborne=True, mission="failed", mission_detail="refused: MAV_MISSION_NO_SPACE")
+    resp = d._by_reposition(registry.drones["d1"], registry.active_flight("d1"),
+                            Response("resume", waypoint=1, reason="back on the route"))
+    assert (resp.type, resp.lat, resp.lon, resp.speed_ms) == ("reposition", 47.4, 8.51, 7.0)
+    assert "no mission" in resp.reason
+    hear(now + 2, lat=47.4, lon=8.51, airborne=True, mission="failed")
+    cmds = [decode(p, Command) for k, p in d.follow_routes(registry, d.twins(now + 2), now + 2)]
+    assert [(c.type, c.lat, c.lon) for c in cmds] == [("reposition", 47.41, 8.51)]
+    # The mission is back: the drone is handed to it at the point it was flying to.
+    hear(now + 3, lat=47.405, lon=8.51, airborne=True, mission="ok")
+    cmds = [decode(p, Command) for k, p in d.follow_routes(registry, d.twins(now + 3), now + 3)]
+    assert [(c.type, c.waypoint) for c in cmds] == [("resume", 2)] and not d.following

@@ -49,6 +49,7 @@ from services.deconflict.protection import (
     ProtectionWatch,
     chain_breaks,
 )
+from services.deconflict.route_follow import Following, mission_missing, next_point
 
 logger = logging.getLogger("dacm.deconflict")
 
@@ -106,6 +107,19 @@ class Deconflict:
         self.last_seq = 0
         self.urgent_since = (0.0, 0.0)
         """When the oldest pending fast-lane batch was published and received (for DEBUG logs)."""
+        self.following: dict[str, Following] = {}
+        """Drones returned along their route by repositions (their autopilot has no mission)."""
+
+    def grounded(self, registry: RegistryView, now: float) -> set[str]:
+        """Drones whose link agent says, fresh, that they are on the ground: not avoided with,
+        not counted protected (with no link state a drone is taken to fly: the safe side)."""
+        out = set()
+        for drone in registry.drones:
+            got = self.link_states.get(drone)
+            if got is not None and now - got[0] <= self.limits.link_state_max_age_s and \
+                    got[1].connected and not got[1].airborne:
+                out.add(drone)
+        return out
 
     def handle(self, key: str, payload: bytes) -> None:
         kind = self.keys.chunk(key, 0)
@@ -180,11 +194,14 @@ class Deconflict:
         puts: list[tuple[str, bytes]] = []
         stats = CycleStats()
         drones = registry.drones if only is None else {d: registry.drones[d] for d in only if d in registry.drones}
+        grounded = self.grounded(registry, now)
+        drones = {d: info for d, info in drones.items() if d not in grounded}
         twins = self.twins(now) if twins is None else twins
         if only is None:
             # The chain is judged before anything is commanded: after a freeze, this cycle's
             # picture is stale, and an unprotected drone is sent nothing from it.
-            puts += self.protection(registry, now, twins)
+            puts += self.protection(registry, now, twins, grounded)
+            puts += self.follow_routes(registry, twins, now)
             self.failed = {}
         outcomes = cycle(self.states, twins, drones, registry.active_flight,
                          self.settings.deconflict, now, on_error=failed,
@@ -207,7 +224,8 @@ class Deconflict:
                 SUPPRESSED.labels("unprotected").inc(len(o.responses))
                 continue
             for resp in o.responses:
-                puts.append(self._command(drones[o.drone], resp, now))
+                puts.append(self._command(drones[o.drone], self._by_reposition(
+                    drones[o.drone], registry.active_flight(o.drone), resp), now))
         if only is not None:
             if logger.isEnabledFor(logging.DEBUG):
                 for o in outcomes:
@@ -246,18 +264,23 @@ class Deconflict:
                 "cycle_ms": round((time.time() - merged) * 1e3, 1)}})
         return puts
 
-    def protection(self, registry: RegistryView, now: float, twins: list[Twin]) -> list[tuple[str, bytes]]:
+    def protection(self, registry: RegistryView, now: float, twins: list[Twin],
+                   grounded: set[str] = frozenset()) -> list[tuple[str, bytes]]:
         """Alerts for drones that lost (or regained) protection; twice a second the status, and a
-        signed heartbeat to each flying drone saying whether it is protected (its link agent's
-        dead-man's switch, and the command path's echo)."""
-        flying = {d for d in registry.drones if registry.active_flight(d) is not None}
+        signed heartbeat to each drone with an active flight saying whether it is protected (its
+        link agent's dead-man's switch, and the command path's echo). A drone on the ground is
+        listed ``on_ground``: its chain is judged (its heartbeat says whether it would be
+        protected once it flies) but it is neither protected nor alerted."""
+        active = {d for d in registry.drones if registry.active_flight(d) is not None}
+        on_ground = active & grounded
+        flying = active - on_ground
         mine: dict[str, Twin] = {}
         for tw in twins:
-            if tw.drone in flying and (tw.drone not in mine or tw.t_meas > mine[tw.drone].t_meas):
+            if tw.drone in active and (tw.drone not in mine or tw.t_meas > mine[tw.drone].t_meas):
                 mine[tw.drone] = tw
         surveillance = list(self.surveillance.values())
         breaks = {}
-        for drone in flying:
+        for drone in active:
             tw = mine.get(drone)
             if tw is not None:
                 self.regions[drone] = tw.region
@@ -266,7 +289,7 @@ class Deconflict:
                                          self.paths.get(drone))
             if drone in self.failed:
                 breaks[drone].append(f"its deconfliction failed ({self.failed[drone]})")
-        events = self.watch.update(now, breaks)
+        events = self.watch.update(now, {d: c for d, c in breaks.items() if d in flying})
         puts = [self._protection_alert(ev, registry, now) for ev in events]
         for ev in events:  # back from the safe state: on along the route
             if ev.level == "protected":
@@ -279,9 +302,11 @@ class Deconflict:
             self.next_status = now + STATUS_PERIOD_S
             puts.append((self.keys.protection(self.instance),
                          encode(Protection(t=now, instance=self.instance, protected=protected,
-                                           unprotected=unprotected, causes=dict(self.watch.causes)))))
-            for drone in sorted(flying):
-                puts.append(self._heartbeat(registry.drones[drone], now, drone in self.watch.now_protected))
+                                           unprotected=unprotected, causes=dict(self.watch.causes),
+                                           on_ground=sorted(on_ground)))))
+            for drone in sorted(active):
+                whole = drone in self.watch.now_protected or (drone in on_ground and not breaks[drone])
+                puts.append(self._heartbeat(registry.drones[drone], now, whole))
         for drone in set(self.paths) - set(registry.drones):
             del self.paths[drone]
         return puts
@@ -295,8 +320,52 @@ class Deconflict:
         if link is None or link[1].safe_state != "hold" or flight is None or len(flight.route) < 2 or twin is None:
             return []
         ahead = nearest_route_index(flight.route, twin.lat, twin.lon)
-        return [self._command(info, Response(type="resume", waypoint=ahead,
-                                             reason="protected again: on from the safe state"), now)]
+        return [self._command(info, self._by_reposition(info, flight, Response(
+            type="resume", waypoint=ahead, reason="protected again: on from the safe state")), now)]
+
+    def _by_reposition(self, info: DroneInfo, flight: FlightInfo | None, resp: Response) -> Response:
+        """A resume to a drone whose autopilot has no mission yet becomes a reposition to the
+        route point (and the next ones follow: :meth:`follow_routes`); any other motion command
+        ends such a return."""
+        link = self.link_states.get(info.id)
+        if resp.type != "resume":
+            self.following.pop(info.id, None)
+            return resp
+        if flight is None or not mission_missing(link[1] if link else None) or \
+                not 0 <= resp.waypoint < len(flight.route):
+            self.following.pop(info.id, None)
+            return resp
+        self.following[info.id] = Following(flight.id, resp.waypoint)
+        point = flight.route[resp.waypoint]
+        return Response("reposition", point.lat, point.lon, point.alt_m, flight.speed_ms,
+                        reason=f"{resp.reason} (the autopilot has no mission: by reposition to route "
+                               f"point {resp.waypoint})")
+
+    def follow_routes(self, registry: RegistryView, twins: list[Twin], now: float) -> list[tuple[str, bytes]]:
+        """Drones returned along their route by repositions: the next point once one is reached,
+        or back to their mission (a resume) once the autopilot has it again."""
+        puts = []
+        mine = {tw.drone: tw for tw in twins if tw.drone in self.following}
+        for drone, following in list(self.following.items()):
+            info, flight = registry.drones.get(drone), registry.active_flight(drone)
+            if info is None or flight is None or flight.id != following.flight:
+                del self.following[drone]
+                continue
+            link = self.link_states.get(drone)
+            if not mission_missing(link[1] if link else None):
+                del self.following[drone]
+                puts.append(self._command(info, Response(
+                    "resume", waypoint=following.index, reason="the mission is uploaded again: resumed"), now))
+                continue
+            tw = mine.get(drone)
+            nxt = next_point(flight, following, tw.lat, tw.lon) if tw is not None else None
+            if nxt is not None:
+                following.index = nxt
+                point = flight.route[nxt]
+                puts.append(self._command(info, Response(
+                    "reposition", point.lat, point.lon, point.alt_m, flight.speed_ms,
+                    reason=f"along the route by reposition (no mission): point {nxt}"), now))
+        return puts
 
     def _heartbeat(self, info: DroneInfo, now: float, protected: bool) -> tuple[str, bytes]:
         """'Protected now' (or not): the link agent puts the drone in its safe state when none saying
