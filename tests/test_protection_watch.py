@@ -196,7 +196,16 @@ def test_a_drone_on_the_ground_is_neither_protected_nor_avoided_with_and_a_lost_
     from services.common.config import Settings
     from services.common.keys import Keys
     from services.common.registry import RegistryView
-    from services.common.schemas import Command, DroneInfo, FlightInfo, Protection, TwinBatch, Waypoint, decode, encode
+    from services.common.schemas import (
+        Command,
+        DroneInfo,
+        FlightInfo,
+        Protection,
+        TwinBatch,
+        Waypoint,
+        decode,
+        encode,
+    )
     from services.deconflict.policy import Response
     from services.deconflict.service import LINK_UP, Deconflict
 
