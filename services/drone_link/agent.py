@@ -218,8 +218,12 @@ class LinkAgent:
         self.boot_ms = -1
         self.reboots = 0
         self.restore: Command | None = None
+        self.snapshots: deque[tuple[float, str, int, tuple[float, float, float] | None, bool]] = deque(maxlen=120)
+        """(t, mode, mission item, our target, flying) at each heartbeat: what the drone did
+        before a reboot, which the first heartbeats after it no longer show."""
         """What the drone was doing when its autopilot rebooted, sent again once the mission is back."""
         self.position_t = 0.0
+        self.position_said = ""
         self.streams_asked = 0.0
         self.target_seen: tuple[float, float, float, float] | None = None
         """(t, lat, lon, alt) of the autopilot's last POSITION_TARGET_GLOBAL_INT."""
@@ -258,6 +262,7 @@ class LinkAgent:
                     self.mission.restart(now)
             elif previous and previous != self.mode:
                 self.keep_speed(session, now)
+            self.snapshots.append((now, self.mode, self.mission_item, self.last_target, self.flying()))
             if now - self.position_t > STREAMS_STALE_S and now - self.streams_asked > STREAMS_STALE_S:
                 self.request_streams(conn, now)
             self.check_effects(session, now)
@@ -283,7 +288,14 @@ class LinkAgent:
             self.check_boot(conn, session, int(msg.time_boot_ms), now)
             if not self.position.check(now, msg.lat, msg.lon, msg.alt, msg.vx, msg.vy, msg.vz):
                 REFUSED.labels(self.position.problem.split(":")[0][:40]).inc()
+                if self.position.problem != self.position_said:
+                    self.position_said = self.position.problem
+                    log(logger, logging.WARNING, "autopilot position refused", drone=self.drone,
+                        problem=self.position.problem)
                 return  # never published: the twin and deconflict see no position, not a wrong one
+            if self.position_said:
+                log(logger, logging.INFO, "autopilot position usable again", drone=self.drone)
+                self.position_said = ""
             tel = Telemetry(t=now, drone=self.drone, lat=msg.lat / 1e7, lon=msg.lon / 1e7,
                             alt_m=msg.alt / 1000.0, ve=msg.vy / 100.0, vn=msg.vx / 100.0,
                             vu=-msg.vz / 100.0,
@@ -393,8 +405,10 @@ class LinkAgent:
             seen = self.last_heartbeat > fl.acked_at
             mode_ok = plan.expect_mode is None or self.mode == plan.expect_mode
             armed_ok = plan.expect_armed is None or self.armed == plan.expect_armed
+            # The item, or the one after it: a route point reached within the check (a
+            # takeoff's first point right above) has moved the mission on.
             item_ok = plan.expect_item is None or (
-                self.mission_item == plan.expect_item and self.mission_item_t > fl.acked_at)
+                self.mission_item in (plan.expect_item, plan.expect_item + 1) and self.mission_item_t > fl.acked_at)
             problems = [plan_problem for plan_problem in (
                 self.target_problem(fl, now) if plan.expect_target is not None else "",
                 self.alt_problem(fl, now) if plan.expect_alt_m is not None else "")]
@@ -443,24 +457,33 @@ class LinkAgent:
         if back <= REBOOT_BACK_MS:
             return
         self.reboots += 1
-        self.restore = self.what_it_was_doing(now)
+        self.restore = self.what_it_was_doing(now, now - boot_ms / 1000.0)
         self.request_streams(conn, now)
         if self.mission is not None:
-            self.mission.restart(now)
+            self.mission.restart(now)  # what it did is restored once the mission is back
+        elif self.restore is not None:
+            cmd, self.restore = self.restore, None
+            self.enqueue_motion(session, cmd, now)
         self.link_alert(session, "rebooted", "link_restored", now,
                         f"the autopilot rebooted (boot clock {boot_ms} ms, {back / 1000:.0f} s back); "
                         f"streams and mission again" + (f", then {self.restore.type}" if self.restore else ""))
 
-    def what_it_was_doing(self, now: float) -> Command | None:
-        """The motion to restore after a reboot: its mission at the item it flew, or its target."""
-        if not self.flying():
+    def what_it_was_doing(self, now: float, rebooted_at: float) -> Command | None:
+        """The motion to restore after a reboot (at ``rebooted_at``, from its boot clock): its
+        mission at the item it flew, or the target it was sent to, as the last heartbeat before
+        the reboot showed them."""
+        before = [snap for snap in self.snapshots if snap[0] < rebooted_at - 0.2]
+        if not before or not self.flying():
+            return None
+        _t, mode, item, target, flying = before[-1]
+        if not flying:
             return None
         base = dict(id=f"restore-{uuid.uuid4().hex[:12]}", drone=self.drone, seq=0, t=now, expires=now + 60.0,
                     reason="restored after an autopilot reboot", speed_ms=self.speed_ms)
-        if self.mode == self.family.mission_mode and self.mission_item >= self.family.mission_offset:
-            return Command(type="resume", waypoint=self.mission_item - self.family.mission_offset, **base)
-        if self.mode == self.family.reposition_mode and self.last_target is not None:
-            lat, lon, alt = self.last_target
+        if mode == self.family.mission_mode and item >= self.family.mission_offset:
+            return Command(type="resume", waypoint=item - self.family.mission_offset, **base)
+        if mode == self.family.reposition_mode and target is not None:
+            lat, lon, alt = target
             return Command(type="reposition", lat=lat, lon=lon, alt_m=alt, **base)
         return None
 
