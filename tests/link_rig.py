@@ -22,7 +22,8 @@ class Rig:
     """A simulated autopilot, the link agent and zenoh subscriptions to what it publishes."""
 
     def __init__(self, stack: Stack, vehicle: list[str] = (), link: list[str] = (),
-                 transport: str = "udp", start_vehicle: bool = True) -> None:
+                 transport: str = "udp", start_vehicle: bool = True, uri: str | None = None) -> None:
+        """``uri``: the link agent connects to this MAVLink peer (ArduPilot SITL) instead."""
         self.stack = stack
         self.seq = 0
         kind = socket.SOCK_DGRAM if transport == "udp" else socket.SOCK_STREAM
@@ -33,9 +34,9 @@ class Rig:
                     else f"tcp:127.0.0.1:{self.port}")
         self.vehicle_args = list(vehicle)
         stack.start("router", "router")
-        if start_vehicle:
+        if start_vehicle and uri is None:
             self.start_vehicle()
-        stack.start("link", "link", "--drone", DRONE, "--mavlink", link_uri, *link)
+        stack.start("link", "link", "--drone", DRONE, "--mavlink", uri or link_uri, *link)
         keys = Keys()
         self.session = stack.session()
         self.acks, s1 = stack.subscribe(self.session, keys.cmd_ack(DRONE))
@@ -56,6 +57,14 @@ class Rig:
 
     def wait_connected(self, timeout: float = 15.0) -> LinkState:
         return next_of(self.link, LinkState, timeout, where=lambda s: s.connected)
+
+    @staticmethod
+    def signed(stack: Stack, drone: str, type_: str, **kw) -> bytes:
+        """A command to ``drone`` signed with its key from the master secret, encoded."""
+        now = time.time()
+        cmd = Command(**{"id": uuid.uuid4().hex, "drone": drone, "seq": command_seq(now), "t": now,
+                         "expires": now + 60, "type": type_, **kw})
+        return encode(sign(cmd, drone_key(stack.secret, drone)))
 
     def send(self, type_: str, key: bytes | None = None, **kw) -> Command:
         now = time.time()

@@ -20,8 +20,10 @@ from tests.stack import Stack, next_of
 ROUTE = "47.4,8.5,620;47.4,8.503,620;47.402,8.503,620;47.402,8.5,620"
 
 
-def fly_whole_flight(rig: Rig, reboot) -> dict:
-    """The flight; ``reboot()`` restarts the autopilot. Returns what was measured."""
+def fly_whole_flight(rig: Rig, reboot, keeps_flying: bool = True) -> dict:
+    """The flight; ``reboot()`` restarts the autopilot. ``keeps_flying``: the autopilot goes on
+    flying through its reboot (the simulator holds; a real copter's motors stop, so against SITL
+    it is taken off again instead of restored). Returns what was measured."""
     seen: list[Telemetry] = []
 
     def tel(timeout: float = 10.0, where=lambda t: True) -> Telemetry:
@@ -40,6 +42,7 @@ def fly_whole_flight(rig: Rig, reboot) -> dict:
     assert avoid.result == "accepted", avoid
     speeds = flown_speed(rig, (47.3985, 8.5015), 14)[8:]
     assert speeds and all(5.4 <= v <= 6.6 for v in speeds), speeds
+    print(f"avoidance at 6.0 m/s flown at {min(speeds):.2f}..{max(speeds):.2f} m/s ({len(speeds)} samples)")
     # Hold 30 s: position and altitude kept.
     hold = rig.result(rig.send("hold"))
     assert hold.result == "accepted", hold
@@ -51,12 +54,18 @@ def fly_whole_flight(rig: Rig, reboot) -> dict:
     held = tel(5)
     moved = math.hypot(held.lat - start.lat, (held.lon - start.lon) * math.cos(math.radians(47.4))) * 111_195
     # Reboot mid-flight: the mission again, the hold point again, never a position at 0,0.
+    t_reboot = time.time()
     reboot()
     rebooted = next_of(rig.alerts, Alert, 20, where=lambda a: a.level == "rebooted")
     state = next_of(rig.link, LinkState, 20, where=lambda s: s.reboots == 1 and s.mission == "ok")
-    restored = rig.result_of(lambda a: a.id.startswith("restore-"), 20, name="the restore")
-    assert restored.result == "accepted", restored
-    back = rig.result(rig.send("resume", waypoint=2), 15)
+    print(f"reboot seen after {rebooted.t - t_reboot:.1f} s, mission back after {state.t - t_reboot:.1f} s")
+    if keeps_flying:
+        restored = rig.result_of(lambda a: a.id.startswith("restore-"), 20, name="the restore")
+        assert restored.result == "accepted", restored
+        back = rig.result(rig.send("resume", waypoint=2), 15)
+    else:
+        next_of(rig.link, LinkState, 60, where=lambda s: not s.airborne)
+        back = rig.result(rig.send("takeoff", alt_m=620.0, waypoint=2), 90)
     assert back.result == "accepted", back
     tel(10, lambda t: t.mode == "AUTO" and t.mission_item == 4)
     down = rig.result(rig.send("land"))
@@ -84,6 +93,7 @@ def test_a_whole_flight_on_the_simulated_arducopter(stack: Stack) -> None:
         rig.close()
     assert got["start"].alt_m - got["lowest"] < 2.0, (got["start"].alt_m, got["lowest"])
     assert got["moved"] < 2.0, got["moved"]
+    print(f"30 s hold: {got['start'].alt_m - got['lowest']:.2f} m of altitude lost, {got['moved']:.2f} m moved")
     assert "rebooted" in got["rebooted"].reason and "then reposition" in got["rebooted"].reason
     assert all(abs(t.lat) > 1 and abs(t.lon) > 1 for t in got["seen"]), "a position at 0,0 was published"
     assert "lat 0, lon 0" in stack.log("link")  # there were some, refused

@@ -127,6 +127,15 @@ def test_head_on_is_avoided_and_drone_returns_to_route(stack: Stack) -> None:
     # The vehicle executed it: it left its straight eastbound track, in GUIDED.
     guided = [t for t in out["telemetry"] if t.mode == "GUIDED"]
     assert guided, "vehicle never flew GUIDED"
+    # At the resolution's speed (ArduCopter ignores DO_REPOSITION's: the agent sets it), within
+    # 10%, once it has accelerated and while it is not yet braking at the target.
+    first = repositions[0]
+    later = [c.t for c in out["cmd"] if c.t > first.t]
+    cruising = [math.hypot(t.ve, t.vn) for t in out["telemetry"]
+                if first.t + 3.0 < t.t < min(later, default=math.inf) and t.mode == "GUIDED"
+                and float(haversine_m(t.lat, t.lon, first.lat, first.lon)) > 30.0]
+    assert first.speed_ms > 0 and cruising, (first, len(cruising))
+    assert all(abs(v - first.speed_ms) <= 0.1 * first.speed_ms for v in cruising), (first.speed_ms, cruising)
     assert out["min_sep"] > SEPARATION_M, f"closest approach {out['min_sep']:.1f} m"
     # And went back to its route: a resume accepted, AUTO again, and on to the last waypoint.
     resumes = [c for c in out["cmd"] if c.type == "resume"]

@@ -15,7 +15,7 @@ const S = {
 };
 const TRAIL = 12;
 const AHEAD_S = 20;
-const ACTIVE = new Set(["manoeuvring", "probable", "imminent", "returning", "link_lost", "unprotected", "safe_state"]);
+const ACTIVE = new Set(["manoeuvring", "probable", "imminent", "returning", "link_lost", "unprotected", "safe_state", "mission_failed"]);
 
 // -- projection ---------------------------------------------------------------------------
 const R = 6378137;
