@@ -526,7 +526,22 @@ def _plan(store: Store, bridge: Bridge, caller: Operator, drone_id: str, body: F
 
 
 def run(settings: Settings) -> None:
+    """Serve on ``api.host``:``api.port``; port 0 takes a free one, and the ``api listening`` line
+    says which (bound here, before uvicorn, so nothing can take it in between)."""
+    import logging
+    import socket
+
     import uvicorn
 
-    uvicorn.run(create_app(settings), host=settings.api.host, port=settings.api.port,
-                log_level=settings.log.level.lower(), access_log=False, loop="uvloop", http="httptools")
+    from services.common.logs import log
+
+    family = socket.AF_INET6 if ":" in settings.api.host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind((settings.api.host, settings.api.port))
+    sock.listen(2048)
+    sock.set_inheritable(True)
+    log(logging.getLogger("dacm.api"), logging.INFO, "api listening", host=settings.api.host, port=sock.getsockname()[1])
+    config = uvicorn.Config(create_app(settings), log_level=settings.log.level.lower(), access_log=False,
+                            loop="uvloop", http="httptools")
+    uvicorn.Server(config).run(sockets=[sock])

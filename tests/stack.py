@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import queue
+import re
 import signal
 import socket
 import subprocess
@@ -51,7 +52,9 @@ class Stack:
         self.router_port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.router_port}"
         self.udp_port = free_port(socket.SOCK_DGRAM)
-        self.api_port = free_port()
+        self.api_port = 0
+        """0 until the api says where it listens (it binds port 0: no port picked here can be
+        taken by another process before the api binds it)."""
         self.db = workdir / "dacm.sqlite3"
         self.db_url = str(self.db)
         self.secret = secret
@@ -103,8 +106,17 @@ class Stack:
         q: queue.Queue = queue.Queue()
         return q, session.declare_subscriber(key, to_queue(q))
 
-    def wait_api(self, timeout_s: float = 30.0) -> None:
+    def wait_api(self, timeout_s: float = 30.0, name: str = "api") -> None:
+        """Until the api answers; learns its port from its ``api listening`` line, and keeps it for
+        a restart (clients made before a restart still reach it)."""
         deadline = time.time() + timeout_s
+        while not self.api_port and time.time() < deadline:
+            found = re.search(r'msg="api listening".* port=(\d+)', self.log(name))
+            if found:
+                self.api_port = int(found.group(1))
+                self.env["DACM_API__PORT"] = found.group(1)
+            else:
+                time.sleep(0.1)
         while time.time() < deadline:
             try:
                 with urllib.request.urlopen(f"http://127.0.0.1:{self.api_port}/v1/health", timeout=1):

@@ -121,6 +121,12 @@ class IngestConfig(Section):
     tcp_port: int = Field(0, ge=0, le=65535)
     """Port where TCP stations (ATOM-GRID or SBS lines) connect to ingest; 0: none."""
     tcp_host: str = "127.0.0.1"
+    tcp_max_connections: int = Field(256, ge=1)
+    """TCP connections served at once; one more is accepted and closed at once (counted)."""
+    tcp_first_line_s: float = Field(5.0, gt=0)
+    """A TCP connection that has sent no line by then is closed (counted)."""
+    tcp_idle_s: float = Field(60.0, gt=0)
+    """A TCP connection silent this long is closed (a live station sends every second)."""
     quarantine_ratio: float = Field(0.2, gt=0, le=1)
     quarantine_min: int = Field(20, ge=1)
     quarantine_s: float = Field(300.0, gt=0)

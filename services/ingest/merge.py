@@ -6,7 +6,7 @@ A pure state machine: the caller passes the arrival time, nothing reads a clock.
 from __future__ import annotations
 
 import math
-from collections import Counter
+from collections import Counter, OrderedDict
 from dataclasses import dataclass, field
 
 from services.common.geodesy import EARTH_RADIUS_M, haversine_scalar_m, region_of
@@ -102,7 +102,10 @@ class Merger:
     """Accepts reports, drops duplicates, out-of-order and stale ones, batches by region."""
 
     settings: MergeSettings = field(default_factory=MergeSettings)
-    last: dict[str, _Last] = field(default_factory=dict)
+    last: OrderedDict[str, _Last] = field(default_factory=OrderedDict)
+    """Each transponder's last accepted report, oldest first (a new one moves it to the end):
+    expiry pops from the front and stops at the first fresh one, so its cost is what expires,
+    not every transponder remembered (the issue measured 80 ms a flush at 200k)."""
     pending: dict[str, list[Observation]] = field(default_factory=dict)
     dropped: Counter = field(default_factory=Counter)
     accepted: int = 0
@@ -213,7 +216,7 @@ class Merger:
                     self.overturned.append(accepted_by)
                     self.dropped["overturned"] += 1
                     heard = {k: v for k, v in prev.heard.items() if k != accepted_by}
-                    self.last[obs.id] = _Last(obs, confirmed=prev.confirmed, heard=heard)
+                    self._store(_Last(obs, confirmed=prev.confirmed, heard=heard))
                     return
 
     def _outvoted(self, prev: _Last, obs: Observation, station: str) -> bool:
@@ -230,7 +233,7 @@ class Merger:
 
     def _accept(self, entry: _Last, reason: str = "accepted") -> str:
         obs = entry.obs
-        self.last[obs.id] = entry
+        self._store(entry)
         self.pending.setdefault(region_of(obs.lat, obs.lon, self.settings.tile_deg), []).append(obs)
         self.accepted += 1
         return reason
@@ -264,10 +267,21 @@ class Merger:
         out, self.pending = self.pending, {}
         return out
 
+    def _store(self, entry: _Last) -> None:
+        self.last[entry.obs.id] = entry
+        self.last.move_to_end(entry.obs.id)
+
     def expire(self, now: float) -> int:
-        """Forget transponders silent for longer than the stale age (bounded memory)."""
+        """Forget transponders silent for longer than the stale age (bounded memory), oldest
+        first. Entries are in the order they were accepted, and a report is accepted at most
+        ``max_age_s`` late, so an entry may outlive its cutoff by up to that (bounded), while
+        each call costs only what it expires plus one look at the next entry."""
         cutoff = now - self.settings.max_age_s
-        gone = [k for k, v in self.last.items() if v.t < cutoff]
-        for k in gone:
-            del self.last[k]
-        return len(gone)
+        gone = 0
+        while self.last:
+            ident, entry = next(iter(self.last.items()))
+            if entry.t >= cutoff:
+                break
+            del self.last[ident]
+            gone += 1
+        return gone

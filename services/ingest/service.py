@@ -34,6 +34,7 @@ from services.ingest.merge import Merger, MergeSettings
 from services.ingest.parse import RecordError, parse_record, split_datagram
 from services.ingest.sbs import SbsDecoder
 from services.ingest.stations import Stations
+from services.ingest.tcp_intake import StreamLines, TcpIntake
 
 logger = logging.getLogger("dacm.ingest")
 
@@ -48,7 +49,6 @@ DRAIN_BUDGET = 16
 """Queue entries (datagrams, reads) taken per pass, round robin over the stations. Small,
 so that a burst (a station's whole picture in one go) is merged between flushes rather
 than holding them up: what was merged before it goes out on time."""
-MAX_TCP_LINE = 4096
 SURVEILLANCE_PERIOD_S = 0.25
 """Ingest says it runs, and how its stations are, this often (from its main loop: a frozen
 ingest goes silent)."""
@@ -126,12 +126,10 @@ class Ingest:
     def handle_feed(self, key: str, payload: bytes, now: float) -> None:
         self.take_records(self.stations.by_feed_key(self.keys.last_chunk(key)), payload, now)
 
-    def read_stream(self, sock: socket.socket, station: StationConfig | None, peer_ip: str,
-                    stop: threading.Event) -> None:
-        """One TCP stream of lines; a station unknown by address authenticates first."""
+    def read_stream(self, sock: socket.socket, station: StationConfig, stop: threading.Event) -> None:
+        """An outbound stream of lines (an SBS station's server); inbound ones are TcpIntake's."""
         sock.settimeout(0.5)
-        buf = b""
-        first = True
+        lines = StreamLines(station, self.by_credential, self.drop)
         try:
             while not stop.is_set():
                 try:
@@ -140,53 +138,21 @@ class Ingest:
                     continue
                 if not chunk:
                     return
-                buf += chunk
-                *lines, buf = buf.split(b"\n")
-                if len(buf) > MAX_TCP_LINE:
-                    self.drop("too_long")
-                    buf = b""
-                texts = []
-                for raw in lines:
-                    try:
-                        text = raw.decode("utf-8").strip("\r")
-                    except UnicodeDecodeError:
-                        self.drop("encoding")
-                        continue
-                    if not text.strip():
-                        continue
-                    if first:
-                        first = False
-                        if text.startswith("AUTH "):
-                            # A credential names the station, whatever the address.
-                            token = text[5:].strip()
-                            station = (self.stations.by_credential(token, "atom")
-                                       or self.stations.by_credential(token, "sbs"))
-                            if station is None:
-                                self.drop("bad_credential")
-                                return
-                            continue
-                    if station is None:
-                        self.drop("unknown_source")
-                        return
-                    texts.append(text)
+                texts, keep = lines.feed(chunk)
                 if texts:
                     self.take(station, station.format, texts, time.time())
+                if not keep:
+                    return
         except OSError:
             return
         finally:
             sock.close()
 
-    def serve_tcp(self, server: socket.socket, stop: threading.Event) -> None:
-        server.settimeout(0.5)
-        while not stop.is_set():
-            try:
-                conn, (ip, _port) = server.accept()
-            except TimeoutError:
-                continue
-            except OSError:
-                return
-            station = self.stations.by_address(ip, "atom") or self.stations.by_address(ip, "sbs")
-            self.spawn(self.read_stream, conn, station, ip, stop)
+    def by_address(self, ip: str) -> StationConfig | None:
+        return self.stations.by_address(ip, "atom") or self.stations.by_address(ip, "sbs")
+
+    def by_credential(self, token: str) -> StationConfig | None:
+        return self.stations.by_credential(token, "atom") or self.stations.by_credential(token, "sbs")
 
     def sbs_client(self, station: StationConfig, stop: threading.Event) -> None:
         host, _, port = station.connect.rpartition(":")
@@ -199,7 +165,7 @@ class Ingest:
                 stop.wait(2.0)
                 continue
             log(logger, logging.INFO, "station connected", station=station.id, address=station.connect)
-            self.read_stream(sock, station, host, stop)
+            self.read_stream(sock, station, stop)
             stop.wait(1.0)
 
     def poll_json(self, station: StationConfig, stop: threading.Event) -> None:
@@ -345,7 +311,10 @@ class Ingest:
             status = session.declare_queryable(self.keys.ingest_status(), status_q.append)
             self.spawn(self.read_udp, udp, stop)
             if tcp is not None:
-                self.spawn(self.serve_tcp, tcp, stop)
+                intake = TcpIntake(tcp, self.by_address, self.by_credential,
+                                   lambda st, texts, now: self.take(st, st.format, texts, now), self.drop,
+                                   cfg.tcp_max_connections, cfg.tcp_first_line_s, cfg.tcp_idle_s)
+                self.spawn(intake.run, stop)
             for station in cfg.stations:
                 if station.format == "sbs" and station.connect:
                     self.spawn(self.sbs_client, station, stop)
