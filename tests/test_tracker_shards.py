@@ -142,3 +142,19 @@ def test_a_twin_crossing_into_another_shards_region_keeps_its_state(stack: Stack
     assert first_east.updates >= last_west.updates >= 5
     assert first_east.sigma_h_m < 10.0
     assert abs(first_east.ve - 300.0) < 5.0
+
+
+def test_one_publish_per_period_even_after_a_late_cycle() -> None:
+    """A late cycle used to leave the next slot at 'now': two batches 1 ms apart."""
+    from services.common.runtime import next_slot as next_publish_after
+
+    assert next_publish_after(10.0, 0.2, 10.05) == 10.2  # on time: one period on
+    late = next_publish_after(10.0, 0.2, 10.5)  # the cycle ran 0.5 s late
+    assert late == 10.7  # a full period from now, not at once
+    slots, t, scheduled = [], 10.0, 10.0
+    for cost in (0.01, 0.6, 0.01, 0.01, 0.3, 0.01):  # publish times with some slow cycles
+        t = max(t, scheduled) + cost
+        slots.append(t)
+        scheduled = next_publish_after(scheduled, 0.2, t)
+    gaps = [b - a for a, b in zip(slots, slots[1:], strict=False)]
+    assert min(gaps) >= 0.2 - 1e-9, gaps

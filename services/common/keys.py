@@ -87,6 +87,19 @@ class Keys:
     def registry_all(self) -> str:
         return f"{self.prefix}/registry/**"
 
+    def deconflict_member(self, group: str = "*", instance: str = "*") -> str:
+        """Liveliness token of a deconflict instance in its active/standby group."""
+        return f"{self.prefix}/deconflict/{group}/member/{instance}"
+
+    def deconflict_claim(self, group: str = "*") -> str:
+        """The active deconflict instance of a group says so here, with its epoch, twice a second."""
+        return f"{self.prefix}/deconflict/{group}/claim"
+
+    def drone_state(self, drone: str = "*") -> str:
+        """A drone's deconfliction state (level, manoeuvre, return point, timers), published by
+        the active deconflict for its standby, and kept by the api for a cold restart."""
+        return f"{self.prefix}/dstate/{drone}"
+
     def alive(self, service: str = "*", instance: str = "*") -> str:
         return f"{self.prefix}/alive/{service}/{instance}"
 

@@ -100,3 +100,11 @@ def handle_until(inbox: queue.Queue, deadline: float, handle: Callable[[str, byt
         handle(key, payload)
         if wake is not None and wake():
             return
+
+
+def next_slot(scheduled: float, period: float, now: float) -> float:
+    """The next slot of a periodic loop after one just served: one period on, or, after a late
+    cycle, one period from now (slots missed are skipped: ``max(scheduled + period, now)`` ran the
+    next cycle at once, and published two batches 1 ms apart)."""
+    nxt = scheduled + period
+    return nxt if nxt > now else now + period

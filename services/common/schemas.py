@@ -32,11 +32,13 @@ hold its position and altitude, or return to launch."""
 AckResult = Literal[
     "accepted", "denied", "failed", "timeout", "link_down",
     "bad_tag", "expired", "replayed", "future", "unsupported", "superseded", "acknowledged",
-    "safe_state",
+    "safe_state", "fenced",
 ]
 """``acknowledged``: the autopilot acked, the effect check is still open (not final);
 ``future``: stamped ahead of the agent's clock, or its ``seq`` is not its time; ``safe_state``:
-the link agent's own command (its dead-man's switch), carried out as the ack's detail says."""
+the link agent's own command (its dead-man's switch), carried out as the ack's detail says;
+``fenced``: sent by a deconflict instance whose epoch is older than one the agent has seen (a
+deposed active, after a freeze or a partition: :mod:`services.deconflict.failover`)."""
 AlertLevel = Literal["clear", "advisory", "manoeuvring", "probable", "imminent", "returning",
                      "link_lost", "link_restored", "unprotected", "protected", "safe_state",
                      "mission_failed", "mission_ok", "rebooted"]
@@ -292,6 +294,26 @@ class Protection(Message, kw_only=True):
     protected nor unprotected (nothing is avoided with them until they fly)."""
 
 
+class Claim(Message, kw_only=True):
+    """The active deconflict instance of a group, and its epoch (fencing token)."""
+
+    t: float
+    group: str
+    instance: str
+    epoch: int
+
+
+class DroneStateRecord(Message, kw_only=True):
+    """One drone's deconfliction state as the active instance left it after a cycle."""
+
+    t: float
+    drone: str
+    instance: str
+    epoch: int
+    state: bytes
+    """:func:`services.deconflict.failover.encode_state` (msgpack; base64 in JSON)."""
+
+
 class StationStatus(msgspec.Struct, kw_only=True):
     """One station as ingest judges it now."""
 
@@ -336,6 +358,10 @@ class Command(Message, kw_only=True):
     safe_after_s: float = 0.0
     """On a ``heartbeat``: what the link agent does if no heartbeat saying ``protected`` comes for
     this long."""
+    epoch: int = 0
+    """The issuing deconflict instance's epoch (its fencing token, from when it became active): the
+    link agent refuses an older one once it has seen a newer one. 0: not from deconflict (an
+    operator's command), never fenced."""
     protected: bool = True
     """On a ``heartbeat``: whether deconflict protects the drone now. Heartbeats go to every flying
     drone either way, so the link agent's echo (``LinkState.heartbeat_t``) proves the command

@@ -16,7 +16,7 @@ from services.common.geodesy import near_any, region_of
 from services.common.keys import Keys
 from services.common.logs import log
 from services.common.registry import RegistryView
-from services.common.runtime import handle_until, instance_id, settle_gc
+from services.common.runtime import handle_until, instance_id, next_slot, settle_gc
 from services.common.schemas import (
     Alert,
     Command,
@@ -460,7 +460,7 @@ class Deconflict:
                     for key, payload in self.cycle(registry, now):
                         session.put(key, payload)
                     CYCLE.observe(time.perf_counter() - started)
-                    next_cycle = max(next_cycle + period, time.time())
+                    next_cycle = next_slot(next_cycle, period, time.time())
             finally:
                 token.undeclare()
                 registry.close()

@@ -24,7 +24,7 @@ from services.common.geodesy import region_of
 from services.common.keys import Keys
 from services.common.logs import log
 from services.common.registry import RegistryView
-from services.common.runtime import handle_until, settle_gc
+from services.common.runtime import handle_until, next_slot, settle_gc
 from services.common.schemas import (
     DecodeError,
     ObsBatch,
@@ -264,7 +264,7 @@ class Tracker:
                         self.answer(self.queries.get_nowait(), now)
                     for key, payload in self.cycle(now):
                         session.put(key, payload)
-                    next_publish = max(next_publish + period, now)
+                    next_publish = next_slot(next_publish, period, time.time())
             finally:
                 for held in (alive, token, members):
                     held.undeclare()
