@@ -27,6 +27,7 @@ from services.common.runtime import instance_id
 from services.common.schemas import (
     Alert,
     DroneInfo,
+    DroneStateRecord,
     Extent,
     FlightInfo,
     GeofenceInfo,
@@ -128,6 +129,9 @@ class Bridge:
         self.regions: dict[str, str] = {}
         self.last_fabric = 0.0
         """When the api last heard the fabric (twins, protection): cut off itself, it judges nobody."""
+        self.drone_states: dict[str, tuple[int, float, bytes]] = {}
+        """Each drone's last deconfliction state (epoch, t, the record as published): a restarted
+        deconflict group asks for them (``keys.drone_state``), and goes on from there."""
 
     def start(self) -> None:
         """Opens the session (blocking until a router answers), then serves."""
@@ -144,6 +148,8 @@ class Bridge:
             s.declare_subscriber(self.keys.twin(), self._on_twins),
             s.declare_subscriber(self.keys.zones(), self._on_zone),
             s.declare_subscriber(self.keys.protection(), self._on_protection),
+            s.declare_subscriber(self.keys.drone_state(), self._on_drone_state),
+            s.declare_queryable(self.keys.drone_state(), self.queries.put_nowait),
         ]
         self.declared.append(s.liveliness().declare_token(self.keys.alive("api", instance_id())))
         self.session = s
@@ -323,6 +329,20 @@ class Bridge:
                 self.broadcaster.publish(Event("traffic", frame, region=region))
 
     # -- registry queries and events in ----------------------------------------------
+    def _on_drone_state(self, sample) -> None:
+        """zenoh callback: keep the newest state of each drone (a dict write, no decoding past
+        its epoch and time)."""
+        try:
+            rec = decode(sample.payload.to_bytes(), DroneStateRecord)
+        except Exception:  # a bad record is no record
+            return
+        have = self.drone_states.get(rec.drone)
+        if have is None or (rec.epoch, rec.t) > have[:2]:
+            self.drone_states[rec.drone] = (rec.epoch, rec.t, sample.payload.to_bytes())
+
+    def _drone_state_entries(self) -> list[tuple[str, bytes]]:
+        return [(self.keys.drone_state(d), data) for d, (_e, _t, data) in list(self.drone_states.items())]
+
     def _serve_queries(self) -> None:
         while not self.stop.is_set():
             try:
@@ -330,7 +350,7 @@ class Bridge:
             except queue.Empty:
                 continue
             try:
-                for key, payload in self._registry_entries():
+                for key, payload in [*self._registry_entries(), *self._drone_state_entries()]:
                     if zenoh.KeyExpr(key).intersects(query.key_expr):
                         query.reply(key, payload)
             except Exception as exc:  # a bad query must not stop the bridge

@@ -43,7 +43,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--shard", help="k/n: own the regions whose name hashes to k modulo n")
     t.add_argument("--group", help="active/standby group name (default: from regions or shard)")
 
-    sub.add_parser("deconflict", parents=[common], help="DACM for every registered drone")
+    dc = sub.add_parser("deconflict", parents=[common], help="DACM for every registered drone")
+    dc.add_argument("--group", help="active/standby group (default main)")
 
     lk = sub.add_parser("link", parents=[common], help="MAVLink agent of one drone")
     lk.add_argument("--drone", required=True)
@@ -183,6 +184,8 @@ def settings_from(args: argparse.Namespace) -> Settings:
             over["tracker.regions"] = [r.strip() for r in args.regions.split(",") if r.strip()]
         over["tracker.shard"] = args.shard
         over["tracker.group"] = args.group
+    elif cmd == "deconflict":
+        over["deconflict.group"] = args.group
     elif cmd == "api":
         over["api.host"] = args.host
         over["api.port"] = args.port

@@ -168,6 +168,9 @@ class TrackerConfig(Section):
 
 
 class DeconflictConfig(Section):
+    group: str = "main"
+    """Active/standby group: one instance of a group commands, the others mirror its drone states
+    and take over (services/deconflict/failover.py)."""
     cycle_hz: float = Field(5.0, gt=0)
     t_imminent_s: float = Field(2.5, gt=0)
     t_probable_s: float = Field(5.0, gt=0)

@@ -8,6 +8,7 @@ import threading
 import time
 import uuid
 
+import msgspec
 from prometheus_client import Counter, Gauge, Histogram
 
 from services.common.auth import command_seq, drone_key, sign
@@ -19,10 +20,12 @@ from services.common.registry import RegistryView
 from services.common.runtime import handle_until, instance_id, next_slot, settle_gc
 from services.common.schemas import (
     Alert,
+    Claim,
     Command,
     CommandAck,
     DecodeError,
     DroneInfo,
+    DroneStateRecord,
     FlightInfo,
     LinkState,
     Protection,
@@ -35,6 +38,13 @@ from services.common.schemas import (
 )
 from services.common.session import is_delete, open_session, to_queue
 from services.deconflict.cycle import CycleStats, cycle, fresh_twins, within_reach
+from services.deconflict.failover import (
+    CLAIM_PERIOD_S,
+    FULL_STATE_S,
+    Failover,
+    decode_state,
+    encode_state,
+)
 from services.deconflict.policy import (
     RISK_NAMES,
     DroneState,
@@ -69,6 +79,8 @@ UNPROTECTED = Gauge("dacm_deconflict_unprotected_drones", "Flying registered dro
 SUPPRESSED = Counter("dacm_deconflict_suppressed_commands_total",
                      "Commands not sent: no link agent to hear them, or the drone is unprotected "
                      "(it goes to its safe state)", ["reason"])
+TAKEOVERS = Counter("dacm_deconflict_takeovers_total", "Times this instance became its group's active")
+ROLE = Gauge("dacm_deconflict_active", "1 while this instance is its group's active")
 LINK_UP, LINK_GONE = b"up", b"gone"
 STATUS_PERIOD_S = 0.5
 """The protection status is published this often."""
@@ -109,6 +121,70 @@ class Deconflict:
         """When the oldest pending fast-lane batch was published and received (for DEBUG logs)."""
         self.following: dict[str, Following] = {}
         """Drones returned along their route by repositions (their autopilot has no mission)."""
+        self.group = cfg.group
+        self.failover = Failover(self.instance, time.time())
+        self.mirror: dict[str, DroneStateRecord] = {}
+        """The active's last published state of each drone (a standby's copy; the active's own)."""
+        self.published: dict[str, bytes] = {}
+        self.next_claim = self.next_full = 0.0
+
+    def keep_state(self, rec: DroneStateRecord) -> None:
+        """The newest published state of a drone (a higher epoch, or the same epoch later)."""
+        have = self.mirror.get(rec.drone)
+        if have is None or (rec.epoch, rec.t) > (have.epoch, have.t):
+            self.mirror[rec.drone] = rec
+
+    def take_over(self, now: float) -> None:
+        """Become the group's active: the drones' states are the mirrored ones, so a manoeuvre
+        in progress goes on and the drone still comes back to its route."""
+        restored = 0
+        for drone, rec in self.mirror.items():
+            try:
+                self.states[drone] = decode_state(rec.state)
+                restored += 1
+            except (msgspec.DecodeError, TypeError, ValueError, KeyError) as err:
+                log(logger, logging.WARNING, "drone state not restored", drone=drone, error=str(err)[:120])
+        self.published = {}
+        TAKEOVERS.inc()
+        log(logger, logging.INFO, "became active", group=self.group, instance=self.instance,
+            epoch=self.failover.epoch, drones_restored=restored,
+            levels=",".join(f"{d}:{st.level}" for d, st in sorted(self.states.items())))
+
+    def role(self, now: float) -> tuple[str, list[tuple[str, bytes]]]:
+        """The group election's outcome now, and the claim to publish when this one holds it."""
+        decision, claim = self.failover.decide(now, self.group)
+        puts: list[tuple[str, bytes]] = []
+        if decision == "claim":
+            self.take_over(now)
+        elif decision == "deposed":
+            log(logger, logging.WARNING, "standing by: a newer epoch holds the group", group=self.group,
+                holder=self.failover.claim.instance if self.failover.claim else "",
+                epoch=self.failover.claim.epoch if self.failover.claim else 0)
+            self.states = {}
+        active = self.failover.active
+        ROLE.set(1 if active else 0)
+        if active and (decision == "claim" or now >= self.next_claim):
+            self.next_claim = now + CLAIM_PERIOD_S
+            puts.append((self.keys.deconflict_claim(self.group), encode(msgspec.structs.replace(
+                self.failover.claim, t=now))))
+        return ("active" if active else "standby"), puts
+
+    def replicate(self, now: float) -> list[tuple[str, bytes]]:
+        """Each drone's state for the standby (and the api): when it changed, and all of them
+        every FULL_STATE_S."""
+        full = now >= self.next_full
+        if full:
+            self.next_full = now + FULL_STATE_S
+        puts = []
+        for drone, state in self.states.items():
+            data = encode_state(state)
+            if full or self.published.get(drone) != data:
+                self.published[drone] = data
+                rec = DroneStateRecord(t=now, drone=drone, instance=self.instance,
+                                       epoch=self.failover.epoch, state=data)
+                self.mirror[drone] = rec
+                puts.append((self.keys.drone_state(drone), encode(rec)))
+        return puts
 
     def grounded(self, registry: RegistryView, now: float) -> set[str]:
         """Drones whose link agent says, fresh, that they are on the ground: not avoided with,
@@ -127,7 +203,16 @@ class Deconflict:
             drone = self.keys.last_chunk(key)
             (self.links.add if payload == LINK_UP else self.links.discard)(drone)
             return
+        if kind == "deconflict" and "/member/" in key:  # a group member's token (see run)
+            self.failover.on_member(self.keys.last_chunk(key), payload == LINK_UP)
+            return
         try:
+            if kind == "deconflict" and key.endswith("/claim"):
+                self.failover.on_claim(decode(payload, Claim))
+                return
+            if kind == "dstate":
+                self.keep_state(decode(payload, DroneStateRecord))
+                return
             if kind == "twin" and key.endswith("/urgent"):
                 urgent = decode(payload, TwinBatch)
                 if not self.urgent_pending:
@@ -373,7 +458,8 @@ class Deconflict:
         self.paths.setdefault(info.id, CommandPath()).beat(now)
         cmd = Command(id=uuid.uuid4().hex, drone=info.id, seq=self._seq(now), t=now,
                       expires=now + self.settings.deconflict.command_ttl_s, type="heartbeat",
-                      safe_state=info.safe_state, safe_after_s=info.safe_after_s, protected=protected)
+                      safe_state=info.safe_state, safe_after_s=info.safe_after_s, protected=protected,
+                      epoch=self.failover.epoch)
         return self.keys.heartbeat(info.id), encode(sign(cmd, self._key(info)))
 
     def _seq(self, now: float) -> int:
@@ -406,7 +492,7 @@ class Deconflict:
         cmd = Command(id=uuid.uuid4().hex, drone=drone, seq=self._seq(now), t=now,
                       expires=now + self.settings.deconflict.command_ttl_s, type=resp.type,
                       lat=resp.lat, lon=resp.lon, alt_m=resp.alt_m, speed_ms=resp.speed_ms,
-                      waypoint=resp.waypoint, reason=resp.reason)
+                      waypoint=resp.waypoint, reason=resp.reason, epoch=self.failover.epoch)
         cmd = sign(cmd, self._key(info))
         self.paths.setdefault(drone, CommandPath()).sent(cmd.id, now)
         COMMANDS.labels(resp.type).inc()
@@ -414,6 +500,18 @@ class Deconflict:
             lat=round(resp.lat, 6), lon=round(resp.lon, 6), alt_m=round(resp.alt_m, 1),
             waypoint=resp.waypoint, reason=resp.reason)
         return self.keys.cmd(drone), encode(cmd)
+
+    def recover_states(self, session, timeout_s: float = 1.0) -> None:
+        """A cold start: the drones' last states as the api kept them (none: from scratch)."""
+        try:
+            for reply in session.get(self.keys.drone_state(), timeout=timeout_s):
+                if reply.ok is not None:
+                    try:
+                        self.keep_state(decode(reply.ok.payload.to_bytes(), DroneStateRecord))
+                    except DecodeError:
+                        continue
+        except Exception as err:  # noqa: BLE001 - no api: nothing to recover, said
+            log(logger, logging.WARNING, "drone states not recovered", error=str(err)[:120])
 
     def _on_link(self, sample) -> None:
         """Zenoh callback: only queue the token's appearance or disappearance."""
@@ -428,11 +526,19 @@ class Deconflict:
                     session.declare_subscriber(self.keys.link(), to_queue(self.inbox)),
                     session.declare_subscriber(self.keys.surveillance(), to_queue(self.inbox)),
                     session.liveliness().declare_subscriber(self.keys.alive("link"), self._on_link,
-                                                            history=True)]
+                                                            history=True),
+                    session.declare_subscriber(self.keys.deconflict_claim(self.group), to_queue(self.inbox)),
+                    session.declare_subscriber(self.keys.drone_state(), to_queue(self.inbox)),
+                    session.liveliness().declare_subscriber(self.keys.deconflict_member(self.group),
+                                                            self._on_link, history=True)]
             registry = RegistryView(self.keys)
             registry.start(session)
+            self.recover_states(session)
+            self.failover.started = time.time()
+            member = session.liveliness().declare_token(self.keys.deconflict_member(self.group, self.instance))
             token = session.liveliness().declare_token(self.keys.alive("deconflict", self.instance))
-            log(logger, logging.INFO, "deconflict running", drones=len(registry.drones))
+            log(logger, logging.INFO, "deconflict running", drones=len(registry.drones), group=self.group,
+                instance=self.instance, states_recovered=len(self.mirror))
             settle_gc()
             next_cycle = time.time()
             last_fast = 0.0
@@ -443,6 +549,8 @@ class Deconflict:
 
             try:
                 while not stop.is_set():
+                    if urgent_due() and not self.failover.active:
+                        self.urgent_pending = []  # a standby commands nothing
                     if urgent_due():  # the fast lane first, whatever woke the loop
                         started = time.perf_counter()
                         last_fast = time.time()
@@ -457,12 +565,17 @@ class Deconflict:
                     registry.poll()
                     started = time.perf_counter()
                     now = time.time()
-                    for key, payload in self.cycle(registry, now):
+                    role, puts = self.role(now)
+                    if role == "active":
+                        puts += self.cycle(registry, now)
+                        puts += self.replicate(now)
+                    for key, payload in puts:
                         session.put(key, payload)
                     CYCLE.observe(time.perf_counter() - started)
                     next_cycle = next_slot(next_cycle, period, time.time())
             finally:
                 token.undeclare()
+                member.undeclare()
                 registry.close()
                 for s in subs:
                     s.undeclare()

@@ -131,6 +131,9 @@ class CommandGate:
         self.last_seq = {"command": floor, "heartbeat": floor}
         """One guard for heartbeats and one for commands: they come on two keys, and nothing
         orders one key's messages against the other's on the way."""
+        self.epoch = 0
+        """The newest deconflict epoch seen in an authentic message: an older one is a deposed
+        active's (services/deconflict/failover.py), refused as ``fenced``."""
 
     def check(self, cmd: Command, now: float) -> str | None:
         """None when the command may run, else the refusal."""
@@ -138,12 +141,17 @@ class CommandGate:
             return "bad_tag"
         if not seq_bound_to_time(cmd) or cmd.t > now + self.max_skew_s:
             return "future"
+        if cmd.epoch and cmd.epoch < self.epoch:
+            return "fenced"
+        if cmd.epoch > command_seq(now + self.max_skew_s):
+            return "future"  # an epoch is a time too: one far ahead would fence every later active
         if now > cmd.expires:
             return "expired"
         stream = "heartbeat" if cmd.type == "heartbeat" else "command"
         if cmd.seq <= self.last_seq[stream]:
             return "replayed"
         self.last_seq[stream] = cmd.seq
+        self.epoch = max(self.epoch, cmd.epoch)
         return None
 
 
