@@ -129,13 +129,28 @@ def test_head_on_is_avoided_and_drone_returns_to_route(stack: Stack) -> None:
     assert guided, "vehicle never flew GUIDED"
     # At the resolution's speed (ArduCopter ignores DO_REPOSITION's: the agent sets it), within
     # 10%, once it has accelerated and while it is not yet braking at the target.
-    first = repositions[0]
-    later = [c.t for c in out["cmd"] if c.t > first.t]
-    cruising = [math.hypot(t.ve, t.vn) for t in out["telemetry"]
-                if first.t + 3.0 < t.t < min(later, default=math.inf) and t.mode == "GUIDED"
-                and float(haversine_m(t.lat, t.lon, first.lat, first.lon)) > 30.0]
-    assert first.speed_ms > 0 and cruising, (first, len(cruising))
-    assert all(abs(v - first.speed_ms) <= 0.1 * first.speed_ms for v in cruising), (first.speed_ms, cruising)
+    cruising = []
+    motions = [c for c in out["cmd"] if c.type in ("reposition", "return_to_start", "resume", "hold")]
+    for t in out["telemetry"]:
+        before = [c for c in motions if c.t < t.t]
+        if t.mode != "GUIDED" or not before or before[-1].type not in ("reposition", "return_to_start"):
+            continue
+        cmd = before[-1]
+        since = cmd.t  # the first of the latest run of commands at this speed
+        for c in reversed(before):
+            if c.speed_ms != cmd.speed_ms:
+                break
+            since = c.t
+        settled = t.t - since > 3.0  # 5 m/s of change at 4 m/s^2, after the DO_CHANGE_SPEED is acked
+        if settled and float(haversine_m(t.lat, t.lon, cmd.lat, cmd.lon)) > 30.0:
+            cruising.append((math.hypot(t.ve, t.vn), cmd.speed_ms, round(t.t - since, 2), cmd.type,
+                             round(float(haversine_m(t.lat, t.lon, cmd.lat, cmd.lon)))))
+    assert repositions[0].speed_ms > 0 and len(cruising) >= 5, (repositions, cruising)
+    off = [(round(v, 2), want, *rest) for v, want, *rest in cruising if abs(v - want) > 0.1 * want]
+    assert not off, (off, len(cruising), [(round(c.t - motions[0].t, 2), c.type, c.speed_ms) for c in motions])
+    worst = max(abs(v - want) / want for v, want, *_ in cruising)
+    print(f"resolution speeds {sorted({want for _, want, *_ in cruising})} m/s flown within "
+          f"{worst:.1%} ({len(cruising)} samples)")
     assert out["min_sep"] > SEPARATION_M, f"closest approach {out['min_sep']:.1f} m"
     # And went back to its route: a resume accepted, AUTO again, and on to the last waypoint.
     resumes = [c for c in out["cmd"] if c.type == "resume"]
