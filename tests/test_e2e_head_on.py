@@ -17,6 +17,7 @@ from services.common.keys import Keys
 from services.common.routes import route_arg
 from services.common.schemas import (
     Alert,
+    Claim,
     Command,
     CommandAck,
     LinkState,
@@ -43,13 +44,19 @@ def drain(q: queue.Queue) -> list[tuple[str, bytes]]:
         out.append((key, payload))
 
 
-def fly_encounter(stack: Stack, with_deconflict: bool) -> dict:
+def fly_encounter(stack: Stack, with_deconflict: bool, deconflicts: int = 1,
+                  deconflict_env: dict[str, str] | None = None, fault=None) -> dict:
+    """The head-on encounter over the whole stack. ``deconflicts``: instances of one active/standby
+    group (``deconflict``, or ``deconflict-1``...); ``fault(run)`` is called twice a second with
+    what has been seen so far (``run``: the events, ``stack``, ``gone``: processes a fault took
+    out of play on purpose)."""
     keys = Keys()
     stack.start("router", "router")
     stack.start("ingest", "ingest")
     stack.start("tracker", "tracker")
-    if with_deconflict:
-        stack.start("deconflict", "deconflict")
+    names = ["deconflict"] if deconflicts == 1 else [f"deconflict-{i + 1}" for i in range(deconflicts)]
+    for name in names if with_deconflict else []:
+        stack.start(name, "deconflict", env=deconflict_env)
     stack.start("api", "api")
     stack.wait_api()
     api_key = json.loads(stack.run("admin", "create-operator", "e2e-operator"))["api_key"]
@@ -71,7 +78,8 @@ def fly_encounter(stack: Stack, with_deconflict: bool) -> dict:
     session = stack.session()
     subs = {name: stack.subscribe(session, key) for name, key in {
         "alert": keys.alert("*", drone), "cmd": keys.cmd(drone), "ack": keys.cmd_ack(drone),
-        "tel": keys.telemetry(drone), "link": keys.link(drone), "sync": keys.sync(drone)}.items()}
+        "tel": keys.telemetry(drone), "link": keys.link(drone), "sync": keys.sync(drone),
+        "claim": keys.deconflict_claim("*"), "beat": keys.heartbeat(drone)}.items()}
 
     mav_port = free_port(socket.SOCK_DGRAM)
     lat, lon, alt = sc.start
@@ -85,9 +93,11 @@ def fly_encounter(stack: Stack, with_deconflict: bool) -> dict:
                 "--intruder", sc.intruder.spec(), "--rate", "2")
 
     telemetry: list[Telemetry] = []
-    events: dict[str, list] = {"alert": [], "cmd": [], "ack": [], "link": [], "sync": []}
+    events: dict[str, list] = {"alert": [], "cmd": [], "ack": [], "link": [], "sync": [], "claim": [],
+                               "beat": []}
     kinds = {"alert": Alert, "cmd": Command, "ack": CommandAck, "link": LinkState,
-             "sync": SyncOffset}
+             "sync": SyncOffset, "claim": Claim, "beat": Command}
+    run = {"events": events, "stack": stack, "gone": set(), "deconflicts": names, "t0": t0}
     end = sc.t_cpa + 30.0
     while time.time() < end:
         time.sleep(0.2)
@@ -95,10 +105,13 @@ def fly_encounter(stack: Stack, with_deconflict: bool) -> dict:
             telemetry.append(decode(payload, Telemetry))
         for name, kind in kinds.items():
             events[name] += [decode(p, kind) for _k, p in drain(subs[name][0])]
+        if fault is not None:
+            fault(run)
     for _q, sub in subs.values():
         sub.undeclare()
     for name in list(stack.procs):
-        assert stack.procs[name].poll() is None, f"{name} died:\n{stack.log(name)}"
+        if name not in run["gone"]:
+            assert stack.procs[name].poll() is None, f"{name} died:\n{stack.log(name)}"
 
     def separation(tel: Telemetry) -> float:
         ilat, ilon, ialt = sc.intruder.position(tel.t)
@@ -107,7 +120,7 @@ def fly_encounter(stack: Stack, with_deconflict: bool) -> dict:
     flying = [t for t in telemetry if t0 < t.t]
     assert len(flying) > 100, f"too little telemetry: {len(flying)}"
     return {"scenario": sc, "telemetry": flying, "min_sep": min(separation(t) for t in flying),
-            **events}
+            "run": run, **events}
 
 
 @pytest.mark.timeout(180)
