@@ -59,12 +59,13 @@ class Rig:
         return next_of(self.link, LinkState, timeout, where=lambda s: s.connected)
 
     @staticmethod
-    def signed(stack: Stack, drone: str, type_: str, **kw) -> bytes:
-        """A command to ``drone`` signed with its key from the master secret, encoded."""
+    def signed(stack: Stack, drone: str, type_: str, key: bytes | None = None, **kw) -> bytes:
+        """A command to ``drone`` signed with ``key`` (default: its key from the master secret
+        with no registration), encoded."""
         now = time.time()
         cmd = Command(**{"id": uuid.uuid4().hex, "drone": drone, "seq": command_seq(now), "t": now,
                          "expires": now + 60, "type": type_, **kw})
-        return encode(sign(cmd, drone_key(stack.secret, drone)))
+        return encode(sign(cmd, key or drone_key(stack.secret, drone)))
 
     def send(self, type_: str, key: bytes | None = None, **kw) -> Command:
         now = time.time()

@@ -122,9 +122,10 @@ def test_head_on_encounter_on_arducopter_sitl(stack: Stack, tmp_path: Path) -> N
                         headers={"Authorization": f"Bearer {api_key}"}, timeout=10)
     sc = head_on(time.time(), alt_m=620.0, encounter_s=40.0)
     drone = "sitl-drone"
-    assert http.post("/v1/drones", json={"id": drone, "transponder": "EC5171", "mission": "air", "control": "FA",
-                                          "max_speed_ms": 15, "climb_ms": 3, "descent_ms": 2,
-                                          "diversion_deg": 60}).status_code == 201
+    made = http.post("/v1/drones", json={"id": drone, "transponder": "EC5171", "mission": "air", "control": "FA",
+                                          "max_speed_ms": 15, "climb_ms": 3, "descent_ms": 2, "diversion_deg": 60})
+    assert made.status_code == 201, made.text
+    key = bytes.fromhex(made.json()["command_key"])  # its registration's key
     assert http.post("/v1/flights", json={"drone_id": drone, "speed_ms": sc.cruise_ms, "state": "Activated",
                                            "route": [{"lat": a, "lon": b, "alt_m": c} for a, b, c in sc.route]}
                      ).status_code == 201
@@ -141,7 +142,7 @@ def test_head_on_encounter_on_arducopter_sitl(stack: Stack, tmp_path: Path) -> N
 
         next_of(link, LinkState, 120, where=lambda s: s.connected and s.mission == "ok")
         # Deconflict sends no takeoff: the operator does (here the test, signed with the drone's key).
-        rig_cmd = Rig.signed(stack, drone, "takeoff", alt_m=alt, waypoint=0)
+        rig_cmd = Rig.signed(stack, drone, "takeoff", key, alt_m=alt, waypoint=0)
         session.put(keys.cmd(drone), rig_cmd)
         next_of(acks, CommandAck, 120, where=lambda a: a.result == "accepted")
         t0 = time.time()

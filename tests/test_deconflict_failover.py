@@ -11,6 +11,8 @@ import time
 
 import pytest
 
+from services.common.keys import Keys
+from tests.link_rig import Rig
 from tests.stack import Stack
 from tests.test_e2e_head_on import SEPARATION_M, fly_encounter
 
@@ -93,6 +95,12 @@ def test_a_frozen_active_is_deposed_and_its_commands_are_fenced(stack: Stack) ->
         elif done and "cont" not in done and time.time() > done["t"] + 4.0:
             run["stack"].procs[done["name"]].send_signal(signal.SIGCONT)
             done["cont"] = time.time()
+        elif "cont" in done and "probe" not in done:
+            # What a deposed active would send if it had not stood down: a validly signed hold
+            # under its old epoch. The agent has seen the new epoch and must refuse it.
+            stack = run["stack"]
+            done["probe"] = Rig.signed(stack, DRONE, "hold", run["command_key"], epoch=done["claim"].epoch)
+            stack.session().put(Keys().cmd(DRONE), done["probe"])
 
     out = fly_encounter(stack, True, deconflicts=2, deconflict_env={"DACM_ZENOH__LEASE_MS": "1000"},
                         fault=fault)
@@ -106,7 +114,9 @@ def test_a_frozen_active_is_deposed_and_its_commands_are_fenced(stack: Stack) ->
     assert "standing by: a newer epoch holds the group" in stack.log(done["name"])
     results = {a.id: a.result for a in out["ack"]}
     stale = [c for c in out["cmd"] if c.epoch == done["claim"].epoch and c.t > newer[0].t]
-    assert all(results.get(c.id) in (None, "fenced") for c in stale), [(c.type, results.get(c.id)) for c in stale]
+    assert stale, "the probe under the old epoch was not seen"
+    assert all(results.get(c.id) == "fenced" for c in stale if c.type != "heartbeat"), \
+        [(c.type, c.reason, results.get(c.id)) for c in stale]
     assert_returned(out)
 
 

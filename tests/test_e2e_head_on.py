@@ -70,6 +70,7 @@ def fly_encounter(stack: Stack, with_deconflict: bool, deconflicts: int = 1,
                                        "control": "FA", "max_speed_ms": 15, "climb_ms": 3,
                                        "descent_ms": 2, "diversion_deg": 60})
     assert r.status_code == 201, r.text
+    command_key = bytes.fromhex(r.json()["command_key"])
     r = http.post("/v1/flights", json={
         "drone_id": drone, "speed_ms": sc.cruise_ms, "state": "Activated",
         "route": [{"lat": a, "lon": b, "alt_m": c} for a, b, c in sc.route]})
@@ -97,7 +98,8 @@ def fly_encounter(stack: Stack, with_deconflict: bool, deconflicts: int = 1,
                                "beat": []}
     kinds = {"alert": Alert, "cmd": Command, "ack": CommandAck, "link": LinkState,
              "sync": SyncOffset, "claim": Claim, "beat": Command}
-    run = {"events": events, "stack": stack, "gone": set(), "deconflicts": names, "t0": t0}
+    run = {"events": events, "stack": stack, "gone": set(), "deconflicts": names, "t0": t0,
+           "command_key": command_key}
     end = sc.t_cpa + 30.0
     while time.time() < end:
         time.sleep(0.2)
