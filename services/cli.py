@@ -126,6 +126,8 @@ def build_parser() -> argparse.ArgumentParser:
     u = sub.add_parser("up", parents=[common], help="everything on this machine")
     u.add_argument("--demo", action="store_true", help="add simulated drones and traffic")
     u.add_argument("--duration", type=float, help="stop after this many seconds")
+    u.add_argument("--single", action="store_true",
+                   help="one tracker and one deconflict (default: each with a hot standby)")
     u.add_argument("--metrics-base", type=int, default=9100,
                    help="service i serves /metrics on base+i (0: none)")
     u.add_argument("--mavlink-base", type=int, default=14561,

@@ -172,6 +172,12 @@ def run_up(settings: Settings, args: argparse.Namespace) -> int:
         sup.add("ingest", dacm("ingest", *common, *metrics(1)), env)
         sup.add("tracker", dacm("tracker", *common, *metrics(2)), env)
         sup.add("deconflict", dacm("deconflict", *common, *metrics(3)), env)
+        if not getattr(args, "single", False):
+            # The resilient layout: a hot standby for each stage that commands or tracks, so a
+            # crash of either is taken over in well under a second (tests/test_deconflict_failover.py,
+            # tests/test_tracker_shards.py), and the demo exercises it on one machine.
+            sup.add("tracker_standby", dacm("tracker", *common, *metrics(6)), env)
+            sup.add("deconflict_standby", dacm("deconflict", *common, *metrics(7)), env)
         sup.add("api", dacm("api", *common), env)
         api_url = f"http://{settings.api.host}:{settings.api.port}"
         if args.demo:

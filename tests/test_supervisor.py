@@ -20,6 +20,7 @@ class Up:
     def __init__(self, stack: Stack, *args: str) -> None:
         # ``up`` points its children at its own router (router.listen).
         env = {k: v for k, v in stack.env.items() if k != "DACM_ZENOH__CONNECT"}
+        env["DACM_API__PORT"] = str(free_port())  # up's demo is told where its api listens
         self.lines: list[str] = []
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "services.cli", "up", "--metrics-base", "0", *args],
@@ -74,7 +75,8 @@ def test_up_restarts_a_killed_service_and_stops_cleanly(stack: Stack) -> None:
         first = int(up.wait_for(r"started service=tracker pid=(\d+)", 20).group(1))
         up.wait_for(r"tracker \| .*tracker running", 30)
         pids = {m: int(p) for m, p in re.findall(r"started service=(\w+) pid=(\d+)", "".join(up.lines))}
-        assert set(pids) == {"router", "ingest", "tracker", "deconflict", "api"}
+        assert set(pids) == {"router", "ingest", "tracker", "deconflict", "api", "tracker_standby",
+                             "deconflict_standby"}  # the resilient layout by default
         os.kill(first, signal.SIGKILL)
         up.wait_for(r"service exited; restarting.*service=tracker", 10)
         second = int(up.wait_for(rf"started service=tracker pid=(?!{first}\b)(\d+)", 10).group(1))
