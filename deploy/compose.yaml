@@ -52,13 +52,15 @@ services:
 
   tracker-2: *tracker
 
-  deconflict:
+  deconflict-1: &deconflict
     <<: *dacm
     command: ["deconflict", "--metrics-port", "9104"]
     environment:
       <<: *client-env
       DACM_ZENOH__TLS__CERT: /etc/dacm/tls/deconflict.pem
       DACM_ZENOH__TLS__KEY: /etc/dacm/tls/deconflict.key
+
+  deconflict-2: *deconflict
 
   api:
     <<: *dacm

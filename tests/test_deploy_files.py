@@ -40,7 +40,7 @@ def test_systemd_units_run_dacm_commands_with_role_certificates() -> None:
         cp = configparser.ConfigParser(strict=False, interpolation=None)
         cp.optionxform = str
         cp.read_string(unit.read_text())
-        exec_start = shlex.split(cp["Service"]["ExecStart"].replace("911%i", "9111").replace("%i", "x").replace("$DACM_LINK_MAVLINK", ""))
+        exec_start = shlex.split(cp["Service"]["ExecStart"].replace("911%i", "9111").replace("912%i", "9121").replace("%i", "x").replace("$DACM_LINK_MAVLINK", ""))
         assert exec_start[0].endswith("/dacm")
         args = exec_start[1:]
         if args[0] == "link":
@@ -61,6 +61,8 @@ def test_kubernetes_and_compose_commands_parse_and_roles_exist() -> None:
                                                             ("router", "ingest", "tracker", "deconflict", "api")}
     tracker = next(d for d in deployments if d["metadata"]["name"] == "dacm-tracker")
     assert tracker["spec"]["replicas"] == 2  # active and standby
+    deconflict = next(d for d in deployments if d["metadata"]["name"] == "dacm-deconflict")
+    assert deconflict["spec"]["replicas"] == 2  # active and standby, fenced by epochs
     for d in deployments:
         c = d["spec"]["template"]["spec"]["containers"][0]
         parses(c["args"])

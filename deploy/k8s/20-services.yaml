@@ -259,12 +259,10 @@ metadata:
   labels:
     app: dacm-deconflict
 spec:
-  replicas: 1
+  replicas: 2  # active and hot standby (services/deconflict/failover.py): both run, one commands
   selector:
     matchLabels:
       app: dacm-deconflict
-  strategy:
-    type: Recreate
   template:
     metadata:
       labels:
