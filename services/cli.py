@@ -72,7 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--speed", type=float, default=10.0, help="cruise speed m/s in AUTO")
     v.add_argument("--max-speed", type=float, default=15.0)
     v.add_argument("--loop", action="store_true", help="restart the mission at its end")
-    v.add_argument("--feed", help="HOST:PORT of ingest to report into, as an EC device")
+    v.add_argument("--feed", help="HOST:PORT[,HOST:PORT...] of ingest to report into, as an EC device "
+                                  "(several: dual-homed to each ingest instance)")
     v.add_argument("--transponder", default="", help="EC transponder id reported to the grid")
     v.add_argument("--start-at", type=float, help="epoch at which to arm and fly the mission")
     v.add_argument("--start-in", type=float, help="seconds from now to arm and fly the mission")
@@ -104,7 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("--out", default="docs/simulation", help="table, JSON and plots go here")
     lb.add_argument("--only", action="append", help="scenario names to run (repeatable)")
     f = sim.add_parser("feed", parents=[common], help="station records: intruders, replays")
-    f.add_argument("--ingest", default="127.0.0.1:30010", help="HOST:PORT of the ingest UDP port")
+    f.add_argument("--ingest", default="127.0.0.1:30010",
+                   help="HOST:PORT[,HOST:PORT...] of ingest's UDP port (several: the stations are dual-homed)")
     f.add_argument("--intruder", action="append", default=[],
                    help="ID,lat,lon,alt_m,track_deg,speed_ms,t_ref_epoch[,callsign[,receiver]]")
     f.add_argument("--replay", nargs="?", const="bundled",
@@ -200,6 +202,10 @@ def settings_from(args: argparse.Namespace) -> Settings:
         over["link.system_id"] = args.system_id
         over["link.component_id"] = args.component_id
     return load_settings(getattr(args, "config", None), over)
+
+
+def _hostports(text: str) -> list[tuple[str, int]]:
+    return [_hostport(part) for part in text.split(",") if part.strip()]
 
 
 def _hostport(text: str) -> tuple[str, int]:
@@ -410,7 +416,7 @@ def _vehicle(args: argparse.Namespace, stop: threading.Event) -> int:
                         family=family, cruise_ms=args.speed, loop=args.loop,
                         prearm_until=time.time() + args.prearm)
     logic.mission_takeoff = bool(logic.mission)  # a stored mission, as if uploaded with its takeoff
-    feed = _hostport(args.feed) if args.feed else None
+    feed = _hostports(args.feed) if args.feed else None
     key = bytes.fromhex(args.signing_key) if args.signing_key else None
     VehicleSim(args.mavlink, logic, args.system_id, feed, args.transponder, start_at,
                signing_key=key, stations=[StationModel.parse(x) for x in args.station],
@@ -432,7 +438,7 @@ def _feed(args: argparse.Namespace, stop: threading.Event) -> int:
         area = tuple(float(x) for x in args.replay_area.split(",")) if args.replay_area else None
         recording, origin = select_recording(recording, args.replay_offset, area)
     window = tuple(float(x) for x in args.window.split(",")) if args.window else None
-    run_feed(_hostport(args.ingest), intruders, recording, stop, args.rate, args.duration,
+    run_feed(_hostports(args.ingest), intruders, recording, stop, args.rate, args.duration,
              args.speedup, window, [StationModel.parse(x) for x in args.station], origin, args.replay_at,
              sealed_as=args.seal)
     return 0

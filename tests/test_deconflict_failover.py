@@ -1,7 +1,8 @@
-"""Deconflict active and standby over real processes, during the head-on encounter: the active
-killed, frozen, or the whole group killed, mid-manoeuvre. The drone keeps its separation, its
-manoeuvre goes on under the new active, it comes back to its route, and no command from a
-deposed instance is obeyed (services/deconflict/failover.py)."""
+"""Failover over real processes, during the head-on encounter: the active deconflict killed,
+frozen, or its whole group killed, mid-manoeuvre; one of two ingest instances killed while every
+station is dual-homed. The drone keeps its separation, its manoeuvre goes on under the new active,
+it comes back to its route, and no command from a deposed instance is obeyed
+(services/deconflict/failover.py)."""
 
 from __future__ import annotations
 
@@ -141,3 +142,24 @@ def test_a_cold_restart_of_the_whole_group_goes_on_from_the_published_states(sta
     # Nobody judged the drone while the whole group was down: the api said so, and it ended.
     levels = [a.level for a in out["alert"] if a.t > done["t"] - 1]
     assert "unprotected" in levels and levels.index("protected") > levels.index("unprotected"), levels
+
+
+@pytest.mark.timeout(240)
+def test_one_of_two_ingests_killed_with_dual_homed_stations_loses_nothing(stack: Stack) -> None:
+    """Each station sends every datagram to both ingest instances: the tracker fuses each report
+    once (a copy of a time step already fused is refused), and losing one instance mid-manoeuvre
+    costs neither the picture nor the drone's protection."""
+    done: dict = {}
+
+    def fault(run: dict) -> None:
+        if not done and any(c.type == "reposition" for c in run["events"]["cmd"]):
+            name = run["ingests"][0]
+            run["stack"].procs[name].send_signal(signal.SIGKILL)
+            run["gone"].add(name)
+            done["t"] = time.time()
+
+    out = fly_encounter(stack, True, fault=fault, ingests=2)
+    assert done
+    assert_returned(out)
+    assert not [a for a in out["alert"] if a.level == "unprotected"], [a.reason for a in out["alert"]]
+    print(f"one of two ingests killed mid-manoeuvre: closest approach {out['min_sep']:.1f} m, no unprotected")

@@ -45,14 +45,19 @@ def drain(q: queue.Queue) -> list[tuple[str, bytes]]:
 
 
 def fly_encounter(stack: Stack, with_deconflict: bool, deconflicts: int = 1,
-                  deconflict_env: dict[str, str] | None = None, fault=None) -> dict:
+                  deconflict_env: dict[str, str] | None = None, fault=None, ingests: int = 1) -> dict:
     """The head-on encounter over the whole stack. ``deconflicts``: instances of one active/standby
     group (``deconflict``, or ``deconflict-1``...); ``fault(run)`` is called twice a second with
     what has been seen so far (``run``: the events, ``stack``, ``gone``: processes a fault took
-    out of play on purpose)."""
+    out of play on purpose). ``ingests``: ingest instances (``ingest``, or ``ingest-1``...), every
+    station dual-homed to all of them."""
     keys = Keys()
     stack.start("router", "router")
-    stack.start("ingest", "ingest")
+    feeds = [stack.udp_port] + [free_port(socket.SOCK_DGRAM) for _ in range(ingests - 1)]
+    for i, port in enumerate(feeds):
+        stack.start("ingest" if ingests == 1 else f"ingest-{i + 1}", "ingest",
+                    env={"DACM_INGEST__UDP_PORT": str(port)})
+    targets = ",".join(f"127.0.0.1:{port}" for port in feeds)
     stack.start("tracker", "tracker")
     names = ["deconflict"] if deconflicts == 1 else [f"deconflict-{i + 1}" for i in range(deconflicts)]
     for name in names if with_deconflict else []:
@@ -87,10 +92,10 @@ def fly_encounter(stack: Stack, with_deconflict: bool, deconflicts: int = 1,
     stack.start("vehicle", "sim", "vehicle", "--mavlink", f"udpin:127.0.0.1:{mav_port}",
                 "--lat", str(lat), "--lon", str(lon), "--alt", str(alt),
                 "--route", route_arg(sc.route), "--speed", str(sc.cruise_ms),
-                "--feed", f"127.0.0.1:{stack.udp_port}", "--transponder", "EC0001",
+                "--feed", targets, "--transponder", "EC0001",
                 "--start-at", str(t0))
     stack.start("link", "link", "--drone", drone, "--mavlink", f"udpout:127.0.0.1:{mav_port}")
-    stack.start("feed", "sim", "feed", "--ingest", f"127.0.0.1:{stack.udp_port}",
+    stack.start("feed", "sim", "feed", "--ingest", targets,
                 "--intruder", sc.intruder.spec(), "--rate", "2")
 
     telemetry: list[Telemetry] = []
@@ -99,6 +104,7 @@ def fly_encounter(stack: Stack, with_deconflict: bool, deconflicts: int = 1,
     kinds = {"alert": Alert, "cmd": Command, "ack": CommandAck, "link": LinkState,
              "sync": SyncOffset, "claim": Claim, "beat": Command}
     run = {"events": events, "stack": stack, "gone": set(), "deconflicts": names, "t0": t0,
+           "ingests": ["ingest"] if ingests == 1 else [f"ingest-{i + 1}" for i in range(ingests)],
            "command_key": command_key}
     end = sc.t_cpa + 30.0
     while time.time() < end:

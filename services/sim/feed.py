@@ -137,7 +137,7 @@ def pack(lines: list[str]) -> Iterator[bytes]:
         yield "\n".join(buf).encode()
 
 
-def run_feed(target: tuple[str, int], intruders: list[Intruder], recording: list[RecordedPoint],
+def run_feed(target: tuple[str, int] | list[tuple[str, int]], intruders: list[Intruder], recording: list[RecordedPoint],
              stop: threading.Event, rate_hz: float = 2.0, duration_s: float | None = None,
              speedup: float = 1.0, t_window: tuple[float, float] | None = None,
              stations: list[StationModel] | None = None, replay_origin: float | None = None,

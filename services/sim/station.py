@@ -47,13 +47,14 @@ class StationModel:
 
 
 class SimulatedStations:
-    """A set of stations sending to one ingest address."""
+    """A set of stations sending to ingest: one address, or several (a station dual-homed to two
+    ingest instances sends every datagram to each, so losing one instance loses nothing)."""
 
-    def __init__(self, target: tuple[str, int], models: list[StationModel], seed: int | None = None,
-                 sealed_as: tuple[str, bytes] | None = None) -> None:
+    def __init__(self, target: tuple[str, int] | list[tuple[str, int]], models: list[StationModel],
+                 seed: int | None = None, sealed_as: tuple[str, bytes] | None = None) -> None:
         """``sealed_as``: (ingest station id, key): every datagram is authenticated as that
         station (services/ingest/datagram_auth.py), with its keep-alive once a second."""
-        self.target = target
+        self.targets = [target] if isinstance(target, tuple) else list(target)
         self.models = models or [StationModel()]
         self.rng = random.Random(seed)
         self.queue: list[tuple[float, int, bytes]] = []
@@ -66,7 +67,8 @@ class SimulatedStations:
         """One datagram of records to ingest, sealed when this station has a key."""
         if self.sealed_as is not None:
             body = seal(self.sealed_as[0], self.sealed_as[1], body, now)
-        self.sock.sendto(body, self.target)
+        for target in self.targets:
+            self.sock.sendto(body, target)
 
     def hear(self, lat: float, lon: float) -> list[tuple[StationModel, float, float]]:
         """The stations that hear a report from here, each with the position it reports."""

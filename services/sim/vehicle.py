@@ -61,7 +61,7 @@ class VehicleSim:
     """The I/O shell: MAVLink on one side, grid-feed datagrams on the other."""
 
     def __init__(self, uri: str, logic: FlightLogic, system_id: int = 1,
-                 feed: tuple[str, int] | None = None, transponder: str = "",
+                 feed: tuple[str, int] | list[tuple[str, int]] | None = None, transponder: str = "",
                  start_at: float | None = None, rate_hz: float = 20.0,
                  signing_key: bytes | None = None, stations: list[StationModel] | None = None,
                  truth_log: str | None = None, airborne: bool = False,
