@@ -20,7 +20,8 @@ class Up:
     def __init__(self, stack: Stack, *args: str) -> None:
         # ``up`` points its children at its own router (router.listen).
         env = {k: v for k, v in stack.env.items() if k != "DACM_ZENOH__CONNECT"}
-        env["DACM_API__PORT"] = str(free_port())  # up's demo is told where its api listens
+        stack.api_port = free_port()  # up's demo, and the tests, are told where its api listens
+        env["DACM_API__PORT"] = str(stack.api_port)
         self.lines: list[str] = []
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "services.cli", "up", "--metrics-base", "0", *args],

@@ -155,7 +155,7 @@ def run_feed(target: tuple[str, int] | list[tuple[str, int]], intruders: list[In
     sent = 0
     period = 1.0 / rate_hz
     next_tick = start
-    log(logger, logging.INFO, "feed running", target=f"{target[0]}:{target[1]}",
+    log(logger, logging.INFO, "feed running", target=",".join(f"{h}:{p}" for h, p in station.targets),
         intruders=len(intruders), recorded=len(recording))
     try:
         while not stop.is_set():
