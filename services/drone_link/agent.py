@@ -634,11 +634,16 @@ class LinkAgent:
                 else:
                     kept.append((old, received))
             self.pending = kept
-            for fl in [f for f in self.verifying if f.cmd.type in MOTION]:
-                self.verifying.remove(fl)
-                self.publish_ack(session, fl, "accepted",
-                                 f"acknowledged; superseded by {cmd.id} before its effect was seen", now)
+            self.supersede_verifying(session, cmd, now)
         self.pending.append((cmd, now))
+
+    def supersede_verifying(self, session, cmd: Command, now: float) -> None:
+        """Acknowledged motion commands whose effect is still being checked are past once a newer
+        one is here (or is sent: it changes the autopilot's target, which their check watches)."""
+        for fl in [f for f in self.verifying if f.cmd.type in MOTION]:
+            self.verifying.remove(fl)
+            self.publish_ack(session, fl, "accepted",
+                             f"acknowledged; superseded by {cmd.id} before its effect was seen", now)
 
     def flying(self) -> bool:
         """Armed and in the air: EXTENDED_SYS_STATE's landed state where the autopilot sends it
@@ -716,6 +721,8 @@ class LinkAgent:
             except ValueError as err:
                 self.publish_ack(session, cmd, "unsupported", str(err), now)
                 continue
+            if cmd.type in MOTION:
+                self.supersede_verifying(session, cmd, now)
             self.inflight = InFlight(cmd, plan, received)
             self.send_step(conn, now)
 
