@@ -33,6 +33,7 @@ from api.access import (
 )
 from api.bridge import Bridge
 from api.events import Broadcaster, Event
+from api.limits import BodyGuard
 from api.models import (
     AlertAckIn,
     ConflictProblem,
@@ -104,6 +105,7 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
     app.state.fp_verifier = TokenVerifier.from_file(settings.api.fp_public_key, settings.api.fp_audience)
     app.mount("/metrics", make_asgi_app())
     app.add_middleware(Measure)
+    app.add_middleware(BodyGuard, max_bytes=settings.api.max_body_bytes)
 
     # -- ops ---------------------------------------------------------------------------
     @app.get("/v1/health", tags=["ops"])
@@ -543,5 +545,6 @@ def run(settings: Settings) -> None:
     sock.set_inheritable(True)
     log(logging.getLogger("dacm.api"), logging.INFO, "api listening", host=settings.api.host, port=sock.getsockname()[1])
     config = uvicorn.Config(create_app(settings), log_level=settings.log.level.lower(), access_log=False,
-                            loop="uvloop", http="httptools")
+                            loop="uvloop", http="httptools", limit_concurrency=settings.api.max_connections,
+                            timeout_keep_alive=settings.api.idle_timeout_s)
     uvicorn.Server(config).run(sockets=[sock])

@@ -8,6 +8,8 @@ placeholders, which the PostgreSQL backend turns into ``%s``).
 
 from __future__ import annotations
 
+import contextlib
+import os
 import sqlite3
 import threading
 import time
@@ -104,6 +106,14 @@ class SqliteBackend(Backend):
         self._writer = threading.Lock()
         if self.path != ":memory:":
             Path(self.path).parent.mkdir(parents=True, exist_ok=True)
+            # The store holds API key hashes and drones' signing keys: readable by its owner
+            # only (it was created world-readable), with its WAL and shared-memory files, which
+            # sqlite creates with the same mode.
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o600)
+            os.close(fd)
+            for suffix in ("", "-wal", "-shm"):
+                with contextlib.suppress(FileNotFoundError, PermissionError):
+                    os.chmod(self.path + suffix, 0o600)
 
     def connect(self) -> sqlite3.Connection:
         conn = sqlite3.connect(self.path, timeout=10.0, isolation_level=None, check_same_thread=False)

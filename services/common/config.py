@@ -252,6 +252,12 @@ class ApiConfig(Section):
     """Largest side of a traffic snapshot's bounding box, degrees."""
     stream_buffer: int = Field(1000, ge=10)
     """Events kept for one slow stream client before the oldest are dropped (and counted)."""
+    max_body_bytes: int = Field(2_097_152, ge=1024)
+    """A request body over this is refused 413 before any route reads it."""
+    max_connections: int = Field(1000, ge=1)
+    """Requests served at once; past it the api answers 503 at once (uvicorn's limit_concurrency)."""
+    idle_timeout_s: float = Field(5.0, gt=0)
+    """A kept-alive connection idle this long is closed (uvicorn's timeout_keep_alive)."""
 
     def database(self) -> str:
         return self.db_url or self.db_path
