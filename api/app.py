@@ -33,7 +33,7 @@ from api.access import (
 )
 from api.bridge import Bridge
 from api.events import Broadcaster, Event
-from api.limits import BodyGuard
+from api.limits import BodyGuard, header_timeout_protocol
 from api.models import (
     AlertAckIn,
     ConflictProblem,
@@ -545,6 +545,7 @@ def run(settings: Settings) -> None:
     sock.set_inheritable(True)
     log(logging.getLogger("dacm.api"), logging.INFO, "api listening", host=settings.api.host, port=sock.getsockname()[1])
     config = uvicorn.Config(create_app(settings), log_level=settings.log.level.lower(), access_log=False,
-                            loop="uvloop", http="httptools", limit_concurrency=settings.api.max_connections,
+                            loop="uvloop", http=header_timeout_protocol(settings.api.header_timeout_s),
+                            limit_concurrency=settings.api.max_connections,
                             timeout_keep_alive=settings.api.idle_timeout_s)
     uvicorn.Server(config).run(sockets=[sock])

@@ -101,3 +101,51 @@ class BodyGuard:
                     "headers": [(b"content-type", b"application/json"),
                                 (b"content-length", str(len(data)).encode())]})
         await send({"type": "http.response.body", "body": data})
+
+
+def header_timeout_protocol(timeout_s: float):
+    """uvicorn's httptools protocol with a deadline on each request's headers: a connection that
+    opens a request and never finishes its headers (about 20,000 of them exhausted the file
+    descriptors and failed /v1/health for everyone) is closed after ``timeout_s``. uvicorn's
+    keep-alive timeout does not cover it: the first byte of a request cancels that timer."""
+    from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+
+    class HeaderDeadline(HttpToolsProtocol):
+        _deadline = None
+
+        def _arm(self) -> None:
+            self._disarm()
+            self._deadline = self.loop.call_later(timeout_s, self._expire)
+
+        def _disarm(self) -> None:
+            if self._deadline is not None:
+                self._deadline.cancel()
+                self._deadline = None
+
+        def _expire(self) -> None:
+            self._deadline = None
+            if self.transport is not None and not self.transport.is_closing():
+                HEADER_TIMEOUTS[0] += 1
+                self.transport.close()
+
+        def connection_made(self, transport) -> None:
+            super().connection_made(transport)
+            self._arm()
+
+        def on_message_begin(self) -> None:
+            super().on_message_begin()
+            self._arm()
+
+        def on_headers_complete(self) -> None:
+            self._disarm()
+            super().on_headers_complete()
+
+        def connection_lost(self, exc) -> None:
+            self._disarm()
+            super().connection_lost(exc)
+
+    return HeaderDeadline
+
+
+HEADER_TIMEOUTS = [0]
+"""Connections closed for not finishing their headers in time (this process)."""

@@ -7,6 +7,7 @@ from __future__ import annotations
 import stat
 from pathlib import Path
 
+import httpx
 import pytest
 
 DRONE = {"id": "lim-1", "transponder": "EC7001", "mission": "air", "control": "FA", "max_speed_ms": 15,
@@ -49,3 +50,24 @@ def test_the_store_is_readable_by_its_owner_only(api) -> None:
         mode = stat.S_IMODE(path.stat().st_mode)
         assert mode & 0o077 == 0, (path.name, oct(mode))
 
+
+
+def test_a_connection_that_never_finishes_its_headers_is_closed(stack) -> None:
+    """Held open with no timeout before: about 20,000 of them exhausted the file descriptors."""
+    import socket
+    import time
+
+    stack.start("router", "router")
+    stack.start("api", "api", env={"DACM_API__HEADER_TIMEOUT_S": "1.0"})
+    stack.wait_api()
+    slow = [socket.create_connection(("127.0.0.1", stack.api_port)) for _ in range(50)]
+    for s in slow:
+        s.sendall(b"GET /v1/health HTTP/1.1\r\nHost: x\r\n")  # and never the blank line
+        s.settimeout(5.0)
+    started = time.time()
+    assert all(s.recv(100) == b"" for s in slow)  # closed by the api ...
+    assert time.time() - started < 3.0  # ... about a second after they opened
+    with httpx.Client(base_url=f"http://127.0.0.1:{stack.api_port}", timeout=5) as c:
+        assert all(c.get("/v1/health").status_code == 200 for _ in range(3))  # kept alive, served
+    for s in slow:
+        s.close()

@@ -258,6 +258,9 @@ class ApiConfig(Section):
     """Requests served at once; past it the api answers 503 at once (uvicorn's limit_concurrency)."""
     idle_timeout_s: float = Field(5.0, gt=0)
     """A kept-alive connection idle this long is closed (uvicorn's timeout_keep_alive)."""
+    header_timeout_s: float = Field(10.0, gt=0)
+    """A connection whose request headers are not complete this long after it opened (or after
+    the request began) is closed."""
 
     def database(self) -> str:
         return self.db_url or self.db_path
