@@ -11,6 +11,13 @@ from __future__ import annotations
 
 import json
 
+from prometheus_client import Counter
+
+HEADER_TIMEOUTS = Counter("dacm_api_header_timeouts_total",
+                          "Connections closed for not finishing their request headers in time")
+REFUSED_BODIES = Counter("dacm_api_refused_bodies_total", "Request bodies refused before any route",
+                         ["reason"])
+
 
 class Refused(ValueError):
     pass
@@ -58,6 +65,7 @@ class BodyGuard:
         headers = dict(scope.get("headers") or [])
         length = headers.get(b"content-length")
         if length is not None and length.isdigit() and int(length) > self.max_bytes:
+            REFUSED_BODIES.labels("too_large").inc()
             await self._answer(send, 413, f"the body is {int(length)} bytes, over the limit of "
                                           f"{self.max_bytes} (api.max_body_bytes)")
             return
@@ -69,6 +77,7 @@ class BodyGuard:
             chunk = message.get("body", b"")
             size += len(chunk)
             if size > self.max_bytes:
+                REFUSED_BODIES.labels("too_large").inc()
                 await self._answer(send, 413, f"the body is over the limit of {self.max_bytes} bytes "
                                               "(api.max_body_bytes)")
                 return
@@ -79,6 +88,7 @@ class BodyGuard:
         if b"json" in headers.get(b"content-type", b"") and body:
             problem = json_problem(body)
             if problem:
+                REFUSED_BODIES.labels("not_json_value").inc()
                 await self._answer(send, 422, problem, validation=True)
                 return
         sent = False
@@ -125,7 +135,7 @@ def header_timeout_protocol(timeout_s: float):
         def _expire(self) -> None:
             self._deadline = None
             if self.transport is not None and not self.transport.is_closing():
-                HEADER_TIMEOUTS[0] += 1
+                HEADER_TIMEOUTS.inc()
                 self.transport.close()
 
         def connection_made(self, transport) -> None:
@@ -146,6 +156,3 @@ def header_timeout_protocol(timeout_s: float):
 
     return HeaderDeadline
 
-
-HEADER_TIMEOUTS = [0]
-"""Connections closed for not finishing their headers in time (this process)."""

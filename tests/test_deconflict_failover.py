@@ -47,6 +47,21 @@ def assert_returned(out: dict) -> None:
     assert after and all(t.mode == "AUTO" for t in after[-10:])
 
 
+def at_first_avoidance(sig: int, done: dict, out_of_play: bool):
+    """A fault: ``sig`` to the active instance once it has sent the first avoidance, noted in
+    ``done`` (its process, its claim, when); ``out_of_play``: it is not expected to live on."""
+    def fault(run: dict) -> bool:
+        got = None if done else active_at_first_reposition(run)
+        if got:
+            name, claim = got
+            run["stack"].procs[name].send_signal(sig)
+            if out_of_play:
+                run["gone"].add(name)
+            done.update(name=name, claim=claim, t=time.time())
+        return bool(got)
+    return fault
+
+
 def beat_gap(out: dict, since: float) -> float:
     """The longest silence of deconflict's heartbeats to the drone after ``since``."""
     times = sorted(b.t for b in out["beat"] if b.t >= since - 1.0)
@@ -56,16 +71,7 @@ def beat_gap(out: dict, since: float) -> float:
 @pytest.mark.timeout(240)
 def test_sigkill_of_the_active_mid_manoeuvre_the_standby_goes_on(stack: Stack) -> None:
     done: dict = {}
-
-    def fault(run: dict) -> None:
-        got = None if done else active_at_first_reposition(run)
-        if got:
-            name, claim = got
-            run["stack"].procs[name].send_signal(signal.SIGKILL)
-            run["gone"].add(name)
-            done.update(name=name, claim=claim, t=time.time())
-
-    out = fly_encounter(stack, True, deconflicts=2, fault=fault)
+    out = fly_encounter(stack, True, deconflicts=2, fault=at_first_avoidance(signal.SIGKILL, done, True))
     assert done, "no avoidance command: nothing to fail over"
     newer = [c for c in out["claim"] if c.epoch > done["claim"].epoch]
     assert newer, "the standby never claimed the group"
@@ -86,14 +92,12 @@ def test_sigkill_of_the_active_mid_manoeuvre_the_standby_goes_on(stack: Stack) -
 @pytest.mark.timeout(240)
 def test_a_frozen_active_is_deposed_and_its_commands_are_fenced(stack: Stack) -> None:
     done: dict = {}
+    freeze = at_first_avoidance(signal.SIGSTOP, done, False)
 
     def fault(run: dict) -> None:
-        got = None if done else active_at_first_reposition(run)
-        if got:
-            name, claim = got
-            run["stack"].procs[name].send_signal(signal.SIGSTOP)
-            done.update(name=name, claim=claim, t=time.time())
-        elif done and "cont" not in done and time.time() > done["t"] + 4.0:
+        if freeze(run):
+            return
+        if done and "cont" not in done and time.time() > done["t"] + 4.0:
             run["stack"].procs[done["name"]].send_signal(signal.SIGCONT)
             done["cont"] = time.time()
         elif "cont" in done and "probe" not in done:

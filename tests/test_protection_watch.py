@@ -126,6 +126,24 @@ def test_the_api_watchdog_finds_drones_no_deconflict_judges() -> None:
     assert silent_deconflict(NOW, {"d1", "d2", "d3"}, seen, 1.25) == {"d2", "d3"}
 
 
+def shell(route: list[tuple[float, float]], speed_ms: float = 10.0):
+    """A deconflict service's shell with one registered drone ``d1`` on a flight along ``route``
+    (no fabric: its handler and cycle are called directly), its registry, and the keys."""
+    from services.common.config import Settings
+    from services.common.keys import Keys
+    from services.common.registry import RegistryView
+    from services.common.schemas import DroneInfo, FlightInfo, Waypoint
+    from services.deconflict.service import Deconflict
+
+    keys = Keys()
+    d = Deconflict(Settings(security={"command_secret": "s" * 32}))
+    registry = RegistryView(keys)
+    registry.drones["d1"] = DroneInfo(id="d1", operator="o", transponder="EC1", registration="r1")
+    registry.flights["f1"] = FlightInfo(id="f1", drone="d1", operator="o", speed_ms=speed_ms,
+                                        route=[Waypoint(lat=a, lon=b, alt_m=600) for a, b in route])
+    return d, registry, keys
+
+
 def test_deconflict_judges_the_chain_from_what_it_hears_and_heartbeats_say_so() -> None:
     """The service's shell around the chain (no fabric: its handler and cycle called directly):
     statuses name the causes, every flying drone gets a signed heartbeat saying whether it is
@@ -133,28 +151,10 @@ def test_deconflict_judges_the_chain_from_what_it_hears_and_heartbeats_say_so() 
     import time as clock
 
     from services.common.auth import drone_key, verify
-    from services.common.config import Settings
-    from services.common.keys import Keys
-    from services.common.registry import RegistryView
-    from services.common.schemas import (
-        Command,
-        CommandAck,
-        DroneInfo,
-        FlightInfo,
-        Protection,
-        TwinBatch,
-        Waypoint,
-        decode,
-        encode,
-    )
-    from services.deconflict.service import LINK_UP, Deconflict
+    from services.common.schemas import Command, CommandAck, Protection, TwinBatch, decode, encode
+    from services.deconflict.service import LINK_UP
 
-    keys = Keys()
-    d = Deconflict(Settings(security={"command_secret": "s" * 32}))
-    registry = RegistryView(keys)
-    registry.drones["d1"] = DroneInfo(id="d1", operator="o", transponder="EC1", registration="r1")
-    registry.flights["f1"] = FlightInfo(id="f1", drone="d1", operator="o",
-                                        route=[Waypoint(lat=47.4, lon=8.5, alt_m=600), Waypoint(lat=47.4, lon=8.51, alt_m=600)])
+    d, registry, keys = shell([(47.4, 8.5), (47.4, 8.51)])
     now = clock.time()
 
     def hear(t: float) -> None:
@@ -193,46 +193,37 @@ def test_a_drone_on_the_ground_is_neither_protected_nor_avoided_with_and_a_lost_
     once one is reached, and the mission is resumed once the agent says it is back."""
     import time as clock
 
-    from services.common.config import Settings
-    from services.common.keys import Keys
-    from services.common.registry import RegistryView
-    from services.common.schemas import (
-        Command,
-        DroneInfo,
-        FlightInfo,
-        Protection,
-        TwinBatch,
-        Waypoint,
-        decode,
-        encode,
-    )
-    from services.deconflict.policy import Response
-    from services.deconflict.service import LINK_UP, Deconflict
+    import msgspec
 
-    keys = Keys()
-    d = Deconflict(Settings(security={"command_secret": "s" * 32}))
-    registry = RegistryView(keys)
-    registry.drones["d1"] = DroneInfo(id="d1", operator="o", transponder="EC1", registration="r1")
-    route = [Waypoint(lat=47.4, lon=8.5, alt_m=600), Waypoint(lat=47.4, lon=8.51, alt_m=600),
-             Waypoint(lat=47.41, lon=8.51, alt_m=600)]
-    registry.flights["f1"] = FlightInfo(id="f1", drone="d1", operator="o", route=route, speed_ms=7.0)
+    from services.common.schemas import Command, Protection, TwinBatch, decode, encode
+    from services.deconflict.policy import Response
+    from services.deconflict.service import LINK_UP
+
+    d, registry, keys = shell([(47.4, 8.5), (47.4, 8.51), (47.41, 8.51)], speed_ms=7.0)
     now = clock.time()
 
-    def hear(t: float, lat: float = 47.4, lon: float = 8.5, **state) -> None:
-        d.handle(keys.twin("n47e008"), encode(TwinBatch(t=t, region="n47e008", twins=[twin(t - 0.1, lat, lon)])))
+    def hear(t: float, lat: float = 47.4, lon: float = 8.5, ve: float = 10.0, **state) -> None:
+        tw = msgspec.structs.replace(twin(t - 0.1, lat, lon), ve=ve)
+        d.handle(keys.twin("n47e008"), encode(TwinBatch(t=t, region="n47e008", twins=[tw])))
         d.handle(keys.surveillance("i1"), encode(ingest(received=t)[1]))
         base = link(received=t)[1]
         d.handle(keys.link("d1"), encode(LinkState(**{**{f: getattr(base, f) for f in LinkState.__struct_fields__},
                                                       **state})))
 
     d.handle(keys.alive("link", "d1"), LINK_UP)
-    hear(now, airborne=False)
+    hear(now, airborne=False, ve=0.0)
     d.next_status = 0.0
     puts = d.cycle(registry, now)
     status = decode(dict(puts)[keys.protection(d.instance)], Protection)
     assert status.on_ground == ["d1"] and status.protected == [] and status.unprotected == []
     assert decode(dict(puts)[keys.heartbeat("d1")], Command).protected  # its chain is whole
     assert not any("/alert/" in k or "/cmd/" in k for k, _ in puts)
+    # An agent that says "on the ground" of a drone the grid sees moving is not believed: it is
+    # judged as flying (here protected), not taken out of the judgement.
+    hear(now + 0.5, airborne=False, ve=10.0)
+    d.next_status = 0.0
+    status = decode(dict(d.cycle(registry, now + 0.5))[keys.protection(d.instance)], Protection)
+    assert status.on_ground == [] and status.protected == ["d1"]
     # Flying, with no mission on its autopilot: a resume goes out as a reposition.
     hear(now + 1, airborne=True, mission="failed", mission_detail="refused: MAV_MISSION_NO_SPACE")
     resp = d._by_reposition(registry.drones["d1"], registry.active_flight("d1"),

@@ -29,6 +29,15 @@ def fly(logic: FlightLogic, seconds: float, t0: float = 0.0, dt: float = 0.05) -
     return t
 
 
+def airborne(alt_m: float, seconds: float) -> tuple[FlightLogic, float]:
+    """A copter armed, taken off in GUIDED to ``alt_m`` and flown ``seconds``; and the time."""
+    ap = copter()
+    ap.arm(True, 0.0)
+    ap.set_mode("GUIDED")
+    assert ap.takeoff(alt_m) == OK
+    return ap, fly(ap, seconds)
+
+
 def test_on_the_ground_a_reposition_fails_and_auto_needs_a_takeoff_item() -> None:
     ap = copter(takeoff_item=False)
     assert ap.arm(True, 0.0) == OK
@@ -55,11 +64,7 @@ def test_guided_takeoff_then_the_mission() -> None:
 
 
 def test_loiter_sinks_with_no_pilot_but_guided_holds() -> None:
-    ap = copter()
-    ap.arm(True, 0.0)
-    ap.set_mode("GUIDED")
-    ap.takeoff(630.0)
-    t = fly(ap, 15)
+    ap, t = airborne(630.0, 15)
     ap.set_mode("LOITER")
     t = fly(ap, 8, t)
     assert ap.state.alt_m < 618.0  # SITL: 30 m to 12 m in 8 s
@@ -71,11 +76,7 @@ def test_loiter_sinks_with_no_pilot_but_guided_holds() -> None:
 
 
 def test_a_reposition_ignores_its_speed_and_a_mode_change_drops_a_set_speed() -> None:
-    ap = copter()
-    ap.arm(True, 0.0)
-    ap.set_mode("GUIDED")
-    ap.takeoff(620.0)
-    t = fly(ap, 10)
+    ap, t = airborne(620.0, 10)
     assert ap.reposition(47.405, 8.5, 620.0, 4.0, change_mode=True) == OK
     t = fly(ap, 10, t)
     assert math.hypot(ap.state.ve, ap.state.vn) > 9.0  # param1 ignored: its own 10 m/s
@@ -90,11 +91,7 @@ def test_a_reposition_ignores_its_speed_and_a_mode_change_drops_a_set_speed() ->
 
 
 def test_land_descends_and_disarms_and_px4_reads_the_reposition_speed() -> None:
-    ap = copter()
-    ap.arm(True, 0.0)
-    ap.set_mode("GUIDED")
-    ap.takeoff(615.0)
-    t = fly(ap, 10)
+    ap, t = airborne(615.0, 10)
     assert ap.land() == OK and ap.landed_state() == mavlink.MAV_LANDED_STATE_LANDING
     fly(ap, 30, t)
     assert ap.landed and not ap.armed and ap.state.alt_m == 600.0

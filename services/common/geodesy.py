@@ -87,6 +87,13 @@ def plane_offset_m(lat: float, lon: float, lat0: float, lon0: float) -> tuple[fl
     return (lon - lon0) * k * math.cos(math.radians(lat0)), (lat - lat0) * k
 
 
+def plane_destination(lat0: float, lon0: float, east_m: float, north_m: float) -> tuple[float, float]:
+    """The inverse of :func:`plane_offset_m`: the point ``east_m``, ``north_m`` from (lat0, lon0),
+    for plain floats over short distances (dead reckoning a report a few seconds on)."""
+    k = math.pi / 180.0 * EARTH_RADIUS_M
+    return lat0 + north_m / k, lon0 + east_m / (k * max(math.cos(math.radians(lat0)), 1e-6))
+
+
 def near_any(lat: ArrayLike, lon: ArrayLike, lat_pts: ArrayLike, lon_pts: ArrayLike, radius_m: float,
              chunk: int = 256) -> np.ndarray:
     """Which of the points (lat, lon) lie within ``radius_m`` (horizontally) of any of the

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import threading
 import time
@@ -83,6 +84,8 @@ TAKEOVERS = Counter("dacm_deconflict_takeovers_total", "Times this instance beca
 ROLE = Gauge("dacm_deconflict_active", "1 while this instance is its group's active")
 LINK_UP, LINK_GONE = b"up", b"gone"
 STATUS_PERIOD_S = 0.5
+GROUND_SPEED_MS = 3.0
+"""A drone whose twin moves faster than this is not on the ground, whatever its agent says."""
 """The protection status is published this often."""
 
 
@@ -126,6 +129,8 @@ class Deconflict:
         self.mirror: dict[str, DroneStateRecord] = {}
         """The active's last published state of each drone (a standby's copy; the active's own)."""
         self.published: dict[str, bytes] = {}
+        self.stepped: set[str] = set()
+        """Drones whose state a cycle stepped since the last replication (only these can change)."""
         self.next_claim = self.next_full = 0.0
 
     def keep_state(self, rec: DroneStateRecord) -> None:
@@ -170,13 +175,18 @@ class Deconflict:
         return ("active" if active else "standby"), puts
 
     def replicate(self, now: float) -> list[tuple[str, bytes]]:
-        """Each drone's state for the standby (and the api): when it changed, and all of them
-        every FULL_STATE_S."""
+        """Each drone's state for the standby (and the api): of the drones a cycle stepped, those
+        whose state changed, and all of them every FULL_STATE_S (a new standby, the api after a
+        restart). Only stepped drones are encoded between full rounds: a quiet drone's state
+        does not change."""
         full = now >= self.next_full
         if full:
             self.next_full = now + FULL_STATE_S
+        which = list(self.states) if full else [d for d in self.stepped if d in self.states]
+        self.stepped = set()
         puts = []
-        for drone, state in self.states.items():
+        for drone in which:
+            state = self.states[drone]
             data = encode_state(state)
             if full or self.published.get(drone) != data:
                 self.published[drone] = data
@@ -186,14 +196,17 @@ class Deconflict:
                 puts.append((self.keys.drone_state(drone), encode(rec)))
         return puts
 
-    def grounded(self, registry: RegistryView, now: float) -> set[str]:
+    def grounded(self, registry: RegistryView, twins: list[Twin], now: float) -> set[str]:
         """Drones whose link agent says, fresh, that they are on the ground: not avoided with,
-        not counted protected (with no link state a drone is taken to fly: the safe side)."""
+        not counted protected. With no link state a drone is taken to fly (the safe side), and
+        so is one whose twin moves faster than a drone taxis: the grid's picture outweighs an
+        agent's word that would take the drone out of the protection judgement."""
+        moving = {tw.drone for tw in twins if tw.drone and math.hypot(tw.ve, tw.vn) > GROUND_SPEED_MS}
         out = set()
         for drone in registry.drones:
             got = self.link_states.get(drone)
             if got is not None and now - got[0] <= self.limits.link_state_max_age_s and \
-                    got[1].connected and not got[1].airborne:
+                    got[1].connected and not got[1].airborne and drone not in moving:
                 out.add(drone)
         return out
 
@@ -279,9 +292,9 @@ class Deconflict:
         puts: list[tuple[str, bytes]] = []
         stats = CycleStats()
         drones = registry.drones if only is None else {d: registry.drones[d] for d in only if d in registry.drones}
-        grounded = self.grounded(registry, now)
-        drones = {d: info for d, info in drones.items() if d not in grounded}
         twins = self.twins(now) if twins is None else twins
+        grounded = self.grounded(registry, twins, now)
+        drones = {d: info for d, info in drones.items() if d not in grounded}
         if only is None:
             # The chain is judged before anything is commanded: after a freeze, this cycle's
             # picture is stale, and an unprotected drone is sent nothing from it.
@@ -291,6 +304,7 @@ class Deconflict:
         outcomes = cycle(self.states, twins, drones, registry.active_flight,
                          self.settings.deconflict, now, on_error=failed,
                          fences=list(registry.geofences.values()), stats=stats, stagger=only is None)
+        self.stepped.update(o.drone for o in outcomes)
         for o in outcomes:
             for pair in o.state.pairs:
                 if pair.risk:

@@ -107,8 +107,6 @@ class InFlight:
     acked_at: float = 0.0
     wait_until: float = 0.0
     """A wait step's deadline (0: the current step is a command)."""
-    settled_since: float = 0.0
-    """Since when the effect check has held (target, altitude), 0: not yet."""
 
 
 class CommandGate:
@@ -199,7 +197,6 @@ class LinkAgent:
         self.deadman = DeadMan(self.cfg.safe_state, self.cfg.safe_after_s)
         self.position = PositionCheck(self.cfg.max_speed_ms)
         self.signing_key = signing_key
-        self.route = route
         self.inbox: queue.Queue = queue.Queue()
         self.pending: deque[tuple[Command, float]] = deque()
         self.inflight: InFlight | None = None
@@ -226,10 +223,10 @@ class LinkAgent:
         self.boot_ms = -1
         self.reboots = 0
         self.restore: Command | None = None
+        """What the drone was doing when its autopilot rebooted, sent again once the mission is back."""
         self.snapshots: deque[tuple[float, str, int, tuple[float, float, float] | None, bool]] = deque(maxlen=120)
         """(t, mode, mission item, our target, flying) at each heartbeat: what the drone did
         before a reboot, which the first heartbeats after it no longer show."""
-        """What the drone was doing when its autopilot rebooted, sent again once the mission is back."""
         self.position_t = 0.0
         self.position_said = ""
         self.streams_asked = 0.0
@@ -647,12 +644,16 @@ class LinkAgent:
 
     def flying(self) -> bool:
         """Armed and in the air: EXTENDED_SYS_STATE's landed state where the autopilot sends it
-        (ArduPilot and PX4 do), else above home or moving."""
-        if not self.armed or self.here is None:
+        (ArduPilot and PX4 do), else above home or moving. Armed with neither known (no landed
+        state, no usable position yet) counts as flying: "on the ground" would take the drone out
+        of the protection judgement (deconflict lists it ``on_ground``) when nothing says it is."""
+        if not self.armed:
             return False
         if self.landed_state is not None:
             return self.landed_state in (mavlink.MAV_LANDED_STATE_IN_AIR, mavlink.MAV_LANDED_STATE_TAKEOFF,
                                          mavlink.MAV_LANDED_STATE_LANDING)
+        if self.here is None:
+            return True
         return self.here.relative_alt_m > 1.0 or math.hypot(self.here.ve, self.here.vn) > 1.0
 
     def check_deadman(self, session, now: float) -> None:
@@ -836,9 +837,7 @@ class LinkAgent:
                           position_problem=self.position.problem or ("" if fresh else "no position for a while"),
                           heartbeat_t=self.heartbeat_t, safe_state=self.active_safe_state,
                           airborne=self.flying(),
-                          mission="" if self.mission is None else (
-                              "ok" if self.mission.state == "ok" else
-                              "failed" if self.mission.detail else "uploading"),
+                          mission=self.mission.status if self.mission is not None else "",
                           mission_detail=self.mission.detail if self.mission is not None else "",
                           reboots=self.reboots, speed_ms=self.speed_ms)
         session.put(self.keys.link(self.drone), encode(state))

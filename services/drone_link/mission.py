@@ -33,15 +33,15 @@ class Item:
     """param1..4: for a waypoint hold time, acceptance radius, pass radius, yaw (NaN: keep)."""
 
 
-def mission_items(route: list[Point], family: Autopilot, home: Point | None = None) -> list[Item]:
-    """Every item of the mission: ArduPilot's home item 0 (the first point when home is not
-    known; ArduPilot overwrites it), then a takeoff to the first point's altitude, then the
-    route. Route point ``i`` is item ``i + family.mission_offset``."""
+def mission_items(route: list[Point], family: Autopilot) -> list[Item]:
+    """Every item of the mission: ArduPilot's home item 0 (the first point: ArduPilot writes its
+    own home over it), then a takeoff to the first point's altitude, then the route. Route point
+    ``i`` is item ``i + family.mission_offset``."""
     if not route:
         return []
     items: list[Item] = []
     if family.name != "px4":
-        items.append(Item(0, mavlink.MAV_CMD_NAV_WAYPOINT, home or route[0]))
+        items.append(Item(0, mavlink.MAV_CMD_NAV_WAYPOINT, route[0]))
     # NAV_TAKEOFF: param1 pitch (planes), param4 yaw; its point is the first route point.
     items.append(Item(len(items), mavlink.MAV_CMD_NAV_TAKEOFF, route[0], (0.0, 0.0, 0.0, math.nan)))
     for point in route:
@@ -67,6 +67,11 @@ class MissionUpload:
     next_try: float = 0.0
     last_heard: float = 0.0
     items: list[Item] = field(default_factory=list)
+
+    @property
+    def status(self) -> str:
+        """``LinkState.mission``: "ok", "failed" (the last attempt did; retrying) or "uploading"."""
+        return "ok" if self.state == "ok" else "failed" if self.detail else "uploading"
 
     def due(self, now: float) -> bool:
         return self.state == "pending" and now >= self.next_try

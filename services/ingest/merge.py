@@ -9,7 +9,7 @@ import math
 from collections import Counter, OrderedDict
 from dataclasses import dataclass, field
 
-from services.common.geodesy import EARTH_RADIUS_M, haversine_scalar_m, region_of
+from services.common.geodesy import haversine_scalar_m, plane_destination, plane_offset_m, region_of
 from services.common.schemas import Observation
 
 SOURCE_RANK = {"adsb": 0, "telemetry": 0, "mlat": 1, "ec": 2, "other": 3}
@@ -75,13 +75,8 @@ def _dead_reckon(o: Observation, t: float) -> tuple[float, float, float]:
     if not o.velocity_known or dt == 0:
         return o.lat, o.lon, o.alt_m
     trk = math.radians(o.track_deg)
-    dn, de = o.gs_ms * dt * math.cos(trk), o.gs_ms * dt * math.sin(trk)
-    lat = o.lat + math.degrees(dn / EARTH_RADIUS_M)
-    lon = o.lon + math.degrees(de / (EARTH_RADIUS_M * max(math.cos(math.radians(o.lat)), 1e-6)))
+    lat, lon = plane_destination(o.lat, o.lon, o.gs_ms * dt * math.sin(trk), o.gs_ms * dt * math.cos(trk))
     return lat, lon, o.alt_m + o.vs_ms * dt
-
-
-DEG_M = math.pi / 180.0 * EARTH_RADIUS_M
 
 
 def agree(a: Observation, b: Observation) -> bool:
@@ -92,9 +87,8 @@ def agree(a: Observation, b: Observation) -> bool:
     lat, lon, alt = _dead_reckon(b, a.t)
     if abs(a.alt_m - alt) > CONSENSUS_TOLERANCE_V_M:
         return False
-    dn = (a.lat - lat) * DEG_M
-    de = (a.lon - lon) * DEG_M * math.cos(math.radians(a.lat))
-    return dn * dn + de * de <= CONSENSUS_TOLERANCE_M * CONSENSUS_TOLERANCE_M
+    de, dn = plane_offset_m(lat, lon, a.lat, a.lon)
+    return de * de + dn * dn <= CONSENSUS_TOLERANCE_M * CONSENSUS_TOLERANCE_M
 
 
 @dataclass
