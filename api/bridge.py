@@ -385,7 +385,7 @@ class Bridge:
                     batch.append(self.events.get_nowait())
                 except queue.Empty:
                     break
-            entries = []
+            entries, announce = [], []
             for key, payload, kind in batch:
                 topic = self.keys.chunk(key, 0)
                 if topic == "registry":
@@ -408,12 +408,16 @@ class Bridge:
                 if topic == "alert":
                     self.regions[drone] = str(body.get("region", ""))
                 entries.append((float(body.get("t", 0.0)), topic, drone, json.dumps(body), digest(topic, body)))
-                self.broadcaster.publish(Event(topic, body, drone, self.owner(drone)))
+                announce.append(Event(topic, body, drone, self.owner(drone)))
             if entries:
                 try:
                     self.store.append_audit(entries)
                 except Exception as exc:  # the store is down: say so, keep the stream going
                     log(logger, logging.ERROR, "audit write failed", error=str(exc), entries=len(entries))
+            # Announced once stored: a client that acts on an event from the stream (acknowledges an
+            # alert) finds it in the store; announced first, the acknowledgement could meet a 404.
+            for event in announce:
+                self.broadcaster.publish(event)
 
     def _registry_event(self, key: str, payload: bytes, kind) -> None:
         entity, ident = self.keys.chunk(key, 1), self.keys.chunk(key, 2)
