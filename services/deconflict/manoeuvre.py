@@ -46,8 +46,15 @@ def vertical_change(move_m: float, cap: Capability, window_s: float) -> tuple[fl
     return min(move_m, cap.climb_ms * duration), min(move_m, cap.descent_ms * duration)
 
 
-def diverted_heading(me_heading: float, other_heading: float, diversion_deg: float) -> float:
-    """``me - diversion`` when the other's heading minus ours is negative, else ``me + diversion``."""
+def diverted_heading(me_heading: float, other_heading: float, diversion_deg: float, side: int = 0) -> float:
+    """``me - diversion`` when the other's heading minus ours is negative, else ``me + diversion``.
+
+    ``side`` (+1 right, -1 left), our addition: the side the drone already turned to is kept.
+    The paper's rule reads the other's heading, and in a head-on encounter that difference sits
+    at 180 degrees, where station noise flips its sign from one report to the next.
+    """
+    if side:
+        return float(wrap_deg(me_heading + side * diversion_deg))
     diff = other_heading - me_heading
     heading = me_heading - diversion_deg if diff < 0 else me_heading + diversion_deg
     return float(wrap_deg(heading))
@@ -55,13 +62,14 @@ def diverted_heading(me_heading: float, other_heading: float, diversion_deg: flo
 
 def manoeuvre(me: Kinematics, other: Kinematics, me_ictd: float, other_ictd: float,
               distance_m: float, cap: Capability, window_s: float = 2.5,
-              min_move_m: float = 0.0) -> Target:
+              min_move_m: float = 0.0, side: int = 0) -> Target:
     """The Alg. 5 target: move by the depth of the ICTZone overlap on the diverted heading.
 
     ``min_move_m`` puts a floor under the move so that an overlap that has only
-    just begun still separates the zones (with a move of ~0 it would not).
+    just begun still separates the zones (with a move of ~0 it would not); ``side``: the
+    side kept (:func:`diverted_heading`).
     """
-    heading = diverted_heading(me.heading_deg, other.heading_deg, cap.diversion_deg)
+    heading = diverted_heading(me.heading_deg, other.heading_deg, cap.diversion_deg, side)
     move = max((me_ictd + other_ictd) - distance_m, min_move_m, 0.0)
     up, down = vertical_change(move, cap, window_s)
     alt = me.alt_m - down if me.alt_m < other.alt_m else me.alt_m + up

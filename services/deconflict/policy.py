@@ -60,8 +60,16 @@ STALLED_RANGE_RATE_MS = 0.3
 """A PcRz pair whose distance changes slower than this is a stalemate, not a passing flight."""
 MANOEUVRE_REPEAT_S = 0.5
 """While IcRz lasts the manoeuvre is renewed at most this often."""
-REPLAN_COST_GAIN = 15.0
-"""A flying resolution that still keeps separation is replaced only by one this much cheaper."""
+RENEW_AHEAD = 2.0
+"""A resolution's target lies this many planning horizons ahead on its heading..."""
+RENEW_BEFORE = 1.0
+"""...and is moved ahead only once the drone is this many horizons from it: one renewal a
+horizon at most, and none in most encounters (each is a MAVLink exchange and a log line)."""
+SAME_HEADING_DEG = 10.0
+"""A new manoeuvre within this of the one flown (and of its speed and altitude)..."""
+SAME_SPEED_MS = 1.0
+SAME_ALT_M = 3.0
+"""...is the same one: it is not sent again."""
 HOVER_MS = 0.5
 WAY_BACK_CHECK_S = 1.0
 """A manoeuvring drone looks for a clear way back this often (it must stay clear for clear_hold_s)..."""
@@ -146,6 +154,19 @@ class DroneState:
     way_back_wait_s: float = WAY_BACK_CHECK_S
     suggested: str = ""
     """The last resolution advised to a pilot (so it is said once)."""
+    side: int = 0
+    """The side of the manoeuvre in progress (+1 right, -1 left, 0 none yet): kept while it
+    still resolves the conflict (``resolve.SIDE_CHANGE_COST``)."""
+    kind: str = ""
+    """The kind of the resolution in progress ('turn', 'slow', 'climb', ...)."""
+    side_changes: int = 0
+    """Times the manoeuvre changed side (each said in the command's reason)."""
+    icrz_heading: float | None = None
+    """The last IcRz target sent: its heading, altitude and position (a repeat that would send
+    the same target again is not sent)."""
+    icrz_alt_m: float = 0.0
+    icrz_lat: float = 0.0
+    icrz_lon: float = 0.0
     pairs: list[Pair] = field(default_factory=list)
 
 
@@ -419,6 +440,7 @@ def _imminent(state: DroneState, sit: Situation, kin: Kinematics, imminent: list
             if flight and flight.route:
                 state.resume_waypoint = nearest_route_index(flight.route, kin.lat, kin.lon)
         state.plan = None
+        state.icrz_heading = None  # a new IcRz episode always commands
         go("imminent", f"IcRz with {target_pair.other}", target_pair)
     if now - state.last_manoeuvre_t < MANOEUVRE_REPEAT_S:
         return
@@ -432,7 +454,7 @@ def _imminent(state: DroneState, sit: Situation, kin: Kinematics, imminent: list
     course = replace(kin, heading_deg=state.reference_heading if state.reference_heading is not None
                      else kin.heading_deg)
     tgt = manoeuvre(course, other, target_pair.me_ictd, target_pair.other_ictd,
-                    target_pair.distance_m, cap, cfg.t_imminent_s, cfg.min_move_m)
+                    target_pair.distance_m, cap, cfg.t_imminent_s, cfg.min_move_m, state.side)
     t = sit.table
     rows = sit.rows
     rel = relative(sit.pic, np.full(len(rows), sit.row), t.other[rows])
@@ -440,16 +462,43 @@ def _imminent(state: DroneState, sit: Situation, kin: Kinematics, imminent: list
     choice = icrz_target(tgt.heading_deg, tgt.alt_m, tgt.move_m, tgt.speed_ms, kin.alt_m, course.heading_deg,
                          rel, vel_rel, t.me_ictd[rows] + t.other_ictd[rows] + t.grow_m[rows],
                          t.me_pctd[rows] + t.other_pctd[rows] + t.grow_m[rows], drone, sit.here, now,
-                         sit.fences)
+                         sit.fences, keep_side=state.side)
     if choice is None:
         responses.append(Response("hold", reason=f"IcRz with {target_pair.other}: manoeuvre cancelled, "
                                                  "every target would enter a geofence; holding"))
         return
     lat, lon, _alt = from_enu(np.array([choice.east_m, choice.north_m, 0.0]), kin.lat, kin.lon, 0.0)
+    if _same_icrz_target(state, choice, kin, cfg):
+        return  # the target in flight still stands: a repeat would be the same command again
+    flipped = _take_side(state, choice.side)
+    state.icrz_heading, state.icrz_alt_m = choice.heading_deg, choice.alt_m
+    state.icrz_lat, state.icrz_lon = float(lat), float(lon)
     fenced = f"; geofence {', '.join(choice.blocked)} avoided" if choice.blocked else ""
     responses.append(Response("reposition", float(lat), float(lon), choice.alt_m, tgt.speed_ms,
                               reason=f"IcRz with {target_pair.other}: heading {choice.heading_deg:.0f}, "
-                                     f"move {tgt.move_m:.0f} m, target in {choice.zone}{fenced}"))
+                                     f"move {tgt.move_m:.0f} m, target in {choice.zone}{fenced}{flipped}"))
+
+
+def _same_icrz_target(state: DroneState, choice, kin: Kinematics, cfg: DeconflictConfig) -> bool:
+    """Whether an IcRz repeat would send what the drone is already flying to, and it is not there."""
+    if state.icrz_heading is None:
+        return False
+    turn = abs((choice.heading_deg - state.icrz_heading + 180.0) % 360.0 - 180.0)
+    away = haversine_scalar_m(kin.lat, kin.lon, state.icrz_lat, state.icrz_lon)
+    return turn < SAME_HEADING_DEG and abs(choice.alt_m - state.icrz_alt_m) < SAME_ALT_M \
+        and away > cfg.arrive_tolerance_m
+
+
+def _take_side(state: DroneState, side: int) -> str:
+    """Record the side a manoeuvre is flown to; a change of side is counted and said."""
+    if not side:
+        return ""
+    if state.side and side != state.side:
+        state.side_changes += 1
+        state.side = side
+        return f"; changes side to the {'right' if side > 0 else 'left'} (nothing on the other side is clear)"
+    state.side = side
+    return ""
 
 
 def arrive_radius(drone: DroneInfo, speed_ms: float, cfg: DeconflictConfig) -> float:
@@ -467,6 +516,7 @@ def _end_manoeuvre(state: DroneState) -> None:
     state.reference_heading = None
     state.resume_waypoint = -1
     state.plan = None
+    state.side, state.kind, state.icrz_heading = 0, "", None
     state.way_back_clear_since = None
     state.way_back_wait_s = WAY_BACK_CHECK_S
 
@@ -543,16 +593,27 @@ def _sweep(state: DroneState, sit: Situation, kin: Kinematics, extra_m: float = 
     h_min = h_min + extra_m
     heading = preferred(state, sit, kin)
     return sweep(sit.pic.vel[sit.row], heading, cruise_speed(sit.drone, sit.flight), sit.drone, paths,
-                 h_min, v_min, sit.cfg, sit.here, sit.now, sit.fences)
+                 h_min, v_min, sit.cfg, sit.here, sit.now, sit.fences, state.side, state.kind)
+
+
+def _ahead(here: tuple[float, float, float], heading_deg: float, speed_ms: float, climb_m: float,
+           cfg: DeconflictConfig) -> Waypoint:
+    """The target of a resolution: ``RENEW_AHEAD`` planning horizons out on its heading."""
+    reach = speed_ms * plan_horizon_s(cfg) * RENEW_AHEAD
+    rad = math.radians(heading_deg)
+    lat, lon, alt = from_enu(np.array([reach * math.sin(rad), reach * math.cos(rad), climb_m]), *here)
+    return Waypoint(lat=float(lat), lon=float(lon), alt_m=float(alt))
 
 
 def _fly(state: DroneState, sit: Situation, res, responses: list[Response], why: str) -> None:
     """Command a resolution and make it this drone's plan (the path others are checked against)."""
-    end = res.path[-1]
-    lat, lon, alt = from_enu(end, *sit.here)
-    target = Waypoint(lat=float(lat), lon=float(lon), alt_m=float(alt))
+    up_m = float(res.path[-1][2])
+    target = _ahead(sit.here, res.heading_deg, res.speed_ms, up_m, sit.cfg)
     state.plan = along([target], sit.here, res.speed_ms, "resolution")
     state.plan_cost, state.plan_t = res.cost, sit.now
+    state.icrz_heading = None
+    flipped = _take_side(state, res.side)
+    state.kind = res.kind
     sit.plans[sit.drone.id] = state.plan
     if res.speed_ms <= 0:
         responses.append(Response("hold", reason=f"{why}: stop and hold"))
@@ -565,7 +626,7 @@ def _fly(state: DroneState, sit: Situation, res, responses: list[Response], why:
     fence = f"; geofence {', '.join(res.blocked)} avoided" if res.blocked else ""
     responses.append(Response("reposition", target.lat, target.lon, target.alt_m, res.speed_ms,
                               reason=f"{why}: heading {res.heading_deg:.0f} ({turn}), "
-                                     f"{res.speed_ms:.1f} m/s{climb}{safe}{fence}"))
+                                     f"{res.speed_ms:.1f} m/s{climb}{safe}{fence}{flipped}"))
 
 
 def _resolve(state: DroneState, sit: Situation, kin: Kinematics, responses: list[Response], go,
@@ -620,31 +681,45 @@ def _resolving(state: DroneState, sit: Situation, kin: Kinematics, responses: li
         return
     # The cycle's straight check already covers the plan (it is this drone's intended
     # velocity); the sampled one is needed only where a path turns or that check found one.
-    still_clear = not (sit.may_conflict and _blocked(state, sit))
-    stale = now - state.plan_t >= cfg.resolve_refresh_s
-    if still_clear and not stale:
+    if not (sit.may_conflict and _blocked(state, sit)):
+        _renew_if_due(state, sit, responses)
         return
-    res = _sweep(state, sit, kin, 0.0 if not still_clear else CHANGE_MARGIN_M)
-    if res is None:
+    res = _sweep(state, sit, kin)
+    if res is None or _same_resolution(state, sit, res):
+        return  # what is flown is still the best there is: sending it again changes nothing
+    other, t_first = _first_conflict_with(state, sit)
+    _fly(state, sit, res, responses, f"conflict with {other} in {t_first:.0f} s" if other else
+         "conflict resolution replanned")
+
+
+def _same_resolution(state: DroneState, sit: Situation, res) -> bool:
+    """Whether ``res`` is the resolution being flown (heading, speed and altitude)."""
+    plan = state.plan
+    if plan is None or len(plan.points) < 2:
+        return False
+    end = plan.points[-1]
+    heading = _heading_to(sit.here, Waypoint(lat=float(end[0]), lon=float(end[1]), alt_m=float(end[2])))
+    turn = abs((res.heading_deg - heading + 180.0) % 360.0 - 180.0)
+    return (turn < SAME_HEADING_DEG and abs(res.speed_ms - plan.speed_ms) < SAME_SPEED_MS
+            and abs(sit.here[2] + float(res.path[-1][2]) - float(end[2])) < SAME_ALT_M)
+
+
+def _renew_if_due(state: DroneState, sit: Situation, responses: list[Response]) -> None:
+    """Move a resolution's target ahead on its heading before the drone would reach it."""
+    plan = state.plan
+    if plan is None or plan.speed_ms <= 0 or len(plan.points) < 2:
         return
-    if not still_clear or (res.conflict_free and res.cost + REPLAN_COST_GAIN < state.plan_cost):
-        other, t_first = _first_conflict_with(state, sit)
-        _fly(state, sit, res, responses,
-             f"conflict with {other} in {t_first:.0f} s" if other else "conflict resolution replanned")
-    elif state.plan is not None and state.plan.speed_ms > 0:
-        # Same resolution, its target moved ahead so that the drone never reaches it.
-        end = state.plan.points[-1]
-        heading = _heading_to(sit.here, Waypoint(lat=float(end[0]), lon=float(end[1]), alt_m=float(end[2])))
-        ahead = np.array([math.sin(math.radians(heading)), math.cos(math.radians(heading)), 0.0])
-        move = ahead * state.plan.speed_ms * plan_horizon_s(cfg)
-        move[2] = end[2] - sit.here[2]
-        lat, lon, alt = from_enu(move, *sit.here)
-        target = Waypoint(lat=float(lat), lon=float(lon), alt_m=float(alt))
-        state.plan = along([target], sit.here, state.plan.speed_ms, "resolution")
-        state.plan_t = now
-        sit.plans[sit.drone.id] = state.plan
-        responses.append(Response("reposition", target.lat, target.lon, target.alt_m, state.plan.speed_ms,
-                                  reason=f"conflict resolution renewed: heading {heading:.0f}"))
+    end = plan.points[-1]
+    left_s = haversine_scalar_m(sit.here[0], sit.here[1], float(end[0]), float(end[1])) / plan.speed_ms
+    if left_s > RENEW_BEFORE * plan_horizon_s(sit.cfg):
+        return
+    heading = _heading_to(sit.here, Waypoint(lat=float(end[0]), lon=float(end[1]), alt_m=float(end[2])))
+    target = _ahead(sit.here, heading, plan.speed_ms, float(end[2]) - sit.here[2], sit.cfg)
+    state.plan = along([target], sit.here, plan.speed_ms, "resolution")
+    state.plan_t = sit.now
+    sit.plans[sit.drone.id] = state.plan
+    responses.append(Response("reposition", target.lat, target.lon, target.alt_m, plan.speed_ms,
+                              reason=f"conflict resolution renewed: heading {heading:.0f}"))
 
 
 def _advise_pilot(state: DroneState, sit: Situation, kin: Kinematics, go) -> None:

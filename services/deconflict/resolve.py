@@ -38,6 +38,15 @@ CLIMB_COST_PER_M = 1.2
 STOP_COST = 150.0
 MAX_CLIMB_M = 60.0
 """The largest altitude change a resolution proposes."""
+SIDE_CHANGE_COST = 100.0
+"""Added to a candidate on the other side of the one being flown: more than any turn costs, so
+a drone changes side only when nothing on its side keeps separation (DAIDALUS keeps a preferred
+direction for the same reason: with noisy tracks the cheapest side flips from cycle to cycle)."""
+KIND_CHANGE_COST = 30.0
+"""Added to a candidate of another kind (turn, slow, climb, descend, stop, none) than the one
+being flown: a turning drone keeps turning rather than swapping to a climb for a small gain."""
+SIDE_CHANGE_GAIN_S = 10.0
+"""Where nothing keeps separation, the other side must postpone the conflict this much longer."""
 
 
 @dataclass(frozen=True)
@@ -55,6 +64,10 @@ class Resolution:
     """[K, 3] east-north-up around the drone, at the sample times."""
     blocked: tuple[str, ...] = ()
     """Geofences that cancelled candidates (for the reason text)."""
+    side: int = 0
+    """+1 right of the preferred course, -1 left, 0 neither (straight on, vertical, a stop)."""
+    kind: str = "none"
+    """'turn', 'slow', 'climb', 'descend', 'stop' or 'none' (the preferred course as it is)."""
 
 
 def plan_horizon_s(cfg: DeconflictConfig) -> float:
@@ -110,8 +123,20 @@ def candidates(vel_now: np.ndarray, pref_heading: float, pref_speed: float, dron
     up = vel_now[2] * before + np.clip(rate * after, np.minimum(dz, 0)[:, None], np.maximum(dz, 0)[:, None])
     cost = (np.abs(off) - RIGHT_BIAS * (off > 0) + SLOW_COST * (factor == SLOW_FACTOR)
             + CLIMB_COST_PER_M * np.abs(dz) + STOP_COST * (factor == 0.0))
+    kind = np.select([factor == 0.0, dz > 0, dz < 0, factor == SLOW_FACTOR, off != 0],
+                     ["stop", "climb", "descend", "slow", "turn"], "none")
     return {"offset": off, "heading": heading, "speed": v_c, "climb": dz, "cost": cost,
-            "path": np.stack([east, north, up], axis=-1)}
+            "side": np.sign(off).astype(int), "kind": kind, "path": np.stack([east, north, up], axis=-1)}
+
+
+def persistence_cost(side: np.ndarray, kind: np.ndarray, keep_side: int, keep_kind: str) -> np.ndarray:
+    """What leaving the manoeuvre being flown costs each candidate (0 for the first one)."""
+    cost = np.zeros(len(side))
+    if keep_side:
+        cost += SIDE_CHANGE_COST * (side == -keep_side)
+    if keep_kind:
+        cost += KIND_CHANGE_COST * (kind != keep_kind)
+    return cost
 
 
 def fenced(paths: np.ndarray, origin: tuple[float, float, float], now: float, times: np.ndarray,
@@ -134,10 +159,13 @@ def fenced(paths: np.ndarray, origin: tuple[float, float, float], now: float, ti
 
 def sweep(vel_now: np.ndarray, pref_heading: float, pref_speed: float, drone: DroneInfo,
           others: np.ndarray, h_min: np.ndarray, v_min: np.ndarray, cfg: DeconflictConfig,
-          origin: tuple[float, float, float], now: float, fences: list[GeofenceInfo]) -> Resolution | None:
+          origin: tuple[float, float, float], now: float, fences: list[GeofenceInfo],
+          keep_side: int = 0, keep_kind: str = "") -> Resolution | None:
     """The resolution to fly; ``others``: every flight's planned path ``[N, K, 3]`` around the drone.
 
-    None when every candidate is fenced off.
+    ``keep_side``/``keep_kind``: the manoeuvre being flown, kept while anything on its side
+    and of its kind still keeps separation (:func:`persistence_cost`). None when every
+    candidate is fenced off.
     """
     times = sample_times(cfg)
     v_min = np.asarray(v_min, dtype=float)
@@ -159,17 +187,22 @@ def sweep(vel_now: np.ndarray, pref_heading: float, pref_speed: float, drone: Dr
         exit_m = closest
     blocked, names = fenced(paths, origin, now, times, fences)
     free = np.isinf(earliest) & ~blocked
+    keep = persistence_cost(c["side"], c["kind"], keep_side, keep_kind)
     if free.any():
-        pick = int(np.argmin(np.where(free, c["cost"], np.inf)))
+        pick = int(np.argmin(np.where(free, c["cost"] + keep, np.inf)))
     elif (~blocked).any():
-        # No candidate keeps separation: postpone the conflict longest, then end farthest away.
-        score = np.where(blocked, -np.inf, np.minimum(earliest, 1e6) * 1e3 + np.minimum(exit_m, 900.0))
+        # No candidate keeps separation: postpone the conflict longest, then end farthest away
+        # (the other side only when it postpones it clearly longer).
+        flip = SIDE_CHANGE_GAIN_S * (c["side"] == -keep_side) if keep_side else 0.0
+        score = np.where(blocked, -np.inf,
+                         (np.minimum(earliest, 1e6) - flip) * 1e3 + np.minimum(exit_m, 900.0))
         pick = int(np.argmax(score))
     else:
         return None
     return Resolution(float(c["heading"][pick]), float(c["speed"][pick]), float(c["climb"][pick]),
                       float(c["offset"][pick]), bool(free[pick]), float(earliest[pick]),
-                      float(closest[pick]), float(c["cost"][pick]), paths[pick], tuple(names))
+                      float(closest[pick]), float(c["cost"][pick]), paths[pick], tuple(names),
+                      int(c["side"][pick]), str(c["kind"][pick]))
 
 
 def path_conflicts(path: np.ndarray, others: np.ndarray, h_min: np.ndarray, v_min: np.ndarray,
@@ -189,19 +222,23 @@ class IcrzChoice:
     zone: str
     """'cFz', 'cRLz' or 'Alg5' (no safe space found: the paper's target as it is)."""
     blocked: tuple[str, ...] = ()
+    side: int = 0
+    """+1 right of the drone's course, -1 left, 0 straight on."""
 
 
 def icrz_target(heading_alg5: float, alt_alg5: float, move_m: float, speed_ms: float, me_alt: float,
                 me_heading: float, rel: np.ndarray, vel_rel: np.ndarray, ictd_sum: np.ndarray,
                 pctd_sum: np.ndarray, drone: DroneInfo, origin: tuple[float, float, float], now: float,
-                fences: list[GeofenceInfo], step_deg: float = 15.0) -> IcrzChoice | None:
+                fences: list[GeofenceInfo], step_deg: float = 15.0, keep_side: int = 0) -> IcrzChoice | None:
     """The nearest target to the Alg. 5 one that is in cFz of every flight, else in cRLz.
 
     ``rel``/``vel_rel``: every flight's position and velocity relative to the
     drone ``[N, 3]``; zone sums per flight. Candidate headings sweep either side
     of the Alg. 5 heading within the drone's diversion of its own course, at the
     Alg. 5 altitude and at its present one; each is judged where the flights
-    will be when the drone gets there. None when all are fenced off.
+    will be when the drone gets there. ``keep_side`` (+1 right of ``me_heading``,
+    -1 left): the side already flown, left only when nothing on it is safe. None
+    when all are fenced off.
     """
     div = max(drone.diversion_deg, step_deg)
     k = np.arange(-math.floor(2 * div / step_deg), math.floor(2 * div / step_deg) + 1)
@@ -221,12 +258,21 @@ def icrz_target(heading_alg5: float, alt_alg5: float, move_m: float, speed_ms: f
     line = np.linspace(0.0, 1.0, 6)[None, :, None] * tgt[:, None, :]
     blocked, names = fenced(line, origin, now, line[0, :, 0] * 0 + t_arrive * np.linspace(0, 1, 6), fences)
     cost = np.abs((hh - heading_alg5 + 180.0) % 360.0 - 180.0) + np.abs(aa - alt_alg5)
+    if keep_side:
+        cost = cost + SIDE_CHANGE_COST * (np.sign((hh - me_heading + 180.0) % 360.0 - 180.0) == -keep_side)
     for mask, zone in ((cfz & ~blocked, "cFz"), (crlz & ~blocked, "cRLz")):
         if mask.any():
             i = int(np.argmin(np.where(mask, cost, np.inf)))
-            return IcrzChoice(float(hh[i]), float(aa[i]), float(tgt[i, 0]), float(tgt[i, 1]), zone, tuple(names))
+            return IcrzChoice(float(hh[i]), float(aa[i]), float(tgt[i, 0]), float(tgt[i, 1]), zone, tuple(names),
+                              _side_of(float(hh[i]), me_heading))
     base = np.isclose(cost, 0.0) & ~blocked
     if base.any():
         i = int(np.flatnonzero(base)[0])
-        return IcrzChoice(float(hh[i]), float(aa[i]), float(tgt[i, 0]), float(tgt[i, 1]), "Alg5", tuple(names))
+        return IcrzChoice(float(hh[i]), float(aa[i]), float(tgt[i, 0]), float(tgt[i, 1]), "Alg5", tuple(names),
+                          _side_of(float(hh[i]), me_heading))
     return None
+
+
+def _side_of(heading: float, course: float) -> int:
+    off = (heading - course + 180.0) % 360.0 - 180.0
+    return 0 if abs(off) < 1e-6 else (1 if off > 0 else -1)

@@ -101,6 +101,13 @@ class MonteCarlo:
     median_lead_s: float | None
     induced_conflicts: int
     min_separation_m: float
+    manoeuvres_per_run: float
+    """Avoidance commands, mean over the runs."""
+    max_manoeuvres: int
+    """The most avoidance commands in one run."""
+    max_reversals: int
+    """The most changes of side of one drone in one run."""
+    median_decision_lead_s: float | None
 
 
 def montecarlo(sc: Resolved, runs: int, first_seed: int = 1) -> MonteCarlo:
@@ -113,10 +120,13 @@ def montecarlo(sc: Resolved, runs: int, first_seed: int = 1) -> MonteCarlo:
     los, los_u = sum(c.los for c in cs), sum(c.los_unresolved for c in cs)
     extras = [c.median_extra_ratio for c in cs if c.median_extra_ratio is not None]
     leads = [t for c in cs for t in c.lead_times_s]
+    decisions = [t for c in cs for t in c.decision_leads_s]
     return MonteCarlo(sc.name, runs, sum(c.nmacs for c in cs), sum(c.nmacs_unresolved for c in cs), los, los_u,
                       (1 - los / los_u) if los_u else None, float(np.median(extras)) if extras else None,
                       float(np.median(leads)) if leads else None, sum(len(c.induced_conflicts) for c in cs),
-                      min(c.min_separation_m for c in cs))
+                      min(c.min_separation_m for c in cs), float(np.mean([c.manoeuvres for c in cs])),
+                      max(c.manoeuvres for c in cs), max(c.max_reversals for c in cs),
+                      float(np.median(decisions)) if decisions else None)
 
 
 def main_run(path: str, out: str | None, daa: bool, seed: int | None) -> int:

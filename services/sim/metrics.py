@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from services.common.geodesy import to_enu
 from services.sim.scenarios import MetricsSpec
 
 
@@ -44,6 +45,10 @@ class DroneResult:
     """Avoidance commands (each IcRz repeat, lookahead resolution and renewal counts)."""
     avoidances: int
     """Times the drone entered the imminent state."""
+    commands: int = 0
+    """Every command sent to it (avoidance, return, resume, hold)."""
+    reversals: int = 0
+    """Changes of side between successive avoidance commands (:func:`reversals`)."""
 
 
 def episodes(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -139,6 +144,45 @@ def is_avoidance(cmd: dict) -> bool:
     return cmd["type"] in ("reposition", "hold") and cmd["reason"].startswith(("IcRz", "conflict"))
 
 
+SIDE_MIN_FRACTION = 0.1
+"""A command whose move across the route is under this fraction of the move is on neither side."""
+
+
+def command_side(route: np.ndarray, at: np.ndarray, target: np.ndarray) -> int:
+    """Which side of its route a command sends a drone: +1 right, -1 left, 0 along it (or up).
+
+    Measured on the geometry (the target against the nearest route segment's direction at
+    the drone's true position), not on what the policy says of itself."""
+    if len(route) < 2 or np.isnan(at).any():
+        return 0
+    a, b = route[:-1, :2], route[1:, :2]
+    ab = b - a
+    frac = np.clip(np.einsum("ij,ij->i", at[:2] - a, ab) / np.maximum((ab ** 2).sum(axis=1), 1e-9), 0, 1)
+    k = int(np.argmin(np.linalg.norm(a + ab * frac[:, None] - at[:2], axis=1)))
+    u = ab[k] / max(float(np.linalg.norm(ab[k])), 1e-9)
+    move = target[:2] - at[:2]
+    across = float(u[1] * move[0] - u[0] * move[1])  # east-north: positive to the right
+    if abs(across) < SIDE_MIN_FRACTION * max(float(np.linalg.norm(move)), 1e-9):
+        return 0
+    return 1 if across > 0 else -1
+
+
+def reversals(run, ident: str) -> int:
+    """How often successive avoidance commands of one drone send it to opposite sides."""
+    i = run.ids.index(ident)
+    dt = float(run.times[1] - run.times[0]) if len(run.times) > 1 else 1.0
+    sides = []
+    for c in run.commands:
+        if c["drone"] != ident or c["type"] != "reposition" or not is_avoidance(c):
+            continue
+        k = min(int(round(c["t"] / dt)), len(run.times) - 1)
+        target = np.asarray(to_enu(c["lat"], c["lon"], c["alt_m"], *run.origin), dtype=float)
+        side = command_side(run.routes[ident], run.enu[i, k], target)
+        if side:
+            sides.append(side)
+    return sum(1 for x, y in zip(sides, sides[1:], strict=False) if x != y)
+
+
 def drones_of(run) -> list[DroneResult]:
     out = []
     for i, k in enumerate(run.kinds):
@@ -147,9 +191,26 @@ def drones_of(run) -> list[DroneResult]:
         ident = run.ids[i]
         manoeuvres = sum(1 for c in run.commands
                          if c["drone"] == ident and is_avoidance(c))
+        sent = sum(1 for c in run.commands if c["drone"] == ident)
         avoid = sum(1 for a in run.alerts if a["drone"] == ident and a["level"] == "imminent")
         flown, progress = extra_path(run.enu[i], run.routes[ident])
-        out.append(DroneResult(ident, flown, progress, manoeuvres if run.resolution else 0, avoid))
+        out.append(DroneResult(ident, flown, progress, manoeuvres if run.resolution else 0, avoid,
+                               sent if run.resolution else 0, reversals(run, ident) if run.resolution else 0))
+    return out
+
+
+def decision_leads(resolved, unresolved_pairs: list[PairResult]) -> list[float]:
+    """Per pair that loses separation without resolution: its closest approach then minus the
+    first avoidance command to either of its drones (a decision, not the first alert: an
+    advisory can be raised the moment a track appears)."""
+    out = []
+    for p in unresolved_pairs:
+        if not p.los_events:
+            continue
+        sent = [c["t"] for c in resolved.commands if c["drone"] in (p.a, p.b) and is_avoidance(c)
+                and c["t"] <= p.t_cpa]
+        if sent:
+            out.append(round(p.t_cpa - min(sent), 3))
     return out
 
 
@@ -177,6 +238,16 @@ class Comparison:
     median_extra_ratio: float | None
     """Over the drones that manoeuvred."""
     manoeuvres: int
+    commands: int
+    """Every command sent (avoidance, return, resume, hold)."""
+    reversals: int
+    """Changes of side of avoidance commands, over all drones (:func:`reversals`)."""
+    max_reversals: int
+    """The most of one drone."""
+    decision_leads_s: list[float]
+    """Per pair that lost separation without resolution: its CPA then minus the first avoidance
+    command (:func:`decision_leads`)."""
+    median_decision_lead_s: float | None
     induced_conflicts: list[tuple[str, str]]
     """Pairs in LoS with resolution that were not without it."""
     pairs: list[dict]
@@ -207,6 +278,7 @@ def compare(resolved, unresolved, m: MetricsSpec, twin_ids: dict[str, str]) -> C
     extra = {i: round((dr[i].path_m - dr[i].progress_m) - (du[i].path_m - du[i].progress_m), 3) for i in dr}
     ratio = {i: round(extra[i] / dr[i].progress_m, 5) if dr[i].progress_m > 0 else 0.0 for i in dr}
     moved = [ratio[i] for i in dr if dr[i].manoeuvres > 0]
+    decisions = decision_leads(resolved, pu)
     los_r = sum(p.los_events for p in pr)
     los_u = sum(p.los_events for p in pu)
     return Comparison(
@@ -219,5 +291,9 @@ def compare(resolved, unresolved, m: MetricsSpec, twin_ids: dict[str, str]) -> C
         extra_path_m=extra, extra_path_ratio=ratio,
         median_extra_ratio=float(np.median(moved)) if moved else None,
         manoeuvres=sum(d.manoeuvres for d in dr.values()),
+        commands=sum(d.commands for d in dr.values()),
+        reversals=sum(d.reversals for d in dr.values()),
+        max_reversals=max((d.reversals for d in dr.values()), default=0),
+        decision_leads_s=decisions, median_decision_lead_s=float(np.median(decisions)) if decisions else None,
         induced_conflicts=sorted(los_pairs_r - los_pairs_u),
         pairs=[asdict(p) for p in pr], pairs_unresolved=[asdict(p) for p in pu])

@@ -13,7 +13,10 @@ from services.sim.fasttime import Run
 from services.sim.metrics import Comparison
 
 COLUMNS = ("scenario", "NMAC", "NMAC (no res.)", "LoS", "LoS (no res.)", "min sep m", "min sep (no res.)",
-           "lead s", "extra path", "manoeuvres", "induced")
+           "alert lead s", "decision lead s", "extra path", "manoeuvres", "commands", "reversals", "induced")
+"""alert lead: the unresolved CPA minus the first alert; decision lead: minus the first avoidance
+command; manoeuvres: avoidance commands; commands: all (returns and resumes too); reversals:
+changes of side between successive avoidance commands (measured on the geometry)."""
 
 
 def row(c: Comparison) -> list[str]:
@@ -22,8 +25,9 @@ def row(c: Comparison) -> list[str]:
 
     extra = num(c.median_extra_ratio * 100 if c.median_extra_ratio is not None else None, "{:.1f}%")
     return [c.scenario, str(c.nmacs), str(c.nmacs_unresolved), str(c.los), str(c.los_unresolved),
-            num(c.min_separation_m), num(c.min_separation_unresolved_m), num(c.median_lead_s), extra,
-            str(c.manoeuvres), str(len(c.induced_conflicts))]
+            num(c.min_separation_m), num(c.min_separation_unresolved_m), num(c.median_lead_s),
+            num(c.median_decision_lead_s), extra, str(c.manoeuvres), str(c.commands), str(c.reversals),
+            str(len(c.induced_conflicts))]
 
 
 def table(results: list[Comparison]) -> str:
