@@ -44,7 +44,15 @@ from services.common.config import DeconflictConfig  # noqa: E402
 from services.common.geodesy import EARTH_RADIUS_M, destination  # noqa: E402
 from services.common.schemas import DroneInfo, FlightInfo, Twin, Waypoint  # noqa: E402
 from services.deconflict.cycle import CycleStats, cycle, fresh_twins  # noqa: E402
-from services.deconflict.picture import assess_pairs, build_picture  # noqa: E402
+from services.deconflict.index import GridIndex  # noqa: E402
+from services.deconflict.picture import (  # noqa: E402
+    VERTICAL_RATE_MARGIN_MS,
+    assess_pairs,
+    build_picture,
+    neighbours,
+    reach_m,
+    reach_pair_m,
+)
 from services.deconflict.policy import DroneState  # noqa: E402
 
 LAT0, LON0 = 47.0, 8.0
@@ -173,32 +181,114 @@ def time_all_pairs(w: dict, cfg: DeconflictConfig) -> tuple[float, bool]:
     return (elapsed * len(protected) / len(rows) if sampled else elapsed), sampled
 
 
+class KDTreeIndex:
+    """scipy's cKDTree behind the grid index's interface (for :func:`neighbours`)."""
+
+    def __init__(self, xy: np.ndarray) -> None:
+        from scipy.spatial import cKDTree
+
+        self.xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+        self.tree = cKDTree(self.xy)
+
+    @classmethod
+    def build(cls, xy: np.ndarray, _cell_m: float) -> KDTreeIndex:
+        return cls(xy)
+
+    def query_distances(self, centres: np.ndarray, radii) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        centres = np.asarray(centres, dtype=float).reshape(-1, 2)
+        found = self.tree.query_ball_point(centres, np.broadcast_to(radii, (len(centres),)))
+        qi = np.repeat(np.arange(len(centres)), [len(f) for f in found])
+        ti = np.fromiter((j for f in found for j in f), dtype=np.int64, count=len(qi))
+        return qi, ti, np.hypot(*(self.xy[ti] - centres[qi]).T)
+
+
+def time_detection(w: dict, cfg: DeconflictConfig, repeats: int = 5) -> dict:
+    """The detection part alone, on the same picture and the same protected drones, each
+    followed by the same pair assessment: the cycle's grouped grid index; the same groups on
+    a k-d tree (scipy's cKDTree); and one plain k-d tree over every track with one radius
+    from the fastest track (then the same exact reach test, so the same pairs are assessed)."""
+    pic = build_picture(twins_at(w, 0.0), 0.0)
+    everyone = np.flatnonzero(w["kind"] == "protected")
+    sampled = len(everyone) > BASELINE_SAMPLE and len(pic.twins) > 20_000
+    protected = everyone[:BASELINE_SAMPLE] if sampled else everyone
+    scale = len(everyone) / len(protected)
+    exclude = np.full(len(protected), -1, dtype=np.int64)
+    speed = np.maximum(np.hypot(pic.intent[:, 0], pic.intent[:, 1]), np.hypot(pic.vel[:, 0], pic.vel[:, 1]))
+    horizon = max(cfg.lookahead_s, cfg.resolve_horizon_s)
+
+    def grid(index=GridIndex) -> int:
+        me, other = neighbours(pic, protected, exclude, cfg, index=index)
+        return len(assess_pairs(pic, me, other, cfg))
+
+    def plain() -> int:
+        qi, ti, d = KDTreeIndex(pic.xy).query_distances(pic.xy[protected],
+                                                        reach_m(speed[protected], float(speed.max()), cfg))
+        me, other = protected[qi], ti
+        climb = (np.abs(pic.vel[me, 2]) + np.abs(pic.vel[other, 2]) + 2 * VERTICAL_RATE_MARGIN_MS) * horizon
+        keep = ((me != other) & (d <= reach_pair_m(speed[me], speed[other], cfg))
+                & (np.abs(pic.alt[me] - pic.alt[other]) <= max(cfg.advisory_v_m, cfg.separation_v_m) + climb))
+        return len(assess_pairs(pic, me[keep], other[keep], cfg))
+
+    out = {}
+    for name, fn in (("grid", grid), ("kd_groups", lambda: grid(KDTreeIndex)), ("kd_plain", plain)):
+        times = []
+        for _ in range(repeats):
+            started = time.perf_counter()
+            pairs = fn()
+            times.append(time.perf_counter() - started)
+        out[name] = (float(np.median(times)) * scale, int(pairs * scale))
+    out["sampled"] = sampled
+    return out
+
+
 BLUESKY_SCRIPT = r"""
 import sys, time, types, numpy as np
 from bluesky.traffic.asas import cstatebased
 d = np.load(sys.argv[1])
-n = len(d["lat"])
-ac = types.SimpleNamespace(lat=d["lat"], lon=d["lon"], trk=d["trk"], gs=d["gs"], alt=d["alt"], vs=d["vs"],
-                           id=[f"A{i}" for i in range(n)], ntraf=n)
-rpz, hpz, look = np.full(n, 50.0), np.full(n, 15.0), np.full(n, 60.0)  # m, m, s
-t = time.perf_counter()
-cstatebased.detect(ac, ac, rpz, hpz, look)
-print(time.perf_counter() - t)
+
+
+def aircraft(rows):
+    return types.SimpleNamespace(lat=d["lat"][rows], lon=d["lon"][rows], trk=d["trk"][rows], gs=d["gs"][rows],
+                                 alt=d["alt"][rows], vs=d["vs"][rows], id=[f"A{i}" for i in rows], ntraf=len(rows))
+
+
+def timed(own, intruder):
+    n = own.ntraf
+    rpz, hpz, look = np.full(n, 50.0), np.full(n, 15.0), np.full(n, 60.0)  # m, m, s
+    t = time.perf_counter()
+    cstatebased.detect(own, intruder, rpz, hpz, look)
+    return time.perf_counter() - t
+
+
+every = aircraft(np.arange(len(d["lat"])))
+full = timed(every, every)
+# Like for like: the protected drones as ownships against every track, where its detection
+# takes an ownship set apart from the intruders; else its all-vs-all cost scaled to them
+# (linear in the ownships for the same intruders).
+try:
+    same, how = timed(aircraft(d["protected"]), every), "measured"
+except Exception:  # noqa: BLE001 - an older or stricter BlueSky: say so and scale
+    same, how = full * len(d["protected"]) / len(d["lat"]), "scaled"
+print(full, same, how)
 """
 
 
-def time_bluesky(w: dict, python: str) -> float | None:
+def time_bluesky(w: dict, python: str) -> tuple[float, float, str] | None:
+    """BlueSky's detection all against all (its own method) and with the protected drones as
+    the ownships (like for like with the cycle), seconds, and how the latter was had."""
     n = len(w["lat"])
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "traffic.npz"
-        np.savez(path, lat=w["lat"], lon=w["lon"], trk=w["track"], gs=w["speed"], alt=w["alt"], vs=np.zeros(n))
+        np.savez(path, lat=w["lat"], lon=w["lon"], trk=w["track"], gs=w["speed"], alt=w["alt"], vs=np.zeros(n),
+                 protected=np.flatnonzero(w["kind"] == "protected"))
         try:
             out = subprocess.run([python, "-c", BLUESKY_SCRIPT, str(path)], capture_output=True, text=True,
                                  timeout=1800, check=True)
         except (subprocess.SubprocessError, OSError) as err:
             print(f"  BlueSky run failed: {err}", file=sys.stderr)
             return None
-    return float(out.stdout.strip().splitlines()[-1])
+    full, same, how = out.stdout.strip().splitlines()[-1].split()
+    return float(full), float(same), how
 
 
 def bluesky_python(given: str | None) -> str | None:
@@ -228,34 +318,62 @@ def main(argv: list[str] | None = None) -> int:
         print("BlueSky: not installed here (pip install bluesky-simulator, or --bluesky-python PATH); skipped")
     rows = []
     print(f"{'tracks':>7} {'drones':>6} {'pairs':>9} {'active':>6} {'cycle p50':>10} {'cycle max':>10} "
-          f"{'all-pairs':>11} {'speed-up':>8} {'BlueSky':>9}")
+          f"{'detect':>9} {'k-d grp':>9} {'k-d one':>9} {'all-pairs':>11} {'vs all':>7} {'BlueSky same':>13} {'all x all':>9}")
     for n in (int(s) for s in args.sizes.split(",")):
         side = 1.0 if args.fixed_area else math.sqrt(max(1.0, n / DENSITY_TRACKS))
         w = world(n, side_deg=side)
         times, stats, commands = time_cycles(w, cfg, args.cycles, args.warm)
         base, sampled = time_all_pairs(w, cfg)
+        det = time_detection(w, cfg)
         blue = time_bluesky(w, bs) if bs and n <= BLUESKY_MAX else None
         p50 = float(np.median(times))
+        (grid_s, grid_pairs), (kd_s, kd_pairs), (one_s, one_pairs) = det["grid"], det["kd_groups"], det["kd_plain"]
         row = {"tracks": n, "protected": stats.protected, "pairs": stats.pairs, "active": stats.active,
                "cycle_p50_ms": round(p50 * 1e3, 1), "cycle_max_ms": round(max(times) * 1e3, 1),
+               "detection_ms": round(grid_s * 1e3, 1), "detection_pairs": grid_pairs,
+               "kdtree_groups_ms": round(kd_s * 1e3, 1), "kdtree_groups_pairs": kd_pairs,
+               "kdtree_plain_ms": round(one_s * 1e3, 1), "kdtree_plain_pairs": one_pairs,
+               "kdtree_over_detection": round(kd_s / grid_s, 2), "detection_sampled": det["sampled"],
                "all_pairs_ms": round(base * 1e3, 1), "all_pairs_sampled": sampled,
-               "speed_up": round(base / p50, 1), "bluesky_s": None if blue is None else round(blue, 2),
+               "speed_up": round(base / p50, 1),
+               "bluesky_all_s": None if blue is None else round(blue[0], 3),
+               "bluesky_same_ownships_s": None if blue is None else round(blue[1], 3),
+               "bluesky_same_ownships_how": None if blue is None else blue[2],
+               "bluesky_same_over_cycle": None if blue is None else round(blue[1] / p50, 1),
                "commands": commands}
         rows.append(row)
-        blue_text = "-" if blue is None else f"{blue:.2f} s"
+        if kd_pairs != grid_pairs:
+            print(f"  warning: the k-d tree found {kd_pairs} pairs, the grid {grid_pairs}", file=sys.stderr)
+        same = "-" if blue is None else f"{blue[1]:.3f} s{'~' if blue[2] == 'scaled' else ' '}"
+        every = "-" if blue is None else f"{blue[0]:.2f} s"
+        star = "*" if det["sampled"] else " "
         print(f"{n:>7} {stats.protected:>6} {stats.pairs:>9} {stats.active:>6} {p50 * 1e3:>8.1f} ms "
-              f"{max(times) * 1e3:>8.1f} ms {base * 1e3:>9.0f} ms{'*' if sampled else ' '} "
-              f"{base / p50:>7.1f}x {blue_text:>9}", flush=True)
-    if any(r["all_pairs_sampled"] for r in rows):
-        print(f"* timed on {BASELINE_SAMPLE} of the drones and scaled (the baseline is linear in them)")
+              f"{max(times) * 1e3:>8.1f} ms {grid_s * 1e3:>6.1f} ms{star}{kd_s * 1e3:>6.1f} ms{star}"
+              f"{one_s * 1e3:>6.1f} ms{star}"
+              f"{base * 1e3:>9.0f} ms{'*' if sampled else ' '} {base / p50:>6.1f}x {same:>13} {every:>9}",
+              flush=True)
+    print("cycle: the service's whole cycle (picture, index, pairs, every drone's state machine and "
+          "resolution); detect: its grid index and pair assessment alone; k-d grp: the same with scipy's "
+          "cKDTree in place of the grid (same groups, same pairs); k-d one: one cKDTree over every track "
+          "searched with the fastest track's reach, then the same exact reach test and assessment; all-pairs: the same assessment over every (drone, track) "
+          "pair; vs all: all-pairs over the cycle. BlueSky same: its C++ detection with the same "
+          "ownships (the registered drones) against every track; all x all: every track against every "
+          "track, its own method (not like for like: it protects ten times as many ownships).")
+    if any(r["all_pairs_sampled"] or r["detection_sampled"] for r in rows):
+        print(f"* timed on {BASELINE_SAMPLE} of the drones and scaled (linear in them)")
+    if any(r["bluesky_same_ownships_how"] == "scaled" for r in rows):
+        print("~ this BlueSky takes no ownship set apart from its intruders: all x all scaled to them")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
     by = {r["tracks"]: r for r in rows}
     key = by.get(20_000) or rows[-1]
     last = by.get(100_000) or rows[-1]
+    blue_text = ("" if key["bluesky_same_over_cycle"] is None
+                 else f", BlueSky with the same ownships {key['bluesky_same_over_cycle']}x the cycle")
     print(f"deconflict: {key['tracks']} tracks {key['cycle_p50_ms']} ms a cycle "
-          f"({key['speed_up']}x faster than all-pairs numpy); {last['tracks']} tracks {last['cycle_p50_ms']} ms "
-          f"({last['speed_up']}x)")
+          f"({key['speed_up']}x faster than all-pairs numpy; k-d tree in place of the grid "
+          f"{key['kdtree_over_detection']}x the grid's detection{blue_text}); "
+          f"{last['tracks']} tracks {last['cycle_p50_ms']} ms ({last['speed_up']}x)")
     return 0
 
 

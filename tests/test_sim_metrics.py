@@ -8,9 +8,18 @@ import math
 import numpy as np
 import pytest
 
+from services.common.geodesy import DAIDALUS_EARTH_RADIUS_M, from_enu
 from services.sim.fasttime import Run, run
-from services.sim.metrics import compare, episodes, extra_path, pair_result, progress_along
-from services.sim.report import to_daa
+from services.sim.metrics import (
+    command_side,
+    compare,
+    episodes,
+    extra_path,
+    pair_result,
+    progress_along,
+    reversals,
+)
+from services.sim.report import daa_traffic, to_daa
 from services.sim.scenarios import MetricsSpec, ScenarioError, load
 
 M = MetricsSpec()
@@ -70,16 +79,43 @@ def _run(enu: np.ndarray, resolution: bool, alerts=(), commands=()) -> Run:
                list(alerts), list(commands), twin_ids={"EC-A": "A", "EC-B": "B"})
 
 
+def _command(t: float, drone: str, target_enu: tuple[float, float, float], reason: str) -> dict:
+    lat, lon, alt = from_enu(np.array(target_enu), 47.0, 8.0, 0.0)
+    return {"t": t, "drone": drone, "type": "reposition", "lat": float(lat), "lon": float(lon),
+            "alt_m": float(alt), "reason": reason}
+
+
+def test_command_side_and_reversals_are_measured_on_the_geometry() -> None:
+    # A flies east along y = 0 (its route): north of it is its left, south its right.
+    route = np.array([[-500.0, 0, 100], [500, 0, 100]])
+    at = np.array([-100.0, 0, 100])
+    assert command_side(route, at, np.array([100.0, -150, 100])) == 1
+    assert command_side(route, at, np.array([100.0, 150, 100])) == -1
+    assert command_side(route, at, np.array([300.0, 0, 100])) == 0  # along the route
+    assert command_side(route, at, np.array([-100.0, 0, 160])) == 0  # straight up
+    a, b = straight(-500, 0, 10, 0), straight(30, -300, 0, 6, z=140.0)
+    left = [_command(t, "A", (400.0, 200.0, 100.0), "conflict with EC-B") for t in (20.0, 22.0)]
+    right = _command(24.0, "A", (400.0, -200.0, 100.0), "conflict with EC-B")
+    back = {**_command(26.0, "A", (400.0, 0.0, 100.0), "risk over: back to the route"), "type": "reposition"}
+    # Left, left (no change), right (one), back to the route (not an avoidance), left (two).
+    again = _command(30.0, "A", (400.0, 300.0, 100.0), "conflict with EC-B")
+    r = _run(np.stack([a, b]), True, [], [*left, right, back, again])
+    assert reversals(r, "A") == 2
+    assert reversals(_run(np.stack([a, b]), True, [], left), "A") == 0
+
+
 def test_compare_lead_time_reduction_and_induced_conflicts() -> None:
     a, b = straight(-500, 0, 10, 0), straight(30, -300, 0, 6)
     unresolved = _run(np.stack([a, b]), False)
     b_up = straight(30, -300, 0, 6, z=140.0)
     alert = {"t": 20.0, "drone": "A", "level": "probable", "other": "EC-B", "p_c": 0.3, "reason": "x"}
-    cmd = {"t": 21.0, "drone": "A", "type": "reposition", "reason": "IcRz with EC-B"}
+    cmd = _command(21.0, "A", (0.0, -400.0, 100.0), "IcRz with EC-B")
     resolved = _run(np.stack([a, b_up]), True, [alert], [cmd])
     c = compare(resolved, unresolved, M, resolved.twin_ids)
     assert (c.los, c.los_unresolved, c.los_reduction) == (0, 1, 1.0)
     assert c.lead_times_s == [pytest.approx(7100 / 136 - 20.0, abs=0.06)]
+    # The decision lead counts from the first avoidance command, not from the alert.
+    assert c.decision_leads_s == [pytest.approx(7100 / 136 - 21.0, abs=0.06)]
     assert c.manoeuvres == 1 and c.induced_conflicts == []
     # A "resolution" that makes a conflict out of a safe pass is counted as induced.
     safe = _run(np.stack([a, b_up]), False)
@@ -124,3 +160,37 @@ def test_daa_export() -> None:
     assert a0[3] == pytest.approx(10 / 0.514444, rel=1e-3) and a0[4] == pytest.approx(0, abs=1e-6)
     assert a0[2] == pytest.approx(100 / 0.3048, rel=1e-6) and a0[6] == 0.0
     assert float(lines[4].split(",")[-1]) == pytest.approx(1.0)
+
+
+def _daa_blocks(text: str) -> dict[float, list[list[str]]]:
+    blocks: dict[float, list[list[str]]] = {}
+    for ln in text.splitlines()[2:]:
+        f = [v.strip() for v in ln.split(",")]
+        blocks.setdefault(float(f[-1]), []).append(f)
+    return blocks
+
+
+def test_daa_ownship_first_from_its_first_sample_even_when_it_starts_later() -> None:
+    # A (the ownship) takes off at t = 10 s; B and C fly from t = 0. DAIDALUS takes the
+    # first aircraft of each time block as the ownship: every block must open with A.
+    a = straight(-500, 0, 10, 0)
+    a[T < 10.0] = np.nan
+    c = straight(3000, 3000, 0, 1)  # far away and slow: never within the lookahead
+    r = Run("hand", False, 1, (47.0, 8.0, 0.0), T, ["B", "A", "C"], ["drone"] * 3,
+            np.stack([straight(30, -300, 0, 6), a, c]), {})
+    assert daa_traffic(r, "A", 60.0, 50.0) == ["B"]
+    blocks = _daa_blocks(to_daa(r, "A", ["B"]))
+    assert min(blocks) == pytest.approx(10.0)
+    assert all(rows[0][0] == "A" for rows in blocks.values())
+    assert {rows[1][0] for rows in blocks.values()} == {"B"}
+
+
+def test_daa_positions_are_on_daidalus_sphere() -> None:
+    # 1,000 m apart on the ground: read back on DAIDALUS's sphere (larcfm GreatCircle,
+    # 1852 m per minute of arc) the distance must be the simulated one, not 0.18% short.
+    r = _run(np.stack([straight(0, 0, 0, 0), straight(0, 1000, 0, 0)]), False)
+    rows = _daa_blocks(to_daa(r, "A", ["B"]))[0.0]
+    lat = [float(f[1]) for f in rows]
+    assert pytest.approx(DAIDALUS_EARTH_RADIUS_M, abs=1e-3) == 6_366_707.0195
+    assert math.radians(lat[1] - lat[0]) * DAIDALUS_EARTH_RADIUS_M == pytest.approx(1000.0, abs=1e-3)
+    assert math.radians(lat[1] - lat[0]) * 6_378_137.0 == pytest.approx(1001.8, abs=0.1)  # the old sphere

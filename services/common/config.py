@@ -224,7 +224,7 @@ class DeconflictConfig(Section):
     """Planned paths are compared at this step (exact in between: piecewise linear)."""
     resolve_step_deg: float = Field(10.0, gt=0)
     """Heading step of the resolution sweep."""
-    resolve_refresh_s: float = Field(3.0, gt=0)
+    resolve_refresh_s: float = Field(5.0, gt=0)
     """A resolution command is renewed this often so its target stays ahead."""
     manoeuvre_accel_ms2: float = Field(3.0, ge=0)
     """How hard a track may have manoeuvred since its last measurement (zone growth)."""

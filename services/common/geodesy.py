@@ -12,6 +12,10 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 EARTH_RADIUS_M = 6_378_137.0
+DAIDALUS_EARTH_RADIUS_M = 1852.0 * 60.0 * 180.0 / math.pi
+"""The sphere NASA DAIDALUS reads latitude and longitude on (larcfm ``GreatCircle``'s
+``spherical_earth_radius``: one nautical mile per minute of arc, 6,366,707.02 m). A file for it
+written on :data:`EARTH_RADIUS_M` has every distance 0.18% short."""
 FT = 0.3048
 KT = 1852.0 / 3600.0
 FPM = FT / 60.0
@@ -122,12 +126,12 @@ def points_to_enu(points: np.ndarray, origin: tuple[float, float, float]) -> np.
     return out
 
 
-def from_enu(enu: ArrayLike, lat0: ArrayLike, lon0: ArrayLike, alt0: ArrayLike = 0.0
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Inverse of :func:`to_enu`: (lat, lon, alt)."""
+def from_enu(enu: ArrayLike, lat0: ArrayLike, lon0: ArrayLike, alt0: ArrayLike = 0.0,
+             radius_m: float = EARTH_RADIUS_M) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Inverse of :func:`to_enu`: (lat, lon, alt); ``radius_m`` for a reader on another sphere."""
     enu = np.asarray(enu, dtype=float)
-    lat = lat0 + np.degrees(enu[..., 1] / EARTH_RADIUS_M)
-    lon = lon0 + np.degrees(enu[..., 0] / (EARTH_RADIUS_M * np.cos(np.radians(lat0))))
+    lat = lat0 + np.degrees(enu[..., 1] / radius_m)
+    lon = lon0 + np.degrees(enu[..., 0] / (radius_m * np.cos(np.radians(lat0))))
     return lat, lon, enu[..., 2] + alt0
 
 

@@ -104,8 +104,8 @@ def _groups(speed: np.ndarray, alt: np.ndarray) -> list[np.ndarray]:
     return np.split(order, cuts)
 
 
-def neighbours(pic: Picture, protected: np.ndarray, exclude: np.ndarray, cfg: DeconflictConfig
-               ) -> tuple[np.ndarray, np.ndarray]:
+def neighbours(pic: Picture, protected: np.ndarray, exclude: np.ndarray, cfg: DeconflictConfig,
+               index: type = GridIndex) -> tuple[np.ndarray, np.ndarray]:
     """(me, other) rows of every pair that can matter: within reach horizontally and vertically.
 
     ``protected``: rows of the protected drones; ``exclude``: per protected
@@ -113,7 +113,8 @@ def neighbours(pic: Picture, protected: np.ndarray, exclude: np.ndarray, cfg: De
     Tracks are grouped by speed class and height band; each group gets its own
     grid, searched only by the drones that can reach its heights, with a radius
     from the group's fastest track; then every candidate is checked with both
-    actual speeds.
+    actual speeds. ``index``: the spatial index class (``build(xy, cell)`` then
+    ``query_distances(centres, radii)``); another one only in benchmarks.
     """
     if len(protected) == 0 or len(pic.twins) < 2:
         return np.empty(0, np.int64), np.empty(0, np.int64)
@@ -133,7 +134,7 @@ def neighbours(pic: Picture, protected: np.ndarray, exclude: np.ndarray, cfg: De
             continue
         q = np.flatnonzero(can)
         cell = float(max(300.0, min(reach_m(np.array([0.0]), vmax, cfg)[0] / 2, 20_000.0)))
-        qi, ti, d = GridIndex.build(pic.xy[rows], cell).query_distances(pic.xy[protected[q]],
+        qi, ti, d = index.build(pic.xy[rows], cell).query_distances(pic.xy[protected[q]],
                                                                          reach_m(mine[q], vmax, cfg))
         me_rows, other_rows = protected[q[qi]], rows[ti]
         keep = (other_rows != me_rows) & (other_rows != exclude[q[qi]])

@@ -65,6 +65,8 @@ RENEW_AHEAD = 2.0
 RENEW_BEFORE = 1.0
 """...and is moved ahead only once the drone is this many horizons from it: one renewal a
 horizon at most, and none in most encounters (each is a MAVLink exchange and a log line)."""
+REPLAN_COST_GAIN = 15.0
+"""A resolution that still keeps separation is eased only to one this much cheaper."""
 SAME_HEADING_DEG = 10.0
 """A new manoeuvre within this of the one flown (and of its speed and altitude)..."""
 SAME_SPEED_MS = 1.0
@@ -161,6 +163,10 @@ class DroneState:
     """The kind of the resolution in progress ('turn', 'slow', 'climb', ...)."""
     side_changes: int = 0
     """Times the manoeuvre changed side (each said in the command's reason)."""
+    eased: bool = False
+    """The plan flown is an eased one (:func:`_relaxed`)..."""
+    ease_failed: bool = False
+    """...and one was blocked again: no more easing in this manoeuvre (noise, not a real gain)."""
     icrz_heading: float | None = None
     """The last IcRz target sent: its heading, altitude and position (a repeat that would send
     the same target again is not sent)."""
@@ -517,6 +523,7 @@ def _end_manoeuvre(state: DroneState) -> None:
     state.resume_waypoint = -1
     state.plan = None
     state.side, state.kind, state.icrz_heading = 0, "", None
+    state.eased = state.ease_failed = False
     state.way_back_clear_since = None
     state.way_back_wait_s = WAY_BACK_CHECK_S
 
@@ -682,14 +689,36 @@ def _resolving(state: DroneState, sit: Situation, kin: Kinematics, responses: li
     # The cycle's straight check already covers the plan (it is this drone's intended
     # velocity); the sampled one is needed only where a path turns or that check found one.
     if not (sit.may_conflict and _blocked(state, sit)):
+        if (not state.ease_failed and now - state.plan_t >= cfg.resolve_refresh_s
+                and _relaxed(state, sit, kin, responses)):
+            state.eased = True
+            return
         _renew_if_due(state, sit, responses)
         return
+    state.ease_failed |= state.eased
+    state.eased = False
     res = _sweep(state, sit, kin)
     if res is None or _same_resolution(state, sit, res):
         return  # what is flown is still the best there is: sending it again changes nothing
     other, t_first = _first_conflict_with(state, sit)
     _fly(state, sit, res, responses, f"conflict with {other} in {t_first:.0f} s" if other else
          "conflict resolution replanned")
+
+
+def _relaxed(state: DroneState, sit: Situation, kin: Kinematics, responses: list[Response]) -> bool:
+    """Replace a resolution that still keeps separation by a clearly cheaper one on its side.
+
+    As the encounter unfolds the first (cautious) manoeuvre is often more than is needed; a
+    cheaper one of at least ``REPLAN_COST_GAIN`` less (and ``CHANGE_MARGIN_M`` more than the
+    minimum) gives back the path, on the same side only, and at most once a review period.
+    """
+    state.plan_t = sit.now  # reviewed: the next review is a period away
+    res = _sweep(state, sit, kin, CHANGE_MARGIN_M)
+    if (res is None or not res.conflict_free or res.cost + REPLAN_COST_GAIN >= state.plan_cost
+            or (state.side and res.side == -state.side) or _same_resolution(state, sit, res)):
+        return False
+    _fly(state, sit, res, responses, "conflict resolution eased")
+    return True
 
 
 def _same_resolution(state: DroneState, sit: Situation, res) -> bool:

@@ -130,12 +130,15 @@ def candidates(vel_now: np.ndarray, pref_heading: float, pref_speed: float, dron
 
 
 def persistence_cost(side: np.ndarray, kind: np.ndarray, keep_side: int, keep_kind: str) -> np.ndarray:
-    """What leaving the manoeuvre being flown costs each candidate (0 for the first one)."""
+    """What leaving the manoeuvre being flown costs each candidate (0 for the first one).
+
+    The preferred course itself ('none') is never penalised: easing back to it is the
+    manoeuvre ending, not a new one."""
     cost = np.zeros(len(side))
     if keep_side:
         cost += SIDE_CHANGE_COST * (side == -keep_side)
     if keep_kind:
-        cost += KIND_CHANGE_COST * (kind != keep_kind)
+        cost += KIND_CHANGE_COST * ((kind != keep_kind) & (kind != "none"))
     return cost
 
 

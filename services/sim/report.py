@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.common.geodesy import FPM, FT, KT, from_enu
+from services.common.geodesy import DAIDALUS_EARTH_RADIUS_M, FPM, FT, KT, from_enu
 from services.sim.fasttime import Run
 from services.sim.metrics import Comparison
 
@@ -138,20 +138,54 @@ def _near_aircraft(run: Run, c: Comparison) -> list[int]:
 
 
 # -- DAIDALUS ------------------------------------------------------------------------------------
+def daa_traffic(run: Run, ownship: str, lookahead_s: float, radius_m: float = 0.0) -> list[str]:
+    """Every aircraft that at some moment is within ``lookahead_s`` of the ownship at the
+    closure rate then (range <= radius + closing speed x lookahead): what DAIDALUS would look at."""
+    i = run.ids.index(ownship)
+    p = run.enu[i]
+    v = np.gradient(p, run.times, axis=0)
+    out = []
+    for j, other in enumerate(run.ids):
+        if j == i:
+            continue
+        q, w = run.enu[j], np.gradient(run.enu[j], run.times, axis=0)
+        rng = np.linalg.norm(q - p, axis=1)
+        closing = np.linalg.norm(w - v, axis=1)
+        with np.errstate(invalid="ignore"):
+            near = rng <= radius_m + closing * lookahead_s
+        if np.any(near & np.isfinite(rng)):
+            out.append(other)
+    return out
+
+
 def to_daa(run: Run, ownship: str, others: list[str], step_s: float = 1.0) -> str:
-    """An encounter in DAIDALUS's .daa text: the ownship first at each time step."""
+    """An encounter in DAIDALUS's .daa text.
+
+    DAIDALUS takes the first aircraft of each time block as the ownship, so the file starts
+    at the ownship's first valid sample and every block opens with it (a block where it is
+    not in the air is not written). Positions are on DAIDALUS's own sphere
+    (:data:`DAIDALUS_EARTH_RADIUS_M`) so that the distances it computes are the simulated ones.
+    """
     lines = ["NAME, lat, lon, alt, vx, vy, vz, time",
              "unitless, [deg], [deg], [ft], [knot], [knot], [fpm], [s]"]
     dt = float(run.times[1] - run.times[0])
     every = max(1, int(round(step_s / dt)))
-    idx = [run.ids.index(ownship)] + [run.ids.index(o) for o in others]
-    for k in range(0, len(run.times) - 1, every):
+    own = run.ids.index(ownship)
+    valid = ~np.isnan(run.enu[own]).any(axis=1)
+    valid[:-1] &= valid[1:]  # a velocity needs the next sample too
+    valid[-1] = False
+    if not valid.any():
+        return "\n".join(lines) + "\n"
+    idx = [own] + [run.ids.index(o) for o in others]
+    for k in range(int(np.argmax(valid)), len(run.times) - 1, every):
+        if not valid[k]:
+            continue
         for i in idx:
-            p, q = run.enu[i, k], run.enu[i, min(k + 1, len(run.times) - 1)]
+            p, q = run.enu[i, k], run.enu[i, k + 1]
             if np.isnan(p).any() or np.isnan(q).any():
                 continue
             v = (q - p) / dt
-            lat, lon, alt = from_enu(p, *run.origin)
+            lat, lon, alt = from_enu(p, *run.origin, radius_m=DAIDALUS_EARTH_RADIUS_M)
             lines.append(f"{run.ids[i]}, {float(lat):.9f}, {float(lon):.9f}, {float(alt) / FT:.3f}, "
                          f"{v[0] / KT:.4f}, {v[1] / KT:.4f}, {v[2] / FPM:.2f}, {run.times[k]:.2f}")
     return "\n".join(lines) + "\n"
