@@ -212,15 +212,24 @@ def test_icrz_sweep_prefers_cfz_then_crlz_and_is_cancelled_by_geofences() -> Non
 
 
 # -- the state machine and coordination over a whole encounter -----------------------------
-def fly(states, twins_at, drones, flights, seconds: float, dt: float = 0.2, fences=None):
-    """Advance a tiny world: each drone flies its last command's target at its speed."""
+def fly(states, twins_at, drones, flights, seconds: float, dt: float = 0.2, fences=None,
+        noise: tuple[np.random.Generator, float, float] | None = None):
+    """Advance a tiny world: each drone flies its last command's target at its speed.
+
+    ``noise``: (generator, position sigma m, velocity sigma m/s) added to every twin, as a
+    station's measurement noise reaches the twins."""
     log = []
     pos = {k: np.array(v[0], dtype=float) for k, v in twins_at.items()}
     vel = {k: np.array(v[1], dtype=float) for k, v in twins_at.items()}
     for step_k in range(int(seconds / dt)):
         t = step_k * dt
-        twins = [twin(f"T-{k}" if k in drones else k, *pos[k][:2], ve=vel[k][0], vn=vel[k][1], alt=pos[k][2],
-                      t=t, drone=k if k in drones else None) for k in pos]
+        seen_p, seen_v = dict(pos), dict(vel)
+        if noise is not None:
+            rng, sigma_p, sigma_v = noise
+            seen_p = {k: p + np.r_[rng.normal(0.0, sigma_p, 2), 0.0] for k, p in pos.items()}
+            seen_v = {k: v + np.r_[rng.normal(0.0, sigma_v, 2), 0.0] for k, v in vel.items()}
+        twins = [twin(f"T-{k}" if k in drones else k, *seen_p[k][:2], ve=seen_v[k][0], vn=seen_v[k][1],
+                      alt=pos[k][2], t=t, drone=k if k in drones else None) for k in pos]
         for o in cycle(states, twins, drones, flights.get, CFG, t, fences=fences):
             log += [(t, o.drone, "alert", tr) for tr in o.transitions]
             for r in o.responses:
@@ -361,3 +370,106 @@ def test_along_samples_constant_speed() -> None:
     intent = along([Waypoint(lat=at(100)[0], lon=at(100)[1], alt_m=100.0)], here, 10.0, "resolution")
     p = sample(intent, here, np.array([0.0, 5.0, 20.0]))
     assert p[1][0] == pytest.approx(50.0, abs=0.1) and p[2][0] == pytest.approx(100.0, abs=0.1)
+
+
+def _avoidance(log, d: str) -> list:
+    return [e for _t, dd, k, e in log if k == "cmd" and dd == d and e.type == "reposition"
+            and e.reason.startswith("conflict")]
+
+
+def _sides_east_west(log, d: str, eastbound: bool) -> list[int]:
+    """The side of each avoidance command of a drone flying along the y = 0 line (+1 right)."""
+    sides = []
+    for e in _avoidance(log, d):
+        north = (e.lat - LAT0) * 111_000
+        if abs(north) > 5.0:
+            sides.append((-1 if north > 0 else 1) * (1 if eastbound else -1))
+    return sides
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3, 4, 5])
+def test_head_on_under_noise_keeps_its_side_and_says_it_few_times(seed: int) -> None:
+    """Station noise (5 m, 0.5 m/s) on every twin: the side chosen first is kept, the
+    manoeuvre is not re-sent every review, and separation holds (issue 22)."""
+    drones = {"d1": info("d1"), "d2": info("d2")}
+    flights = {"d1": flight("d1", (-100, 0), (1500, 0)), "d2": flight("d2", (1500, 0), (-100, 0))}
+    states: dict[str, DroneState] = {}
+    log = fly(states, {"d1": ((0, 0, 100), (10, 0, 0)), "d2": ((1400, 0, 100), (-10, 0, 0))},
+              drones, flights, 120.0, noise=(np.random.default_rng(seed), 5.0, 0.5))
+    assert min_separation(log, "d1", "d2") >= CFG.separation_h_m
+    for d, eastbound in (("d1", True), ("d2", False)):
+        sides = _sides_east_west(log, d, eastbound)
+        changes = sum(a != b for a, b in zip(sides, sides[1:], strict=False))
+        assert changes <= 1 and states[d].side_changes <= 1, (d, sides)
+        assert len(_avoidance(log, d)) <= 3, [e.reason for e in _avoidance(log, d)]
+    cmds = [e for _t, _d, k, e in log if k == "cmd"]
+    assert len(cmds) <= 8, [(e.type, e.reason) for e in cmds]
+
+
+def test_a_resolution_is_not_sent_again_while_it_still_holds() -> None:
+    """Without noise a head-on encounter is a manoeuvre and at most one easing of it per drone:
+    no renewals (the target lies two horizons ahead), no identical re-sends, no side change."""
+    drones = {"d1": info("d1"), "d2": info("d2")}
+    flights = {"d1": flight("d1", (-100, 0), (1500, 0)), "d2": flight("d2", (1500, 0), (-100, 0))}
+    states: dict[str, DroneState] = {}
+    log = fly(states, {"d1": ((0, 0, 100), (10, 0, 0)), "d2": ((1400, 0, 100), (-10, 0, 0))},
+              drones, flights, 120.0)
+    assert any(_avoidance(log, d) for d in drones)
+    for d in drones:
+        sent = _avoidance(log, d)
+        assert len(sent) <= 2, [e.reason for e in sent]
+        assert not any("renewed" in e.reason for e in sent)
+        assert all((a.lat, a.lon) != (b.lat, b.lon) for a, b in zip(sent, sent[1:], strict=False))
+        assert states[d].side_changes == 0
+
+
+def _meet(distance: float, closing: bool, steps: int = 3) -> tuple[DroneState, list]:
+    """Drone d1 eastbound at 10 m/s and an intruder on its line, ``distance`` ahead coming at it
+    or the same behind it going away, for a few cycles."""
+    state, sent = DroneState(), []
+    x0 = distance if closing else -distance
+    for k in range(steps):
+        t = 0.2 * k
+        me = twin("T-d1", 10 * t, 0, ve=10.0, drone="d1", t=t)
+        other = twin("X", x0 - 10 * t, 0, ve=-10.0, t=t)
+        state, _tr, resp = step(state, me, [other], info("d1"), flight("d1", (-100, 0), (2000, 0)), EVERY_CYCLE, t)
+        sent += resp
+    return state, sent
+
+
+def test_a_pair_inside_the_minimum_but_going_apart_is_not_a_conflict() -> None:
+    """Just after a close pass (60 m, diverging) nothing is commanded: the full minimum (the
+    ICTZone sum and margin, about 85 m here) once turned the drone 60 degrees away from
+    traffic it had already passed. The same pair closing is an immediate manoeuvre."""
+    state, sent = _meet(60.0, closing=False)
+    assert state.level != "manoeuvring" and not sent, [r.reason for r in sent]
+    state, sent = _meet(60.0, closing=True)
+    assert state.level in ("manoeuvring", "imminent") and sent and sent[0].type == "reposition"
+
+
+def test_persistence_costs_a_change_of_side_or_kind_but_never_the_way_back() -> None:
+    from services.deconflict.resolve import KIND_CHANGE_COST, SIDE_CHANGE_COST, persistence_cost
+
+    side = np.array([1, -1, 0, 1, 0])
+    kind = np.array(["turn", "turn", "climb", "slow", "none"])
+    assert persistence_cost(side, kind, 0, "").tolist() == [0.0] * 5, "the first manoeuvre is free"
+    cost = persistence_cost(side, kind, 1, "turn")
+    assert cost.tolist() == [0.0, SIDE_CHANGE_COST, KIND_CHANGE_COST, KIND_CHANGE_COST, 0.0]
+
+
+def test_a_long_manoeuvre_is_renewed_only_before_the_autopilot_would_reach_its_target() -> None:
+    """Overtaking slow traffic takes minutes: the resolution's target is moved ahead on the same
+    heading only when the drone is a horizon from it, not every review (once every 3 s)."""
+    from services.deconflict.policy import RENEW_AHEAD, RENEW_BEFORE
+    from services.deconflict.resolve import plan_horizon_s
+
+    drones, flights, states = {"d1": info("d1")}, {"d1": flight("d1", (-100, 0), (3000, 0))}, {}
+    log = fly(states, {"d1": ((0, 0, 100), (10, 0, 0)), "X": ((250, 0, 100), (8, 0, 0))}, drones, flights, 200.0)
+    assert min_separation(log, "d1", "X") >= CFG.separation_h_m
+    sent = [(t, e) for t, d, k, e in log if k == "cmd" and e.reason.startswith("conflict")]
+    renewals = [(t, e) for t, e in sent if "renewed" in e.reason]
+    assert renewals and len(sent) == len(renewals) + 1, [e.reason for _t, e in sent]
+    period = (RENEW_AHEAD - RENEW_BEFORE) * plan_horizon_s(CFG)  # seconds of flight between them
+    assert all(b[0] - a[0] >= period - 1.0 for a, b in zip(sent, sent[1:], strict=False)), [t for t, _e in sent]
+    first = sent[0][1].reason.split("heading ")[1].split(" ")[0]
+    assert all(e.reason.endswith(f"heading {first}") for _t, e in renewals), [e.reason for _t, e in sent]

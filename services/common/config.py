@@ -225,7 +225,8 @@ class DeconflictConfig(Section):
     resolve_step_deg: float = Field(10.0, gt=0)
     """Heading step of the resolution sweep."""
     resolve_refresh_s: float = Field(5.0, gt=0)
-    """A resolution command is renewed this often so its target stays ahead."""
+    """A resolution in flight is reviewed this often: eased to a clearly cheaper one on its side
+    (its target is moved ahead only when the autopilot would otherwise reach it)."""
     manoeuvre_accel_ms2: float = Field(3.0, ge=0)
     """How hard a track may have manoeuvred since its last measurement (zone growth)."""
     resolve_hz: float = Field(1.0, gt=0)

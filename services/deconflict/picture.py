@@ -30,6 +30,9 @@ SPEED_CLASSES_MS = np.array([25.0, 45.0, 90.0])
 slow drone's search to its reach."""
 ALT_BANDS_M = np.array([200.0, 500.0, 1000.0, 2000.0, 4000.0, 8000.0])
 """Height bands indexed apart (finer low down, where drones are)."""
+RECOVERY_SLACK_M = 2.0
+"""A pair inside its resolution minimum must keep the distance it has now less this (noise:
+a twin's position jitters by a metre or two between cycles)."""
 
 
 @dataclass
@@ -244,6 +247,14 @@ def assess_pairs(pic: Picture, me: np.ndarray, other: np.ndarray, cfg: Deconflic
     advisory = ((t_cpa > 0) & (cpa_h < cfg.advisory_h_m + grow) & (np.abs(at_cpa[:, 2]) < cfg.advisory_v_m)
                 & (cfg.lookahead_s > 0))
     h_min, v_min = separation_minima(cfg, grow, me_ictd + o_ictd)
+    # A pair already closer than its minimum (it passed just outside the separation, or came
+    # into the picture close) keeps at least the distance it has now, never less than the
+    # separation itself: diverging it is no conflict (its distance only grows, where the full
+    # minimum sent a useless "conflict in 0 s" after every close pass), closing it is one at
+    # once, and the sweep looks for the way out. DAIDALUS's recovery bands likewise resolve
+    # against a reduced minimum once the full one is lost.
+    d_h = np.hypot(rel[:, 0], rel[:, 1])
+    h_min = np.where(d_h < h_min, np.maximum(d_h - RECOVERY_SLACK_M, cfg.separation_h_m + grow), h_min)
     # Only pairs whose horizontal closest approach within the horizon is inside the minimum
     # can lose separation; the exact window is computed for those alone.
     t_h = np.clip(-np.einsum("ij,ij->i", rel[:, :2], vint[:, :2])

@@ -561,8 +561,10 @@ def _way_back(state: DroneState, sit: Situation, here: Kinematics, responses: li
         _resolve(state, sit, here, responses, go, f"the way back to {why} is not clear")
         return
     kind = "return_to_start" if why == "the manoeuvre start" else "reposition"
+    # Flown at the speed its plan says (:func:`intent_of`): others predict this drone on that
+    # plan, and a faster return grew its zones over the traffic it had just passed.
     responses.append(Response(kind, target.lat, target.lon, target.alt_m,
-                              drone.max_speed_ms, reason=f"risk over: back to {why}"))
+                              cruise_speed(drone, flight), reason=f"risk over: back to {why}"))
     state.plan = None
     go("returning", f"risk over, returning to {why}", None)
 
