@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -473,3 +474,61 @@ def test_a_long_manoeuvre_is_renewed_only_before_the_autopilot_would_reach_its_t
     assert all(b[0] - a[0] >= period - 1.0 for a, b in zip(sent, sent[1:], strict=False)), [t for t, _e in sent]
     first = sent[0][1].reason.split("heading ")[1].split(" ")[0]
     assert all(e.reason.endswith(f"heading {first}") for _t, e in renewals), [e.reason for _t, e in sent]
+
+
+# -- alert times against DAIDALUS's levels, from the geometry ------------------------------
+LIBRARY_GEOMETRIES = {  # own speed, intruder course from the own's, intruder speed, its climb (m/s)
+    "head-on": (15.0, 180.0, 15.0, 0.0), "crossing-45": (12.0, 45.0, 15.0, 0.0),
+    "crossing-90": (12.0, 90.0, 15.0, 0.0), "crossing-135": (12.0, 135.0, 15.0, 0.0),
+    "overtaking": (12.0, 0.0, 25.0, 0.0), "climbing-through": (12.0, 90.0, 12.0, 2.5),
+    "light-aircraft-100kt": (12.0, 180.0, 51.4, 0.0), "paper-138kt-vs-125kt": (71.0, 180.0, 64.3, 0.0),
+    "paper-138kt-vs-138kt": (71.0, 180.0, 71.0, 0.0), "paper-fa-noncooperative": (12.0, 90.0, 11.0, 0.0),
+}
+"""The library's encounters (``scenarios/*.toml``): both on their courses meet at the CPA."""
+
+
+def cylinder_entry_s(rel: np.ndarray, vel: np.ndarray, dz: float, vz: float, d_m: float, h_m: float) -> float:
+    """When a straight relative track first enters the cylinder ``d_m`` x ``h_m`` (closed form:
+    the horizontal quadratic and the vertical slab intersected)."""
+    a, b, c = vel @ vel, 2.0 * rel @ vel, rel @ rel - d_m * d_m
+    disc = b * b - 4.0 * a * c
+    if a == 0.0 or disc <= 0.0:
+        return math.inf
+    h_in, h_out = (-b - math.sqrt(disc)) / (2 * a), (-b + math.sqrt(disc)) / (2 * a)
+    if vz == 0.0:
+        v_in, v_out = (-math.inf, math.inf) if abs(dz) < h_m else (math.inf, -math.inf)
+    else:
+        v_in, v_out = sorted(((-h_m - dz) / vz, (h_m - dz) / vz))
+    t_in = max(h_in, v_in, 0.0)
+    return t_in if t_in < min(h_out, v_out) else math.inf
+
+
+@pytest.mark.parametrize("name", sorted(LIBRARY_GEOMETRIES))
+def test_advisory_and_manoeuvre_are_within_5_s_before_daidalus_levels(name: str) -> None:
+    """DAIDALUS with the project's minima (DTHR 50 m, ZTHR 15 m, no TCOA, lookahead 60 s)
+    raises level 1 when the loss of well clear is 60 s away and level 2 at 30 s (its alerting
+    times; larcfm ``AlertThresholds``): expected times from the straight geometry. Ours must be
+    never later (an alert late is a risk) and at most 5 s earlier (an early one costs path)."""
+    v_own, course, v_int, climb = LIBRARY_GEOMETRIES[name]
+    t_cpa = 120.0
+    vi = np.array([v_int * math.cos(math.radians(course)), v_int * math.sin(math.radians(course))])
+    own0, int0, z0 = np.array([-v_own * t_cpa, 0.0]), -vi * t_cpa, -climb * t_cpa
+    t_in = cylinder_entry_s(int0 - own0, vi - np.array([v_own, 0.0]), z0, climb,
+                            CFG.separation_h_m, CFG.separation_v_m)
+    level_1, level_2 = t_in - CFG.lookahead_s, t_in - CFG.resolve_horizon_s
+    drone = info("d1", max_speed_ms=max(15.0, v_own + 4.0))
+    route = flight("d1", (-v_own * t_cpa - 100.0, 0.0), (v_own * t_cpa + 2000.0, 0.0))
+    state, advisory, manoeuvre, dt = DroneState(), None, None, 0.2
+    for k in range(int(t_cpa / dt)):
+        t = k * dt
+        me = twin("T-d1", *(own0 + np.array([v_own, 0.0]) * t), ve=v_own, drone="d1", t=t)
+        other = msgspec.structs.replace(
+            twin("X", *(int0 + vi * t), ve=float(vi[0]), vn=float(vi[1]), alt=100.0 + z0 + climb * t, t=t), vu=climb)
+        state, _tr, sent = step(state, me, [other], drone, route, CFG, t)
+        advisory = t if advisory is None and state.level != "clear" else advisory
+        if sent:
+            manoeuvre = t
+            break
+    assert advisory is not None and manoeuvre is not None, (advisory, manoeuvre)
+    assert level_1 - 5.0 <= advisory <= level_1 + dt, (name, level_1, advisory)
+    assert level_2 - 5.0 <= manoeuvre <= level_2 + dt, (name, level_2, manoeuvre)
