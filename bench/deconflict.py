@@ -339,13 +339,14 @@ def main(argv: list[str] | None = None) -> int:
                "bluesky_all_s": None if blue is None else round(blue[0], 3),
                "bluesky_same_ownships_s": None if blue is None else round(blue[1], 3),
                "bluesky_same_ownships_how": None if blue is None else blue[2],
-               "bluesky_same_over_cycle": None if blue is None else round(blue[1] / p50, 1),
+               "bluesky_same_over_cycle": None if blue is None else round(blue[1] / p50, 2),
+               "bluesky_same_over_detection": None if blue is None else round(blue[1] / grid_s, 2),
                "commands": commands}
         rows.append(row)
         if kd_pairs != grid_pairs:
             print(f"  warning: the k-d tree found {kd_pairs} pairs, the grid {grid_pairs}", file=sys.stderr)
-        same = "-" if blue is None else f"{blue[1]:.3f} s{'~' if blue[2] == 'scaled' else ' '}"
-        every = "-" if blue is None else f"{blue[0]:.2f} s"
+        same = "-" if blue is None else f"{blue[1] * 1e3:.1f} ms{'~' if blue[2] == 'scaled' else ' '}"
+        every = "-" if blue is None else f"{blue[0] * 1e3:.0f} ms"
         star = "*" if det["sampled"] else " "
         print(f"{n:>7} {stats.protected:>6} {stats.pairs:>9} {stats.active:>6} {p50 * 1e3:>8.1f} ms "
               f"{max(times) * 1e3:>8.1f} ms {grid_s * 1e3:>6.1f} ms{star}{kd_s * 1e3:>6.1f} ms{star}"
@@ -357,7 +358,8 @@ def main(argv: list[str] | None = None) -> int:
           "cKDTree in place of the grid (same groups, same pairs); k-d one: one cKDTree over every track "
           "searched with the fastest track's reach, then the same exact reach test and assessment; all-pairs: the same assessment over every (drone, track) "
           "pair; vs all: all-pairs over the cycle. BlueSky same: its C++ detection with the same "
-          "ownships (the registered drones) against every track; all x all: every track against every "
+          "ownships (the registered drones) against every track, like for like with detect (a "
+          "detection only: no zones, intent, resolution or state machine); all x all: every track against every "
           "track, its own method (not like for like: it protects ten times as many ownships).")
     if any(r["all_pairs_sampled"] or r["detection_sampled"] for r in rows):
         print(f"* timed on {BASELINE_SAMPLE} of the drones and scaled (linear in them)")
@@ -369,7 +371,8 @@ def main(argv: list[str] | None = None) -> int:
     key = by.get(20_000) or rows[-1]
     last = by.get(100_000) or rows[-1]
     blue_text = ("" if key["bluesky_same_over_cycle"] is None
-                 else f", BlueSky with the same ownships {key['bluesky_same_over_cycle']}x the cycle")
+                 else f", BlueSky's detection with the same ownships {key['bluesky_same_over_detection']}x "
+                      f"this detection and {key['bluesky_same_over_cycle']}x the whole cycle")
     print(f"deconflict: {key['tracks']} tracks {key['cycle_p50_ms']} ms a cycle "
           f"({key['speed_up']}x faster than all-pairs numpy; k-d tree in place of the grid "
           f"{key['kdtree_over_detection']}x the grid's detection{blue_text}); "

@@ -65,10 +65,14 @@ RENEW_AHEAD = 2.0
 RENEW_BEFORE = 1.0
 """...and is moved ahead only once the drone is this many horizons from it: one renewal a
 horizon at most, and none in most encounters (each is a MAVLink exchange and a log line)."""
-REPLAN_COST_GAIN = 15.0
-"""A resolution that still keeps separation is eased only to one this much cheaper."""
-SAME_HEADING_DEG = 10.0
-"""A new manoeuvre within this of the one flown (and of its speed and altitude)..."""
+REPLAN_COST_GAIN = 5.0
+"""A resolution that still keeps separation is eased only to one this much cheaper (a sweep
+step is 10 degrees: one step less counts; 3, 5 and 15 were measured, 3 and 5 alike and 15
+gave back 10-60% less path; ``CHANGE_MARGIN_M`` and the review period keep it from flapping)."""
+SAME_HEADING_DEG = 5.0
+"""A new manoeuvre within this of the one flown (and of its speed and altitude)... (half the
+sweep's 10 degree step: the next step is a different manoeuvre, where 10 here once kept a
+blocked plan in the air for 7 s because its better neighbour counted as the same)"""
 SAME_SPEED_MS = 1.0
 SAME_ALT_M = 3.0
 """...is the same one: it is not sent again."""
@@ -163,10 +167,6 @@ class DroneState:
     """The kind of the resolution in progress ('turn', 'slow', 'climb', ...)."""
     side_changes: int = 0
     """Times the manoeuvre changed side (each said in the command's reason)."""
-    eased: bool = False
-    """The plan flown is an eased one (:func:`_relaxed`)..."""
-    ease_failed: bool = False
-    """...and one was blocked again: no more easing in this manoeuvre (noise, not a real gain)."""
     icrz_heading: float | None = None
     """The last IcRz target sent: its heading, altitude and position (a repeat that would send
     the same target again is not sent)."""
@@ -523,7 +523,6 @@ def _end_manoeuvre(state: DroneState) -> None:
     state.resume_waypoint = -1
     state.plan = None
     state.side, state.kind, state.icrz_heading = 0, "", None
-    state.eased = state.ease_failed = False
     state.way_back_clear_since = None
     state.way_back_wait_s = WAY_BACK_CHECK_S
 
@@ -597,12 +596,27 @@ def _first_conflict_with(state: DroneState, sit: Situation) -> tuple[str, float]
     return ids[k], float(t[k])
 
 
-def _sweep(state: DroneState, sit: Situation, kin: Kinematics, extra_m: float = 0.0):
+def _sweep(state: DroneState, sit: Situation, kin: Kinematics, easing: bool = False):
+    """The resolution sweep against every neighbour's plan, keeping the side being flown.
+
+    A new or replaced plan aims ``CHANGE_MARGIN_M`` beyond the minimum where any candidate can,
+    else at the minimum: the minimum breathes by ten metres or more with each twin's age and
+    sigma, and a plan at its very edge is blocked again within seconds. Its kind may change
+    (a blocked turn may become a slow-down). Easing (``easing``) must keep the margin and the
+    kind: it replaces a plan that still works, so only a clearly better one of the same sort.
+    """
     paths, h_min, v_min, _ids = sit.others_paths()
-    h_min = h_min + extra_m
     heading = preferred(state, sit, kin)
-    return sweep(sit.pic.vel[sit.row], heading, cruise_speed(sit.drone, sit.flight), sit.drone, paths,
-                 h_min, v_min, sit.cfg, sit.here, sit.now, sit.fences, state.side, state.kind)
+
+    def swept(extra_m: float):
+        return sweep(sit.pic.vel[sit.row], heading, cruise_speed(sit.drone, sit.flight), sit.drone, paths,
+                     h_min + extra_m, v_min, sit.cfg, sit.here, sit.now, sit.fences, state.side,
+                     state.kind if easing else "")
+
+    wide = swept(CHANGE_MARGIN_M)
+    if easing or (wide is not None and wide.conflict_free):
+        return wide
+    return swept(0.0)
 
 
 def _ahead(here: tuple[float, float, float], heading_deg: float, speed_ms: float, climb_m: float,
@@ -691,14 +705,9 @@ def _resolving(state: DroneState, sit: Situation, kin: Kinematics, responses: li
     # The cycle's straight check already covers the plan (it is this drone's intended
     # velocity); the sampled one is needed only where a path turns or that check found one.
     if not (sit.may_conflict and _blocked(state, sit)):
-        if (not state.ease_failed and now - state.plan_t >= cfg.resolve_refresh_s
-                and _relaxed(state, sit, kin, responses)):
-            state.eased = True
-            return
-        _renew_if_due(state, sit, responses)
+        if not (now - state.plan_t >= cfg.resolve_refresh_s and _relaxed(state, sit, kin, responses)):
+            _renew_if_due(state, sit, responses)
         return
-    state.ease_failed |= state.eased
-    state.eased = False
     res = _sweep(state, sit, kin)
     if res is None or _same_resolution(state, sit, res):
         return  # what is flown is still the best there is: sending it again changes nothing
@@ -715,7 +724,7 @@ def _relaxed(state: DroneState, sit: Situation, kin: Kinematics, responses: list
     minimum) gives back the path, on the same side only, and at most once a review period.
     """
     state.plan_t = sit.now  # reviewed: the next review is a period away
-    res = _sweep(state, sit, kin, CHANGE_MARGIN_M)
+    res = _sweep(state, sit, kin, easing=True)
     if (res is None or not res.conflict_free or res.cost + REPLAN_COST_GAIN >= state.plan_cost
             or (state.side and res.side == -state.side) or _same_resolution(state, sit, res)):
         return False
