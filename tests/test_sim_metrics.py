@@ -194,3 +194,13 @@ def test_daa_positions_are_on_daidalus_sphere() -> None:
     assert pytest.approx(DAIDALUS_EARTH_RADIUS_M, abs=1e-3) == 6_366_707.0195
     assert math.radians(lat[1] - lat[0]) * DAIDALUS_EARTH_RADIUS_M == pytest.approx(1000.0, abs=1e-3)
     assert math.radians(lat[1] - lat[0]) * 6_378_137.0 == pytest.approx(1001.8, abs=0.1)  # the old sphere
+
+
+@pytest.mark.parametrize("name,drones", [("random-100", 100), ("random-500", 500)])
+def test_scale_scenarios_load_outside_the_library(name: str, drones: int) -> None:
+    """The scale scenarios load with the drones they say, and ``dacm sim library`` (the top
+    folder only) does not run them: at 500 drones one evaluation takes about half an hour."""
+    from services.sim.evaluate import LIBRARY
+
+    sc = load(LIBRARY / "scale" / f"{name}.toml")
+    assert len(sc.drones) == drones and not list(LIBRARY.glob(f"{name}.toml"))
