@@ -8,6 +8,7 @@ import queue
 import threading
 import time
 import uuid
+from dataclasses import replace
 
 import msgspec
 from prometheus_client import Counter, Gauge, Histogram
@@ -60,6 +61,7 @@ from services.deconflict.protection import (
     ProtectionWatch,
     chain_breaks,
 )
+from services.deconflict.resend import Resender
 from services.deconflict.route_follow import Following, mission_missing, next_point
 
 logger = logging.getLogger("dacm.deconflict")
@@ -77,6 +79,8 @@ FAST = Counter("dacm_deconflict_fast_cycles_total", "Cycles started at once by f
 FAST_CYCLE = Histogram("dacm_deconflict_fast_cycle_seconds", "Time of one fast-lane cycle",
                        buckets=(0.001, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25))
 UNPROTECTED = Gauge("dacm_deconflict_unprotected_drones", "Flying registered drones not protected now")
+RESENT = Counter("dacm_deconflict_resent_commands_total",
+                 "Commands sent again because their result said they were not carried out", ["result"])
 SUPPRESSED = Counter("dacm_deconflict_suppressed_commands_total",
                      "Commands not sent: no link agent to hear them, or the drone is unprotected "
                      "(it goes to its safe state)", ["reason"])
@@ -107,6 +111,7 @@ class Deconflict:
         """Drones whose link agent's liveliness token is up (their command path)."""
         self.link_states: dict[str, tuple[float, LinkState]] = {}
         self.paths: dict[str, CommandPath] = {}
+        self.resender = Resender()
         self.surveillance: dict[str, tuple[float, Surveillance]] = {}
         """Each ingest instance's last status, with when it arrived (local clock)."""
         self.failed: dict[str, str] = {}
@@ -251,6 +256,7 @@ class Deconflict:
                     log(logger, logging.WARNING, "ack for another drone refused", key=key, drone=ack.drone)
                     return
                 self.paths.setdefault(ack.drone, CommandPath()).answered(ack.id, ack.result, time.time())
+                self.resender.answered(ack.drone, ack.id, ack.result, time.time())
                 ACKS.labels(ack.result).inc()
                 log(logger, logging.INFO, "command result", drone=ack.drone, id=ack.id,
                     result=ack.result, detail=ack.detail)
@@ -325,6 +331,8 @@ class Deconflict:
             for resp in o.responses:
                 puts.append(self._command(drones[o.drone], self._by_reposition(
                     drones[o.drone], registry.active_flight(o.drone), resp), now))
+        if only is None:
+            puts += self.resend_due(drones, now)
         if only is not None:
             if logger.isEnabledFor(logging.DEBUG):
                 for o in outcomes:
@@ -501,7 +509,22 @@ class Deconflict:
             other=tr.other, p_c=round(tr.p_c, 3), distance_m=round(tr.distance_m, 1), reason=tr.reason)
         return self.keys.alert(region, drone), encode(alert)
 
-    def _command(self, info: DroneInfo, resp: Response, now: float) -> tuple[str, bytes]:
+    def resend_due(self, drones: dict[str, DroneInfo], now: float) -> list[tuple[str, bytes]]:
+        """The newest command of each drone whose result said it was not carried out, again
+        (:mod:`services.deconflict.resend`), unless nobody would hear it or the drone is
+        unprotected (its safe state rules then)."""
+        puts = []
+        for drone, last in self.resender.due(now):
+            info = drones.get(drone)
+            if info is None or drone not in self.links or drone in self.watch.lapsed:
+                continue
+            RESENT.labels(last.result).inc()
+            resp = replace(last.response, reason=f"{last.response.reason} (sent again: {last.result})")
+            puts.append(self._command(info, resp, now, attempts=last.attempts + 1, original=last.response))
+        return puts
+
+    def _command(self, info: DroneInfo, resp: Response, now: float, attempts: int = 0,
+                 original: Response | None = None) -> tuple[str, bytes]:
         drone = info.id
         cmd = Command(id=uuid.uuid4().hex, drone=drone, seq=self._seq(now), t=now,
                       expires=now + self.settings.deconflict.command_ttl_s, type=resp.type,
@@ -509,6 +532,7 @@ class Deconflict:
                       waypoint=resp.waypoint, reason=resp.reason, epoch=self.failover.epoch)
         cmd = sign(cmd, self._key(info))
         self.paths.setdefault(drone, CommandPath()).sent(cmd.id, now)
+        self.resender.sent(drone, cmd.id, original or resp, attempts)
         COMMANDS.labels(resp.type).inc()
         log(logger, logging.INFO, "command", drone=drone, type=resp.type, id=cmd.id,
             lat=round(resp.lat, 6), lon=round(resp.lon, 6), alt_m=round(resp.alt_m, 1),
