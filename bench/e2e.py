@@ -41,7 +41,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from services.common.geodesy import FT, KT, destination  # noqa: E402
+from services.common.geodesy import FT, KT, destination, heading_offset_deg  # noqa: E402
 from services.common.keys import Keys  # noqa: E402
 from services.common.routes import route_arg  # noqa: E402
 from services.common.schemas import Alert, Command, CommandAck, TwinBatch, decode  # noqa: E402
@@ -216,7 +216,7 @@ class Bench:
         if self.levels.get(drone, "clear") != "clear" or now - self.last_cmd.get(drone, 0.0) < 3.0 \
                 or len(recent) < 3:
             return False
-        spread = max(abs((h - recent[0] + 180.0) % 360.0 - 180.0) for h in recent)
+        spread = max(abs(float(heading_offset_deg(h, recent[0]))) for h in recent)
         return spread <= 2.0
 
     def trial(self, n: int, drone: dict) -> float | None:

@@ -71,6 +71,11 @@ def wrap_deg(angle: ArrayLike) -> np.ndarray:
     return np.mod(angle, 360.0)
 
 
+def heading_offset_deg(heading: ArrayLike, reference: ArrayLike) -> np.ndarray:
+    """``heading`` minus ``reference`` in -180..180 degrees (positive: to the right of it)."""
+    return (np.asarray(heading, dtype=float) - reference + 180.0) % 360.0 - 180.0
+
+
 def to_enu(lat: ArrayLike, lon: ArrayLike, alt: ArrayLike,
            lat0: ArrayLike, lon0: ArrayLike, alt0: ArrayLike = 0.0) -> np.ndarray:
     """Local east-north-up metres around (lat0, lon0, alt0), ``[..., 3]``.

@@ -27,7 +27,13 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from services.common.config import DeconflictConfig
-from services.common.geodesy import from_enu, haversine_scalar_m, plane_offset_m, to_enu
+from services.common.geodesy import (
+    from_enu,
+    haversine_scalar_m,
+    heading_offset_deg,
+    plane_offset_m,
+    to_enu,
+)
 from services.common.schemas import DroneInfo, FlightInfo, GeofenceInfo, Level, Twin, Waypoint
 from services.deconflict.intent import (
     Intent,
@@ -489,7 +495,7 @@ def _same_icrz_target(state: DroneState, choice, kin: Kinematics, cfg: Deconflic
     """Whether an IcRz repeat would send what the drone is already flying to, and it is not there."""
     if state.icrz_heading is None:
         return False
-    turn = abs((choice.heading_deg - state.icrz_heading + 180.0) % 360.0 - 180.0)
+    turn = abs(float(heading_offset_deg(choice.heading_deg, state.icrz_heading)))
     away = haversine_scalar_m(kin.lat, kin.lon, state.icrz_lat, state.icrz_lon)
     return turn < SAME_HEADING_DEG and abs(choice.alt_m - state.icrz_alt_m) < SAME_ALT_M \
         and away > cfg.arrive_tolerance_m
@@ -739,7 +745,7 @@ def _same_resolution(state: DroneState, sit: Situation, res) -> bool:
         return False
     end = plan.points[-1]
     heading = _heading_to(sit.here, Waypoint(lat=float(end[0]), lon=float(end[1]), alt_m=float(end[2])))
-    turn = abs((res.heading_deg - heading + 180.0) % 360.0 - 180.0)
+    turn = abs(float(heading_offset_deg(res.heading_deg, heading)))
     return (turn < SAME_HEADING_DEG and abs(res.speed_ms - plan.speed_ms) < SAME_SPEED_MS
             and abs(sit.here[2] + float(res.path[-1][2]) - float(end[2])) < SAME_ALT_M)
 

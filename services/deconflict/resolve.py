@@ -26,7 +26,7 @@ import numpy as np
 
 from services.common.config import DeconflictConfig
 from services.common.extents import contains
-from services.common.geodesy import from_enu
+from services.common.geodesy import from_enu, heading_offset_deg
 from services.common.schemas import DroneInfo, GeofenceInfo
 from services.deconflict.conflicts import conflict_times, first_conflict
 
@@ -111,7 +111,7 @@ def candidates(vel_now: np.ndarray, pref_heading: float, pref_speed: float, dron
     heading = (pref_heading + off) % 360.0
     v_c = speed * factor
     current = _heading_of(vel_now) if math.hypot(vel_now[0], vel_now[1]) > 0.5 else pref_heading
-    turn = np.abs((heading - current + 180.0) % 360.0 - 180.0)
+    turn = np.abs(heading_offset_deg(heading, current))
     delay = cfg.response_time_s + turn / max(drone.turn_rate_dps, 1.0)
     t = times[None, :]
     before = np.minimum(t, delay[:, None])
@@ -246,7 +246,7 @@ def icrz_target(heading_alg5: float, alt_alg5: float, move_m: float, speed_ms: f
     div = max(drone.diversion_deg, step_deg)
     k = np.arange(-math.floor(2 * div / step_deg), math.floor(2 * div / step_deg) + 1)
     heads = (heading_alg5 + k * step_deg) % 360.0
-    off_own = np.abs((heads - me_heading + 180.0) % 360.0 - 180.0)
+    off_own = np.abs(heading_offset_deg(heads, me_heading))
     heads = heads[off_own <= div + 1e-9]
     alts = np.array([alt_alg5, me_alt]) if abs(alt_alg5 - me_alt) > 0.5 else np.array([alt_alg5])
     hh, aa = np.meshgrid(heads, alts, indexing="ij")
@@ -260,9 +260,9 @@ def icrz_target(heading_alg5: float, alt_alg5: float, move_m: float, speed_ms: f
     crlz = (d > ictd_sum[None, :]).all(axis=1)
     line = np.linspace(0.0, 1.0, 6)[None, :, None] * tgt[:, None, :]
     blocked, names = fenced(line, origin, now, line[0, :, 0] * 0 + t_arrive * np.linspace(0, 1, 6), fences)
-    cost = np.abs((hh - heading_alg5 + 180.0) % 360.0 - 180.0) + np.abs(aa - alt_alg5)
+    cost = np.abs(heading_offset_deg(hh, heading_alg5)) + np.abs(aa - alt_alg5)
     if keep_side:
-        cost = cost + SIDE_CHANGE_COST * (np.sign((hh - me_heading + 180.0) % 360.0 - 180.0) == -keep_side)
+        cost = cost + SIDE_CHANGE_COST * (np.sign(heading_offset_deg(hh, me_heading)) == -keep_side)
     for mask, zone in ((cfz & ~blocked, "cFz"), (crlz & ~blocked, "cRLz")):
         if mask.any():
             i = int(np.argmin(np.where(mask, cost, np.inf)))
@@ -277,5 +277,5 @@ def icrz_target(heading_alg5: float, alt_alg5: float, move_m: float, speed_ms: f
 
 
 def _side_of(heading: float, course: float) -> int:
-    off = (heading - course + 180.0) % 360.0 - 180.0
+    off = float(heading_offset_deg(heading, course))
     return 0 if abs(off) < 1e-6 else (1 if off > 0 else -1)

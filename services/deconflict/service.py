@@ -61,7 +61,7 @@ from services.deconflict.protection import (
     ProtectionWatch,
     chain_breaks,
 )
-from services.deconflict.resend import Resender
+from services.deconflict.resend import LastCommand, Resender
 from services.deconflict.route_follow import Following, mission_missing, next_point
 
 logger = logging.getLogger("dacm.deconflict")
@@ -322,11 +322,13 @@ class Deconflict:
                 puts.append(self._alert(o.drone, o.me.region, tr, now))
             if o.responses and o.drone not in self.links:
                 SUPPRESSED.labels("no_link").inc(len(o.responses))  # nobody would hear it
+                self.resender.superseded(o.drone)
                 continue
             if o.responses and o.drone in self.watch.lapsed and drones[o.drone].safe_state != "continue":
                 # Unprotected: this picture is not to be trusted, the drone goes to its safe
                 # state (its link agent, when no heartbeat says protected); nothing else is sent.
                 SUPPRESSED.labels("unprotected").inc(len(o.responses))
+                self.resender.superseded(o.drone)
                 continue
             for resp in o.responses:
                 puts.append(self._command(drones[o.drone], self._by_reposition(
@@ -520,11 +522,11 @@ class Deconflict:
                 continue
             RESENT.labels(last.result).inc()
             resp = replace(last.response, reason=f"{last.response.reason} (sent again: {last.result})")
-            puts.append(self._command(info, resp, now, attempts=last.attempts + 1, original=last.response))
+            puts.append(self._command(info, resp, now, attempts=last.attempts + 1, original=last))
         return puts
 
     def _command(self, info: DroneInfo, resp: Response, now: float, attempts: int = 0,
-                 original: Response | None = None) -> tuple[str, bytes]:
+                 original: LastCommand | None = None) -> tuple[str, bytes]:
         drone = info.id
         cmd = Command(id=uuid.uuid4().hex, drone=drone, seq=self._seq(now), t=now,
                       expires=now + self.settings.deconflict.command_ttl_s, type=resp.type,
@@ -532,7 +534,8 @@ class Deconflict:
                       waypoint=resp.waypoint, reason=resp.reason, epoch=self.failover.epoch)
         cmd = sign(cmd, self._key(info))
         self.paths.setdefault(drone, CommandPath()).sent(cmd.id, now)
-        self.resender.sent(drone, cmd.id, original or resp, attempts)
+        self.resender.sent(drone, cmd.id, original.response if original else resp, now, attempts,
+                           original.first_t if original else None)
         COMMANDS.labels(resp.type).inc()
         log(logger, logging.INFO, "command", drone=drone, type=resp.type, id=cmd.id,
             lat=round(resp.lat, 6), lon=round(resp.lon, 6), alt_m=round(resp.alt_m, 1),

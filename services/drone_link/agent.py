@@ -37,7 +37,12 @@ from prometheus_client import Counter, Histogram
 from services.common.auth import command_seq, drone_key, seq_bound_to_time, verify
 from services.common.autopilots import ARDUCOPTER, Autopilot, from_heartbeat
 from services.common.config import Settings
-from services.common.geodesy import haversine_scalar_m, initial_bearing_deg, region_of
+from services.common.geodesy import (
+    haversine_scalar_m,
+    heading_offset_deg,
+    initial_bearing_deg,
+    region_of,
+)
 from services.common.keys import Keys
 from services.common.logs import log
 from services.common.mavlink import RESULT_NAMES, close_quietly, connect, mavlink
@@ -389,7 +394,7 @@ class LinkAgent:
         if speed < MOTION_MIN_MS:
             return None
         bearing = initial_bearing_deg(here.lat, here.lon, lat, lon)
-        off = abs((math.degrees(math.atan2(here.ve, here.vn)) - float(bearing) + 180) % 360 - 180)
+        off = abs(float(heading_offset_deg(math.degrees(math.atan2(here.ve, here.vn)), float(bearing))))
         return "" if off < 60 else f"moving {off:.0f} degrees away from the commanded target"
 
     def alt_problem(self, fl: InFlight, now: float) -> str | None:
