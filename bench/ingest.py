@@ -1,22 +1,25 @@
-"""Ingest throughput: records per second through parse, merge and publish, one process.
+"""Ingest throughput: records per second through parse, merge and publish.
 
-Starts a zenoh router and ``dacm ingest`` (four stations) as processes, sends a
-multi-station replay over UDP on loopback as fast as ingest takes it: a fleet
-of aircraft, each report heard by the four overlapping stations (so 3 of 4 are
-duplicates). A real subscriber counts the published observations and the
-receipt-to-publish latency (observation's arrival at ingest to its delivery,
-same clock). The baseline, in the same run, is the plain in-process parse and
-merge loop on the same records, with this merge (consensus vote, time-step refusals) and with
-the previous one (before the integrity issue, read from this repository's history), and the
-process is run twice: stations known by address (insecure) and stations whose every datagram
-is authenticated (datagram_auth). Last line: records/s through the process with authenticated
-datagrams, and its ratio to the insecure run.
+Two measures, in the same run:
 
-    python bench/ingest.py [AIRCRAFT] [STEPS] [RATE]
+- **The pipeline in process**: ingest's own intake and merge (``handle_datagram`` then
+  ``process``, as its threads call them, the garbage collector settled as the service does)
+  over the same datagrams, for this checkout and for two earlier trees exported from this
+  repository's history: LANDED (the consensus merge judged one record at a time) and
+  PREVIOUS (the merge before the integrity issue: no vote, no authenticated datagrams).
+- **The process**: a zenoh router and ``dacm ingest`` (four stations) as processes, fed over
+  UDP on loopback in real time: every second, each of AIRCRAFT aircraft is heard by all four
+  stations (so 3 of 4 records are copies), stamped at that second as a live station stamps
+  them, sent in datagrams of 80 records spread over the second (RATE records/s offered in
+  all). A real subscriber counts the published observations and their receipt-to-publish
+  latency. Run twice: stations known by address (insecure), and every datagram authenticated
+  (datagram_auth). Ingest sustains the load when it takes what was sent with the latency
+  staying flat; what it cannot take overflows its socket buffer (counted as lost).
 
-RATE (records/s) paces the sender, to see the latency below saturation;
-without it the sender goes as fast as it can and ingest's socket buffer
-overflows (counted), which measures the saturated throughput.
+    python bench/ingest.py [RATE] [SECONDS]
+
+Last line: records/s the process sustained with authenticated datagrams, its ratio to the
+insecure run, and the in-process pipeline's ratio to PREVIOUS and to LANDED.
 """
 
 from __future__ import annotations
@@ -29,71 +32,125 @@ import signal
 import socket
 import subprocess
 import sys
+import tarfile
 import tempfile
 import time
 import urllib.request
+from io import BytesIO
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from services.common.config import ZenohConfig  # noqa: E402
-from services.common.keys import Keys  # noqa: E402
-from services.common.schemas import ObsBatch, decode  # noqa: E402
-from services.common.session import open_session  # noqa: E402
-from services.ingest.merge import Merger, MergeSettings  # noqa: E402
-from services.ingest.parse import format_record, parse_record  # noqa: E402
-
 STATIONS = ["127.0.0.2", "127.0.0.3", "127.0.0.4", "127.0.0.5"]
 KEYS = [f"{i + 1:02x}" * 32 for i in range(len(STATIONS))]
 PREVIOUS = "25f73b0"
 """The last commit before the integrity issue's merge."""
+LANDED = "4da3121"
+"""The consensus merge as it landed, one record at a time (before the columns)."""
+PER_DATAGRAM = 80
+SPEED_KT = 400.0
+STEP_DEG = SPEED_KT * 1852.0 / 3600.0 / 111_195.0
+"""How far north each aircraft flies in a second at SPEED_KT: the stream is plausible."""
 
 
-def previous_merger():
-    """The merge as it was at PREVIOUS, from this repository's own history (None without git)."""
-    import types
+def fleet(aircraft: int, seed: int = 0):
+    import numpy as np
 
+    rng = np.random.default_rng(seed)
+    return 46.0 + rng.uniform(0, 2, aircraft), 6.0 + rng.uniform(0, 4, aircraft)
+
+
+def tails(aircraft: int, steps: int) -> list[list[str]]:
+    """Per second, each aircraft's record after its time field (stamped when sent)."""
+    from services.ingest.parse import format_record
+
+    lat, lon = fleet(aircraft)
+    out = []
+    for k in range(steps):
+        out.append([format_record(1.0, f"{i:06X}", "ADB", la + k * STEP_DEG, lo, 30000, 0, SPEED_KT,
+                                  "BENCH").split(",", 1)[1]
+                    for i, (la, lo) in enumerate(zip(lat.tolist(), lon.tolist(), strict=True))])
+    return out
+
+
+def datagrams(step: list[str], stamp: float) -> list[bytes]:
+    lines = [f"{stamp:.3f},{tail}" for tail in step]
+    return ["\n".join(lines[i:i + PER_DATAGRAM]).encode() for i in range(0, len(lines), PER_DATAGRAM)]
+
+
+# -- the pipeline in process (runs in a child, against one tree) --------------------------
+def pipeline(tree: str, sealed: bool, aircraft: int, steps: int) -> float:
+    """Records/s through ``tree``'s Ingest intake and merge, in this process."""
+    sys.path.insert(0, tree)
+    import gc
+
+    from services.common.config import Settings
+    from services.ingest.service import Ingest
+
+    stations = []
+    for i, ip in enumerate(STATIONS):
+        c = {"id": f"s{i}", "source": ip}
+        stations.append({**c, "key": KEYS[i]} if sealed else {**c, "insecure": True})
     try:
-        src = subprocess.run(["git", "show", f"{PREVIOUS}:services/ingest/merge.py"], cwd=ROOT,
-                             capture_output=True, text=True, check=True).stdout
+        settings = Settings.model_validate({"ingest": {"stations": stations, "station_queue": 10**7}})
+    except ValueError:  # a tree before authenticated stations: every station was known by address
+        settings = Settings.model_validate({"ingest": {"stations": [
+            {"id": c["id"], "source": c["source"]} for c in stations], "station_queue": 10**7}})
+    if sealed:
+        from services.ingest.datagram_auth import seal
+    ingest = Ingest(settings)
+    start_t = time.time() - steps - 1.0
+    grams = []
+    for k, step in enumerate(tails(aircraft, steps)):
+        stamp = start_t + k
+        for g in datagrams(step, stamp):
+            for j, ip in enumerate(STATIONS):
+                counter = stamp + len(grams) * 1e-5
+                grams.append((seal(f"s{j}", bytes.fromhex(KEYS[j]), g, counter) if sealed else g,
+                              ip, stamp + 0.2))
+    gc.collect()
+    gc.freeze()
+    start = time.process_time()  # CPU time: a shared machine's stolen time is not counted
+    for k, (g, ip, now) in enumerate(grams):
+        ingest.handle_datagram(g, ip, now)
+        if k % 16 == 15:
+            while ingest.process(now):
+                pass
+            if k % 400 == 399:
+                ingest.merger.take_batches()
+    while ingest.process(now):
+        pass
+    elapsed = time.process_time() - start
+    if ingest.merger.accepted != aircraft * steps:
+        raise SystemExit(f"{tree}: {ingest.merger.accepted} accepted, {aircraft * steps} expected")
+    return aircraft * steps * len(STATIONS) / elapsed
+
+
+def export(commit: str) -> str | None:
+    """``commit``'s tree in a temporary directory (None without git or that commit)."""
+    try:
+        data = subprocess.run(["git", "archive", commit, "services"], cwd=ROOT, capture_output=True,
+                              check=True).stdout
     except (OSError, subprocess.CalledProcessError):
         return None
-    module = types.ModuleType("previous_merge")
-    sys.modules["previous_merge"] = module  # dataclasses look their module up
-    exec(compile(src, "previous_merge.py", "exec"), module.__dict__)  # noqa: S102 - our own history
-    return module
+    where = tempfile.mkdtemp(prefix=f"bench-ingest-{commit}-")
+    with tarfile.open(fileobj=BytesIO(data)) as tar:
+        tar.extractall(where, filter="data")
+    return where
 
 
-def loop_rate(records: list[list[str]], merger, t0: float) -> float:
-    total = sum(len(step) for step in records) * len(STATIONS)
-    start = time.perf_counter()
-    for step in records:
-        for st in range(len(STATIONS)):
-            for line in step:
-                merger.offer(parse_record(line, f"s{st}", t0), t0)
-    return total / (time.perf_counter() - start)
+def pipeline_rate(tree: str, sealed: bool, aircraft: int, steps: int) -> float:
+    out = subprocess.run([sys.executable, __file__, "--pipeline", tree, "1" if sealed else "0",
+                          str(aircraft), str(steps)], capture_output=True, text=True, cwd=tree)
+    if out.returncode:
+        raise SystemExit(f"pipeline of {tree} failed:\n{out.stderr[-2000:]}")
+    return float(out.stdout.split()[-1])
 
 
+# -- the process --------------------------------------------------------------------------
 def port(kind: int = socket.SOCK_STREAM) -> int:
     with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def replay(aircraft: int, steps: int, t0: float) -> list[list[str]]:
-    """Per time step, the records of every aircraft."""
-    rng = np.random.default_rng(0)
-    lat = 46.0 + rng.uniform(0, 2, aircraft)
-    lon = 6.0 + rng.uniform(0, 4, aircraft)
-    out = []
-    for k in range(steps):
-        t = t0 + k
-        out.append([format_record(t, f"{i:06X}", "ADB", la + k * 0.001, lo, 30000, 0, 400, "BENCH")
-                    for i, (la, lo) in enumerate(zip(lat, lon, strict=True))])
-    return out
 
 
 def metric(port_: int, name: str) -> float:
@@ -101,44 +158,25 @@ def metric(port_: int, name: str) -> float:
     return sum(float(m.group(1)) for m in re.finditer(rf"^{name}(?:{{[^}}]*}})? (\S+)$", text, re.M))
 
 
-def main() -> None:
-    aircraft = int(sys.argv[1]) if len(sys.argv) > 1 else 20_000
-    steps = int(sys.argv[2]) if len(sys.argv) > 2 else 8
-    rate = float(sys.argv[3]) if len(sys.argv) > 3 else 0.0
-    t0 = time.time() + 5.0
-    records = replay(aircraft, steps, t0)
-    total = aircraft * steps * len(STATIONS)
+def run_process(steps: list[list[str]], rate: float, sealed: bool, tree: Path = ROOT,
+                label: str = "") -> dict:
+    """One run of router and ingest (from ``tree``) fed in real time; what it took, lost and
+    sustained. A tree before authenticated stations knows its stations by address alone."""
+    import numpy as np
 
-    # Baselines: the plain parse-and-merge loop, in process, this merge and the previous one.
-    base = loop_rate(records, Merger(MergeSettings(max_age_s=1e9, max_future_s=1e9)), t0)
-    old = previous_merger()
-    before = (loop_rate(records, old.Merger(old.MergeSettings(max_age_s=1e9, max_future_s=1e9)), t0)
-              if old is not None else float("nan"))
-    print(f"in-process parse+merge loop: this merge {base:,.0f} records/s, the previous one "
-          f"{before:,.0f} records/s ({base / before:.2f}x)")
-    insecure = run_process(records, time.time() + 3.0, total, aircraft, steps, rate, sealed=False)
-    sealed = run_process(records, time.time() + 3.0, total, aircraft, steps, rate, sealed=True)
-    print(f"ingest process, authenticated datagrams: {sealed:,.0f} records/s "
-          f"({sealed / insecure:.2f}x the insecure run, {sealed / base:.2f}x the loop)")
-
-
-def run_process(records: list[list[str]], t0: float, total: int, aircraft: int, steps: int,
-                rate: float, sealed: bool) -> float:
-    """One run of router and ingest; returns the records per second ingest took."""
+    from services.common.config import ZenohConfig
+    from services.common.keys import Keys
+    from services.common.schemas import ObsBatch, decode
+    from services.common.session import open_session
     from services.ingest.datagram_auth import seal
 
-    shift = t0 - float(records[0][0].split(",", 1)[0])
-    if shift:  # the same records, stamped for this run's time
-        records = [[f"{float(r.split(',', 1)[0]) + shift:.3f},{r.split(',', 1)[1]}" for r in step]
-                   for step in records]
     endpoint = f"tcp/127.0.0.1:{port()}"
     udp_port, metrics_port = port(socket.SOCK_DGRAM), port()
     config = Path(tempfile.mkdtemp()) / "bench.toml"
-    # The replay plays STEPS seconds of traffic as fast as ingest takes it: its later steps are
-    # stamped ahead of the clock, so the future bound is opened for the bench.
-    config.write_text("[ingest]\nstation_queue = 2000000\nmax_future_s = 60.0\n" + "".join(
+    config.write_text("[ingest]\nstation_queue = 200000\n" + "".join(
         f'[[ingest.stations]]\nid = "s{i}"\nsource = "{ip}"\n'
-        + (f'key = "{KEYS[i]}"\n' if sealed else "insecure = true\n") for i, ip in enumerate(STATIONS)))
+        + (f'key = "{KEYS[i]}"\n' if sealed else "insecure = true\n" if tree == ROOT else "")
+        for i, ip in enumerate(STATIONS)))
     env = {**os.environ, "DACM_ZENOH__CONNECT": json.dumps([endpoint]),
            "DACM_ROUTER__LISTEN": json.dumps([endpoint])}
     cli = [sys.executable, "-m", "services.cli"]
@@ -146,40 +184,45 @@ def run_process(records: list[list[str]], t0: float, total: int, aircraft: int, 
                               stderr=subprocess.DEVNULL),
              subprocess.Popen(cli + ["ingest", "--config", str(config), "--udp-port", str(udp_port),
                                      "--metrics-port", str(metrics_port)],
-                              env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+                              env=env, cwd=tree, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
     got: queue.Queue = queue.Queue()
+    sent = 0
     try:
         with open_session(ZenohConfig(connect=[endpoint])) as session:
             sub = session.declare_subscriber(
                 Keys().obs(), lambda s: got.put_nowait((time.time(), s.payload.to_bytes())))
-            time.sleep(max(0.0, t0 - time.time()))
+            deadline = time.time() + 20
+            while time.time() < deadline:
+                try:
+                    metric(metrics_port, "dacm_ingest_records_total")
+                    break
+                except OSError:
+                    time.sleep(0.2)
+            time.sleep(1.0)
             socks = []
             for ip in STATIONS:
                 s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
                 s.bind((ip, 0))
                 socks.append(s)
-            sent = 0
             started = time.time()
-            for k, step in enumerate(records):
-                # Each station's datagrams for this time step, interleaved.
-                grams = ["\n".join(step[i:i + 80]).encode() for i in range(0, len(step), 80)]
-                for g in grams:
-                    n = g.count(b"\n") + 1
+            for k, step in enumerate(steps):
+                second = started + k
+                time.sleep(max(0.0, second - time.time()))
+                parts = range(0, len(step), PER_DATAGRAM)
+                for n, i in enumerate(parts):
+                    # Stamped as it is sent, as a live station stamps what it just heard.
+                    g = datagrams(step[i:i + PER_DATAGRAM], time.time())[0]
                     for j, s in enumerate(socks):
                         data = seal(f"s{j}", bytes.fromhex(KEYS[j]), g, time.time()) if sealed else g
                         s.sendto(data, ("127.0.0.1", udp_port))
-                        sent += n
-                    if rate:
-                        ahead = sent / rate - (time.time() - started)
-                        if ahead > 0:
-                            time.sleep(ahead)
-                    elif sent % 40_000 < 400:
-                        time.sleep(0.001)  # let the kernel buffer drain a little
-                print(f"\rsent step {k + 1}/{steps}", end="", file=sys.stderr, flush=True)
+                    sent += len(STATIONS) * g.count(b"\n") + len(STATIONS)
+                    ahead = second + (n + 1) / len(parts) * 0.9 - time.time()
+                    if ahead > 0:
+                        time.sleep(ahead)
+                print(f"\rsent second {k + 1}/{len(steps)}", end="", file=sys.stderr, flush=True)
             print(file=sys.stderr)
-            # Wait until ingest has taken everything it received.
             last = -1.0
-            while True:
+            while True:  # until ingest has taken and published what it received
                 time.sleep(1.0)
                 taken = metric(metrics_port, "dacm_ingest_records_total")
                 dropped = metric(metrics_port, "dacm_ingest_dropped_total")
@@ -187,30 +230,71 @@ def run_process(records: list[list[str]], t0: float, total: int, aircraft: int, 
                 if taken == last and published + dropped >= taken - 1:
                     break
                 last = taken
+            reasons = {m.group(1): float(m.group(2)) for m in re.finditer(
+                r'^dacm_ingest_dropped_total{reason="([^"]+)"} (\S+)$',
+                urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=5).read().decode(),
+                re.M)}
             sub.undeclare()
-        lat, unique, last_t = [], 0, None
+        lat, unique, last_t = [], 0, started
         while not got.empty():
             arrived, payload = got.get_nowait()
             batch = decode(payload, ObsBatch)
             unique += len(batch.obs)
             lat += [arrived - o.rx_t for o in batch.obs]
             last_t = arrived
-        elapsed = last_t - started
     finally:
         for p in reversed(procs):
             p.send_signal(signal.SIGTERM)
         for p in procs:
             p.wait(timeout=10)
-    a = np.array(lat) * 1000
-    print(f"-- {'authenticated datagrams' if sealed else 'insecure (by source address)'}")
-    print(f"records sent: {sent:,} ({len(STATIONS)} stations x {aircraft:,} aircraft x {steps} steps)"
-          + (f", paced at {rate:,.0f}/s" if rate else ", unpaced"))
-    print(f"records taken by ingest: {taken:,.0f} (lost in the socket buffer: {sent - taken:,.0f})")
-    print(f"observations published: {unique:,}; dedup ratio {taken / max(unique, 1):.2f} : 1")
-    print(f"receipt-to-publish latency: p50 {np.percentile(a, 50):.1f} ms, p99 {np.percentile(a, 99):.1f} ms")
-    print(f"ingest process: {taken / elapsed:,.0f} records/s")
-    return taken / elapsed
+    a = np.array(lat or [float("nan")]) * 1000
+    elapsed = max(last_t - started, len(steps))
+    merged = published + reasons.get("duplicate", 0.0)
+    """Records the merge judged: what quarantine or flow control dropped unread is not counted."""
+    result = {"sent": sent, "taken": taken, "unique": unique, "p50": np.percentile(a, 50),
+              "p99": np.percentile(a, 99), "rate": merged / elapsed, "dropped": reasons}
+    print(f"-- {label or ('authenticated datagrams' if sealed else 'insecure (by source address)')}, "
+          f"offered {rate:,.0f} records/s for {len(steps)} s")
+    print(f"records sent {sent:,}, taken by ingest {taken:,.0f} (lost in the socket buffer "
+          f"{sent - taken:,.0f}), observations published {unique:,} (dedup {taken / max(unique, 1):.2f} : 1)")
+    print(f"dropped by reason: {', '.join(f'{k} {v:,.0f}' for k, v in sorted(reasons.items())) or 'none'}")
+    print(f"receipt-to-publish latency p50 {result['p50']:.1f} ms, p99 {result['p99']:.1f} ms; "
+          f"sustained {result['rate']:,.0f} records/s merged (copies and accepted)")
+    other = sum(v for k, v in reasons.items() if k != "duplicate")
+    if other > 0.001 * taken:
+        print(f"NOT CLEAN: {other:,.0f} records dropped for other reasons than being copies")
+    return result
+
+
+def main() -> None:
+    rate = float(sys.argv[1]) if len(sys.argv) > 1 else 250_000.0
+    seconds = int(sys.argv[2]) if len(sys.argv) > 2 else 8
+    sys.path.insert(0, str(ROOT))
+    aircraft = int(rate / len(STATIONS))
+
+    small, small_steps = 10_000, 6
+    here = {s: pipeline_rate(str(ROOT), s, small, small_steps) for s in (False, True)}
+    trees = {name: export(commit) for name, commit in (("PREVIOUS", PREVIOUS), ("LANDED", LANDED))}
+    before = {name: pipeline_rate(tree, False, small, small_steps) if tree else float("nan")
+              for name, tree in trees.items()}
+    print(f"in-process pipeline ({small:,} aircraft x 4 stations x {small_steps} s): this tree "
+          f"{here[False]:,.0f} records/s insecure, {here[True]:,.0f} authenticated; "
+          f"LANDED ({LANDED}) {before['LANDED']:,.0f} ({here[False] / before['LANDED']:.2f}x); "
+          f"PREVIOUS ({PREVIOUS}) {before['PREVIOUS']:,.0f} ({here[False] / before['PREVIOUS']:.2f}x)")
+    steps = tails(aircraft, seconds)
+    insecure = run_process(steps, rate, sealed=False)
+    sealed = run_process(steps, rate, sealed=True)
+    previous = (run_process(steps, rate, sealed=False, tree=Path(trees["PREVIOUS"]),
+                            label=f"PREVIOUS ({PREVIOUS}), stations by address")
+                if trees["PREVIOUS"] else {"rate": float("nan")})
+    print(f"ingest process, authenticated datagrams: {sealed['rate']:,.0f} records/s sustained of "
+          f"{rate:,.0f} offered ({sealed['rate'] / insecure['rate']:.2f}x the insecure run, "
+          f"{sealed['rate'] / previous['rate']:.2f}x PREVIOUS's process); in process "
+          f"{here[False] / before['PREVIOUS']:.2f}x PREVIOUS, {here[False] / before['LANDED']:.2f}x LANDED")
 
 
 if __name__ == "__main__":
-    main()
+    if len(sys.argv) > 1 and sys.argv[1] == "--pipeline":
+        print(pipeline(sys.argv[2], sys.argv[3] == "1", int(sys.argv[4]), int(sys.argv[5])))
+    else:
+        main()

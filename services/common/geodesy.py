@@ -6,6 +6,7 @@ angles and metres for lengths.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -90,17 +91,25 @@ def to_enu(lat: ArrayLike, lon: ArrayLike, alt: ArrayLike,
     return np.stack(np.broadcast_arrays(e, n, u), axis=-1)
 
 
-def plane_offset_m(lat: float, lon: float, lat0: float, lon0: float) -> tuple[float, float]:
-    """:func:`to_enu`'s east and north for plain floats (10x faster per call: per-drone hot paths)."""
+def _cos_deg(angle):
+    """cos of degrees with ``math`` for a float (10x cheaper per call), numpy for an array."""
+    return np.cos(np.radians(angle)) if isinstance(angle, np.ndarray) else math.cos(math.radians(angle))
+
+
+def plane_offset_m(lat, lon, lat0, lon0):
+    """:func:`to_enu`'s east and north without its stacking: plain floats (10x faster per call:
+    per-drone hot paths) or arrays of one shape (the merge's columns)."""
     k = math.pi / 180.0 * EARTH_RADIUS_M
-    return (lon - lon0) * k * math.cos(math.radians(lat0)), (lat - lat0) * k
+    return (lon - lon0) * k * _cos_deg(lat0), (lat - lat0) * k
 
 
-def plane_destination(lat0: float, lon0: float, east_m: float, north_m: float) -> tuple[float, float]:
+def plane_destination(lat0, lon0, east_m, north_m):
     """The inverse of :func:`plane_offset_m`: the point ``east_m``, ``north_m`` from (lat0, lon0),
-    for plain floats over short distances (dead reckoning a report a few seconds on)."""
+    over short distances (dead reckoning a report a few seconds on); floats or arrays."""
     k = math.pi / 180.0 * EARTH_RADIUS_M
-    return lat0 + north_m / k, lon0 + east_m / (k * max(math.cos(math.radians(lat0)), 1e-6))
+    cos = _cos_deg(lat0)
+    cos = np.maximum(cos, 1e-6) if isinstance(cos, np.ndarray) else max(cos, 1e-6)
+    return lat0 + north_m / k, lon0 + east_m / (k * cos)
 
 
 def near_any(lat: ArrayLike, lon: ArrayLike, lat_pts: ArrayLike, lon_pts: ArrayLike, radius_m: float,
@@ -163,6 +172,7 @@ def _tile_label(value: float, positive: str, negative: str, width: int) -> str:
     return f"{sign}{int(head):0{width}d}p{tail}"
 
 
+@functools.lru_cache(maxsize=1 << 16)
 def _tile_name(i: int, j: int, tile_deg: float) -> str:
     """Name of tile (i, j): its south-west corner is (i, j) * tile_deg."""
     return _tile_label(round(i * tile_deg, 6), "n", "s", 2) + _tile_label(round(j * tile_deg, 6), "e", "w", 3)

@@ -61,8 +61,12 @@ class Message(msgspec.Struct, kw_only=True, omit_defaults=False):
     v: int = SCHEMA_VERSION
 
 
-class Observation(Message, kw_only=True):
-    """One merged position report of one transponder at one time step."""
+class Observation(Message, kw_only=True, gc=False):
+    """One merged position report of one transponder at one time step.
+
+    Not tracked by the garbage collector (``gc=False``, msgspec): it holds numbers, strings and
+    a list of station names, so it can be in no reference cycle, and ingest makes hundreds of
+    thousands a second (the collector's scans of them cost about 15% of its throughput)."""
 
     t: Annotated[float, msgspec.Meta(gt=0)]
     id: str

@@ -9,7 +9,16 @@ import math
 from collections import Counter, OrderedDict
 from dataclasses import dataclass, field
 
-from services.common.geodesy import haversine_scalar_m, plane_destination, plane_offset_m, region_of
+import numpy as np
+
+from services.common.geodesy import (
+    haversine_m,
+    haversine_scalar_m,
+    plane_destination,
+    plane_offset_m,
+    region_of,
+    regions_of,
+)
 from services.common.schemas import Observation
 
 SOURCE_RANK = {"adsb": 0, "telemetry": 0, "mlat": 1, "ec": 2, "other": 3}
@@ -47,6 +56,8 @@ class _Last:
     """Copies of this time step that disagree with the accepted one."""
     raw: str = ""
     """The accepted record's text after its time, id and receiver: a copy saying the same agrees."""
+    row: list[float] | None = None
+    """``obs`` as the merge's columns (:func:`_row`), kept when the columns accepted it."""
 
     @property
     def t(self) -> float:
@@ -67,6 +78,14 @@ CONSENSUS_TOLERANCE_M = 300.0
 CONSENSUS_TOLERANCE_V_M = 150.0
 """Two stations' reports of one aircraft, brought to one time, agree within these (ADS-B
 position and altitude errors, the dead reckoning over the window, MLAT's larger error)."""
+BATCH_MIN = 8
+"""Fewer reports than this are merged one by one (the columns would cost more than they save)."""
+
+
+def _row(o: Observation) -> tuple:
+    """A report's numbers as :meth:`Merger.offer_many` reads them, in this order."""
+    return (o.t, o.lat, o.lon, o.alt_m, o.gs_ms, o.track_deg, o.vs_ms, o.velocity_known,
+            SOURCE_RANK.get(o.source, 3), o.source == "mlat")
 
 
 def _dead_reckon(o: Observation, t: float) -> tuple[float, float, float]:
@@ -141,6 +160,101 @@ class Merger:
             if outcome == "accepted":
                 entry.raw = raw
         return outcome
+
+    def offer_many(self, batch: list[Observation], now: float,
+                   station_at: tuple[float, float] | None = None, station_range_m: float = 0.0,
+                   may_start: bool = True, raws: list[str] | None = None) -> list[str]:
+        """:meth:`offer` of many reports (one station's datagram), with the very same verdicts
+        and the same state after (the tests hold the two to it on streams with glitches,
+        copies, rogue stations and reordering).
+
+        The common case is checked as numpy columns: a report of a known, confirmed aircraft, a
+        new time step, on the track its last report gives (so no vote is needed), plausible,
+        from a source at least as good. Those are accepted at once. Every other report, and any
+        report of an aircraft already in the batch, goes through :meth:`offer` afterwards, in
+        the batch's order: each aircraft's reports are still judged in their order.
+        """
+        n = len(batch)
+        raws = raws if raws is not None else [""] * n
+        if n < BATCH_MIN:
+            return [self.offer(o, now, station_at, station_range_m, may_start, r)
+                    for o, r in zip(batch, raws, strict=True)]
+        last = self.last
+        prevs = [last.get(o.id) for o in batch]
+        named: set[str] = set()
+        cand = []
+        for k, (o, p) in enumerate(zip(batch, prevs, strict=True)):
+            if p is not None and p.confirmed and o.id not in named:
+                cand.append(k)
+            named.add(o.id)
+        outcomes = [""] * n
+        if cand:
+            cols = np.array([_row(batch[k]) for k in cand], dtype=float)
+            fast = self._fast_accepts(cols, np.array([prevs[k].row or _row(prevs[k].obs) for k in cand],
+                                                     dtype=float), now, station_at, station_range_m)
+            picked = np.flatnonzero(fast)
+            taken = [cand[i] for i in picked.tolist()]
+            self._accept_many([batch[k] for k in taken], [prevs[k] for k in taken],
+                              [raws[k] for k in taken], cols[picked])
+            for k in taken:
+                outcomes[k] = "accepted"
+        for k in range(n):
+            if not outcomes[k]:
+                outcomes[k] = self.offer(batch[k], now, station_at, station_range_m, may_start, raws[k])
+        return outcomes
+
+    def _fast_accepts(self, cols: np.ndarray, prev: np.ndarray, now: float,
+                      station_at: tuple[float, float] | None, station_range_m: float) -> np.ndarray:
+        """Which reports :meth:`offer` would accept straight away against their aircraft's
+        confirmed last report, as one numpy pass (the same tests, in columns): ``cols`` and
+        ``prev`` are the reports' and the last reports' rows (:func:`_row`)."""
+        s = self.settings
+        t, lat, lon, alt, gs, _trk, _vs, vk, rank, _mlat = cols.T
+        pt, plat, plon, palt, pgs, ptrk, pvs, pvk, prank, pmlat = prev.T
+        vk, pvk, pmlat = vk > 0, pvk > 0, pmlat > 0
+        dt = t - pt
+        ok = ((now - t <= s.max_age_s) & (t - now <= s.max_future_s)
+              & (np.abs(dt) >= s.duplicate_window_s) & (dt >= 0)
+              & ((rank <= prank) | (dt >= s.priority_window_s)))
+        if station_at is not None and station_range_m > 0:
+            ok &= haversine_m(station_at[0], station_at[1], lat, lon) <= station_range_m
+        # agree(obs, prev): the last report dead reckoned to this one's time.
+        moved = np.where(pvk, pgs * dt, 0.0)
+        trk = np.radians(ptrk)
+        dr_lat, dr_lon = plane_destination(plat, plon, moved * np.sin(trk), moved * np.cos(trk))
+        dr_alt = np.where(pvk, palt + pvs * dt, palt)
+        de, dn = plane_offset_m(dr_lat, dr_lon, lat, lon)
+        ok &= (((lat == plat) & (lon == plon) & (alt == palt))
+               | ((np.abs(alt - dr_alt) <= CONSENSUS_TOLERANCE_V_M)
+                  & (de * de + dn * dn <= CONSENSUS_TOLERANCE_M * CONSENSUS_TOLERANCE_M)))
+        # _implausible(prev, obs, dt), where the gap is long enough to check.
+        with np.errstate(divide="ignore", invalid="ignore"):
+            fastest = np.maximum(np.where(pvk, pgs, -np.inf), np.where(vk, gs, -np.inf))
+            allowed = np.where(pvk | vk, fastest, UNKNOWN_SPEED_MS) * s.speed_factor + s.speed_margin_ms
+            bad = haversine_m(plat, plon, lat, lon) / dt > allowed
+            reach = 0.5 * MAX_ACCEL_MS2 * dt * dt + VELOCITY_ERROR_MS * dt + POSITION_ERROR_M
+            bad |= pvk & ~pmlat & (haversine_m(dr_lat, dr_lon, lat, lon) > reach)
+            bad |= np.abs(alt - palt) / dt > s.max_vertical_ms
+        ok &= (dt < s.min_check_s) | ~bad
+        return ok
+
+    def _accept_many(self, obs: list[Observation], prevs: list[_Last], raws: list[str],
+                     cols: np.ndarray) -> None:
+        """What :meth:`offer` does with a report it accepts on track, for many."""
+        regions = regions_of(cols[:, 1], cols[:, 2], self.settings.tile_deg)
+        last, pending = self.last, self.pending
+        for o, entry, raw, region, row in zip(obs, prevs, raws, regions, cols.tolist(), strict=True):
+            # The entry goes on with the new report: what a new _Last(o, confirmed=True,
+            # heard=entry.heard) is, without making one.
+            entry.obs, entry.confirmed, entry.raw, entry.row = o, True, raw, row
+            if entry.refused:
+                entry.refused = []
+            if entry.contested:
+                entry.contested = []
+            entry.heard[o.stations[0] if o.stations else ""] = o
+            last.move_to_end(o.id)
+            pending.setdefault(region, []).append(o)
+        self.accepted += len(obs)
 
     def _judge(self, prev: _Last, obs: Observation, on_track: bool) -> str:
         s = self.settings
@@ -232,25 +346,39 @@ class Merger:
         self.accepted += 1
         return reason
 
-    def duplicate(self, ident: str, t: float, station: str, raw: str = "") -> bool:
-        """The cheap check before a full parse: a report of a time step already merged, saying
-        the very same of the aircraft (``raw``, the record's text after time, id and receiver)
-        as the accepted one.
+    def take_copies(self, lines: list[str], station: str) -> tuple[list[str], list[str], int]:
+        """The cheap check before a full parse, over a datagram's lines: a record of a time step
+        already merged, saying the very same of the aircraft (its text after time, id and
+        receiver) as the accepted one, is a copy. Returns the lines still to parse, the text
+        after time, id and receiver of each (``raw`` for :meth:`offer`), and how many were copies.
 
         Most of a grid's input is the same report from several stations (they decode the same
         broadcast); this lets them go for the price of a split, and counts each station's word
         in the vote. A copy that says anything else is parsed and judged in full.
         """
-        prev = self.last.get(ident)
-        if prev is None or abs(t - prev.t) >= self.settings.duplicate_window_s:
-            return False
-        if raw != prev.raw or not raw:
-            return False
-        prev.heard[station] = prev.obs
-        if station not in prev.obs.stations:
-            prev.obs.stations.append(station)
-        self.dropped["duplicate"] += 1
-        return True
+        window, last = self.settings.duplicate_window_s, self.last
+        fresh: list[str] = []
+        raws: list[str] = []
+        copies = 0
+        for line in lines:
+            head = line.split(",", 3)
+            raw = head[3] if len(head) == 4 else ""
+            prev = last.get(head[1].strip().upper()) if raw else None
+            if prev is not None and raw == prev.raw:
+                try:
+                    same_step = abs(float(head[0]) - prev.t) < window
+                except ValueError:
+                    same_step = False
+                if same_step:
+                    prev.heard[station] = prev.obs
+                    if station not in prev.obs.stations:
+                        prev.obs.stations.append(station)
+                    copies += 1
+                    continue
+            fresh.append(line)
+            raws.append(raw)
+        self.dropped["duplicate"] += copies
+        return fresh, raws, copies
 
     def _drop(self, reason: str) -> str:
         self.dropped[reason] += 1

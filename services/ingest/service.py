@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import logging
+import select
 import socket
 import threading
 import time
@@ -31,7 +32,7 @@ from services.common.session import open_session
 from services.ingest.aircraft_json import parse_document
 from services.ingest.datagram_auth import AuthError, Verifier
 from services.ingest.merge import Merger, MergeSettings
-from services.ingest.parse import RecordError, parse_record, split_datagram
+from services.ingest.parse import RecordError, parse_records, split_datagram
 from services.ingest.sbs import SbsDecoder
 from services.ingest.stations import Stations
 from services.ingest.tcp_intake import StreamLines, TcpIntake
@@ -49,6 +50,10 @@ DRAIN_BUDGET = 16
 """Queue entries (datagrams, reads) taken per pass, round robin over the stations. Small,
 so that a burst (a station's whole picture in one go) is merged between flushes rather
 than holding them up: what was merged before it goes out on time."""
+UDP_BURST = 2 * DRAIN_BUDGET
+"""Datagrams read per pass of the main loop, between merges of DRAIN_BUDGET entries: more
+than a pass merges, so a backlog moves into the stations' own queues (each bounded, and
+fair) rather than overflowing the kernel's one buffer for all of them."""
 SURVEILLANCE_PERIOD_S = 0.25
 """Ingest says it runs, and how its stations are, this often (from its main loop: a frozen
 ingest goes silent)."""
@@ -210,26 +215,12 @@ class Ingest:
             at = (cfg.lat, cfg.lon) if cfg.lat is not None and cfg.lon is not None else None
             # aircraft.json lists aircraft last heard a while ago as a matter of course.
             late = late_s if kind != "json" else float("inf")
+            if kind == "atom":
+                self._merge_atom(station_id, items, rx_t, now, at, cfg.range_m, may_start, late, drop)
+                continue
             for payload in items:
-                raw = ""
                 try:
-                    if kind == "atom":
-                        # Cheap duplicate check before the full parse: the time step's id and
-                        # time, and the text of all it says of the aircraft (a copy saying the
-                        # very same agrees with the accepted one, and keeps its station's say in
-                        # the vote; stations decode the same broadcast).
-                        head = payload.split(",", 3)
-                        if len(head) == 4:
-                            raw = head[3]  # position, altitude, heading, speed, callsign
-                            try:
-                                if merger.duplicate(head[1].strip().upper(), float(head[0]), station_id, raw):
-                                    stations.judged(station_id, "duplicate", 0.0, now)
-                                    drop("duplicate")
-                                    continue
-                            except ValueError:
-                                pass
-                        observations = [parse_record(payload, station_id, rx_t)]
-                    elif kind == "sbs":
+                    if kind == "sbs":
                         obs = self.sbs[station_id].feed(payload, rx_t)
                         if obs is not None and obs.t == rx_t and cfg.delay_s:
                             obs.t = rx_t - cfg.delay_s  # untimed: compensate the known delay
@@ -245,7 +236,7 @@ class Ingest:
                     delay = rx_t - obs.t
                     outcome = ("late" if delay > late else
                                "future" if stations.stamped_ahead(station_id, delay) else
-                               merger.offer(obs, now, at, cfg.range_m, may_start, raw))
+                               merger.offer(obs, now, at, cfg.range_m, may_start))
                     stations.judged(station_id, outcome, delay, now)
                     if outcome != "accepted":
                         drop(outcome)
@@ -256,6 +247,39 @@ class Ingest:
         for reason, count in dropped.items():  # one metric update per reason and pass
             self.drop(reason, count)
         return n
+
+    def _merge_atom(self, station_id: str, lines: list[str], rx_t: float, now: float,
+                    at: tuple[float, float] | None, range_m: float, may_start: bool, late: float,
+                    drop) -> None:
+        """One datagram's ATOM-GRID records: copies of what was merged go first (a split each),
+        the rest is parsed and merged as columns. Its records are judged against their station's
+        delay floor as it stood when the datagram was taken (they arrived together)."""
+        merger, stations = self.merger, self.stations
+        fresh, raws, copies = merger.take_copies(lines, station_id)
+        if copies:
+            drop("duplicate", copies)
+        observations, index, refused = parse_records(fresh, station_id, rx_t)
+        for reason in refused:
+            drop(reason)
+        verdicts = [""] * len(observations)
+        delays = [rx_t - o.t for o in observations]
+        offered, offered_raws, where = [], [], []
+        for k, (obs, delay) in enumerate(zip(observations, delays, strict=True)):
+            if delay > late:
+                verdicts[k] = "late"
+            elif stations.stamped_ahead(station_id, delay):
+                verdicts[k] = "future"
+            else:
+                offered.append(obs)
+                offered_raws.append(raws[index[k]])
+                where.append(k)
+        for k, outcome in zip(where, merger.offer_many(offered, now, at, range_m, may_start, offered_raws),
+                              strict=True):
+            verdicts[k] = outcome
+        stations.judged_many(station_id, verdicts, delays, now, copies)
+        for outcome in verdicts:
+            if outcome != "accepted":
+                drop(outcome)
 
     def flush(self, session, now: float) -> None:
         for region, batch in self.merger.take_batches().items():
@@ -309,7 +333,7 @@ class Ingest:
                 self.keys.feed("*"), lambda s: self.handle_feed(str(s.key_expr), s.payload.to_bytes(), time.time()))
             status_q: list[zenoh.Query] = []
             status = session.declare_queryable(self.keys.ingest_status(), status_q.append)
-            self.spawn(self.read_udp, udp, stop)
+            udp.setblocking(False)  # read by the main loop itself (see read_udp)
             if tcp is not None:
                 intake = TcpIntake(tcp, self.by_address, self.by_credential,
                                    lambda st, texts, now: self.take(st, st.format, texts, now), self.drop,
@@ -331,8 +355,9 @@ class Ingest:
                     if now >= next_status:
                         session.put(self.keys.surveillance(self.instance), self.surveillance(now))
                         next_status = now + SURVEILLANCE_PERIOD_S
-                    if not self.process(now):
-                        stop.wait(min(0.01, max(0.0, next_flush - now)))
+                    received = self.read_udp(udp, UDP_BURST)
+                    if not self.process(now) and not received:
+                        select.select([udp], [], [], min(0.01, max(0.0, next_flush - now)))
                     now = time.time()
                     while status_q:
                         query = status_q.pop()
@@ -351,15 +376,23 @@ class Ingest:
                 for t in self.threads:
                     t.join(timeout=2)
 
-    def read_udp(self, sock: socket.socket, stop: threading.Event) -> None:
-        while not stop.is_set():
+    def read_udp(self, sock: socket.socket, budget: int) -> int:
+        """Up to ``budget`` datagrams waiting on the (non-blocking) socket, taken in by the main
+        loop itself. A reader thread, as it was, got the interpreter lock back only once per
+        switch interval (5 ms) while the merge held it, so it took one datagram per 5 ms and
+        the kernel's buffer overflowed at a fraction of what the merge could do."""
+        n = 0
+        while n < budget:
             try:
                 data, (ip, _port) = sock.recvfrom(65535)
-            except TimeoutError:
-                continue
+            except (BlockingIOError, InterruptedError):
+                break
             except OSError:
-                return
+                self.drop("receive_error")
+                break
             self.handle_datagram(data, ip, time.time())
+            n += 1
+        return n
 
 
 def run(settings: Settings, stop: threading.Event) -> None:

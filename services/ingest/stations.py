@@ -14,14 +14,18 @@ from __future__ import annotations
 import hmac
 from collections import deque
 from dataclasses import dataclass, field
+from itertools import islice, repeat
 
 from services.common.config import StationConfig
 
 RATE_SMOOTHING_S = 10.0
 AHEAD_TOLERANCE_S = 0.5
 """A report whose delay is this far below its station's measured floor is stamped ahead."""
-FLOOR_RISE = 0.002
-"""The floor follows a delay that grows for good (a slower path) this slowly, per report."""
+FLOOR_RISE_S = 600.0
+"""The floor follows a delay that grows for good (a slower path) with this time constant: per
+second, not per report, so a busy station's floor stays its least delay. (Per report, as it
+was, a station sending 60k reports a second had its floor at its mean delay within a second,
+and its own least-delayed reports were then refused as stamped ahead: bench/ingest found it.)"""
 COUNTED = frozenset({"out_of_range", "future", "late", "outvoted"})
 """Merge verdicts, besides ``implausible_*``, that count against the station that sent the report."""
 
@@ -37,6 +41,8 @@ class Health:
     last_seen: float = 0.0
     delay_s: float = 0.0
     delay_floor: float | None = None
+    floor_t: float = 0.0
+    """When the floor last moved."""
     """The lower envelope of (arrival - stamp): the station's clock offset plus its least delay,
     measured from its accepted reports. A report far below it was stamped ahead of the station's
     own habit (a clock jump, or a lie to win the merge)."""
@@ -50,6 +56,24 @@ class Health:
     recent: deque = field(default_factory=lambda: deque(maxlen=100))
     """1 for each recent implausible report, 0 for each plausible one."""
     recent_bad: int = 0
+
+    def plain(self, n: int) -> None:
+        """``n`` reports in a row that say nothing against the station, at the price of one."""
+        r = self.recent
+        over = len(r) + n - r.maxlen
+        if over > 0:
+            self.recent_bad = 0 if over >= len(r) else self.recent_bad - sum(islice(r, over))
+        r.extend(repeat(0, min(n, r.maxlen)))
+
+    def took(self, delay_s: float, now: float) -> None:
+        """One of the station's reports accepted: its delay and the delay floor follow."""
+        self.accepted += 1
+        self.delay_s += 0.05 * (delay_s - self.delay_s) if self.accepted > 1 else delay_s - self.delay_s
+        if self.delay_floor is None or delay_s < self.delay_floor:
+            self.delay_floor = delay_s
+        else:
+            self.delay_floor += min(1.0, (now - self.floor_t) / FLOOR_RISE_S) * (delay_s - self.delay_floor)
+        self.floor_t = now
 
     def seen(self, n: int, now: float) -> None:
         if self.last_seen:
@@ -171,24 +195,19 @@ class Stations:
     def judged(self, station: str, outcome: str, delay_s: float, now: float) -> None:
         """Record the merge's verdict on one of the station's reports."""
         h = self.health[station]
-        bad = outcome.startswith("implausible") or outcome in COUNTED
+        if not (outcome.startswith("implausible") or outcome in COUNTED):
+            h.plain(1)
+            if outcome == "accepted":
+                h.took(delay_s, now)
+            return
         if len(h.recent) == h.recent.maxlen:
             h.recent_bad -= h.recent[0]
-        h.recent.append(1 if bad else 0)
-        if bad:
-            h.implausible += 1
-            h.recent_bad += 1
-        elif outcome == "accepted":
-            h.accepted += 1
-            h.delay_s += 0.05 * (delay_s - h.delay_s) if h.accepted > 1 else delay_s - h.delay_s
-            if h.delay_floor is None or delay_s < h.delay_floor:
-                h.delay_floor = delay_s
-            else:
-                h.delay_floor += FLOOR_RISE * (delay_s - h.delay_floor)
+        h.recent.append(1)
+        h.implausible += 1
+        h.recent_bad += 1
         probation = self.on_probation(station, now)
         needed = max(3, self.quarantine_min // 4) if probation else self.quarantine_min
-        if (bad and len(h.recent) >= needed
-                and h.recent_bad / len(h.recent) > self.quarantine_ratio
+        if (len(h.recent) >= needed and h.recent_bad / len(h.recent) > self.quarantine_ratio
                 and now >= h.quarantined_until):
             # Each quarantine in a row (on probation) lasts twice the one before, up to an hour.
             h.streak = h.streak + 1 if probation else 1
@@ -198,6 +217,25 @@ class Stations:
             h.probation_until = h.quarantined_until + self.quarantine_s
             h.recent.clear()
             h.recent_bad = 0
+
+    def judged_many(self, station: str, outcomes: list[str], delays: list[float], now: float,
+                    copies: int = 0) -> None:
+        """:meth:`judged` of many verdicts, in their order, after ``copies`` duplicates: the
+        plain ones in runs (a datagram's worth costs about one), the bad ones each in full."""
+        h = self.health[station]
+        run = copies
+        for outcome, delay in zip(outcomes, delays, strict=True):
+            if outcome == "accepted":
+                h.took(delay, now)
+            elif outcome.startswith("implausible") or outcome in COUNTED:
+                if run:
+                    h.plain(run)
+                    run = 0
+                self.judged(station, outcome, delay, now)
+                continue
+            run += 1
+        if run:
+            h.plain(run)
 
     def judge_health(self, station: str, now: float, silent_s: float) -> tuple[bool, str]:
         """(healthy, why not): heard within ``silent_s`` and not quarantined."""
