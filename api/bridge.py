@@ -259,23 +259,37 @@ class Bridge:
 
     def _watch_deconflict(self) -> None:
         """Deconflict cannot report its own death: a flying drone it stops judging is alerted
-        ``unprotected`` here (and ``protected`` when it is judged again)."""
-        seeing_since = time.time() + WATCH_GRACE_S - DECONFLICT_SILENT_S
+        ``unprotected`` here (and ``protected`` when it is judged again). Cut off itself, the api
+        cannot tell who is judged: it says that instead, to its own audit and stream (a put is
+        delivered to the session's own subscribers without a router), so the operators it
+        serves are not left with a ``protected`` nobody can vouch for."""
+        started = time.time()
+        seeing_since = started + WATCH_GRACE_S - DECONFLICT_SILENT_S
         while not self.stop.wait(WATCH_PERIOD_S):
             now = time.time()
-            if now - self.last_fabric > FABRIC_SILENT_S:
-                # The api itself hears nothing: it cannot tell who is silent. Back on the
-                # fabric, it waits as long as it would for deconflict's statuses before judging
-                # (the twins come back first; the statuses would look late).
+            blind = now - self.last_fabric > FABRIC_SILENT_S
+            if blind:
+                # Back on the fabric, it waits as long as it would for deconflict's statuses
+                # before judging (the twins come back first; the statuses would look late).
                 seeing_since = now
-                continue
-            if now - seeing_since < DECONFLICT_SILENT_S:
+                if not self.last_fabric or now - started < WATCH_GRACE_S:
+                    continue  # never heard it yet: starting, not cut off
+            elif now - seeing_since < DECONFLICT_SILENT_S:
                 continue
             try:
                 flying = {f["drone_id"]: f for f in self.store.list_flights(limit=100_000)
                           if f["state"] in ("Activated", "Nonconforming", "Contingent")}
             except Exception as exc:  # the store is down: say so, try again
                 log(logger, logging.ERROR, "watchdog cannot read flights", error=str(exc))
+                continue
+            if blind:
+                heard = f"for {now - self.last_fabric:.1f} s"
+                for drone in sorted(set(flying) - set(self.silent)):
+                    self.silent[drone] = self.judged.get(drone) or now
+                    self._watchdog_alert(drone, flying[drone], "unprotected", "protected",
+                                         f"the api has heard nothing on the fabric {heard}: it cannot "
+                                         "see whether deconflict judges it (the link agent's own "
+                                         "dead-man's switch still acts): not known to be protected")
                 continue
             # A flight just activated is given as long as anyone to be judged first.
             seen = {d: max(self.judged.get(d, 0.0), float(f.get("updated") or 0.0)) for d, f in flying.items()}

@@ -242,6 +242,7 @@ def run_process(steps: list[list[str]], rate: float, sealed: bool, tree: Path = 
             unique += len(batch.obs)
             lat += [arrived - o.rx_t for o in batch.obs]
             last_t = arrived
+        cpu_s = cpu_seconds(procs[1].pid)
     finally:
         for p in reversed(procs):
             p.send_signal(signal.SIGTERM)
@@ -252,18 +253,42 @@ def run_process(steps: list[list[str]], rate: float, sealed: bool, tree: Path = 
     merged = published + reasons.get("duplicate", 0.0)
     """Records the merge judged: what quarantine or flow control dropped unread is not counted."""
     result = {"sent": sent, "taken": taken, "unique": unique, "p50": np.percentile(a, 50),
-              "p99": np.percentile(a, 99), "rate": merged / elapsed, "dropped": reasons}
+              "p99": np.percentile(a, 99), "rate": merged / elapsed, "dropped": reasons,
+              "per_cpu": merged / cpu_s}
     print(f"-- {label or ('authenticated datagrams' if sealed else 'insecure (by source address)')}, "
           f"offered {rate:,.0f} records/s for {len(steps)} s")
     print(f"records sent {sent:,}, taken by ingest {taken:,.0f} (lost in the socket buffer "
           f"{sent - taken:,.0f}), observations published {unique:,} (dedup {taken / max(unique, 1):.2f} : 1)")
     print(f"dropped by reason: {', '.join(f'{k} {v:,.0f}' for k, v in sorted(reasons.items())) or 'none'}")
     print(f"receipt-to-publish latency p50 {result['p50']:.1f} ms, p99 {result['p99']:.1f} ms; "
-          f"sustained {result['rate']:,.0f} records/s merged (copies and accepted)")
+          f"sustained {result['rate']:,.0f} records/s merged (copies and accepted); "
+          f"{result['per_cpu']:,.0f} per CPU second of the ingest process ({cpu_s:.1f} s)")
     other = sum(v for k, v in reasons.items() if k != "duplicate")
     if other > 0.001 * taken:
         print(f"NOT CLEAN: {other:,.0f} records dropped for other reasons than being copies")
     return result
+
+
+def cpu_seconds(pid: int) -> float:
+    """User and system CPU time a process has used (Linux ``/proc``): what it cost, whatever
+    else the machine was doing meanwhile."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def best_of(runs: int, trees: dict[str, str | None], aircraft: int, steps: int) -> dict[str, float]:
+    """Each tree's best pipeline rate over ``runs`` rounds, the trees interleaved in each round:
+    a shared machine's slow moments fall on all of them alike, and the best is the least
+    disturbed."""
+    best = {name: float("nan") for name in trees}
+    for r in range(runs):
+        for name, (tree, sealed) in trees.items():
+            if tree:
+                rate = pipeline_rate(tree, sealed, aircraft, steps)
+                best[name] = rate if best[name] != best[name] else max(best[name], rate)
+        print(f"\rin-process round {r + 1}/{runs}", end="", file=sys.stderr, flush=True)
+    print(file=sys.stderr)
+    return best
 
 
 def main() -> None:
@@ -273,12 +298,13 @@ def main() -> None:
     aircraft = int(rate / len(STATIONS))
 
     small, small_steps = 10_000, 6
-    here = {s: pipeline_rate(str(ROOT), s, small, small_steps) for s in (False, True)}
     trees = {name: export(commit) for name, commit in (("PREVIOUS", PREVIOUS), ("LANDED", LANDED))}
-    before = {name: pipeline_rate(tree, False, small, small_steps) if tree else float("nan")
-              for name, tree in trees.items()}
-    print(f"in-process pipeline ({small:,} aircraft x 4 stations x {small_steps} s): this tree "
-          f"{here[False]:,.0f} records/s insecure, {here[True]:,.0f} authenticated; "
+    best = best_of(3, {"here": (str(ROOT), False), "here sealed": (str(ROOT), True),
+                       "LANDED": (trees["LANDED"], False), "PREVIOUS": (trees["PREVIOUS"], False)},
+                   small, small_steps)
+    here, before = {False: best["here"], True: best["here sealed"]}, best
+    print(f"in-process pipeline ({small:,} aircraft x 4 stations x {small_steps} s, CPU time, best of 3 "
+          f"interleaved): this tree {here[False]:,.0f} records/s insecure, {here[True]:,.0f} authenticated; "
           f"LANDED ({LANDED}) {before['LANDED']:,.0f} ({here[False] / before['LANDED']:.2f}x); "
           f"PREVIOUS ({PREVIOUS}) {before['PREVIOUS']:,.0f} ({here[False] / before['PREVIOUS']:.2f}x)")
     steps = tails(aircraft, seconds)
@@ -286,10 +312,11 @@ def main() -> None:
     sealed = run_process(steps, rate, sealed=True)
     previous = (run_process(steps, rate, sealed=False, tree=Path(trees["PREVIOUS"]),
                             label=f"PREVIOUS ({PREVIOUS}), stations by address")
-                if trees["PREVIOUS"] else {"rate": float("nan")})
+                if trees["PREVIOUS"] else {"rate": float("nan"), "per_cpu": float("nan")})
     print(f"ingest process, authenticated datagrams: {sealed['rate']:,.0f} records/s sustained of "
           f"{rate:,.0f} offered ({sealed['rate'] / insecure['rate']:.2f}x the insecure run, "
-          f"{sealed['rate'] / previous['rate']:.2f}x PREVIOUS's process); in process "
+          f"{sealed['rate'] / previous['rate']:.2f}x PREVIOUS's process; per CPU second "
+          f"{sealed['per_cpu']:,.0f}, {sealed['per_cpu'] / previous['per_cpu']:.2f}x PREVIOUS's); in process "
           f"{here[False] / before['PREVIOUS']:.2f}x PREVIOUS, {here[False] / before['LANDED']:.2f}x LANDED")
 
 

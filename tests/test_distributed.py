@@ -58,8 +58,11 @@ def mesh(tmp_path_factory):
         hosts.start("a", "ingest", "ingest", "ingest", env={
             "DACM_INGEST__UDP_HOST": "0.0.0.0", "DACM_INGEST__UDP_PORT": str(UDP_PORT),
             "DACM_INGEST__STATIONS": json.dumps([
-                {"id": "site-a", "source": "127.0.0.1", "key": STATION_KEYS["site-a"]},
-                {"id": "site-c", "source": hosts.address("c", "a"), "key": STATION_KEYS["site-c"]}])})
+                # Both hear the head-on scenario's airspace (it starts at 47.40, 8.50).
+                {"id": "site-a", "source": "127.0.0.1", "key": STATION_KEYS["site-a"],
+                 "lat": 47.40, "lon": 8.45, "range_m": 50_000},
+                {"id": "site-c", "source": hosts.address("c", "a"), "key": STATION_KEYS["site-c"],
+                 "lat": 47.45, "lon": 8.55, "range_m": 50_000}])})
         hosts.start("b", "tracker-1", "tracker", "tracker")
         time.sleep(1.0)  # the first shard is the older one: it becomes the active one
         hosts.start("b", "tracker-2", "tracker", "tracker")

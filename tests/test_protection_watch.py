@@ -22,9 +22,10 @@ def twin(t_meas: float = NOW - 0.2, lat: float = 47.4, lon: float = 8.5) -> Twin
 
 
 def ingest(received: float = NOW - 0.3, healthy: bool = True, lat: float | None = 47.4,
-           lon: float | None = 8.5, range_m: float = 20_000.0) -> tuple[float, Surveillance]:
+           lon: float | None = 8.5, range_m: float = 20_000.0, everywhere: bool = False
+           ) -> tuple[float, Surveillance]:
     st = StationStatus(id="s1", healthy=healthy, reason="" if healthy else "silent for 9.0 s",
-                       lat=lat, lon=lon, range_m=range_m)
+                       lat=lat, lon=lon, range_m=range_m, everywhere=everywhere)
     return received, Surveillance(t=received, instance="i1", stations=[st])
 
 
@@ -51,6 +52,10 @@ def test_each_broken_link_is_named() -> None:
     assert breaks(surveillance=[ingest(healthy=False)]) == [
         "no healthy station covers the drone: s1 silent for 9.0 s"]
     assert breaks(surveillance=[ingest(lat=46.0, lon=7.0)]) == ["no station covers the drone's position"]
+    # A station without position or range covers nothing, unless configured to hear everywhere.
+    assert breaks(surveillance=[ingest(lat=None, lon=None)]) == ["no station covers the drone's position"]
+    assert breaks(surveillance=[ingest(range_m=0.0)]) == ["no station covers the drone's position"]
+    assert breaks(surveillance=[ingest(lat=None, lon=None, everywhere=True)]) == []
     assert breaks(tracker_rx=NOW - 2.5) == ["tracker of region n47e008 silent for 2.5 s"]
     assert breaks(tracker_rx=None) == ["no tracker for region n47e008"]
     assert breaks(twin=twin(t_meas=NOW - 3.0)) == ["no fresh twin of the drone (3.0 s old)"]
@@ -62,8 +67,10 @@ def test_each_broken_link_is_named() -> None:
     assert breaks(twin=None) == ["no twin of the drone"]
 
 
-def test_a_station_without_position_hears_everywhere_and_one_healthy_station_is_enough() -> None:
-    assert breaks(surveillance=[ingest(lat=None, lon=None, range_m=0.0)]) == []
+def test_only_a_station_said_to_hear_everywhere_does_and_one_healthy_station_is_enough() -> None:
+    assert breaks(surveillance=[ingest(lat=None, lon=None, range_m=0.0, everywhere=True)]) == []
+    assert breaks(surveillance=[ingest(lat=None, lon=None, range_m=0.0)]) == [
+        "no station covers the drone's position"]
     bad, good = ingest(healthy=False), ingest()
     assert breaks(surveillance=[bad, good]) == []
 

@@ -92,14 +92,21 @@ class StationConfig(Section):
     """Where the station is (range checks, and the dashboard's coverage picture); optional."""
     lon: float | None = None
     range_m: float = 0.0
-    """Reports farther than this from the station are implausible (0: no check)."""
+    """Reports farther than this from the station are implausible (0: no check). With its
+    position, it is also where the station covers a drone's protection: a station without
+    position and range covers none (unless ``everywhere``)."""
+    everywhere: bool = False
+    """Take this station to hear all the airspace (a local test set-up with no position). A
+    station's coverage is what ``protected`` rests on: only say so where it is true."""
 
 
 class IngestConfig(Section):
     udp_host: str = "127.0.0.1"
     udp_port: int = Field(30010, ge=0, le=65535)
-    stations: list[StationConfig] = [StationConfig(id="local", source="127.0.0.1", insecure=True)]
-    """The embedded default: one station on this machine, known by its address (insecure)."""
+    stations: list[StationConfig] = [StationConfig(id="local", source="127.0.0.1", insecure=True,
+                                                   everywhere=True)]
+    """The embedded default: one station on this machine, known by its address (insecure),
+    taken to hear everywhere (it has no position)."""
     station_silent_s: float = Field(1.25, gt=0)
     """A station heard nothing from (no record, no ``!STATUS`` line) for this long is not healthy,
     and covers no drone's protection. About 2.5 of its keep-alive periods (the simulated stations

@@ -328,7 +328,10 @@ class StationStatus(msgspec.Struct, kw_only=True):
     lat: float | None = None
     lon: float | None = None
     range_m: float = 0.0
-    """Where it hears (0 with no position: everywhere, as configured)."""
+    """Where it hears: within ``range_m`` of its position."""
+    everywhere: bool = False
+    """Configured to hear everywhere (a local test set-up); else a station without position and
+    range covers no drone."""
 
 
 class Surveillance(Message, kw_only=True):

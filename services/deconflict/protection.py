@@ -124,8 +124,13 @@ class CommandPath:
 
 
 def covers(station: StationStatus, lat: float, lon: float) -> bool:
-    if station.lat is None or station.lon is None or station.range_m <= 0:
+    """Whether the station hears the airspace at (lat, lon): within its range of its position,
+    or anywhere when configured so. One without position or range covers nothing (it was taken
+    to cover everything, and a drone far from every station was listed protected)."""
+    if station.everywhere:
         return True
+    if station.lat is None or station.lon is None or station.range_m <= 0:
+        return False
     return haversine_scalar_m(station.lat, station.lon, lat, lon) <= station.range_m
 
 

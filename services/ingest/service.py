@@ -78,6 +78,9 @@ class Ingest:
         self.verifier = Verifier()
         self.instance = instance_id()
         for c in cfg.stations:
+            if not c.everywhere and (c.lat is None or c.lon is None or c.range_m <= 0):
+                log(logger, logging.WARNING, "station has no position and range: it covers no "
+                    "drone's protection (give it lat, lon and range_m)", station=c.id)
             if c.format == "atom" and c.insecure:
                 log(logger, logging.WARNING, "station known by its source address only (insecure): "
                     "forged datagrams can feed it or get it quarantined", station=c.id, source=c.source)
@@ -302,7 +305,7 @@ class Ingest:
             for c in self.settings.ingest.stations:
                 healthy, why = self.stations.judge_health(c.id, now, silent)
                 out.append(StationStatus(id=c.id, healthy=healthy, reason=why, lat=c.lat, lon=c.lon,
-                                         range_m=c.range_m))
+                                         range_m=c.range_m, everywhere=c.everywhere))
         return encode(Surveillance(t=now, instance=self.instance, stations=out))
 
     def status(self, now: float) -> bytes:
