@@ -102,7 +102,9 @@ def test_the_heartbeat_echo_proves_the_path_and_lets_a_lost_command_go() -> None
     path.sent("lost", NOW - 2.5)  # sent before the agent heard anything: no answer will come
     assert breaks(path=path) == ["command path: a command unanswered for 2.5 s"]
     path.echoed(NOW)  # ... but a heartbeat sent after its deadline came back: the path works
-    assert breaks(path=path) == [] and path.lost == 1
+    assert breaks(path=path) == [] and path.lost == 0  # judging the path changes nothing
+    assert path.prune(LIMITS.ack_deadline_s) == 1 and path.lost == 1 and not path.unanswered
+    assert breaks(path=path) == []
 
 
 def test_a_drone_never_protected_is_not_alerted_and_a_lapse_is_alerted_once_then_restored() -> None:

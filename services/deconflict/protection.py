@@ -106,16 +106,23 @@ class CommandPath:
         else:
             self.last_good = now
 
+    def prune(self, deadline_s: float) -> int:
+        """Let go of the commands lost on the way: unanswered although heartbeats came back
+        over ``deadline_s`` after they were sent (counted in ``lost``). Returns how many."""
+        gone = [ident for ident, sent in self.unanswered.items() if self.echo > sent + deadline_s]
+        for ident in gone:
+            del self.unanswered[ident]
+        self.lost += len(gone)
+        return len(gone)
+
     def problem(self, now: float, deadline_s: float) -> str:
-        """'' when the path works, else why not. Lets go of lost commands (counted in ``lost``)."""
+        """'' when the path works, else why not (a pure query: :meth:`prune` lets the lost
+        commands go first, or they count as unanswered)."""
         if self.first_beat and now - self.first_beat > deadline_s and now - self.echo > deadline_s:
             return ("the link agent echoes no heartbeat" if not self.echo else
                     f"the link agent echoed no heartbeat for {now - self.echo:.1f} s")
-        for ident, sent in list(self.unanswered.items()):
-            if self.echo > sent + deadline_s:  # the path works again since: this one is gone
-                del self.unanswered[ident]
-                self.lost += 1
-        oldest = min(self.unanswered.values(), default=None)
+        oldest = min((sent for sent in self.unanswered.values() if self.echo <= sent + deadline_s),
+                     default=None)
         if oldest is not None and now - oldest > deadline_s:
             return f"a command unanswered for {now - oldest:.1f} s"
         if self.last_bad > self.last_good:

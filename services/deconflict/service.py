@@ -393,6 +393,8 @@ class Deconflict:
             tw = mine.get(drone)
             if tw is not None:
                 self.regions[drone] = tw.region
+            if drone in self.paths:
+                self.paths[drone].prune(self.limits.ack_deadline_s)
             breaks[drone] = chain_breaks(now, self.limits, tw, self.batch_rx.get(tw.region) if tw else None,
                                          surveillance, drone in self.links, self.link_states.get(drone),
                                          self.paths.get(drone))
