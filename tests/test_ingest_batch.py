@@ -136,6 +136,9 @@ def _copy(o: Observation) -> Observation:
 def _state(m: Merger) -> dict:
     def entry(e) -> tuple:
         return (e.obs, e.confirmed, e.refused, sorted(e.heard.items()), e.contested, e.raw)
+    # The copy check's index names exactly each current entry's accepted text.
+    assert {raw: e.obs.id for raw, e in m.copies.items()} == {e.raw: k for k, e in m.last.items() if e.raw}
+    assert all(m.last[e.obs.id] is e for e in m.copies.values())
     return {"last": {k: entry(e) for k, e in m.last.items()},
             "pending": {r: sorted(v, key=lambda o: (o.id, o.t)) for r, v in m.pending.items()},
             "dropped": dict(m.dropped), "accepted": m.accepted, "overturned": Counter(m.overturned)}
@@ -180,7 +183,7 @@ def test_the_columns_take_the_common_case_and_leave_the_rest() -> None:
                              lon=8.0 + sec * 0.001, alt_m=3000.0, gs_ms=75.0, track_deg=90.0, stations=["s1"],
                              rx_t=100.0 + sec) for i in range(50)]
         assert m.offer_many(batch, 100.2 + sec) == ["accepted"] * 50
-    assert calls["offer"] == 100  # the first report (tentative) and the second (confirming) only
+    assert calls["offer"] == 50  # the first report of each aircraft only (it starts the aircraft)
 
 
 # -- station health ------------------------------------------------------------------------
@@ -224,3 +227,30 @@ def test_a_busy_station_keeps_its_least_delay_as_its_floor() -> None:
     assert st.health["a"].delay_floor < 0.05
     assert not st.stamped_ahead("a", 0.0)
     assert st.stamped_ahead("a", -0.6)  # yet a stamp ahead of the habit is still caught
+
+
+def test_take_copies_knows_only_the_current_accepted_text_of_each_aircraft() -> None:
+    m = Merger(MergeSettings(max_age_s=30.0))
+
+    def line(t: float, lon: float, ident: str = "4B1805") -> str:
+        return format_record(t, ident, "ADB", 47.0, lon, 30000, 90, 400, "SWR1")
+
+    def merge(lines: list[str], station: str, now: float) -> tuple[list[str], int]:
+        fresh, raws, copies = m.take_copies(lines, station)
+        obs, index, _ = parse_records(fresh, station, now)
+        m.offer_many(obs, now, raws=[raws[i] for i in index])
+        return fresh, copies
+
+    first = line(100.0, 8.0)
+    assert merge([first], "s1", 100.1) == ([first], 0)
+    assert merge([first], "s2", 100.2) == ([], 1)  # a copy: a look-up, and s2 has its say
+    assert sorted(m.last["4B1805"].heard) == ["s1", "s2"] and m.last["4B1805"].obs.stations == ["s1", "s2"]
+    other = line(100.0, 8.0001)  # the same step, saying something else: judged in full
+    assert merge([other], "s3", 100.3) == ([other], 0)
+    later = line(101.0, 8.0026)
+    assert merge([later], "s1", 101.1) == ([later], 0)
+    assert merge([first], "s4", 101.2)[1] == 0  # the older text is no longer the accepted one
+    assert merge([later.replace("4B1805", "4b1805")], "s2", 101.2)[1] == 0  # written otherwise
+    assert merge([later], "s3", 101.3) == ([], 1)
+    assert m.expire(200.0) == 1 and not m.copies
+    assert merge([later], "s3", 200.0)[1] == 0

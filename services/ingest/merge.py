@@ -55,7 +55,8 @@ class _Last:
     contested: list[Observation] = field(default_factory=list)
     """Copies of this time step that disagree with the accepted one."""
     raw: str = ""
-    """The accepted record's text after its time, id and receiver: a copy saying the same agrees."""
+    """The accepted record's text after its time field (id, receiver and all it says): a record
+    of the same time step with this very text is a copy (``Merger.copies``)."""
     row: list[float] | None = None
     """``obs`` as the merge's columns (:func:`_row`), kept when the columns accepted it."""
 
@@ -122,6 +123,8 @@ class Merger:
     pending: dict[str, list[Observation]] = field(default_factory=dict)
     dropped: Counter = field(default_factory=Counter)
     accepted: int = 0
+    copies: dict[str, _Last] = field(default_factory=dict)
+    """Each accepted record's text after its time field -> its entry: the copy check's index."""
     overturned: list[str] = field(default_factory=list)
     """Stations whose accepted report the later copies of its time step outvoted: the caller
     holds each against its station (``outvoted``) and clears the list."""
@@ -133,7 +136,7 @@ class Merger:
         Reasons starting ``implausible``, and ``out_of_range``, ``future``, ``outvoted``,
         count against the station that sent the report (its health, and quarantine).
         ``may_start``: False for a station on probation, whose word alone starts no aircraft;
-        ``raw``: the record's text after time, id and receiver, for the cheap duplicate check.
+        ``raw``: the record's text after its time field, for the cheap duplicate check.
         """
         s = self.settings
         if now - obs.t > s.max_age_s:
@@ -158,7 +161,7 @@ class Merger:
             entry = self.last[obs.id]
             entry.heard[station] = obs
             if outcome == "accepted":
-                entry.raw = raw
+                self._set_raw(entry, raw)
         return outcome
 
     def offer_many(self, batch: list[Observation], now: float,
@@ -168,9 +171,11 @@ class Merger:
         and the same state after (the tests hold the two to it on streams with glitches,
         copies, rogue stations and reordering).
 
-        The common case is checked as numpy columns: a report of a known, confirmed aircraft, a
-        new time step, on the track its last report gives (so no vote is needed), plausible,
-        from a source at least as good. Those are accepted at once. Every other report, and any
+        The common case is checked as numpy columns: a report of a known aircraft, a new time
+        step, on the track its last report gives (so no vote is needed), plausible, from a
+        source at least as good. Those are accepted at once (and confirm a tentative aircraft,
+        as :meth:`offer` does: whether the last report was confirmed matters only when the new
+        one is implausible). Every other report, and any
         report of an aircraft already in the batch, goes through :meth:`offer` afterwards, in
         the batch's order: each aircraft's reports are still judged in their order.
         """
@@ -179,14 +184,18 @@ class Merger:
         if n < BATCH_MIN:
             return [self.offer(o, now, station_at, station_range_m, may_start, r)
                     for o, r in zip(batch, raws, strict=True)]
-        last = self.last
-        prevs = [last.get(o.id) for o in batch]
-        named: set[str] = set()
-        cand = []
-        for k, (o, p) in enumerate(zip(batch, prevs, strict=True)):
-            if p is not None and p.confirmed and o.id not in named:
-                cand.append(k)
-            named.add(o.id)
+        get = self.last.get
+        ids = [o.id for o in batch]
+        prevs = [get(i) for i in ids]
+        if len(set(ids)) == n:  # the common case: each aircraft once in the datagram
+            cand = [k for k, p in enumerate(prevs) if p is not None]
+        else:
+            named: set[str] = set()
+            cand = []
+            for k, (i, p) in enumerate(zip(ids, prevs, strict=True)):
+                if p is not None and i not in named:
+                    cand.append(k)
+                named.add(i)
         outcomes = [""] * n
         if cand:
             cols = np.array([_row(batch[k]) for k in cand], dtype=float)
@@ -206,7 +215,7 @@ class Merger:
     def _fast_accepts(self, cols: np.ndarray, prev: np.ndarray, now: float,
                       station_at: tuple[float, float] | None, station_range_m: float) -> np.ndarray:
         """Which reports :meth:`offer` would accept straight away against their aircraft's
-        confirmed last report, as one numpy pass (the same tests, in columns): ``cols`` and
+        last report, as one numpy pass (the same tests, in columns): ``cols`` and
         ``prev`` are the reports' and the last reports' rows (:func:`_row`)."""
         s = self.settings
         t, lat, lon, alt, gs, _trk, _vs, vk, rank, _mlat = cols.T
@@ -242,11 +251,16 @@ class Merger:
                      cols: np.ndarray) -> None:
         """What :meth:`offer` does with a report it accepts on track, for many."""
         regions = regions_of(cols[:, 1], cols[:, 2], self.settings.tile_deg)
-        last, pending = self.last, self.pending
+        last, pending, copies = self.last, self.pending, self.copies
         for o, entry, raw, region, row in zip(obs, prevs, raws, regions, cols.tolist(), strict=True):
             # The entry goes on with the new report: what a new _Last(o, confirmed=True,
             # heard=entry.heard) is, without making one.
-            entry.obs, entry.confirmed, entry.raw, entry.row = o, True, raw, row
+            entry.obs, entry.confirmed, entry.row = o, True, row
+            if entry.raw and copies.get(entry.raw) is entry:
+                del copies[entry.raw]
+            entry.raw = raw
+            if raw:
+                copies[raw] = entry
             if entry.refused:
                 entry.refused = []
             if entry.contested:
@@ -348,25 +362,25 @@ class Merger:
 
     def take_copies(self, lines: list[str], station: str) -> tuple[list[str], list[str], int]:
         """The cheap check before a full parse, over a datagram's lines: a record of a time step
-        already merged, saying the very same of the aircraft (its text after time, id and
-        receiver) as the accepted one, is a copy. Returns the lines still to parse, the text
-        after time, id and receiver of each (``raw`` for :meth:`offer`), and how many were copies.
+        already merged whose text after the time field (id, receiver, all it says of the
+        aircraft) is the accepted record's is a copy. Returns the lines still to parse, the text
+        after the time field of each (``raw`` for :meth:`offer`), and how many were copies.
 
         Most of a grid's input is the same report from several stations (they decode the same
-        broadcast); this lets them go for the price of a split, and counts each station's word
-        in the vote. A copy that says anything else is parsed and judged in full.
+        broadcast); this lets them go for the price of a partition and one look-up, and counts
+        each station's word in the vote. A copy that says anything else (or writes the id in
+        another case) is parsed and judged in full.
         """
-        window, last = self.settings.duplicate_window_s, self.last
+        window, get = self.settings.duplicate_window_s, self.copies.get
         fresh: list[str] = []
         raws: list[str] = []
         copies = 0
         for line in lines:
-            head = line.split(",", 3)
-            raw = head[3] if len(head) == 4 else ""
-            prev = last.get(head[1].strip().upper()) if raw else None
-            if prev is not None and raw == prev.raw:
+            stamp, _, raw = line.partition(",")
+            prev = get(raw)
+            if prev is not None:
                 try:
-                    same_step = abs(float(head[0]) - prev.t) < window
+                    same_step = abs(float(stamp) - prev.obs.t) < window
                 except ValueError:
                     same_step = False
                 if same_step:
@@ -380,6 +394,14 @@ class Merger:
         self.dropped["duplicate"] += copies
         return fresh, raws, copies
 
+    def _set_raw(self, entry: _Last, raw: str) -> None:
+        """The entry's accepted text is ``raw`` now: copies of it find it, not of the one before."""
+        if entry.raw and self.copies.get(entry.raw) is entry:
+            del self.copies[entry.raw]
+        entry.raw = raw
+        if raw:
+            self.copies[raw] = entry
+
     def _drop(self, reason: str) -> str:
         self.dropped[reason] += 1
         return reason
@@ -390,8 +412,13 @@ class Merger:
         return out
 
     def _store(self, entry: _Last) -> None:
+        old = self.last.get(entry.obs.id)
+        if old is not None and old is not entry and old.raw and self.copies.get(old.raw) is old:
+            del self.copies[old.raw]
         self.last[entry.obs.id] = entry
         self.last.move_to_end(entry.obs.id)
+        if entry.raw:
+            self.copies[entry.raw] = entry
 
     def expire(self, now: float) -> int:
         """Forget transponders silent for longer than the stale age (bounded memory), oldest
@@ -405,5 +432,7 @@ class Merger:
             if entry.t >= cutoff:
                 break
             del self.last[ident]
+            if entry.raw and self.copies.get(entry.raw) is entry:
+                del self.copies[entry.raw]
             gone += 1
         return gone
