@@ -38,6 +38,12 @@ def _config(mode: str, listen: list[str], connect: list[str], lease_ms: int | No
         conf.insert_json5("listen/endpoints", json.dumps(listen))
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
+        # A lost router is tried again after 0.25, 0.5 then every 1 s (zenoh's default, 1, 2,
+        # then every 4 s, left a drone's command link down for 4 s after a router that took
+        # over a second to restart: tests/test_distributed.py under load). An attempt is one
+        # connect: cheap against a router that is down.
+        conf.insert_json5("connect/retry", json.dumps(
+            {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}))
         if mode == "client":
             # Keep retrying the router forever rather than failing at start.
             conf.insert_json5("connect/timeout_ms", "-1")
