@@ -37,6 +37,88 @@ def wait_js(page, expression: str, timeout_s: float, what: str):
     raise AssertionError(f"{what}: not within {timeout_s} s; dashboard state {state}")
 
 
+def redraw(page) -> None:
+    page.evaluate("window.dacm.draw()")
+
+
+def check_the_operators_tools(page, drone: str) -> None:
+    """Labels, units, the table, follow mode, the address, the keyboard, the protection banner."""
+    ARTIFACTS.mkdir(exist_ok=True)
+    page.click("#map")  # the page has the keyboard (a click on the map, no track under it)
+    page.evaluate(f"window.dacm.select([...window.dacm.S.tracks.values()].find(t => t.drone === '{drone}').id)")
+    sel = page.evaluate("window.dacm.S.selected")
+    # Labels, decluttered, on and off with L.
+    redraw(page)
+    assert page.evaluate("window.dacm.S.labelsShown") >= 1
+    page.keyboard.press("l")
+    redraw(page)
+    assert page.evaluate("window.dacm.S.labelsShown") == 0 and not page.is_checked("#opt-labels")
+    page.keyboard.press("l")
+    # A scale bar always; range rings with R, around the selected track.
+    page.keyboard.press("r")
+    redraw(page)
+    assert page.evaluate("window.dacm.S.scale.label") and page.evaluate("window.dacm.S.ringStep") > 0
+    # Units: U switches to feet and knots everywhere (details, table, legend).
+    page.keyboard.press("u")
+    assert page.input_value("#units") == "aviation"
+    assert " ft" in page.inner_text("#details") and " kt" in page.inner_text("#details")
+    wait_js(page, "document.querySelector('#tracks-table tbody').textContent.includes(' ft')", 5, "feet in the table")
+    assert "ft" in page.inner_text("#alt-legend")
+    page.screenshot(path=str(ARTIFACTS / "dashboard-tools.png"))
+    page.keyboard.press("u")
+    assert " m" in page.inner_text("#details")
+    # The table: sortable by a header (aria-sort says how), a row selects its track.
+    page.click("#tracks-table th button[data-sort=speed]")
+    assert page.get_attribute("#tracks-table th:nth-child(4)", "aria-sort") == "descending"
+    speeds = page.evaluate("[...document.querySelectorAll('#tracks-table tbody tr:not(.sel)')]"
+                           ".map(tr => parseFloat(tr.children[3].textContent))")
+    assert len(speeds) >= 2 and speeds == sorted(speeds, reverse=True), speeds
+    other = page.get_attribute("#tracks-table tbody tr:not(.sel)", "data-id")
+    page.click(f"#tracks-table tbody tr[data-id='{other}']")
+    assert page.evaluate("window.dacm.S.selected") == other
+    assert page.get_attribute(f"#tracks-table tbody tr[data-id='{other}']", "class") == "sel"
+    # Keyboard on the table: Enter on a focused row selects it.
+    page.focus(f"#tracks-table tbody tr[data-id='{sel}']")
+    page.keyboard.press("Enter")
+    assert page.evaluate("window.dacm.S.selected") == sel
+    # Follow mode: the map's centre goes with the selected track.
+    page.keyboard.press("f")
+    wait_js(page, "(() => { const S = window.dacm.S, t = S.tracks.get(S.selected);"
+                  " const y = 0.5 - Math.log((1 + Math.sin(t.lat * Math.PI / 180)) / (1 - Math.sin(t.lat * Math.PI / 180))) / (4 * Math.PI);"
+                  " return Math.abs(S.view.x - (t.lon / 360 + 0.5)) < 1e-6 && Math.abs(S.view.y - y) < 1e-6; })()",
+            10, "the view following the selected track")
+    page.keyboard.press("f")
+    # The address keeps the view, filters and selection: a reload comes back to them.
+    wait_js(page, f"location.hash.includes('sel={sel}') && location.hash.includes('rg=1')"
+                  " && location.hash.includes('fo=0')", 5, "the selection and the options in the address")
+    page.reload()
+    page.wait_for_selector("#app:not(.hidden)")
+    assert page.evaluate("window.dacm.S.selected") == sel and page.is_checked("#opt-rings")
+    page.keyboard.press("r")
+    # Every control is reachable and named: a native control, labelled or with text.
+    unnamed = page.evaluate("""[...document.querySelectorAll('#app input, #app select, #app button')].filter(el =>
+        !(el.labels && el.labels.length) && !el.getAttribute('aria-label') && !el.textContent.trim()).map(el => el.outerHTML)""")
+    assert not unnamed, unnamed
+    assert page.evaluate("[...document.querySelectorAll('#tracks-table tbody tr')].every(tr => tr.tabIndex === 0)")
+    # The protection banner: an unprotected drone cannot be missed (banner, text, a sound that can be
+    # muted) and goes away when it is protected again. The alert is handed to the page's stream
+    # handler here; the real unprotected alerts are made by tests/test_adversarial.py.
+    alarms = page.evaluate("window.dacm.S.alarms")
+    t = page.evaluate("Date.now() / 1000")
+    page.evaluate(f"window.dacm.handle('alert', {{t: {t}, id: 'ui-1', drone: '{drone}', region: 'n46e008',"
+                  " level: 'unprotected', previous: 'protected', reason: 'ingest silent for 1.6 s'})")
+    assert page.is_visible("#banner") and "UNPROTECTED (1)" in page.inner_text("#banner")
+    assert "ingest silent" in page.inner_text("#banner") and "NOT PROTECTED" in page.inner_text("#protection")
+    assert page.evaluate("window.dacm.S.alarms") == alarms + 1
+    page.screenshot(path=str(ARTIFACTS / "dashboard-unprotected.png"))
+    page.keyboard.press("m")
+    assert page.get_attribute("#mute", "aria-pressed") == "true"
+    page.evaluate(f"window.dacm.handle('alert', {{t: {t + 1}, id: 'ui-2', drone: '{drone}', region: 'n46e008',"
+                  " level: 'protected', previous: 'unprotected', reason: 'protection restored after 1.0 s'})")
+    assert page.is_hidden("#banner")
+    page.keyboard.press("m")
+
+
 @pytest.mark.timeout(240)
 def test_dashboard_live_over_the_demo(stack: Stack) -> None:
     assert Path(CHROMIUM).exists(), "chromium is not installed (tests/ensure_browser.sh installs it)"
@@ -94,6 +176,19 @@ def test_dashboard_live_over_the_demo(stack: Stack) -> None:
                           " && /(advisory|manoeuvring)/.test(li.textContent))", 100, "an alert")
             wait_js(page, "document.querySelectorAll('#commands li').length > 0", 60, "a command")
             assert page.inner_text("#conflict-count") != "0"
+            # The conflict on the map: the other track, the predicted closest approach with its time
+            # and distance, what the drone was told (the README's picture).
+            cpa = wait_js(page, "(window.dacm.draw(), window.dacm.S.cpa.length && window.dacm.S.cpa[0])", 30,
+                          "the predicted closest approach drawn")
+            assert cpa["text"].startswith("CPA in ") and cpa["horizontal"] >= 0 and cpa["other"], cpa
+            page.click(f"#conflicts li[data-drone='{cpa['drone']}']")  # zooms to the conflict
+            scale = page.evaluate("window.dacm.S.view.scale")
+            assert scale > 1e6, scale  # a few kilometres across, not the whole region
+            page.evaluate("window.dacm.draw()")
+            ARTIFACTS.mkdir(exist_ok=True)
+            page.screenshot(path=str(ARTIFACTS / "dashboard-conflict.png"))
+            if os.environ.get("DACM_README_SCREENSHOT"):
+                page.screenshot(path=os.environ["DACM_README_SCREENSHOT"])
 
             # Acknowledge the newest alert from the page: the store has it acknowledged.
             alert_id = page.get_attribute("#alerts li [data-ack]", "data-ack")
@@ -129,10 +224,10 @@ def test_dashboard_live_over_the_demo(stack: Stack) -> None:
             page.evaluate(f"window.dacm.select([...window.dacm.S.tracks.values()].find(t => t.drone === '{drone}').id)")
             assert re.search(r"kind\s+registered", page.inner_text("#details"))
 
+            check_the_operators_tools(page, drone)
+
             ARTIFACTS.mkdir(exist_ok=True)
             page.screenshot(path=str(ARTIFACTS / "dashboard.png"))
-            if os.environ.get("DACM_README_SCREENSHOT"):
-                page.screenshot(path=os.environ["DACM_README_SCREENSHOT"])
             assert not errors, errors
             browser.close()
         assert not outside, f"the page tried to reach outside: {outside}"

@@ -12,7 +12,12 @@ const S = {
   view: { x: 0.5, y: 0.3, scale: 4096 },  // mercator centre, pixels per world
   selected: null, frameT: 0, frames: 0, stream: "connecting", dropped: 0,
   replay: null, basemap: null, fitted: false, userMoved: false,
+  opts: { labels: true, rings: false, follow: false, units: "metric", muted: false },
+  sort: { key: "alt", dir: -1 },
+  protection: new Map(),  // drone -> its last protection alert (protected, unprotected, safe_state)
+  labelsShown: 0, alarms: 0, tableAt: 0,
 };
+const UNPROTECTED = new Set(["unprotected", "safe_state"]);
 const TRAIL = 12;
 const AHEAD_S = 20;
 const ACTIVE = new Set(["manoeuvring", "probable", "imminent", "returning", "link_lost", "unprotected", "safe_state", "mission_failed"]);
@@ -44,6 +49,24 @@ function fit(latLo, lonLo, latHi, lonHi) {
   dirty(true);
 }
 
+// -- units --------------------------------------------------------------------------------
+const FT = 0.3048, KT = 1852 / 3600, NM = 1852;
+function aviation() { return S.opts.units === "aviation"; }
+function fmtAlt(m) { return aviation() ? `${Math.round(m / FT / 10) * 10} ft` : `${Math.round(m)} m`; }
+function fmtSpeed(ms) { return aviation() ? `${Math.round(ms / KT)} kt` : `${ms.toFixed(1)} m/s`; }
+function fmtDist(m) {
+  if (aviation()) return m >= NM / 2 ? `${+(m / NM).toFixed(m < 10 * NM ? 1 : 0)} NM` : `${Math.round(m / FT)} ft`;
+  return m >= 1000 ? `${+(m / 1000).toFixed(m < 10000 ? 1 : 0)} km` : `${Math.round(m)} m`;
+}
+function niceLength(m) {
+  // The largest 1, 2 or 5 x 10^k (metres, or nautical miles in aviation units) not above m.
+  const unit = aviation() ? NM : 1;
+  const x = m / unit, p = 10 ** Math.floor(Math.log10(x));
+  const d = x / p >= 5 ? 5 : x / p >= 2 ? 2 : 1;
+  return d * p * unit;
+}
+function speedOf(t) { return Math.hypot(t.ve, t.vn); }
+
 // -- api ----------------------------------------------------------------------------------
 async function api(path, options = {}) {
   const r = await fetch(path, { ...options, headers: { Authorization: `Bearer ${S.key}`, "Content-Type": "application/json", ...(options.headers || {}) } });
@@ -61,6 +84,7 @@ async function login(key) {
   document.getElementById("app").classList.remove("hidden");
   resize();
   if (me.regions && me.regions.length) fitRegions(me.regions);
+  readHash();
   start();
 }
 
@@ -85,6 +109,8 @@ async function start() {
   for (const a of alerts.reverse()) onAlert(a);
   for (const c of commands.reverse()) S.commands.set(c.id, c);
   renderLists();
+  renderProtection();
+  renderAltLegend();
   pollStations();
   setInterval(pollStations, 10000);
   stream();
@@ -132,7 +158,7 @@ async function stream() {
 
 function handle(kind, body) {
   if (kind === "traffic") onFrame(body);
-  else if (kind === "alert") { onAlert(body); renderLists(); }
+  else if (kind === "alert") { const was = unprotectedDrones().length; onAlert(body); renderLists(); if (unprotectedDrones().length > was) alarm(); }
   else if (kind === "cmd") { S.commands.set(body.id, body); renderLists(); }
   else if (kind === "cmd_ack") { S.acks.set(body.id, body); renderLists(); }
   else if (kind === "flight") { body.deleted ? S.flights.delete(body.id) : S.flights.set(body.id, body); dirty(true); }
@@ -144,6 +170,42 @@ function onAlert(a) {
   S.alerts.unshift(a);
   if (S.alerts.length > 300) S.alerts.length = 300;
   S.lastLevel.set(a.drone, a);
+  if (UNPROTECTED.has(a.level) || a.level === "protected") S.protection.set(a.drone, a);
+}
+function unprotectedDrones() {
+  return [...S.protection.values()].filter(a => UNPROTECTED.has(a.level) && flying(a.drone));
+}
+function flying(drone) {
+  for (const f of S.flights.values()) if ((f.drone_id || f.drone) === drone && f.state !== "Ended") return true;
+  return !S.flights.size;  // flights not loaded yet: say what the alerts say
+}
+function renderProtection() {
+  const bad = unprotectedDrones();
+  const banner = document.getElementById("banner");
+  banner.classList.toggle("hidden", !bad.length);
+  document.getElementById("banner-text").textContent = bad.length
+    ? `UNPROTECTED (${bad.length}): ` + bad.map(a => `${a.drone}: ${a.reason}`).join("; ") : "";
+  const drones = new Set([...S.flights.values()].filter(f => f.state !== "Ended").map(f => f.drone_id || f.drone));
+  for (const t of S.tracks.values()) if (t.kind === "registered" && t.drone) drones.add(t.drone);
+  const lines = [...drones].sort().map(d => {
+    const a = S.protection.get(d);
+    if (!a) return `${d}  no protection alert yet`;
+    return UNPROTECTED.has(a.level) ? `${d}  NOT PROTECTED since ${hhmmss(a.t)}Z: ${a.reason}` : `${d}  protected since ${hhmmss(a.t)}Z`;
+  });
+  document.getElementById("protection").textContent = lines.length ? lines.join("\n") : "No drone flying.";
+}
+let audio = null;
+function alarm() {
+  S.alarms += 1;
+  if (S.opts.muted) return;
+  try {  // a short two-tone beep; a browser that allows no sound stays silent, the banner stays
+    audio = audio || new AudioContext();
+    for (const [f, at] of [[880, 0], [660, 0.18]]) {
+      const o = audio.createOscillator(), g = audio.createGain();
+      o.frequency.value = f; g.gain.value = 0.15; o.connect(g); g.connect(audio.destination);
+      o.start(audio.currentTime + at); o.stop(audio.currentTime + at + 0.15);
+    }
+  } catch (e) { console.warn(e); }
 }
 
 function onFrame(f) {
@@ -171,6 +233,11 @@ function onFrame(f) {
     fit(lo[0] - pad, lo[1] - pad, hi[0] + pad, hi[1] + pad);
   }
   if (S.selected) showDetails(S.selected);
+  if (S.opts.follow && S.selected && S.tracks.has(S.selected)) {
+    const t = S.tracks.get(S.selected); [S.view.x, S.view.y] = merc(t.lon, t.lat); dirty(true);
+  }
+  const now = performance.now();
+  if (now - S.tableAt > 500) { S.tableAt = now; renderTable(); renderProtection(); }
   dirty(false);
 }
 
@@ -189,7 +256,7 @@ function visibleTracks() { const f = filters(); return [...S.tracks.values()].fi
 // -- drawing ------------------------------------------------------------------------------
 let needBase = true, needDraw = true;
 const base = document.createElement("canvas");
-function dirty(view) { needDraw = true; if (view) needBase = true; }
+function dirty(view) { needDraw = true; if (view) { needBase = true; if (S.me) writeHash(); } }
 function altColour(alt) {
   const u = Math.max(0, Math.min(1, Math.log10(Math.max(alt, 10)) / 4));  // 10 m .. 10 km
   return `hsl(${Math.round(230 - 230 * u)}, 85%, 58%)`;
@@ -346,6 +413,10 @@ function draw(perItem = true) {
     const t = S.tracks.get(S.selected); const [x, y] = screen(t.lon, t.lat);
     ctx.strokeStyle = "#ffffff"; ctx.lineWidth = 2; ctx.beginPath(); ctx.arc(x, y, 11, 0, 2 * Math.PI); ctx.stroke(); ctx.lineWidth = 1;
   }
+  drawConflicts();
+  if (S.opts.rings) drawRangeRings();
+  S.labelsShown = S.opts.labels ? drawLabels(list) : 0;
+  drawScale();
   document.getElementById("status").textContent =
     `tracks ${S.tracks.size}  shown ${list.length}  stream ${S.stream}  frames ${S.frames}` +
     (S.frameT ? `  data ${new Date(S.frameT * 1000).toISOString().slice(11, 19)}Z` : "") + (S.dropped ? `  dropped ${S.dropped}` : "");
@@ -353,6 +424,225 @@ function draw(perItem = true) {
   S.drawMs = performance.now() - started;
 }
 function loop() { if (needDraw) draw(); requestAnimationFrame(loop); }
+
+// Labels: name, altitude and speed beside each symbol, decluttered: placed in order of
+// importance (the selected, drones in an alert state, registered drones, the rest) and
+// skipped where they would overlap one already placed (a 64 px grid of placed boxes).
+const LABEL_W = 96, LABEL_H = 26, CELL = 64;
+function labelRank(t) {
+  if (t.id === S.selected) return 0;
+  const a = t.drone ? S.lastLevel.get(t.drone) : null;
+  if (a && ACTIVE.has(a.level)) return 1;
+  return t.kind === "registered" ? 2 : t.kind === "drone" ? 3 : 4;
+}
+function drawLabels(list) {
+  const placed = new Map();
+  const order = list.length > 3000 ? list : list.slice().sort((a, b) => labelRank(a) - labelRank(b));
+  ctx.font = "11px sans-serif"; ctx.textBaseline = "top";
+  let shown = 0;
+  for (const t of order) {
+    const [x, y] = screen(t.lon, t.lat);
+    const bx = x + 9, by = y - LABEL_H / 2;
+    if (bx > canvas.width || by > canvas.height || bx + LABEL_W < 0 || by + LABEL_H < 0) continue;
+    const cells = [];
+    let clash = false;
+    for (let cx = Math.floor(bx / CELL); cx <= Math.floor((bx + LABEL_W) / CELL) && !clash; cx++) {
+      for (let cy = Math.floor(by / CELL); cy <= Math.floor((by + LABEL_H) / CELL); cy++) {
+        const key = cx * 100003 + cy;
+        cells.push(key);
+        for (const [ox, oy] of placed.get(key) || []) {
+          if (Math.abs(ox - bx) < LABEL_W && Math.abs(oy - by) < LABEL_H) { clash = true; break; }
+        }
+        if (clash) break;
+      }
+    }
+    if (clash) continue;
+    for (const key of cells) { if (!placed.has(key)) placed.set(key, []); placed.get(key).push([bx, by]); }
+    ctx.fillStyle = "rgba(13,22,32,0.7)"; ctx.fillRect(bx - 2, by - 1, LABEL_W, LABEL_H);
+    ctx.fillStyle = t.id === S.selected ? "#ffffff" : "#dde6ee";
+    ctx.fillText(t.callsign || t.drone || t.id, bx, by);
+    ctx.fillStyle = "#9fb8cc";
+    ctx.fillText(`${fmtAlt(t.alt_m)}  ${fmtSpeed(speedOf(t))}`, bx, by + 12);
+    shown += 1;
+  }
+  ctx.textBaseline = "alphabetic";
+  return shown;
+}
+// The conflict of every drone in an alert state: the other track, the predicted closest
+// approach (both points, the line between them, the time to it and the distance: straight
+// lines from the twins' velocities, as deconflict's lookahead), the commanded point and the
+// way back to the route after it.
+function cpaOf(a, b) {
+  const k = 111320 * Math.cos(a.lat * Math.PI / 180);
+  const dx = (b.lon - a.lon) * k, dy = (b.lat - a.lat) * 110540, dz = b.alt_m - a.alt_m;
+  const vx = b.ve - a.ve, vy = b.vn - a.vn, vz = (b.vu || 0) - (a.vu || 0);
+  const vv = vx * vx + vy * vy;
+  const t = vv > 1e-9 ? Math.max(0, Math.min(600, -(dx * vx + dy * vy) / vv)) : 0;
+  const at = (q, s) => [q.lon + q.ve * s / k, q.lat + q.vn * s / 110540];
+  return { t, horizontal: Math.hypot(dx + vx * t, dy + vy * t), vertical: Math.abs(dz + vz * t), p: at(a, t), q: at(b, t) };
+}
+function drawConflicts() {
+  S.cpa = [];
+  for (const a of S.lastLevel.values()) {
+    if (!ACTIVE.has(a.level) || !a.other) continue;
+    const own = [...S.tracks.values()].find(t => t.drone === a.drone), other = S.tracks.get(a.other);
+    if (!own || !other) continue;
+    const c = cpaOf(own, other);
+    const [x1, y1] = screen(own.lon, own.lat), [x2, y2] = screen(other.lon, other.lat);
+    const [px, py] = screen(c.p[0], c.p[1]), [qx, qy] = screen(c.q[0], c.q[1]);
+    ctx.strokeStyle = "#ff5252"; ctx.lineWidth = 1.5; ctx.setLineDash([5, 3]); ctx.beginPath();
+    ctx.moveTo(x1, y1); ctx.lineTo(px, py); ctx.moveTo(x2, y2); ctx.lineTo(qx, qy); ctx.stroke(); ctx.setLineDash([]);
+    ctx.beginPath(); ctx.moveTo(px, py); ctx.lineTo(qx, qy); ctx.stroke(); ctx.lineWidth = 1;
+    ctx.fillStyle = "#ff5252";
+    for (const [x, y] of [[px, py], [qx, qy]]) { ctx.beginPath(); ctx.arc(x, y, 3.5, 0, 2 * Math.PI); ctx.fill(); }
+    const text = `CPA in ${Math.round(c.t)} s: ${fmtDist(c.horizontal)}, vertical ${fmtAlt(c.vertical)}`;
+    ctx.font = "bold 12px sans-serif"; ctx.fillText(text, (px + qx) / 2 + 8, (py + qy) / 2 - 8);
+    S.cpa.push({ drone: a.drone, other: a.other, ...c, text });
+    // What the drone was told: the newest command's point, and from there the way back.
+    const cmd = [...S.commands.values()].filter(m => m.drone === a.drone && m.type === "reposition").pop();
+    if (cmd) {
+      const [cx, cy] = screen(cmd.lon, cmd.lat);
+      ctx.strokeStyle = "#e040fb"; ctx.lineWidth = 2; ctx.beginPath(); ctx.moveTo(x1, y1); ctx.lineTo(cx, cy); ctx.stroke();
+      const flight = [...S.flights.values()].find(f => (f.drone_id || f.drone) === a.drone && f.state !== "Ended");
+      const route = (flight && flight.route) || [];
+      const back = nearestOnRoute(route, cmd.lon, cmd.lat);
+      if (back) {
+        const [bx, by] = screen(back.lon, back.lat);
+        ctx.setLineDash([6, 4]); ctx.beginPath(); ctx.moveTo(cx, cy); ctx.lineTo(bx, by); ctx.stroke(); ctx.setLineDash([]);
+      }
+      ctx.lineWidth = 1;
+      ctx.fillStyle = "#e040fb"; ctx.font = "11px sans-serif"; ctx.fillText(`told: ${cmd.reason || cmd.type}`.slice(0, 60), cx + 8, cy + 4);
+    }
+  }
+}
+function zoomToConflict(drone) {
+  // The drone, the other track and their closest approach, with room around them (1.5 km at least).
+  draw();
+  const c = (S.cpa || []).find(x => x.drone === drone);
+  const own = [...S.tracks.values()].find(t => t.drone === drone);
+  if (!c || !own) return;
+  const other = S.tracks.get(c.other);
+  const pts = [[own.lon, own.lat], c.p, c.q, ...(other ? [[other.lon, other.lat]] : [])];
+  const lats = pts.map(p => p[1]), lons = pts.map(p => p[0]);
+  const pad = 0.007;
+  fit(Math.min(...lats) - pad, Math.min(...lons) - pad, Math.max(...lats) + pad, Math.max(...lons) + pad);
+  S.userMoved = true;
+}
+function nearestOnRoute(route, lon, lat) {
+  // The point of the route (flat, locally) nearest to (lon, lat): where the way back rejoins it.
+  let best = null, bestD = Infinity;
+  const k = Math.cos(lat * Math.PI / 180);
+  for (let i = 0; i + 1 < route.length; i++) {
+    const a = route[i], b = route[i + 1];
+    const ax = (a.lon - lon) * k, ay = a.lat - lat, bx = (b.lon - lon) * k, by = b.lat - lat;
+    const dx = bx - ax, dy = by - ay, len = dx * dx + dy * dy;
+    const u = len > 0 ? Math.max(0, Math.min(1, -(ax * dx + ay * dy) / len)) : 0;
+    const x = ax + u * dx, y = ay + u * dy, d = x * x + y * y;
+    if (d < bestD) { bestD = d; best = { lon: lon + x / k, lat: lat + y }; }
+  }
+  return best;
+}
+function metresPerPx() {
+  const [, lat] = unmerc(S.view.x, S.view.y);
+  return 2 * Math.PI * R * Math.cos(lat * Math.PI / 180) / S.view.scale;
+}
+function drawScale() {
+  const mpp = metresPerPx(), len = niceLength(mpp * 150), px = len / mpp;
+  const x = 12, y = canvas.height - 40;
+  ctx.strokeStyle = "#dde6ee"; ctx.fillStyle = "#dde6ee"; ctx.lineWidth = 2; ctx.beginPath();
+  ctx.moveTo(x, y - 6); ctx.lineTo(x, y); ctx.lineTo(x + px, y); ctx.lineTo(x + px, y - 6); ctx.stroke(); ctx.lineWidth = 1;
+  ctx.font = "11px sans-serif"; ctx.fillText(fmtDist(len), x + 4, y - 8);
+  S.scale = { px, label: fmtDist(len) };
+}
+function drawRangeRings() {
+  // Around the selected track, else the map's centre: four rings at a round step.
+  const t = S.selected && S.tracks.get(S.selected);
+  const [lon, lat] = t ? [t.lon, t.lat] : unmerc(S.view.x, S.view.y);
+  const step = niceLength(metresPerPx() * Math.min(canvas.width, canvas.height) / 10);
+  ctx.font = "10px sans-serif";
+  for (let k = 1; k <= 4; k++) {
+    ring(lon, lat, step * k, "rgba(200,220,240,0.45)", [2, 4]);
+    const [x, y] = screen(lon, lat);
+    ctx.fillStyle = "rgba(200,220,240,0.8)"; ctx.fillText(fmtDist(step * k), x + 3, y - metresToPx(step * k, lat) - 2);
+  }
+  S.ringStep = step;
+}
+
+// -- the track table ------------------------------------------------------------------------
+const SORTS = {
+  name: t => (t.callsign || t.drone || t.id).toLowerCase(), kind: t => t.kind, alt: t => t.alt_m,
+  speed: t => speedOf(t), state: t => (t.drone && S.lastLevel.get(t.drone)?.level) || "",
+};
+function renderTable() {
+  const key = SORTS[S.sort.key], dir = S.sort.dir;
+  const rows = visibleTracks().sort((a, b) => { const x = key(a), y = key(b); return x < y ? -dir : x > y ? dir : 0; });
+  document.getElementById("track-count").textContent = String(rows.length);
+  const shown = rows.slice(0, 200);
+  if (S.selected && !shown.some(t => t.id === S.selected)) { const sel = rows.find(t => t.id === S.selected); if (sel) shown.push(sel); }
+  document.querySelector("#tracks-table tbody").innerHTML = shown.map(t => {
+    const state = (t.drone && S.lastLevel.get(t.drone)?.level) || "";
+    return `<tr tabindex="0" data-id="${esc(t.id)}"${t.id === S.selected ? ' class="sel" aria-selected="true"' : ""}>` +
+      `<td>${esc(t.callsign || t.drone || t.id)}</td><td>${esc(t.kind)}</td><td>${fmtAlt(t.alt_m)}</td>` +
+      `<td>${fmtSpeed(speedOf(t))}</td><td>${state ? `<span class="lvl lvl-${esc(state)}">${esc(state)}</span>` : ""}</td></tr>`;
+  }).join("");
+  for (const th of document.querySelectorAll("#tracks-table th")) {
+    const b = th.querySelector("button");
+    th.setAttribute("aria-sort", b.dataset.sort === S.sort.key ? (S.sort.dir > 0 ? "ascending" : "descending") : "none");
+  }
+}
+function renderAltLegend() {
+  const stops = [10, 30, 100, 300, 1000, 3000, 10000];
+  document.getElementById("alt-legend").innerHTML = stops.map(m =>
+    `<span style="background:${altColour(m)}">${fmtAlt(m).replace(" ", "&nbsp;")}</span>`).join("");
+}
+
+// -- the address keeps the view, the filters, the selection and the display options ---------
+let hashTimer = null;
+function writeHash() {
+  // At most 300 ms after the first change (a pending write takes every later change with it:
+  // re-arming the timer on each change could put the write off for as long as changes come).
+  if (hashTimer) return;
+  hashTimer = setTimeout(() => {
+    hashTimer = null;
+    const [lon, lat] = unmerc(S.view.x, S.view.y), f = filters();
+    const q = new URLSearchParams({ lat: lat.toFixed(5), lon: lon.toFixed(5), z: Math.round(S.view.scale),
+      k: [...f.kinds].join(","), lo: String(f.lo), hi: String(f.hi), q: f.text, u: S.opts.units,
+      lb: S.opts.labels ? "1" : "0", rg: S.opts.rings ? "1" : "0", fo: S.opts.follow ? "1" : "0" });
+    if (S.selected) q.set("sel", S.selected);
+    history.replaceState(null, "", "#" + q.toString());
+  }, 300);
+}
+function readHash() {
+  const q = new URLSearchParams(location.hash.slice(1));
+  if (q.has("lat") && q.has("lon") && q.has("z")) {
+    const [x, y] = merc(parseFloat(q.get("lon")), parseFloat(q.get("lat")));
+    S.view = { x, y, scale: Math.max(256, Math.min(2 ** 28, parseFloat(q.get("z")))) };
+    S.fitted = true; S.userMoved = true;
+  }
+  if (q.has("k")) { const k = new Set(q.get("k").split(",")); for (const c of document.querySelectorAll(".kind")) c.checked = k.has(c.value); }
+  if (q.has("lo")) document.getElementById("alt-lo").value = q.get("lo");
+  if (q.has("hi")) document.getElementById("alt-hi").value = q.get("hi");
+  if (q.has("q")) document.getElementById("search").value = q.get("q");
+  if (q.has("u")) S.opts.units = q.get("u") === "aviation" ? "aviation" : "metric";
+  if (q.has("lb")) S.opts.labels = q.get("lb") === "1";
+  if (q.has("rg")) S.opts.rings = q.get("rg") === "1";
+  if (q.has("fo")) S.opts.follow = q.get("fo") === "1";
+  if (q.has("sel")) S.selected = q.get("sel");
+  syncOptions();
+}
+function syncOptions() {
+  document.getElementById("opt-labels").checked = S.opts.labels;
+  document.getElementById("opt-rings").checked = S.opts.rings;
+  document.getElementById("opt-follow").checked = S.opts.follow;
+  document.getElementById("units").value = S.opts.units;
+  const mute = document.getElementById("mute");
+  mute.setAttribute("aria-pressed", String(S.opts.muted));
+  mute.textContent = S.opts.muted ? "Sound the alarm" : "Mute the alarm";
+  renderAltLegend();
+  if (S.selected) showDetails(S.selected);
+  renderTable();
+  dirty(true); writeHash();
+}
 
 // -- lists and details --------------------------------------------------------------------
 function esc(s) { return String(s ?? "").replace(/[&<>"]/g, c => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;" }[c])); }
@@ -368,6 +658,7 @@ function renderLists() {
     `<li data-drone="${esc(a.drone)}"><span class="lvl lvl-${esc(a.level)}">${esc(a.level)}</span> ${esc(a.drone)} with ${esc(a.other)}` +
     (a.p_c ? ` P<sub>c</sub> ${a.p_c.toFixed(2)}` : "") + ` ${a.distance_m ? a.distance_m.toFixed(0) + " m" : ""}</li>`).join("");
   document.getElementById("conflict-count").textContent = String(active.length);
+  renderProtection();
   const cmds = S.replay ? S.replay.shown.slice().reverse() : [...S.commands.values()].reverse();
   document.getElementById("commands").innerHTML = cmds.slice(0, 40).map(c => {
     const ack = S.acks.get(c.id) || (c.acks && c.acks[c.acks.length - 1]);
@@ -380,12 +671,12 @@ function showDetails(id) {
   if (!t) { el.textContent = `${id}: no longer tracked`; return; }
   const last = t.drone ? S.lastLevel.get(t.drone) : null;
   el.textContent = [`id        ${t.id}`, `kind      ${t.kind}`, t.drone ? `drone     ${t.drone}` : null, t.callsign ? `callsign  ${t.callsign}` : null,
-    `position  ${t.lat.toFixed(5)}, ${t.lon.toFixed(5)}`, `altitude  ${t.alt_m.toFixed(0)} m`,
-    `speed     ${Math.hypot(t.ve, t.vn).toFixed(1)} m/s  track ${((Math.atan2(t.ve, t.vn) * 180 / Math.PI + 360) % 360).toFixed(0)}`,
-    `climb     ${t.vu.toFixed(1)} m/s`, `ICTD/PCTD ${t.ictd_m} / ${t.pctd_m} m`, `sigma     ${t.sigma_h_m} m${t.coasting ? "  (coasting)" : ""}`,
+    `position  ${t.lat.toFixed(5)}, ${t.lon.toFixed(5)}`, `altitude  ${fmtAlt(t.alt_m)}`,
+    `speed     ${fmtSpeed(speedOf(t))}  track ${((Math.atan2(t.ve, t.vn) * 180 / Math.PI + 360) % 360).toFixed(0)}`,
+    `climb     ${t.vu.toFixed(1)} m/s`, `ICTD/PCTD ${fmtDist(t.ictd_m)} / ${fmtDist(t.pctd_m)}`, `sigma     ${fmtDist(t.sigma_h_m)}${t.coasting ? "  (coasting)" : ""}`,
     `region    ${t.region}`, last ? `state     ${last.level}: ${last.reason}` : null].filter(Boolean).join("\n");
 }
-function select(id) { S.selected = id; showDetails(id); dirty(false); }
+function select(id) { S.selected = id; if (id) showDetails(id); else document.getElementById("details").textContent = "Click a track."; renderTable(); dirty(false); writeHash(); }
 
 // -- replay of the last minutes from the audit history ------------------------------------
 async function replay() {
@@ -449,8 +740,55 @@ canvas.addEventListener("wheel", e => {
   S.view.y = my - (e.clientY - rect.top - canvas.height / 2) / S.view.scale;
   dirty(true);
 }, { passive: false });
-for (const id of ["alt-lo", "alt-hi", "search"]) document.getElementById(id).addEventListener("input", () => dirty(false));
-for (const c of document.querySelectorAll(".kind")) c.addEventListener("change", () => dirty(false));
+for (const id of ["alt-lo", "alt-hi", "search"]) document.getElementById(id).addEventListener("input", () => { dirty(false); renderTable(); writeHash(); });
+for (const c of document.querySelectorAll(".kind")) c.addEventListener("change", () => { dirty(false); renderTable(); writeHash(); });
+document.getElementById("opt-labels").addEventListener("change", e => { S.opts.labels = e.target.checked; syncOptions(); });
+document.getElementById("opt-rings").addEventListener("change", e => { S.opts.rings = e.target.checked; syncOptions(); });
+document.getElementById("opt-follow").addEventListener("change", e => { S.opts.follow = e.target.checked; syncOptions(); });
+document.getElementById("units").addEventListener("change", e => { S.opts.units = e.target.value; syncOptions(); });
+document.getElementById("mute").addEventListener("click", () => { S.opts.muted = !S.opts.muted; syncOptions(); });
+document.querySelector("#tracks-table thead").addEventListener("click", e => {
+  const key = e.target.dataset && e.target.dataset.sort;
+  if (!key) return;
+  S.sort = { key, dir: S.sort.key === key ? -S.sort.dir : (key === "name" || key === "kind" ? 1 : -1) };
+  renderTable();
+});
+const tbody = document.querySelector("#tracks-table tbody");
+function pickRow(e) {
+  const tr = e.target.closest && e.target.closest("tr[data-id]");
+  if (!tr) return;
+  const id = tr.getAttribute("data-id"), t = S.tracks.get(id);
+  select(id);
+  if (t && !S.opts.follow) { [S.view.x, S.view.y] = merc(t.lon, t.lat); dirty(true); }
+  const again = document.querySelector(`#tracks-table tr[data-id="${CSS.escape(id)}"]`);
+  if (again) again.focus();
+}
+tbody.addEventListener("click", pickRow);
+tbody.addEventListener("keydown", e => { if (e.key === "Enter" || e.key === " ") { e.preventDefault(); pickRow(e); } });
+// Keyboard shortcuts (not while typing in a field, except Escape).
+document.addEventListener("keydown", e => {
+  if (!S.me || e.ctrlKey || e.metaKey || e.altKey) return;
+  const typing = /^(INPUT|SELECT|TEXTAREA)$/.test(e.target.tagName);
+  if (typing && e.key !== "Escape") return;
+  const pan = 80 / S.view.scale;
+  const act = {
+    l: () => { S.opts.labels = !S.opts.labels; syncOptions(); },
+    r: () => { S.opts.rings = !S.opts.rings; syncOptions(); },
+    u: () => { S.opts.units = aviation() ? "metric" : "aviation"; syncOptions(); },
+    f: () => { S.opts.follow = !S.opts.follow; syncOptions(); },
+    m: () => { S.opts.muted = !S.opts.muted; syncOptions(); },
+    Escape: () => { if (typing) e.target.blur(); else select(null); },
+    "+": () => { S.view.scale = Math.min(2 ** 28, S.view.scale * 1.5); S.userMoved = true; dirty(true); },
+    "=": () => { S.view.scale = Math.min(2 ** 28, S.view.scale * 1.5); S.userMoved = true; dirty(true); },
+    "-": () => { S.view.scale = Math.max(256, S.view.scale / 1.5); S.userMoved = true; dirty(true); },
+    ArrowLeft: () => { S.view.x -= pan; S.userMoved = true; dirty(true); },
+    ArrowRight: () => { S.view.x += pan; S.userMoved = true; dirty(true); },
+    ArrowUp: () => { S.view.y -= pan; S.userMoved = true; dirty(true); },
+    ArrowDown: () => { S.view.y += pan; S.userMoved = true; dirty(true); },
+    "/": () => document.getElementById("search").focus(),
+  }[e.key.length === 1 ? e.key.toLowerCase() === e.key ? e.key : e.key.toLowerCase() : e.key];
+  if (act) { e.preventDefault(); act(); }
+});
 document.querySelector(".side").addEventListener("click", async e => {
   const ack = e.target.getAttribute && e.target.getAttribute("data-ack");
   if (ack) {
@@ -467,6 +805,7 @@ document.querySelector(".side").addEventListener("click", async e => {
     const drone = li.getAttribute("data-drone");
     const t = [...S.tracks.values()].find(x => x.drone === drone);
     if (t) { select(t.id); S.view.x = merc(t.lon, t.lat)[0]; S.view.y = merc(t.lon, t.lat)[1]; dirty(true); }
+    if (t && li.closest("#conflicts")) zoomToConflict(drone);
   }
 });
 document.getElementById("replay-button").addEventListener("click", () => replay().catch(err => console.warn(err)));
@@ -481,4 +820,4 @@ if (saved) login(saved).catch(() => sessionStorage.removeItem("dacm-key"));
 requestAnimationFrame(loop);
 
 // For tests and the curious: the live state, read-only by convention.
-window.dacm = { S, visibleTracks, select, handle, draw };
+window.dacm = { S, visibleTracks, select, handle, draw, renderTable, renderProtection, zoomToConflict };
