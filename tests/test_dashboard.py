@@ -117,6 +117,48 @@ def check_the_operators_tools(page, drone: str) -> None:
                   " level: 'protected', previous: 'unprotected', reason: 'protection restored after 1.0 s'})")
     assert page.is_hidden("#banner")
     page.keyboard.press("m")
+    check_acting_and_time(page, drone)
+
+
+def check_acting_and_time(page, drone: str) -> None:
+    """A drone's timeline, a geofence drawn and published, the airspace in a time window."""
+    wait_js(page, f"[...window.dacm.S.tracks.values()].some(t => t.drone === '{drone}')", 15, "the drone's track")
+    page.evaluate(f"window.dacm.select([...window.dacm.S.tracks.values()].find(t => t.drone === '{drone}').id)")
+    page.click("#timeline")
+    wait_js(page, "[...document.querySelectorAll('#timeline-list li')].some(li => li.textContent.includes('alert '))"
+                  " && [...document.querySelectorAll('#timeline-list li')].some(li => li.textContent.includes('command '))",
+            10, "the drone's timeline")
+    # A polygon drawn with three clicks on the map, refused with two, published with three.
+    page.click("#fence-polygon")
+    assert page.get_attribute("#fence-polygon", "aria-pressed") == "true"
+    box = page.locator("#map").bounding_box()
+    cx, cy = box["x"] + box["width"] * 0.3, box["y"] + box["height"] * 0.3
+    page.mouse.click(cx, cy)
+    page.mouse.click(cx + 80, cy)
+    page.click("#fence-publish")
+    assert "three corners" in page.inner_text("#fence-result")
+    page.mouse.click(cx + 40, cy + 70)
+    page.fill("#fence-name", "Dashboard TFR")
+    page.fill("#fence-hi", "800")
+    page.click("#fence-publish")
+    wait_js(page, "document.querySelector('#fence-result').textContent.startsWith('Published')", 10, "the geofence")
+    fences = page.evaluate("""async () => (await (await fetch('/v1/geofences', {headers: {Authorization:
+        'Bearer ' + window.dacm.S.key}})).json()).map(g => [g.name, g.volumes[0].volume.outline_polygon.vertices.length,
+        g.volumes[0].volume.altitude_upper.value])""")
+    assert ["Dashboard TFR", 3, 800] in fences, fences
+    page.screenshot(path=str(ARTIFACTS / "dashboard-geofence.png"))
+    # Airspace in time: two hours on, with a 10 min window, the one-hour geofence is gone.
+    redraw(page)
+    now = page.evaluate("window.dacm.S.airShown")
+    page.select_option("#air-window", "10")
+    page.evaluate("(() => { const r = document.querySelector('#air-at'); r.value = '120';"
+                  " r.dispatchEvent(new Event('input')); })()")
+    redraw(page)
+    later = page.evaluate("window.dacm.S.airShown")
+    assert now >= 1 and later < now, (now, later)
+    assert "at now + 120 min" in page.inner_text("label[for=air-at]")
+    page.evaluate("(() => { const r = document.querySelector('#air-at'); r.value = '0';"
+                  " r.dispatchEvent(new Event('input')); })()")
 
 
 @pytest.mark.timeout(240)
@@ -192,7 +234,9 @@ def test_dashboard_live_over_the_demo(stack: Stack) -> None:
 
             # Acknowledge the newest alert from the page: the store has it acknowledged.
             alert_id = page.get_attribute("#alerts li [data-ack]", "data-ack")
-            page.click(f"#alerts li [data-ack='{alert_id}']")
+            page.click(f"#alerts li [data-ack='{alert_id}']")  # first a note, then send
+            page.fill("#alerts .ack-note", "watched it resolve; called the operator")
+            page.click(f"#alerts [data-send='{alert_id}']")
             tower = httpx.Client(base_url=base, headers={"Authorization": f"Bearer {key}"}, timeout=10)
             deadline = time.time() + 10
             while time.time() < deadline:
@@ -201,6 +245,7 @@ def test_dashboard_live_over_the_demo(stack: Stack) -> None:
                     break
                 time.sleep(0.3)
             assert acked.get(alert_id), f"alert {alert_id} not acknowledged"
+            assert acked[alert_id]["note"] == "watched it resolve; called the operator", acked[alert_id]
 
             # Replay of the last minutes from the audit history: the timeline plays the alerts back.
             page.click("#replay-button")

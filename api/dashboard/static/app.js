@@ -330,15 +330,29 @@ function draw(perItem = true) {
     const [x, y] = screen(s.lon, s.lat);
     ctx.fillStyle = colour; ctx.fillRect(x - 4, y - 4, 8, 8);
   }
-  for (const g of S.geofences.values()) for (const v of (g.volumes || g.extents || [])) outline(v, "#ff5050", "rgba(255,80,80,0.12)");
+  const [w0, w1] = airWindow();
+  let shownAir = 0;
+  for (const g of S.geofences.values()) for (const v of (g.volumes || g.extents || [])) {
+    if (!inWindow(v, w0, w1)) continue;
+    outline(v, "#ff5050", "rgba(255,80,80,0.12)"); shownAir += 1;
+  }
   for (const f of S.flights.values()) {
     if (f.state === "Ended") continue;
-    for (const v of (f.volumes || [])) outline(v, "rgba(120,200,255,0.25)", "rgba(120,200,255,0.04)");
+    if (!inWindow(f, w0, w1)) continue;
+    shownAir += 1;
+    const odd = f.state === "Nonconforming" || f.state === "Contingent";
+    for (const v of (f.volumes || [])) outline(v, odd ? "rgba(255,170,0,0.8)" : "rgba(120,200,255,0.25)", odd ? "rgba(255,170,0,0.08)" : "rgba(120,200,255,0.04)");
+    if (odd && (f.route || []).length) {
+      const [x, y] = screen(f.route[0].lon, f.route[0].lat);
+      ctx.fillStyle = "#ffaa00"; ctx.font = "bold 11px sans-serif"; ctx.fillText(f.state.toUpperCase(), x + 6, y - 6);
+    }
     const route = f.route || [];
     ctx.strokeStyle = "rgba(120,200,255,0.7)"; ctx.setLineDash([4, 4]); ctx.beginPath();
     route.forEach((w, i) => { const [x, y] = screen(w.lon, w.lat); i ? ctx.lineTo(x, y) : ctx.moveTo(x, y); });
     ctx.stroke(); ctx.setLineDash([]);
   }
+  S.airShown = shownAir;
+  drawFenceDraft();
   const list = visibleTracks();
   // Trails and heading vectors, one path per altitude bucket (few canvas calls for thousands).
   const paths = new Map();
@@ -528,6 +542,90 @@ function zoomToConflict(drone) {
   fit(Math.min(...lats) - pad, Math.min(...lons) - pad, Math.max(...lats) + pad, Math.max(...lons) + pad);
   S.userMoved = true;
 }
+// -- airspace in time: flights and geofences whose time meets the chosen window ---------------
+function airWindow() {
+  const at = parseFloat(document.getElementById("air-at").value) * 60;
+  const span = parseFloat(document.getElementById("air-window").value) * 60;
+  const now = Date.now() / 1000;
+  return [now + at, now + at + span];
+}
+function seconds(t) {
+  if (t == null) return null;
+  if (typeof t === "number") return t;
+  const v = t.value !== undefined ? t.value : t;
+  const ms = Date.parse(v);
+  return Number.isNaN(ms) ? null : ms / 1000;
+}
+function inWindow(x, w0, w1) {
+  // A Volume4D (time_start/time_end {value}), a stream extent or a flight (epoch seconds).
+  const start = seconds(x.time_start), end = seconds(x.time_end);
+  return (end == null || end >= w0) && (start == null || start <= w1);
+}
+
+// -- geofence drawing -------------------------------------------------------------------------
+function unscreen(x, y) {
+  return unmerc((x - canvas.width / 2) / S.view.scale + S.view.x, (y - canvas.height / 2) / S.view.scale + S.view.y);
+}
+function startFence(kind) {
+  S.drawing = { kind, pts: [] };
+  document.getElementById("fence-form").classList.remove("hidden");
+  document.getElementById("fence-polygon").setAttribute("aria-pressed", String(kind === "polygon"));
+  document.getElementById("fence-circle").setAttribute("aria-pressed", String(kind === "circle"));
+  document.getElementById("fence-result").textContent = "";
+  dirty(false);
+}
+function stopFence() {
+  S.drawing = null;
+  document.getElementById("fence-form").classList.add("hidden");
+  for (const id of ["fence-polygon", "fence-circle"]) document.getElementById(id).setAttribute("aria-pressed", "false");
+  dirty(false);
+}
+function fenceClick(x, y) {
+  const d = S.drawing;
+  const [lon, lat] = unscreen(x, y);
+  if (d.kind === "circle" && d.pts.length >= 2) d.pts = [];
+  d.pts.push([lon, lat]);
+  dirty(false);
+}
+function drawFenceDraft() {
+  const d = S.drawing;
+  if (!d || !d.pts.length) return;
+  ctx.strokeStyle = "#ffd54f"; ctx.fillStyle = "rgba(255,213,79,0.15)"; ctx.setLineDash([6, 3]); ctx.lineWidth = 2;
+  ctx.beginPath();
+  if (d.kind === "circle" && d.pts.length === 2) {
+    const [c, e] = d.pts, [x, y] = screen(c[0], c[1]);
+    ctx.arc(x, y, metresToPx(circleRadius(d), c[1]), 0, 2 * Math.PI);
+  } else d.pts.forEach((p, i) => { const [x, y] = screen(p[0], p[1]); i ? ctx.lineTo(x, y) : ctx.moveTo(x, y); });
+  if (d.kind === "polygon" && d.pts.length >= 3) ctx.closePath();
+  ctx.fill(); ctx.stroke(); ctx.setLineDash([]); ctx.lineWidth = 1;
+  for (const p of d.pts) { const [x, y] = screen(p[0], p[1]); ctx.fillStyle = "#ffd54f"; ctx.fillRect(x - 3, y - 3, 6, 6); }
+}
+function circleRadius(d) {
+  const [c, e] = d.pts;
+  return Math.hypot((e[0] - c[0]) * 111320 * Math.cos(c[1] * Math.PI / 180), (e[1] - c[1]) * 110540);
+}
+async function publishFence() {
+  const d = S.drawing, out = document.getElementById("fence-result");
+  const ok = d && (d.kind === "polygon" ? d.pts.length >= 3 : d.pts.length === 2);
+  if (!ok) { out.textContent = d && d.kind === "circle" ? "Click the centre, then a point on the edge." : "Click three corners or more."; return; }
+  const num = id => parseFloat(document.getElementById(id).value);
+  const start = Date.now() + num("fence-start") * 60000, end = start + num("fence-dur") * 60000;
+  const volume = d.kind === "polygon"
+    ? { outline_polygon: { vertices: d.pts.map(p => ({ lat: p[1], lng: p[0] })) } }
+    : { outline_circle: { center: { lat: d.pts[0][1], lng: d.pts[0][0] }, radius: { value: circleRadius(d), units: "M" } } };
+  volume.altitude_lower = { value: num("fence-lo"), reference: "W84", units: "M" };
+  volume.altitude_upper = { value: num("fence-hi"), reference: "W84", units: "M" };
+  const body = { name: document.getElementById("fence-name").value, reason: `drawn on the dashboard by ${S.me.id}`,
+    volumes: [{ volume, time_start: { value: new Date(start).toISOString(), format: "RFC3339" },
+                time_end: { value: new Date(end).toISOString(), format: "RFC3339" } }] };
+  try {
+    const r = await api("/v1/geofences", { method: "POST", body: JSON.stringify(body) });
+    S.geofences.set(r.geofence.id, r.geofence);
+    out.textContent = `Published ${r.geofence.name} (${r.geofence.id}); ${r.affected_flights.length} live flights affected.`;
+    stopFence();
+  } catch (err) { out.textContent = `Refused: ${err.message}`; }
+}
+
 function nearestOnRoute(route, lon, lat) {
   // The point of the route (flat, locally) nearest to (lon, lat): where the way back rejoins it.
   let best = null, bestD = Infinity;
@@ -647,12 +745,20 @@ function syncOptions() {
 // -- lists and details --------------------------------------------------------------------
 function esc(s) { return String(s ?? "").replace(/[&<>"]/g, c => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;" }[c])); }
 function hhmmss(t) { return new Date(t * 1000).toISOString().slice(11, 19); }
+function noteForm(id, text) {
+  return `<div class="row"><input class="ack-note" aria-label="note for the acknowledgement" maxlength="500" value="${esc(text)}">` +
+    `<button type="button" class="ack-send" data-send="${esc(id)}">send</button></div>`;
+}
+document.getElementById("alerts").addEventListener("input", e => {
+  if (e.target.classList.contains("ack-note") && S.noting) S.noting.text = e.target.value;
+});
 function renderLists() {
   const alerts = S.replay ? S.replay.alerts : S.alerts;
   document.getElementById("alerts").innerHTML = alerts.slice(0, 60).map(a =>
     `<li data-drone="${esc(a.drone)}" data-id="${esc(a.id)}"><span class="lvl lvl-${esc(a.level)}">${esc(a.level)}</span> ${hhmmss(a.t)} ${esc(a.drone)}` +
     (a.p_c ? ` P<sub>c</sub> ${a.p_c.toFixed(2)}` : "") + `<br><small>${esc(a.reason)}</small>` +
-    (S.replay || a.acknowledged ? "" : `<button class="ack" data-ack="${esc(a.id)}">ack</button>`) + "</li>").join("");
+    (S.replay || a.acknowledged ? "" : `<button class="ack" data-ack="${esc(a.id)}">ack</button>`) +
+    (S.noting && S.noting.id === a.id && !a.acknowledged ? noteForm(a.id, S.noting.text) : "") + "</li>").join("");
   const active = [...S.lastLevel.values()].filter(a => ACTIVE.has(a.level));
   document.getElementById("conflicts").innerHTML = active.map(a =>
     `<li data-drone="${esc(a.drone)}"><span class="lvl lvl-${esc(a.level)}">${esc(a.level)}</span> ${esc(a.drone)} with ${esc(a.other)}` +
@@ -675,6 +781,22 @@ function showDetails(id) {
     `speed     ${fmtSpeed(speedOf(t))}  track ${((Math.atan2(t.ve, t.vn) * 180 / Math.PI + 360) % 360).toFixed(0)}`,
     `climb     ${t.vu.toFixed(1)} m/s`, `ICTD/PCTD ${fmtDist(t.ictd_m)} / ${fmtDist(t.pctd_m)}`, `sigma     ${fmtDist(t.sigma_h_m)}${t.coasting ? "  (coasting)" : ""}`,
     `region    ${t.region}`, last ? `state     ${last.level}: ${last.reason}` : null].filter(Boolean).join("\n");
+  const actions = document.getElementById("drone-actions");
+  if (actions.dataset.drone !== (t.drone || "")) {  // a new drone selected: its button, no timeline yet
+    actions.dataset.drone = t.drone || "";
+    actions.innerHTML = t.drone ? `<button type="button" id="timeline" data-drone="${esc(t.drone)}">Timeline of ${esc(t.drone)}</button>` : "";
+    document.getElementById("timeline-list").innerHTML = "";
+  }
+}
+async function timeline(drone) {
+  // A drone's alerts, commands and their results, in time order, newest last.
+  const [alerts, commands] = await Promise.all([api(`/v1/alerts?drone=${encodeURIComponent(drone)}&limit=200`),
+    api(`/v1/commands?drone=${encodeURIComponent(drone)}&limit=200`)]);
+  const rows = [...alerts.map(a => [a.t, `alert ${a.level}: ${a.reason}` + (a.acknowledged ? ` (acknowledged${a.acknowledged.note ? ": " + a.acknowledged.note : ""})` : "")]),
+    ...commands.map(c => [c.t, `command ${c.type}: ${c.reason || ""}` + ((c.acks || []).length ? ` -> ${c.acks.map(k => k.result).join(", ")}` : "")])]
+    .sort((x, y) => x[0] - y[0]);
+  const el = document.getElementById("timeline-list");
+  if (el) el.innerHTML = rows.slice(-100).map(([t, text]) => `<li>${hhmmss(t)}Z ${esc(text)}</li>`).join("") || "<li>nothing yet</li>";
 }
 function select(id) { S.selected = id; if (id) showDetails(id); else document.getElementById("details").textContent = "Click a track."; renderTable(); dirty(false); writeHash(); }
 
@@ -719,7 +841,10 @@ window.addEventListener("mousemove", e => {
   S.view.x = drag.vx - dx / S.view.scale; S.view.y = drag.vy - dy / S.view.scale; dirty(true);
 });
 window.addEventListener("mouseup", e => {
-  if (drag && !drag.moved) {
+  if (drag && !drag.moved && S.drawing) {
+    const rect = canvas.getBoundingClientRect();
+    fenceClick(e.clientX - rect.left, e.clientY - rect.top);
+  } else if (drag && !drag.moved) {
     const rect = canvas.getBoundingClientRect();
     const mx = e.clientX - rect.left, my = e.clientY - rect.top;
     let best = null, bestD = 12;
@@ -747,6 +872,14 @@ document.getElementById("opt-rings").addEventListener("change", e => { S.opts.ri
 document.getElementById("opt-follow").addEventListener("change", e => { S.opts.follow = e.target.checked; syncOptions(); });
 document.getElementById("units").addEventListener("change", e => { S.opts.units = e.target.value; syncOptions(); });
 document.getElementById("mute").addEventListener("click", () => { S.opts.muted = !S.opts.muted; syncOptions(); });
+document.getElementById("fence-polygon").addEventListener("click", () => startFence("polygon"));
+document.getElementById("fence-circle").addEventListener("click", () => startFence("circle"));
+document.getElementById("fence-cancel").addEventListener("click", stopFence);
+document.getElementById("fence-publish").addEventListener("click", () => publishFence());
+for (const id of ["air-at", "air-window"]) document.getElementById(id).addEventListener("input", () => {
+  document.getElementById("air-at-text").textContent = document.getElementById("air-at").value;
+  dirty(false); setTimeout(() => { document.getElementById("air-count").textContent = `${S.airShown} flights and geofence volumes in the window`; }, 50);
+});
 document.querySelector("#tracks-table thead").addEventListener("click", e => {
   const key = e.target.dataset && e.target.dataset.sort;
   if (!key) return;
@@ -777,7 +910,8 @@ document.addEventListener("keydown", e => {
     u: () => { S.opts.units = aviation() ? "metric" : "aviation"; syncOptions(); },
     f: () => { S.opts.follow = !S.opts.follow; syncOptions(); },
     m: () => { S.opts.muted = !S.opts.muted; syncOptions(); },
-    Escape: () => { if (typing) e.target.blur(); else select(null); },
+    g: () => startFence("polygon"),
+    Escape: () => { if (typing) e.target.blur(); else if (S.drawing) stopFence(); else select(null); },
     "+": () => { S.view.scale = Math.min(2 ** 28, S.view.scale * 1.5); S.userMoved = true; dirty(true); },
     "=": () => { S.view.scale = Math.min(2 ** 28, S.view.scale * 1.5); S.userMoved = true; dirty(true); },
     "-": () => { S.view.scale = Math.max(256, S.view.scale / 1.5); S.userMoved = true; dirty(true); },
@@ -792,14 +926,28 @@ document.addEventListener("keydown", e => {
 document.querySelector(".side").addEventListener("click", async e => {
   const ack = e.target.getAttribute && e.target.getAttribute("data-ack");
   if (ack) {
+    // First a note (what was done about it), then the acknowledgement with it.
     e.stopPropagation();
+    S.noting = { id: ack, text: "seen on the dashboard" };
+    renderLists();
+    const input = document.querySelector("#alerts .ack-note");
+    if (input) { input.focus(); input.select(); }
+    return;
+  }
+  const send = e.target.getAttribute && e.target.getAttribute("data-send");
+  if (send) {
+    e.stopPropagation();
+    const ack = send, note = e.target.closest("li").querySelector(".ack-note").value;
     try {
-      await api(`/v1/alerts/${ack}/ack`, { method: "POST", body: JSON.stringify({ note: "seen on the dashboard" }) });
-      for (const a of S.alerts) if (a.id === ack) a.acknowledged = { by: S.me.id, t: Date.now() / 1000 };
+      await api(`/v1/alerts/${ack}/ack`, { method: "POST", body: JSON.stringify({ note }) });
+      for (const a of S.alerts) if (a.id === ack) a.acknowledged = { by: S.me.id, t: Date.now() / 1000, note };
+      S.noting = null;
       renderLists();
     } catch (err) { console.warn(err); }
     return;
   }
+  if (e.target.id === "timeline") { timeline(e.target.dataset.drone).catch(err => console.warn(err)); return; }
+  if (e.target.closest && e.target.closest(".ack-note")) return;
   const li = e.target.closest && e.target.closest("li[data-drone]");
   if (li) {
     const drone = li.getAttribute("data-drone");
