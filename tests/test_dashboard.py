@@ -58,6 +58,15 @@ def check_the_operators_tools(page, drone: str) -> None:
     page.keyboard.press("r")
     redraw(page)
     assert page.evaluate("window.dacm.S.scale.label") and page.evaluate("window.dacm.S.ringStep") > 0
+    # Layers and zoom buttons (for the mouse; + and - for the keyboard).
+    page.uncheck("input.layer[value=stations]")
+    assert "stations" not in page.evaluate("[...window.dacm.S.opts.layers]")
+    page.check("input.layer[value=stations]")
+    scale = page.evaluate("window.dacm.S.view.scale")
+    page.click("#zoom-in")
+    assert page.evaluate("window.dacm.S.view.scale") > scale
+    page.keyboard.press("-")
+    assert abs(page.evaluate("window.dacm.S.view.scale") - scale) < 1e-6 * scale
     # Units: U switches to feet and knots everywhere (details, table, legend).
     page.keyboard.press("u")
     assert page.input_value("#units") == "aviation"

@@ -12,7 +12,9 @@ const S = {
   view: { x: 0.5, y: 0.3, scale: 4096 },  // mercator centre, pixels per world
   selected: null, frameT: 0, frames: 0, stream: "connecting", dropped: 0,
   replay: null, basemap: null, fitted: false, userMoved: false,
-  opts: { labels: true, rings: false, follow: false, units: "metric", muted: false },
+  opts: { labels: true, rings: false, follow: false, units: "metric", muted: false,
+          layers: new Set(["trails", "zones", "flights", "fences", "stations"]) },
+  flightLog: [],          // flight state changes seen live: {t, drone, text}
   sort: { key: "alt", dir: -1 },
   protection: new Map(),  // drone -> its last protection alert (protected, unprotected, safe_state)
   labelsShown: 0, alarms: 0, tableAt: 0,
@@ -161,7 +163,15 @@ function handle(kind, body) {
   else if (kind === "alert") { const was = unprotectedDrones().length; onAlert(body); renderLists(); if (unprotectedDrones().length > was) alarm(); }
   else if (kind === "cmd") { S.commands.set(body.id, body); renderLists(); }
   else if (kind === "cmd_ack") { S.acks.set(body.id, body); renderLists(); }
-  else if (kind === "flight") { body.deleted ? S.flights.delete(body.id) : S.flights.set(body.id, body); dirty(true); }
+  else if (kind === "flight") {
+    const before = S.flights.get(body.id);
+    if (!body.deleted && (!before || before.state !== body.state)) {
+      S.flightLog.push({ t: Date.now() / 1000, drone: body.drone || body.drone_id,
+                         text: `flight ${body.id} ${before ? before.state + " -> " : ""}${body.state}` });
+      if (S.flightLog.length > 1000) S.flightLog.shift();
+    }
+    body.deleted ? S.flights.delete(body.id) : S.flights.set(body.id, body); dirty(true);
+  }
   else if (kind === "geofence") { body.deleted ? S.geofences.delete(body.id) : S.geofences.set(body.id, body); dirty(true); }
   else if (kind === "dropped") S.dropped += body.count;
 }
@@ -322,7 +332,8 @@ function draw(perItem = true) {
   if (needBase) drawBase();
   ctx.drawImage(base, 0, 0);
   // Stations: range and health.
-  for (const s of S.stations) {
+  const layer = name => S.opts.layers.has(name);
+  for (const s of layer("stations") ? S.stations : []) {
     if (s.lat == null || s.lon == null) continue;
     const healthy = !s.quarantined && s.age_s != null && s.age_s < 10;
     const colour = s.quarantined ? "#ff5050" : healthy ? "#4caf50" : "#ffb300";
@@ -332,11 +343,11 @@ function draw(perItem = true) {
   }
   const [w0, w1] = airWindow();
   let shownAir = 0;
-  for (const g of S.geofences.values()) for (const v of (g.volumes || g.extents || [])) {
+  for (const g of layer("fences") ? S.geofences.values() : []) for (const v of (g.volumes || g.extents || [])) {
     if (!inWindow(v, w0, w1)) continue;
     outline(v, "#ff5050", "rgba(255,80,80,0.12)"); shownAir += 1;
   }
-  for (const f of S.flights.values()) {
+  for (const f of layer("flights") ? S.flights.values() : []) {
     if (f.state === "Ended") continue;
     if (!inWindow(f, w0, w1)) continue;
     shownAir += 1;
@@ -359,7 +370,7 @@ function draw(perItem = true) {
   const flush = () => {
     for (const p of paths.values()) {
       const c = altColour(p.alt);
-      ctx.globalAlpha = 0.35; ctx.strokeStyle = c; ctx.lineWidth = 1; ctx.stroke(p.trail);
+      ctx.globalAlpha = 0.35; ctx.strokeStyle = c; ctx.lineWidth = 1; if (layer("trails")) ctx.stroke(p.trail);
       ctx.globalAlpha = 0.9; ctx.stroke(p.ahead);
       ctx.globalAlpha = 1; ctx.fillStyle = c; ctx.fill(p.body);
     }
@@ -401,14 +412,14 @@ function draw(perItem = true) {
     ctx.strokeStyle = "#ffffff"; ctx.stroke(rings.box);
     rings.ict = new Path2D(); rings.pct = new Path2D(); rings.box = new Path2D();
   };
-  for (const t of list) {
+  for (const t of layer("zones") ? list : []) {
     if (t.kind !== "registered") continue;
     addRing(rings.ict, t, t.ictd_m);
     addRing(rings.pct, t, t.pctd_m);
     const [x, y] = screen(t.lon, t.lat); rings.box.rect(x - 7, y - 7, 14, 14);
     if (perItem) strokeRings();
   }
-  for (const z of S.zones) {
+  for (const z of layer("zones") ? S.zones : []) {
     const t = S.tracks.get(z.track);
     if (!t || !visible(t, f)) continue;
     addRing(rings.ict, t, z.ictd_m);
@@ -794,6 +805,7 @@ async function timeline(drone) {
     api(`/v1/commands?drone=${encodeURIComponent(drone)}&limit=200`)]);
   const rows = [...alerts.map(a => [a.t, `alert ${a.level}: ${a.reason}` + (a.acknowledged ? ` (acknowledged${a.acknowledged.note ? ": " + a.acknowledged.note : ""})` : "")]),
     ...commands.map(c => [c.t, `command ${c.type}: ${c.reason || ""}` + ((c.acks || []).length ? ` -> ${c.acks.map(k => k.result).join(", ")}` : "")])]
+    .concat(S.flightLog.filter(x => x.drone === drone).map(x => [x.t, x.text]))
     .sort((x, y) => x[0] - y[0]);
   const el = document.getElementById("timeline-list");
   if (el) el.innerHTML = rows.slice(-100).map(([t, text]) => `<li>${hhmmss(t)}Z ${esc(text)}</li>`).join("") || "<li>nothing yet</li>";
@@ -873,6 +885,11 @@ document.getElementById("opt-follow").addEventListener("change", e => { S.opts.f
 document.getElementById("units").addEventListener("change", e => { S.opts.units = e.target.value; syncOptions(); });
 document.getElementById("mute").addEventListener("click", () => { S.opts.muted = !S.opts.muted; syncOptions(); });
 document.getElementById("fence-polygon").addEventListener("click", () => startFence("polygon"));
+for (const c of document.querySelectorAll(".layer")) c.addEventListener("change", () => {
+  S.opts.layers = new Set([...document.querySelectorAll(".layer")].filter(x => x.checked).map(x => x.value)); dirty(false);
+});
+document.getElementById("zoom-in").addEventListener("click", () => { S.view.scale = Math.min(2 ** 28, S.view.scale * 1.5); S.userMoved = true; dirty(true); });
+document.getElementById("zoom-out").addEventListener("click", () => { S.view.scale = Math.max(256, S.view.scale / 1.5); S.userMoved = true; dirty(true); });
 document.getElementById("fence-circle").addEventListener("click", () => startFence("circle"));
 document.getElementById("fence-cancel").addEventListener("click", stopFence);
 document.getElementById("fence-publish").addEventListener("click", () => publishFence());
