@@ -69,8 +69,8 @@ AUTH = {401: {"model": Problem, "description": "no valid API key"},
         403: {"model": Problem, "description": "the caller's role may not call this"}}
 MISSING = {404: {"model": Problem, "description": "no such thing visible to the caller"}}
 CONFLICT = {409: {"model": ConflictProblem, "description": "conflict; the ids of what conflicts"}}
-EVENT_KINDS = ("alert", "cmd", "cmd_ack", "drone", "flight", "geofence", "flag", "traffic")
-DEFAULT_KINDS = tuple(k for k in EVENT_KINDS if k != "traffic")
+EVENT_KINDS = ("alert", "cmd", "cmd_ack", "drone", "flight", "geofence", "flag", "traffic", "protection")
+DEFAULT_KINDS = tuple(k for k in EVENT_KINDS if k not in ("traffic", "protection"))
 """``traffic`` (a frame of every twin of a region each second) only when asked for."""
 DASHBOARD = Path(__file__).parent / "dashboard" / "static"
 
@@ -344,7 +344,9 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
     async def events(caller: Anyone, kind: Annotated[list[str] | None, Query()] = None) -> StreamingResponse:
         """Server-sent events, scoped to the caller: alerts, commands, acknowledgements and
         registry changes (drones, flights, geofences) as they happen; with ``kind=traffic``
-        (traffic operators and admins) a frame of each region's twins and zones every second."""
+        (traffic operators and admins) a frame of each region's twins and zones every second, and
+        with ``kind=protection`` each region's drones as deconflict judges them now (protected,
+        unprotected with the cause, on the ground), every second."""
         kinds = set(kind or DEFAULT_KINDS)
         unknown = kinds - set(EVENT_KINDS)
         if unknown:
@@ -356,7 +358,7 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
         def wants(event: Event) -> bool:
             if event.kind not in kinds:
                 return False
-            if event.kind == "traffic":
+            if event.kind in ("traffic", "protection"):
                 return everything or (regional and caller.oversees([event.region]))
             if everything:
                 return True

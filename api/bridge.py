@@ -98,6 +98,36 @@ def traffic_frame(batch: TwinBatch, zones: list[dict], settings: Settings) -> di
                       for z in zones]}
 
 
+STATUS_FRESH_S = 2.0
+"""A deconflict status older than this says nothing of now (they come twice a second)."""
+
+
+def protection_by_region(now: float, statuses: list[tuple[float, Protection]],
+                         regions: dict[str, str]) -> dict[str, dict]:
+    """Every drone the live deconflict instances judge, grouped by its region (``unknown`` when
+    no twin or alert has told it yet), for the traffic operators' stream: a drone any instance
+    calls unprotected is unprotected, with its cause."""
+    out: dict[str, dict] = {}
+
+    def entry(drone: str) -> dict:
+        region = regions.get(drone, "unknown")
+        return out.setdefault(region, {"t": now, "region": region, "protected": [], "unprotected": {},
+                                       "on_ground": []})
+
+    fresh = [s for heard, s in statuses if now - heard <= STATUS_FRESH_S]
+    bad = {d: s.causes.get(d, "") for s in fresh for d in s.unprotected}
+    for drone, cause in bad.items():
+        entry(drone)["unprotected"][drone] = cause
+    for s in fresh:
+        for drone in s.protected:
+            if drone not in bad and drone not in entry(drone)["protected"]:
+                entry(drone)["protected"].append(drone)
+        for drone in s.on_ground:
+            if drone not in bad and drone not in entry(drone)["on_ground"]:
+                entry(drone)["on_ground"].append(drone)
+    return out
+
+
 def digest(kind: str, body: dict) -> str:
     """The identity of an audited event, so several api instances write it once."""
     if kind == "cmd_ack":
@@ -127,6 +157,8 @@ class Bridge:
         self.silent: dict[str, float] = {}
         """Drones alerted unprotected by the watchdog, with when they were last judged."""
         self.regions: dict[str, str] = {}
+        self.statuses: dict[str, tuple[float, Protection]] = {}
+        """Each deconflict instance's newest protection status (when heard, the status)."""
         self.last_fabric = 0.0
         """When the api last heard the fabric (twins, protection): cut off itself, it judges nobody."""
         self.drone_states: dict[str, tuple[int, float, bytes]] = {}
@@ -256,6 +288,7 @@ class Bridge:
         now = self.last_fabric = time.time()
         for drone in (*status.protected, *status.unprotected, *status.on_ground):
             self.judged[drone] = now
+        self.statuses[status.instance] = (now, status)
 
     def _watch_deconflict(self) -> None:
         """Deconflict cannot report its own death: a flying drone it stops judging is alerted
@@ -341,6 +374,11 @@ class Bridge:
                 frame = traffic_frame(batch, [z for z in zones if z.get("t", 0) >= batch.t - 2.0],
                                       self.settings)
                 self.broadcaster.publish(Event("traffic", frame, region=region))
+                for tw in batch.twins:
+                    if tw.drone:
+                        self.regions[tw.drone] = region
+            for region, body in protection_by_region(time.time(), list(self.statuses.values()), self.regions).items():
+                self.broadcaster.publish(Event("protection", body, region=region))
 
     # -- registry queries and events in ----------------------------------------------
     def _on_drone_state(self, sample) -> None:

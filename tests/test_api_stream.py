@@ -133,3 +133,34 @@ def test_traffic_snapshot_by_bounding_box(api: Api) -> None:
     assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query", "lat_hi"]
     r = api.traffic.get("/v1/traffic", params={"lat_lo": 47, "lon_lo": 8, "lat_hi": 46, "lon_hi": 9})
     assert r.status_code == 422
+
+
+def test_deconflicts_protection_status_reaches_traffic_operators_only(api: Api) -> None:
+    """kind=protection: each second, the drones the live deconflict instances judge, with the cause
+    of each unprotected one, to traffic operators (regional ones for their regions) and admins;
+    never to a drone operator (it names every operator's drones)."""
+    from services.common.schemas import Protection
+
+    south = json.loads(api.stack.run("admin", "create-operator", "tower-south-p", "--role", "traffic",
+                                     "--regions", "n46e007"))["api_key"]
+    got: dict[str, list] = {"tower": [], "south": [], "alice": []}
+    stop = threading.Event()
+    _listen(api.traffic, got["tower"], stop, kinds=("protection",))
+    _listen(api.client(south), got["south"], stop, kinds=("protection",))
+    _listen(api.alice, got["alice"], stop, kinds=("protection",))
+    session = api.stack.session()
+    keys = Keys()
+    deadline = time.time() + 10
+    while time.time() < deadline and not [b for e, b in got["tower"] if e == "protection"]:
+        session.put(keys.protection("test"), encode(Protection(
+            t=time.time(), instance="test", protected=["p-drone-1"], unprotected=["p-drone-2"],
+            causes={"p-drone-2": "ingest silent for 1.6 s"})))
+        time.sleep(0.5)
+    time.sleep(1.5)
+    stop.set()
+    [first, *_] = [b for e, b in got["tower"] if e == "protection"]
+    assert first["protected"] == ["p-drone-1"] and first["unprotected"] == {"p-drone-2": "ingest silent for 1.6 s"}
+    assert first["region"] == "unknown"  # no twin or alert has placed them: only the region-wide see them
+    assert [e for e, _b in got["south"] if e == "protection"] == []
+    assert [e for e, _b in got["alice"] if e == "protection"] == []
+    assert got["alice"][0] == ("status", {"code": 200})

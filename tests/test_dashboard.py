@@ -109,30 +109,36 @@ def check_the_operators_tools(page, drone: str) -> None:
         !(el.labels && el.labels.length) && !el.getAttribute('aria-label') && !el.textContent.trim()).map(el => el.outerHTML)""")
     assert not unnamed, unnamed
     assert page.evaluate("[...document.querySelectorAll('#tracks-table tbody tr')].every(tr => tr.tabIndex === 0)")
-    # The protection banner: an unprotected drone cannot be missed (banner, text, a sound that can be
-    # muted) and goes away when it is protected again. The alert is handed to the page's stream
-    # handler here; the real unprotected alerts are made by tests/test_adversarial.py.
-    alarms = page.evaluate("window.dacm.S.alarms")
-    t = page.evaluate("Date.now() / 1000")
-    page.evaluate(f"window.dacm.handle('alert', {{t: {t}, id: 'ui-1', drone: '{drone}', region: 'n46e008',"
-                  " level: 'unprotected', previous: 'protected', reason: 'ingest silent for 1.6 s'})")
-    assert page.is_visible("#banner") and "UNPROTECTED (1)" in page.inner_text("#banner")
-    assert "ingest silent" in page.inner_text("#banner") and "NOT PROTECTED" in page.inner_text("#protection")
-    assert page.evaluate("window.dacm.S.alarms") == alarms + 1
-    page.screenshot(path=str(ARTIFACTS / "dashboard-unprotected.png"))
+    # Deconflict's own judgement reaches the panel every second (kind=protection), not just alerts.
+    wait_js(page, f"document.querySelector('#protection').textContent.includes('{drone}  protected (deconflict, now)')",
+            10, "deconflict's protection status on the panel")
+    # The banner: an unprotected drone cannot be missed (banner, its cause, a sound that can be muted)
+    # and goes when it is protected again. The status is handed to the page's stream handler here
+    # (checked in the same breath: the real one comes every second); the real unprotected statuses
+    # are made by tests/test_adversarial.py.
+    said = page.evaluate("""(d) => { const S = window.dacm.S, n = S.alarms;
+        window.dacm.handle('protection', {t: Date.now() / 1000, region: 'test', protected: [], on_ground: [],
+                                          unprotected: {[d]: 'ingest silent for 1.6 s'}});
+        const banner = document.querySelector('#banner');
+        return {shown: !banner.classList.contains('hidden'), text: banner.textContent,
+                panel: document.querySelector('#protection').textContent, alarms: S.alarms - n}; }""", drone)
+    assert said["shown"] and "UNPROTECTED (1)" in said["text"] and "ingest silent" in said["text"], said
+    assert "NOT PROTECTED" in said["panel"] and said["alarms"] == 1, said
     page.keyboard.press("m")
     assert page.get_attribute("#mute", "aria-pressed") == "true"
-    page.evaluate(f"window.dacm.handle('alert', {{t: {t + 1}, id: 'ui-2', drone: '{drone}', region: 'n46e008',"
-                  " level: 'protected', previous: 'unprotected', reason: 'protection restored after 1.0 s'})")
-    assert page.is_hidden("#banner")
+    cleared = page.evaluate("""(d) => { window.dacm.handle('protection', {t: Date.now() / 1000, region: 'test',
+        protected: [d], on_ground: [], unprotected: {}});
+        return document.querySelector('#banner').classList.contains('hidden'); }""", drone)
+    assert cleared
     page.keyboard.press("m")
     check_acting_and_time(page, drone)
 
 
 def check_acting_and_time(page, drone: str) -> None:
     """A drone's timeline, a geofence drawn and published, the airspace in a time window."""
-    wait_js(page, f"[...window.dacm.S.tracks.values()].some(t => t.drone === '{drone}')", 15, "the drone's track")
-    page.evaluate(f"window.dacm.select([...window.dacm.S.tracks.values()].find(t => t.drone === '{drone}').id)")
+    busy = page.evaluate("window.dacm.S.alerts[0].drone")  # the drone of the encounter: it has a history
+    wait_js(page, f"[...window.dacm.S.tracks.values()].some(t => t.drone === '{busy}')", 15, "the drone's track")
+    page.evaluate(f"window.dacm.select([...window.dacm.S.tracks.values()].find(t => t.drone === '{busy}').id)")
     page.click("#timeline")
     wait_js(page, "[...document.querySelectorAll('#timeline-list li')].some(li => li.textContent.includes('alert '))"
                   " && [...document.querySelectorAll('#timeline-list li')].some(li => li.textContent.includes('command '))",

@@ -246,3 +246,18 @@ def test_a_drone_on_the_ground_is_neither_protected_nor_avoided_with_and_a_lost_
     hear(now + 3, lat=47.405, lon=8.51, airborne=True, mission="ok")
     cmds = [decode(p, Command) for k, p in d.follow_routes(registry, d.twins(now + 3), now + 3)]
     assert [(c.type, c.waypoint) for c in cmds] == [("resume", 2)] and not d.following
+
+
+def test_the_traffic_operators_protection_stream_groups_by_region_and_unprotected_wins() -> None:
+    from api.bridge import protection_by_region
+    from services.common.schemas import Protection
+
+    a = Protection(t=NOW, instance="a", protected=["d1", "d2"], unprotected=[], on_ground=["d4"])
+    b = Protection(t=NOW, instance="b", protected=["d1"], unprotected=["d2"], causes={"d2": "ingest silent for 1.6 s"})
+    stale = Protection(t=NOW - 10, instance="c", protected=[], unprotected=["d1"], causes={"d1": "old news"})
+    out = protection_by_region(NOW, [(NOW - 0.4, a), (NOW - 0.2, b), (NOW - 5.0, stale)],
+                               {"d1": "n47e008", "d2": "n47e008", "d4": "n46e007"})
+    assert out["n47e008"]["protected"] == ["d1"]  # the stale instance's word is no longer heard
+    assert out["n47e008"]["unprotected"] == {"d2": "ingest silent for 1.6 s"}  # any live instance's no
+    assert out["n46e007"]["on_ground"] == ["d4"] and set(out) == {"n47e008", "n46e007"}
+    assert protection_by_region(NOW, [(NOW - 3.0, a)], {}) == {}

@@ -124,7 +124,7 @@ async function pollStations() {
 
 // Server-sent events over fetch (EventSource cannot send the Authorization header).
 async function stream() {
-  const kinds = ["alert", "cmd", "cmd_ack", "drone", "flight", "geofence", "traffic"].map(k => `kind=${k}`).join("&");
+  const kinds = ["alert", "cmd", "cmd_ack", "drone", "flight", "geofence", "traffic", "protection"].map(k => `kind=${k}`).join("&");
   for (;;) {
     try {
       S.stream = "connecting";
@@ -160,6 +160,7 @@ async function stream() {
 
 function handle(kind, body) {
   if (kind === "traffic") onFrame(body);
+  else if (kind === "protection") onStatus(body);
   else if (kind === "alert") { const was = unprotectedDrones().length; onAlert(body); renderLists(); if (unprotectedDrones().length > was) alarm(); }
   else if (kind === "cmd") { S.commands.set(body.id, body); renderLists(); }
   else if (kind === "cmd_ack") { S.acks.set(body.id, body); renderLists(); }
@@ -182,8 +183,28 @@ function onAlert(a) {
   S.lastLevel.set(a.drone, a);
   if (UNPROTECTED.has(a.level) || a.level === "protected") S.protection.set(a.drone, a);
 }
+// Deconflict's own judgement, every second per region (kind=protection): who is protected now,
+// who is not and why, who is on the ground. Where it is fresh it is what the panel and the banner
+// say; the alerts speak for a drone it does not list (or while the stream is away).
+S.status = new Map();  // drone -> {state: protected | unprotected | on_ground, cause, t}
+function onStatus(b) {
+  const was = unprotectedDrones().length;
+  for (const [d, st] of S.status) if (st.region === b.region) S.status.delete(d);
+  for (const d of b.protected) S.status.set(d, { state: "protected", t: b.t, region: b.region });
+  for (const d of b.on_ground) S.status.set(d, { state: "on_ground", t: b.t, region: b.region });
+  for (const [d, cause] of Object.entries(b.unprotected)) S.status.set(d, { state: "unprotected", cause, t: b.t, region: b.region });
+  renderProtection();
+  if (unprotectedDrones().length > was) alarm();
+}
+function judged(drone) {
+  const st = S.status.get(drone);
+  return st && Date.now() / 1000 - st.t < 3 ? st : null;
+}
 function unprotectedDrones() {
-  return [...S.protection.values()].filter(a => UNPROTECTED.has(a.level) && flying(a.drone));
+  const out = [];
+  for (const [d, st] of S.status) if (judged(d) && st.state === "unprotected") out.push({ drone: d, reason: st.cause || "deconflict says so" });
+  for (const a of S.protection.values()) if (!judged(a.drone) && UNPROTECTED.has(a.level) && flying(a.drone)) out.push(a);
+  return out;
 }
 function flying(drone) {
   for (const f of S.flights.values()) if ((f.drone_id || f.drone) === drone && f.state !== "Ended") return true;
@@ -197,7 +218,11 @@ function renderProtection() {
     ? `UNPROTECTED (${bad.length}): ` + bad.map(a => `${a.drone}: ${a.reason}`).join("; ") : "";
   const drones = new Set([...S.flights.values()].filter(f => f.state !== "Ended").map(f => f.drone_id || f.drone));
   for (const t of S.tracks.values()) if (t.kind === "registered" && t.drone) drones.add(t.drone);
+  for (const d of S.status.keys()) if (judged(d)) drones.add(d);
   const lines = [...drones].sort().map(d => {
+    const st = judged(d);
+    if (st) return st.state === "unprotected" ? `${d}  NOT PROTECTED (deconflict): ${st.cause}`
+      : st.state === "on_ground" ? `${d}  on the ground` : `${d}  protected (deconflict, now)`;
     const a = S.protection.get(d);
     if (!a) return `${d}  no protection alert yet`;
     return UNPROTECTED.has(a.level) ? `${d}  NOT PROTECTED since ${hhmmss(a.t)}Z: ${a.reason}` : `${d}  protected since ${hhmmss(a.t)}Z`;
