@@ -154,6 +154,8 @@ class Bridge:
         self._zones_lock = threading.Lock()
         self.judged: dict[str, float] = {}
         """Drone -> when a deconflict protection status last listed it (local clock)."""
+        self.verdicts: dict[str, str] = {}
+        """Drone -> what the last status listing it said (protected, unprotected, on_ground)."""
         self.silent: dict[str, float] = {}
         """Drones alerted unprotected by the watchdog, with when they were last judged."""
         self.regions: dict[str, str] = {}
@@ -286,8 +288,11 @@ class Bridge:
         except Exception:  # a bad status is no status
             return
         now = self.last_fabric = time.time()
-        for drone in (*status.protected, *status.unprotected, *status.on_ground):
-            self.judged[drone] = now
+        for verdict, drones in (("protected", status.protected), ("on_ground", status.on_ground),
+                                ("unprotected", status.unprotected)):
+            for drone in drones:
+                self.judged[drone] = now
+                self.verdicts[drone] = verdict
         self.statuses[status.instance] = (now, status)
 
     def _watch_deconflict(self) -> None:
@@ -335,6 +340,8 @@ class Bridge:
                 self._watchdog_alert(drone, flying[drone], "unprotected", "protected",
                                      f"{said} (deconflict dead, frozen or cut off): not protected")
             for drone in sorted(set(self.silent) - silent):
+                if drone in flying and self.verdicts.get(drone) != "protected":
+                    continue  # judged again, but not protected: it is said "protected" once it is
                 since = self.silent.pop(drone)
                 if drone in flying:
                     self._watchdog_alert(drone, flying[drone], "protected", "unprotected",

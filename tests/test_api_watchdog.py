@@ -55,11 +55,14 @@ def test_an_api_cut_off_from_the_fabric_says_it_cannot_vouch_for_protection(stac
     session = stack.session()
     keys = Keys()
     stop = threading.Event()
+    verdict = {"protected": True}
 
-    def judge() -> None:  # a deconflict that judges the drone protected, twice a second
+    def judge() -> None:  # a deconflict that judges the drone, twice a second
         while not stop.wait(0.5):
-            session.put(keys.protection("test"), encode(Protection(t=time.time(), instance="test",
-                                                                   protected=[DRONE], unprotected=[])))
+            ok = verdict["protected"]
+            session.put(keys.protection("test"), encode(Protection(
+                t=time.time(), instance="test", protected=[DRONE] if ok else [],
+                unprotected=[] if ok else [DRONE], causes={} if ok else {DRONE: "ingest silent for 1.6 s"})))
 
     judging = threading.Thread(target=judge, daemon=True)
     judging.start()
@@ -74,8 +77,13 @@ def test_an_api_cut_off_from_the_fabric_says_it_cannot_vouch_for_protection(stac
             print(f"\napi cut off: said {said['t'] - cut:.2f} s after the cut: {said['reason']}")
             assert said["t"] - cut < 2.0, said
             assert "deconflict" in said["reason"]
+            verdict["protected"] = False  # back, deconflict will judge it unprotected at first
         finally:
             router.send_signal(signal.SIGCONT)
+        # Judged again but unprotected: the watchdog does not call it protected.
+        time.sleep(4.0)
+        assert not [a for a in alerts(http) if "deconflict judges it again" in a["reason"]], alerts(http)
+        verdict["protected"] = True
         back = wait_for(http, "protected", "deconflict judges it again", 20.0)
         assert back["t"] > said["t"]
         # Only once: no second alert while the cut lasted.

@@ -254,3 +254,15 @@ def test_take_copies_knows_only_the_current_accepted_text_of_each_aircraft() -> 
     assert merge([later], "s3", 101.3) == ([], 1)
     assert m.expire(200.0) == 1 and not m.copies
     assert merge([later], "s3", 200.0)[1] == 0
+
+
+def test_one_late_report_after_a_silence_does_not_lift_the_floor() -> None:
+    """A station silent for an hour comes back with a backlog report 3 s late: counting the whole
+    hour as rise, the floor went to 3 s, every live report after it was "stamped ahead", refused,
+    and none could lower the floor again. A report moves the floor by at most a second's rise."""
+    st = Stations([StationConfig(id="a", source="10.0.0.1", insecure=True)])
+    for k in range(30):
+        st.judged("a", "accepted", 0.2, 100.0 + k)
+    st.judged("a", "accepted", 3.0, 3700.0)  # back after an hour, the first report a backlog
+    assert st.health["a"].delay_floor < 0.21
+    assert not st.stamped_ahead("a", 0.2)

@@ -251,16 +251,12 @@ class Merger:
                      cols: np.ndarray) -> None:
         """What :meth:`offer` does with a report it accepts on track, for many."""
         regions = regions_of(cols[:, 1], cols[:, 2], self.settings.tile_deg)
-        last, pending, copies = self.last, self.pending, self.copies
+        last, pending = self.last, self.pending
         for o, entry, raw, region, row in zip(obs, prevs, raws, regions, cols.tolist(), strict=True):
             # The entry goes on with the new report: what a new _Last(o, confirmed=True,
             # heard=entry.heard) is, without making one.
             entry.obs, entry.confirmed, entry.row = o, True, row
-            if entry.raw and copies.get(entry.raw) is entry:
-                del copies[entry.raw]
-            entry.raw = raw
-            if raw:
-                copies[raw] = entry
+            self._set_raw(entry, raw)
             if entry.refused:
                 entry.refused = []
             if entry.contested:

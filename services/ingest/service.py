@@ -254,7 +254,7 @@ class Ingest:
     def _merge_atom(self, station_id: str, lines: list[str], rx_t: float, now: float,
                     at: tuple[float, float] | None, range_m: float, may_start: bool, late: float,
                     drop) -> None:
-        """One datagram's ATOM-GRID records: copies of what was merged go first (a split each),
+        """One datagram's ATOM-GRID records: copies of what was merged go first (a look-up each),
         the rest is parsed and merged as columns. Its records are judged against their station's
         delay floor as it stood when the datagram was taken (they arrived together)."""
         merger, stations = self.merger, self.stations

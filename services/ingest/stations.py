@@ -30,6 +30,11 @@ COUNTED = frozenset({"out_of_range", "future", "late", "outvoted"})
 """Merge verdicts, besides ``implausible_*``, that count against the station that sent the report."""
 
 
+def counts_against(outcome: str) -> bool:
+    """Whether a verdict on a report is held against the station that sent it."""
+    return outcome.startswith("implausible") or outcome in COUNTED
+
+
 @dataclass
 class Health:
     id: str
@@ -41,11 +46,11 @@ class Health:
     last_seen: float = 0.0
     delay_s: float = 0.0
     delay_floor: float | None = None
-    floor_t: float = 0.0
-    """When the floor last moved."""
     """The lower envelope of (arrival - stamp): the station's clock offset plus its least delay,
     measured from its accepted reports. A report far below it was stamped ahead of the station's
     own habit (a clock jump, or a lie to win the merge)."""
+    floor_t: float = 0.0
+    """When the floor last moved."""
     quarantined_until: float = 0.0
     probation_until: float = 0.0
     """After a quarantine the station comes back on probation: its word alone starts no aircraft,
@@ -72,7 +77,10 @@ class Health:
         if self.delay_floor is None or delay_s < self.delay_floor:
             self.delay_floor = delay_s
         else:
-            self.delay_floor += min(1.0, (now - self.floor_t) / FLOOR_RISE_S) * (delay_s - self.delay_floor)
+            # At most a second of rise per report: after a silence, one delayed report (a backlog
+            # after a reconnection) must not lift the floor to its delay, or every report after it
+            # would be "stamped ahead", refused, and never lower the floor again.
+            self.delay_floor += min(1.0, now - self.floor_t) / FLOOR_RISE_S * (delay_s - self.delay_floor)
         self.floor_t = now
 
     def seen(self, n: int, now: float) -> None:
@@ -195,7 +203,7 @@ class Stations:
     def judged(self, station: str, outcome: str, delay_s: float, now: float) -> None:
         """Record the merge's verdict on one of the station's reports."""
         h = self.health[station]
-        if not (outcome.startswith("implausible") or outcome in COUNTED):
+        if not counts_against(outcome):
             h.plain(1)
             if outcome == "accepted":
                 h.took(delay_s, now)
@@ -227,7 +235,7 @@ class Stations:
         for outcome, delay in zip(outcomes, delays, strict=True):
             if outcome == "accepted":
                 h.took(delay, now)
-            elif outcome.startswith("implausible") or outcome in COUNTED:
+            elif counts_against(outcome):
                 if run:
                     h.plain(run)
                     run = 0
