@@ -321,6 +321,8 @@ class Bridge:
                 log(logger, logging.ERROR, "watchdog cannot read flights", error=str(exc))
                 continue
             if blind:
+                if now - self.last_fabric <= DECONFLICT_SILENT_S:
+                    continue  # held back, not yet said: the tolerance a silent deconflict gets
                 heard = f"for {now - self.last_fabric:.1f} s"
                 for drone in sorted(set(flying) - set(self.silent)):
                     self.silent[drone] = self.judged.get(drone) or now

@@ -277,7 +277,7 @@ def test_a_long_outage_is_alerted_unprotected_then_protected(mesh) -> None:
     wait_protected(mesh, 20.0)
     time.sleep(1.0)
     alerts = [a for a in drone_alerts(mesh, start) if a["level"] in ("unprotected", "protected")]
-    assert [a["level"] for a in alerts][:2] == ["unprotected", "protected"], alerts
+    assert [a["level"] for a in alerts][:2] == ["unprotected", "protected"], [(a["level"], a["reason"]) for a in alerts]
     assert "tracker of region n47e008 silent" in alerts[0]["reason"], alerts[0]
     print(f"\nboth trackers frozen 6 s: longest without protection "
           f"{longest_unprotected(mesh, start, time.time()):.2f} s; alerts {[a['reason'] for a in alerts]}")

@@ -127,7 +127,7 @@ def parse_records(lines: list[str], station: str, rx_t: float
     The same verdicts as :func:`parse_record` line by line (the tests hold the two to it): the
     numbers of all well-formed lines are converted and range-checked as numpy columns, and every
     line that fails any check there, or a batch whose numbers numpy refuses, goes through
-    :func:`parse_record` for its exact reason. About 5x cheaper per record at a station's
+    :func:`parse_record` for its exact reason. About 4x cheaper per record at a station's
     datagram size (80 records), where ingest spends most of its time.
     """
     if len(lines) < BATCH_MIN:
