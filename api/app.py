@@ -368,6 +368,8 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
                 if event.kind == "flight":
                     route = event.body.get("route") or []
                     return caller.oversees({region_of(w["lat"], w["lon"], settings.grid.tile_deg) for w in route})
+                if event.kind == "flag" and event.region:
+                    return caller.oversees([event.region])
                 return event.kind in ("drone", "geofence", "flag") or event.drone in drones
             return event.operator in ("", caller.id)
 

@@ -13,12 +13,13 @@ import threading
 import time
 import uuid
 
+import msgspec
 import numpy as np
 import zenoh
 from prometheus_client import Counter
 
 from api.events import Broadcaster, Event
-from api.store import Store
+from api.store import Conflict, NotFound, Operator, Store
 from services.common.config import Settings
 from services.common.geodesy import region_of
 from services.common.keys import Keys
@@ -26,6 +27,7 @@ from services.common.logs import log
 from services.common.runtime import instance_id
 from services.common.schemas import (
     Alert,
+    Conformance,
     DroneInfo,
     DroneStateRecord,
     Extent,
@@ -34,6 +36,7 @@ from services.common.schemas import (
     Protection,
     Twin,
     TwinBatch,
+    UnknownDrone,
     Waypoint,
     decode,
     encode,
@@ -53,6 +56,9 @@ FABRIC_SILENT_S = 0.6
 """The api itself heard nothing (twins come five times a second per region) for this long: it is
 the one cut off, and judges nobody."""
 WATCH_PERIOD_S = 0.25
+MONITOR_ACCOUNT = "internal:conformance"
+"""The account conformance verdicts change flights as (the audit's ``by``); ``internal:`` names
+cannot be given to operators (api.models.OperatorIn)."""
 WATCH_GRACE_S = 5.0
 """After the api starts, deconflict's statuses are waited for this long before judging."""
 
@@ -67,10 +73,10 @@ def drone_info(row: dict) -> DroneInfo:
                      t=row["updated"])
 
 
-def flight_info(row: dict) -> FlightInfo:
+def flight_info(row: dict, extents: list[Extent] = ()) -> FlightInfo:
     return FlightInfo(id=row["id"], drone=row["drone_id"], operator=row["operator_id"],
                       state=row["state"], route=[Waypoint(**w) for w in row["route"]],
-                      speed_ms=row["speed_ms"], t=row["updated"])
+                      speed_ms=row["speed_ms"], t=row["updated"], extents=list(extents))
 
 
 def geofence_info(row: dict, extents: list[Extent]) -> GeofenceInfo:
@@ -163,6 +169,7 @@ class Bridge:
         """Each deconflict instance's newest protection status (when heard, the status)."""
         self.last_fabric = 0.0
         """When the api last heard the fabric (twins, protection): cut off itself, it judges nobody."""
+        self._monitor: Operator | None = None
         self.drone_states: dict[str, tuple[int, float, bytes]] = {}
         """Each drone's last deconfliction state (epoch, t, the record as published): a restarted
         deconflict group asks for them (``keys.drone_state``), and goes on from there."""
@@ -182,6 +189,8 @@ class Bridge:
             s.declare_subscriber(self.keys.twin(), self._on_twins),
             s.declare_subscriber(self.keys.zones(), self._on_zone),
             s.declare_subscriber(self.keys.protection(), self._on_protection),
+            s.declare_subscriber(self.keys.conformance(), to_queue(self.events)),
+            s.declare_subscriber(self.keys.unknown(), to_queue(self.events)),
             s.declare_subscriber(self.keys.drone_state(), self._on_drone_state),
             s.declare_queryable(self.keys.drone_state(), self.queries.put_nowait),
         ]
@@ -215,7 +224,8 @@ class Bridge:
 
     def publish_flight(self, row: dict) -> None:
         if self.session:
-            self.session.put(self.keys.registry("flight", row["id"]), encode(flight_info(row)))
+            self.session.put(self.keys.registry("flight", row["id"]),
+                             encode(flight_info(row, self.store.flight_extents(row["id"]))))
 
     def publish_geofence(self, row: dict, extents: list[Extent]) -> None:
         if self.session:
@@ -265,13 +275,16 @@ class Bridge:
                     return tw
         return None
 
-    def flag(self, what: str, body: dict) -> None:
-        """Tell the traffic operators (the event stream) of a registration refused or suspect."""
-        log(logger, logging.WARNING, "registration flagged", what=what, **{k: str(v) for k, v in body.items()})
+    def flag(self, what: str, body: dict, digest_of: str | None = None) -> None:
+        """Tell the traffic operators (the event stream; those of its region when it has one)
+        of a registration refused or suspect, or of an unknown drone. ``digest_of``: filed once
+        whichever api instance files it."""
+        log(logger, logging.WARNING, "flagged", what=what, **{k: str(v) for k, v in body.items()})
         event = {"what": what, "t": time.time(), **body}
-        self.broadcaster.publish(Event("flag", event, operator="?"))  # traffic operators and admins
+        region = str(body.get("region", ""))
+        self.broadcaster.publish(Event("flag", event, operator="?", region=region))  # traffic operators, admins
         try:  # and in the audit log, for the traffic operators and admins
-            self.store.append_audit([(event["t"], "flag", "", json.dumps(event), None)])
+            self.store.append_audit([(event["t"], "flag", "", json.dumps(event), digest_of)])
         except Exception as exc:  # the store is down: the log and the stream have it
             log(logger, logging.ERROR, "audit write failed", error=str(exc))
 
@@ -424,7 +437,7 @@ class Bridge:
             yield self.keys.registry("drone", row["id"]), encode(drone_info(row))
         for row in self.store.list_flights(limit=1_000_000):
             if row["state"] != "Ended":
-                yield self.keys.registry("flight", row["id"]), encode(flight_info(row))
+                yield self.keys.registry("flight", row["id"]), encode(flight_info(row, self.store.flight_extents(row["id"])))
         for row in self.store.list_geofences():
             extents = self.store.geofence_extents(row["id"])
             yield self.keys.registry("geofence", row["id"]), encode(geofence_info(row, extents))
@@ -451,6 +464,12 @@ class Bridge:
                 topic = self.keys.chunk(key, 0)
                 if topic == "registry":
                     self._registry_event(key, payload, kind)
+                    continue
+                if topic in ("conformance", "unknown"):
+                    try:
+                        (self._apply_conformance if topic == "conformance" else self._unknown_drone)(payload)
+                    except Exception as exc:  # a bad verdict must not stop the bridge
+                        log(logger, logging.ERROR, f"{topic} not applied", error=str(exc)[:200])
                     continue
                 try:
                     body = json.loads(payload)
@@ -479,6 +498,59 @@ class Bridge:
             # alert) finds it in the store; announced first, the acknowledgement could meet a 404.
             for event in announce:
                 self.broadcaster.publish(event)
+
+    def _apply_conformance(self, payload: bytes) -> None:
+        """Conformance monitoring's verdict becomes the flight's state (once: a verdict said
+        again, or by two deconflict instances, changes nothing more), alerted to its operator and
+        the region's traffic operator (its alert is on the fabric, so audited as any alert), and
+        notified to its operator and to the operators of the flights it now threatens."""
+        verdict = decode(payload, Conformance)
+        try:
+            flight = self.store.get_flight(verdict.flight)
+        except NotFound:
+            return
+        if flight["state"] == verdict.state or flight["drone_id"] != verdict.drone:
+            return
+        try:
+            row = self.store.set_flight_state(verdict.flight, self.monitor_account(), verdict.state)
+        except (Conflict, NotFound) as exc:  # ended meanwhile, or no such move: nothing to do
+            log(logger, logging.INFO, "conformance verdict not applied", flight=verdict.flight,
+                state=verdict.state, why=str(exc))
+            return
+        self.publish_flight(row)
+        level = {"Activated": "conforming", "Nonconforming": "nonconforming", "Contingent": "contingent"}[verdict.state]
+        reason = f"flight {verdict.flight} {flight['state']} -> {verdict.state}: {verdict.reason}"
+        notice = {"kind": "conformance", "flight": verdict.flight, "state": verdict.state,
+                  "reason": verdict.reason, "drone": verdict.drone}
+        threatened: list[str] = []
+        if verdict.state != "Activated" and (verdict.lat or verdict.lon):
+            reach = max(100.0, verdict.speed_ms * self.settings.conformance.threat_horizon_s)
+            area = Extent(t0=verdict.t, t1=verdict.t + self.settings.conformance.threat_horizon_s,
+                          alt_lo=verdict.alt_m - 50.0, alt_hi=verdict.alt_m + 50.0,
+                          center=(verdict.lat, verdict.lon), radius_m=reach)
+            threatened = [f for f in self.store.flights_meeting(area) if f != verdict.flight]
+        self.store.notify([verdict.flight], notice)
+        if threatened:
+            self.store.notify(threatened, {**notice, "kind": "threat", "by_flight": verdict.flight,
+                                           "reason": f"nonconforming flight {verdict.flight} can reach this "
+                                                     f"flight within {self.settings.conformance.threat_horizon_s:.0f} s"})
+            reason += f"; flights it threatens notified: {', '.join(threatened)}"
+        alert = Alert(t=time.time(), id=uuid.uuid4().hex, drone=verdict.drone, region=verdict.region,
+                      level=level, previous="clear", reason=reason, distance_m=verdict.outside_h_m)
+        log(logger, logging.WARNING if level != "conforming" else logging.INFO, "conformance",
+            flight=verdict.flight, state=verdict.state, reason=verdict.reason, threatened=len(threatened))
+        if self.session is not None:
+            self.session.put(self.keys.alert(verdict.region, verdict.drone), encode(alert))
+
+    def monitor_account(self) -> Operator:
+        if self._monitor is None:
+            self._monitor = self.store.service_operator(MONITOR_ACCOUNT, role="admin")
+        return self._monitor
+
+    def _unknown_drone(self, payload: bytes) -> None:
+        """A drone-class track with no flight: a flag for the region's traffic operator."""
+        seen = decode(payload, UnknownDrone)
+        self.flag("unknown_drone", msgspec.to_builtins(seen), f"unknown:{seen.track}:{seen.t:.3f}")
 
     def _registry_event(self, key: str, payload: bytes, kind) -> None:
         entity, ident = self.keys.chunk(key, 1), self.keys.chunk(key, 2)

@@ -113,6 +113,7 @@ STATE_OF_STATUS = {"Accepted": "Planned", "Activated": "OkToFly", "Nonconforming
                    "Contingent": "OffNominal", "Ended": "Closed"}
 
 router = APIRouter(prefix="/flight_planning/v1", tags=["flight_planning"])
+CLEAR_AREA_ACCOUNT = "internal:clear-area"
 Client = Annotated[dict, Depends(fp_client)]
 PlanId = Annotated[str, Path(pattern=FLIGHT_PLAN_ID, min_length=36, max_length=36)]
 
@@ -249,7 +250,9 @@ def clear_area(body: ClearAreaRequest, request: Request, _client: Client) -> dic
     bad = body.extent.unsupported()
     if bad:
         return {"outcome": {"success": False, "message": f"extent.{bad}: only W84 altitudes are supported"}}
-    admin = store.service_operator("flight_planning:director", role="admin")
+    # Its own internal account: a token whose subject is "director" maps to another one
+    # (flight_planning:director), and names under internal: cannot be given to anyone.
+    admin = store.service_operator(CLEAR_AREA_ACCOUNT, role="admin")
     ended = []
     for flight_id in store.flights_meeting(body.extent.extent(time.time()), origin="flight_planning"):
         try:

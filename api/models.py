@@ -9,7 +9,7 @@ from __future__ import annotations
 from datetime import UTC, datetime
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from services.common.extents import FOREVER, Extent
 
@@ -271,8 +271,21 @@ class GeofenceOut(BaseModel):
 REGION = r"^[ns][0-9]{2}(p[0-9]+)?[ew][0-9]{3}(p[0-9]+)?$"
 
 
+RESERVED_NAMES = ("internal:", "flight_planning:")
+"""Accounts the api makes itself (conformance monitoring, clear-area, the flight_planning
+interface's users, found by name): no operator may be given such a name."""
+
+
 class OperatorIn(Body):
     name: str = Field(min_length=1, max_length=200)
+
+    @field_validator("name")
+    @classmethod
+    def _not_reserved(cls, name: str) -> str:
+        if name.startswith(RESERVED_NAMES):
+            raise ValueError(f"names starting {' or '.join(RESERVED_NAMES)} are the api's own accounts")
+        return name
+
     role: Literal["operator", "traffic", "admin"] = "operator"
     regions: list[Annotated[str, Field(pattern=REGION)]] = Field(
         [], max_length=1000, description="traffic operators: the region tiles they oversee (none: all)")

@@ -368,6 +368,18 @@ class Store:
             self._change(operator, "flight", flight_id, "state", state=state, previous=flight["state"])
         return self.get_flight(flight_id)
 
+    def flight_extents(self, flight_id: str) -> list[Extent]:
+        """The flight's accepted 4D volumes (none once it has ended)."""
+        return [_extent(r["shape"]) for r in self.db.rows(
+            "SELECT shape FROM volumes WHERE owner_kind = 'flight' AND owner_id = ? ORDER BY id", (flight_id,))]
+
+    def notify(self, flight_ids: list[str], body: dict[str, Any]) -> None:
+        """A notification to each flight's operator (the flight_planning interface's user
+        notifications)."""
+        with self.db.write():
+            for flight_id in flight_ids:
+                self._notify(flight_id, body)
+
     def flights_meeting(self, extent: Extent, origin: str | None = None) -> list[str]:
         """Live flights whose volumes meet an extent."""
         args = self.db.candidate_args(extent.bbox(), extent.t0, extent.t1, extent.alt_lo, extent.alt_hi)

@@ -274,6 +274,11 @@ def main(argv: list[str] | None = None) -> int:
 
         store = Store(settings.api.database(), settings.grid.tile_deg)
         if args.admin_command == "create-operator":
+            from api.models import RESERVED_NAMES
+
+            if args.name.startswith(RESERVED_NAMES):
+                raise SystemExit(f"create-operator: names starting {' or '.join(RESERVED_NAMES)} "
+                                 "are the api's own accounts")
             regions = [r.strip() for r in args.regions.split(",") if r.strip()]
             op, key = store.create_operator(args.name, args.role, regions)
             print(json.dumps({"operator_id": op.id, "name": op.name, "role": op.role, "regions": list(op.regions),

@@ -160,17 +160,18 @@ class TrackerConfig(Section):
     telemetry_fresh_s: float = Field(2.0, gt=0)
     """While a drone's own telemetry is this fresh, grid reports of it only measure the offset."""
     accel_noise: dict[str, float] = {
-        "adsb": 3.0, "mlat": 3.0, "ec": 2.0, "telemetry": 2.0, "other": 4.0,
+        "adsb": 3.0, "mlat": 3.0, "ec": 2.0, "telemetry": 2.0, "other": 4.0, "rid": 2.0,
     }
     """White-noise acceleration standard deviation (m/s^2) per source kind."""
     ec_error_m: dict[str, float] = {
         "adsb": 15.0, "mlat": 50.0, "ec": 8.0, "telemetry": 1.5, "other": 30.0,
+        "rid": 10.0,  # F3411 broadcast position, accuracy class 10 m and better
     }
     dop_horizontal: float = 1.0
     dop_vertical: float = 1.5
     velocity_sigma_ms: dict[str, float] = {  # ADS-B: reported ground speed against displacement,
         # median 4.8 m/s apart in the recorded OpenSky traffic
-        "adsb": 5.0, "mlat": 5.0, "ec": 1.5, "telemetry": 0.3, "other": 5.0,
+        "adsb": 5.0, "mlat": 5.0, "ec": 1.5, "telemetry": 0.3, "other": 5.0, "rid": 1.0,
     }
 
 
@@ -319,6 +320,34 @@ class LogConfig(Section):
     as_json: bool = False
 
 
+class ConformanceConfig(Section):
+    """Conformance monitoring (services/deconflict/conformance.py): each Activated flight's twin
+    against its 4D volumes, as ASTM F3548 asks of a USS and InterUSS's Flight Blender does."""
+
+    tolerance_h_m: float = Field(10.0, ge=0)
+    """Outside its volumes by more than this plus ``sigma_k`` of the twin's horizontal sigma ..."""
+    tolerance_v_m: float = Field(5.0, ge=0)
+    """... or by more than this plus ``sigma_k`` of its vertical sigma ..."""
+    sigma_k: float = Field(2.0, ge=0)
+    time_slack_s: float = Field(0.0, ge=0)
+    """A volume counts this long before its start and after its end."""
+    nonconforming_after_s: float = Field(1.0, ge=0)
+    """... for this long: the flight is Nonconforming (within 2 s of leaving, with 2 Hz checks)."""
+    conforming_after_s: float = Field(1.0, ge=0)
+    """Back inside for this long: Activated again (only a flight the monitor made Nonconforming)."""
+    contingent_after_s: float = Field(10.0, gt=0)
+    """No telemetry nor grid report of the drone for this long: Contingent."""
+    unheard_after_s: float = Field(30.0, gt=0)
+    """A flight whose drone has not been heard since it was activated: Contingent after this."""
+    unknown_after_s: float = Field(5.0, ge=0)
+    """A drone-class track with no flight heard this long is alerted (a take-off is not a flight)."""
+    unknown_repeat_s: float = Field(60.0, gt=0)
+    """... and said again this often while it flies."""
+    period_s: float = Field(0.5, gt=0)
+    threat_horizon_s: float = Field(60.0, gt=0)
+    """A Nonconforming drone threatens the flights it can reach within this at its speed."""
+
+
 class Settings(Section):
     zenoh: ZenohConfig = ZenohConfig()
     router: RouterConfig = RouterConfig()
@@ -326,6 +355,7 @@ class Settings(Section):
     ingest: IngestConfig = IngestConfig()
     tracker: TrackerConfig = TrackerConfig()
     deconflict: DeconflictConfig = DeconflictConfig()
+    conformance: ConformanceConfig = ConformanceConfig()
     api: ApiConfig = ApiConfig()
     link: LinkConfig = LinkConfig()
     security: SecurityConfig = SecurityConfig()

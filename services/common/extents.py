@@ -13,7 +13,7 @@ import numpy as np
 from services.common.geodesy import destination, initial_bearing_deg, to_enu
 from services.common.schemas import Extent
 
-__all__ = ["FOREVER", "Extent", "contains", "corridor", "overlaps_2d", "overlaps_4d"]
+__all__ = ["FOREVER", "Extent", "contains", "corridor", "outside_by", "overlaps_2d", "overlaps_4d"]
 
 FOREVER = 4_102_444_800.0
 """2100-01-01: the end of a volume that gives no end time."""
@@ -153,3 +153,17 @@ def contains(extent: Extent, lat: np.ndarray, lon: np.ndarray, alt: np.ndarray, 
         x_at = xs + (y - ys) * (xn - xs) / (yn - ys)
     odd = np.count_nonzero(crosses & (x < x_at), axis=-1) % 2 == 1
     return inside & odd
+
+
+def outside_by(extent: Extent, lat: float, lon: float, alt_m: float) -> tuple[float, float]:
+    """How far a point is outside an extent's shape, (horizontal m, vertical m); (0, 0) inside.
+    Time is the caller's: conformance asks about the volumes active now."""
+    vertical = max(0.0, extent.alt_lo - alt_m, alt_m - extent.alt_hi)
+    if extent.center is not None:
+        plane = to_enu(lat, lon, 0.0, extent.center[0], extent.center[1])
+        return max(0.0, float(np.hypot(plane[0], plane[1])) - extent.radius_m), vertical
+    lat0 = float(np.mean([p[0] for p in extent.polygon]))
+    lon0 = float(np.mean([p[1] for p in extent.polygon]))
+    poly = _plane(extent.polygon, lat0, lon0)
+    point = np.asarray(to_enu(lat, lon, 0.0, lat0, lon0), dtype=float)[:2]
+    return (0.0 if _inside(point, poly) else _distance_to_edges(point, poly)), vertical

@@ -63,6 +63,14 @@ class Keys:
     def alert(self, region: str = "*", drone: str = "*") -> str:
         return f"{self.prefix}/alert/{region}/{drone}"
 
+    def conformance(self, region: str = "*", flight: str = "*") -> str:
+        """A flight's conformance verdict (deconflict's monitor; the api applies it)."""
+        return f"{self.prefix}/conformance/{region}/{flight}"
+
+    def unknown(self, region: str = "*", track: str = "*") -> str:
+        """A drone-class track with no flight (for the region's traffic operator)."""
+        return f"{self.prefix}/unknown/{region}/{track}"
+
     def protection(self, instance: str = "*") -> str:
         """Which drones a deconflict instance protects now (a status, twice a second)."""
         return f"{self.prefix}/protection/{instance}"

@@ -17,7 +17,9 @@ from services.common.geodesy import EARTH_RADIUS_M
 
 SCHEMA_VERSION = 1
 
-SourceKind = Literal["adsb", "mlat", "ec", "telemetry", "other"]
+SourceKind = Literal["adsb", "mlat", "ec", "telemetry", "other", "rid"]
+"""``rid``: a drone's own broadcast Remote ID (ASTM F3411, EU 2019/945 direct remote
+identification), as a station's ``RID`` receiver hears it: a drone-class track by what it is."""
 Level = Literal["clear", "advisory", "manoeuvring", "probable", "imminent", "returning"]
 CommandType = Literal["reposition", "altitude", "speed", "hold", "resume", "return_to_start", "rtl", "arm",
                       "takeoff", "land", "heartbeat"]
@@ -41,7 +43,8 @@ the link agent's own command (its dead-man's switch), carried out as the ack's d
 deposed active, after a freeze or a partition: :mod:`services.deconflict.failover`)."""
 AlertLevel = Literal["clear", "advisory", "manoeuvring", "probable", "imminent", "returning",
                      "link_lost", "link_restored", "unprotected", "protected", "safe_state",
-                     "mission_failed", "mission_ok", "rebooted"]
+                     "mission_failed", "mission_ok", "rebooted", "nonconforming", "conforming",
+                     "contingent"]
 """``unprotected``: a link of a flying registered drone's protection chain (surveillance,
 ingest, tracker, deconflict, its own position, its command path) has been broken for longer
 than ``deconflict.unprotected_after_s``, the cause in ``reason``; ``protected``: whole again; ``safe_state``: the link agent's
@@ -218,6 +221,47 @@ class FlightInfo(Message, kw_only=True):
     route: list[Waypoint] = []
     speed_ms: float = 10.0
     t: float = 0.0
+    extents: list[Extent] = []
+    """The flight's 4D volumes (what it was accepted for): conformance monitoring holds the
+    drone's twin to them. Empty: none known (conformance judges only whether it is heard)."""
+
+
+class Conformance(Message, kw_only=True):
+    """A flight's state as conformance monitoring judges it from the drone's twin: the api
+    makes it the flight's state (ASTM F3548 conformance monitoring)."""
+
+    t: float
+    flight: str
+    drone: str
+    operator: str
+    state: Literal["Activated", "Nonconforming", "Contingent"]
+    previous: str
+    reason: str
+    region: str
+    lat: float = 0.0
+    lon: float = 0.0
+    alt_m: float = 0.0
+    speed_ms: float = 0.0
+    outside_h_m: float = 0.0
+    """How far outside its volumes horizontally (beyond the tolerance), 0 when inside."""
+    outside_v_m: float = 0.0
+
+
+class UnknownDrone(Message, kw_only=True):
+    """A drone-class track no Activated flight accounts for, for its region's traffic operator."""
+
+    t: float
+    track: str
+    region: str
+    lat: float
+    lon: float
+    alt_m: float
+    speed_ms: float
+    source: str
+    reason: str
+    drone: str = ""
+    """The registered drone whose transponder it is, when it is one."""
+    callsign: str = ""
 
 
 class Extent(msgspec.Struct, frozen=True, kw_only=True):

@@ -39,6 +39,7 @@ from services.common.schemas import (
     encode,
 )
 from services.common.session import is_delete, open_session, to_queue
+from services.deconflict.conformance import ConformanceMonitor
 from services.deconflict.cycle import CycleStats, cycle, fresh_twins, within_reach
 from services.deconflict.failover import (
     CLAIM_PERIOD_S,
@@ -86,6 +87,10 @@ SUPPRESSED = Counter("dacm_deconflict_suppressed_commands_total",
                      "(it goes to its safe state)", ["reason"])
 TAKEOVERS = Counter("dacm_deconflict_takeovers_total", "Times this instance became its group's active")
 ROLE = Gauge("dacm_deconflict_active", "1 while this instance is its group's active")
+CONFORMANCE = Counter("dacm_deconflict_conformance_verdicts_total",
+                      "Flight states published by conformance monitoring", ["state"])
+UNKNOWN = Counter("dacm_deconflict_unknown_drones_total",
+                  "Drone-class tracks with no flight said to the traffic operator")
 LINK_UP, LINK_GONE = b"up", b"gone"
 STATUS_PERIOD_S = 0.5
 GROUND_SPEED_MS = 3.0
@@ -137,6 +142,8 @@ class Deconflict:
         self.stepped: set[str] = set()
         """Drones whose state a cycle stepped since the last replication (only these can change)."""
         self.next_claim = self.next_full = 0.0
+        self.conform = ConformanceMonitor(settings.conformance)
+        self.next_conformance = 0.0
 
     def keep_state(self, rec: DroneStateRecord) -> None:
         """The newest published state of a drone (a higher epoch, or the same epoch later)."""
@@ -242,6 +249,7 @@ class Deconflict:
                 batch = decode(payload, TwinBatch)
                 self.batches[batch.region] = batch
                 self.batch_rx[batch.region] = time.time()
+                self.conform.hear(batch.twins)
             elif kind == "surveillance":
                 status = decode(payload, Surveillance)
                 self.surveillance[status.instance] = (time.time(), status)
@@ -306,6 +314,7 @@ class Deconflict:
             # picture is stale, and an unprotected drone is sent nothing from it.
             puts += self.protection(registry, now, twins, grounded)
             puts += self.follow_routes(registry, twins, now)
+            puts += self.monitor_conformance(registry, twins, now)
             self.failed = {}
         outcomes = cycle(self.states, twins, drones, registry.active_flight,
                          self.settings.deconflict, now, on_error=failed,
@@ -420,6 +429,34 @@ class Deconflict:
                 puts.append(self._heartbeat(registry.drones[drone], now, whole))
         for drone in set(self.paths) - set(registry.drones):
             del self.paths[drone]
+        return puts
+
+    def monitor_conformance(self, registry: RegistryView, twins: list[Twin], now: float
+                            ) -> list[tuple[str, bytes]]:
+        """Each flying flight against its volumes, and drone-class tracks with no flight
+        (:mod:`services.deconflict.conformance`), every ``conformance.period_s``."""
+        if now < self.next_conformance:
+            return []
+        self.next_conformance = now + self.settings.conformance.period_s
+        mine: dict[str, Twin] = {}
+        for tw in twins:
+            if tw.drone and (tw.drone not in mine or tw.t_meas > mine[tw.drone].t_meas):
+                mine[tw.drone] = tw
+                self.regions[tw.drone] = tw.region
+        flights = list(registry.flights.values())
+        puts = []
+        for verdict in self.conform.update(now, flights, mine, self.regions):
+            CONFORMANCE.labels(verdict.state).inc()
+            log(logger, logging.WARNING if verdict.state != "Activated" else logging.INFO, "conformance",
+                flight=verdict.flight, drone=verdict.drone, state=verdict.state, previous=verdict.previous,
+                reason=verdict.reason)
+            puts.append((self.keys.conformance(verdict.region, verdict.flight), encode(verdict)))
+        flying = {f.drone for f in flights if f.state in ("Activated", "Nonconforming", "Contingent")}
+        for seen in self.conform.unknown(now, twins, flying):
+            UNKNOWN.inc()
+            log(logger, logging.WARNING, "unknown drone", track=seen.track, region=seen.region,
+                drone=seen.drone, reason=seen.reason)
+            puts.append((self.keys.unknown(seen.region, seen.track), encode(seen)))
         return puts
 
     def _leave_safe_state(self, info: DroneInfo, flight: FlightInfo | None, twin: Twin | None,

@@ -21,7 +21,7 @@ from services.common.geodesy import (
 )
 from services.common.schemas import Observation
 
-SOURCE_RANK = {"adsb": 0, "telemetry": 0, "mlat": 1, "ec": 2, "other": 3}
+SOURCE_RANK = {"adsb": 0, "telemetry": 0, "mlat": 1, "ec": 2, "rid": 2, "other": 3}
 """ADS-B over MLAT over the others, when two kinds of source are fresh."""
 
 

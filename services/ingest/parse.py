@@ -18,7 +18,7 @@ from services.common.schemas import Observation, SourceKind
 RECEIVER_KINDS: dict[str, SourceKind] = {
     "ADB": "adsb", "ADS": "adsb", "ADSB": "adsb",
     "MLT": "mlat", "MLAT": "mlat",
-    "FLR": "ec", "FLM": "ec", "PAW": "ec", "OGN": "ec", "EC": "ec", "FAN": "ec", "RID": "ec",
+    "FLR": "ec", "FLM": "ec", "PAW": "ec", "OGN": "ec", "EC": "ec", "FAN": "ec", "RID": "rid",
 }
 
 _TRANSPONDER = re.compile(r"^[A-Za-z0-9_.:-]{1,24}$")

@@ -28,7 +28,7 @@ from services.tracker import batch
 
 RECENTRE_M = 20_000.0
 """Past this distance from its frame origin a twin's frame is moved under it."""
-KINDS = ("adsb", "mlat", "ec", "telemetry", "other")
+KINDS = ("adsb", "mlat", "ec", "telemetry", "other", "rid")
 KIND_CODE = {k: i for i, k in enumerate(KINDS)}
 TELEMETRY = KIND_CODE["telemetry"]
 RECENT = 4
