@@ -370,8 +370,7 @@ class Bridge:
                       previous=previous, reason=reason)
         log(logger, logging.WARNING if level == "unprotected" else logging.INFO, "alert",
             drone=drone, level=level, reason=reason, by="api watchdog")
-        if self.session is not None:  # to the audit and the stream through the fabric, as any alert
-            self.session.put(self.keys.alert(region, drone), encode(alert))
+        self._put_alert(alert)
 
     def _on_zone(self, sample: zenoh.Sample) -> None:
         try:
@@ -531,16 +530,27 @@ class Bridge:
             threatened = [f for f in self.store.flights_meeting(area) if f != verdict.flight]
         self.store.notify([verdict.flight], notice)
         if threatened:
+            warning = (f"{verdict.state.lower()} flight {verdict.flight} (drone {verdict.drone}) can reach "
+                       f"this flight within {self.settings.conformance.threat_horizon_s:.0f} s")
             self.store.notify(threatened, {**notice, "kind": "threat", "by_flight": verdict.flight,
-                                           "reason": f"nonconforming flight {verdict.flight} can reach this "
-                                                     f"flight within {self.settings.conformance.threat_horizon_s:.0f} s"})
+                                           "conflicts": "Single", "reason": warning})
             reason += f"; flights it threatens notified: {', '.join(threatened)}"
+            for other in threatened:  # and alerted to their operators, as any alert of their drone
+                row = self.store.get_flight(other)
+                self._put_alert(Alert(t=time.time(), id=uuid.uuid4().hex, drone=row["drone_id"],
+                                      region=verdict.region, level="threatened", previous="clear",
+                                      other=verdict.drone, reason=f"flight {other}: {warning}"))
         alert = Alert(t=time.time(), id=uuid.uuid4().hex, drone=verdict.drone, region=verdict.region,
                       level=level, previous="clear", reason=reason, distance_m=verdict.outside_h_m)
         log(logger, logging.WARNING if level != "conforming" else logging.INFO, "conformance",
             flight=verdict.flight, state=verdict.state, reason=verdict.reason, threatened=len(threatened))
+        self._put_alert(alert)
+
+    def _put_alert(self, alert: Alert) -> None:
+        """On the fabric, so that it is audited and streamed as any alert (by every api instance
+        once: the audit keeps one per alert id)."""
         if self.session is not None:
-            self.session.put(self.keys.alert(verdict.region, verdict.drone), encode(alert))
+            self.session.put(self.keys.alert(alert.region, alert.drone), encode(alert))
 
     def monitor_account(self) -> Operator:
         if self._monitor is None:

@@ -120,6 +120,9 @@ def test_leaving_returning_and_going_silent_drive_the_flights_state(api: Api) ->
         tower = api.traffic.get("/v1/alerts", params={"drone": "conf-drone"}).json()
         assert any(a["level"] == "nonconforming" for a in tower)
         assert api.bob.get("/v1/alerts", params={"drone": "conf-drone"}).json() == []
+        warned = api.bob.get("/v1/alerts", params={"drone": "bob-drone"}).json()
+        assert any(a["level"] == "threatened" and a["other"] == "conf-drone" and flight in a["reason"]
+                   for a in warned), warned
         changes = api.admin.get("/v1/audit", params={"kind": "change"}).json()
         assert any(c["body"].get("id") == flight and c["body"].get("state") == "Nonconforming"
                    for c in changes)

@@ -44,7 +44,7 @@ deposed active, after a freeze or a partition: :mod:`services.deconflict.failove
 AlertLevel = Literal["clear", "advisory", "manoeuvring", "probable", "imminent", "returning",
                      "link_lost", "link_restored", "unprotected", "protected", "safe_state",
                      "mission_failed", "mission_ok", "rebooted", "nonconforming", "conforming",
-                     "contingent"]
+                     "contingent", "threatened"]
 """``unprotected``: a link of a flying registered drone's protection chain (surveillance,
 ingest, tracker, deconflict, its own position, its command path) has been broken for longer
 than ``deconflict.unprotected_after_s``, the cause in ``reason``; ``protected``: whole again; ``safe_state``: the link agent's
