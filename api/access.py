@@ -17,10 +17,13 @@ from fastapi import Depends, HTTPException, Request, status
 from fastapi.routing import APIRoute
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
+from api.ratelimit import LIMITED, retry_after
 from api.store import Operator
 
 ROLES = ("operator", "traffic", "admin")
-FP_SCOPES = ("interuss.flight_planning.plan", "interuss.flight_planning.direct_automated_test")
+PLAN = "interuss.flight_planning.plan"
+DIRECT = "interuss.flight_planning.direct_automated_test"
+FP_SCOPES = (PLAN, DIRECT)
 
 bearer = HTTPBearer(auto_error=False, description="API key from `dacm admin create-operator`")
 fp_bearer = HTTPBearer(auto_error=False, scheme_name="Authority",
@@ -45,6 +48,15 @@ def allow(*roles: str) -> Callable[..., Operator]:
         if op.role not in roles:
             raise HTTPException(status.HTTP_403_FORBIDDEN,
                                 f"role {op.role!r} may not call this; allowed: {', '.join(roles)}")
+        limiter = getattr(request.app.state, "limiter", None)
+        wait = limiter.take(op.id) if limiter is not None else 0.0
+        if wait:
+            LIMITED.labels(op.role).inc()
+            raise HTTPException(status.HTTP_429_TOO_MANY_REQUESTS,
+                                f"over this operator's rate (api.rate_per_s {limiter.rate:g}, burst "
+                                f"api.rate_burst {limiter.burst:g}): retry after {wait:.2f} s",
+                                headers={"Retry-After": retry_after(wait)})
+        request.state.api_key = creds.credentials
         return op
 
     caller.roles = roles  # type: ignore[attr-defined]
@@ -58,45 +70,50 @@ AdminOnly = Annotated[Operator, Depends(allow("admin"))]
 
 
 class TokenVerifier:
-    """RS256 JWTs as the InterUSS test authority issues them: ``exp`` and ``sub``
-    required, ``aud`` checked when configured, one of :data:`FP_SCOPES` required."""
+    """RS256 JWTs as the InterUSS test authority issues them (flight_planning v0.6.0, security
+    scheme ``Authority``): ``exp``, ``sub``, ``aud`` and ``iss`` required, the audience this
+    api's host name (``api.fp_audience``) and the issuer the one it trusts (``api.fp_issuer``):
+    with no audience configured any audience was accepted, and the issuer was not checked."""
 
-    def __init__(self, public_key_pem: str, audience: str = "") -> None:
-        self.key = public_key_pem
-        self.audience = audience
+    def __init__(self, public_key_pem: str, audience: str, issuer: str) -> None:
+        if not audience or not issuer:
+            raise ValueError("api.fp_audience and api.fp_issuer must be set with api.fp_public_key")
+        self.key, self.audience, self.issuer = public_key_pem, audience, issuer
 
     @classmethod
-    def from_file(cls, path: str, audience: str = "") -> TokenVerifier | None:
-        return cls(Path(path).read_text(), audience) if path else None
+    def from_file(cls, path: str, audience: str, issuer: str) -> TokenVerifier | None:
+        return cls(Path(path).read_text(), audience, issuer) if path else None
 
-    def verify(self, token: str) -> dict:
+    def verify(self, token: str, scopes: tuple[str, ...] = FP_SCOPES) -> dict:
         import jwt
 
         try:
-            claims = jwt.decode(token, self.key, algorithms=["RS256"],
-                                audience=self.audience or None,
-                                options={"require": ["exp", "sub"], "verify_aud": bool(self.audience)})
+            claims = jwt.decode(token, self.key, algorithms=["RS256"], audience=self.audience,
+                                issuer=self.issuer, options={"require": ["exp", "sub", "aud", "iss"]})
         except jwt.PyJWTError as exc:
             raise _unauthorized(f"invalid access token: {exc}") from exc
-        scopes = str(claims.get("scope", "")).split()
-        if not set(scopes) & set(FP_SCOPES):
+        granted = str(claims.get("scope", "")).split()
+        if not set(granted) & set(scopes):
             raise HTTPException(status.HTTP_403_FORBIDDEN,
-                                f"token has none of the scopes {', '.join(FP_SCOPES)}")
+                                f"this route needs one of the scopes {', '.join(scopes)}")
         return claims
 
 
-def fp_client(request: Request,
-              creds: Annotated[HTTPAuthorizationCredentials | None, Depends(fp_bearer)]) -> dict:
-    """The flight_planning caller's verified claims."""
-    verifier: TokenVerifier | None = request.app.state.fp_verifier
-    if verifier is None:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, "the flight_planning interface is not configured")
-    if creds is None:
-        raise _unauthorized("missing bearer access token")
-    return verifier.verify(creds.credentials)
+def fp_client(*scopes: str) -> Callable[..., dict]:
+    """A dependency admitting flight_planning callers whose token has one of ``scopes``."""
+    assert scopes and set(scopes) <= set(FP_SCOPES), scopes
 
+    def client(request: Request,
+               creds: Annotated[HTTPAuthorizationCredentials | None, Depends(fp_bearer)]) -> dict:
+        verifier: TokenVerifier | None = request.app.state.fp_verifier
+        if verifier is None:
+            raise HTTPException(status.HTTP_404_NOT_FOUND, "the flight_planning interface is not configured")
+        if creds is None:
+            raise _unauthorized("missing bearer access token")
+        return verifier.verify(creds.credentials, scopes)
 
-fp_client.scopes = FP_SCOPES  # type: ignore[attr-defined]
+    client.scopes = scopes  # type: ignore[attr-defined]
+    return client
 
 
 def route_access(route: APIRoute) -> tuple[str, ...] | None:

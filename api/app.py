@@ -16,7 +16,7 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Annotated, Any
 
-from fastapi import FastAPI, HTTPException, Query, Response
+from fastapi import FastAPI, HTTPException, Query, Request, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, StreamingResponse
 from fastapi.staticfiles import StaticFiles
@@ -31,6 +31,7 @@ from api.access import (
     TrafficOrAdmin,
     document_access,
 )
+from api.airspace import PolicyRefusal
 from api.bridge import Bridge
 from api.events import Broadcaster, Event
 from api.limits import BodyGuard, header_timeout_protocol
@@ -49,11 +50,13 @@ from api.models import (
     GeofenceIn,
     GeofenceOut,
     OperatorCreated,
+    OperatorGrant,
     OperatorIn,
     OperatorOut,
     Problem,
     Volume4D,
 )
+from api.ratelimit import RateLimiter
 from api.store import Conflict, NotFound, Operator, Plan, Store, StrategicConflict
 from services.common.auth import drone_key
 from services.common.config import Settings
@@ -76,7 +79,8 @@ DASHBOARD = Path(__file__).parent / "dashboard" / "static"
 
 
 def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
-    store = Store(settings.api.database(), settings.grid.tile_deg)
+    store = Store(settings.api.database(), settings.grid.tile_deg, settings.airspace,
+                  settings.security.command_secret)
     broadcaster = Broadcaster(settings.api.stream_buffer)
     bridge = Bridge(settings, store, broadcaster)
 
@@ -102,7 +106,10 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
     app.state.bridge = bridge
     app.state.broadcaster = broadcaster
     app.state.settings = settings
-    app.state.fp_verifier = TokenVerifier.from_file(settings.api.fp_public_key, settings.api.fp_audience)
+    app.state.fp_verifier = TokenVerifier.from_file(settings.api.fp_public_key, settings.api.fp_audience,
+                                                    settings.api.fp_issuer)
+    app.state.limiter = RateLimiter(settings.api.rate_per_s, settings.api.rate_burst)
+    traffic_queries = threading.BoundedSemaphore(settings.api.traffic_queries)
     app.mount("/metrics", make_asgi_app())
     app.add_middleware(Measure)
     app.add_middleware(BodyGuard, max_bytes=settings.api.max_body_bytes)
@@ -123,8 +130,15 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
               tags=["operators"])
     def create_operator(body: OperatorIn, _caller: AdminOnly) -> dict:
         """A new operator and its API key (shown once)."""
-        op, key = store.create_operator(body.name, body.role, body.regions)
+        op, key = store.create_operator(body.name, body.role, body.regions, body.max_priority)
         return {**vars(op), "api_key": key}
+
+    @app.patch("/v1/operators/{operator_id}", response_model=OperatorOut, responses={**AUTH, **MISSING},
+               tags=["operators"])
+    def grant_priority(operator_id: str, body: OperatorGrant, _caller: AdminOnly) -> Operator:
+        """The highest priority the operator may file at (fair airspace: operators file at
+        ``airspace.normal_priority`` unless an admin grants more, as to emergency services)."""
+        return _found(lambda: store.grant_priority(operator_id, body.max_priority), "operator", operator_id)
 
     @app.get("/v1/operators", response_model=list[OperatorOut], responses=AUTH, tags=["operators"])
     def list_operators(_caller: AdminOnly) -> list[Operator]:
@@ -341,7 +355,8 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
 
     @app.get("/v1/events", responses=AUTH, tags=["events"],
              response_class=StreamingResponse)
-    async def events(caller: Anyone, kind: Annotated[list[str] | None, Query()] = None) -> StreamingResponse:
+    async def events(caller: Anyone, request: Request,
+                     kind: Annotated[list[str] | None, Query()] = None) -> StreamingResponse:
         """Server-sent events, scoped to the caller: alerts, commands, acknowledgements and
         registry changes (drones, flights, geofences) as they happen; with ``kind=traffic``
         (traffic operators and admins) a frame of each region's twins and zones every second, and
@@ -373,7 +388,16 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
                 return event.kind in ("drone", "geofence", "flag") or event.drone in drones
             return event.operator in ("", caller.id)
 
-        return StreamingResponse(broadcaster.stream(wants), media_type="text/event-stream",
+        key = request.state.api_key
+
+        async def still_valid() -> bool:
+            try:
+                return await asyncio.to_thread(store.authenticate, key) is not None
+            except Exception:  # the store is down: the key is not known to be revoked
+                return True
+
+        return StreamingResponse(broadcaster.stream(wants, still_valid, settings.api.key_check_s),
+                                 media_type="text/event-stream",
                                  headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
 
     @app.get("/v1/traffic", responses=AUTH, tags=["traffic"])
@@ -392,8 +416,19 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
                           f"the box may span at most {side} degrees a side")
         regions = [r for r in regions_in_bbox(lat_lo, lon_lo, lat_hi, lon_hi, settings.grid.tile_deg)
                    if caller.role != "traffic" or caller.oversees([r])]
-        tracks = [t for t in bridge.traffic(regions)
-                  if lat_lo <= t["lat"] <= lat_hi and lon_lo <= t["lon"] <= lon_hi]
+        # The twins the api already holds (its subscription) answer at once; only regions it
+        # has nothing fresh of are asked of the trackers, by a bounded number of callers at once
+        # (50 waiting calls made every other caller wait 2.5 s: the UTM issue).
+        held, missing = bridge.held_traffic(regions)
+        if missing:
+            if not traffic_queries.acquire(blocking=False):
+                raise HTTPException(503, f"{settings.api.traffic_queries} traffic queries are waiting on "
+                                         "the trackers (api.traffic_queries): retry", headers={"Retry-After": "1"})
+            try:
+                held += bridge.traffic(missing, timeout_s=1.0)
+            finally:
+                traffic_queries.release()
+        tracks = [t for t in held if lat_lo <= t["lat"] <= lat_hi and lon_lo <= t["lon"] <= lon_hi]
         return {"t": time.time(), "regions": regions, "tracks": tracks}
 
     @app.get("/v1/stations", responses=AUTH, tags=["traffic"])
@@ -510,7 +545,7 @@ def plan_of(body: FlightPlan, state: str, origin: str = "v1") -> Plan:
         extents = corridor([(w["lat"], w["lon"], w["alt_m"]) for w in route], body.speed_ms, start)
         volumes = [Volume4D.of(e).model_dump(mode="json", exclude_none=True) for e in extents]
     return Plan(route=route, extents=extents, speed_ms=body.speed_ms, priority=body.priority,
-                state=state, origin=origin, volumes=volumes)
+                state=state, origin=origin, volumes=volumes, field="volumes" if body.volumes else "route")
 
 
 def _plan(store: Store, bridge: Bridge, caller: Operator, drone_id: str, body: FlightPlan,
@@ -522,6 +557,9 @@ def _plan(store: Store, bridge: Bridge, caller: Operator, drone_id: str, body: F
         STRATEGIC.labels("conflict").inc()
         raise HTTPException(409, {"message": str(exc), "conflicting_flights": exc.flights,
                                   "conflicting_geofences": exc.geofences}) from exc
+    except PolicyRefusal as exc:
+        STRATEGIC.labels("over_limit").inc()
+        raise invalid(list(exc.loc), str(exc)) from exc
     except NotFound as exc:
         raise HTTPException(404, f"no drone {drone_id}") from exc
     except Conflict as exc:

@@ -154,6 +154,7 @@ class Bridge:
         self.threads: list[threading.Thread] = []
         self.declared: list = []
         self.owners: dict[str, str] = {}
+        self.latest_rx: dict[str, float] = {}
         self.latest_twins: dict[str, bytes] = {}
         """The last twin batch of each region (raw: decoded only by the 1 Hz frame loop)."""
         self.zones: dict[tuple[str, str], dict] = {}
@@ -236,15 +237,36 @@ class Bridge:
             self.session.delete(self.keys.registry("geofence", fence_id))
 
     # -- traffic ---------------------------------------------------------------------
+    def held_traffic(self, regions: list[str], max_age_s: float = 2.0) -> tuple[list[dict], list[str]]:
+        """(the twins of the regions whose last batch the api holds, fresh; the other regions)."""
+        out, missing = [], []
+        now = time.time()
+        for region in regions:
+            payload = self.latest_twins.get(region)
+            if payload is None or now - self.latest_rx.get(region, 0.0) > max_age_s:
+                missing.append(region)
+                continue
+            try:
+                batch = decode(payload, TwinBatch)
+            except Exception:  # a bad batch: ask the tracker instead
+                missing.append(region)
+                continue
+            out.extend(json.loads(encode(t)) for t in batch.twins)
+        return out, missing
+
     def traffic(self, regions: list[str], timeout_s: float = 2.0) -> list[dict]:
-        """The tracker's current twins in these regions (its snapshot queryables)."""
+        """The tracker's current twins in these regions (its snapshot queryables), all asked at
+        once: the answer waits ``timeout_s`` at most, not that for each region."""
         if self.session is None:
             return []
         out = []
-        for region in regions:
-            for _key, payload in get_all(self.session, self.keys.twin_snapshot(region), timeout_s):
+        pending = [self.session.get(self.keys.twin_snapshot(r), timeout=timeout_s) for r in regions]
+        for replies in pending:
+            for reply in replies:
+                if reply.ok is None:
+                    continue
                 try:
-                    batch = decode(payload, TwinBatch)
+                    batch = decode(reply.ok.payload.to_bytes(), TwinBatch)
                 except Exception:  # a bad reply is skipped, not fatal
                     continue
                 out.extend(json.loads(encode(t)) for t in batch.twins)
@@ -292,7 +314,9 @@ class Bridge:
     def _on_twins(self, sample: zenoh.Sample) -> None:
         """zenoh callback: keep the newest batch of the region, nothing more (no decoding here)."""
         self.last_fabric = time.time()
-        self.latest_twins[self.keys.last_chunk(str(sample.key_expr))] = sample.payload.to_bytes()
+        region = self.keys.last_chunk(str(sample.key_expr))
+        self.latest_twins[region] = sample.payload.to_bytes()
+        self.latest_rx[region] = self.last_fabric
 
     def _on_protection(self, sample: zenoh.Sample) -> None:
         """zenoh callback: note who deconflict judged (dict writes only)."""

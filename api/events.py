@@ -13,13 +13,14 @@ import asyncio
 import contextlib
 import json
 import threading
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass
 
 from prometheus_client import Counter, Gauge
 
 DROPPED = Counter("dacm_api_stream_dropped_total", "stream events dropped for slow clients")
 CLIENTS = Gauge("dacm_api_stream_clients", "connected stream clients")
+REVOKED = Counter("dacm_api_stream_revoked_total", "streams ended because their API key was rotated or revoked")
 KEEPALIVE_S = 15.0
 
 
@@ -73,19 +74,37 @@ class Broadcaster:
                 DROPPED.inc()
             client.queue.put_nowait((seq, event))
 
-    async def stream(self, wants: Callable[[Event], bool]) -> AsyncIterator[str]:
-        """Server-sent events for one client, with keep-alive comments."""
+    async def stream(self, wants: Callable[[Event], bool],
+                     still_valid: Callable[[], Awaitable[bool]] | None = None,
+                     check_s: float = 1.0) -> AsyncIterator[str]:
+        """Server-sent events for one client, with keep-alive comments. ``still_valid`` is asked
+        every ``check_s``: once its key is rotated or revoked, the stream says so and ends (it
+        kept delivering after a rotation: the UTM issue)."""
         client = _Client(asyncio.Queue(self.buffer), wants)
         self.clients.add(client)
         CLIENTS.inc()
+        loop = asyncio.get_running_loop()
+        next_check = loop.time() + check_s
+        quiet_until = loop.time() + KEEPALIVE_S
         try:
             yield ": connected\n\n"
             while True:
+                now = loop.time()
+                if still_valid is not None and now >= next_check:
+                    next_check = now + check_s
+                    if not await still_valid():
+                        REVOKED.inc()
+                        yield f"event: revoked\ndata: {json.dumps({'reason': 'the API key was rotated or revoked'})}\n\n"
+                        return
+                wait = min(quiet_until, next_check if still_valid is not None else quiet_until) - loop.time()
                 try:
-                    seq, event = await asyncio.wait_for(client.queue.get(), KEEPALIVE_S)
+                    seq, event = await asyncio.wait_for(client.queue.get(), max(wait, 0.0))
                 except TimeoutError:
-                    yield ": keep-alive\n\n"
+                    if loop.time() >= quiet_until:
+                        quiet_until = loop.time() + KEEPALIVE_S
+                        yield ": keep-alive\n\n"
                     continue
+                quiet_until = loop.time() + KEEPALIVE_S
                 if client.dropped:
                     yield f"event: dropped\ndata: {json.dumps({'count': client.dropped})}\n\n"
                     client.dropped = 0

@@ -18,6 +18,7 @@ interface, never operators' own.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import time
 from datetime import UTC, datetime
@@ -27,7 +28,8 @@ from fastapi import APIRouter, Depends, HTTPException, Path, Request
 from fastapi.responses import JSONResponse
 from pydantic import Field
 
-from api.access import fp_client
+from api.access import DIRECT, PLAN, fp_client
+from api.airspace import PolicyRefusal
 from api.models import Problem, Shape, Time, Volume4D
 from api.store import Conflict, NotFound, Operator, Plan, Store, StrategicConflict
 from services.common.extents import FOREVER
@@ -48,7 +50,8 @@ PlanStatus = Literal["NotPlanned", "Planned", "OkToFly", "OffNominal", "Closed"]
 
 class BasicFlightPlanInformation(Shape):
     usage_state: UsageState
-    uas_state: UasState
+    uas_state: UasState = "NotSpecified"
+    """Optional since v0.6.0 (the version answered in /status)."""
     area: list[Volume4D] = Field([], max_length=200)
 
 
@@ -114,7 +117,13 @@ STATE_OF_STATUS = {"Accepted": "Planned", "Activated": "OkToFly", "Nonconforming
 
 router = APIRouter(prefix="/flight_planning/v1", tags=["flight_planning"])
 CLEAR_AREA_ACCOUNT = "internal:clear-area"
-Client = Annotated[dict, Depends(fp_client)]
+# Scopes per route as the interface's v0.6.0 YAML gives them: the virtual user plans and reads its
+# notifications (``plan``); the test director reads the status, clears the area and removes
+# plans (``direct_automated_test``). DELETE keeps accepting ``plan`` too: the clients of earlier
+# versions close their own plans with it.
+Planner = Annotated[dict, Depends(fp_client(PLAN))]
+Director = Annotated[dict, Depends(fp_client(DIRECT))]
+Closer = Annotated[dict, Depends(fp_client(PLAN, DIRECT))]
 PlanId = Annotated[str, Path(pattern=FLIGHT_PLAN_ID, min_length=36, max_length=36)]
 
 
@@ -144,7 +153,7 @@ def _target_state(info: BasicFlightPlanInformation) -> str:
 
 
 @router.get("/status", response_model=StatusResponse, responses=FP_AUTH)
-def status(_client: Client) -> dict:
+def status(_client: Director) -> dict:
     """Readiness of this interface."""
     return {"status": "Ready", "api_name": API_NAME, "api_version": API_VERSION}
 
@@ -152,7 +161,7 @@ def status(_client: Client) -> dict:
 @router.put("/flight_plans/{flight_plan_id}", response_model=UpsertFlightPlanResponse,
             responses={**FP_AUTH, 409: {"model": Problem, "description": "request_id reused for another plan"}})
 def upsert_flight_plan(flight_plan_id: PlanId, body: UpsertFlightPlanRequest, request: Request,
-                       client: Client) -> dict:
+                       client: Planner) -> dict:
     """A virtual user creates, changes or closes a flight plan."""
     store: Store = request.app.state.store
     saved = store.saved_response(body.request_id)
@@ -200,13 +209,17 @@ def _upsert(store: Store, request: Request, operator: Operator, drone_id: str, f
         return _answer("Rejected", current, "basic_information.area: the flight has already ended")
     priority = body.flight_plan.astm_f3548_21.priority if body.flight_plan.astm_f3548_21 else 0
     plan = Plan(route=[], extents=extents, speed_ms=10.0, priority=priority, state=state,
-                origin="flight_planning",
+                origin="flight_planning", field="area", priority_field="astm_f3548_21.priority",
                 volumes=[v.model_dump(mode="json", exclude_none=True) for v in info.area])
+    grant = request.app.state.settings.airspace.flight_planning_max_priority
+    operator = dataclasses.replace(operator, max_priority=grant)
     try:
         row, overlaps = store.plan_flight(operator, drone_id, plan, flight_plan_id,
                                           hypothetical=body.execution_style == "Hypothetical",
                                           force=body.execution_style == "InReality"
                                           or state in ("Nonconforming", "Contingent"))
+    except PolicyRefusal as exc:
+        return _answer("Rejected", current, f"{'.'.join(str(p) for p in exc.loc[1:])}: {exc}")
     except StrategicConflict as exc:
         return _answer("Rejected", current, str(exc))
     except Conflict as exc:
@@ -214,34 +227,40 @@ def _upsert(store: Store, request: Request, operator: Operator, drone_id: str, f
     notes = f"planned; overlaps lower-priority flights {', '.join(overlaps)}" if overlaps else "planned"
     if body.execution_style != "Hypothetical":
         bridge.publish_flight(row)
-    return _answer("Completed", STATE_OF_STATUS[state], notes)
+    # The overlaps are the advisory the user is given (their operators are notified).
+    return _answer("Completed", STATE_OF_STATUS[state], notes,
+                   "AtLeastOneAdvisoryOrCondition" if overlaps else "NoAdvisoriesOrConditions")
 
 
-def _answer(result: str, status_: str, notes: str) -> dict:
+def _answer(result: str, status_: str, notes: str, advisories: str = "Unknown") -> dict:
     return {"planning_result": result, "notes": notes, "flight_plan_status": status_,
-            "includes_advisories": "Unknown"}
+            "includes_advisories": advisories}
 
 
 @router.delete("/flight_plans/{flight_plan_id}", response_model=DeleteFlightPlanResponse,
                responses=FP_AUTH)
-def delete_flight_plan(flight_plan_id: PlanId, request: Request, client: Client) -> dict:
-    """The test director removes a flight plan that is no longer needed."""
+def delete_flight_plan(flight_plan_id: PlanId, request: Request, client: Closer) -> dict:
+    """The test director removes a flight plan that is no longer needed (a ``plan`` token: only
+    its own user's)."""
     store: Store = request.app.state.store
+    director = DIRECT in str(client.get("scope", "")).split()
     operator, _drone = _user(store, client)
     try:
         flight = store.get_flight(flight_plan_id)
     except NotFound as exc:
         raise HTTPException(404, f"no flight plan {flight_plan_id}") from exc
-    if flight["origin"] != "flight_planning" or flight["operator_id"] != operator.id:
+    if flight["origin"] != "flight_planning" or (flight["operator_id"] != operator.id and not director):
         raise HTTPException(404, f"no flight plan {flight_plan_id}")
     if flight["state"] != "Ended":
-        row = store.set_flight_state(flight_plan_id, operator, "Ended")
+        closer = operator if flight["operator_id"] == operator.id else \
+            store.service_operator(CLEAR_AREA_ACCOUNT, role="admin")
+        row = store.set_flight_state(flight_plan_id, closer, "Ended")
         request.app.state.bridge.publish_flight(row)
     return _answer("Completed", "Closed", "closed")
 
 
 @router.post("/clear_area_requests", response_model=ClearAreaResponse, responses=FP_AUTH)
-def clear_area(body: ClearAreaRequest, request: Request, _client: Client) -> dict:
+def clear_area(body: ClearAreaRequest, request: Request, _client: Director) -> dict:
     """End every flight made through this interface that meets the extent."""
     store: Store = request.app.state.store
     saved = store.saved_response(f"clear:{body.request_id}")
@@ -269,7 +288,7 @@ def clear_area(body: ClearAreaRequest, request: Request, _client: Client) -> dic
 
 @router.get("/user_notifications", response_model=QueryUserNotificationsResponse,
             responses={**FP_AUTH, 400: {"model": Problem, "description": "after missing or after > before"}})
-def user_notifications(request: Request, client: Client, after: datetime | None = None,
+def user_notifications(request: Request, client: Planner, after: datetime | None = None,
                        before: datetime | None = None):
     """Notifications the virtual user saw between ``after`` and ``before`` (default now)."""
     if after is None:

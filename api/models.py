@@ -9,7 +9,15 @@ from __future__ import annotations
 from datetime import UTC, datetime
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    field_serializer,
+    field_validator,
+    model_serializer,
+    model_validator,
+)
 
 from services.common.extents import FOREVER, Extent
 
@@ -23,9 +31,16 @@ class Body(BaseModel):
 
 
 class Shape(BaseModel):
-    """An F3548 shape: fields that are not declared are ignored, as F3548 asks."""
+    """An F3548 shape: fields that are not declared are ignored, as F3548 asks, and fields
+    without a value are left out of answers (F3548's schemas have no nullable fields: an explicit
+    null is not valid there)."""
 
     model_config = ConfigDict(extra="ignore")
+
+    @model_serializer(mode="wrap")
+    def _no_nulls(self, handler):
+        out = handler(self)
+        return {k: v for k, v in out.items() if v is not None} if isinstance(out, dict) else out
 
 
 # -- ASTM F3548 geotemporal shapes ---------------------------------------------------
@@ -63,7 +78,18 @@ class Time(Shape):
     def _zoned(self) -> Time:
         if self.value.tzinfo is None:
             raise ValueError("value: the time zone must be given (for example Z)")
+        try:
+            utc = self.value.astimezone(UTC)
+        except (OverflowError, ValueError):
+            raise ValueError("value: out of range") from None
+        if not 1970 <= utc.year <= 9999:
+            raise ValueError("value: must be between 1970 and 9999 (UTC)")
+        self.value = utc  # answered back in Z, as it is stored
         return self
+
+    @field_serializer("value")
+    def _in_z(self, value: datetime) -> str:
+        return value.astimezone(UTC).isoformat().replace("+00:00", "Z")
 
     @classmethod
     def of(cls, t: float) -> Time:
@@ -289,6 +315,13 @@ class OperatorIn(Body):
     role: Literal["operator", "traffic", "admin"] = "operator"
     regions: list[Annotated[str, Field(pattern=REGION)]] = Field(
         [], max_length=1000, description="traffic operators: the region tiles they oversee (none: all)")
+    max_priority: int | None = Field(None, ge=0, le=100, description=(
+        "the highest priority the operator may file at (none: airspace.normal_priority); for "
+        "operators such as emergency services"))
+
+
+class OperatorGrant(Body):
+    max_priority: int | None = Field(ge=0, le=100, description="none: back to airspace.normal_priority")
 
 
 class OperatorOut(BaseModel):
@@ -296,6 +329,7 @@ class OperatorOut(BaseModel):
     name: str
     role: str
     regions: list[str] = []
+    max_priority: int | None = None
 
 
 class OperatorCreated(OperatorOut):

@@ -19,7 +19,10 @@ import uuid
 from dataclasses import dataclass, field
 from typing import Any
 
+from api.airspace import check_held, check_priority, check_volumes, held_km2
 from api.backends import Backend, open_backend
+from api.sealing import Sealer, is_sealed
+from services.common.config import AirspaceConfig
 from services.common.extents import Extent, overlaps_4d
 from services.common.geodesy import regions_in_bbox
 from services.common.schemas import decode, encode
@@ -64,6 +67,8 @@ class Operator:
     role: str
     regions: tuple[str, ...] = ()
     """Traffic operators: the region tiles they oversee (empty: every region)."""
+    max_priority: int | None = None
+    """The highest priority an admin lets this operator file at (None: the policy's normal one)."""
 
     def oversees(self, regions) -> bool:
         """Whether a thing touching these regions is in this operator's view."""
@@ -71,7 +76,7 @@ class Operator:
 
 
 def _operator(row: dict) -> Operator:
-    return Operator(row["id"], row["name"], row["role"], _split(row.get("regions", "")))
+    return Operator(row["id"], row["name"], row["role"], _split(row.get("regions", "")), row.get("max_priority"))
 
 
 def _split(text: str) -> tuple[str, ...]:
@@ -95,6 +100,10 @@ class Plan:
     origin: str = "v1"
     volumes: list[dict] = field(default_factory=list)
     """The extents as F3548 Volume4D JSON, as they are answered back."""
+    field: str = "volumes"
+    """Where the extents came from in the request (``route``: a corridor; ``area``: flight_planning),
+    for the refusals that name it."""
+    priority_field: str = "priority"
 
 
 def hash_key(key: str) -> str:
@@ -115,24 +124,51 @@ def may_write(operator: Operator, owner: str) -> bool:
 
 
 class Store:
-    def __init__(self, db: str | Backend, tile_deg: float = 1.0) -> None:
+    def __init__(self, db: str | Backend, tile_deg: float = 1.0, airspace: AirspaceConfig | None = None,
+                 secret: str = "") -> None:
+        """``airspace``: the fair-airspace policy every flight is held to (None: none, for tests
+        of the strategic check alone). ``secret``: the deployment's command secret, which seals
+        the drones' signing keys at rest (api/sealing.py); without one they are kept as given."""
         self.db = db if isinstance(db, Backend) else open_backend(str(db))
         self.tile_deg = tile_deg
+        self.airspace = airspace
+        self.sealer = Sealer(secret) if secret else None
         self.db.migrate()
+        if self.sealer is not None:
+            self._seal_clear_keys()
+
+    def _seal_clear_keys(self) -> None:
+        """Signing keys stored before sealing existed are sealed once, at start."""
+        clear = [r for r in self.db.rows("SELECT id, signing_key FROM drones")
+                 if r["signing_key"] and not is_sealed(r["signing_key"])]
+        if clear:
+            with self.db.write():
+                for r in clear:
+                    self.db.execute("UPDATE drones SET signing_key = ? WHERE id = ?",
+                                    (self.sealer.seal(r["id"], r["signing_key"]), r["id"]))
 
     def ping(self) -> None:
         self.db.one("SELECT 1 AS ok")
 
     # -- operators -------------------------------------------------------------------
-    def create_operator(self, name: str, role: str = "operator", regions=()) -> tuple[Operator, str]:
+    def create_operator(self, name: str, role: str = "operator", regions=(),
+                        max_priority: int | None = None) -> tuple[Operator, str]:
         """A new operator and its API key (shown once, stored hashed)."""
         op_id = uuid.uuid4().hex[:12]
         key_id, key = _new_key()
         with self.db.write():
-            self.db.execute("INSERT INTO operators (id, name, role, key_id, key_hash, created, regions)"
-                            " VALUES (?, ?, ?, ?, ?, ?, ?)",
-                            (op_id, name, role, key_id, hash_key(key), time.time(), _joined(regions)))
-        return Operator(op_id, name, role, tuple(sorted(set(regions)))), key
+            self.db.execute("INSERT INTO operators (id, name, role, key_id, key_hash, created, regions, max_priority)"
+                            " VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                            (op_id, name, role, key_id, hash_key(key), time.time(), _joined(regions), max_priority))
+        return Operator(op_id, name, role, tuple(sorted(set(regions))), max_priority), key
+
+    def grant_priority(self, op_id: str, max_priority: int | None) -> Operator:
+        """An admin's grant: the highest priority the operator may file at (None: the normal)."""
+        with self.db.write():
+            if self.db.one("SELECT id FROM operators WHERE id = ?", (op_id,)) is None:
+                raise NotFound(op_id)
+            self.db.execute("UPDATE operators SET max_priority = ? WHERE id = ?", (max_priority, op_id))
+        return _operator(self.db.one("SELECT * FROM operators WHERE id = ?", (op_id,)))
 
     def service_operator(self, name: str, role: str = "operator") -> Operator:
         """The operator of this name, made (without a usable key) the first time."""
@@ -173,6 +209,8 @@ class Store:
         if owner != operator.id and operator.role != "admin":
             raise NotFound(owner)
         fields["signing_key"] = fields.get("signing_key") or secrets.token_hex(32)
+        if self.sealer is not None:
+            fields["signing_key"] = self.sealer.seal(drone_id, fields["signing_key"])
         fields["registration"] = secrets.token_hex(16)
         row = {"id": drone_id, "operator_id": owner, **fields, "created": now, "updated": now}
         cols = ", ".join(row)
@@ -195,6 +233,8 @@ class Store:
             raise NotFound(drone_id)
         if not secrets_too:
             row.pop("signing_key", None)
+        elif self.sealer is not None and row.get("signing_key"):
+            row["signing_key"] = self.sealer.open(drone_id, row["signing_key"])
         return row
 
     def list_drones(self, operator: Operator | None = None) -> list[dict[str, Any]]:
@@ -252,6 +292,14 @@ class Store:
         what it may not overlap, unless ``force`` (a flight reported as already
         happening): then those are returned among the overlaps and notified.
         """
+        if self.airspace is not None:
+            check_priority(plan.priority, operator.role, operator.max_priority, self.airspace,
+                           ("body", plan.priority_field))
+            check_volumes(plan.extents, time.time(), self.airspace, plan.field)
+        # The exact test (polygons: the costly part) runs here, outside the write lock that other
+        # operators' writes wait on; inside it, only volumes stored meanwhile are tested.
+        known: dict[tuple[int, int], bool] = {}
+        self.conflicts(plan.extents, plan.priority, exclude=flight_id or "", known=known)
         with self.db.write():
             drone = self.get_drone(drone_id, operator)
             if not may_write(operator, drone["operator_id"]):
@@ -263,7 +311,14 @@ class Store:
                 if existing["state"] == "Ended":
                     raise Conflict(f"flight {flight_id} has ended")
             flight_id = flight_id or uuid.uuid4().hex[:12]
-            blocking, geofences, overlaps = self.conflicts(plan.extents, plan.priority, exclude=flight_id)
+            if self.airspace is not None:
+                held = self.db.one("SELECT COUNT(*) AS n, COALESCE(SUM(area_km2), 0) AS km2 FROM flights"
+                                   " WHERE operator_id = ? AND state != 'Ended' AND id != ?",
+                                   (drone["operator_id"], flight_id))
+                check_held(int(held["n"]), float(held["km2"]), plan.extents, self.airspace,
+                           replacing=existing is not None)
+            blocking, geofences, overlaps = self.conflicts(plan.extents, plan.priority, exclude=flight_id,
+                                                           known=known)
             if (blocking or geofences) and not force:
                 raise StrategicConflict(blocking, geofences)
             overlaps = sorted(set(overlaps) | set(blocking))
@@ -276,20 +331,20 @@ class Store:
             if existing is None:
                 self.db.execute(
                     "INSERT INTO flights (id, drone_id, operator_id, state, route, speed_ms, created, updated,"
-                    " priority, volumes, time_start, time_end, origin, regions)"
-                    " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    " priority, volumes, time_start, time_end, origin, regions, area_km2)"
+                    " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                     (flight_id, drone_id, drone["operator_id"], plan.state, json.dumps(plan.route),
                      plan.speed_ms, now, now, plan.priority, json.dumps(plan.volumes), t0, t1, plan.origin,
-                     regions))
+                     regions, held_km2(plan.extents)))
                 self._change(operator, "flight", flight_id, "submitted", state=plan.state)
             else:
                 if plan.state != existing["state"] and plan.state not in FLIGHT_TRANSITIONS[existing["state"]]:
                     raise Conflict(f"flight {flight_id} cannot go from {existing['state']} to {plan.state}")
                 self.db.execute(
                     "UPDATE flights SET state = ?, route = ?, speed_ms = ?, updated = ?, priority = ?,"
-                    " volumes = ?, time_start = ?, time_end = ?, regions = ? WHERE id = ?",
+                    " volumes = ?, time_start = ?, time_end = ?, regions = ?, area_km2 = ? WHERE id = ?",
                     (plan.state, json.dumps(plan.route), plan.speed_ms, now, plan.priority,
-                     json.dumps(plan.volumes), t0, t1, regions, flight_id))
+                     json.dumps(plan.volumes), t0, t1, regions, held_km2(plan.extents), flight_id))
                 self._drop_volumes("flight", flight_id)
                 self._change(operator, "flight", flight_id, "replanned", state=plan.state)
             if plan.state != "Ended":
@@ -299,18 +354,24 @@ class Store:
                                      "reason": "a higher-priority flight overlaps this flight"})
         return self.get_flight(flight_id), overlaps
 
-    def conflicts(self, extents: list[Extent], priority: int, exclude: str = ""
-                  ) -> tuple[list[str], list[str], list[str]]:
-        """(blocking flights, geofences, lower-priority flights) that the extents meet."""
+    def conflicts(self, extents: list[Extent], priority: int, exclude: str = "",
+                  known: dict[tuple[int, int], bool] | None = None) -> tuple[list[str], list[str], list[str]]:
+        """(blocking flights, geofences, lower-priority flights) that the extents meet.
+        ``known``: (extent index, volume id) -> whether they meet, filled in as tested (a stored
+        volume's shape never changes: a replan stores new ones)."""
         blocking: set[str] = set()
         fences: set[str] = set()
         lower: set[str] = set()
-        for extent in extents:
+        known = {} if known is None else known
+        for i, extent in enumerate(extents):
             args = self.db.candidate_args(extent.bbox(), extent.t0, extent.t1, extent.alt_lo, extent.alt_hi)
             for row in self.db.rows(self.db.candidate_sql(), args):
                 if row["owner_kind"] == "flight" and row["owner_id"] == exclude:
                     continue
-                if not overlaps_4d(extent, _extent(row["shape"])):
+                meets = known.get((i, row["id"]))
+                if meets is None:
+                    meets = known[(i, row["id"])] = overlaps_4d(extent, _extent(row["shape"]))
+                if not meets:
                     continue
                 if row["owner_kind"] == "geofence":
                     fences.add(row["owner_id"])

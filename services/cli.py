@@ -272,7 +272,8 @@ def main(argv: list[str] | None = None) -> int:
     if cmd == "admin":
         from api.store import NotFound, Store
 
-        store = Store(settings.api.database(), settings.grid.tile_deg)
+        store = Store(settings.api.database(), settings.grid.tile_deg, settings.airspace,
+                      settings.security.command_secret)
         if args.admin_command == "create-operator":
             from api.models import RESERVED_NAMES
 

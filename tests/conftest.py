@@ -112,5 +112,6 @@ def _fp_keys(stack: Stack) -> str:
                                                      serialization.PublicFormat.SubjectPublicKeyInfo))
     stack.env["DACM_API__FP_PUBLIC_KEY"] = str(public)
     stack.env["DACM_API__FP_AUDIENCE"] = "localhost"
+    stack.env["DACM_API__FP_ISSUER"] = "test-authority"
     return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
                              serialization.NoEncryption()).decode()

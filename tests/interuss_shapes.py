@@ -39,7 +39,7 @@ UPSERT_REQUEST = {
     "type": "object", "required": ["flight_plan", "execution_style", "request_id"],
     "properties": {
         "flight_plan": {"type": "object", "required": ["basic_information"], "properties": {
-            "basic_information": {"type": "object", "required": ["usage_state", "uas_state"], "properties": {
+            "basic_information": {"type": "object", "required": ["usage_state"], "properties": {  # v0.6.0: uas_state optional
                 "usage_state": {"enum": ["Planned", "InUse", "Closed"]},
                 "uas_state": FUNCTIONAL_STATE,
                 "area": {"type": "array", "items": VOLUME4D}}},

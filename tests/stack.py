@@ -68,6 +68,10 @@ class Stack:
             "DACM_API__PORT": str(self.api_port),
             "DACM_API__DB_PATH": str(self.db),
             "PYTHONUNBUFFERED": "1",
+            # The tests drive the api far faster than an operator: the rate limit is tested on
+            # its own (tests/test_api_abuse.py), with its own limits.
+            "DACM_API__RATE_PER_S": "100000",
+            "DACM_API__RATE_BURST": "100000",
         })
         self.sessions: list[zenoh.Session] = []
 

@@ -56,6 +56,8 @@ TABLE = [
     ("GET", "/v1/me", lambda a: ("/v1/me", None), {}),
     ("POST", "/v1/operators", lambda a: ("/v1/operators", {"name": "x"}), ADMIN_ONLY),
     ("GET", "/v1/operators", lambda a: ("/v1/operators", None), ADMIN_ONLY),
+    ("PATCH", "/v1/operators/{operator_id}",
+     lambda a: (f"/v1/operators/{_new_op(a)}", {"max_priority": 5}), ADMIN_ONLY),
     ("POST", "/v1/operators/{operator_id}/key",
      lambda a: (f"/v1/operators/{_new_op(a)}/key", None), ADMIN_ONLY),
     ("POST", "/v1/drones", lambda a: ("/v1/drones", {"transponder": f"N{uuid.uuid4().hex[:8]}"}), OPS_ONLY),

@@ -23,7 +23,8 @@ def rfc3339(t: float) -> str:
 
 
 def token(api: Api, scope: str = PLAN, sub: str = "uss_qualifier", key: str | None = None, **claims) -> str:
-    body = {"sub": sub, "scope": scope, "aud": "localhost", "exp": int(time.time()) + 600, **claims}
+    body = {"sub": sub, "scope": scope, "aud": "localhost", "iss": "test-authority",
+            "exp": int(time.time()) + 600, **claims}
     return jwt.encode(body, key or api.fp_private_key, algorithm="RS256")
 
 
@@ -71,31 +72,48 @@ def test_tokens_are_verified_and_scopes_checked(api: Api) -> None:
         serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()).decode()
     assert fp(api, token(api, key=stranger)).get(url).status_code == 401
     assert fp(api, token(api, exp=int(time.time()) - 10)).get(url).status_code == 401
-    assert fp(api, token(api, aud="elsewhere.example")).get(url).status_code == 401
+    assert fp(api, token(api, scope=DIRECT, aud="elsewhere.example")).get(url).status_code == 401
+    assert fp(api, token(api, scope=DIRECT, iss="another-authority")).get(url).status_code == 401
+    no_iss = {"sub": "x", "scope": DIRECT, "aud": "localhost", "exp": int(time.time()) + 60}
+    assert fp(api, jwt.encode(no_iss, api.fp_private_key, algorithm="RS256")).get(url).status_code == 401
+    no_aud = {"sub": "x", "scope": DIRECT, "iss": "test-authority", "exp": int(time.time()) + 60}
+    assert fp(api, jwt.encode(no_aud, api.fp_private_key, algorithm="RS256")).get(url).status_code == 401
     hs = jwt.encode({"sub": "x", "scope": PLAN, "aud": "localhost", "exp": int(time.time()) + 60},
                     "a-shared-secret-that-must-not-work-0123456789", algorithm="HS256")
     assert fp(api, hs).get(url).status_code == 401
     assert fp(api, token(api, scope="utm.strategic_coordination")).get(url).status_code == 403
-    # Either scope is accepted on every route of the interface.
+    # Scopes per route, as the interface's YAML gives them: the virtual user plans and reads its
+    # notifications; the director reads the status and clears the area; DELETE takes either.
     now = time.time()
-    for scope in (PLAN, DIRECT, f"other {DIRECT}"):
-        c = fp(api, token(api, scope=scope, sub=f"s-{scope}"))
+    user, director = fp(api, token(api, scope=PLAN, sub="s-user")), fp(api, token(api, scope=DIRECT, sub="s-dir"))
+    both = fp(api, token(api, scope=f"other {PLAN} {DIRECT}", sub="s-both"))
+    area = [volume(40.3, 7.0, 100, now + 60, now + 600)]
+    clear = {"request_id": uuid.uuid4().hex, "extent": area[0]}
+    assert user.get(url).status_code == 403
+    assert user.post("/flight_planning/v1/clear_area_requests", json=clear).status_code == 403
+    assert director.put(f"/flight_planning/v1/flight_plans/{uuid.uuid4()}", json=upsert(area=area)).status_code == 403
+    assert director.get("/flight_planning/v1/user_notifications",
+                        params={"after": rfc3339(now - 60)}).status_code == 403
+    for c in (director, both):
         r = c.get(url)
         assert r.status_code == 200
         jsonschema_rs.validate(shapes.STATUS_RESPONSE, r.json())
+    for k, c in enumerate((user, both, user)):
         plan_id = str(uuid.uuid4())
-        area = [volume(40 + len(scope) * 0.01, 7.0, 100, now + 60, now + 600)]
+        area = [volume(40 + k * 0.05, 7.0, 100, now + 60, now + 600)]
         assert put_plan(c, plan_id, upsert(area=area))["planning_result"] == "Completed"
         r = c.get("/flight_planning/v1/user_notifications", params={"after": rfc3339(now - 60)})
         assert r.status_code == 200
         jsonschema_rs.validate(shapes.USER_NOTIFICATIONS_RESPONSE, r.json())
-        clear = {"request_id": uuid.uuid4().hex, "extent": area[0]}
-        r = c.post("/flight_planning/v1/clear_area_requests", json=clear)
+        closer = (user, both, director)[k]  # its own user with plan, or the director
+        r = closer.delete(f"/flight_planning/v1/flight_plans/{plan_id}")
+        assert r.status_code == 200, r.text
+        jsonschema_rs.validate(shapes.DELETE_RESPONSE, r.json())
+        assert api.admin.get(f"/v1/flights/{plan_id}").json()["state"] == "Ended"
+    for c in (director, both):
+        r = c.post("/flight_planning/v1/clear_area_requests", json={**clear, "request_id": uuid.uuid4().hex})
         assert r.status_code == 200
         jsonschema_rs.validate(shapes.CLEAR_AREA_RESPONSE, r.json())
-        r = c.delete(f"/flight_planning/v1/flight_plans/{plan_id}")
-        assert r.status_code == 200
-        jsonschema_rs.validate(shapes.DELETE_RESPONSE, r.json())
 
 
 def test_planning_conflicts_priorities_notifications_and_states(api: Api) -> None:
@@ -164,13 +182,15 @@ def test_request_ids_are_idempotent_and_clear_area_spares_operators(api: Api) ->
     assert c.put("/flight_planning/v1/flight_plans/not-a-uuid", json=body).status_code == 422
     # An operator's own flight in the same area is not cleared; the interface's are.
     api.alice.post("/v1/drones", json={"id": "own", "transponder": "OWN1"})
+    assert api.admin.patch(f"/v1/operators/{api.ids['alice']}", json={"max_priority": 50}).status_code == 200
     own = api.alice.post("/v1/flights", json={"drone_id": "own", "priority": 50,
                                               "route": [{"lat": 45.0, "lon": 6.0, "alt_m": 550}]})
     assert own.status_code == 201, own.text
     clear = {"request_id": uuid.uuid4().hex, "extent": volume(45.0, 6.0, 2000, time.time(), time.time() + 3600,
                                                              lo=0, hi=10000)}
     jsonschema_rs.validate(shapes.CLEAR_AREA_REQUEST, clear)
-    r = c.post("/flight_planning/v1/clear_area_requests", json=clear).json()
+    director = fp(api, token(api, scope=DIRECT, sub="director"))  # the sub no longer maps to the director
+    r = director.post("/flight_planning/v1/clear_area_requests", json=clear).json()
     assert r["outcome"]["success"] and r["outcome"]["details"]["flight_plans"] == [plan_id]
     assert api.admin.get(f"/v1/flights/{plan_id}").json()["state"] == "Ended"
     assert api.alice.get(f"/v1/flights/{own.json()['id']}").json()["state"] == "Accepted"

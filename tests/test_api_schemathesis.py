@@ -29,7 +29,7 @@ def test_schemathesis_finds_nothing(api: Api) -> None:
     assert out.returncode == 0, out.stdout[-6000:] + out.stderr[-2000:]
     assert " passed" in out.stdout and "generated" in out.stdout
     # The flight_planning interface with a valid token of the test authority.
-    token = jwt.encode({"sub": "schemathesis", "aud": "localhost", "exp": int(time.time()) + 900,
+    token = jwt.encode({"sub": "schemathesis", "aud": "localhost", "iss": "test-authority", "exp": int(time.time()) + 900,
                         "scope": "interuss.flight_planning.plan interuss.flight_planning.direct_automated_test"},
                        api.fp_private_key, algorithm="RS256")
     out = _schemathesis(api, f"Authorization: Bearer {token}", "--include-path-regex", "^/flight_planning/")

@@ -15,7 +15,7 @@ import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 ENV_PREFIX = "DACM_"
 CONFIG_ENV = "DACM_CONFIG"
@@ -256,7 +256,10 @@ class ApiConfig(Section):
     fp_public_key: str = ""
     """PEM file of the RS256 public key that signs flight_planning tokens; empty turns that interface off."""
     fp_audience: str = ""
-    """The ``aud`` flight_planning tokens must carry (this api's host name); empty accepts any."""
+    """The ``aud`` flight_planning tokens must carry (this api's host name); required with
+    ``fp_public_key`` (empty accepted any audience) ..."""
+    fp_issuer: str = ""
+    """... and the ``iss`` they must carry (the test authority's), required with it too."""
     traffic_max_deg: float = Field(4.0, gt=0)
     """Largest side of a traffic snapshot's bounding box, degrees."""
     stream_buffer: int = Field(1000, ge=10)
@@ -268,8 +271,25 @@ class ApiConfig(Section):
     idle_timeout_s: float = Field(5.0, gt=0)
     """A kept-alive connection idle this long is closed (uvicorn's timeout_keep_alive)."""
     header_timeout_s: float = Field(10.0, gt=0)
+    rate_per_s: float = Field(50.0, gt=0)
+    """Requests per second an operator's key may make, on average (api/ratelimit.py) ..."""
+    rate_burst: int = Field(200, ge=1)
+    """... and at once: beyond, 429 with Retry-After."""
+    traffic_queries: int = Field(4, ge=1)
+    """/v1/traffic calls that may wait on the trackers' snapshots at once (the others are answered
+    from the twins the api already holds, or 503 with Retry-After)."""
+    key_check_s: float = Field(1.0, gt=0)
+    """An event stream checks its key this often: rotated or revoked, the stream ends."""
     """A connection whose request headers are not complete this long after it opened (or after
     the request began) is closed."""
+
+    @model_validator(mode="after")
+    def _fp_trust(self) -> ApiConfig:
+        if self.fp_public_key and not self.fp_audience:
+            raise ValueError("fp_audience: required when fp_public_key is set (the aud tokens must carry)")
+        if self.fp_public_key and not self.fp_issuer:
+            raise ValueError("fp_issuer: required when fp_public_key is set (the iss tokens must carry)")
+        return self
 
     def database(self) -> str:
         return self.db_url or self.db_path
@@ -320,6 +340,40 @@ class LogConfig(Section):
     as_json: bool = False
 
 
+class AirspaceConfig(Section):
+    """Fair airspace (api/airspace.py): what one flight and one operator may take. The defaults
+    fit drone operations under EU 2019/947's specific category and FAA Part 107 (below 120 m
+    AGL, visual or extended line of sight); a larger operation is an admin's grant."""
+
+    normal_priority: int = Field(0, ge=0, le=100)
+    """What operators file at, and the most they may ask for, unless an admin grants an operator
+    more (``max_priority``, for example emergency services); admins file at any priority."""
+    flight_planning_max_priority: int = Field(100, ge=0, le=100)
+    """The InterUSS flight_planning interface's users may ask for up to this: its callers are the
+    USS's own planning clients holding tokens of the issuer it trusts (uss_qualifier's priority
+    scenarios need it); lower it when that interface is opened to operators directly."""
+    max_radius_m: float = Field(5_000.0, gt=0)
+    """A circle's radius at most ..."""
+    max_side_m: float = Field(10_000.0, gt=0)
+    """... a polygon's extent (either side of the box around it) at most ..."""
+    max_vertices: int = Field(100, ge=3)
+    max_volumes: int = Field(100, ge=1)
+    """... volumes a flight (and a route's corridor legs) at most ..."""
+    max_altitude_span_m: float = Field(600.0, gt=0)
+    """... from a volume's lower to its upper altitude at most (both must be given) ..."""
+    min_altitude_m: float = Field(-500.0)
+    max_altitude_m: float = Field(10_000.0)
+    """... altitudes (W84) within these ..."""
+    max_duration_s: float = Field(12 * 3600.0, gt=0)
+    """... a volume's duration at most (every volume must end) ..."""
+    max_ahead_s: float = Field(30 * 86400.0, gt=0)
+    """... and a volume starts at most this far ahead."""
+    max_live_flights: int = Field(50, ge=1)
+    """An operator's flights not Ended at once at most ..."""
+    max_held_km2: float = Field(100.0, gt=0)
+    """... and the footprints of their volumes (km^2, summed) at most."""
+
+
 class ConformanceConfig(Section):
     """Conformance monitoring (services/deconflict/conformance.py): each Activated flight's twin
     against its 4D volumes, as ASTM F3548 asks of a USS and InterUSS's Flight Blender does."""
@@ -356,6 +410,7 @@ class Settings(Section):
     tracker: TrackerConfig = TrackerConfig()
     deconflict: DeconflictConfig = DeconflictConfig()
     conformance: ConformanceConfig = ConformanceConfig()
+    airspace: AirspaceConfig = AirspaceConfig()
     api: ApiConfig = ApiConfig()
     link: LinkConfig = LinkConfig()
     security: SecurityConfig = SecurityConfig()

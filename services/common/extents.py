@@ -8,12 +8,14 @@ volumes of a few tens of kilometres.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from services.common.geodesy import destination, initial_bearing_deg, to_enu
 from services.common.schemas import Extent
 
-__all__ = ["FOREVER", "Extent", "contains", "corridor", "outside_by", "overlaps_2d", "overlaps_4d"]
+__all__ = ["FOREVER", "Extent", "contains", "area_m2", "corridor", "outside_by", "span_m", "overlaps_2d", "overlaps_4d"]
 
 FOREVER = 4_102_444_800.0
 """2100-01-01: the end of a volume that gives no end time."""
@@ -167,3 +169,24 @@ def outside_by(extent: Extent, lat: float, lon: float, alt_m: float) -> tuple[fl
     poly = _plane(extent.polygon, lat0, lon0)
     point = np.asarray(to_enu(lat, lon, 0.0, lat0, lon0), dtype=float)[:2]
     return (0.0 if _inside(point, poly) else _distance_to_edges(point, poly)), vertical
+
+
+def area_m2(extent: Extent) -> float:
+    """The footprint's area (shoelace on the tangent plane at its centre; exact for a circle)."""
+    if extent.center is not None:
+        return math.pi * extent.radius_m ** 2
+    lat0 = float(np.mean([p[0] for p in extent.polygon]))
+    lon0 = float(np.mean([p[1] for p in extent.polygon]))
+    xy = _plane(extent.polygon, lat0, lon0)
+    x, y = xy[:, 0], xy[:, 1]
+    return float(abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))) / 2.0)
+
+
+def span_m(extent: Extent) -> float:
+    """The larger side of the box around the footprint, metres."""
+    if extent.center is not None:
+        return 2.0 * extent.radius_m
+    lat0 = float(np.mean([p[0] for p in extent.polygon]))
+    lon0 = float(np.mean([p[1] for p in extent.polygon]))
+    xy = _plane(extent.polygon, lat0, lon0)
+    return float(max(np.ptp(xy[:, 0]), np.ptp(xy[:, 1])))

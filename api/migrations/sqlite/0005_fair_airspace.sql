@@ -1,0 +1,4 @@
+-- Fair airspace: the priority an admin grants an operator (NULL: the policy's normal priority),
+-- and each flight's footprint, so an operator's airspace held at once is one sum in the write lock.
+ALTER TABLE operators ADD COLUMN max_priority INTEGER;
+ALTER TABLE flights ADD COLUMN area_km2 REAL NOT NULL DEFAULT 0;
