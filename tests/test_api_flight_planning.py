@@ -122,6 +122,7 @@ def test_planning_conflicts_priorities_notifications_and_states(api: Api) -> Non
     a, b, c = (str(uuid.uuid4()) for _ in range(3))
     got = put_plan(first, a, upsert())
     assert (got["planning_result"], got["flight_plan_status"]) == ("Completed", "Planned")
+    assert got["includes_advisories"] == "NoAdvisoriesOrConditions"
     # Another user at the same priority in the same 4D volume is rejected, naming the flight.
     got = put_plan(second, b, upsert())
     assert (got["planning_result"], got["flight_plan_status"]) == ("Rejected", "NotPlanned")
@@ -132,7 +133,9 @@ def test_planning_conflicts_priorities_notifications_and_states(api: Api) -> Non
     assert api.admin.get(f"/v1/flights/{b}").status_code == 404
     # For real at a higher priority: accepted, and the first user is told.
     t_before = time.time() - 1
-    assert put_plan(second, b, upsert(priority=10))["planning_result"] == "Completed"
+    got = put_plan(second, b, upsert(priority=10))
+    assert got["planning_result"] == "Completed" and a in got["notes"]
+    assert got["includes_advisories"] == "AtLeastOneAdvisoryOrCondition"  # the overlap it was told of
     r = first.get("/flight_planning/v1/user_notifications",
                   params={"after": rfc3339(t_before), "before": rfc3339(time.time() + 1)})
     notes = r.json()["user_notifications"]
@@ -169,6 +172,15 @@ def test_planning_conflicts_priorities_notifications_and_states(api: Api) -> Non
     sfc = volume(46.5, 7.5, 100, time.time() + 60, time.time() + 600)
     sfc["volume"]["altitude_lower"]["reference"] = "SFC"
     assert put_plan(first, str(uuid.uuid4()), upsert(area=[sfc]))["planning_result"] == "NotSupported"
+
+
+def test_uas_state_is_optional_since_v0_6_0(api: Api) -> None:
+    c = fp(api, token(api, sub="user-4"))
+    body = upsert(usage="InUse", area=[volume(44.0, 6.0, 100, time.time(), time.time() + 600)])
+    del body["flight_plan"]["basic_information"]["uas_state"]
+    jsonschema_rs.validate(shapes.UPSERT_REQUEST, body)
+    got = put_plan(c, str(uuid.uuid4()), body)
+    assert (got["planning_result"], got["flight_plan_status"]) == ("Completed", "OkToFly"), got
 
 
 def test_request_ids_are_idempotent_and_clear_area_spares_operators(api: Api) -> None:
