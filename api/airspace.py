@@ -86,13 +86,14 @@ def held_km2(extents: list[Extent]) -> float:
     return sum(area_m2(e) for e in extents) / 1e6
 
 
-def check_held(live_flights: int, held: float, new: list[Extent], cfg: AirspaceConfig,
+def check_held(live_flights: int, held: float, new_km2: float, cfg: AirspaceConfig,
                replacing: bool) -> None:
-    """An operator's airspace at once: ``live_flights`` and ``held`` km^2 besides this flight."""
+    """An operator's airspace at once: ``live_flights`` and ``held`` km^2 besides this flight
+    (``new_km2``)."""
     if not replacing and live_flights + 1 > cfg.max_live_flights:
         raise PolicyRefusal(("body",), f"the operator has {live_flights} flights not ended, "
                                        f"airspace.max_live_flights is {cfg.max_live_flights}")
-    total = held + held_km2(new)
+    total = held + new_km2
     if total > cfg.max_held_km2:
         raise PolicyRefusal(("body", "volumes"), f"the operator would hold {total:.1f} km^2 of volumes at once, "
                                                  f"over airspace.max_held_km2 ({cfg.max_held_km2:.0f})")

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import FastAPI, HTTPException, Query, Request, Response
+from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, StreamingResponse
 from fastapi.staticfiles import StaticFiles
@@ -34,7 +35,8 @@ from api.access import (
 from api.airspace import PolicyRefusal
 from api.bridge import Bridge
 from api.events import Broadcaster, Event
-from api.limits import BodyGuard, header_timeout_protocol
+from api.exact import ExactPool
+from api.limits import LARGE_BODY, BodyGuard, header_timeout_protocol
 from api.models import (
     AlertAckIn,
     ConflictProblem,
@@ -54,13 +56,12 @@ from api.models import (
     OperatorIn,
     OperatorOut,
     Problem,
-    Volume4D,
 )
+from api.plans import BadBody, prepare, volume_extents
 from api.ratelimit import RateLimiter
 from api.store import Conflict, NotFound, Operator, Plan, Store, StrategicConflict
 from services.common.auth import drone_key
 from services.common.config import Settings
-from services.common.extents import corridor
 from services.common.geodesy import region_of, regions_in_bbox
 
 REQUESTS = Counter("dacm_api_requests_total", "REST requests", ["method", "route", "status"])
@@ -81,6 +82,8 @@ DASHBOARD = Path(__file__).parent / "dashboard" / "static"
 def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
     store = Store(settings.api.database(), settings.grid.tile_deg, settings.airspace,
                   settings.security.command_secret)
+    if settings.api.exact_workers:
+        store.exact = ExactPool(settings.api.exact_workers)
     broadcaster = Broadcaster(settings.api.stream_buffer)
     bridge = Bridge(settings, store, broadcaster)
 
@@ -97,6 +100,8 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
             if with_bridge:
                 await asyncio.to_thread(starter.join, 5.0)
                 await asyncio.to_thread(bridge.close)
+            if store.exact is not None:
+                await asyncio.to_thread(store.exact.close)
 
     app = FastAPI(title="DACM grid service", version="0.2.0", lifespan=lifespan,
                   responses={400: {"model": Problem, "description": "the body is not JSON"}},
@@ -112,7 +117,8 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
     traffic_queries = threading.BoundedSemaphore(settings.api.traffic_queries)
     app.mount("/metrics", make_asgi_app())
     app.add_middleware(Measure)
-    app.add_middleware(BodyGuard, max_bytes=settings.api.max_body_bytes)
+    app.add_middleware(BodyGuard, max_bytes=settings.api.max_body_bytes,
+                       offload=store.exact.executor if store.exact is not None else None)
 
     # -- ops ---------------------------------------------------------------------------
     @app.get("/v1/health", tags=["ops"])
@@ -216,16 +222,34 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
         return Response(status_code=204)
 
     # -- flights -----------------------------------------------------------------------
-    @app.post("/v1/flights", status_code=201, response_model=FlightOut,
+    async def prepared(request: Request, new: bool) -> tuple[str, str, Plan]:
+        """The body validated and made a plan off the event loop: in a thread, or for a large
+        body in the exact-test workers (a submission at the limits would otherwise hold the
+        interpreter lock every other caller needs: api/plans.py)."""
+        body = await request.body()
+        limits = settings.airspace.model_dump()
+        try:
+            if len(body) > LARGE_BODY and store.exact is not None:
+                return await asyncio.wrap_future(store.exact.executor.submit(prepare, body, new, limits))
+            return await run_in_threadpool(prepare, body, new, limits)
+        except BadBody as exc:
+            raise RequestValidationError(exc.errors) from None
+
+    @app.post("/v1/flights", status_code=201, response_model=FlightOut, openapi_extra=body_schema(FlightIn),
               responses={**AUTH, **MISSING, **CONFLICT}, tags=["flights"])
-    def create_flight(body: FlightIn, caller: OperatorOrAdmin) -> dict:
+    async def create_flight(request: Request, caller: OperatorOrAdmin) -> dict:
         """The drone's owner: submit a flight. Strategic deconfliction runs first: volumes
         that meet an accepted flight of equal or higher priority, or a geofence, get 409
         with their ids (as ASTM F3548). A drone whose transponder the grid hears now as another
         aircraft is refused (409), as at registration."""
-        drone = _found(lambda: store.get_drone(body.drone_id, caller), "drone", body.drone_id)
-        _check_transponder(bridge, drone["transponder"], drone["max_speed_ms"], caller)
-        return _plan(store, bridge, caller, body.drone_id, body, body.state, None)
+        drone_id, _state, plan = await prepared(request, new=True)
+
+        def submit() -> dict:
+            drone = _found(lambda: store.get_drone(drone_id, caller), "drone", drone_id)
+            _check_transponder(bridge, drone["transponder"], drone["max_speed_ms"], caller)
+            return _plan(store, bridge, caller, drone_id, plan, None)
+
+        return await run_in_threadpool(submit)
 
     @app.get("/v1/flights", response_model=list[FlightOut], responses=AUTH, tags=["flights"])
     def list_flights(caller: Anyone, state: FlightState | None = None, drone: str | None = None,
@@ -240,14 +264,20 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
         """The owner, traffic operators and admins."""
         return _found(lambda: store.get_flight(flight_id, caller), "flight", flight_id)
 
-    @app.put("/v1/flights/{flight_id}", response_model=FlightOut,
+    @app.put("/v1/flights/{flight_id}", response_model=FlightOut, openapi_extra=body_schema(FlightPlan),
              responses={**AUTH, **MISSING, **CONFLICT}, tags=["flights"])
-    def replan_flight(flight_id: str, body: FlightPlan, caller: OperatorOrAdmin) -> dict:
+    async def replan_flight(flight_id: str, request: Request, caller: OperatorOrAdmin) -> dict:
         """The owner: replace a live flight's route and volumes, checked again."""
-        flight = _found(lambda: store.get_flight(flight_id, caller), "flight", flight_id)
-        if flight["operator_id"] != caller.id and caller.role != "admin":
-            raise HTTPException(404, f"no flight {flight_id}")
-        return _plan(store, bridge, caller, flight["drone_id"], body, flight["state"], flight_id)
+        _drone, _state, plan = await prepared(request, new=False)
+
+        def replan() -> dict:
+            flight = _found(lambda: store.get_flight(flight_id, caller), "flight", flight_id)
+            if flight["operator_id"] != caller.id and caller.role != "admin":
+                raise HTTPException(404, f"no flight {flight_id}")
+            plan.state = flight["state"]
+            return _plan(store, bridge, caller, flight["drone_id"], plan, flight_id)
+
+        return await run_in_threadpool(replan)
 
     @app.put("/v1/flights/{flight_id}/state", response_model=FlightOut,
              responses={**AUTH, **MISSING, **CONFLICT}, tags=["flights"])
@@ -276,7 +306,10 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
     @app.post("/v1/geofences", status_code=201, responses=AUTH, tags=["geofences"])
     def create_geofence(body: GeofenceIn, caller: TrafficOrAdmin) -> dict:
         """A no-fly volume. Live flights it overlaps are listed and their operators notified."""
-        extents = _extents(body.volumes, "volumes")
+        try:
+            extents = volume_extents(body.volumes, "volumes", time.time())
+        except BadBody as exc:
+            raise RequestValidationError(exc.errors) from None
         outside = store.regions_of(extents) - set(caller.regions) if caller.role == "traffic" and caller.regions else set()
         if outside:
             raise HTTPException(403, f"the geofence reaches regions {sorted(outside)} outside the caller's")
@@ -447,7 +480,33 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
 
     app.include_router(flight_planning.router)
     document_access(app.routes)
+    _with_body_schemas(app, FlightIn, FlightPlan)
     return app
+
+
+def body_schema(model: type) -> dict:
+    """The OpenAPI request body of a route that reads its body itself (to validate it off the
+    event loop): the model's schema, added to the components by :func:`_with_body_schemas`."""
+    return {"requestBody": {"required": True, "content": {"application/json": {
+        "schema": {"$ref": f"#/components/schemas/{model.__name__}"}}}}}
+
+
+def _with_body_schemas(app: FastAPI, *models: type) -> None:
+    made = app.openapi
+
+    def openapi() -> dict:
+        if app.openapi_schema:
+            return app.openapi_schema
+        schema = made()
+        components = schema.setdefault("components", {}).setdefault("schemas", {})
+        for model in models:
+            js = model.model_json_schema(ref_template="#/components/schemas/{model}")
+            for name, sub in js.pop("$defs", {}).items():
+                components.setdefault(name, sub)
+            components[model.__name__] = js
+        return schema
+
+    app.openapi = openapi
 
 
 class Measure:
@@ -524,33 +583,8 @@ def _secrets(settings: Settings, row: dict) -> dict:
     return {**row, "command_key": key, "signing_key": row.get("signing_key", "")}
 
 
-def _extents(volumes: list[Volume4D], field: str, now: float | None = None) -> list:
-    now = time.time() if now is None else now
-    for i, v in enumerate(volumes):
-        bad = v.unsupported()
-        if bad:
-            raise invalid(["body", field, i, *bad.split(".")], "only W84 altitudes are supported")
-    return [v.extent(now) for v in volumes]
-
-
-def plan_of(body: FlightPlan, state: str, origin: str = "v1") -> Plan:
-    """The store's plan of a submitted flight: its volumes, or a corridor along its route."""
-    now = time.time()
-    route = [w.model_dump() for w in body.route]
-    if body.volumes:
-        extents = _extents(body.volumes, "volumes", now)
-        volumes = [v.model_dump(mode="json", exclude_none=True) for v in body.volumes]
-    else:
-        start = body.time_start.value.timestamp() if body.time_start else now
-        extents = corridor([(w["lat"], w["lon"], w["alt_m"]) for w in route], body.speed_ms, start)
-        volumes = [Volume4D.of(e).model_dump(mode="json", exclude_none=True) for e in extents]
-    return Plan(route=route, extents=extents, speed_ms=body.speed_ms, priority=body.priority,
-                state=state, origin=origin, volumes=volumes, field="volumes" if body.volumes else "route")
-
-
-def _plan(store: Store, bridge: Bridge, caller: Operator, drone_id: str, body: FlightPlan,
-          state: str, flight_id: str | None) -> dict:
-    plan = plan_of(body, state)
+def _plan(store: Store, bridge: Bridge, caller: Operator, drone_id: str, plan: Plan,
+          flight_id: str | None) -> dict:
     try:
         row, overlaps = store.plan_flight(caller, drone_id, plan, flight_id)
     except StrategicConflict as exc:
@@ -574,11 +608,15 @@ def run(settings: Settings) -> None:
     says which (bound here, before uvicorn, so nothing can take it in between)."""
     import logging
     import socket
+    import sys
 
     import uvicorn
 
     from services.common.logs import log
 
+    # Threads that wait for the interpreter lock get it after 1 ms, not 5: a request needs it
+    # dozens of times, and behind a busy thread each wait was a switch interval.
+    sys.setswitchinterval(0.001)
     family = socket.AF_INET6 if ":" in settings.api.host else socket.AF_INET
     sock = socket.socket(family, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)

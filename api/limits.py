@@ -9,6 +9,7 @@ further in: they are refused 422 here, shaped like FastAPI's validation errors.
 
 from __future__ import annotations
 
+import asyncio
 import json
 
 from prometheus_client import Counter
@@ -17,6 +18,10 @@ HEADER_TIMEOUTS = Counter("dacm_api_header_timeouts_total",
                           "Connections closed for not finishing their request headers in time")
 REFUSED_BODIES = Counter("dacm_api_refused_bodies_total", "Request bodies refused before any route",
                          ["reason"])
+
+
+LARGE_BODY = 64 * 1024
+"""Bodies larger than this are checked and parsed off the event loop."""
 
 
 class Refused(ValueError):
@@ -54,9 +59,12 @@ def json_problem(body: bytes) -> str | None:
 
 
 class BodyGuard:
-    def __init__(self, app, max_bytes: int) -> None:
+    def __init__(self, app, max_bytes: int, offload=None) -> None:
+        """``offload``: an executor (api/exact.py's worker processes) that checks large bodies
+        off this interpreter's lock; None: a thread."""
         self.app = app
         self.max_bytes = max_bytes
+        self.offload = offload
 
     async def __call__(self, scope, receive, send) -> None:
         if scope["type"] != "http" or scope["method"] in ("GET", "HEAD", "OPTIONS", "DELETE"):
@@ -86,7 +94,13 @@ class BodyGuard:
                 break
         body = b"".join(chunks)
         if b"json" in headers.get(b"content-type", b"") and body:
-            problem = json_problem(body)
+            # A large body is read in a thread: the event loop serves the other callers meanwhile.
+            if len(body) <= LARGE_BODY:
+                problem = json_problem(body)
+            elif self.offload is not None:
+                problem = await asyncio.wrap_future(self.offload.submit(json_problem, body))
+            else:
+                problem = await asyncio.to_thread(json_problem, body)
             if problem:
                 REFUSED_BODIES.labels("not_json_value").inc()
                 await self._answer(send, 422, problem, validation=True)

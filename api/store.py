@@ -21,6 +21,7 @@ from typing import Any
 
 from api.airspace import check_held, check_priority, check_volumes, held_km2
 from api.backends import Backend, open_backend
+from api.exact import INLINE_PAIRS, ExactPool
 from api.sealing import Sealer, is_sealed
 from services.common.config import AirspaceConfig
 from services.common.extents import Extent, overlaps_4d
@@ -104,6 +105,8 @@ class Plan:
     """Where the extents came from in the request (``route``: a corridor; ``area``: flight_planning),
     for the refusals that name it."""
     priority_field: str = "priority"
+    checked: bool = False
+    """Its volumes were already held to the airspace limits (api/plans.py)."""
 
 
 def hash_key(key: str) -> str:
@@ -133,6 +136,8 @@ class Store:
         self.tile_deg = tile_deg
         self.airspace = airspace
         self.sealer = Sealer(secret) if secret else None
+        self.exact: ExactPool | None = None
+        """Worker processes for large exact tests (the api sets one; None: inline)."""
         self.db.migrate()
         if self.sealer is not None:
             self._seal_clear_keys()
@@ -295,10 +300,12 @@ class Store:
         if self.airspace is not None:
             check_priority(plan.priority, operator.role, operator.max_priority, self.airspace,
                            ("body", plan.priority_field))
-            check_volumes(plan.extents, time.time(), self.airspace, plan.field)
+            if not plan.checked:
+                check_volumes(plan.extents, time.time(), self.airspace, plan.field)
         # The exact test (polygons: the costly part) runs here, outside the write lock that other
         # operators' writes wait on; inside it, only volumes stored meanwhile are tested.
-        known: dict[tuple[int, int], bool] = {}
+        area = held_km2(plan.extents)
+        known: dict[tuple[int, int], tuple[str, bool]] = {}
         self.conflicts(plan.extents, plan.priority, exclude=flight_id or "", known=known)
         with self.db.write():
             drone = self.get_drone(drone_id, operator)
@@ -312,11 +319,14 @@ class Store:
                     raise Conflict(f"flight {flight_id} has ended")
             flight_id = flight_id or uuid.uuid4().hex[:12]
             if self.airspace is not None:
+                # From the covering index alone (flights_operator_held); the flight replaced is
+                # taken out by hand.
                 held = self.db.one("SELECT COUNT(*) AS n, COALESCE(SUM(area_km2), 0) AS km2 FROM flights"
-                                   " WHERE operator_id = ? AND state != 'Ended' AND id != ?",
-                                   (drone["operator_id"], flight_id))
-                check_held(int(held["n"]), float(held["km2"]), plan.extents, self.airspace,
-                           replacing=existing is not None)
+                                   " WHERE operator_id = ? AND state != 'Ended'", (drone["operator_id"],))
+                n, km2 = int(held["n"]), float(held["km2"])  # the new flight's area: computed before the lock
+                if existing is not None and existing["state"] != "Ended":
+                    n, km2 = n - 1, km2 - float(existing["area_km2"] or 0.0)
+                check_held(n, km2, area, self.airspace, replacing=existing is not None)
             blocking, geofences, overlaps = self.conflicts(plan.extents, plan.priority, exclude=flight_id,
                                                            known=known)
             if (blocking or geofences) and not force:
@@ -335,7 +345,7 @@ class Store:
                     " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                     (flight_id, drone_id, drone["operator_id"], plan.state, json.dumps(plan.route),
                      plan.speed_ms, now, now, plan.priority, json.dumps(plan.volumes), t0, t1, plan.origin,
-                     regions, held_km2(plan.extents)))
+                     regions, area))
                 self._change(operator, "flight", flight_id, "submitted", state=plan.state)
             else:
                 if plan.state != existing["state"] and plan.state not in FLIGHT_TRANSITIONS[existing["state"]]:
@@ -344,7 +354,7 @@ class Store:
                     "UPDATE flights SET state = ?, route = ?, speed_ms = ?, updated = ?, priority = ?,"
                     " volumes = ?, time_start = ?, time_end = ?, regions = ?, area_km2 = ? WHERE id = ?",
                     (plan.state, json.dumps(plan.route), plan.speed_ms, now, plan.priority,
-                     json.dumps(plan.volumes), t0, t1, regions, held_km2(plan.extents), flight_id))
+                     json.dumps(plan.volumes), t0, t1, regions, area, flight_id))
                 self._drop_volumes("flight", flight_id)
                 self._change(operator, "flight", flight_id, "replanned", state=plan.state)
             if plan.state != "Ended":
@@ -355,30 +365,39 @@ class Store:
         return self.get_flight(flight_id), overlaps
 
     def conflicts(self, extents: list[Extent], priority: int, exclude: str = "",
-                  known: dict[tuple[int, int], bool] | None = None) -> tuple[list[str], list[str], list[str]]:
+                  known: dict[tuple[int, int], tuple[str, bool]] | None = None
+                  ) -> tuple[list[str], list[str], list[str]]:
         """(blocking flights, geofences, lower-priority flights) that the extents meet.
-        ``known``: (extent index, volume id) -> whether they meet, filled in as tested (a stored
-        volume's shape never changes: a replan stores new ones)."""
+        ``known``: (extent index, volume id) -> (its shape, whether they meet), filled in as
+        tested (a stored volume's shape never changes: a replan stores new ones)."""
         blocking: set[str] = set()
         fences: set[str] = set()
         lower: set[str] = set()
         known = {} if known is None else known
+        found: list[tuple[int, dict]] = []
         for i, extent in enumerate(extents):
             args = self.db.candidate_args(extent.bbox(), extent.t0, extent.t1, extent.alt_lo, extent.alt_hi)
             for row in self.db.rows(self.db.candidate_sql(), args):
-                if row["owner_kind"] == "flight" and row["owner_id"] == exclude:
-                    continue
-                meets = known.get((i, row["id"]))
-                if meets is None:
-                    meets = known[(i, row["id"])] = overlaps_4d(extent, _extent(row["shape"]))
-                if not meets:
-                    continue
-                if row["owner_kind"] == "geofence":
-                    fences.add(row["owner_id"])
-                elif row["priority"] >= priority:
-                    blocking.add(row["owner_id"])
-                else:
-                    lower.add(row["owner_id"])
+                if not (row["owner_kind"] == "flight" and row["owner_id"] == exclude):
+                    found.append((i, row))
+        # A verdict is reused only for the same shape: sqlite may give a deleted volume's id
+        # to the next one stored.
+        pending = [(i, row) for i, row in found if known.get((i, row["id"]), ("",))[0] != row["shape"]]
+        if self.exact is not None and len(pending) >= INLINE_PAIRS:
+            verdicts = self.exact.meets(extents, [(i, row["shape"]) for i, row in pending])
+        else:
+            verdicts = [overlaps_4d(extents[i], _extent(row["shape"])) for i, row in pending]
+        for (i, row), meets in zip(pending, verdicts, strict=True):
+            known[(i, row["id"])] = (row["shape"], meets)
+        for i, row in found:
+            if not known[(i, row["id"])][1]:
+                continue
+            if row["owner_kind"] == "geofence":
+                fences.add(row["owner_id"])
+            elif row["priority"] >= priority:
+                blocking.add(row["owner_id"])
+            else:
+                lower.add(row["owner_id"])
         return sorted(blocking), sorted(fences), sorted(lower - blocking)
 
     def regions_of(self, extents: list[Extent]) -> set[str]:

@@ -134,6 +134,25 @@ def check_the_operators_tools(page, drone: str) -> None:
     check_acting_and_time(page, drone)
 
 
+def check_unknown_drones(page, stack: Stack) -> None:
+    """A drone-class track with no flight, as deconflict's monitor says it (on the fabric, the
+    way deconflict publishes it): listed in the flags panel and ringed on the map."""
+    from services.common.keys import Keys
+    from services.common.schemas import UnknownDrone, encode
+
+    t = page.evaluate("[...window.dacm.S.tracks.values()].find(t => !t.drone)")
+    seen = UnknownDrone(t=time.time(), track=t["id"], region=t["region"], lat=t["lat"], lon=t["lon"],
+                        alt_m=t.get("alt_m", 100.0), speed_ms=12.0, source="rid",
+                        reason="a drone broadcasting Remote ID with no registered drone or flight")
+    session = stack.session()
+    session.put(Keys().unknown(t["region"], t["id"]), encode(seen))
+    wait_js(page, f"document.querySelector('#flags li[data-track=\"{t['id']}\"]')", 10, "the unknown drone listed")
+    assert "unknown drone" in page.inner_text("#flags") and page.inner_text("#flag-count") != "0"
+    redraw(page)
+    assert page.evaluate("window.dacm.S.unknownShown") >= 1
+    page.screenshot(path=str(ARTIFACTS / "dashboard-unknown.png"))
+
+
 def check_acting_and_time(page, drone: str) -> None:
     """A drone's timeline, a geofence drawn and published, the airspace in a time window."""
     busy = page.evaluate("window.dacm.S.alerts[0].drone")  # the drone of the encounter: it has a history
@@ -285,6 +304,7 @@ def test_dashboard_live_over_the_demo(stack: Stack) -> None:
             assert re.search(r"kind\s+registered", page.inner_text("#details"))
 
             check_the_operators_tools(page, drone)
+            check_unknown_drones(page, stack)
 
             ARTIFACTS.mkdir(exist_ok=True)
             page.screenshot(path=str(ARTIFACTS / "dashboard.png"))

@@ -278,6 +278,8 @@ class ApiConfig(Section):
     traffic_queries: int = Field(4, ge=1)
     """/v1/traffic calls that may wait on the trackers' snapshots at once (the others are answered
     from the twins the api already holds, or 503 with Retry-After)."""
+    exact_workers: int = Field(1, ge=0)
+    """Worker processes for the strategic check's large exact tests (api/exact.py); 0: inline."""
     key_check_s: float = Field(1.0, gt=0)
     """An event stream checks its key this often: rotated or revoked, the stream ends."""
     """A connection whose request headers are not complete this long after it opened (or after

@@ -18,7 +18,11 @@ const S = {
   sort: { key: "alt", dir: -1 },
   protection: new Map(),  // drone -> its last protection alert (protected, unprotected, safe_state)
   labelsShown: 0, alarms: 0, tableAt: 0,
+  flags: [],              // kind=flag: unknown drones, refused or suspect registrations (newest first)
+  unknown: new Map(),     // track id -> its last unknown_drone flag (ringed on the map)
 };
+// Flight-level alerts (conformance monitoring): not a drone's tactical state, kept out of lastLevel.
+const FLIGHT_LEVELS = new Set(["nonconforming", "conforming", "contingent", "threatened"]);
 const UNPROTECTED = new Set(["unprotected", "safe_state"]);
 const TRAIL = 12;
 const AHEAD_S = 20;
@@ -124,7 +128,7 @@ async function pollStations() {
 
 // Server-sent events over fetch (EventSource cannot send the Authorization header).
 async function stream() {
-  const kinds = ["alert", "cmd", "cmd_ack", "drone", "flight", "geofence", "traffic", "protection"].map(k => `kind=${k}`).join("&");
+  const kinds = ["alert", "cmd", "cmd_ack", "drone", "flight", "geofence", "flag", "traffic", "protection"].map(k => `kind=${k}`).join("&");
   for (;;) {
     try {
       S.stream = "connecting";
@@ -174,13 +178,21 @@ function handle(kind, body) {
     body.deleted ? S.flights.delete(body.id) : S.flights.set(body.id, body); dirty(true);
   }
   else if (kind === "geofence") { body.deleted ? S.geofences.delete(body.id) : S.geofences.set(body.id, body); dirty(true); }
+  else if (kind === "flag") onFlag(body);
   else if (kind === "dropped") S.dropped += body.count;
+}
+
+function onFlag(f) {
+  S.flags.unshift(f);
+  if (S.flags.length > 200) S.flags.length = 200;
+  if (f.what === "unknown_drone" && f.track) { S.unknown.set(f.track, f); alarm(); }
+  renderLists(); dirty(true);
 }
 
 function onAlert(a) {
   S.alerts.unshift(a);
   if (S.alerts.length > 300) S.alerts.length = 300;
-  S.lastLevel.set(a.drone, a);
+  if (!FLIGHT_LEVELS.has(a.level)) S.lastLevel.set(a.drone, a);
   if (UNPROTECTED.has(a.level) || a.level === "protected") S.protection.set(a.drone, a);
 }
 // Deconflict's own judgement, every second per region (kind=protection): who is protected now,
@@ -388,6 +400,16 @@ function draw(perItem = true) {
     ctx.stroke(); ctx.setLineDash([]);
   }
   S.airShown = shownAir;
+  // Unknown drones (drone-class tracks with no flight): a magenta ring while they are heard.
+  S.unknownShown = 0;
+  for (const [track, f] of S.unknown) {
+    if (Date.now() / 1000 - (f.t || 0) > 120) continue;
+    const t = S.tracks.get(track);
+    const [x, y] = screen(t ? t.lon : f.lon, t ? t.lat : f.lat);
+    ctx.strokeStyle = "#ff40ff"; ctx.lineWidth = 2; ctx.beginPath(); ctx.arc(x, y, 14, 0, 2 * Math.PI); ctx.stroke();
+    ctx.lineWidth = 1; ctx.fillStyle = "#ff40ff"; ctx.font = "bold 11px sans-serif"; ctx.fillText("UNKNOWN", x + 16, y + 4);
+    S.unknownShown += 1;
+  }
   drawFenceDraft();
   const list = visibleTracks();
   // Trails and heading vectors, one path per altitude bucket (few canvas calls for thousands).
@@ -789,6 +811,12 @@ document.getElementById("alerts").addEventListener("input", e => {
   if (e.target.classList.contains("ack-note") && S.noting) S.noting.text = e.target.value;
 });
 function renderLists() {
+  const fresh = S.flags.filter(f => Date.now() / 1000 - (f.t || 0) < 300);
+  document.getElementById("flag-count").textContent = String(fresh.length);
+  document.getElementById("flags").innerHTML = fresh.slice(0, 40).map(f =>
+    `<li data-track="${esc(f.track || "")}"><span class="lvl lvl-flag">${esc((f.what || "flag").replace("_", " "))}</span> ` +
+    `${hhmmss(f.t)} ${esc(f.track || f.transponder || "")}${f.drone ? " (" + esc(f.drone) + ")" : ""}` +
+    `<br><small>${esc(f.reason || f.heard_as || "")}${f.region ? " - " + esc(f.region) : ""}</small></li>`).join("");
   const alerts = S.replay ? S.replay.alerts : S.alerts;
   document.getElementById("alerts").innerHTML = alerts.slice(0, 60).map(a =>
     `<li data-drone="${esc(a.drone)}" data-id="${esc(a.id)}"><span class="lvl lvl-${esc(a.level)}">${esc(a.level)}</span> ${hhmmss(a.t)} ${esc(a.drone)}` +

@@ -2,3 +2,5 @@
 -- and each flight's footprint, so an operator's airspace held at once is one sum in the write lock.
 ALTER TABLE operators ADD COLUMN max_priority INTEGER;
 ALTER TABLE flights ADD COLUMN area_km2 REAL NOT NULL DEFAULT 0;
+-- The held-airspace sum reads only the operator's own flights (at most airspace.max_live_flights live).
+CREATE INDEX flights_operator_held ON flights (operator_id, state, area_km2);
