@@ -175,7 +175,9 @@ def test_end_to_end_deconfliction_across_three_hosts(mesh) -> None:
         time.sleep(1.0)
     got = rows(mesh)
     alerts = [r for r in got if r["kind"] == "alert" and r.get("drone") == DRONE]
-    levels = [a["level"] for a in alerts]
+    # Conformance alerts (the avoidance leaves the corridor, the return comes back) are the
+    # flight's, not the encounter's.
+    levels = [a["level"] for a in alerts if a["level"] not in ("nonconforming", "conforming", "contingent", "threatened")]
     assert "manoeuvring" in levels and levels[-1] == "clear", levels
     resolving = next(a for a in alerts if a["level"] == "manoeuvring")
     assert resolving["other"] == sc.intruder.id, resolving

@@ -135,10 +135,17 @@ def fly_encounter(stack: Stack, with_deconflict: bool, deconflicts: int = 1,
 def test_head_on_is_avoided_and_drone_returns_to_route(stack: Stack) -> None:
     out = fly_encounter(stack, with_deconflict=True)
     sc = out["scenario"]
-    levels = [a.level for a in out["alert"]]
+    flight_levels = {"nonconforming", "conforming", "contingent", "threatened"}
+    levels = [a.level for a in out["alert"] if a.level not in flight_levels]
     # The lookahead resolves the conflict before any zone meets: advisory, then manoeuvring
     # on the predicted loss of separation, then the return; no IcRz is needed.
     assert levels[:2] == ["advisory", "manoeuvring"] and levels[-2:] == ["returning", "clear"], levels
+    # Conformance monitoring: the avoidance takes the drone out of its 50 m corridor (said, as
+    # it is true), and back on its route the flight conforms again.
+    conformance = [a.level for a in out["alert"] if a.level in flight_levels]
+    assert "contingent" not in conformance, conformance
+    if "nonconforming" in conformance:
+        assert conformance[-1] == "conforming", conformance
     resolving = next(a for a in out["alert"] if a.level == "manoeuvring")
     assert resolving.other == sc.intruder.id and "conflict with" in resolving.reason
     repositions = [c for c in out["cmd"] if c.type == "reposition"]
