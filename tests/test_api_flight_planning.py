@@ -206,6 +206,11 @@ def test_request_ids_are_idempotent_and_clear_area_spares_operators(api: Api) ->
     assert r["outcome"]["success"] and r["outcome"]["details"]["flight_plans"] == [plan_id]
     assert api.admin.get(f"/v1/flights/{plan_id}").json()["state"] == "Ended"
     assert api.alice.get(f"/v1/flights/{own.json()['id']}").json()["state"] == "Accepted"
+    # A user token whose subject is "director" is one more virtual user, not the director: it
+    # reads its own notifications only (it read everyone's when it mapped to the director's account).
+    as_director = fp(api, token(api, sub="director"))
+    r = as_director.get("/flight_planning/v1/user_notifications", params={"after": rfc3339(time.time() - 3600)})
+    assert r.status_code == 200 and r.json()["user_notifications"] == [], r.json()
 
 
 @pytest.mark.parametrize("db", ["sqlite"], indirect=True)

@@ -61,3 +61,11 @@ def test_the_example_file_lists_the_defaults() -> None:
 
     example = Path(__file__).resolve().parents[1] / "deploy" / "dacm.example.toml"
     assert load_settings(example, environ={}) == Settings()
+
+
+def test_the_flight_planning_interface_needs_its_audience_and_issuer(tmp_path) -> None:
+    """With no audience configured any audience was accepted, and the issuer was not checked."""
+    for env, missing in (({"DACM_API__FP_PUBLIC_KEY": "k.pem"}, "fp_audience"),
+                         ({"DACM_API__FP_PUBLIC_KEY": "k.pem", "DACM_API__FP_AUDIENCE": "h"}, "fp_issuer")):
+        with pytest.raises(ConfigError, match=missing):
+            load_settings(None, environ=env)

@@ -110,6 +110,7 @@ def test_leaving_returning_and_going_silent_drive_the_flights_state(api: Api) ->
         flyer.target_m = 450.0
         until_state(api.alice, flight, "Nonconforming", 30.0)
         took = time.time() - flyer.crossed[170.0]
+        print(f"conformance: Nonconforming {took:.2f} s after leaving")
         assert took <= 2.0, f"Nonconforming {took:.2f} s after leaving"
         while flyer.east_m < 450.0:
             time.sleep(0.2)
@@ -133,6 +134,7 @@ def test_leaving_returning_and_going_silent_drive_the_flights_state(api: Api) ->
 
         flyer.speaking.clear()
         took = until_state(api.alice, flight, "Contingent", 15.0)
+        print(f"conformance: Contingent {took:.2f} s after the telemetry stopped (contingent_after_s 4)")
         assert 3.0 <= took <= 8.0, f"Contingent {took:.2f} s after the telemetry stopped"
     finally:
         flyer.close()

@@ -162,6 +162,10 @@ def check_acting_and_time(page, drone: str) -> None:
     wait_js(page, "[...document.querySelectorAll('#timeline-list li')].some(li => li.textContent.includes('alert '))"
                   " && [...document.querySelectorAll('#timeline-list li')].some(li => li.textContent.includes('command '))",
             10, "the drone's timeline")
+    # Conformance monitoring, live: the avoidance took the drone out of its 50 m corridor, its
+    # flight went Nonconforming (and back), and the page heard it and drew it.
+    wait_js(page, "window.dacm.S.flightLog.some(e => e.text.includes('-> Nonconforming'))", 40,
+            "the encounter's flight made Nonconforming by conformance monitoring")
     # A polygon drawn with three clicks on the map, refused with two, published with three.
     page.click("#fence-polygon")
     assert page.get_attribute("#fence-polygon", "aria-pressed") == "true"
