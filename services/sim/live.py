@@ -93,7 +93,8 @@ def run_live(sc: Resolved, resolution: bool, workdir: Path, out=None) -> Run:
         session = open_session(ZenohConfig(connect=[endpoint]))
         subs = [session.declare_subscriber(keys.alert(), to_queue(events)),
                 session.declare_subscriber(keys.cmd(), to_queue(events))]
-        _op, key = Store(env["DACM_API__DB_PATH"]).create_operator("live-sim")
+        # The simulation files its drones at distinct priorities: its operator is granted them.
+        _op, key = Store(env["DACM_API__DB_PATH"]).create_operator("live-sim", max_priority=100)
         t0 = time.time() + LEAD_S
         truth_files = {}
         for n, d in enumerate(sc.drones):
