@@ -873,10 +873,13 @@ async function replay() {
   const slider = document.getElementById("replay-slider");
   S.replay = { events, t0: since, t1: Date.now() / 1000, alerts: [], shown: [] };
   slider.disabled = false; slider.value = "0";
+  // Five minutes played in 20 s of wall time, whatever the timers' lateness on a busy machine
+  // (stepping by count made it last as long as the late timers added up to).
+  const began = performance.now(), playS = 20;
   const step = () => {
     if (!S.replay) return;
-    const v = parseFloat(slider.value) + 5;
-    slider.value = String(Math.min(1000, v));
+    const v = Math.min(1000, (performance.now() - began) / (playS * 1000) * 1000);
+    slider.value = String(v);
     seek(); if (v < 1000) setTimeout(step, 100); else endReplay();
   };
   step();
