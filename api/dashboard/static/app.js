@@ -875,10 +875,14 @@ async function replay() {
   slider.disabled = false; slider.value = "0";
   // Five minutes played in 20 s of wall time, whatever the timers' lateness on a busy machine
   // (stepping by count made it last as long as the late timers added up to).
-  const began = performance.now(), playS = 20;
+  // A late timer advances it by the time that passed, and a drag of the slider goes on from there.
+  const playS = 20;
+  let last = performance.now();
   const step = () => {
     if (!S.replay) return;
-    const v = Math.min(1000, (performance.now() - began) / (playS * 1000) * 1000);
+    const now = performance.now();
+    const v = Math.min(1000, parseFloat(slider.value) + (now - last) / (playS * 1000) * 1000);
+    last = now;
     slider.value = String(v);
     seek(); if (v < 1000) setTimeout(step, 100); else endReplay();
   };
