@@ -153,6 +153,35 @@ def check_unknown_drones(page, stack: Stack) -> None:
     page.screenshot(path=str(ARTIFACTS / "dashboard-unknown.png"))
 
 
+def check_nonconforming(page, stack: Stack, operator_key: str) -> None:
+    """A flight made Nonconforming by conformance monitoring's verdict (published on the fabric
+    as deconflict's monitor publishes it; the monitor itself: tests/test_conformance_live.py):
+    the api applies it, the page hears it and draws the flight as nonconforming."""
+    from services.common.keys import Keys
+    from services.common.schemas import Conformance, encode
+
+    t = page.evaluate("[...window.dacm.S.tracks.values()][0]")
+    http = httpx.Client(base_url=f"http://127.0.0.1:{stack.api_port}",
+                        headers={"Authorization": f"Bearer {operator_key}"}, timeout=10)
+    r = http.post("/v1/drones", json={"id": "nc-drone", "transponder": "NC0001", "mission": "air", "control": "FA"})
+    assert r.status_code == 201, r.text
+    r = http.post("/v1/flights", json={"drone_id": "nc-drone", "state": "Activated", "speed_ms": 5,
+                                       "route": [{"lat": t["lat"], "lon": t["lon"], "alt_m": 500}]})
+    assert r.status_code == 201, r.text
+    flight = r.json()["id"]
+    verdict = Conformance(t=time.time(), flight=flight, drone="nc-drone", operator=r.json()["operator_id"],
+                          state="Nonconforming", previous="Activated", region=t["region"],
+                          reason="the drone left its volumes: 120 m outside horizontally",
+                          lat=t["lat"], lon=t["lon"], alt_m=500.0)
+    stack.session().put(Keys().conformance(t["region"], flight), encode(verdict))
+    wait_js(page, f"window.dacm.S.flights.get('{flight}')?.state === 'Nonconforming' && "
+                  f"window.dacm.S.flightLog.some(e => e.text.includes('-> Nonconforming'))", 15,
+            "the nonconforming flight on the page")
+    assert http.get(f"/v1/flights/{flight}").json()["state"] == "Nonconforming"
+    redraw(page)
+    assert page.evaluate("window.dacm.S.oddShown") >= 1
+
+
 def check_acting_and_time(page, drone: str) -> None:
     """A drone's timeline, a geofence drawn and published, the airspace in a time window."""
     busy = page.evaluate("window.dacm.S.alerts[0].drone")  # the drone of the encounter: it has a history
@@ -162,10 +191,6 @@ def check_acting_and_time(page, drone: str) -> None:
     wait_js(page, "[...document.querySelectorAll('#timeline-list li')].some(li => li.textContent.includes('alert '))"
                   " && [...document.querySelectorAll('#timeline-list li')].some(li => li.textContent.includes('command '))",
             10, "the drone's timeline")
-    # Conformance monitoring, live: the avoidance took the drone out of its 50 m corridor, its
-    # flight went Nonconforming (and back), and the page heard it and drew it.
-    wait_js(page, "window.dacm.S.flightLog.some(e => e.text.includes('-> Nonconforming'))", 40,
-            "the encounter's flight made Nonconforming by conformance monitoring")
     # A polygon drawn with three clicks on the map, refused with two, published with three.
     page.click("#fence-polygon")
     assert page.get_attribute("#fence-polygon", "aria-pressed") == "true"
@@ -309,6 +334,7 @@ def test_dashboard_live_over_the_demo(stack: Stack) -> None:
 
             check_the_operators_tools(page, drone)
             check_unknown_drones(page, stack)
+            check_nonconforming(page, stack, operator_key)
 
             ARTIFACTS.mkdir(exist_ok=True)
             page.screenshot(path=str(ARTIFACTS / "dashboard.png"))

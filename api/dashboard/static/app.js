@@ -380,6 +380,7 @@ function draw(perItem = true) {
   }
   const [w0, w1] = airWindow();
   let shownAir = 0;
+  S.oddShown = 0;
   for (const g of layer("fences") ? S.geofences.values() : []) for (const v of (g.volumes || g.extents || [])) {
     if (!inWindow(v, w0, w1)) continue;
     outline(v, "#ff5050", "rgba(255,80,80,0.12)"); shownAir += 1;
@@ -389,6 +390,7 @@ function draw(perItem = true) {
     if (!inWindow(f, w0, w1)) continue;
     shownAir += 1;
     const odd = f.state === "Nonconforming" || f.state === "Contingent";
+    if (odd) S.oddShown += 1;
     for (const v of (f.volumes || [])) outline(v, odd ? "rgba(255,170,0,0.8)" : "rgba(120,200,255,0.25)", odd ? "rgba(255,170,0,0.08)" : "rgba(120,200,255,0.04)");
     if (odd && (f.route || []).length) {
       const [x, y] = screen(f.route[0].lon, f.route[0].lat);
