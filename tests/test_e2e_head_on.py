@@ -12,7 +12,7 @@ import time
 import httpx
 import pytest
 
-from services.common.geodesy import haversine_m
+from services.common.geodesy import haversine_m, initial_bearing_deg
 from services.common.keys import Keys
 from services.common.routes import route_arg
 from services.common.schemas import (
@@ -131,6 +131,16 @@ def fly_encounter(stack: Stack, with_deconflict: bool, deconflicts: int = 1,
             "run": run, **events}
 
 
+def turned(cmd, telemetry, threshold_deg: float = 20.0) -> bool:
+    """Whether a command's target lay off the drone's course when it was sent."""
+    at = min(telemetry, key=lambda t: abs(t.t - cmd.t))
+    if math.hypot(at.ve, at.vn) < 1.0:
+        return True
+    course = math.degrees(math.atan2(at.ve, at.vn)) % 360.0
+    bearing = initial_bearing_deg(at.lat, at.lon, cmd.lat, cmd.lon)
+    return abs((bearing - course + 180.0) % 360.0 - 180.0) > threshold_deg
+
+
 @pytest.mark.timeout(180)
 def test_head_on_is_avoided_and_drone_returns_to_route(stack: Stack) -> None:
     out = fly_encounter(stack, with_deconflict=True)
@@ -164,11 +174,16 @@ def test_head_on_is_avoided_and_drone_returns_to_route(stack: Stack) -> None:
         if t.mode != "GUIDED" or not before or before[-1].type not in ("reposition", "return_to_start"):
             continue
         cmd = before[-1]
-        since = cmd.t  # the first of the latest run of commands at this speed
+        # Settled since the first of the latest run of commands at this speed (a renewal ahead on
+        # the same course must not slow the drone), or since the latest of them that turned it:
+        # a turn slows a copter, and how long it takes grew with the machine's load.
+        since = cmd.t
         for c in reversed(before):
             if c.speed_ms != cmd.speed_ms:
                 break
             since = c.t
+            if turned(c, out["telemetry"]):
+                break
         settled = t.t - since > 3.0  # 5 m/s of change at 4 m/s^2, after the DO_CHANGE_SPEED is acked
         if settled and float(haversine_m(t.lat, t.lon, cmd.lat, cmd.lon)) > 30.0:
             cruising.append((math.hypot(t.ve, t.vn), cmd.speed_ms, round(t.t - since, 2), cmd.type,
