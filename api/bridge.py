@@ -26,6 +26,7 @@ from services.common.keys import Keys
 from services.common.logs import log
 from services.common.runtime import instance_id
 from services.common.schemas import (
+    FLYING_STATES,
     Alert,
     Conformance,
     DroneInfo,
@@ -353,7 +354,7 @@ class Bridge:
                 continue
             try:
                 flying = {f["drone_id"]: f for f in self.store.list_flights(limit=100_000)
-                          if f["state"] in ("Activated", "Nonconforming", "Contingent")}
+                          if f["state"] in FLYING_STATES}
             except Exception as exc:  # the store is down: say so, try again
                 log(logger, logging.ERROR, "watchdog cannot read flights", error=str(exc))
                 continue

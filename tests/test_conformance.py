@@ -119,3 +119,20 @@ def test_drone_class_tracks_without_a_flight_are_said_once_per_repeat() -> None:
     # A track gone and back starts its wait again.
     assert monitor.unknown(T + 70, [], {"d1"}) == []
     assert monitor.unknown(T + 71, tracks[:1], {"d1"}) == []
+
+
+def test_not_heard_is_said_only_while_the_drones_tracker_publishes() -> None:
+    """A dead or frozen tracker (or deconflict cut off) silences every drone of its region: that
+    is the service's blindness, and a Contingent flight can only end (F3548)."""
+    monitor = ConformanceMonitor(ConformanceConfig(contingent_after_s=10.0, unheard_after_s=30.0))
+    f = flight()
+    monitor.hear([twin(0.0, t=T)])
+    regions = {"d1": "n47e008"}
+    assert monitor.update(T + 20, [f], {}, regions, tracking={"n46e007"}) == []  # its tracker silent
+    assert monitor.update(T + 60, [f], {}, regions, tracking=set()) == []
+    got = monitor.update(T + 61, [f], {}, regions, tracking={"n47e008"})
+    assert [v.state for v in got] == ["Contingent"]
+    never = ConformanceMonitor(ConformanceConfig(unheard_after_s=30.0))
+    assert never.update(T, [f], {}, {}, tracking=set()) == []
+    assert never.update(T + 40, [f], {}, {}, tracking=set()) == []  # no tracker heard at all
+    assert [v.state for v in never.update(T + 41, [f], {}, {}, tracking={"n47e008"})] == ["Contingent"]

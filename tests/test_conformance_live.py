@@ -6,6 +6,7 @@ told. A registered drone flying with no flight is flagged to the traffic operato
 
 from __future__ import annotations
 
+import signal
 import threading
 import time
 
@@ -131,6 +132,18 @@ def test_leaving_returning_and_going_silent_drive_the_flights_state(api: Api) ->
         flyer.target_m = 0.0
         until_state(api.alice, flight, "Activated", 40.0)
         assert flyer.east_m <= 165.0, f"Activated again at {flyer.east_m:.0f} m east, outside"
+
+        # A frozen tracker silences the drone's twin: the service is blind, the drone is not
+        # silent, and the flight is not made Contingent (it could only end after that).
+        tracker = stack.procs["tracker"]
+        tracker.send_signal(signal.SIGSTOP)
+        try:
+            time.sleep(6.0)  # longer than contingent_after_s
+            assert state_of(api.alice, flight) == "Activated"
+        finally:
+            tracker.send_signal(signal.SIGCONT)
+        time.sleep(2.0)
+        assert state_of(api.alice, flight) == "Activated"
 
         flyer.speaking.clear()
         took = until_state(api.alice, flight, "Contingent", 15.0)

@@ -88,6 +88,13 @@ def _plane(points, lat0: float, lon0: float) -> np.ndarray:
     return to_enu(pts[:, 0], pts[:, 1], 0.0, lat0, lon0)[:, :2]
 
 
+def _own_plane(extent: Extent) -> tuple[float, float, np.ndarray]:
+    """A polygon extent's vertices on the tangent plane at their mean: (lat0, lon0, vertices)."""
+    lat0 = float(np.mean([p[0] for p in extent.polygon]))
+    lon0 = float(np.mean([p[1] for p in extent.polygon]))
+    return lat0, lon0, _plane(extent.polygon, lat0, lon0)
+
+
 def _inside(p: np.ndarray, poly: np.ndarray) -> bool:
     """Even-odd rule."""
     x, y = p
@@ -143,9 +150,7 @@ def contains(extent: Extent, lat: np.ndarray, lon: np.ndarray, alt: np.ndarray, 
     if extent.center is not None:
         plane = to_enu(lat, lon, 0.0, extent.center[0], extent.center[1])
         return inside & (np.hypot(plane[..., 0], plane[..., 1]) <= extent.radius_m)
-    lat0 = float(np.mean([p[0] for p in extent.polygon]))
-    lon0 = float(np.mean([p[1] for p in extent.polygon]))
-    poly = _plane(extent.polygon, lat0, lon0)
+    lat0, lon0, poly = _own_plane(extent)
     pts = to_enu(lat, lon, 0.0, lat0, lon0)[..., :2]
     x, y = pts[..., 0][..., None], pts[..., 1][..., None]
     xs, ys = poly[:, 0], poly[:, 1]
@@ -164,9 +169,7 @@ def outside_by(extent: Extent, lat: float, lon: float, alt_m: float) -> tuple[fl
     if extent.center is not None:
         plane = to_enu(lat, lon, 0.0, extent.center[0], extent.center[1])
         return max(0.0, float(np.hypot(plane[0], plane[1])) - extent.radius_m), vertical
-    lat0 = float(np.mean([p[0] for p in extent.polygon]))
-    lon0 = float(np.mean([p[1] for p in extent.polygon]))
-    poly = _plane(extent.polygon, lat0, lon0)
+    lat0, lon0, poly = _own_plane(extent)
     point = np.asarray(to_enu(lat, lon, 0.0, lat0, lon0), dtype=float)[:2]
     return (0.0 if _inside(point, poly) else _distance_to_edges(point, poly)), vertical
 
@@ -175,9 +178,7 @@ def area_m2(extent: Extent) -> float:
     """The footprint's area (shoelace on the tangent plane at its centre; exact for a circle)."""
     if extent.center is not None:
         return math.pi * extent.radius_m ** 2
-    lat0 = float(np.mean([p[0] for p in extent.polygon]))
-    lon0 = float(np.mean([p[1] for p in extent.polygon]))
-    xy = _plane(extent.polygon, lat0, lon0)
+    xy = _own_plane(extent)[2]
     x, y = xy[:, 0], xy[:, 1]
     return float(abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))) / 2.0)
 
@@ -186,7 +187,5 @@ def span_m(extent: Extent) -> float:
     """The larger side of the box around the footprint, metres."""
     if extent.center is not None:
         return 2.0 * extent.radius_m
-    lat0 = float(np.mean([p[0] for p in extent.polygon]))
-    lon0 = float(np.mean([p[1] for p in extent.polygon]))
-    xy = _plane(extent.polygon, lat0, lon0)
+    xy = _own_plane(extent)[2]
     return float(max(np.ptp(xy[:, 0]), np.ptp(xy[:, 1])))

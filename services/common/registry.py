@@ -14,7 +14,14 @@ import zenoh
 
 from services.common.keys import Keys
 from services.common.logs import log
-from services.common.schemas import DecodeError, DroneInfo, FlightInfo, GeofenceInfo, decode
+from services.common.schemas import (
+    FLYING_STATES,
+    DecodeError,
+    DroneInfo,
+    FlightInfo,
+    GeofenceInfo,
+    decode,
+)
 from services.common.session import get_all, is_delete, to_queue
 
 logger = logging.getLogger("dacm.registry")
@@ -76,6 +83,6 @@ class RegistryView:
         """The drone's flight that is flying now (Activated, Nonconforming or Contingent)."""
         best = None
         for flight in self.flights.values():
-            if flight.drone == drone and flight.state in ("Activated", "Nonconforming", "Contingent") and (best is None or flight.t > best.t):
+            if flight.drone == drone and flight.state in FLYING_STATES and (best is None or flight.t > best.t):
                 best = flight
         return best

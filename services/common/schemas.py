@@ -213,6 +213,10 @@ class DroneInfo(Message, kw_only=True):
     t: float = 0.0
 
 
+FLYING_STATES = ("Activated", "Nonconforming", "Contingent")
+"""The ASTM F3548 states of a flight under way: its drone is protected and watched."""
+
+
 class FlightInfo(Message, kw_only=True):
     id: str
     drone: str

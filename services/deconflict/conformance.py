@@ -18,7 +18,9 @@ Rules (``[conformance]`` in the configuration):
   Nonconforming (an operator's own declaration stands until the operator changes it).
 - Not heard (no telemetry nor grid report measured) for ``contingent_after_s``, or never
   heard for ``unheard_after_s`` after the monitor first saw the flight flying: Contingent
-  (F3548 allows only Ended after it).
+  (F3548 allows only Ended after it). Said only while the tracker of the drone's region is
+  publishing: with the tracker dead or frozen, or this instance cut off, the silence is the
+  service's, not the drone's (the drone is alerted unprotected for that, not made Contingent).
 - Drone-class tracks (a registered drone's transponder, or a broadcast Remote ID) that no
   flying flight accounts for are said to the region's traffic operator after
   ``unknown_after_s``, again every ``unknown_repeat_s``.
@@ -31,11 +33,10 @@ from dataclasses import dataclass, field
 
 from services.common.config import ConformanceConfig
 from services.common.extents import outside_by
-from services.common.schemas import Conformance, FlightInfo, Twin, UnknownDrone
+from services.common.schemas import FLYING_STATES, Conformance, FlightInfo, Twin, UnknownDrone
 
 WATCHED = ("Activated", "Nonconforming")
 """A Contingent flight can only end (F3548): there is nothing more to judge."""
-FLYING = ("Activated", "Nonconforming", "Contingent")
 RESAY_S = 2.0
 """A verdict the registry does not yet show is published again this often (a lost put, an
 api restarting); the api applies it once."""
@@ -93,18 +94,20 @@ class ConformanceMonitor:
     unknown_since: dict[str, float] = field(default_factory=dict)
     unknown_said: dict[str, float] = field(default_factory=dict)
 
-    def hear(self, twins: list[Twin]) -> None:
-        """Every twin batch's drones, however old: "not heard" is about measurements."""
+    def hear(self, twins) -> None:
+        """Drones' twins: "not heard" is about their newest measurement."""
         for tw in twins:
-            if tw.drone and not tw.coasting and tw.t_meas > self.heard.get(tw.drone, 0.0):
+            if tw.drone and tw.t_meas > self.heard.get(tw.drone, 0.0):
                 self.heard[tw.drone] = tw.t_meas
 
     def update(self, now: float, flights: list[FlightInfo], twins: dict[str, Twin],
-               regions: dict[str, str]) -> list[Conformance]:
+               regions: dict[str, str], tracking: set[str] | None = None) -> list[Conformance]:
         """The verdicts that change a flight's state. ``twins``: each drone's fresh twin;
-        ``regions``: where each drone was last seen (for the key)."""
+        ``regions``: where each drone was last seen (for the key); ``tracking``: the regions
+        whose tracker is publishing now (None: all), the only ones where a drone can be said
+        not heard."""
         out: list[Conformance] = []
-        live = {f.id for f in flights if f.state in FLYING}
+        live = {f.id for f in flights if f.state in FLYING_STATES}
         for ident in list(self.watches):
             if ident not in live:
                 del self.watches[ident]
@@ -114,7 +117,9 @@ class ConformanceMonitor:
             watch = self.watches.setdefault(flight.id, Watch(first_seen=now))
             if flight.state == "Activated" and watch.said == "Nonconforming" and now - watch.said_t > 3 * RESAY_S:
                 watch.made_nonconforming, watch.said = False, ""  # made Activated again by its operator
-            verdict = self._judge(flight, watch, twins.get(flight.drone), now)
+            region = regions.get(flight.drone)
+            seeing = tracking is None or (region in tracking if region else bool(tracking))
+            verdict = self._judge(flight, watch, twins.get(flight.drone), now, seeing)
             if verdict is not None:
                 state, reason, where, place = verdict
                 if watch.said == state and now - watch.said_t < RESAY_S:
@@ -131,13 +136,13 @@ class ConformanceMonitor:
                     outside_v_m=place.outside_v_m if place else 0.0))
         return out
 
-    def _judge(self, flight: FlightInfo, watch: Watch, twin: Twin | None, now: float
+    def _judge(self, flight: FlightInfo, watch: Watch, twin: Twin | None, now: float, seeing: bool = True
                ) -> tuple[str, str, Twin | None, Placement | None] | None:
         heard = self.heard.get(flight.drone)
-        if heard is None and now - watch.first_seen >= self.cfg.unheard_after_s:
+        if seeing and heard is None and now - watch.first_seen >= self.cfg.unheard_after_s:
             return ("Contingent", f"the drone has not been heard since its flight began "
                                   f"({now - watch.first_seen:.0f} s): no telemetry nor grid report", None, None)
-        if heard is not None and now - heard >= self.cfg.contingent_after_s:
+        if seeing and heard is not None and now - heard >= self.cfg.contingent_after_s:
             return ("Contingent", f"the drone has not been heard for {now - heard:.0f} s: "
                                   "no telemetry nor grid report", None, None)
         if twin is None or not flight.extents:

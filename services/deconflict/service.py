@@ -21,6 +21,7 @@ from services.common.logs import log
 from services.common.registry import RegistryView
 from services.common.runtime import handle_until, instance_id, next_slot, settle_gc
 from services.common.schemas import (
+    FLYING_STATES,
     Alert,
     Claim,
     Command,
@@ -96,6 +97,15 @@ STATUS_PERIOD_S = 0.5
 GROUND_SPEED_MS = 3.0
 """A drone whose twin moves faster than this is not on the ground, whatever its agent says."""
 """The protection status is published this often."""
+
+
+def newest_by_drone(twins: list[Twin]) -> dict[str, Twin]:
+    """Each registered drone's most recently measured twin."""
+    out: dict[str, Twin] = {}
+    for tw in twins:
+        if tw.drone and (tw.drone not in out or tw.t_meas > out[tw.drone].t_meas):
+            out[tw.drone] = tw
+    return out
 
 
 class Deconflict:
@@ -249,7 +259,6 @@ class Deconflict:
                 batch = decode(payload, TwinBatch)
                 self.batches[batch.region] = batch
                 self.batch_rx[batch.region] = time.time()
-                self.conform.hear(batch.twins)
             elif kind == "surveillance":
                 status = decode(payload, Surveillance)
                 self.surveillance[status.instance] = (time.time(), status)
@@ -392,10 +401,7 @@ class Deconflict:
         active = {d for d in registry.drones if registry.active_flight(d) is not None}
         on_ground = active & grounded
         flying = active - on_ground
-        mine: dict[str, Twin] = {}
-        for tw in twins:
-            if tw.drone in active and (tw.drone not in mine or tw.t_meas > mine[tw.drone].t_meas):
-                mine[tw.drone] = tw
+        mine = {d: tw for d, tw in newest_by_drone(twins).items() if d in active}
         surveillance = list(self.surveillance.values())
         breaks = {}
         for drone in active:
@@ -438,20 +444,22 @@ class Deconflict:
         if now < self.next_conformance:
             return []
         self.next_conformance = now + self.settings.conformance.period_s
-        mine: dict[str, Twin] = {}
-        for tw in twins:
-            if tw.drone and (tw.drone not in mine or tw.t_meas > mine[tw.drone].t_meas):
-                mine[tw.drone] = tw
-                self.regions[tw.drone] = tw.region
+        mine = newest_by_drone(twins)
+        for drone, tw in mine.items():
+            self.regions[drone] = tw.region
+        self.conform.hear(mine.values())
+        # "Not heard" is said only of a drone whose region's tracker is publishing: a dead or
+        # frozen tracker (or this instance cut off) is our blindness, not the drone's silence.
+        tracking = {r for r, t in self.batch_rx.items() if time.time() - t <= self.limits.tracker_max_age_s}
         flights = list(registry.flights.values())
         puts = []
-        for verdict in self.conform.update(now, flights, mine, self.regions):
+        for verdict in self.conform.update(now, flights, mine, self.regions, tracking):
             CONFORMANCE.labels(verdict.state).inc()
             log(logger, logging.WARNING if verdict.state != "Activated" else logging.INFO, "conformance",
                 flight=verdict.flight, drone=verdict.drone, state=verdict.state, previous=verdict.previous,
                 reason=verdict.reason)
             puts.append((self.keys.conformance(verdict.region, verdict.flight), encode(verdict)))
-        flying = {f.drone for f in flights if f.state in ("Activated", "Nonconforming", "Contingent")}
+        flying = {f.drone for f in flights if f.state in FLYING_STATES}
         for seen in self.conform.unknown(now, twins, flying):
             UNKNOWN.inc()
             log(logger, logging.WARNING, "unknown drone", track=seen.track, region=seen.region,
