@@ -222,7 +222,7 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
         return Response(status_code=204)
 
     # -- flights -----------------------------------------------------------------------
-    async def prepared(request: Request, new: bool) -> tuple[str, str, Plan]:
+    async def prepared(request: Request, new: bool) -> tuple[str, Plan]:
         """The body validated and made a plan off the event loop: in a thread, or for a large
         body in the exact-test workers (a submission at the limits would otherwise hold the
         interpreter lock every other caller needs: api/plans.py)."""
@@ -242,7 +242,7 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
         that meet an accepted flight of equal or higher priority, or a geofence, get 409
         with their ids (as ASTM F3548). A drone whose transponder the grid hears now as another
         aircraft is refused (409), as at registration."""
-        drone_id, _state, plan = await prepared(request, new=True)
+        drone_id, plan = await prepared(request, new=True)
 
         def submit() -> dict:
             drone = _found(lambda: store.get_drone(drone_id, caller), "drone", drone_id)
@@ -268,7 +268,7 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
              responses={**AUTH, **MISSING, **CONFLICT}, tags=["flights"])
     async def replan_flight(flight_id: str, request: Request, caller: OperatorOrAdmin) -> dict:
         """The owner: replace a live flight's route and volumes, checked again."""
-        _drone, _state, plan = await prepared(request, new=False)
+        _drone, plan = await prepared(request, new=False)
 
         def replan() -> dict:
             flight = _found(lambda: store.get_flight(flight_id, caller), "flight", flight_id)

@@ -227,7 +227,7 @@ class Bridge:
     def publish_flight(self, row: dict) -> None:
         if self.session:
             self.session.put(self.keys.registry("flight", row["id"]),
-                             encode(flight_info(row, self.store.flight_extents(row["id"]))))
+                             encode(flight_info(row, self.store.flight_extents(row["id"]).get(row["id"], []))))
 
     def publish_geofence(self, row: dict, extents: list[Extent]) -> None:
         if self.session:
@@ -252,7 +252,7 @@ class Bridge:
             except Exception:  # a bad batch: ask the tracker instead
                 missing.append(region)
                 continue
-            out.extend(json.loads(encode(t)) for t in batch.twins)
+            out.extend(msgspec.to_builtins(batch.twins))
         return out, missing
 
     def traffic(self, regions: list[str], timeout_s: float = 2.0) -> list[dict]:
@@ -270,7 +270,7 @@ class Bridge:
                     batch = decode(reply.ok.payload.to_bytes(), TwinBatch)
                 except Exception:  # a bad reply is skipped, not fatal
                     continue
-                out.extend(json.loads(encode(t)) for t in batch.twins)
+                out.extend(msgspec.to_builtins(batch.twins))
         return out
 
     def stations(self, timeout_s: float = 2.0) -> list[dict]:
@@ -459,9 +459,10 @@ class Bridge:
     def _registry_entries(self):
         for row in self.store.list_drones():
             yield self.keys.registry("drone", row["id"]), encode(drone_info(row))
+        volumes = self.store.flight_extents()
         for row in self.store.list_flights(limit=1_000_000):
             if row["state"] != "Ended":
-                yield self.keys.registry("flight", row["id"]), encode(flight_info(row, self.store.flight_extents(row["id"])))
+                yield self.keys.registry("flight", row["id"]), encode(flight_info(row, volumes.get(row["id"], [])))
         for row in self.store.list_geofences():
             extents = self.store.geofence_extents(row["id"])
             yield self.keys.registry("geofence", row["id"]), encode(geofence_info(row, extents))
@@ -536,8 +537,9 @@ class Bridge:
         if flight["state"] == verdict.state or flight["drone_id"] != verdict.drone:
             return
         try:
-            row = self.store.set_flight_state(verdict.flight, self.monitor_account(), verdict.state)
-        except (Conflict, NotFound) as exc:  # ended meanwhile, or no such move: nothing to do
+            row = self.store.set_flight_state(verdict.flight, self.monitor_account(), verdict.state,
+                                              from_state=flight["state"])
+        except (Conflict, NotFound) as exc:  # moved on meanwhile (another api applied it), or no such move
             log(logger, logging.INFO, "conformance verdict not applied", flight=verdict.flight,
                 state=verdict.state, why=str(exc))
             return
@@ -547,7 +549,7 @@ class Bridge:
         notice = {"kind": "conformance", "flight": verdict.flight, "state": verdict.state,
                   "reason": verdict.reason, "drone": verdict.drone}
         threatened: list[str] = []
-        if verdict.state != "Activated" and (verdict.lat or verdict.lon):
+        if verdict.state == "Nonconforming":  # where it is known (a Contingent drone is not heard)
             reach = max(100.0, verdict.speed_ms * self.settings.conformance.threat_horizon_s)
             area = Extent(t0=verdict.t, t1=verdict.t + self.settings.conformance.threat_horizon_s,
                           alt_lo=verdict.alt_m - 50.0, alt_hi=verdict.alt_m + 50.0,

@@ -54,8 +54,8 @@ def plan_of(body: FlightPlan, state: str, origin: str = "v1") -> Plan:
                 state=state, origin=origin, volumes=volumes, field="volumes" if body.volumes else "route")
 
 
-def prepare(body: bytes, new: bool, airspace: dict | None) -> tuple[str, str, Plan]:
-    """(drone id or "", state, plan) of a POST (``new``) or PUT flight body, validated, with its
+def prepare(body: bytes, new: bool, airspace: dict | None) -> tuple[str, Plan]:
+    """(drone id or "", plan) of a POST (``new``) or PUT flight body, validated, with its
     volumes held to the airspace limits (``airspace``: the ``[airspace]`` fields; None: none).
     Raises :class:`BadBody`."""
     model = FlightIn if new else FlightPlan
@@ -71,4 +71,4 @@ def prepare(body: bytes, new: bool, airspace: dict | None) -> tuple[str, str, Pl
         except PolicyRefusal as exc:
             raise BadBody([_problem(list(exc.loc), str(exc))]) from None
         plan.checked = True
-    return (parsed.drone_id if new else ""), state, plan
+    return (parsed.drone_id if new else ""), plan

@@ -434,11 +434,16 @@ class Store:
         args += [limit, offset]
         return [_flight(r) for r in self.db.rows(sql, args)]
 
-    def set_flight_state(self, flight_id: str, operator: Operator, state: str) -> dict[str, Any]:
+    def set_flight_state(self, flight_id: str, operator: Operator, state: str,
+                         from_state: str | None = None) -> dict[str, Any]:
+        """``from_state``: only from that state (a verdict several api instances apply is applied
+        once: the others find the flight moved on, and get :class:`Conflict`)."""
         with self.db.write():
             flight = self.get_flight(flight_id, operator)
             if not may_write(operator, flight["operator_id"]):
                 raise NotFound(flight_id)
+            if from_state is not None and flight["state"] != from_state:
+                raise Conflict(f"flight {flight_id} is {flight['state']}, not {from_state}")
             if state != flight["state"] and state not in FLIGHT_TRANSITIONS.get(flight["state"], set()):
                 raise Conflict(f"flight {flight_id} cannot go from {flight['state']} to {state}")
             self.db.execute("UPDATE flights SET state = ?, updated = ? WHERE id = ?",
@@ -448,10 +453,16 @@ class Store:
             self._change(operator, "flight", flight_id, "state", state=state, previous=flight["state"])
         return self.get_flight(flight_id)
 
-    def flight_extents(self, flight_id: str) -> list[Extent]:
-        """The flight's accepted 4D volumes (none once it has ended)."""
-        return [_extent(r["shape"]) for r in self.db.rows(
-            "SELECT shape FROM volumes WHERE owner_kind = 'flight' AND owner_id = ? ORDER BY id", (flight_id,))]
+    def flight_extents(self, flight_id: str | None = None) -> dict[str, list[Extent]]:
+        """Flights' accepted 4D volumes (none once they have ended), by flight: one flight's, or
+        every flight's in one query (the registry snapshot)."""
+        sql, args = "SELECT owner_id, shape FROM volumes WHERE owner_kind = 'flight'", ()
+        if flight_id is not None:
+            sql, args = sql + " AND owner_id = ?", (flight_id,)
+        out: dict[str, list[Extent]] = {}
+        for r in self.db.rows(sql + " ORDER BY id", args):
+            out.setdefault(r["owner_id"], []).append(_extent(r["shape"]))
+        return out
 
     def notify(self, flight_ids: list[str], body: dict[str, Any]) -> None:
         """A notification to each flight's operator (the flight_planning interface's user

@@ -11,7 +11,7 @@ import sqlite3
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
-from datetime import UTC, datetime
+from datetime import UTC, datetime, timedelta, timezone
 
 import httpx
 import pytest
@@ -51,6 +51,16 @@ def polygon(lat: float, lon: float, r: float, n: int, t0: float, t1: float) -> d
                        "altitude_lower": {"value": 500, "reference": "W84", "units": "M"},
                        "altitude_upper": {"value": 650, "reference": "W84", "units": "M"}},
             "time_start": {"value": z(t0), "format": "RFC3339"}, "time_end": {"value": z(t1), "format": "RFC3339"}}
+
+
+def api_with(stack: Stack, db: str, env: dict[str, str], *operators: str) -> list[httpx.Client]:
+    """A router and an api process with these settings, and a client for each new operator."""
+    stack.use_db(db)
+    stack.start("router", "router")
+    stack.start("api", "api", env=env)
+    stack.wait_api()
+    store = Store(db)
+    return [client(stack, store.create_operator(name)[1]) for name in operators]
 
 
 def drone(http: httpx.Client, ident: str) -> None:
@@ -113,14 +123,8 @@ def test_too_many_volumes_and_a_route_too_long_are_refused(api: Api) -> None:
 
 
 def test_an_operators_airspace_at_once_is_bounded(stack: Stack, db: str) -> None:
-    stack.use_db(db)
-    stack.start("router", "router")
-    stack.start("api", "api", env={"DACM_AIRSPACE__MAX_LIVE_FLIGHTS": "2", "DACM_AIRSPACE__MAX_HELD_KM2": "1"})
-    stack.wait_api()
-    store = Store(db)
-    _op, key = store.create_operator("carol")
-    _op2, key2 = store.create_operator("dave")
-    carol, dave = client(stack, key), client(stack, key2)
+    carol, dave = api_with(stack, db, {"DACM_AIRSPACE__MAX_LIVE_FLIGHTS": "2", "DACM_AIRSPACE__MAX_HELD_KM2": "1"},
+                           "carol", "dave")
     drone(carol, "held-1")
     drone(dave, "held-2")
     now = time.time()
@@ -141,14 +145,7 @@ def test_an_operators_airspace_at_once_is_bounded(stack: Stack, db: str) -> None
 
 
 def test_an_operator_over_its_rate_gets_429_and_others_are_served(stack: Stack, db: str) -> None:
-    stack.use_db(db)
-    stack.start("router", "router")
-    stack.start("api", "api", env={"DACM_API__RATE_PER_S": "5", "DACM_API__RATE_BURST": "10"})
-    stack.wait_api()
-    store = Store(db)
-    _a, ka = store.create_operator("eve")
-    _b, kb = store.create_operator("frank")
-    eve, frank = client(stack, ka), client(stack, kb)
+    eve, frank = api_with(stack, db, {"DACM_API__RATE_PER_S": "5", "DACM_API__RATE_BURST": "10"}, "eve", "frank")
     codes = [eve.get("/v1/me") for _ in range(30)]
     limited = [r for r in codes if r.status_code == 429]
     assert len(limited) >= 15, [r.status_code for r in codes]
@@ -208,14 +205,14 @@ def test_times_are_answered_in_z_without_nulls_and_bad_times_are_422(api: Api) -
     drone(api.alice, "time-1")
     now = time.time()
     vol = circle(46.3, 7.0, 100, now, now + 600)
-    vol["time_start"]["value"] = datetime.fromtimestamp(now).astimezone().isoformat()  # local offset
-    vol["time_end"]["value"] = datetime.fromtimestamp(now + 600, UTC).astimezone(
-        datetime.now(UTC).astimezone().tzinfo).isoformat().replace("+00:00", "+00:00")
-    vol["time_start"]["value"] = vol["time_start"]["value"][:19] + "+01:00"
+    offset = timezone(timedelta(hours=1))  # given in +01:00, answered in Z, the same instant
+    vol["time_start"]["value"] = datetime.fromtimestamp(now, offset).isoformat()
+    vol["time_end"]["value"] = datetime.fromtimestamp(now + 600, offset).isoformat()
     r = api.alice.post("/v1/flights", json={"drone_id": "time-1", "volumes": [vol]})
     assert r.status_code == 201, r.text
     answered = r.json()["volumes"][0]
     assert answered["time_start"]["value"].endswith("Z") and answered["time_end"]["value"].endswith("Z")
+    assert abs(datetime.fromisoformat(answered["time_start"]["value"]).timestamp() - now) < 1e-3
     assert "null" not in json.dumps(r.json()["volumes"])
     again = api.alice.get(f"/v1/flights/{r.json()['id']}").json()["volumes"][0]
     assert again["time_start"]["value"].endswith("Z") and "null" not in json.dumps(again)
@@ -224,7 +221,8 @@ def test_times_are_answered_in_z_without_nulls_and_bad_times_are_422(api: Api) -
         old["time_start"]["value"] = bad
         r = api.alice.post("/v1/flights", json={"drone_id": "time-1", "volumes": [old]})
         assert r.status_code == 422, (bad, r.status_code, r.text)
-        assert r.json()["detail"][0]["loc"][-2:] == ["time_start", "value"] or "value" in str(r.json())
+        detail = r.json()["detail"][0]
+        assert "time_start" in detail["loc"] and ("1970" in detail["msg"] or "out of range" in detail["msg"]), detail
 
 
 def test_signing_keys_are_sealed_in_the_store(api: Api) -> None:
