@@ -44,7 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--group", help="active/standby group name (default: from regions or shard)")
 
     dc = sub.add_parser("deconflict", parents=[common], help="DACM for every registered drone")
-    dc.add_argument("--group", help="active/standby group (default main)")
+    dc.add_argument("--regions", help="comma-separated region tiles whose drones it commands, or * for all")
+    dc.add_argument("--shard", help="k/n: command the drones of the regions whose name hashes to k modulo n")
+    dc.add_argument("--group", help="active/standby group (default: main for all regions, else from regions or shard)")
 
     lk = sub.add_parser("link", parents=[common], help="MAVLink agent of one drone")
     lk.add_argument("--drone", required=True)
@@ -189,6 +191,9 @@ def settings_from(args: argparse.Namespace) -> Settings:
         over["tracker.shard"] = args.shard
         over["tracker.group"] = args.group
     elif cmd == "deconflict":
+        if args.regions:
+            over["deconflict.regions"] = [r.strip() for r in args.regions.split(",") if r.strip()]
+        over["deconflict.shard"] = args.shard
         over["deconflict.group"] = args.group
     elif cmd == "api":
         over["api.host"] = args.host

@@ -94,6 +94,7 @@ def test_deconflict_merges_newer_fast_lane_twins_and_finds_the_drones_near_them(
     assert merged["INTR01"].t_meas == T + 0.05 and merged["drone:d1"].t_meas == T
     registry = RegistryView(keys)
     registry.drones["d1"] = DroneInfo(id="d1", operator="o", transponder="EC0001")
+    d.shard_step(registry, list(merged.values()), T + 0.1)  # the drones it commands: here all
     assert d.near_urgent(registry, list(merged.values()), 3_000.0) == {"d1"}
     assert d.urgent_pending == []                        # each fast-lane twin looked at once
     # The next batch catches up: the overlay entry goes.

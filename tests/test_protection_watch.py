@@ -176,6 +176,7 @@ def test_deconflict_judges_the_chain_from_what_it_hears_and_heartbeats_say_so() 
     hear(now)
     d.handle(keys.alive("link", "d1"), LINK_UP)
     d.next_status = 0.0
+    d.shard_step(registry, d.twins(now), now)  # the drones it commands (its cycle does this first)
     puts = dict(d.protection(registry, now, d.twins(now)))
     status = decode(puts[keys.protection(d.instance)], Protection)
     assert status.protected == ["d1"] and status.causes == {}

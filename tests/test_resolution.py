@@ -22,9 +22,10 @@ from services.common.schemas import (
 )
 from services.deconflict.conflicts import conflict_times, first_conflict, straight_conflict
 from services.deconflict.cycle import CycleStats, cycle
+from services.deconflict.failover import decode_state, encode_state
 from services.deconflict.index import GridIndex
 from services.deconflict.intent import along, next_leg, route_intent, sample
-from services.deconflict.policy import DroneState, assess, step
+from services.deconflict.policy import DroneState, Response, assess, step
 from services.deconflict.resolve import icrz_target, sample_times, sweep
 
 CFG = DeconflictConfig(clear_hold_s=1.0)
@@ -214,12 +215,20 @@ def test_icrz_sweep_prefers_cfz_then_crlz_and_is_cancelled_by_geofences() -> Non
 
 # -- the state machine and coordination over a whole encounter -----------------------------
 def fly(states, twins_at, drones, flights, seconds: float, dt: float = 0.2, fences=None,
-        noise: tuple[np.random.Generator, float, float] | None = None):
+        noise: tuple[np.random.Generator, float, float] | None = None,
+        shards: list[set[str]] | None = None, wait_s: float = 0.5):
     """Advance a tiny world: each drone flies its last command's target at its speed.
 
     ``noise``: (generator, position sigma m, velocity sigma m/s) added to every twin, as a
-    station's measurement noise reaches the twins."""
+    station's measurement noise reaches the twins. ``shards``: the drones each deconflict shard
+    commands; each shard keeps its own states and sees the others' as they were published (on
+    the wire, :mod:`services.deconflict.failover`) at the end of the step before, so two shards
+    plan in the same step each from the other's last state (``waiting`` entries in the log)."""
     log = []
+    own_states = [{} for _ in shards] if shards else []
+    waiting = [{} for _ in shards] if shards else []
+    published: dict[str, DroneState] = {}
+    published_t: dict[str, float] = {}
     pos = {k: np.array(v[0], dtype=float) for k, v in twins_at.items()}
     vel = {k: np.array(v[1], dtype=float) for k, v in twins_at.items()}
     for step_k in range(int(seconds / dt)):
@@ -231,7 +240,21 @@ def fly(states, twins_at, drones, flights, seconds: float, dt: float = 0.2, fenc
             seen_v = {k: v + np.r_[rng.normal(0.0, sigma_v, 2), 0.0] for k, v in vel.items()}
         twins = [twin(f"T-{k}" if k in drones else k, *seen_p[k][:2], ve=seen_v[k][0], vn=seen_v[k][1],
                       alt=pos[k][2], t=t, drone=k if k in drones else None) for k in pos]
-        for o in cycle(states, twins, drones, flights.get, CFG, t, fences=fences):
+        if shards is None:
+            outcomes = cycle(states, twins, drones, flights.get, CFG, t, fences=fences)
+        else:
+            outcomes = []
+            for k, own in enumerate(shards):
+                stats = CycleStats()
+                outcomes += cycle(own_states[k], twins, drones, flights.get, CFG, t, fences=fences, stats=stats,
+                                  step=own, foreign={d: st for d, st in published.items() if d not in own},
+                                  foreign_t=published_t, waiting=waiting[k], wait_s=wait_s)
+                if stats.waiting:
+                    log += [(t, d, "waiting", since) for d, since in waiting[k].items()]
+            published = {d: decode_state(encode_state(st)) for mine in own_states for d, st in mine.items()}
+            published_t = dict.fromkeys(published, t)
+            states.update(published)
+        for o in outcomes:
             log += [(t, o.drone, "alert", tr) for tr in o.transitions]
             for r in o.responses:
                 log.append((t, o.drone, "cmd", r))
@@ -282,6 +305,38 @@ def test_head_on_registered_pair_complementary_no_loss_and_return() -> None:
     for d in drones:
         assert all(a != b for a, b in zip(levels[d], levels[d][1:], strict=False)), levels[d]
         assert len(levels[d]) <= 6, levels[d]
+
+
+def test_a_head_on_pair_across_a_shard_border_decides_one_after_the_other() -> None:
+    """d1 and d2 are commanded by two deconflict shards, each seeing the other's drone only as
+    published a step before (services/deconflict/shards.py). d2 (the larger id), about to turn,
+    waits until d1's owner has published its decision, then plans against d1's plan: the
+    encounter goes as under one instance (d1 turns to its right, d2 holds its route), with as
+    many commands. Without the wait both decide at once from each other's old path: both turn,
+    both see the risk over, both turn back, over and over."""
+    drones = {"d1": info("d1"), "d2": info("d2")}
+    flights = {"d1": flight("d1", (-100, 0), (1500, 0)), "d2": flight("d2", (1500, 0), (-100, 0))}
+    start = {"d1": ((0, 0, 100), (10, 0, 0)), "d2": ((1400, 0, 100), (-10, 0, 0))}
+
+    def commands(log) -> list[tuple[str, Response]]:
+        return [(d, e) for _t, d, k, e in log if k == "cmd"]
+
+    one = fly({}, start, drones, flights, 120.0)
+    log = fly({}, start, drones, flights, 120.0, shards=[{"d1"}, {"d2"}])
+    assert min_separation(log, "d1", "d2") >= CFG.separation_h_m
+    waits = [(t, d, since) for t, d, k, since in log if k == "waiting"]
+    assert waits and {d for _t, d, _s in waits} == {"d2"}, "only the drone that decides second waits"
+    assert max(t - since for t, _d, since in waits) <= 0.5 + 1e-9, "a wait is bounded"
+    cmds = commands(log)
+    assert len(cmds) <= len(commands(one)) + 1, [(d, e.reason) for d, e in cmds]
+    for d, e in cmds:
+        if e.type == "reposition" and e.reason.startswith("conflict"):  # to its own right
+            assert (e.lat - LAT0) * 111_000 < 0 if d == "d1" else (e.lat - LAT0) * 111_000 > 0, (d, e.reason)
+    levels = [e.level for _t, dd, k, e in log if k == "alert" and dd == "d1"]
+    assert "manoeuvring" in levels and levels[-1] == "clear" and "returning" in levels, levels
+    # The control: the same two shards without the wait chatter.
+    blind = fly({}, start, drones, flights, 120.0, shards=[{"d1"}, {"d2"}], wait_s=0.0)
+    assert len(commands(blind)) > 3 * len(cmds), len(commands(blind))
 
 
 def test_no_resolution_walks_into_a_third_drone() -> None:

@@ -176,9 +176,25 @@ class TrackerConfig(Section):
 
 
 class DeconflictConfig(Section):
-    group: str = "main"
+    regions: list[str] = ["*"]
+    """Region tiles whose drones this shard commands; ``*`` means every region
+    (services/deconflict/shards.py)."""
+    shard: str = Field("", pattern=r"^(\d+/\d+)?$")
+    """``k/n``: own the regions whose name hashes to k modulo n (instead of ``regions``)."""
+    group: str = ""
     """Active/standby group: one instance of a group commands, the others mirror its drone states
-    and take over (services/deconflict/failover.py)."""
+    and take over (services/deconflict/failover.py); default: ``main`` for every region, else
+    derived from ``regions`` or ``shard``."""
+    halo_m: float = Field(12_000.0, ge=0)
+    """A shard with named regions also hears the twins of the tiles within this distance of
+    its own: the farthest a pair can be apart and matter (the advisory lookahead times a 200 m/s
+    closure is 12 km), so an encounter across a border is seen by both shards."""
+    handoff_hold_s: float = Field(1.0, ge=0)
+    """A drone changes shard once its twin has been this long in a region of the other: a drone
+    flying along a border is not handed to and fro."""
+    coord_wait_s: float = Field(0.5, ge=0)
+    """A drone in conflict with a drone of another shard that plans first (the smaller id) waits
+    at most this long for that drone's published plan before it plans itself."""
     cycle_hz: float = Field(5.0, gt=0)
     t_imminent_s: float = Field(2.5, gt=0)
     t_probable_s: float = Field(5.0, gt=0)

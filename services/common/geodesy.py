@@ -178,6 +178,15 @@ def _tile_name(i: int, j: int, tile_deg: float) -> str:
     return _tile_label(round(i * tile_deg, 6), "n", "s", 2) + _tile_label(round(j * tile_deg, 6), "e", "w", 3)
 
 
+def _tile_of(i: int, j: int, tile_deg: float) -> str:
+    """Tile (i, j) by its indices, the longitude index wrapped: not through :func:`region_of` of
+    its corner, whose ``floor(lon / tile_deg)`` can land in the tile before (8.51 / 0.01 is
+    850.999...)."""
+    per_turn = round(360.0 / tile_deg)
+    half = round(180.0 / tile_deg)
+    return _tile_name(i, (j + half) % per_turn - half if per_turn else j, tile_deg)
+
+
 def region_of(lat: float, lon: float, tile_deg: float = 1.0) -> str:
     """Name of the grid tile holding a point, from its south-west corner: ``n46e008``."""
     return _tile_name(math.floor(lat / tile_deg), math.floor(((lon + 180.0) % 360.0 - 180.0) / tile_deg),
@@ -205,8 +214,7 @@ def regions_within(lat: float, lon: float, radius_m: float, tile_deg: float = 1.
     lat_hi = math.floor(min(lat + dlat, 89.999999) / tile_deg)
     lon_lo = math.floor((lon - dlon) / tile_deg)
     lon_hi = math.floor((lon + dlon) / tile_deg)
-    return {region_of(i * tile_deg, j * tile_deg, tile_deg)
-            for i in range(lat_lo, lat_hi + 1) for j in range(lon_lo, lon_hi + 1)}
+    return {_tile_of(i, j, tile_deg) for i in range(lat_lo, lat_hi + 1) for j in range(lon_lo, lon_hi + 1)}
 
 
 def regions_in_bbox(lat_lo: float, lon_lo: float, lat_hi: float, lon_hi: float,
@@ -214,5 +222,4 @@ def regions_in_bbox(lat_lo: float, lon_lo: float, lat_hi: float, lon_hi: float,
     """Every tile a latitude/longitude box touches, south-west first."""
     i_lo, i_hi = math.floor(lat_lo / tile_deg), math.floor(min(lat_hi, 89.999999) / tile_deg)
     j_lo, j_hi = math.floor(lon_lo / tile_deg), math.floor(lon_hi / tile_deg)
-    return [region_of(i * tile_deg, j * tile_deg, tile_deg)
-            for i in range(i_lo, i_hi + 1) for j in range(j_lo, j_hi + 1)]
+    return [_tile_of(i, j, tile_deg) for i in range(i_lo, i_hi + 1) for j in range(j_lo, j_hi + 1)]

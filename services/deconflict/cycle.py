@@ -17,6 +17,7 @@ what is measured in simulation and benchmarks is what runs.
 
 from __future__ import annotations
 
+import copy
 import math
 import zlib
 from collections.abc import Callable
@@ -49,6 +50,7 @@ from services.deconflict.policy import (
     straight_paths,
 )
 from services.deconflict.resolve import sample_times
+from services.deconflict.shards import must_wait
 
 FOLLOWING = ("clear", "advisory", "probable")
 
@@ -70,6 +72,8 @@ class CycleStats:
     protected: int = 0
     pairs: int = 0
     active: int = 0
+    waiting: int = 0
+    """Drones that waited for another shard's drone to plan first (:mod:`services.deconflict.shards`)."""
 
 
 def fresh_twins(twins: list[Twin], cfg: DeconflictConfig, now: float) -> list[Twin]:
@@ -197,8 +201,16 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
           flight_of: Callable[[str], FlightInfo | None], cfg: DeconflictConfig, now: float,
           on_error: Callable[[str, Exception], None] | None = None,
           fences: list[GeofenceInfo] | None = None, stats: CycleStats | None = None,
-          stagger: bool = True) -> list[Outcome]:
+          stagger: bool = True, step: set[str] | None = None, foreign: dict[str, DroneState] | None = None,
+          foreign_t: dict[str, float] | None = None, waiting: dict[str, float] | None = None,
+          wait_s: float = 0.0) -> list[Outcome]:
     """Advance every protected drone that has a twin; ``states`` is updated in place.
+
+    A shard (:mod:`services.deconflict.shards`) steps only the drones it commands (``step``;
+    None: all of ``drones``). The other registered drones in its picture fly as their own
+    shard published (``foreign``: their states; ``foreign_t``: when each was published), so
+    each plan is checked against theirs; ``waiting`` (drone -> since when, kept by the caller)
+    holds the drones that wait for such a drone to decide first, at most ``wait_s``.
 
     ``stagger``: quiet drones only on their own slot (``resolve_hz``); off for the
     fast lane's cycles of a few drones, where a new threat must not wait for it.
@@ -207,11 +219,23 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
     drone's failure never leaves the others unprotected.
     """
     pic = build_picture(twins, now)
-    ids = [d for d in drones if d in pic.row_of_drone]
+    known = [d for d in drones if d in pic.row_of_drone]
+    ids = known if step is None else [d for d in known if d in step]
     rows = [pic.row_of_drone[d] for d in ids]
     flights = [flight_of(d) for d in ids]
-    plans = Plans(pic, states, drones, flight_of, cfg)
-    _intended_velocities(pic, rows, ids, states, drones, flights, plans, cfg)
+    foreign = {d: st for d, st in (foreign or {}).items() if d not in states and (step is None or d not in step)}
+    view = states if step is None else {**foreign, **states}  # a shard's own states hold only its drones
+    plans = Plans(pic, view, drones, flight_of, cfg)
+    if step is None:
+        _intended_velocities(pic, rows, ids, view, drones, flights, plans, cfg)
+    else:  # the other shards' drones fly their intents too (their legs kept in a throwaway view)
+        rows_all = [pic.row_of_drone[d] for d in known]
+        _intended_velocities(pic, rows_all, known, view, drones, [flight_of(d) for d in known], plans, cfg)
+        for d in ids:
+            if d in view and d not in states:
+                states[d] = view[d]
+    foreign_rows = {pic.row_of_drone[d]: d for d in foreign if d in pic.row_of_drone}
+    waited = 0
     protected = np.array(rows, dtype=np.int64)
     # A drone's transponder is normally its own twin (fused with its telemetry); only where a
     # separate twin carries it is the whole picture searched for it.
@@ -235,16 +259,23 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
         has_pairs = ends[k] > starts[k]
         busy = state is not None and state.level != "clear"
         if row in hot or busy or (has_pairs and pic.bends[row]):
+            mine = order[starts[k]:ends[k]]
+            partners: set[str] = set()
+            if foreign_rows and len(mine):  # a pair across a shard border: every cycle, on both sides
+                live = (table.risk[mine] > 0) | table.advisory[mine] | np.isfinite(table.t_conflict_s[mine])
+                partners = {foreign_rows[r] for r in table.other[mine][live].tolist() if r in foreign_rows}
             # Zones, IcRz and near conflicts every cycle; the rest on the drone's own slot.
             due = (row in urgent or slots == 1 or zlib.crc32(drone_id.encode()) % slots == slot
-                   or (state is not None and state.level in ("imminent", "returning")))
+                   or (state is not None and state.level in ("imminent", "returning")) or bool(partners))
             if not due:
                 continue
-            mine = order[starts[k]:ends[k]]
             urgency = float(table.t_conflict_s[mine].min()) if len(mine) else math.inf
-            candidates.append((urgency, drone_id, k, mine))
-        elif state is not None and state.pairs:
-            state.pairs = []
+            candidates.append((urgency, drone_id, k, mine, partners))
+        else:
+            if state is not None and state.pairs:
+                state.pairs = []
+            if waiting:
+                waiting.pop(drone_id, None)
     candidates.sort(key=lambda c: (c[0], c[1]))
     if stats is not None:
         stats.twins, stats.protected, stats.pairs, stats.active = len(twins), len(ids), len(table), len(candidates)
@@ -258,8 +289,9 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
         paths, keep = straight_paths(pic, table.me[every], table.other[every], table.h_min_m[every], top,
                                      sample_times(cfg))
         cuts = np.cumsum([0, *(len(b) for b in batch)])
-    for n, (_urgency, drone_id, k, mine) in enumerate(candidates):
+    for n, (_urgency, drone_id, k, mine, partners) in enumerate(candidates):
         state = states.get(drone_id, DroneState(since=now))
+        before = copy.deepcopy(state) if partners else None
         sit = Situation(now, pic, rows[k], table, mine, drones[drone_id], flights[k], cfg, plans, fences or [],
                         (paths[cuts[n]:cuts[n + 1]], keep[cuts[n]:cuts[n + 1]]))
         try:
@@ -269,9 +301,19 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
                 raise
             on_error(drone_id, exc)
             continue
+        if waiting is not None:
+            if before is not None and responses and rows[k] not in urgent and must_wait(
+                    drone_id, partners, foreign_t or {}, waiting.get(drone_id), now, wait_s):
+                states[drone_id] = before  # not yet: the other shard's drone decides first
+                waiting.setdefault(drone_id, now)
+                waited += 1
+                continue
+            waiting.pop(drone_id, None)
         states[drone_id] = state
         plans.made.pop(drone_id, None)
         if state.plan is not None and state.level == "manoeuvring":
             plans[drone_id] = state.plan
         out.append(Outcome(drone_id, twins[rows[k]], state, transitions, responses))
+    if stats is not None:
+        stats.waiting = waited
     return out

@@ -40,6 +40,7 @@ from services.common.schemas import (
     encode,
 )
 from services.common.session import is_delete, open_session, to_queue
+from services.common.shards import Ownership, halo_regions
 from services.deconflict.conformance import ConformanceMonitor
 from services.deconflict.cycle import CycleStats, cycle, fresh_twins, within_reach
 from services.deconflict.failover import (
@@ -65,6 +66,7 @@ from services.deconflict.protection import (
 )
 from services.deconflict.resend import LastCommand, Resender
 from services.deconflict.route_follow import Following, mission_missing, next_point
+from services.deconflict.shards import DroneOwnership, take_epoch
 
 logger = logging.getLogger("dacm.deconflict")
 
@@ -92,11 +94,36 @@ CONFORMANCE = Counter("dacm_deconflict_conformance_verdicts_total",
                       "Flight states published by conformance monitoring", ["state"])
 UNKNOWN = Counter("dacm_deconflict_unknown_drones_total",
                   "Drone-class tracks with no flight said to the traffic operator")
+OWNED = Gauge("dacm_deconflict_owned_drones", "Registered drones this shard commands now")
+HANDOFFS = Counter("dacm_deconflict_handoffs_total", "Drones taken from or given to another shard",
+                   ["way"])
+WAITS = Counter("dacm_deconflict_coordination_waits_total",
+                "Drone cycles that waited for another shard's drone to plan first")
 LINK_UP, LINK_GONE = b"up", b"gone"
+STATE_MAX_AGE_S = 60.0
+"""A published drone state older than this is not taken over (the drone starts from a clear state):
+a manoeuvre of a minute ago says nothing of now."""
+FOREIGN_MAX_AGE_S = 3 * FULL_STATE_S
+"""Another shard's drone state is used for its plan while this fresh (its owner publishes it every
+FULL_STATE_S, and at each change)."""
 STATUS_PERIOD_S = 0.5
 GROUND_SPEED_MS = 3.0
 """A drone whose twin moves faster than this is not on the ground, whatever its agent says."""
 """The protection status is published this often."""
+
+
+def planned_start(flight: FlightInfo | None) -> tuple[float, float] | None:
+    """Where a flight not heard yet is expected: its first route point, or its first volume's."""
+    if flight is None:
+        return None
+    if flight.route:
+        return flight.route[0].lat, flight.route[0].lon
+    for ext in flight.extents:
+        if ext.center is not None:
+            return ext.center
+        if ext.polygon:
+            return ext.polygon[0]
+    return None
 
 
 def newest_by_drone(twins: list[Twin]) -> dict[str, Twin]:
@@ -144,7 +171,17 @@ class Deconflict:
         """When the oldest pending fast-lane batch was published and received (for DEBUG logs)."""
         self.following: dict[str, Following] = {}
         """Drones returned along their route by repositions (their autopilot has no mission)."""
-        self.group = cfg.group
+        self.own = Ownership.from_config(cfg)
+        self.group = self.own.group(cfg, everything="main")
+        self.hears = ["*"] if self.own.subscriptions() == ["*"] else sorted(
+            self.own.regions | halo_regions(self.own.regions, cfg.halo_m, settings.grid.tile_deg))
+        """Region chunks whose twins it hears: its own and the halo (a hash shard hears all)."""
+        self.owner = DroneOwnership(self.own, cfg.handoff_hold_s)
+        self.drone_epoch: dict[str, int] = {}
+        """The epoch each owned drone is commanded with (:func:`services.deconflict.shards.take_epoch`)."""
+        self.waiting: dict[str, float] = {}
+        self.foreign_cache: dict[str, tuple[float, DroneState]] = {}
+        self.fresh_term = False
         self.failover = Failover(self.instance, time.time())
         self.mirror: dict[str, DroneStateRecord] = {}
         """The active's last published state of each drone (a standby's copy; the active's own)."""
@@ -160,22 +197,100 @@ class Deconflict:
         have = self.mirror.get(rec.drone)
         if have is None or (rec.epoch, rec.t) > (have.epoch, have.t):
             self.mirror[rec.drone] = rec
+            if rec.drone in self.owner.mine and rec.instance != self.instance and \
+                    rec.epoch > self.drone_epoch.get(rec.drone, 0):
+                self.release(rec.drone, f"taken by {rec.instance} (epoch {rec.epoch})")
+                self.owner.let_go(rec.drone)
 
     def take_over(self, now: float) -> None:
-        """Become the group's active: the drones' states are the mirrored ones, so a manoeuvre
-        in progress goes on and the drone still comes back to its route."""
-        restored = 0
-        for drone, rec in self.mirror.items():
-            try:
-                self.states[drone] = decode_state(rec.state)
-                restored += 1
-            except (msgspec.DecodeError, TypeError, ValueError, KeyError) as err:
-                log(logger, logging.WARNING, "drone state not restored", drone=drone, error=str(err)[:120])
-        self.published = {}
+        """Become the group's active. The drones it owns are taken at its first cycle, each from
+        its mirrored state (:meth:`shard_step`), so a manoeuvre in progress goes on and the drone
+        still comes back to its route."""
+        self.states, self.drone_epoch, self.published = {}, {}, {}
+        self.owner.reset()
+        self.fresh_term = True
         TAKEOVERS.inc()
-        log(logger, logging.INFO, "became active", group=self.group, instance=self.instance,
-            epoch=self.failover.epoch, drones_restored=restored,
-            levels=",".join(f"{d}:{st.level}" for d, st in sorted(self.states.items())))
+
+    def release(self, drone: str, why: str) -> None:
+        """Stop commanding a drone (another shard owns it now, or it is gone)."""
+        self.states.pop(drone, None)
+        self.following.pop(drone, None)
+        self.waiting.pop(drone, None)
+        self.drone_epoch.pop(drone, None)
+        self.published.pop(drone, None)
+        self.resender.superseded(drone)
+        HANDOFFS.labels("given").inc()
+        log(logger, logging.INFO, "drone handed over", drone=drone, group=self.group, why=why)
+
+    def restored(self, drone: str, now: float) -> DroneState | None:
+        """The drone's newest published state, when there is one recent enough to go on from."""
+        rec = self.mirror.get(drone)
+        if rec is None or now - rec.t > STATE_MAX_AGE_S:
+            return None
+        try:
+            return decode_state(rec.state)
+        except (msgspec.DecodeError, TypeError, ValueError, KeyError) as err:
+            log(logger, logging.WARNING, "drone state not restored", drone=drone, error=str(err)[:120])
+            return None
+
+    def shard_step(self, registry: RegistryView, twins: list[Twin], now: float) -> None:
+        """Which drones this shard commands now (:mod:`services.deconflict.shards`): those whose
+        twin is in its regions (a drone never heard: its flight's first point), each taken from
+        its published state under an epoch above its last owner's."""
+        newest = newest_by_drone(twins)
+        located: dict[str, str] = {}
+        for drone in registry.drones:
+            tw = newest.get(drone)
+            if tw is not None:
+                located[drone] = tw.region
+            elif drone not in self.owner.where:
+                point = planned_start(registry.active_flight(drone))
+                if point is not None or self.own.everything:  # a shard of all regions owns every drone
+                    located[drone] = region_of(*point, self.settings.grid.tile_deg) if point else "*"
+        taken, released = self.owner.update(now, located, set(registry.drones))
+        for drone in sorted(released):
+            self.release(drone, f"its region {self.owner.where.get(drone, ('unregistered',))[0]} "
+                                "is another shard's")
+        restored = 0
+        for drone in sorted(taken):
+            state = self.restored(drone, now)
+            rec = self.mirror.get(drone)
+            if state is not None:
+                self.states[drone] = state
+                restored += 1
+            self.drone_epoch[drone] = take_epoch(self.failover.epoch, rec.epoch if rec else None)
+            self.stepped.add(drone)  # published at once: its new owner and epoch
+            if not self.fresh_term:
+                HANDOFFS.labels("taken").inc()
+                log(logger, logging.INFO, "drone taken", drone=drone, group=self.group,
+                    region=self.owner.where[drone][0], level=state.level if state else "clear",
+                    previous=rec.instance if rec else "", epoch=self.drone_epoch[drone])
+        OWNED.set(len(self.owner.mine))
+        if self.fresh_term:
+            self.fresh_term = False
+            log(logger, logging.INFO, "became active", group=self.group, instance=self.instance,
+                epoch=self.failover.epoch, drones=len(self.owner.mine), drones_restored=restored,
+                levels=",".join(f"{d}:{st.level}" for d, st in sorted(self.states.items())))
+
+    def foreign_states(self, twins: list[Twin], now: float) -> dict[str, DroneState]:
+        """The published states of the registered drones in this picture that another shard
+        commands (their plans are what this shard checks its own against)."""
+        out: dict[str, DroneState] = {}
+        for tw in twins:
+            drone = tw.drone
+            if not drone or drone in self.owner.mine or drone in out:
+                continue
+            rec = self.mirror.get(drone)
+            if rec is None or rec.instance == self.instance or now - rec.t > FOREIGN_MAX_AGE_S:
+                continue
+            cached = self.foreign_cache.get(drone)
+            if cached is None or cached[0] != rec.t:
+                try:
+                    cached = self.foreign_cache[drone] = (rec.t, decode_state(rec.state))
+                except (msgspec.DecodeError, TypeError, ValueError, KeyError):
+                    continue
+            out[drone] = cached[1]
+        return out
 
     def role(self, now: float) -> tuple[str, list[tuple[str, bytes]]]:
         """The group election's outcome now, and the claim to publish when this one holds it."""
@@ -187,7 +302,8 @@ class Deconflict:
             log(logger, logging.WARNING, "standing by: a newer epoch holds the group", group=self.group,
                 holder=self.failover.claim.instance if self.failover.claim else "",
                 epoch=self.failover.claim.epoch if self.failover.claim else 0)
-            self.states = {}
+            self.states, self.drone_epoch = {}, {}
+            self.owner.reset()
         active = self.failover.active
         ROLE.set(1 if active else 0)
         if active and (decision == "claim" or now >= self.next_claim):
@@ -213,7 +329,7 @@ class Deconflict:
             if full or self.published.get(drone) != data:
                 self.published[drone] = data
                 rec = DroneStateRecord(t=now, drone=drone, instance=self.instance,
-                                       epoch=self.failover.epoch, state=data)
+                                       epoch=self.drone_epoch.get(drone, self.failover.epoch), state=data)
                 self.mirror[drone] = rec
                 puts.append((self.keys.drone_state(drone), encode(rec)))
         return puts
@@ -295,7 +411,7 @@ class Deconflict:
     def near_urgent(self, registry: RegistryView, twins: list[Twin], radius_m: float) -> set[str]:
         """The registered drones within ``radius_m`` of a twin that came through the fast lane."""
         pending, self.urgent_pending = self.urgent_pending, []
-        mine = [tw for tw in twins if tw.drone in registry.drones]
+        mine = [tw for tw in twins if tw.drone in self.owner.mine and tw.drone in registry.drones]
         if not pending or not mine:
             return set()
         hit = near_any([tw.lat for tw in mine], [tw.lon for tw in mine],
@@ -314,10 +430,12 @@ class Deconflict:
 
         puts: list[tuple[str, bytes]] = []
         stats = CycleStats()
-        drones = registry.drones if only is None else {d: registry.drones[d] for d in only if d in registry.drones}
         twins = self.twins(now) if twins is None else twins
+        if only is None:
+            self.shard_step(registry, twins, now)
+        mine = self.owner.mine if only is None else self.owner.mine & only
         grounded = self.grounded(registry, twins, now)
-        drones = {d: info for d, info in drones.items() if d not in grounded}
+        drones = {d: registry.drones[d] for d in mine if d in registry.drones and d not in grounded}
         if only is None:
             # The chain is judged before anything is commanded: after a freeze, this cycle's
             # picture is stale, and an unprotected drone is sent nothing from it.
@@ -325,9 +443,12 @@ class Deconflict:
             puts += self.follow_routes(registry, twins, now)
             puts += self.monitor_conformance(registry, twins, now)
             self.failed = {}
-        outcomes = cycle(self.states, twins, drones, registry.active_flight,
+        outcomes = cycle(self.states, twins, registry.drones, registry.active_flight,
                          self.settings.deconflict, now, on_error=failed,
-                         fences=list(registry.geofences.values()), stats=stats, stagger=only is None)
+                         fences=list(registry.geofences.values()), stats=stats, stagger=only is None,
+                         step=set(drones), foreign=self.foreign_states(twins, now), waiting=self.waiting,
+                         wait_s=self.settings.deconflict.coord_wait_s)
+        WAITS.inc(stats.waiting)
         self.stepped.update(o.drone for o in outcomes)
         for o in outcomes:
             for pair in o.state.pairs:
@@ -398,7 +519,7 @@ class Deconflict:
         link agent's dead-man's switch, and the command path's echo). A drone on the ground is
         listed ``on_ground``: its chain is judged (its heartbeat says whether it would be
         protected once it flies) but it is neither protected nor alerted."""
-        active = {d for d in registry.drones if registry.active_flight(d) is not None}
+        active = {d for d in registry.drones if d in self.owner.mine and registry.active_flight(d) is not None}
         on_ground = active & grounded
         flying = active - on_ground
         mine = {d: tw for d, tw in newest_by_drone(twins).items() if d in active}
@@ -451,7 +572,8 @@ class Deconflict:
         # "Not heard" is said only of a drone whose region's tracker is publishing: a dead or
         # frozen tracker (or this instance cut off) is our blindness, not the drone's silence.
         tracking = {r for r, t in self.batch_rx.items() if time.time() - t <= self.limits.tracker_max_age_s}
-        flights = list(registry.flights.values())
+        everything = list(registry.flights.values())
+        flights = [f for f in everything if f.drone in self.owner.mine]
         puts = []
         for verdict in self.conform.update(now, flights, mine, self.regions, tracking):
             CONFORMANCE.labels(verdict.state).inc()
@@ -459,8 +581,9 @@ class Deconflict:
                 flight=verdict.flight, drone=verdict.drone, state=verdict.state, previous=verdict.previous,
                 reason=verdict.reason)
             puts.append((self.keys.conformance(verdict.region, verdict.flight), encode(verdict)))
-        flying = {f.drone for f in flights if f.state in FLYING_STATES}
-        for seen in self.conform.unknown(now, twins, flying):
+        flying = {f.drone for f in everything if f.state in FLYING_STATES}
+        ours = twins if self.own.everything else [tw for tw in twins if self.own.owns(tw.region)]
+        for seen in self.conform.unknown(now, ours, flying):
             UNKNOWN.inc()
             log(logger, logging.WARNING, "unknown drone", track=seen.track, region=seen.region,
                 drone=seen.drone, reason=seen.reason)
@@ -530,7 +653,7 @@ class Deconflict:
         cmd = Command(id=uuid.uuid4().hex, drone=info.id, seq=self._seq(now), t=now,
                       expires=now + self.settings.deconflict.command_ttl_s, type="heartbeat",
                       safe_state=info.safe_state, safe_after_s=info.safe_after_s, protected=protected,
-                      epoch=self.failover.epoch)
+                      epoch=self.drone_epoch.get(info.id, self.failover.epoch))
         return self.keys.heartbeat(info.id), encode(sign(cmd, self._key(info)))
 
     def _seq(self, now: float) -> int:
@@ -578,7 +701,8 @@ class Deconflict:
         cmd = Command(id=uuid.uuid4().hex, drone=drone, seq=self._seq(now), t=now,
                       expires=now + self.settings.deconflict.command_ttl_s, type=resp.type,
                       lat=resp.lat, lon=resp.lon, alt_m=resp.alt_m, speed_ms=resp.speed_ms,
-                      waypoint=resp.waypoint, reason=resp.reason, epoch=self.failover.epoch)
+                      waypoint=resp.waypoint, reason=resp.reason,
+                      epoch=self.drone_epoch.get(drone, self.failover.epoch))
         cmd = sign(cmd, self._key(info))
         self.paths.setdefault(drone, CommandPath()).sent(cmd.id, now)
         self.resender.sent(drone, cmd.id, original.response if original else resp, now, attempts,
@@ -608,8 +732,9 @@ class Deconflict:
     def run(self, stop: threading.Event) -> None:
         period = 1.0 / self.settings.deconflict.cycle_hz
         with open_session(self.settings.zenoh) as session:
-            subs = [session.declare_subscriber(self.keys.twin(), to_queue(self.inbox)),
-                    session.declare_subscriber(self.keys.twin_urgent(), to_queue(self.inbox)),
+            subs = [*(session.declare_subscriber(self.keys.twin(chunk), to_queue(self.inbox)) for chunk in self.hears),
+                    *(session.declare_subscriber(self.keys.twin_urgent(chunk), to_queue(self.inbox))
+                      for chunk in self.hears),
                     session.declare_subscriber(self.keys.cmd_ack(), to_queue(self.inbox)),
                     session.declare_subscriber(self.keys.link(), to_queue(self.inbox)),
                     session.declare_subscriber(self.keys.surveillance(), to_queue(self.inbox)),
@@ -626,7 +751,9 @@ class Deconflict:
             member = session.liveliness().declare_token(self.keys.deconflict_member(self.group, self.instance))
             token = session.liveliness().declare_token(self.keys.alive("deconflict", self.instance))
             log(logger, logging.INFO, "deconflict running", drones=len(registry.drones), group=self.group,
-                instance=self.instance, states_recovered=len(self.mirror))
+                instance=self.instance, states_recovered=len(self.mirror),
+                regions=",".join(sorted(self.own.regions)) or self.settings.deconflict.shard,
+                hears=len(self.hears) if self.hears != ["*"] else "all")
             settle_gc()
             next_cycle = time.time()
             last_fast = 0.0

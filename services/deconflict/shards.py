@@ -1,0 +1,99 @@
+"""Deconflict shards: which drones one shard commands, when it hands one over, and how two
+shards plan one encounter across their border (pure).
+
+A shard owns regions (:class:`services.common.shards.Ownership`, ``--regions`` or
+``--shard k/n``) and commands the registered drones **whose current position is in them**:
+their newest twin's region, or, for a drone never heard, the region of its flight's first
+route point. Every shard computes this from the same twins and the same names, so the shards
+agree without talking; a drone changes shard once its twin has been ``hold_s`` in the new
+region (a drone along a border is not handed to and fro).
+
+**Handoff with the whole state.** The owner publishes each drone's state as it changes
+(``keys.drone_state``, the same records its standby mirrors); the shard that takes a drone
+starts from the newest record, so a manoeuvre in progress, its return point and its timers go
+on. It commands the drone with an epoch above that record's (:func:`take_epoch`): the link
+agent, which refuses an older epoch once it has seen a newer one, then obeys only the new
+owner; an owner that sees a newer record of one of its drones from another instance lets the
+drone go (it was taken).
+
+**One encounter, two shards.** Each shard hears its regions and a halo around them
+(``deconflict.halo_m``), so a pair across a border is in both pictures, and each plans its
+own drone against the other's published plan (its mirrored state). So that the two do not
+decide at the same moment, each against the other's old path (both would turn, then both
+see the risk over and turn back, again and again), the drone with the smaller id decides
+first (the order one shard uses inside a cycle for two drones of the same urgency): the
+other, about to send a command, waits until the first's owner has published its state
+since it first wanted to act (:func:`must_wait`), at most ``coord_wait_s``. A pair
+across a border is stepped every cycle on both sides (not on the drones' staggered slots), so
+the first decides within a cycle and the second follows a cycle or two later.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from services.common.shards import Ownership
+
+
+@dataclass
+class DroneOwnership:
+    """One shard's view of where each registered drone is, and which it commands."""
+
+    own: Ownership
+    hold_s: float = 1.0
+    where: dict[str, tuple[str, float]] = field(default_factory=dict)
+    """Drone -> (its region, since when: -inf for the first sight, which needs no hold)."""
+    mine: set[str] = field(default_factory=set)
+
+    def update(self, now: float, located: dict[str, str], registered: set[str]
+               ) -> tuple[set[str], set[str]]:
+        """``located``: drone -> region now (a drone not located keeps its last region).
+        Returns (taken, released) this time; :attr:`mine` is the drones commanded from now."""
+        for drone, region in located.items():
+            have = self.where.get(drone)
+            if have is None:
+                self.where[drone] = (region, -math.inf)
+            elif have[0] != region:
+                self.where[drone] = (region, now)
+        released = {d for d in self.where if d not in registered} & self.mine
+        for drone in [d for d in self.where if d not in registered]:
+            del self.where[drone]
+        taken = set()
+        for drone, (region, since) in self.where.items():
+            settled = now - since >= self.hold_s
+            owns = self.own.owns(region)
+            if drone in self.mine and not owns and settled:
+                released.add(drone)
+            elif drone not in self.mine and owns and settled:
+                taken.add(drone)
+        self.mine = (self.mine - released) | taken
+        return taken, released
+
+    def let_go(self, drone: str) -> None:
+        """Another instance took the drone (its newer record says so)."""
+        self.mine.discard(drone)
+
+    def reset(self) -> None:
+        """A new term as active (or none): every drone is taken again from what was published."""
+        self.mine = set()
+        self.where = {}
+
+
+def take_epoch(group_epoch: int, record_epoch: int | None) -> int:
+    """The epoch a shard commands a drone with after taking it: its own active term's, and above
+    the one the drone's last owner used (which a link agent may have seen: it refuses older)."""
+    return max(group_epoch, (record_epoch or 0) + 1)
+
+
+def must_wait(drone: str, partners: set[str], published_t: dict[str, float], waiting_since: float | None,
+              now: float, wait_s: float) -> bool:
+    """Whether ``drone``, about to act (a command) on a pair with ``partners`` that other shards
+    command, waits: a partner plans first (the smaller id) and its owner has not published its
+    state since ``drone`` first wanted to act (``published_t``: when each partner's state was
+    published), so that decision is not yet known here. Never longer than ``wait_s`` from
+    ``waiting_since``: coordination must not cost protection."""
+    if wait_s <= 0 or (waiting_since is not None and now - waiting_since >= wait_s):
+        return False
+    since = now if waiting_since is None else waiting_since
+    return any(other < drone and published_t.get(other, -math.inf) < since for other in partners)
