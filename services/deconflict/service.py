@@ -354,12 +354,14 @@ class Deconflict:
             drone = self.keys.last_chunk(key)
             (self.links.add if payload == LINK_UP else self.links.discard)(drone)
             return
-        if kind == "deconflict" and "/member/" in key:  # a group member's token (see run)
-            self.failover.on_member(self.keys.last_chunk(key), payload == LINK_UP)
+        if kind == "deconflict" and key.startswith(self.keys.deconflict_member(self.group, "")):
+            self.failover.on_member(self.keys.last_chunk(key), payload == LINK_UP)  # a member's token (see run)
             return
         try:
             if kind == "deconflict" and key.endswith("/claim"):
-                self.failover.on_claim(decode(payload, Claim))
+                claim = decode(payload, Claim)
+                if claim.group == self.group and key == self.keys.deconflict_claim(self.group):
+                    self.failover.on_claim(claim)  # another group's (another shard's) is not ours
                 return
             if kind == "dstate":
                 self.keep_state(decode(payload, DroneStateRecord))
@@ -397,9 +399,14 @@ class Deconflict:
             log(logger, logging.WARNING, "malformed message", key=key, error=str(err)[:200])
 
     def twins(self, now: float) -> list[Twin]:
-        """The regions' latest batches, each twin replaced by a newer one from the fast lane;
-        fast-lane twins the batches have caught up with are dropped."""
-        merged = {tw.id: tw for b in self.batches.values() for tw in b.twins}
+        """The regions' latest batches (a twin in two, the newer), each twin replaced by a newer
+        one from the fast lane; fast-lane twins the batches have caught up with are dropped."""
+        merged: dict[str, Twin] = {}
+        for b in self.batches.values():  # a twin that changed region can be in two batches for a period
+            for tw in b.twins:
+                have = merged.get(tw.id)
+                if have is None or tw.t_meas > have.t_meas:
+                    merged[tw.id] = tw
         for ident, tw in list(self.urgent.items()):
             have = merged.get(ident)
             if have is not None and have.t_meas >= tw.t_meas:

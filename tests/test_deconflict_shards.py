@@ -1,0 +1,194 @@
+"""Deconflict shards (services/deconflict/shards.py, services/common/shards.py): which drones a
+shard commands, the halo it hears, and a drone handed from one shard to the other mid-manoeuvre
+with its whole state and a higher epoch. The services' shells are called directly here (their
+handler, cycle and replication, with the records one publishes delivered to the other); the
+same over real processes is tests/test_deconflict_shards_live.py."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from services.common.config import Settings
+from services.common.geodesy import region_of
+from services.common.keys import Keys
+from services.common.registry import RegistryView
+from services.common.schemas import (
+    Command,
+    DroneInfo,
+    DroneStateRecord,
+    FlightInfo,
+    Twin,
+    TwinBatch,
+    Waypoint,
+    decode,
+    encode,
+)
+from services.common.shards import Ownership, halo_regions, tile_corner
+from services.deconflict.failover import decode_state, encode_state
+from services.deconflict.policy import DroneState
+from services.deconflict.service import Deconflict
+from services.deconflict.shards import DroneOwnership, must_wait, take_epoch
+
+TILE = 0.01
+LAT = 47.405
+WEST, EAST = region_of(LAT, 8.505, TILE), region_of(LAT, 8.515, TILE)
+
+
+def test_tile_names_read_back_and_a_halo_is_the_ring_of_tiles_within_reach() -> None:
+    assert (WEST, EAST) == ("n47p4e008p5", "n47p4e008p51")
+    assert tile_corner("n47p4e008p51") == (47.4, 8.51) and tile_corner("s01p5w012p25") == (-1.5, -12.25)
+    with pytest.raises(ValueError, match="not a region tile"):
+        tile_corner("n47e008; drop")
+    ring = halo_regions({WEST}, 500.0, TILE)
+    assert EAST in ring and WEST not in ring and len(ring) == 8  # 500 m reaches only the neighbours
+    assert len(halo_regions({WEST}, 1_500.0, TILE)) == 24  # a second ring: 1.1 km tiles
+    assert halo_regions({"n47e008"}, 12_000.0, 1.0) == {
+        region_of(47 + a, 8 + b) for a in (-1, 0, 1) for b in (-1, 0, 1)} - {"n47e008"}
+
+
+def test_a_drone_changes_shard_once_it_has_held_the_new_region_and_not_before() -> None:
+    own = DroneOwnership(Ownership(frozenset({WEST})), hold_s=1.0)
+    assert own.update(0.0, {"d1": WEST}, {"d1"}) == ({"d1"}, set())  # first sight: at once
+    # Along the border: to and fro every half second, never held a second: stays.
+    for k in range(1, 8):
+        assert own.update(k * 0.5, {"d1": EAST if k % 2 else WEST}, {"d1"}) == (set(), set())
+    # In the east since 3.5 s: handed over a second later.
+    assert own.update(4.4, {"d1": EAST}, {"d1"}) == (set(), set()) and own.mine == {"d1"}
+    assert own.update(4.5, {"d1": EAST}, {"d1"}) == (set(), {"d1"}) and own.mine == set()
+    # Not heard any more: it keeps its last region; unregistered: forgotten.
+    assert own.update(6.0, {}, {"d1"}) == (set(), set()) and own.where["d1"][0] == EAST
+    other = DroneOwnership(Ownership(frozenset(), shard=(1, 2)))
+    assert other.own.owns("n47p4e008p51") == (not Ownership(frozenset(), shard=(0, 2)).owns("n47p4e008p51"))
+    own.update(7.0, {"d2": WEST}, {"d2"})
+    assert "d1" not in own.where and own.mine == {"d2"}
+    assert own.update(8.0, {}, set()) == (set(), {"d2"})
+
+
+def test_epochs_rise_over_every_owner_and_waits_are_bounded() -> None:
+    assert take_epoch(100, None) == 100 and take_epoch(100, 200) == 201 and take_epoch(300, 200) == 300
+    # d2 about to act on a pair with d1 (another shard's, the smaller id): waits for d1's owner
+    # to publish after it first wanted to act; never d1 for d2; never past the bound.
+    assert must_wait("d2", {"d1"}, {"d1": 9.9}, None, 10.0, 0.5)
+    assert must_wait("d2", {"d1"}, {"d1": 9.9}, 10.0, 10.2, 0.5)
+    assert not must_wait("d2", {"d1"}, {"d1": 10.1}, 10.0, 10.2, 0.5)
+    assert not must_wait("d2", {"d1"}, {"d1": 9.9}, 10.0, 10.5, 0.5)
+    assert not must_wait("d1", {"d2"}, {"d2": 0.0}, None, 10.0, 0.5)
+    assert not must_wait("d2", {"d1"}, {"d1": 0.0}, None, 10.0, 0.0)
+
+
+# -- two shards' shells --------------------------------------------------------------------
+def shard(regions: list[str]) -> Deconflict:
+    d = Deconflict(Settings(security={"command_secret": "s" * 32}, grid={"tile_deg": TILE},
+                            deconflict={"regions": regions, "halo_m": 500.0, "handoff_hold_s": 1.0}))
+    d.failover.started = 0.0
+    return d
+
+
+def drone_twin(t: float, lon: float) -> Twin:
+    return Twin(t=t, id="EC1", lat=LAT, lon=lon, alt_m=100, ve=10, vn=0, vu=0, sigma_h_m=2, sigma_v_m=3,
+                t_meas=t, source="telemetry", region=region_of(LAT, lon, TILE), drone="d1")
+
+
+class Fabric:
+    """What the two shells publish, delivered to both (as zenoh would)."""
+
+    def __init__(self, *shells: Deconflict) -> None:
+        self.shells, self.keys, self.seen = shells, Keys(), []
+
+    def put(self, key: str, payload: bytes) -> None:
+        self.seen.append((key, payload))
+        for d in self.shells:
+            d.handle(key, payload)
+
+    def twin(self, tw: Twin) -> None:
+        self.put(self.keys.twin(tw.region), encode(TwinBatch(t=tw.t, region=tw.region, twins=[tw])))
+
+    def step(self, registry: RegistryView, now: float) -> None:
+        for d in self.shells:
+            role, puts = d.role(now)
+            if role == "active":
+                puts += d.cycle(registry, now) + d.replicate(now)
+            for key, payload in puts:
+                self.put(key, payload)
+
+
+def test_a_drone_crossing_the_border_is_handed_over_with_its_state_and_a_higher_epoch() -> None:
+    keys = Keys()
+    registry = RegistryView(keys)
+    registry.drones["d1"] = DroneInfo(id="d1", operator="o", transponder="EC1", registration="r1")
+    registry.flights["f1"] = FlightInfo(id="f1", drone="d1", operator="o", speed_ms=10.0, route=[
+        Waypoint(lat=LAT, lon=8.503, alt_m=100), Waypoint(lat=LAT, lon=8.53, alt_m=100)])
+    a, b = shard([WEST]), shard([EAST])
+    assert a.group != b.group and a.hears == sorted({WEST} | halo_regions({WEST}, 500.0, TILE))
+    net = Fabric(a, b)
+    t0 = 1_000_000.0
+    lon_at = lambda t: 8.508 + (t - t0) * 10.0 / (111_320 * math.cos(math.radians(LAT)))  # noqa: E731
+    # An intruder head-on from the east, closest 30 s on, the drone crossing the border at 15 s
+    # (its twin flies straight on: no autopilot here, so the conflict stays).
+    metres = 111_320 * math.cos(math.radians(LAT))
+
+    def intruder(t: float) -> Twin:
+        lon = 8.508 + (900.0 - 20.0 * (t - t0)) / metres
+        return Twin(t=t, id="INTR", lat=LAT, lon=lon, alt_m=100, ve=-20, vn=0, vu=0, sigma_h_m=5, sigma_v_m=5,
+                    t_meas=t, source="adsb", region=region_of(LAT, lon, TILE))
+
+    def hear(t: float) -> None:
+        tws = [drone_twin(t, lon_at(t)), intruder(t)]
+        for region in {tw.region for tw in tws}:
+            net.put(keys.twin(region), encode(TwinBatch(t=t, region=region, twins=[
+                tw for tw in tws if tw.region == region])))
+
+    hear(t0)
+    net.step(registry, t0)
+    assert "d1" in a.owner.mine and "d1" not in b.owner.mine
+    a_epoch = a.drone_epoch["d1"]
+    crossed = None
+    t = t0
+    while t < t0 + 40.0 and "d1" not in b.owner.mine:
+        t += 0.2
+        if crossed is None and drone_twin(t, lon_at(t)).region == EAST:
+            crossed = t
+        hear(t)
+        net.step(registry, t)
+        assert not ("d1" in a.owner.mine and "d1" in b.owner.mine), "two owners at once"
+    assert crossed is not None and "d1" in b.owner.mine and "d1" not in a.states
+    assert 1.0 <= t - crossed <= 1.0 + 0.2 + 1e-6, "handed over once it held the new region a second"
+    got = b.states["d1"]
+    last = decode_state(max((decode(p, DroneStateRecord) for k, p in net.seen if k == keys.drone_state("d1")
+                             and decode(p, DroneStateRecord).instance == a.instance), key=lambda r: r.t).state)
+    assert got.level == "manoeuvring" and got.manoeuvre_start is not None and got.plan is not None, got
+    kept = ("manoeuvre_start", "reference_heading", "resume_waypoint", "side", "kind", "last_manoeuvre_t",
+            "last_risk_t", "leg")
+    assert {f: getattr(got, f) for f in kept} == {f: getattr(last, f) for f in kept}, "its last owner's state"
+    assert b.drone_epoch["d1"] > a_epoch
+    # Its new owner's records and heartbeats carry the new epoch; the old owner sends nothing more.
+    b.next_status = 0.0
+    before = len(net.seen)
+    net.step(registry, t + 0.2)
+    later = net.seen[before:]
+    beats = [decode(p, Command) for k, p in later if k == keys.heartbeat("d1")]
+    assert beats and all(c.epoch == b.drone_epoch["d1"] for c in beats)
+    recs = [decode(p, DroneStateRecord) for k, p in net.seen if k == keys.drone_state("d1")]
+    assert recs[-1].instance == b.instance and recs[-1].epoch == b.drone_epoch["d1"]
+    assert not [r for r in recs if r.instance == a.instance and r.t > t - 0.2]
+
+
+def test_an_owner_lets_a_drone_go_when_a_newer_epoch_of_another_instance_holds_it() -> None:
+    registry = RegistryView(Keys())
+    registry.drones["d1"] = DroneInfo(id="d1", operator="o", transponder="EC1", registration="r1")
+    a = shard([WEST])
+    net = Fabric(a)
+    net.twin(drone_twin(1000.0, 8.505))
+    net.step(registry, 1000.0)
+    assert "d1" in a.owner.mine
+    taker = DroneStateRecord(t=1000.1, drone="d1", instance="elsewhere", epoch=a.drone_epoch["d1"] + 1,
+                             state=encode_state(DroneState(level="advisory")))
+    older = DroneStateRecord(t=1000.2, drone="d1", instance="stale", epoch=a.drone_epoch["d1"] - 1,
+                             state=encode_state(DroneState()))
+    a.handle(Keys().drone_state("d1"), encode(older))
+    assert "d1" in a.owner.mine, "an older epoch takes nothing"
+    a.handle(Keys().drone_state("d1"), encode(taker))
+    assert "d1" not in a.owner.mine and "d1" not in a.states
+    assert decode_state(a.mirror["d1"].state).level == "advisory"
