@@ -100,6 +100,9 @@ HANDOFFS = Counter("dacm_deconflict_handoffs_total", "Drones taken from or given
 WAITS = Counter("dacm_deconflict_coordination_waits_total",
                 "Drone cycles that waited for another shard's drone to plan first")
 LINK_UP, LINK_GONE = b"up", b"gone"
+MAX_REGION_SUBSCRIPTIONS = 64
+"""A shard whose regions and halo are more tiles than this subscribes to all twins and drops
+the rest (small tiles: a 12 km halo of 0.01 degree tiles is some 750 of them)."""
 STATE_MAX_AGE_S = 60.0
 """A published drone state older than this is not taken over (the drone starts from a clear state):
 a manoeuvre of a minute ago says nothing of now."""
@@ -173,9 +176,12 @@ class Deconflict:
         """Drones returned along their route by repositions (their autopilot has no mission)."""
         self.own = Ownership.from_config(cfg)
         self.group = self.own.group(cfg, everything="main")
-        self.hears = ["*"] if self.own.subscriptions() == ["*"] else sorted(
+        heard = None if self.own.subscriptions() == ["*"] else (
             self.own.regions | halo_regions(self.own.regions, cfg.halo_m, settings.grid.tile_deg))
-        """Region chunks whose twins it hears: its own and the halo (a hash shard hears all)."""
+        self.heard: frozenset[str] | None = frozenset(heard) if heard is not None else None
+        """The regions whose twins it uses: its own and the halo (None: all; a hash shard's)."""
+        self.hears = ["*"] if heard is None or len(heard) > MAX_REGION_SUBSCRIPTIONS else sorted(heard)
+        """Region chunks it subscribes to (many small tiles: all of them, and the rest dropped)."""
         self.owner = DroneOwnership(self.own, cfg.handoff_hold_s)
         self.drone_epoch: dict[str, int] = {}
         """The epoch each owned drone is commanded with (:func:`services.deconflict.shards.take_epoch`)."""
@@ -260,11 +266,16 @@ class Deconflict:
                 restored += 1
             self.drone_epoch[drone] = take_epoch(self.failover.epoch, rec.epoch if rec else None)
             self.stepped.add(drone)  # published at once: its new owner and epoch
-            if not self.fresh_term:
+            if self.fresh_term:
+                continue
+            if rec is not None and rec.instance != self.instance:  # from another shard: a handoff
                 HANDOFFS.labels("taken").inc()
                 log(logger, logging.INFO, "drone taken", drone=drone, group=self.group,
                     region=self.owner.where[drone][0], level=state.level if state else "clear",
-                    previous=rec.instance if rec else "", epoch=self.drone_epoch[drone])
+                    previous=rec.instance, epoch=self.drone_epoch[drone])
+            else:
+                log(logger, logging.INFO, "drone owned", drone=drone, group=self.group,
+                    region=self.owner.where[drone][0], epoch=self.drone_epoch[drone])
         OWNED.set(len(self.owner.mine))
         if self.fresh_term:
             self.fresh_term = False
@@ -368,6 +379,8 @@ class Deconflict:
                 return
             if kind == "twin" and key.endswith("/urgent"):
                 urgent = decode(payload, TwinBatch)
+                if self.heard is not None and urgent.region not in self.heard:
+                    return
                 if not self.urgent_pending:
                     self.urgent_since = (urgent.t, time.time())
                 for tw in urgent.twins:
@@ -375,6 +388,8 @@ class Deconflict:
                     self.urgent_pending.append(tw)
             elif kind == "twin":
                 batch = decode(payload, TwinBatch)
+                if self.heard is not None and batch.region not in self.heard:
+                    return  # beyond its halo
                 self.batches[batch.region] = batch
                 self.batch_rx[batch.region] = time.time()
             elif kind == "surveillance":
@@ -760,7 +775,7 @@ class Deconflict:
             log(logger, logging.INFO, "deconflict running", drones=len(registry.drones), group=self.group,
                 instance=self.instance, states_recovered=len(self.mirror),
                 regions=",".join(sorted(self.own.regions)) or self.settings.deconflict.shard,
-                hears=len(self.hears) if self.hears != ["*"] else "all")
+                hears=len(self.heard) if self.heard is not None else "all")
             settle_gc()
             next_cycle = time.time()
             last_fast = 0.0

@@ -1,0 +1,208 @@
+"""Deconflict shards over real processes: two drones head-on across the border of two shards'
+regions (each shard an active and a standby), every process its own, MAVLink over UDP to
+simulated autopilots. The encounter is decided once, by both shards together (the drone with
+the smaller id first, the other against its published plan): complementary, no loss of
+separation. Each drone flies on across the border and is handed to the other shard with its
+state, under a higher epoch, and nothing is fenced or left unprotected. Then the same with the
+active of one shard killed at its first avoidance: its standby goes on with the manoeuvre
+(services/deconflict/shards.py)."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import signal
+import socket
+import time
+
+import httpx
+import pytest
+
+from services.common.geodesy import destination, haversine_m, region_of
+from services.common.keys import Keys
+from services.common.routes import route_arg
+from services.common.schemas import Alert, Claim, Command, CommandAck, LinkState, Telemetry, decode
+from tests.stack import Stack, free_port
+from tests.test_e2e_head_on import SEPARATION_M, drain
+
+TILE = 0.01
+LAT, BORDER = 47.405, 8.51
+WEST, EAST = region_of(LAT, BORDER - 0.005, TILE), region_of(LAT, BORDER + 0.005, TILE)
+HALF_M = 550.0
+ALT = 100.0
+SPEED = 10.0
+DELAY_S = 8.0
+
+
+def ends() -> tuple[tuple[float, float], tuple[float, float]]:
+    west = destination(LAT, BORDER, 270.0, HALF_M)
+    east = destination(LAT, BORDER, 90.0, HALF_M)
+    return (float(west[0]), float(west[1])), (float(east[0]), float(east[1]))
+
+
+def instance_of(stack: Stack, name: str) -> str:
+    found = re.search(r'msg="deconflict running".* instance=(\S+)', stack.log(name))
+    assert found, stack.log(name)
+    return found.group(1)
+
+
+def fly_across(stack: Stack, fault=None) -> dict:
+    """d1 west to east, d2 east to west, meeting on the border; ``fault(run)`` twice a second."""
+    keys = Keys()
+    stack.env["DACM_GRID__TILE_DEG"] = str(TILE)
+    stack.start("router", "router")
+    stack.start("ingest", "ingest")
+    stack.start("tracker", "tracker")
+    names = {}
+    for side, region in (("west", WEST), ("east", EAST)):
+        for role in ("a", "b"):
+            name = f"deconflict-{side}-{role}"
+            stack.start(name, "deconflict", "--regions", region)
+            names.setdefault(side, []).append(name)
+            time.sleep(0.3)  # the first of a group claims it; the second stands by
+    stack.start("api", "api")
+    stack.wait_api()
+    made = json.loads(stack.run("admin", "create-operator", "shards-operator"))
+    admin = json.loads(stack.run("admin", "create-operator", "shards-admin", "--role", "admin"))
+    base = f"http://127.0.0.1:{stack.api_port}"
+    # The two routes meet head-on: the strategic check lets the second through only above the
+    # first's priority (it is tactical deconfliction that is tested here).
+    r = httpx.patch(f"{base}/v1/operators/{made['operator_id']}", json={"max_priority": 1},
+                    headers={"Authorization": f"Bearer {admin['api_key']}"}, timeout=10)
+    assert r.status_code == 200, r.text
+    http = httpx.Client(base_url=base, headers={"Authorization": f"Bearer {made['api_key']}"}, timeout=10)
+    (wlat, wlon), (elat, elon) = ends()
+    plans = {"d1": [(wlat, wlon, ALT), (elat, elon, ALT)], "d2": [(elat, elon, ALT), (wlat, wlon, ALT)]}
+    session = stack.session()
+    subs = {name: stack.subscribe(session, key) for name, key in {
+        "alert": keys.alert(), "cmd": keys.cmd(), "ack": keys.cmd_ack(), "tel": keys.telemetry(),
+        "claim": keys.deconflict_claim("*"), "beat": keys.heartbeat(), "link": keys.link()}.items()}
+    t0 = time.time() + DELAY_S
+    for k, (drone, route) in enumerate(plans.items(), start=1):
+        r = http.post("/v1/drones", json={"id": drone, "transponder": f"EC000{k}", "mission": "air",
+                                           "control": "FA", "max_speed_ms": 15, "climb_ms": 3,
+                                           "descent_ms": 2, "diversion_deg": 60})
+        assert r.status_code == 201, r.text
+        r = http.post("/v1/flights", json={"drone_id": drone, "speed_ms": SPEED, "state": "Activated",
+                                           "priority": k - 1,
+                                           "route": [{"lat": a, "lon": b, "alt_m": c} for a, b, c in route]})
+        assert r.status_code == 201, r.text
+        port = free_port(socket.SOCK_DGRAM)
+        lat, lon, alt = route[0]
+        stack.start(f"vehicle-{drone}", "sim", "vehicle", "--mavlink", f"udpin:127.0.0.1:{port}",
+                    "--lat", str(lat), "--lon", str(lon), "--alt", str(alt), "--route", route_arg(route),
+                    "--speed", str(SPEED), "--feed", f"127.0.0.1:{stack.udp_port}",
+                    "--transponder", f"EC000{k}", "--start-at", str(t0))
+        stack.start(f"link-{drone}", "link", "--drone", drone, "--mavlink", f"udpout:127.0.0.1:{port}")
+    kinds = {"alert": Alert, "cmd": Command, "ack": CommandAck, "tel": Telemetry, "claim": Claim,
+             "beat": Command, "link": LinkState}
+    events: dict[str, list] = {name: [] for name in kinds}
+    run = {"events": events, "stack": stack, "names": names, "gone": set()}
+    end = t0 + 2 * HALF_M / SPEED + 25.0
+    while time.time() < end:
+        time.sleep(0.5)
+        for name, kind in kinds.items():
+            events[name] += [decode(p, kind) for _k, p in drain(subs[name][0])]
+        if fault is not None:
+            fault(run)
+    for _q, sub in subs.values():
+        sub.undeclare()
+    for name, proc in stack.procs.items():
+        if name not in run["gone"]:
+            assert proc.poll() is None, f"{name} died:\n{stack.log(name)}"
+    tel = {d: [t for t in events["tel"] if t.drone == d and t.t > t0] for d in plans}
+    assert all(len(v) > 100 for v in tel.values()), {d: len(v) for d, v in tel.items()}
+    return {**events, "telemetry": tel, "run": run, "t0": t0}
+
+
+def closest(tel: dict[str, list[Telemetry]]) -> float:
+    """The closest the two drones came, each d1 sample against d2's nearest in time."""
+    other = tel["d2"]
+    best = math.inf
+    j = 0
+    for a in tel["d1"]:
+        while j + 1 < len(other) and abs(other[j + 1].t - a.t) <= abs(other[j].t - a.t):
+            j += 1
+        b = other[j]
+        if abs(b.t - a.t) < 0.3:
+            best = min(best, math.hypot(float(haversine_m(a.lat, a.lon, b.lat, b.lon)), a.alt_m - b.alt_m))
+    return best
+
+
+def assert_decided_together(out: dict) -> None:
+    sep = closest(out["telemetry"])
+    assert sep > SEPARATION_M, f"closest approach {sep:.1f} m"
+    conflict = [c for c in out["cmd"] if c.type == "reposition" and c.reason.startswith("conflict")]
+    assert conflict, "nobody avoided"
+    for c in conflict:  # each to its own right (d1 flies east: south; d2 west: north)
+        assert (c.lat < LAT) if c.drone == "d1" else (c.lat > LAT), (c.drone, c.reason)
+    turners = sorted({c.drone for c in conflict})
+    print(f"closest approach {sep:.1f} m; avoided by {turners}; "
+          f"{len([c for c in out['cmd'] if c.type != 'heartbeat'])} commands")
+    assert turners == ["d1"], f"both decided at once: {turners}"
+
+
+def assert_handed_over(out: dict, stack: Stack) -> None:
+    names = out["run"]["names"]
+    took = {side: re.findall(r'msg="drone taken" drone=(\S+).* epoch=(\d+)',
+                             "".join(stack.log(n) for n in names[side])) for side in names}
+    assert [d for d, _e in took["east"]] == ["d1"] and [d for d, _e in took["west"]] == ["d2"], took
+    results = {a.id: a.result for a in out["ack"]}
+    for drone, side in (("d1", "east"), ("d2", "west")):
+        epoch = int(dict(took[side])[drone])
+        beats = [c for c in out["beat"] if c.drone == drone and c.epoch == epoch]
+        assert beats, f"{drone}: no heartbeat under the new owner's epoch"
+        # The link agent took them: its echo of the newest heartbeat passed the first of them.
+        echoed = [s.heartbeat_t for s in out["link"] if s.drone == drone]
+        assert echoed and max(echoed) >= beats[0].t, f"{drone}: the new owner's heartbeats were not accepted"
+        older = [c for c in out["beat"] if c.drone == drone and c.epoch < epoch and c.t > beats[0].t + 0.5]
+        assert not older, f"{drone}: the old owner still sends heartbeats"
+        moves = [c for c in out["cmd"] if c.drone == drone and c.epoch >= epoch]
+        assert all(results.get(c.id) == "accepted" for c in moves), [(c.type, results.get(c.id)) for c in moves]
+    assert "fenced" not in results.values(), [a for a in out["ack"] if a.result == "fenced"]
+    unprotected = [a for a in out["alert"] if a.level == "unprotected"]
+    assert not unprotected, [(a.drone, a.reason) for a in unprotected]
+    for drone in ("d1", "d2"):  # both on their routes again, on to their ends
+        assert all(t.mode == "AUTO" for t in out["telemetry"][drone][-10:]), drone
+
+
+@pytest.mark.timeout(300)
+def test_an_encounter_across_a_shard_border_is_decided_once_and_both_drones_are_handed_over(stack: Stack) -> None:
+    out = fly_across(stack)
+    assert_decided_together(out)
+    assert_handed_over(out, stack)
+    for side in ("west", "east"):  # one active per shard, and its standby stood by
+        claims = {c.instance for c in out["claim"] if c.group == (WEST if side == "west" else EAST)}
+        assert len(claims) == 1, claims
+
+
+@pytest.mark.timeout(300)
+def test_the_standby_of_a_shard_goes_on_with_the_manoeuvre_after_its_active_is_killed(stack: Stack) -> None:
+    done: dict = {}
+
+    def fault(run: dict) -> None:
+        if done:
+            return
+        first = next((c for c in run["events"]["cmd"] if c.drone == "d1" and c.type == "reposition"), None)
+        if first is None:
+            return
+        claims = [c for c in run["events"]["claim"] if c.group == WEST]
+        holder = claims[-1].instance
+        name = next(n for n in run["names"]["west"] if instance_of(run["stack"], n) == holder)
+        run["stack"].procs[name].send_signal(signal.SIGKILL)
+        run["gone"].add(name)
+        done.update(name=name, t=time.time(), epoch=claims[-1].epoch)
+
+    out = fly_across(stack, fault=fault)
+    assert done, "d1 never avoided"
+    newer = [c for c in out["claim"] if c.group == WEST and c.epoch > done["epoch"]]
+    assert newer, "the west standby never claimed its shard"
+    takeover = newer[0].t - done["t"]
+    print(f"SIGKILL of the west active: its standby active after {takeover:.2f} s")
+    assert takeover <= 1.0, takeover
+    assert_decided_together(out)
+    survivor = next(n for n in out["run"]["names"]["west"] if n != done["name"])
+    line = next(ln for ln in stack.log(survivor).splitlines() if "became active" in ln)
+    assert re.search(r"d1:(manoeuvring|returning)", line), line  # it took the manoeuvre over
+    assert_handed_over(out, stack)
