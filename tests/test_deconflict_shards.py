@@ -48,6 +48,24 @@ def test_tile_names_read_back_and_a_halo_is_the_ring_of_tiles_within_reach() -> 
         region_of(47 + a, 8 + b) for a in (-1, 0, 1) for b in (-1, 0, 1)} - {"n47e008"}
 
 
+def test_a_shard_keeps_of_a_neighbouring_region_only_what_its_halo_reaches() -> None:
+    import numpy as np
+
+    from services.common.shards import within_halo
+
+    keep = within_halo(np.array([47.5, 47.5, 47.5, 48.05, 48.2, 47.5]), np.array([8.5, 9.1, 9.3, 8.5, 8.5, 7.95]),
+                       {"n47e008"}, 12_000.0, 1.0)
+    assert keep.tolist() == [True, True, False, True, False, True]  # 12 km: 0.16 deg of longitude here
+    assert within_halo(np.array([10.0]), np.array([-179.95]), {"n10e179"}, 12_000.0, 1.0).tolist() == [True]
+    d = shard([WEST])
+    near = drone_twin(1000.0, 8.513)  # 225 m into the east tile: within the 500 m halo
+    far = Twin(**{**{f: getattr(near, f) for f in near.__struct_fields__}, "id": "FAR", "lon": 8.519, "drone": None})
+    d.handle(Keys().twin(EAST), encode(TwinBatch(t=1000.0, region=EAST, twins=[near, far])))
+    assert [tw.id for tw in d.batches[EAST].twins] == ["EC1"]
+    d.handle(Keys().twin("n48e009"), encode(TwinBatch(t=1000.0, region="n48e009", twins=[far])))
+    assert "n48e009" not in d.batches, "a region beyond the halo is not kept at all"
+
+
 def test_a_drone_changes_shard_once_it_has_held_the_new_region_and_not_before() -> None:
     own = DroneOwnership(Ownership(frozenset({WEST})), hold_s=1.0)
     assert own.update(0.0, {"d1": WEST}, {"d1"}) == ({"d1"}, set())  # first sight: at once

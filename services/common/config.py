@@ -185,10 +185,11 @@ class DeconflictConfig(Section):
     """Active/standby group: one instance of a group commands, the others mirror its drone states
     and take over (services/deconflict/failover.py); default: ``main`` for every region, else
     derived from ``regions`` or ``shard``."""
-    halo_m: float = Field(12_000.0, ge=0)
+    halo_m: float = Field(20_000.0, ge=0)
     """A shard with named regions also hears the twins of the tiles within this distance of
-    its own: the farthest a pair can be apart and matter (the advisory lookahead times a 200 m/s
-    closure is 12 km), so an encounter across a border is seen by both shards."""
+    its own, each only within its own reach (services/deconflict/service.py ``halo_part``): the
+    farthest a pair can be apart and matter (the lookahead at a 300 m/s closure, and the
+    advisory distance), so an encounter across a border is seen by both shards."""
     handoff_hold_s: float = Field(1.0, ge=0)
     """A drone changes shard once its twin has been this long in a region of the other: a drone
     flying along a border is not handed to and fro."""

@@ -16,6 +16,8 @@ import zlib
 from dataclasses import dataclass
 from typing import Protocol
 
+import numpy as np
+
 from services.common.geodesy import EARTH_RADIUS_M, regions_in_bbox
 
 
@@ -104,3 +106,23 @@ def halo_regions(regions: frozenset[str] | set[str], halo_m: float, tile_deg: fl
         out.update(regions_in_bbox(max(lat - dlat, -90.0), lon - dlon, min(lat + tile_deg + dlat - eps, 90.0),
                                    lon + tile_deg + dlon - eps, tile_deg))
     return out - set(regions)
+
+
+def within_halo(lat: np.ndarray, lon: np.ndarray, regions: frozenset[str] | set[str],
+                radius_m: float | np.ndarray, tile_deg: float) -> np.ndarray:
+    """Which points lie within ``radius_m`` (one for all, or one per point) of one of ``regions``
+    (inside them included): the part of a neighbouring tile a shard's pairs can reach (a box
+    around each tile, a superset)."""
+    lat = np.asarray(lat, dtype=float)
+    lon = np.asarray(lon, dtype=float)
+    radius = np.broadcast_to(np.asarray(radius_m, dtype=float), lat.shape)
+    keep = np.zeros(lat.shape, dtype=bool)
+    dlat = np.degrees(radius / EARTH_RADIUS_M)
+    for region in regions:
+        la, lo = tile_corner(region)
+        far = max(abs(la), abs(la + tile_deg)) + float(dlat.max(initial=0.0))
+        coslat = max(math.cos(math.radians(min(far, 89.9))), 1e-6)
+        dlon = np.minimum(np.degrees(radius / (EARTH_RADIUS_M * coslat)), 180.0)
+        east = (lon - lo + 180.0) % 360.0 - 180.0  # across the antimeridian too
+        keep |= (lat >= la - dlat) & (lat < la + tile_deg + dlat) & (east >= -dlon) & (east < tile_deg + dlon)
+    return keep

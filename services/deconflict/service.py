@@ -66,7 +66,7 @@ from services.deconflict.protection import (
 )
 from services.deconflict.resend import LastCommand, Resender
 from services.deconflict.route_follow import Following, mission_missing, next_point
-from services.deconflict.shards import DroneOwnership, take_epoch
+from services.deconflict.shards import DroneOwnership, halo_keep, take_epoch
 
 logger = logging.getLogger("dacm.deconflict")
 
@@ -100,6 +100,8 @@ HANDOFFS = Counter("dacm_deconflict_handoffs_total", "Drones taken from or given
 WAITS = Counter("dacm_deconflict_coordination_waits_total",
                 "Drone cycles that waited for another shard's drone to plan first")
 LINK_UP, LINK_GONE = b"up", b"gone"
+HALO_TOP_SPEED_MS = 40.0
+"""The registered drones' top speed assumed for the halo's cut until the registry is read."""
 MAX_REGION_SUBSCRIPTIONS = 64
 """A shard whose regions and halo are more tiles than this subscribes to all twins and drops
 the rest (small tiles: a 12 km halo of 0.01 degree tiles is some 750 of them)."""
@@ -188,6 +190,8 @@ class Deconflict:
         self.waiting: dict[str, float] = {}
         self.foreign_cache: dict[str, tuple[float, DroneState]] = {}
         self.fresh_term = False
+        self.top_speed_ms = HALO_TOP_SPEED_MS
+        """The registered drones' top speed (updated each cycle), for the halo's cut."""
         self.failover = Failover(self.instance, time.time())
         self.mirror: dict[str, DroneStateRecord] = {}
         """The active's last published state of each drone (a standby's copy; the active's own)."""
@@ -253,6 +257,7 @@ class Deconflict:
                 point = planned_start(registry.active_flight(drone))
                 if point is not None or self.own.everything:  # a shard of all regions owns every drone
                     located[drone] = region_of(*point, self.settings.grid.tile_deg) if point else "*"
+        self.top_speed_ms = max((d.max_speed_ms for d in registry.drones.values()), default=HALO_TOP_SPEED_MS)
         taken, released = self.owner.update(now, located, set(registry.drones))
         for drone in sorted(released):
             self.release(drone, f"its region {self.owner.where.get(drone, ('unregistered',))[0]} "
@@ -390,6 +395,8 @@ class Deconflict:
                 batch = decode(payload, TwinBatch)
                 if self.heard is not None and batch.region not in self.heard:
                     return  # beyond its halo
+                if self.heard is not None and batch.region not in self.own.regions and batch.twins:
+                    batch = self.halo_part(batch)
                 self.batches[batch.region] = batch
                 self.batch_rx[batch.region] = time.time()
             elif kind == "surveillance":
@@ -412,6 +419,14 @@ class Deconflict:
                     result=ack.result, detail=ack.detail)
         except DecodeError as err:
             log(logger, logging.WARNING, "malformed message", key=key, error=str(err)[:200])
+
+    def halo_part(self, batch: TwinBatch) -> TwinBatch:
+        """Of a neighbouring region's batch, the twins that can reach this shard's drones
+        (:func:`services.deconflict.shards.halo_keep`)."""
+        keep = halo_keep(batch.twins, self.own.regions, self.top_speed_ms, self.settings.deconflict,
+                         self.settings.grid.tile_deg)
+        return msgspec.structs.replace(batch, twins=[tw for tw, k in zip(batch.twins, keep.tolist(), strict=True)
+                                                     if k])
 
     def twins(self, now: float) -> list[Twin]:
         """The regions' latest batches (a twin in two, the newer), each twin replaced by a newer

@@ -31,9 +31,15 @@ the first decides within a cycle and the second follows a cycle or two later.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-from services.common.shards import Ownership
+import numpy as np
+
+from services.common.config import DeconflictConfig
+from services.common.schemas import Twin
+from services.common.shards import Ownership, within_halo
+from services.deconflict.picture import reach_m
 
 
 @dataclass
@@ -97,3 +103,15 @@ def must_wait(drone: str, partners: set[str], published_t: dict[str, float], wai
         return False
     since = now if waiting_since is None else waiting_since
     return any(other < drone and published_t.get(other, -math.inf) < since for other in partners)
+
+
+def halo_keep(twins: Sequence[Twin], regions: frozenset[str] | set[str], top_speed_ms: float,
+              cfg: DeconflictConfig, tile_deg: float) -> np.ndarray:
+    """Which twins of a neighbouring region can reach a shard's drones within the lookahead:
+    each within its own reach (its speed and the registered drones' top one,
+    :func:`services.deconflict.picture.reach_m`) of the shard's regions, at most ``halo_m``.
+    Most traffic near the ground is slow: a drone at 15 m/s matters from 2-3 km, an airliner
+    from 20 km, so the halo costs a shard a fraction of its neighbours' traffic."""
+    cols = np.array([(tw.lat, tw.lon, tw.ve, tw.vn) for tw in twins], dtype=float).reshape(-1, 4)
+    radius = np.minimum(reach_m(np.hypot(cols[:, 2], cols[:, 3]), top_speed_ms, cfg), cfg.halo_m)
+    return within_halo(cols[:, 0], cols[:, 1], regions, radius, tile_deg)
