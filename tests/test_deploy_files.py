@@ -86,3 +86,40 @@ def test_make_certs_script_makes_every_role(tmp_path: Path) -> None:
         assert common_name(tmp_path / f"{role}.pem") == role
         assert (tmp_path / f"{role}.key").stat().st_mode & 0o077 == 0
     assert (tmp_path / "ca.pem").exists()
+
+
+def test_the_sharded_layout_files_parse_and_shard_every_stage_with_a_standby() -> None:
+    """deploy/compose.sharded.yaml and deploy/k8s/sharded: two tracker and two deconflict shards,
+    an active and a standby each (two members of every shard), and a second ingest."""
+    from services.common.shards import Ownership, parse_shard
+
+    def shards_of(commands: list[list[str]], kind: str) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for args in commands:
+            if args[0] == kind:
+                parses(args)
+                spec = args[args.index("--shard") + 1]
+                parse_shard(spec)
+                out[spec] = out.get(spec, 0) + 1
+        return out
+
+    compose = yaml.safe_load((DEPLOY / "compose.sharded.yaml").read_text())
+    commands = [svc["command"] for svc in compose["services"].values()]
+    for kind in ("tracker", "deconflict"):
+        assert shards_of(commands, kind) == {"0/2": 2, "1/2": 2}, kind
+    assert "ingest-2" in compose["services"]
+    for name, svc in compose["services"].items():
+        assert Path(svc["environment"]["DACM_ZENOH__TLS__CERT"]).stem in ROLES, name
+    overlay = yaml.safe_load((DEPLOY / "k8s" / "sharded" / "kustomization.yaml").read_text())
+    assert ".." in overlay["resources"]
+    deleted = {yaml.safe_load(p["patch"])["metadata"]["name"] for p in overlay["patches"]}
+    assert deleted == {"dacm-tracker", "dacm-deconflict"}
+    docs = list(yaml.safe_load_all((DEPLOY / "k8s" / "sharded" / "shards.yaml").read_text()))
+    for kind in ("tracker", "deconflict"):
+        mine = [d for d in docs if d["spec"]["template"]["spec"]["containers"][0]["args"][0] == kind]
+        assert all(d["spec"]["replicas"] == 2 for d in mine)
+        assert shards_of([d["spec"]["template"]["spec"]["containers"][0]["args"] for d in mine], kind) == {
+            "0/2": 1, "1/2": 1}
+    # Every region has exactly one shard of the two.
+    for region in ("n47e008", "n46e007", "s01w050"):
+        assert sum(Ownership(frozenset(), parse_shard(f"{k}/2")).owns(region) for k in range(2)) == 1

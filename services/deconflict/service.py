@@ -181,9 +181,11 @@ class Deconflict:
         heard = None if self.own.subscriptions() == ["*"] else (
             self.own.regions | halo_regions(self.own.regions, cfg.halo_m, settings.grid.tile_deg))
         self.heard: frozenset[str] | None = frozenset(heard) if heard is not None else None
-        """The regions whose twins it uses: its own and the halo (None: all; a hash shard's)."""
+        """The regions whose twins it uses, its own and the halo, when it can name them (a hash
+        shard's, or every region: None; each batch is then judged as it comes)."""
         self.hears = ["*"] if heard is None or len(heard) > MAX_REGION_SUBSCRIPTIONS else sorted(heard)
         """Region chunks it subscribes to (many small tiles: all of them, and the rest dropped)."""
+        self.near_cache: dict[str, frozenset[str]] = {}
         self.owner = DroneOwnership(self.own, cfg.handoff_hold_s)
         self.drone_epoch: dict[str, int] = {}
         """The epoch each owned drone is commanded with (:func:`services.deconflict.shards.take_epoch`)."""
@@ -384,7 +386,7 @@ class Deconflict:
                 return
             if kind == "twin" and key.endswith("/urgent"):
                 urgent = decode(payload, TwinBatch)
-                if self.heard is not None and urgent.region not in self.heard:
+                if not self.owns_or_neighbours(urgent.region):
                     return
                 if not self.urgent_pending:
                     self.urgent_since = (urgent.t, time.time())
@@ -393,9 +395,9 @@ class Deconflict:
                     self.urgent_pending.append(tw)
             elif kind == "twin":
                 batch = decode(payload, TwinBatch)
-                if self.heard is not None and batch.region not in self.heard:
+                if not self.owns_or_neighbours(batch.region):
                     return  # beyond its halo
-                if self.heard is not None and batch.region not in self.own.regions and batch.twins:
+                if not self.own.owns(batch.region) and batch.twins:
                     batch = self.halo_part(batch)
                 self.batches[batch.region] = batch
                 self.batch_rx[batch.region] = time.time()
@@ -420,10 +422,25 @@ class Deconflict:
         except DecodeError as err:
             log(logger, logging.WARNING, "malformed message", key=key, error=str(err)[:200])
 
+    def owned_near(self, region: str) -> frozenset[str]:
+        """This shard's regions within ``halo_m`` of a region it does not own (kept per region):
+        by name for named regions, by the hash for a hash shard's."""
+        near = self.near_cache.get(region)
+        if near is None:
+            try:
+                ring = halo_regions({region}, self.settings.deconflict.halo_m, self.settings.grid.tile_deg)
+            except ValueError:  # not a tile's name: nothing of ours is near it
+                ring = set()
+            near = self.near_cache[region] = frozenset(r for r in ring if self.own.owns(r))
+        return near
+
+    def owns_or_neighbours(self, region: str) -> bool:
+        return self.own.owns(region) or bool(self.owned_near(region))
+
     def halo_part(self, batch: TwinBatch) -> TwinBatch:
         """Of a neighbouring region's batch, the twins that can reach this shard's drones
         (:func:`services.deconflict.shards.halo_keep`)."""
-        keep = halo_keep(batch.twins, self.own.regions, self.top_speed_ms, self.settings.deconflict,
+        keep = halo_keep(batch.twins, self.owned_near(batch.region), self.top_speed_ms, self.settings.deconflict,
                          self.settings.grid.tile_deg)
         return msgspec.structs.replace(batch, twins=[tw for tw, k in zip(batch.twins, keep.tolist(), strict=True)
                                                      if k])
