@@ -18,7 +18,10 @@ a warm-up, and the trials again; the resident memory of every service is
 read after the warm-up and at the end (the soak: ``--soak`` more seconds
 under load before the last reading).
 
-    python bench/e2e.py [--trials 30] [--baseline-trials 10] [--load 20000] [--soak 60]
+    python bench/e2e.py [--trials 30] [--baseline-trials 10] [--load 20000] [--soak 60] [--burn 1]
+
+``--burn N``: N busy loops (other processes at the same priority) during the loaded trials,
+the contention of a shared machine.
 
 Last line: p50 and p99 under load, the ratio to the unloaded p50, memory growth.
 """
@@ -46,7 +49,7 @@ from services.common.keys import Keys  # noqa: E402
 from services.common.routes import route_arg  # noqa: E402
 from services.common.schemas import Alert, Command, CommandAck, TwinBatch, decode  # noqa: E402
 from services.ingest.parse import format_record  # noqa: E402
-from services.supervisor import rest, wait_http  # noqa: E402
+from services.supervisor import rest  # noqa: E402
 from tests.stack import Stack, free_port  # noqa: E402
 
 LOAD_SCRIPT = r"""
@@ -128,7 +131,7 @@ class Bench:
         s.start("router", "router")
         for name in ("ingest", "tracker", "deconflict", "api"):
             s.start(name, name)
-        wait_http(f"http://127.0.0.1:{s.api_port}/v1/health")
+        s.wait_api()  # it binds port 0 and says which it got
         key = json.loads(s.run("admin", "create-operator", "e2e-bench"))["api_key"]
         api = f"http://127.0.0.1:{s.api_port}"
         for k, (lat, lon) in enumerate(((47.40, 8.50), (47.40, 8.65), (47.48, 8.50), (47.48, 8.65))):
@@ -291,12 +294,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--load", type=float, default=20_000.0, help="background records/s")
     ap.add_argument("--warm", type=float, default=30.0, help="seconds of load before the first memory reading")
     ap.add_argument("--soak", type=float, default=60.0, help="more seconds under load before the last reading")
+    ap.add_argument("--burn", type=int, default=0, metavar="CORES",
+                    help="keep this many cores busy with other processes during the loaded trials (contention)")
     ap.add_argument("--probe-obs", action="store_true",
                     help="also time ingest's observation batch (the bench then takes every batch too)")
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         b = Bench(Path(tmp), args.probe_obs)
         load = None
+        burners: list[subprocess.Popen] = []
         try:
             b.start()
             print("waiting for the drones to fly ...", file=sys.stderr)
@@ -304,6 +310,8 @@ def main(argv: list[str] | None = None) -> int:
             base = b.trials(args.baseline_trials, "no load")
             load = subprocess.Popen([sys.executable, "-c", LOAD_SCRIPT, str(b.stack.udp_port), str(args.load),
                                      "47.80", "8.20"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+            # Contention: other work on the machine, at the same priority, a busy loop per core.
+            burners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.burn)]
             b.wait(args.warm)
             services = {n: p.pid for n, p in b.stack.procs.items() if not n.startswith("vehicle")}
             before = {n: rss_mb(pid) for n, pid in services.items()}
@@ -323,9 +331,9 @@ def main(argv: list[str] | None = None) -> int:
                     return 1
             ingest_log = b.stack.log("ingest")
         finally:
-            if load is not None:
-                load.kill()
-                load.wait()
+            for proc in ([load] if load is not None else []) + burners:
+                proc.kill()
+                proc.wait()
             b.stack.close()
     print(f"no load:   {summary(base)}")
     print(f"{args.load:.0f} rec/s: {summary(loaded)}")
@@ -355,7 +363,8 @@ def main(argv: list[str] | None = None) -> int:
     growth = sum(after.values()) - sum(before.values())
     in_soak = sum(after.values()) - sum(mid.values())
     p50, p99 = np.percentile(loaded, 50) * 1e3, np.percentile(loaded, 99) * 1e3
-    print(f"e2e: p50 {p50:.0f} ms, p99 {p99:.0f} ms at {args.load:.0f} rec/s "
+    burn = f" with {args.burn} core(s) kept busy" if args.burn else ""
+    print(f"e2e: p50 {p50:.0f} ms, p99 {p99:.0f} ms at {args.load:.0f} rec/s{burn} "
           f"({p50 / (np.median(base) * 1e3):.2f}x the unloaded p50); services' memory {growth:+.1f} MB "
           f"over {args.trials} trials + {args.soak:.0f} s soak ({in_soak:+.1f} MB in the soak)")
     return 0

@@ -1,9 +1,11 @@
 """Twin updates per second for one tracker shard, batched, against filterpy one track at a time.
 
 Prints the rates of the batched filter core (arrays in, arrays out), of the
-shard's whole table path (ids, frames, filter, bookkeeping), and of filterpy's
+shard's whole table path (ids, frames, filter, bookkeeping), of the table path
+with one snapshot of every twin per round (the Twin messages a shard publishes,
+counted: every twin updated once and published once), and of filterpy's
 ``KalmanFilter`` stepping one track at a time (the baseline, same run), the
-memory per twin, and on its last line the table path's speed-up over filterpy.
+memory per twin, and on its last line the speed-up with the snapshot over filterpy.
 
     python bench/tracker.py [TWINS] [ROUNDS]
 """
@@ -76,7 +78,7 @@ def core_rate(n: int, rounds: int, rng: np.random.Generator) -> float:
     return n * rounds / (time.perf_counter() - start)
 
 
-def table_rate(n: int, rounds: int, rng: np.random.Generator) -> tuple[float, float]:
+def table_rate(n: int, rounds: int, rng: np.random.Generator) -> tuple[float, float, float]:
     ids = [f"{i:06X}" for i in range(n)]
     tracemalloc.start()
     table = TwinTable(TrackerConfig(), capacity=n)
@@ -86,10 +88,15 @@ def table_rate(n: int, rounds: int, rng: np.random.Generator) -> tuple[float, fl
     for k in range(WARM_UP):  # steady state: twins tracked for a while
         table.fuse(measurements(n, float(k + 1), rng, ids))
     batches = [measurements(n, float(WARM_UP + k + 1), rng, ids) for k in range(rounds)]
-    start = time.perf_counter()
-    for m in batches:
+    fused = snapped = 0.0
+    for k, m in enumerate(batches):  # each round: every twin updated, then published once
+        start = time.perf_counter()
         table.fuse(m)
-    return n * rounds / (time.perf_counter() - start), peak / n
+        middle = time.perf_counter()
+        table.snapshot(float(WARM_UP + k + 1) + 0.05)
+        fused += middle - start
+        snapped += time.perf_counter() - middle
+    return n * rounds / fused, n * rounds / (fused + snapped), peak / n
 
 
 def main() -> None:
@@ -98,13 +105,15 @@ def main() -> None:
     rng = np.random.default_rng(0)
     base = filterpy_rate(3000)
     core = core_rate(n, rounds, rng)
-    table, per_twin = table_rate(n, rounds, rng)
+    table, with_snapshot, per_twin = table_rate(n, rounds, rng)
     print(f"twins: {n}, rounds: {rounds}")
     print(f"filterpy one track at a time: {base:,.0f} updates/s")
     print(f"batched filter core: {core:,.0f} updates/s ({core / base:.0f}x filterpy)")
     print(f"shard table path (ids, frames, filter, bookkeeping): {table:,.0f} updates/s")
+    print(f"table path and one snapshot of every twin a round (the twins published): {with_snapshot:,.0f} updates/s")
     print(f"memory per twin (table, first fill): {per_twin:,.0f} bytes")
-    print(f"speed-up table path / filterpy: {table / base:.0f}x")
+    print(f"speed-up table path with its snapshot / filterpy: {with_snapshot / base:.0f}x "
+          f"({with_snapshot / 1e6:.2f}M updates/s; the table path alone {table / 1e6:.2f}M)")
 
 
 if __name__ == "__main__":

@@ -262,8 +262,8 @@ class Deconflict:
         self.top_speed_ms = max((d.max_speed_ms for d in registry.drones.values()), default=HALO_TOP_SPEED_MS)
         taken, released = self.owner.update(now, located, set(registry.drones))
         for drone in sorted(released):
-            self.release(drone, f"its region {self.owner.where.get(drone, ('unregistered',))[0]} "
-                                "is another shard's")
+            self.release(drone, "no longer registered" if drone not in registry.drones else
+                         f"its region {self.owner.where[drone][0]} is another shard's")
         restored = 0
         for drone in sorted(taken):
             state = self.restored(drone, now)
