@@ -296,6 +296,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--soak", type=float, default=60.0, help="more seconds under load before the last reading")
     ap.add_argument("--burn", type=int, default=0, metavar="CORES",
                     help="keep this many cores busy with other processes during the loaded trials (contention)")
+    ap.add_argument("--burn-nice", type=int, default=0, metavar="N",
+                    help="the busy loops' nice value: 0 the services' own priority; above 0 the services "
+                         "rank above that work (as systemd's Nice= for them would)")
     ap.add_argument("--probe-obs", action="store_true",
                     help="also time ingest's observation batch (the bench then takes every batch too)")
     args = ap.parse_args(argv)
@@ -311,7 +314,8 @@ def main(argv: list[str] | None = None) -> int:
             load = subprocess.Popen([sys.executable, "-c", LOAD_SCRIPT, str(b.stack.udp_port), str(args.load),
                                      "47.80", "8.20"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
             # Contention: other work on the machine, at the same priority, a busy loop per core.
-            burners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.burn)]
+            burners = [subprocess.Popen([sys.executable, "-c", f"import os\nos.nice({args.burn_nice})\nwhile True: pass"])
+                       for _ in range(args.burn)]
             b.wait(args.warm)
             services = {n: p.pid for n, p in b.stack.procs.items() if not n.startswith("vehicle")}
             before = {n: rss_mb(pid) for n, pid in services.items()}
@@ -363,7 +367,7 @@ def main(argv: list[str] | None = None) -> int:
     growth = sum(after.values()) - sum(before.values())
     in_soak = sum(after.values()) - sum(mid.values())
     p50, p99 = np.percentile(loaded, 50) * 1e3, np.percentile(loaded, 99) * 1e3
-    burn = f" with {args.burn} core(s) kept busy" if args.burn else ""
+    burn = f" with {args.burn} core(s) kept busy (nice {args.burn_nice})" if args.burn else ""
     print(f"e2e: p50 {p50:.0f} ms, p99 {p99:.0f} ms at {args.load:.0f} rec/s{burn} "
           f"({p50 / (np.median(base) * 1e3):.2f}x the unloaded p50); services' memory {growth:+.1f} MB "
           f"over {args.trials} trials + {args.soak:.0f} s soak ({in_soak:+.1f} MB in the soak)")

@@ -3,16 +3,15 @@ regions (each shard an active and a standby), every process its own, MAVLink ove
 simulated autopilots. The encounter is decided once, by both shards together (the drone with
 the smaller id first, the other against its published plan): complementary, no loss of
 separation. Each drone flies on across the border and is handed to the other shard with its
-state, under a higher epoch, and nothing is fenced or left unprotected. Then the same with the
-active of one shard killed at its first avoidance: its standby goes on with the manoeuvre
-(services/deconflict/shards.py)."""
+state, under a higher epoch, and nothing is fenced or left unprotected
+(services/deconflict/shards.py). The same with the active of one shard killed at its first
+avoidance: tests/test_deconflict_shards_failover.py."""
 
 from __future__ import annotations
 
 import json
 import math
 import re
-import signal
 import socket
 import time
 
@@ -175,34 +174,3 @@ def test_an_encounter_across_a_shard_border_is_decided_once_and_both_drones_are_
     for side in ("west", "east"):  # one active per shard, and its standby stood by
         claims = {c.instance for c in out["claim"] if c.group == (WEST if side == "west" else EAST)}
         assert len(claims) == 1, claims
-
-
-@pytest.mark.timeout(300)
-def test_the_standby_of_a_shard_goes_on_with_the_manoeuvre_after_its_active_is_killed(stack: Stack) -> None:
-    done: dict = {}
-
-    def fault(run: dict) -> None:
-        if done:
-            return
-        first = next((c for c in run["events"]["cmd"] if c.drone == "d1" and c.type == "reposition"), None)
-        if first is None:
-            return
-        claims = [c for c in run["events"]["claim"] if c.group == WEST]
-        holder = claims[-1].instance
-        name = next(n for n in run["names"]["west"] if instance_of(run["stack"], n) == holder)
-        run["stack"].procs[name].send_signal(signal.SIGKILL)
-        run["gone"].add(name)
-        done.update(name=name, t=time.time(), epoch=claims[-1].epoch)
-
-    out = fly_across(stack, fault=fault)
-    assert done, "d1 never avoided"
-    newer = [c for c in out["claim"] if c.group == WEST and c.epoch > done["epoch"]]
-    assert newer, "the west standby never claimed its shard"
-    takeover = newer[0].t - done["t"]
-    print(f"SIGKILL of the west active: its standby active after {takeover:.2f} s")
-    assert takeover <= 1.0, takeover
-    assert_decided_together(out)
-    survivor = next(n for n in out["run"]["names"]["west"] if n != done["name"])
-    line = next(ln for ln in stack.log(survivor).splitlines() if "became active" in ln)
-    assert re.search(r"d1:(manoeuvring|returning)", line), line  # it took the manoeuvre over
-    assert_handed_over(out, stack)
