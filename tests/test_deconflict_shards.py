@@ -210,3 +210,49 @@ def test_an_owner_lets_a_drone_go_when_a_newer_epoch_of_another_instance_holds_i
     a.handle(Keys().drone_state("d1"), encode(taker))
     assert "d1" not in a.owner.mine and "d1" not in a.states
     assert decode_state(a.mirror["d1"].state).level == "advisory"
+
+
+def test_two_shards_in_the_same_cycle_the_second_waits_for_the_first_decision() -> None:
+    """d1 (west shard) and d2 (east shard) head-on across the border; the east shard runs first
+    in each step, so it is about to decide before the west one has: d2 waits (not to the bound)
+    for d1's published decision, then holds its route while d1 avoids: one decision for the pair,
+    through the services' own wiring (published states and their times, services/deconflict/service.py)."""
+    keys = Keys()
+    registry = RegistryView(keys)
+    metres = 111_320 * math.cos(math.radians(LAT))
+    for k, (drone, lon_a, lon_b) in enumerate((("d1", 8.503, 8.517), ("d2", 8.517, 8.503)), start=1):
+        registry.drones[drone] = DroneInfo(id=drone, operator="o", transponder=f"EC{k}", registration=f"r{k}",
+                                           max_speed_ms=15.0)
+        registry.flights[f"f{k}"] = FlightInfo(id=f"f{k}", drone=drone, operator="o", speed_ms=10.0, route=[
+            Waypoint(lat=LAT, lon=lon_a, alt_m=100), Waypoint(lat=LAT, lon=lon_b, alt_m=100)])
+    west, east = shard([WEST]), shard([EAST])
+    net = Fabric(east, west)  # the east shard steps first: it would decide first
+    t0 = 2_000_000.0
+
+    def hear(t: float) -> None:
+        tws = []
+        for k, (drone, lon0, ve) in enumerate((("d1", 8.505, 10.0), ("d2", 8.515, -10.0)), start=1):
+            lon = lon0 + ve * (t - t0) / metres
+            tws.append(Twin(t=t, id=f"EC{k}", lat=LAT, lon=lon, alt_m=100, ve=ve, vn=0, vu=0, sigma_h_m=2,
+                            sigma_v_m=3, t_meas=t, source="telemetry", region=region_of(LAT, lon, TILE), drone=drone))
+        for region in {tw.region for tw in tws}:
+            net.put(keys.twin(region), encode(TwinBatch(t=t, region=region, twins=[tw for tw in tws
+                                                                                    if tw.region == region])))
+
+    waited, levels, t = [], set(), t0
+    while t < t0 + 30.0 and west.states.get("d1", DroneState()).level != "manoeuvring":
+        hear(t)
+        net.step(registry, t)
+        if east.waiting:
+            waited.append(t - east.waiting["d2"])
+        levels.add(east.states.get("d2", DroneState()).level)
+        t += 0.2
+    assert west.states["d1"].level == "manoeuvring", "d1 never decided"
+    for _ in range(25):  # five seconds on: d2 has d1's plan and needs nothing
+        hear(t)
+        net.step(registry, t)
+        levels.add(east.states.get("d2", DroneState()).level)
+        t += 0.2
+    # Without the wait (coord_wait_s 0) d2, stepped first, turns first and d1 later: both.
+    assert "manoeuvring" not in levels, levels
+    assert waited and max(waited) < 0.5, waited  # it waited, and only until d1's decision came

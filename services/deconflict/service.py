@@ -290,10 +290,13 @@ class Deconflict:
                 epoch=self.failover.epoch, drones=len(self.owner.mine), drones_restored=restored,
                 levels=",".join(f"{d}:{st.level}" for d, st in sorted(self.states.items())))
 
-    def foreign_states(self, twins: list[Twin], now: float) -> dict[str, DroneState]:
+    def foreign_states(self, twins: list[Twin], now: float) -> tuple[dict[str, DroneState], dict[str, float]]:
         """The published states of the registered drones in this picture that another shard
-        commands (their plans are what this shard checks its own against)."""
+        commands (their plans are what this shard checks its own against), and when each was
+        published (its owner's clock: the hosts' clocks must agree to well within a cycle, as
+        NTP keeps them; a wait is bounded by ``coord_wait_s`` whatever they say)."""
         out: dict[str, DroneState] = {}
+        when: dict[str, float] = {}
         for tw in twins:
             drone = tw.drone
             if not drone or drone in self.owner.mine or drone in out:
@@ -308,7 +311,8 @@ class Deconflict:
                 except (msgspec.DecodeError, TypeError, ValueError, KeyError):
                     continue
             out[drone] = cached[1]
-        return out
+            when[drone] = rec.t
+        return out, when
 
     def role(self, now: float) -> tuple[str, list[tuple[str, bytes]]]:
         """The group election's outcome now, and the claim to publish when this one holds it."""
@@ -497,12 +501,19 @@ class Deconflict:
             puts += self.follow_routes(registry, twins, now)
             puts += self.monitor_conformance(registry, twins, now)
             self.failed = {}
+        foreign, published = self.foreign_states(twins, now)
+        waited_before = dict(self.waiting)
         outcomes = cycle(self.states, twins, registry.drones, registry.active_flight,
                          self.settings.deconflict, now, on_error=failed,
                          fences=list(registry.geofences.values()), stats=stats, stagger=only is None,
-                         step=set(drones), foreign=self.foreign_states(twins, now), waiting=self.waiting,
+                         step=set(drones), foreign=foreign, foreign_t=published, waiting=self.waiting,
                          wait_s=self.settings.deconflict.coord_wait_s)
         WAITS.inc(stats.waiting)
+        for drone in self.waiting.keys() - waited_before.keys():
+            log(logger, logging.INFO, "waits for another shard's drone to decide first", drone=drone)
+        for drone in waited_before.keys() - self.waiting.keys():
+            log(logger, logging.INFO, "decided after waiting for another shard's drone", drone=drone,
+                waited_s=round(now - waited_before[drone], 2))
         self.stepped.update(o.drone for o in outcomes)
         for o in outcomes:
             for pair in o.state.pairs:
