@@ -145,7 +145,7 @@ def assert_decided_together(out: dict) -> None:
     # Whether the two cycles meet is the processes' timing (tests/test_resolution.py has the
     # wait itself, deterministically).
     logs = "".join(out["run"]["stack"].log(n) for n in out["run"]["names"]["east"])
-    waits = [float(w) for w in re.findall(r'msg="decided after waiting.* drone=d2 waited_s=([0-9.]+)', logs)]
+    waits = [float(w) for w in re.findall(r'msg="wait for another shard.s drone over" drone=d2 waited_s=([0-9.]+)', logs)]
     print(f"d2 waited for d1's decision: {waits or 'never'} s")
     assert all(w < 0.5 for w in waits), waits
 

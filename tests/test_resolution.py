@@ -248,7 +248,8 @@ def fly(states, twins_at, drones, flights, seconds: float, dt: float = 0.2, fenc
                 stats = CycleStats()
                 outcomes += cycle(own_states[k], twins, drones, flights.get, CFG, t, fences=fences, stats=stats,
                                   step=own, foreign={d: st for d, st in published.items() if d not in own},
-                                  foreign_t=published_t, waiting=waiting[k], wait_s=wait_s)
+                                  foreign_t=published_t, waiting=waiting[k], wait_s=wait_s,
+                                  others=set(drones) - own)
                 if stats.waiting:
                     log += [(t, d, "waiting", since) for d, since in waiting[k].items()]
             published = {d: decode_state(encode_state(st)) for mine in own_states for d, st in mine.items()}

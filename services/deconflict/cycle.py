@@ -203,14 +203,16 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
           fences: list[GeofenceInfo] | None = None, stats: CycleStats | None = None,
           stagger: bool = True, step: set[str] | None = None, foreign: dict[str, DroneState] | None = None,
           foreign_t: dict[str, float] | None = None, waiting: dict[str, float] | None = None,
-          wait_s: float = 0.0) -> list[Outcome]:
+          wait_s: float = 0.0, others: set[str] | None = None) -> list[Outcome]:
     """Advance every protected drone that has a twin; ``states`` is updated in place.
 
     A shard (:mod:`services.deconflict.shards`) steps only the drones it commands (``step``;
     None: all of ``drones``). The other registered drones in its picture fly as their own
     shard published (``foreign``: their states; ``foreign_t``: when each was published), so
     each plan is checked against theirs; ``waiting`` (drone -> since when, kept by the caller)
-    holds the drones that wait for such a drone to decide first, at most ``wait_s``.
+    holds the drones that wait for such a drone to decide first, at most ``wait_s``; ``others``:
+    the registered drones other shards command (default: those in ``foreign``), published state
+    or not (one not published yet has decided nothing yet either).
 
     ``stagger``: quiet drones only on their own slot (``resolve_hz``); off for the
     fast lane's cycles of a few drones, where a new threat must not wait for it.
@@ -234,7 +236,8 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
         for d in ids:
             if d in view and d not in states:
                 states[d] = view[d]
-    foreign_rows = {pic.row_of_drone[d]: d for d in foreign if d in pic.row_of_drone}
+    foreign_rows = {pic.row_of_drone[d]: d for d in (foreign if others is None else others)
+                    if d in pic.row_of_drone and (step is None or d not in step)}
     waited = 0
     protected = np.array(rows, dtype=np.int64)
     # A drone's transponder is normally its own twin (fused with its telemetry); only where a

@@ -507,12 +507,13 @@ class Deconflict:
                          self.settings.deconflict, now, on_error=failed,
                          fences=list(registry.geofences.values()), stats=stats, stagger=only is None,
                          step=set(drones), foreign=foreign, foreign_t=published, waiting=self.waiting,
-                         wait_s=self.settings.deconflict.coord_wait_s)
+                         wait_s=self.settings.deconflict.coord_wait_s,
+                         others=None if self.own.everything else set(registry.drones) - self.owner.mine)
         WAITS.inc(stats.waiting)
         for drone in self.waiting.keys() - waited_before.keys():
             log(logger, logging.INFO, "waits for another shard's drone to decide first", drone=drone)
         for drone in waited_before.keys() - self.waiting.keys():
-            log(logger, logging.INFO, "decided after waiting for another shard's drone", drone=drone,
+            log(logger, logging.INFO, "wait for another shard's drone over", drone=drone,
                 waited_s=round(now - waited_before[drone], 2))
         self.stepped.update(o.drone for o in outcomes)
         for o in outcomes:
