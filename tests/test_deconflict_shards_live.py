@@ -28,7 +28,7 @@ from tests.test_e2e_head_on import SEPARATION_M, drain
 TILE = 0.01
 LAT, BORDER = 47.405, 8.51
 WEST, EAST = region_of(LAT, BORDER - 0.005, TILE), region_of(LAT, BORDER + 0.005, TILE)
-HALF_M = 550.0
+HALF_M = 450.0
 ALT = 100.0
 SPEED = 10.0
 DELAY_S = 8.0
