@@ -113,9 +113,11 @@ def twins_at(w: dict, t: float) -> list[Twin]:
     return out
 
 
-def registry(w: dict) -> tuple[dict[str, DroneInfo], dict[str, FlightInfo]]:
+def registry(w: dict, rows: np.ndarray | None = None) -> tuple[dict[str, DroneInfo], dict[str, FlightInfo]]:
+    """The registered drones (``rows``: these of them; default every protected one) and their
+    flights: a straight route from 500 m behind them to 20 km ahead."""
     drones, flights = {}, {}
-    for i in np.flatnonzero(w["kind"] == "protected"):
+    for i in (np.flatnonzero(w["kind"] == "protected") if rows is None else rows).tolist():
         d = f"d{i}"
         drones[d] = DroneInfo(id=d, operator="bench", transponder=f"T{i}")
         a = destination(w["lat"][i], w["lon"][i], w["track"][i] + 180.0, 500.0)

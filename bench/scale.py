@@ -36,19 +36,11 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from deconflict import KINDS, fly, obey  # noqa: E402
+from deconflict import KINDS, fly, obey, registry  # noqa: E402
 
 from services.common.config import DeconflictConfig  # noqa: E402
-from services.common.geodesy import destination, regions_of  # noqa: E402
-from services.common.schemas import (  # noqa: E402
-    DroneInfo,
-    DroneStateRecord,
-    FlightInfo,
-    Twin,
-    TwinBatch,
-    Waypoint,
-    encode,
-)
+from services.common.geodesy import regions_of  # noqa: E402
+from services.common.schemas import DroneStateRecord, Twin, TwinBatch, encode  # noqa: E402
 from services.common.shards import halo_regions  # noqa: E402
 from services.deconflict.cycle import CycleStats, cycle, fresh_twins  # noqa: E402
 from services.deconflict.failover import decode_state, encode_state  # noqa: E402
@@ -90,20 +82,6 @@ def shard_tiles(side: int) -> set[str]:
         lo = max(0, side // 2 - 1)
         rows = cols = [lo, lo + 1]
     return {regions_of([LAT0 + r + 0.5], [LON0 + c + 0.5])[0] for r in rows for c in cols}
-
-
-def registry(w: dict, rows: np.ndarray) -> tuple[dict[str, DroneInfo], dict[str, FlightInfo]]:
-    drones, flights = {}, {}
-    for i in rows.tolist():
-        d = f"d{i}"
-        drones[d] = DroneInfo(id=d, operator="bench", transponder=f"T{i}")
-        a = destination(w["lat"][i], w["lon"][i], w["track"][i] + 180.0, 500.0)
-        b = destination(w["lat"][i], w["lon"][i], w["track"][i], 20_000.0)
-        alt = float(w["alt"][i])
-        flights[d] = FlightInfo(id=f"f{i}", drone=d, operator="bench", speed_ms=float(w["speed"][i]),
-                                route=[Waypoint(lat=float(a[0]), lon=float(a[1]), alt_m=alt),
-                                       Waypoint(lat=float(b[0]), lon=float(b[1]), alt_m=alt)])
-    return drones, flights
 
 
 def twins(w: dict, rows: np.ndarray, regions: list[str], t: float) -> list[Twin]:

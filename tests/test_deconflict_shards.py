@@ -7,6 +7,7 @@ same over real processes is tests/test_deconflict_shards_live.py."""
 from __future__ import annotations
 
 import math
+import time
 
 import pytest
 
@@ -207,6 +208,12 @@ def test_an_owner_lets_a_drone_go_when_a_newer_epoch_of_another_instance_holds_i
                              state=encode_state(DroneState()))
     a.handle(Keys().drone_state("d1"), encode(older))
     assert "d1" in a.owner.mine, "an older epoch takes nothing"
+    from services.common.auth import command_seq
+
+    ahead = DroneStateRecord(t=1000.3, drone="d1", instance="liar", epoch=command_seq(time.time() + 3600),
+                             state=encode_state(DroneState(level="advisory")))
+    a.handle(Keys().drone_state("d1"), encode(ahead))
+    assert "d1" in a.owner.mine and a.mirror["d1"].instance != "liar", "an epoch from the future is refused"
     a.handle(Keys().drone_state("d1"), encode(taker))
     assert "d1" not in a.owner.mine and "d1" not in a.states
     assert decode_state(a.mirror["d1"].state).level == "advisory"

@@ -21,9 +21,9 @@ import pytest
 from services.common.geodesy import destination, haversine_m, region_of
 from services.common.keys import Keys
 from services.common.routes import route_arg
-from services.common.schemas import Alert, Claim, Command, CommandAck, LinkState, Telemetry, decode
+from services.common.schemas import Alert, Claim, Command, CommandAck, LinkState, Telemetry
 from tests.stack import Stack, free_port
-from tests.test_e2e_head_on import SEPARATION_M, drain
+from tests.test_e2e_head_on import SEPARATION_M, gather
 
 TILE = 0.01
 LAT, BORDER = 47.405, 8.51
@@ -38,6 +38,18 @@ def ends() -> tuple[tuple[float, float], tuple[float, float]]:
     west = destination(LAT, BORDER, 270.0, HALF_M)
     east = destination(LAT, BORDER, 90.0, HALF_M)
     return (float(west[0]), float(west[1])), (float(east[0]), float(east[1]))
+
+
+def register(http: httpx.Client, drone: str, transponder: str, route: list[tuple[float, float, float]],
+             priority: int) -> None:
+    """A drone and its Activated flight. The two routes meet head-on: the strategic check lets the
+    second through only above the first's priority (it is tactical deconfliction under test)."""
+    r = http.post("/v1/drones", json={"id": drone, "transponder": transponder, "mission": "air", "control": "FA",
+                                       "max_speed_ms": 15, "climb_ms": 3, "descent_ms": 2, "diversion_deg": 60})
+    assert r.status_code == 201, r.text
+    r = http.post("/v1/flights", json={"drone_id": drone, "speed_ms": SPEED, "state": "Activated", "priority": priority,
+                                       "route": [{"lat": a, "lon": b, "alt_m": c} for a, b, c in route]})
+    assert r.status_code == 201, r.text
 
 
 def instance_of(stack: Stack, name: str) -> str:
@@ -79,14 +91,7 @@ def fly_across(stack: Stack, fault=None) -> dict:
         "claim": keys.deconflict_claim("*"), "beat": keys.heartbeat(), "link": keys.link()}.items()}
     t0 = time.time() + DELAY_S
     for k, (drone, route) in enumerate(plans.items(), start=1):
-        r = http.post("/v1/drones", json={"id": drone, "transponder": f"EC000{k}", "mission": "air",
-                                           "control": "FA", "max_speed_ms": 15, "climb_ms": 3,
-                                           "descent_ms": 2, "diversion_deg": 60})
-        assert r.status_code == 201, r.text
-        r = http.post("/v1/flights", json={"drone_id": drone, "speed_ms": SPEED, "state": "Activated",
-                                           "priority": k - 1,
-                                           "route": [{"lat": a, "lon": b, "alt_m": c} for a, b, c in route]})
-        assert r.status_code == 201, r.text
+        register(http, drone, f"EC000{k}", route, k - 1)
         port = free_port(socket.SOCK_DGRAM)
         lat, lon, alt = route[0]
         stack.start(f"vehicle-{drone}", "sim", "vehicle", "--mavlink", f"udpin:127.0.0.1:{port}",
@@ -98,15 +103,7 @@ def fly_across(stack: Stack, fault=None) -> dict:
              "beat": Command, "link": LinkState}
     events: dict[str, list] = {name: [] for name in kinds}
     run = {"events": events, "stack": stack, "names": names, "gone": set()}
-    end = t0 + 2 * HALF_M / SPEED + 25.0
-    while time.time() < end:
-        time.sleep(0.5)
-        for name, kind in kinds.items():
-            events[name] += [decode(p, kind) for _k, p in drain(subs[name][0])]
-        if fault is not None:
-            fault(run)
-    for _q, sub in subs.values():
-        sub.undeclare()
+    gather(subs, kinds, events, t0 + 2 * HALF_M / SPEED + 25.0, 0.5, (lambda: fault(run)) if fault else None)
     for name, proc in stack.procs.items():
         if name not in run["gone"]:
             assert proc.poll() is None, f"{name} died:\n{stack.log(name)}"

@@ -25,6 +25,7 @@ from services.common.routes import route_arg
 from services.common.schemas import Command, encode
 from services.common.session import _config as session_config
 from services.sim.scenario import head_on
+from services.supervisor import wait_http
 from tests.netns import API_PORT, ROUTER_PORT, UDP_PORT, Hosts, available
 
 DRONE = "mesh-d1"
@@ -71,15 +72,10 @@ def mesh(tmp_path_factory):
         hosts.start("b", "watch", "monitor", "watch", "--out", str(watch))
         hosts.start("c", "api", "api", "api", "--host", "0.0.0.0", "--port", str(API_PORT))
         api = f"http://{hosts.mgmt_c}:{API_PORT}"
-        deadline = time.time() + 30
-        while True:
-            try:
-                if httpx.get(f"{api}/v1/health", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            assert time.time() < deadline, hosts.log("api")
-            time.sleep(0.3)
+        try:
+            wait_http(f"{api}/v1/health")
+        except TimeoutError as err:
+            raise AssertionError(hosts.log("api")) from err
         key = json.loads(hosts.run("c", "api", "admin", "create-operator", "mesh-operator"))["api_key"]
         http = httpx.Client(base_url=api, headers={"Authorization": f"Bearer {key}"}, timeout=10)
         t0 = time.time() + 10.0

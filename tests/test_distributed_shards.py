@@ -25,6 +25,7 @@ import pytest
 
 from services.common.geodesy import haversine_m
 from services.common.routes import route_arg
+from services.supervisor import wait_http
 from tests.netns import API_PORT, UDP_PORT, Hosts, available
 from tests.test_deconflict_shards_live import (
     ALT,
@@ -36,6 +37,7 @@ from tests.test_deconflict_shards_live import (
     TILE,
     WEST,
     ends,
+    register,
 )
 from tests.test_e2e_head_on import SEPARATION_M
 
@@ -99,15 +101,10 @@ def test_two_shards_on_two_hosts_decide_once_fail_over_and_hand_over(tmp_path) -
         hosts.start("c", "watch", "monitor", "watch", "--out", str(watch), env=grid)
         hosts.start("c", "api", "api", "api", "--host", "0.0.0.0", "--port", str(API_PORT), env=grid)
         api = f"http://{hosts.mgmt_c}:{API_PORT}"
-        deadline = time.time() + 30
-        while True:
-            try:
-                if httpx.get(f"{api}/v1/health", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            assert time.time() < deadline, hosts.log("api")
-            time.sleep(0.3)
+        try:
+            wait_http(f"{api}/v1/health")
+        except TimeoutError as err:
+            raise AssertionError(hosts.log("api")) from err
         made = json.loads(hosts.run("c", "api", "admin", "create-operator", "shards-operator"))
         admin = json.loads(hosts.run("c", "api", "admin", "create-operator", "shards-admin", "--role", "admin"))
         r = httpx.patch(f"{api}/v1/operators/{made['operator_id']}", json={"max_priority": 1},
@@ -119,14 +116,7 @@ def test_two_shards_on_two_hosts_decide_once_fail_over_and_hand_over(tmp_path) -
         t0 = time.time() + DELAY_S + 4.0
         feeds = f"{hosts.address('a', 'c')}:{UDP_PORT},{hosts.address('b', 'c')}:{UDP_PORT}"  # dual-homed
         for k, (drone, route) in enumerate(routes.items(), start=1):
-            r = http.post("/v1/drones", json={"id": drone, "transponder": f"EC770{k}", "mission": "air",
-                                               "control": "FA", "max_speed_ms": 15, "climb_ms": 3,
-                                               "descent_ms": 2, "diversion_deg": 60})
-            assert r.status_code == 201, r.text
-            r = http.post("/v1/flights", json={"drone_id": drone, "speed_ms": SPEED, "state": "Activated",
-                                                "priority": k - 1,
-                                                "route": [{"lat": a, "lon": b, "alt_m": c} for a, b, c in route]})
-            assert r.status_code == 201, r.text
+            register(http, drone, f"EC770{k}", route, k - 1)
             lat, lon, alt = route[0]
             port = 14570 + k
             hosts.start("c", f"vehicle-{drone}", "monitor", "sim", "vehicle", "--mavlink", f"udpin:127.0.0.1:{port}",

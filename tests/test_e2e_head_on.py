@@ -44,6 +44,20 @@ def drain(q: queue.Queue) -> list[tuple[str, bytes]]:
         out.append((key, payload))
 
 
+def gather(subs: dict, kinds: dict, events: dict[str, list], until: float, period: float, tick=None) -> None:
+    """Until ``until``: every ``period`` the messages of each subscription (``subs[name]``: a
+    queue and its subscriber) decoded as ``kinds[name]`` onto ``events[name]``, then ``tick()``;
+    the subscribers undeclared at the end."""
+    while time.time() < until:
+        time.sleep(period)
+        for name, kind in kinds.items():
+            events[name] += [decode(p, kind) for _k, p in drain(subs[name][0])]
+        if tick is not None:
+            tick()
+    for _q, sub in subs.values():
+        sub.undeclare()
+
+
 def fly_encounter(stack: Stack, with_deconflict: bool, deconflicts: int = 1,
                   deconflict_env: dict[str, str] | None = None, fault=None, ingests: int = 1) -> dict:
     """The head-on encounter over the whole stack. ``deconflicts``: instances of one active/standby
@@ -106,17 +120,10 @@ def fly_encounter(stack: Stack, with_deconflict: bool, deconflicts: int = 1,
     run = {"events": events, "stack": stack, "gone": set(), "deconflicts": names, "t0": t0,
            "ingests": ["ingest"] if ingests == 1 else [f"ingest-{i + 1}" for i in range(ingests)],
            "command_key": command_key}
-    end = sc.t_cpa + 30.0
-    while time.time() < end:
-        time.sleep(0.2)
-        for _key, payload in drain(subs["tel"][0]):
-            telemetry.append(decode(payload, Telemetry))
-        for name, kind in kinds.items():
-            events[name] += [decode(p, kind) for _k, p in drain(subs[name][0])]
-        if fault is not None:
-            fault(run)
-    for _q, sub in subs.values():
-        sub.undeclare()
+    kinds["tel"] = Telemetry
+    events["tel"] = telemetry
+    gather(subs, kinds, events, sc.t_cpa + 30.0, 0.2, (lambda: fault(run)) if fault else None)
+    del events["tel"]
     for name in list(stack.procs):
         if name not in run["gone"]:
             assert stack.procs[name].poll() is None, f"{name} died:\n{stack.log(name)}"

@@ -102,6 +102,9 @@ WAITS = Counter("dacm_deconflict_coordination_waits_total",
 LINK_UP, LINK_GONE = b"up", b"gone"
 HALO_TOP_SPEED_MS = 40.0
 """The registered drones' top speed assumed for the halo's cut until the registry is read."""
+EPOCH_SKEW_S = 2.0
+"""A published state's epoch may be at most this far ahead of this clock: the link agent's own
+bound (``max_skew_s``), so a drone taken over from it can still be commanded."""
 MAX_REGION_SUBSCRIPTIONS = 64
 """A shard whose regions and halo are more tiles than this subscribes to all twins and drops
 the rest (small tiles: a 12 km halo of 0.01 degree tiles is some 750 of them)."""
@@ -180,11 +183,9 @@ class Deconflict:
         self.group = self.own.group(cfg, everything="main")
         heard = None if self.own.subscriptions() == ["*"] else (
             self.own.regions | halo_regions(self.own.regions, cfg.halo_m, settings.grid.tile_deg))
-        self.heard: frozenset[str] | None = frozenset(heard) if heard is not None else None
-        """The regions whose twins it uses, its own and the halo, when it can name them (a hash
-        shard's, or every region: None; each batch is then judged as it comes)."""
         self.hears = ["*"] if heard is None or len(heard) > MAX_REGION_SUBSCRIPTIONS else sorted(heard)
-        """Region chunks it subscribes to (many small tiles: all of them, and the rest dropped)."""
+        """Region chunks it subscribes to: its own and the halo when it can name them and they are
+        few; else all of them, each batch judged as it comes (:meth:`owns_or_neighbours`)."""
         self.near_cache: dict[str, frozenset[str]] = {}
         self.owner = DroneOwnership(self.own, cfg.handoff_hold_s)
         self.drone_epoch: dict[str, int] = {}
@@ -206,6 +207,12 @@ class Deconflict:
 
     def keep_state(self, rec: DroneStateRecord) -> None:
         """The newest published state of a drone (a higher epoch, or the same epoch later)."""
+        if rec.epoch > command_seq(time.time() + EPOCH_SKEW_S):
+            # A record from the future (a wrong clock, a bug, a stolen certificate) is not kept:
+            # taken over, its epoch + 1 would be refused `future` by the link agent for good.
+            log(logger, logging.WARNING, "drone state with an epoch ahead of the clock refused",
+                drone=rec.drone, instance=rec.instance, epoch=rec.epoch)
+            return
         have = self.mirror.get(rec.drone)
         if have is None or (rec.epoch, rec.t) > (have.epoch, have.t):
             self.mirror[rec.drone] = rec
@@ -501,14 +508,15 @@ class Deconflict:
             puts += self.follow_routes(registry, twins, now)
             puts += self.monitor_conformance(registry, twins, now)
             self.failed = {}
-        foreign, published = self.foreign_states(twins, now)
+        sharded = not self.own.everything  # a shard of every region has no other shard to heed
+        foreign, published = self.foreign_states(twins, now) if sharded else ({}, {})
         waited_before = dict(self.waiting)
-        outcomes = cycle(self.states, twins, registry.drones, registry.active_flight,
+        outcomes = cycle(self.states, twins, registry.drones if sharded else drones, registry.active_flight,
                          self.settings.deconflict, now, on_error=failed,
                          fences=list(registry.geofences.values()), stats=stats, stagger=only is None,
-                         step=set(drones), foreign=foreign, foreign_t=published, waiting=self.waiting,
-                         wait_s=self.settings.deconflict.coord_wait_s,
-                         others=None if self.own.everything else set(registry.drones) - self.owner.mine)
+                         step=set(drones) if sharded else None, foreign=foreign, foreign_t=published,
+                         waiting=self.waiting if sharded else None, wait_s=self.settings.deconflict.coord_wait_s,
+                         others=set(registry.drones) - self.owner.mine if sharded else None)
         WAITS.inc(stats.waiting)
         for drone in self.waiting.keys() - waited_before.keys():
             log(logger, logging.INFO, "waits for another shard's drone to decide first", drone=drone)
@@ -819,7 +827,7 @@ class Deconflict:
             log(logger, logging.INFO, "deconflict running", drones=len(registry.drones), group=self.group,
                 instance=self.instance, states_recovered=len(self.mirror),
                 regions=",".join(sorted(self.own.regions)) or self.settings.deconflict.shard,
-                hears=len(self.heard) if self.heard is not None else "all")
+                hears=len(self.hears) if self.hears != ["*"] else "all")
             settle_gc()
             next_cycle = time.time()
             last_fast = 0.0
