@@ -56,6 +56,13 @@ protection status) for this long is alerted ``unprotected`` by the api."""
 FABRIC_SILENT_S = 0.6
 """The api itself heard nothing (twins come five times a second per region) for this long: it is
 the one cut off, and judges nobody."""
+RESUBSCRIBE_S = 1.0
+"""Back on the fabric after being cut off, the api waits this much longer than
+``DECONFLICT_SILENT_S`` before it judges deconflict silent. On a reconnect zenoh declares each
+subscriber to the router again one by one, and a far publisher sends on a key only once that
+key's declaration has reached its own router: one key's samples can come back a second after
+another's (the twins 0.6 s before the protection statuses after the api's router was killed and
+restarted, tests/test_distributed.py). Without this the api blamed a live deconflict."""
 WATCH_PERIOD_S = 0.25
 MONITOR_ACCOUNT = "internal:conformance"
 """The account conformance verdicts change flights as (the audit's ``by``); ``internal:`` names
@@ -345,9 +352,10 @@ class Bridge:
             now = time.time()
             blind = now - self.last_fabric > FABRIC_SILENT_S
             if blind:
-                # Back on the fabric, it waits as long as it would for deconflict's statuses
-                # before judging (the twins come back first; the statuses would look late).
-                seeing_since = now
+                # Back on the fabric, it waits as long as it would for deconflict's statuses,
+                # and for its subscriptions to be routed again, before judging (the twins can
+                # come back first; the statuses would look late: RESUBSCRIBE_S).
+                seeing_since = now + RESUBSCRIBE_S
                 if not self.last_fabric or now - started < WATCH_GRACE_S:
                     continue  # never heard it yet: starting, not cut off
             elif now - seeing_since < DECONFLICT_SILENT_S:

@@ -1,10 +1,18 @@
 """The sharded layout over three hosts (network namespaces, veth links, mutual TLS, access
 control): two deconflict shards, each an active and a standby, on different hosts; two ingest
 instances with every station dual-homed. Two drones fly head-on across the border between the
-shards' regions; one ingest is SIGKILLed before the encounter and the active of the west shard
-at the first avoidance. The encounter is decided once and kept apart, the standby goes on with
-the manoeuvre, both drones are handed to the other shard as they cross, and no drone is left
-without protection for more than 1.5 s (statuses come twice a second).
+shards' regions, and the faults come one after the other in d1's one manoeuvre:
+
+1. one ingest is SIGKILLed before the encounter;
+2. the active of the west shard is SIGKILLed at the first avoidance: its standby goes on;
+3. d1, still manoeuvring, is handed to the east shard, whose active is then frozen (SIGSTOP):
+   its standby takes over within the lease, and the frozen one, woken 2 s later, is fenced;
+4. the whole east group is SIGKILLed and two new instances started (a cold restart): they take
+   d1's manoeuvre from its published state and bring it back to its route.
+
+The encounter is decided once and kept apart, both drones are handed to the other shard as
+they cross, and until the freeze no drone is without protection for more than 1.5 s (statuses
+come twice a second); each later fault's gap is bounded and printed.
 
     a: router, ingest-1, tracker          b: router, ingest-2, deconflict west (active, standby)
     c: router, deconflict east (active, standby), api, link agents, vehicles, watch
@@ -26,7 +34,7 @@ import pytest
 from services.common.geodesy import haversine_m
 from services.common.routes import route_arg
 from services.supervisor import wait_http
-from tests.netns import API_PORT, UDP_PORT, Hosts, available
+from tests.netns import API_PORT, LEASE_MS, UDP_PORT, Hosts, available
 from tests.test_deconflict_shards_live import (
     ALT,
     DELAY_S,
@@ -49,6 +57,32 @@ reason = available()
 pytestmark = [pytest.mark.timeout(300),
               pytest.mark.skipif(reason is not None and os.environ.get("DACM_NETNS_OPTIONAL") == "1",
                                  reason=f"multi-host tests: {reason}")]
+
+
+EAST_GROUP = ("deconflict-east-1", "deconflict-east-2")
+COLD_GROUP = ("deconflict-east-3", "deconflict-east-4")
+"""The east group started again from nothing (its first two SIGKILLed together)."""
+MAX_FROZEN_S = LEASE_MS / 1000 + 1.5
+"""A frozen active is deposed once its lease runs out; one status and one cycle more."""
+MAX_COLD_S = 8.0
+"""A whole group down: the new processes start (imports, fabric, TLS), claim and restore."""
+
+
+def log_time(line: str) -> float:
+    stamp = re.search(r"^ts=(\S+)Z", line).group(1)
+    return datetime.fromisoformat(stamp).replace(tzinfo=UTC).timestamp()
+
+
+def took_over(text: str, since: float) -> float | None:
+    """When this instance's log says it became active at or after ``since`` (None: not yet)."""
+    times = [log_time(ln) for ln in text.splitlines() if "became active" in ln]
+    return next((t for t in times if t >= since - 0.05), None)
+
+
+def gap(seen: list[float], start: float, end: float) -> float:
+    """The longest time within [start, end] without a status listing the drone protected."""
+    inside = [start] + [t for t in seen if start <= t <= end] + [end]
+    return max(b - a for a, b in zip(inside, inside[1:], strict=False))
 
 
 def truth(path) -> list[tuple[float, float, float, float]]:
@@ -132,12 +166,13 @@ def test_two_shards_on_two_hosts_decide_once_fail_over_and_hand_over(tmp_path) -
             return [json.loads(line) for line in text.splitlines() if line.strip()]
 
         done: dict = {}
-        end = t0 + 2 * HALF_M / SPEED + 25.0
+        end = t0 + 2 * HALF_M / SPEED + 35.0
         while time.time() < end:
             time.sleep(0.5)
-            if "ingest" not in done and time.time() > t0 + 3.0:
+            now = time.time()
+            if "ingest" not in done and now > t0 + 3.0:
                 hosts.send("ingest-1", signal.SIGKILL)
-                done["ingest"] = time.time()
+                done["ingest"] = now
             if "deconflict" not in done:
                 got = rows()
                 first = next((c for c in got if c["kind"] == "cmd" and c["drone"] == DRONES[0]
@@ -148,7 +183,31 @@ def test_two_shards_on_two_hosts_decide_once_fail_over_and_hand_over(tmp_path) -
                             if re.search(rf"became active.* epoch={first['epoch']}\b", hosts.log(n))]
                     assert west, "the avoidance came from no west active"
                     hosts.send(west[0], signal.SIGKILL)
-                    done["deconflict"] = (west[0], time.time(), first["epoch"])
+                    done["deconflict"] = (west[0], now, first["epoch"])
+            elif "freeze" not in done:
+                # d1, mid-manoeuvre, handed to the east shard: its active is frozen.
+                for name in EAST_GROUP:
+                    taken = re.search(rf'^.*msg="drone taken" drone={DRONES[0]}\b.* epoch=(\d+)', hosts.log(name), re.M)
+                    if taken and now > log_time(taken.group(0)) + 2.0:  # its statuses list d1 by then
+                        hosts.send(name, signal.SIGSTOP)
+                        done["freeze"] = (name, now, int(taken.group(1)))
+                        break
+            elif "thaw" not in done:
+                frozen, frozen_t, _ = done["freeze"]
+                other = next(n for n in EAST_GROUP if n != frozen)
+                if "takeover" not in done and took_over(hosts.log(other), frozen_t):
+                    done["takeover"] = (other, took_over(hosts.log(other), frozen_t))
+                if "takeover" in done and now > done["takeover"][1] + 2.0:
+                    hosts.send(frozen, signal.SIGCONT)  # it wakes deposed: what it sends is fenced
+                    done["thaw"] = now
+            elif "cold" not in done and now > done["thaw"] + 2.0:
+                # The whole east group at once, still mid-manoeuvre: a cold restart.
+                for name in EAST_GROUP:
+                    hosts.send(name, signal.SIGKILL)
+                done["cold"] = now
+                for name in COLD_GROUP:
+                    hosts.start("c", name, "deconflict", "deconflict", "--regions", EAST, env=grid)
+                    time.sleep(0.5)
         got = rows()
     finally:
         hosts.close()
@@ -173,19 +232,58 @@ def test_two_shards_on_two_hosts_decide_once_fail_over_and_hand_over(tmp_path) -
     east_log = "".join(hosts.log(n) for n in ("deconflict-east-1", "deconflict-east-2"))
     assert re.search(rf'msg="drone taken" drone={DRONES[0]}\b', east_log), east_log[-2000:]
     assert re.search(rf'msg="drone taken" drone={DRONES[1]}\b', west_log), west_log[-2000:]
+    assert {"freeze", "takeover", "thaw", "cold"} <= set(done), sorted(done)
+    frozen, frozen_t, frozen_epoch = done["freeze"]
+    successor, takeover_t = done["takeover"]
     results = {r["id"]: r["result"] for r in got if r["kind"] == "cmd_ack"}
-    assert "fenced" not in results.values()
-    after = [c for c in got if c["kind"] == "cmd" and c["drone"] == DRONES[0] and c["epoch"] > old_epoch]
+    stale = [c for c in got if c["kind"] == "cmd" and c["drone"] == DRONES[0] and c["epoch"] <= frozen_epoch
+             and c["rx"] > takeover_t]
+    """What the frozen east active sent once woken, deposed: each may only be fenced."""
+    fenced = [c["id"] for c in got if c["kind"] == "cmd" and results.get(c["id"]) == "fenced"]
+    assert set(fenced) <= {c["id"] for c in stale}, fenced
+    after = [c for c in got if c["kind"] == "cmd" and c["drone"] == DRONES[0] and c["epoch"] > old_epoch
+             and c not in stale]
     assert after and all(results.get(c["id"]) == "accepted" for c in after), [(c["type"], results.get(c["id"])) for c in after]
     # Protection: each drone listed protected by some instance, never more than 1.5 s apart,
-    # from its first listing to the end of the run (the ingest kill, the takeover, two handoffs).
+    # from its first listing to the freeze (the ingest kill, the takeover, two handoffs), and
+    # the west shard's d2 to the end (the east shard's faults are not its).
+    cold_t = done["cold"]
     statuses = [r for r in got if r["kind"] == "protection"]
-    for drone in DRONES:
-        seen = [r["rx"] for r in statuses if drone in r.get("protected", [])]
-        assert seen, f"{drone} never protected"
-        inside = [t for t in seen if t >= t0]
-        gap = max(b - a for a, b in zip(inside, inside[1:], strict=False))
-        print(f"{drone}: longest without a protected status {gap:.2f} s")
-        assert gap <= MAX_UNPROTECTED_S, (drone, gap)
-    unprotected = [r for r in got if r["kind"] == "alert" and r["level"] == "unprotected"]
-    assert not unprotected, [(a["drone"], a["reason"]) for a in unprotected]
+    seen = {d: [r["rx"] for r in statuses if d in r.get("protected", [])] for d in DRONES}
+    for drone, until in ((DRONES[0], frozen_t), (DRONES[1], time.time())):
+        assert seen[drone], f"{drone} never protected"
+        longest = gap(seen[drone], t0, min(until, seen[drone][-1]))
+        print(f"{drone}: longest without a protected status {longest:.2f} s (to {'the freeze' if drone == DRONES[0] else 'the end'})")
+        assert longest <= MAX_UNPROTECTED_S, (drone, longest)
+    before = [r for r in got if r["kind"] == "alert" and r["level"] == "unprotected" and r["rx"] < frozen_t]
+    assert not before, [(a["drone"], a["reason"]) for a in before]
+    # The east active frozen with d1 mid-manoeuvre: its standby takes over within the lease,
+    # goes on with the manoeuvre, and the frozen one, woken, commands nobody.
+    line = next(ln for ln in hosts.log(successor).splitlines() if "became active" in ln and log_time(ln) >= takeover_t - 0.05)
+    assert re.search(rf"{DRONES[0]}:(manoeuvring|returning)", line), line
+    print(f"east active frozen: its standby active {takeover_t - frozen_t:.2f} s later")
+    assert takeover_t - frozen_t <= MAX_FROZEN_S, takeover_t - frozen_t
+    frozen_gap = gap(seen[DRONES[0]], frozen_t, cold_t)
+    print(f"{DRONES[0]}: longest without a protected status, frozen active to the cold restart {frozen_gap:.2f} s")
+    assert frozen_gap <= MAX_FROZEN_S + 0.5, frozen_gap
+    # Woken, it saw its own pause and held until it heard its group: no alert, status or
+    # command of a deposed active (the link agent would fence the commands; operators would
+    # read the rest).
+    woken = hosts.log(frozen).split('msg="paused: acts again once it has heard its group"', 1)
+    assert len(woken) == 2, hosts.log(frozen)[-3000:]
+    assert "standing by: a newer epoch holds the group" in woken[1], woken[1][:3000]
+    assert "msg=alert" not in woken[1].split("standing by")[0], woken[1][:3000]
+    assert not [c for c in stale if results.get(c["id"]) == "accepted"], [(c["type"], results.get(c["id"])) for c in stale]
+    # The cold restart: the new group takes d1 from its published state (not from scratch),
+    # the api says it was unprotected meanwhile and protected again, and d1 returns to its route.
+    restored = next((ln for name in COLD_GROUP for ln in hosts.log(name).splitlines() if "became active" in ln), "")
+    assert re.search(rf"drones_restored=[1-9].*{DRONES[0]}:(manoeuvring|returning)", restored), restored
+    cold_gap = gap(seen[DRONES[0]], cold_t - 1.0, end)
+    print(f"{DRONES[0]}: whole east group SIGKILLed and started again: {cold_gap:.2f} s without a protected status")
+    assert cold_gap <= MAX_COLD_S, cold_gap
+    levels = [a["level"] for a in got if a["kind"] == "alert" and a["drone"] == DRONES[0] and a["rx"] >= cold_t
+              and a["level"] in ("protected", "unprotected")]
+    assert "unprotected" in levels and "protected" in levels[levels.index("unprotected"):], levels
+    resumes = [c for c in got if c["kind"] == "cmd" and c["drone"] == DRONES[0] and c["type"] == "resume"]
+    assert resumes and resumes[-1]["rx"] > cold_t and results.get(resumes[-1]["id"]) == "accepted", \
+        [(c["type"], c["rx"] - cold_t, results.get(c["id"])) for c in got if c["kind"] == "cmd" and c["drone"] == DRONES[0]]

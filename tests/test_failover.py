@@ -9,7 +9,14 @@ import numpy as np
 
 from services.common.auth import command_seq, drone_key, sign
 from services.common.schemas import Command, Waypoint
-from services.deconflict.failover import CLAIM_WAIT_S, Failover, decode_state, encode_state
+from services.deconflict.failover import (
+    CLAIM_WAIT_S,
+    ZENOH_DEFAULT_LEASE_S,
+    Failover,
+    decode_state,
+    encode_state,
+    paused,
+)
 from services.deconflict.intent import Intent
 from services.deconflict.policy import DroneState, Pair
 from services.drone_link.agent import CommandGate
@@ -89,3 +96,12 @@ def test_a_drone_state_survives_the_wire() -> None:
     assert np.array_equal(back.plan.points, st.plan.points) and back.plan.kind == "resolution"
     assert back.pairs == st.pairs and back.return_target == st.return_target
     assert encode_state(back) == encode_state(st)
+
+
+def test_a_pause_past_half_the_lease_holds_the_active() -> None:
+    """Past 0.7 of the lease the router may have dropped the member's token and a standby
+    claimed: the woken active must not speak before it has heard its group (a GC pause or a
+    late cycle well within the lease must not cost a cycle)."""
+    assert not paused(0.5, 1.0)
+    assert paused(0.75, 1.0)
+    assert not paused(5.0, None) and paused(0.75 * ZENOH_DEFAULT_LEASE_S, None)

@@ -38,6 +38,13 @@ from services.deconflict.policy import DroneState, Pair
 CLAIM_PERIOD_S = 0.5
 CLAIM_WAIT_S = 1.5
 """A new member hears the group's claim (sent every CLAIM_PERIOD_S) before it may claim itself."""
+ZENOH_DEFAULT_LEASE_S = 10.0
+"""zenoh's transport lease when none is configured (``transport/link/tx/lease``, 10000 ms in
+zenoh 1.x's DEFAULT_CONFIG.json5): a peer silent this long is dropped, its tokens with it."""
+REHEAR_S = 3 * CLAIM_PERIOD_S
+"""After a pause, how long an active hears its group before it acts again: three claim periods,
+time for its session to be back and a successor's claim to reach it (0.6 s measured after a
+3.5 s SIGSTOP in tests/test_distributed_shards.py)."""
 FULL_STATE_S = 2.0
 """Every drone's state is published in full this often, besides each change (a new standby, or
 the api after a restart, has them all within this)."""
@@ -89,6 +96,19 @@ class Failover:
         self.epoch = max(command_seq(now), (c.epoch if c else 0) + 1)
         self.claim = Claim(t=now, group=group, instance=self.me, epoch=self.epoch)
         return "claim", self.claim
+
+
+def paused(gap_s: float, lease_s: float | None) -> bool:
+    """Whether a loop that last ran ``gap_s`` ago was paused long enough to have been deposed
+    unawares. The router drops a session it has heard nothing from for the lease, and with it
+    the member's token (the standby claims then); zenoh's keep-alives go four times a lease from
+    its own threads, which a busy Python loop does not stop, only a frozen process does
+    (SIGSTOP, a stalled VM, swapping). So the earliest a frozen active can have lost its token is
+    after 0.75 of the lease (the last keep-alive up to a quarter lease before the freeze); 0.7
+    is taken. A process cannot see its own freeze except as this gap in its monotonic clock;
+    until it has heard its group again, what it would say is a deposed active's: alerts,
+    statuses and commands the link agents would refuse (the fencing) but operators would read."""
+    return gap_s > 0.7 * (lease_s or ZENOH_DEFAULT_LEASE_S)
 
 
 # -- a DroneState on the wire -------------------------------------------------------------

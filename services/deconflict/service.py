@@ -46,9 +46,11 @@ from services.deconflict.cycle import CycleStats, cycle, fresh_twins, within_rea
 from services.deconflict.failover import (
     CLAIM_PERIOD_S,
     FULL_STATE_S,
+    REHEAR_S,
     Failover,
     decode_state,
     encode_state,
+    paused,
 )
 from services.deconflict.policy import (
     RISK_NAMES,
@@ -79,6 +81,8 @@ PAIRS = Gauge("dacm_deconflict_pairs", "Pairs assessed in the last cycle (protec
 ACTIVE = Gauge("dacm_deconflict_active_drones", "Drones that needed the per-drone state machine last cycle")
 PROTECTED = Gauge("dacm_deconflict_protected_drones", "Registered drones with a twin in the last cycle")
 ACKS = Counter("dacm_deconflict_acks_total", "Command results received", ["result"])
+PAUSES = Counter("dacm_deconflict_pauses_total",
+                 "Times the active found its loop paused past half the lease (frozen, starved) and held")
 FAST = Counter("dacm_deconflict_fast_cycles_total", "Cycles started at once by fast-lane twins")
 FAST_CYCLE = Histogram("dacm_deconflict_fast_cycle_seconds", "Time of one fast-lane cycle",
                        buckets=(0.001, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25))
@@ -836,9 +840,20 @@ class Deconflict:
             def urgent_due() -> bool:
                 return bool(self.urgent_pending) and time.time() - last_fast >= fast_gap
 
+            lease_s = self.settings.zenoh.lease_ms / 1000 if self.settings.zenoh.lease_ms else None
+            last_pass = time.monotonic()
+            hold_until = 0.0
             try:
                 while not stop.is_set():
-                    if urgent_due() and not self.failover.active:
+                    tick = time.monotonic()
+                    if paused(tick - last_pass, lease_s) and self.failover.active:
+                        hold_until = tick + REHEAR_S
+                        PAUSES.inc()
+                        log(logger, logging.WARNING, "paused: acts again once it has heard its group",
+                            paused_s=round(tick - last_pass, 2), group=self.group, epoch=self.failover.epoch)
+                    last_pass = tick
+                    held = tick < hold_until
+                    if urgent_due() and (held or not self.failover.active):
                         self.urgent_pending = []  # a standby commands nothing
                     if urgent_due():  # the fast lane first, whatever woke the loop
                         started = time.perf_counter()
@@ -850,6 +865,9 @@ class Deconflict:
                     handle_until(self.inbox, min(next_cycle, last_fast + fast_gap) if self.urgent_pending
                                  else next_cycle, self.handle, stop, wake=urgent_due)
                     if time.time() < next_cycle:
+                        continue
+                    if held:  # the inbox is read (a newer claim deposes it), nothing is said
+                        next_cycle = next_slot(next_cycle, period, time.time())
                         continue
                     registry.poll()
                     started = time.perf_counter()
