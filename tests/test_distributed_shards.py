@@ -3,7 +3,8 @@ control): two deconflict shards, each an active and a standby, on different host
 instances with every station dual-homed. Two drones fly head-on across the border between the
 shards' regions, and the faults come one after the other in d1's one manoeuvre:
 
-1. one ingest is SIGKILLed before the encounter;
+1. before the encounter one ingest is frozen (SIGSTOP), woken 5 s later with a backlog, and
+   SIGKILLed;
 2. the active of the west shard is SIGKILLed at the first avoidance: its standby goes on;
 3. d1, still manoeuvring, is handed to the east shard, whose active is then frozen (SIGSTOP):
    its standby takes over within the lease, and the frozen one, woken 2 s later, is fenced;
@@ -170,9 +171,14 @@ def test_two_shards_on_two_hosts_decide_once_fail_over_and_hand_over(tmp_path) -
         while time.time() < end:
             time.sleep(0.5)
             now = time.time()
-            if "ingest" not in done and now > t0 + 3.0:
-                hosts.send("ingest-1", signal.SIGKILL)
-                done["ingest"] = now
+            # ingest-1 frozen, woken 5 s later with a socket full of old datagrams (refused as
+            # late, not merged), then killed: the dual-homed stations' copies through ingest-2
+            # keep the picture whole throughout.
+            for fault, at, sig in (("ingest-frozen", 3.0, signal.SIGSTOP), ("ingest-woken", 8.0, signal.SIGCONT),
+                                   ("ingest", 11.0, signal.SIGKILL)):
+                if fault not in done and now > t0 + at:
+                    hosts.send("ingest-1", sig)
+                    done[fault] = now
             if "deconflict" not in done:
                 got = rows()
                 first = next((c for c in got if c["kind"] == "cmd" and c["drone"] == DRONES[0]
