@@ -30,7 +30,7 @@ from services.common.shards import Ownership, halo_regions, tile_corner
 from services.deconflict.failover import decode_state, encode_state
 from services.deconflict.policy import DroneState
 from services.deconflict.service import Deconflict
-from services.deconflict.shards import DroneOwnership, must_wait, take_epoch
+from services.deconflict.shards import DroneOwnership, Wait, must_wait, take_epoch
 
 TILE = 0.01
 LAT = 47.405
@@ -90,9 +90,18 @@ def test_epochs_rise_over_every_owner_and_waits_are_bounded() -> None:
     # d2 about to act on a pair with d1 (another shard's, the smaller id): waits for d1's owner
     # to publish after it first wanted to act; never d1 for d2; never past the bound.
     assert must_wait("d2", {"d1"}, {"d1": 9.9}, None, 10.0, 0.5)
-    assert must_wait("d2", {"d1"}, {"d1": 9.9}, 10.0, 10.2, 0.5)
-    assert not must_wait("d2", {"d1"}, {"d1": 10.1}, 10.0, 10.2, 0.5)
-    assert not must_wait("d2", {"d1"}, {"d1": 9.9}, 10.0, 10.5, 0.5)
+    assert must_wait("d2", {"d1"}, {"d1": 9.9}, Wait(10.0, {"d1": 9.9}), 10.2, 0.5)
+    assert not must_wait("d2", {"d1"}, {"d1": 10.1}, Wait(10.0, {"d1": 9.9}), 10.2, 0.5)
+    assert not must_wait("d2", {"d1"}, {"d1": 9.9}, Wait(10.0, {"d1": 9.9}), 10.5, 0.5)
+    # The partner's owner's clock ahead: a record already held (14.9) is no decision, however
+    # late its stamp looks here; a newer one is. Behind: a newer record stamped before the wait
+    # began (9.6) is not yet the decision; the bound still ends the wait.
+    assert must_wait("d2", {"d1"}, {"d1": 14.9}, None, 10.0, 0.5)
+    assert must_wait("d2", {"d1"}, {"d1": 14.9}, Wait(10.0, {"d1": 14.9}), 10.2, 0.5)
+    assert not must_wait("d2", {"d1"}, {"d1": 15.1}, Wait(10.0, {"d1": 14.9}), 10.2, 0.5)
+    assert must_wait("d2", {"d1"}, {"d1": 9.6}, Wait(10.0, {"d1": 9.4}), 10.2, 0.5)
+    assert not must_wait("d2", {"d1"}, {"d1": 9.6}, Wait(10.0, {"d1": 9.4}), 10.5, 0.5)
+    assert must_wait("d2", {"d1"}, {}, Wait(10.0, {}), 10.2, 0.5)  # no record yet: nothing decided
     assert not must_wait("d1", {"d2"}, {"d2": 0.0}, None, 10.0, 0.5)
     assert not must_wait("d2", {"d1"}, {"d1": 0.0}, None, 10.0, 0.0)
 
@@ -113,8 +122,10 @@ def drone_twin(t: float, lon: float) -> Twin:
 class Fabric:
     """What the two shells publish, delivered to both (as zenoh would)."""
 
-    def __init__(self, *shells: Deconflict) -> None:
+    def __init__(self, *shells: Deconflict, skew: dict[int, float] | None = None) -> None:
         self.shells, self.keys, self.seen = shells, Keys(), []
+        self.skew = skew or {}
+        """Each shell's clock ahead of the fabric's by this much (its host's clock error)."""
 
     def put(self, key: str, payload: bytes) -> None:
         self.seen.append((key, payload))
@@ -125,10 +136,11 @@ class Fabric:
         self.put(self.keys.twin(tw.region), encode(TwinBatch(t=tw.t, region=tw.region, twins=[tw])))
 
     def step(self, registry: RegistryView, now: float) -> None:
-        for d in self.shells:
-            role, puts = d.role(now)
+        for k, d in enumerate(self.shells):
+            mine = now + self.skew.get(k, 0.0)
+            role, puts = d.role(mine)
             if role == "active":
-                puts += d.cycle(registry, now) + d.replicate(now)
+                puts += d.cycle(registry, mine) + d.replicate(mine)
             for key, payload in puts:
                 self.put(key, payload)
 
@@ -219,11 +231,18 @@ def test_an_owner_lets_a_drone_go_when_a_newer_epoch_of_another_instance_holds_i
     assert decode_state(a.mirror["d1"].state).level == "advisory"
 
 
-def test_two_shards_in_the_same_cycle_the_second_waits_for_the_first_decision() -> None:
+@pytest.mark.parametrize("west_skew_s", [0.0, -0.3, 0.3])
+def test_two_shards_in_the_same_cycle_the_second_waits_for_the_first_decision(west_skew_s: float) -> None:
     """d1 (west shard) and d2 (east shard) head-on across the border; the east shard runs first
     in each step, so it is about to decide before the west one has: d2 waits (not to the bound)
     for d1's published decision, then holds its route while d1 avoids: one decision for the pair,
-    through the services' own wiring (published states and their times, services/deconflict/service.py)."""
+    through the services' own wiring (published states and their stamps, services/deconflict/service.py).
+    The same with the west host's clock 0.3 s behind or ahead (far worse than NTP leaves). With
+    the stamps compared only with the owner's earlier stamp, 0.3 s behind took d1's next record,
+    from before the west had seen the conflict, and d2 manoeuvred too. (Compared only with the
+    east host's clock, as before, these cases pass: ahead, the west also predicts ahead and d1
+    decides first; the unit test above holds the record-already-held case. Skew of a second
+    or more moves each host's whole picture: the west then decides a second off.)"""
     keys = Keys()
     registry = RegistryView(keys)
     metres = 111_320 * math.cos(math.radians(LAT))
@@ -233,7 +252,7 @@ def test_two_shards_in_the_same_cycle_the_second_waits_for_the_first_decision() 
         registry.flights[f"f{k}"] = FlightInfo(id=f"f{k}", drone=drone, operator="o", speed_ms=10.0, route=[
             Waypoint(lat=LAT, lon=lon_a, alt_m=100), Waypoint(lat=LAT, lon=lon_b, alt_m=100)])
     west, east = shard([WEST]), shard([EAST])
-    net = Fabric(east, west)  # the east shard steps first: it would decide first
+    net = Fabric(east, west, skew={1: west_skew_s})  # the east shard steps first: it would decide first
     t0 = 2_000_000.0
 
     def hear(t: float) -> None:
@@ -251,7 +270,7 @@ def test_two_shards_in_the_same_cycle_the_second_waits_for_the_first_decision() 
         hear(t)
         net.step(registry, t)
         if east.waiting:
-            waited.append(t - east.waiting["d2"])
+            waited.append(t - east.waiting["d2"].since)
         levels.add(east.states.get("d2", DroneState()).level)
         t += 0.2
     assert west.states["d1"].level == "manoeuvring", "d1 never decided"
@@ -262,4 +281,4 @@ def test_two_shards_in_the_same_cycle_the_second_waits_for_the_first_decision() 
         t += 0.2
     # Without the wait (coord_wait_s 0) d2, stepped first, turns first and d1 later: both.
     assert "manoeuvring" not in levels, levels
-    assert waited and max(waited) < 0.5, waited  # it waited, and only until d1's decision came
+    assert (waited or west_skew_s) and max(waited, default=0.0) < 0.5, waited  # only until d1's decision came

@@ -251,7 +251,7 @@ def fly(states, twins_at, drones, flights, seconds: float, dt: float = 0.2, fenc
                                   foreign_t=published_t, waiting=waiting[k], wait_s=wait_s,
                                   others=set(drones) - own)
                 if stats.waiting:
-                    log += [(t, d, "waiting", since) for d, since in waiting[k].items()]
+                    log += [(t, d, "waiting", w.since) for d, w in waiting[k].items()]
             published = {d: decode_state(encode_state(st)) for mine in own_states for d, st in mine.items()}
             published_t = dict.fromkeys(published, t)
             states.update(published)

@@ -50,7 +50,7 @@ from services.deconflict.policy import (
     straight_paths,
 )
 from services.deconflict.resolve import sample_times
-from services.deconflict.shards import must_wait
+from services.deconflict.shards import Wait, must_wait
 
 FOLLOWING = ("clear", "advisory", "probable")
 
@@ -202,14 +202,14 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
           on_error: Callable[[str, Exception], None] | None = None,
           fences: list[GeofenceInfo] | None = None, stats: CycleStats | None = None,
           stagger: bool = True, step: set[str] | None = None, foreign: dict[str, DroneState] | None = None,
-          foreign_t: dict[str, float] | None = None, waiting: dict[str, float] | None = None,
+          foreign_t: dict[str, float] | None = None, waiting: dict[str, Wait] | None = None,
           wait_s: float = 0.0, others: set[str] | None = None) -> list[Outcome]:
     """Advance every protected drone that has a twin; ``states`` is updated in place.
 
     A shard (:mod:`services.deconflict.shards`) steps only the drones it commands (``step``;
     None: all of ``drones``). The other registered drones in its picture fly as their own
-    shard published (``foreign``: their states; ``foreign_t``: when each was published), so
-    each plan is checked against theirs; ``waiting`` (drone -> since when, kept by the caller)
+    shard published (``foreign``: their states; ``foreign_t``: each one's record stamp), so
+    each plan is checked against theirs; ``waiting`` (drone -> its :class:`Wait`, kept by the caller)
     holds the drones that wait for such a drone to decide first, at most ``wait_s``; ``others``:
     the registered drones other shards command (default: those in ``foreign``), published state
     or not (one not published yet has decided nothing yet either).
@@ -308,7 +308,9 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
             if before is not None and responses and rows[k] not in urgent and must_wait(
                     drone_id, partners, foreign_t or {}, waiting.get(drone_id), now, wait_s):
                 states[drone_id] = before  # not yet: the other shard's drone decides first
-                waiting.setdefault(drone_id, now)
+                if drone_id not in waiting:
+                    stamps = foreign_t or {}
+                    waiting[drone_id] = Wait(now, {p: stamps.get(p, -math.inf) for p in partners})
                 waited += 1
                 continue
             waiting.pop(drone_id, None)

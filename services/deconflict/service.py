@@ -68,7 +68,7 @@ from services.deconflict.protection import (
 )
 from services.deconflict.resend import LastCommand, Resender
 from services.deconflict.route_follow import Following, mission_missing, next_point
-from services.deconflict.shards import DroneOwnership, halo_keep, take_epoch
+from services.deconflict.shards import DroneOwnership, Wait, halo_keep, take_epoch
 
 logger = logging.getLogger("dacm.deconflict")
 
@@ -194,7 +194,7 @@ class Deconflict:
         self.owner = DroneOwnership(self.own, cfg.handoff_hold_s)
         self.drone_epoch: dict[str, int] = {}
         """The epoch each owned drone is commanded with (:func:`services.deconflict.shards.take_epoch`)."""
-        self.waiting: dict[str, float] = {}
+        self.waiting: dict[str, Wait] = {}
         self.foreign_cache: dict[str, tuple[float, DroneState]] = {}
         self.fresh_term = False
         self.top_speed_ms = HALO_TOP_SPEED_MS
@@ -303,9 +303,10 @@ class Deconflict:
 
     def foreign_states(self, twins: list[Twin], now: float) -> tuple[dict[str, DroneState], dict[str, float]]:
         """The published states of the registered drones in this picture that another shard
-        commands (their plans are what this shard checks its own against), and when each was
-        published (its owner's clock: the hosts' clocks must agree to well within a cycle, as
-        NTP keeps them; a wait is bounded by ``coord_wait_s`` whatever they say)."""
+        commands (their plans are what this shard checks its own against), and each record's
+        stamp (its owner's clock: a wait compares it only with that owner's later stamps,
+        :func:`services.deconflict.shards.must_wait`). Only the freshness cut compares it with
+        this host's clock, at 6 s: far coarser than the skew NTP leaves."""
         out: dict[str, DroneState] = {}
         when: dict[str, float] = {}
         for tw in twins:
@@ -526,7 +527,7 @@ class Deconflict:
             log(logger, logging.INFO, "waits for another shard's drone to decide first", drone=drone)
         for drone in waited_before.keys() - self.waiting.keys():
             log(logger, logging.INFO, "wait for another shard's drone over", drone=drone,
-                waited_s=round(now - waited_before[drone], 2))
+                waited_s=round(now - waited_before[drone].since, 2))
         self.stepped.update(o.drone for o in outcomes)
         for o in outcomes:
             for pair in o.state.pairs:

@@ -92,17 +92,38 @@ def take_epoch(group_epoch: int, record_epoch: int | None) -> int:
     return max(group_epoch, (record_epoch or 0) + 1)
 
 
-def must_wait(drone: str, partners: set[str], published_t: dict[str, float], waiting_since: float | None,
+@dataclass
+class Wait:
+    """A drone waiting for other shards' drones to decide first: since when (this host's
+    clock, for the bound) and the stamp of each partner's newest state record then (its
+    owner's clock: only ever compared with that owner's later stamps)."""
+
+    since: float
+    stamps: dict[str, float]
+
+
+def must_wait(drone: str, partners: set[str], published_t: dict[str, float], wait: Wait | None,
               now: float, wait_s: float) -> bool:
     """Whether ``drone``, about to act (a command) on a pair with ``partners`` that other shards
-    command, waits: a partner plans first (the smaller id) and its owner has not published its
-    state since ``drone`` first wanted to act (``published_t``: when each partner's state was
-    published), so that decision is not yet known here. Never longer than ``wait_s`` from
-    ``waiting_since``: coordination must not cost protection."""
-    if wait_s <= 0 or (waiting_since is not None and now - waiting_since >= wait_s):
+    command, waits: a partner plans first (the smaller id) and its owner's decision since
+    ``drone`` first wanted to act is not known here yet. Known means both: a newer state record
+    than the one held then (``published_t``: each partner's newest record stamp; compared with
+    that owner's own earlier stamp, whatever the clocks), and stamped at or after that moment
+    (compared with this host's clock: the owner's cycle ran after it, with what this shard
+    saw). The second alone (as it was) takes a record already held for a decision when the
+    owner's clock is ahead by more than a cycle; the first alone, with it 0.3 s behind, took
+    the owner's next record, from before it had seen the conflict, and both drones turned
+    (tests/test_deconflict_shards.py). Never longer than ``wait_s`` from ``wait.since``: coordination must not cost protection,
+    whatever the clocks say."""
+    if wait_s <= 0 or (wait is not None and now - wait.since >= wait_s):
         return False
-    since = now if waiting_since is None else waiting_since
-    return any(other < drone and published_t.get(other, -math.inf) < since for other in partners)
+    since, then = (now, published_t) if wait is None else (wait.since, wait.stamps)
+    for other in partners:
+        if other < drone:
+            stamp = published_t.get(other, -math.inf)
+            if stamp <= then.get(other, -math.inf) or stamp < since:
+                return True
+    return False
 
 
 def halo_keep(twins: Sequence[Twin], regions: frozenset[str] | set[str], top_speed_ms: float,
