@@ -98,7 +98,7 @@ def test_a_drone_state_survives_the_wire() -> None:
     assert encode_state(back) == encode_state(st)
 
 
-def test_a_pause_past_half_the_lease_holds_the_active() -> None:
+def test_a_pause_past_most_of_the_lease_holds_the_active() -> None:
     """Past 0.7 of the lease the router may have dropped the member's token and a standby
     claimed: the woken active must not speak before it has heard its group (a GC pause or a
     late cycle well within the lease must not cost a cycle)."""

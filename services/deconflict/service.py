@@ -82,7 +82,7 @@ ACTIVE = Gauge("dacm_deconflict_active_drones", "Drones that needed the per-dron
 PROTECTED = Gauge("dacm_deconflict_protected_drones", "Registered drones with a twin in the last cycle")
 ACKS = Counter("dacm_deconflict_acks_total", "Command results received", ["result"])
 PAUSES = Counter("dacm_deconflict_pauses_total",
-                 "Times the active found its loop paused past half the lease (frozen, starved) and held")
+                 "Times the active found its loop paused past 0.7 of the lease (frozen, starved) and held")
 FAST = Counter("dacm_deconflict_fast_cycles_total", "Cycles started at once by fast-lane twins")
 FAST_CYCLE = Histogram("dacm_deconflict_fast_cycle_seconds", "Time of one fast-lane cycle",
                        buckets=(0.001, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25))
