@@ -32,11 +32,13 @@ import argparse
 import json
 import math
 import queue
+import re
 import socket
 import subprocess
 import sys
 import tempfile
 import time
+import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -129,7 +131,9 @@ class Bench:
         # Stations: the trials' station on 127.0.0.1, the background on 127.0.0.1 too (one station).
         s.env["DACM_INGEST__STATION_QUEUE"] = "200000"
         s.start("router", "router")
-        for name in ("ingest", "tracker", "deconflict", "api"):
+        self.ingest_metrics = free_port()
+        s.start("ingest", "ingest", "--metrics-port", str(self.ingest_metrics))
+        for name in ("tracker", "deconflict", "api"):
             s.start(name, name)
         s.wait_api()  # it binds port 0 and says which it got
         key = json.loads(s.run("admin", "create-operator", "e2e-bench"))["api_key"]
@@ -280,6 +284,23 @@ class Bench:
         return Bench._n
 
 
+def held_buckets(port: int) -> dict[float, float]:
+    """Ingest's ``dacm_ingest_held_seconds`` histogram: cumulative batch counts per bucket bound."""
+    text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
+    return {float(m.group(1)): float(m.group(2)) for m in re.finditer(
+        r'^dacm_ingest_held_seconds_bucket{le="([^"]+)"} (\S+)$', text, re.M)}
+
+
+def held_summary(before: dict[float, float], after: dict[float, float]) -> str:
+    """Of the batches ingest published between two readings, the share whose longest-held
+    record was in ingest longer than 50 and 100 ms: ingest's own part of the tail."""
+    total = after.get(math.inf, 0.0) - before.get(math.inf, 0.0)
+    if total <= 0:
+        return "no batches"
+    over = {b: 1.0 - (after.get(b, 0.0) - before.get(b, 0.0)) / total for b in (0.05, 0.1)}
+    return f"{total:,.0f} batches, longest-held record over 50 ms in {over[0.05]:.1%}, over 100 ms in {over[0.1]:.1%}"
+
+
 def summary(x: list[float]) -> str:
     if not x:
         return "no samples"
@@ -321,7 +342,9 @@ def main(argv: list[str] | None = None) -> int:
             before = {n: rss_mb(pid) for n, pid in services.items()}
             b.stages.clear()
             b.first_levels.clear()
+            held_before = held_buckets(b.ingest_metrics)
             loaded = b.trials(args.trials, f"{args.load:.0f} rec/s")
+            held = held_summary(held_before, held_buckets(b.ingest_metrics))
             stages = np.array(b.stages) * 1e3
             mid = {n: rss_mb(pid) for n, pid in services.items()}
             soak = [sum(mid.values())]
@@ -350,6 +373,7 @@ def main(argv: list[str] | None = None) -> int:
             col = stages[:, k][np.isfinite(stages[:, k])]
             if len(col):
                 print(f"  {name:40s} p50 {np.percentile(col, 50):6.1f} ms  p99 {np.percentile(col, 99):6.1f} ms")
+        print(f"  ingest's own hold during the loaded trials (dacm_ingest_held_seconds): {held}")
         for row in stages[np.nansum(stages[:, 1:], axis=1) > 100]:
             print(f"  slow trial: ingest {row[0]:.0f}, to the fast lane {row[1]:.0f}, deconflict {row[2]:.0f}, "
                   f"link {row[3]:.0f} ms")

@@ -258,7 +258,8 @@ def test_two_shards_on_two_hosts_decide_once_fail_over_and_hand_over(tmp_path) -
     seen = {d: [r["rx"] for r in statuses if d in r.get("protected", [])] for d in DRONES}
     for drone, until in ((DRONES[0], frozen_t), (DRONES[1], time.time())):
         assert seen[drone], f"{drone} never protected"
-        longest = gap(seen[drone], t0, min(until, seen[drone][-1]))
+        first = next((t for t in seen[drone] if t >= t0), until)  # from its first listing (it starts at t0)
+        longest = gap(seen[drone], first, min(until, seen[drone][-1]))
         print(f"{drone}: longest without a protected status {longest:.2f} s (to {'the freeze' if drone == DRONES[0] else 'the end'})")
         assert longest <= MAX_UNPROTECTED_S, (drone, longest)
     before = [r for r in got if r["kind"] == "alert" and r["level"] == "unprotected" and r["rx"] < frozen_t]

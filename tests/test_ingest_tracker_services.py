@@ -80,6 +80,9 @@ def test_ingest_survives_bad_input_counts_it_and_publishes_good_records(stack: S
     assert sum(dropped.values()) >= 2000
     for reason in ("encoding", "field_count", "time", "latitude", "too_long", "altitude"):
         assert dropped.get(f'dacm_ingest_dropped_total{{reason="{reason}"}}', 0) > 0, reason
+    # Its own share of the way: each published batch's longest-held record, under a second here.
+    assert m["dacm_ingest_held_seconds_count"] >= 2, m.get("dacm_ingest_held_seconds_count")
+    assert m['dacm_ingest_held_seconds_bucket{le="1.0"}'] == m["dacm_ingest_held_seconds_count"]
     sub.undeclare()
     sock.close()
     stranger.close()

@@ -21,7 +21,7 @@ import urllib.request
 from pathlib import Path
 
 import zenoh
-from prometheus_client import Counter, Gauge
+from prometheus_client import Counter, Gauge, Histogram
 
 from services.common.config import Settings, StationConfig
 from services.common.keys import Keys
@@ -42,6 +42,11 @@ logger = logging.getLogger("dacm.ingest")
 RECORDS = Counter("dacm_ingest_records_total", "Station records received", ["station"])
 DROPPED = Counter("dacm_ingest_dropped_total", "Records dropped, by reason", ["reason"])
 PUBLISHED = Counter("dacm_ingest_published_total", "Observations published")
+HELD = Histogram("dacm_ingest_held_seconds",
+                 "Per published batch, how long its longest-held record was in ingest (receipt to publish)",
+                 buckets=(0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0))
+"""Ingest's own share of a record's way to the tracker: one observation per batch (up to 1000
+records) keeps it cheap at 250,000 records/s, and the oldest record is the tail's."""
 DELAY = Gauge("dacm_ingest_station_delay_seconds", "Estimated delay D_t per station", ["station"])
 LAST_SEEN = Gauge("dacm_ingest_station_last_seen_seconds", "Epoch of the last record", ["station"])
 RATE = Gauge("dacm_ingest_station_rate_hz", "Records per second per station", ["station"])
@@ -290,6 +295,7 @@ class Ingest:
                 part = batch[i:i + 1000]
                 session.put(self.keys.obs(region), encode(ObsBatch(t=now, region=region, obs=part)))
                 PUBLISHED.inc(len(part))
+                HELD.observe(max(0.0, time.time() - min(o.rx_t or now for o in part)))
         self.merger.expire(now)
         for st in self.stations.status(now):
             DELAY.labels(st["id"]).set(st["delay_s"])
