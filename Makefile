@@ -23,7 +23,7 @@ test: $(STAMP)
 	bash tests/ensure_postgres.sh
 	bash tests/ensure_browser.sh
 	$(VENV)/bin/ruff check .
-	$(PY) -m pytest -q -n 3 --dist loadfile --no-loadscope-reorder
+	$(PY) -m pytest -q -n 3 --dist loadfile
 
 bench: $(STAMP)
 	for b in bench/*.py; do $(PY) $$b || exit 1; done

@@ -29,28 +29,6 @@ def stack(tmp_path, request):
             shutil.copytree(tmp_path, dest, dirs_exist_ok=True)
 
 
-SLOW_FILES_S = {
-    "test_adversarial.py": 330, "test_deconflict_failover.py": 290, "test_distributed_shards.py": 145,
-    "test_e2e_head_on.py": 140, "test_deconflict_shards_live.py": 127, "test_deconflict_shards_failover.py": 127,
-    "test_distributed.py": 123, "test_sim_live.py": 100, "test_api_schemathesis.py": 100,
-    "test_autopilot_flight.py": 92, "test_supervisor.py": 90,
-}
-"""Rough seconds each of the slowest files takes (``--durations``, CI on 2 cores). The suite runs
-``--dist loadfile --no-loadscope-reorder``: a worker takes the next file when it is free, in
-collection order, so the slowest go first (longest processing time first). xdist's default
-order (files with the most tests first) started the two-minute multi-host files last, and the
-run ended with them, one per worker, while the others idled (16.5 min)."""
-
-
-def pytest_collection_modifyitems(items) -> None:
-    """The slowest files first (SLOW_FILES_S), each file's tests in their own order (the
-    multi-host modules run one timeline)."""
-    rank = {}
-    for i, item in enumerate(items):
-        rank.setdefault(item.path.name, (-SLOW_FILES_S.get(item.path.name, 0), i))
-    items.sort(key=lambda item: rank[item.path.name])
-
-
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_makereport(item, call):
     outcome = yield
