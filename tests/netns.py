@@ -46,6 +46,13 @@ LINKS = {("a", "b"): ("198.19.12.1", "198.19.12.2"),
          ("b", "c"): ("198.19.23.1", "198.19.23.2")}
 
 
+def longest_gap(times: list[float], start: float, end: float) -> float:
+    """The longest time within [start, end] between two of ``times`` (the window's ends count):
+    how long a drone went without a ``protected`` status."""
+    inside = [start] + [t for t in times if start <= t <= end] + [end]
+    return max(b - a for a, b in zip(inside, inside[1:], strict=False))
+
+
 def available() -> str | None:
     """Why network namespaces cannot be used here, or None when they can."""
     if sys.platform != "linux":

@@ -26,7 +26,7 @@ from services.common.schemas import Command, encode
 from services.common.session import _config as session_config
 from services.sim.scenario import head_on
 from services.supervisor import wait_http
-from tests.netns import API_PORT, ROUTER_PORT, UDP_PORT, Hosts, available
+from tests.netns import API_PORT, ROUTER_PORT, UDP_PORT, Hosts, available, longest_gap
 
 DRONE = "mesh-d1"
 TRANSPONDER = "EC7701"
@@ -115,9 +115,8 @@ def drone_alerts(mesh, since: float) -> list[dict]:
 def longest_unprotected(mesh, start: float, end: float) -> float:
     """The longest time within [start, end] between two statuses that list the drone as protected."""
     seen = [r["rx"] for r in rows(mesh) if r["kind"] == "protection" and DRONE in r.get("protected", [])]
-    inside = [start] + [t for t in seen if start <= t <= end] + [end]
-    assert len(inside) > 2, "the drone was never protected in the window"
-    return max(b - a for a, b in zip(inside, inside[1:], strict=False))
+    assert any(start <= t <= end for t in seen), "the drone was never protected in the window"
+    return longest_gap(seen, start, end)
 
 
 def wait_protected(mesh, timeout_s: float = 60.0) -> float:

@@ -35,7 +35,7 @@ import pytest
 from services.common.geodesy import haversine_m
 from services.common.routes import route_arg
 from services.supervisor import wait_http
-from tests.netns import API_PORT, LEASE_MS, UDP_PORT, Hosts, available
+from tests.netns import API_PORT, LEASE_MS, UDP_PORT, Hosts, available, longest_gap
 from tests.test_deconflict_shards_live import (
     ALT,
     DELAY_S,
@@ -78,12 +78,6 @@ def took_over(text: str, since: float) -> float | None:
     """When this instance's log says it became active at or after ``since`` (None: not yet)."""
     times = [log_time(ln) for ln in text.splitlines() if "became active" in ln]
     return next((t for t in times if t >= since - 0.05), None)
-
-
-def gap(seen: list[float], start: float, end: float) -> float:
-    """The longest time within [start, end] without a status listing the drone protected."""
-    inside = [start] + [t for t in seen if start <= t <= end] + [end]
-    return max(b - a for a, b in zip(inside, inside[1:], strict=False))
 
 
 def truth(path) -> list[tuple[float, float, float, float]]:
@@ -222,8 +216,7 @@ def test_two_shards_on_two_hosts_decide_once_fail_over_and_hand_over(tmp_path) -
     survivor = next(n for n in ("deconflict-west-1", "deconflict-west-2") if n != victim)
     lines = [ln for ln in hosts.log(survivor).splitlines() if "became active" in ln]
     assert lines and re.search(rf"{DRONES[0]}:(manoeuvring|returning)", lines[-1]), lines  # it took the manoeuvre
-    became = re.search(r"^ts=(\S+)Z", lines[-1])
-    takeover = datetime.fromisoformat(became.group(1)).replace(tzinfo=UTC).timestamp() - killed_t
+    takeover = log_time(lines[-1]) - killed_t
     print(f"\nwest active SIGKILLed: its standby active {takeover:.2f} s later")
     assert takeover <= 1.0, takeover
     # Separation, from the vehicles' own truth.
@@ -259,7 +252,7 @@ def test_two_shards_on_two_hosts_decide_once_fail_over_and_hand_over(tmp_path) -
     for drone, until in ((DRONES[0], frozen_t), (DRONES[1], time.time())):
         assert seen[drone], f"{drone} never protected"
         first = next((t for t in seen[drone] if t >= t0), until)  # from its first listing (it starts at t0)
-        longest = gap(seen[drone], first, min(until, seen[drone][-1]))
+        longest = longest_gap(seen[drone], first, min(until, seen[drone][-1]))
         print(f"{drone}: longest without a protected status {longest:.2f} s (to {'the freeze' if drone == DRONES[0] else 'the end'})")
         assert longest <= MAX_UNPROTECTED_S, (drone, longest)
     before = [r for r in got if r["kind"] == "alert" and r["level"] == "unprotected" and r["rx"] < frozen_t]
@@ -270,7 +263,7 @@ def test_two_shards_on_two_hosts_decide_once_fail_over_and_hand_over(tmp_path) -
     assert re.search(rf"{DRONES[0]}:(manoeuvring|returning)", line), line
     print(f"east active frozen: its standby active {takeover_t - frozen_t:.2f} s later")
     assert takeover_t - frozen_t <= MAX_FROZEN_S, takeover_t - frozen_t
-    frozen_gap = gap(seen[DRONES[0]], frozen_t, cold_t)
+    frozen_gap = longest_gap(seen[DRONES[0]], frozen_t, cold_t)
     print(f"{DRONES[0]}: longest without a protected status, frozen active to the cold restart {frozen_gap:.2f} s")
     assert frozen_gap <= MAX_FROZEN_S + 0.5, frozen_gap
     # Woken, it saw its own pause and held until it heard its group: no alert, status or
@@ -285,7 +278,7 @@ def test_two_shards_on_two_hosts_decide_once_fail_over_and_hand_over(tmp_path) -
     # the api says it was unprotected meanwhile and protected again, and d1 returns to its route.
     restored = next((ln for name in COLD_GROUP for ln in hosts.log(name).splitlines() if "became active" in ln), "")
     assert re.search(rf"drones_restored=[1-9].*{DRONES[0]}:(manoeuvring|returning)", restored), restored
-    cold_gap = gap(seen[DRONES[0]], cold_t - 1.0, end)
+    cold_gap = longest_gap(seen[DRONES[0]], cold_t - 1.0, end)
     print(f"{DRONES[0]}: whole east group SIGKILLed and started again: {cold_gap:.2f} s without a protected status")
     assert cold_gap <= MAX_COLD_S, cold_gap
     levels = [a["level"] for a in got if a["kind"] == "alert" and a["drone"] == DRONES[0] and a["rx"] >= cold_t

@@ -309,8 +309,7 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
                     drone_id, partners, foreign_t or {}, waiting.get(drone_id), now, wait_s):
                 states[drone_id] = before  # not yet: the other shard's drone decides first
                 if drone_id not in waiting:
-                    stamps = foreign_t or {}
-                    waiting[drone_id] = Wait(now, {p: stamps.get(p, -math.inf) for p in partners})
+                    waiting[drone_id] = Wait.begin(now, partners, foreign_t or {})
                 waited += 1
                 continue
             waiting.pop(drone_id, None)

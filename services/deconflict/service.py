@@ -304,9 +304,10 @@ class Deconflict:
     def foreign_states(self, twins: list[Twin], now: float) -> tuple[dict[str, DroneState], dict[str, float]]:
         """The published states of the registered drones in this picture that another shard
         commands (their plans are what this shard checks its own against), and each record's
-        stamp (its owner's clock: a wait compares it only with that owner's later stamps,
-        :func:`services.deconflict.shards.must_wait`). Only the freshness cut compares it with
-        this host's clock, at 6 s: far coarser than the skew NTP leaves."""
+        stamp (its owner's clock). A wait ends on a newer stamp than it held, which no clock
+        skew fools, that is also at or after the wait's start on this host's clock
+        (:func:`services.deconflict.shards.must_wait`); the freshness cut compares it with this
+        host's clock too, at 6 s. Skew can lengthen a wait, never to more than its bound."""
         out: dict[str, DroneState] = {}
         when: dict[str, float] = {}
         for tw in twins:

@@ -101,6 +101,10 @@ class Wait:
     since: float
     stamps: dict[str, float]
 
+    @classmethod
+    def begin(cls, now: float, partners: set[str], published_t: dict[str, float]) -> Wait:
+        return cls(now, {p: published_t.get(p, -math.inf) for p in partners})
+
 
 def must_wait(drone: str, partners: set[str], published_t: dict[str, float], wait: Wait | None,
               now: float, wait_s: float) -> bool:
