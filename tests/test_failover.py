@@ -10,9 +10,12 @@ import numpy as np
 from services.common.auth import command_seq, drone_key, sign
 from services.common.schemas import Command, Waypoint
 from services.deconflict.failover import (
+    CLAIM_PERIOD_S,
     CLAIM_WAIT_S,
+    REHEAR_S,
     ZENOH_DEFAULT_LEASE_S,
     Failover,
+    Rehear,
     decode_state,
     encode_state,
     paused,
@@ -105,3 +108,23 @@ def test_a_pause_past_most_of_the_lease_holds_the_active() -> None:
     assert not paused(0.5, 1.0)
     assert paused(0.75, 1.0)
     assert not paused(5.0, None) and paused(0.75 * ZENOH_DEFAULT_LEASE_S, None)
+
+
+def test_a_woken_active_holds_until_the_fabric_has_delivered_since_it_woke() -> None:
+    """Time alone ends no hold: a session the router dropped during the freeze comes back in
+    its own time, and a successor's claim can reach the woken active only after that. Messages
+    stamped before the wake (queued during the freeze) prove nothing."""
+    hold = Rehear(woke_t=T0, woke_mono=100.0)
+    assert hold.holding(100.0 + REHEAR_S + 5.0)  # nothing heard since the wake: still holding
+    hold.heard(T0 - 0.2, 106.0)  # stamped during the freeze
+    assert hold.holding(107.0) and hold.back_mono is None
+    hold.heard(T0 + 6.1, 106.1)  # the fabric again
+    assert hold.holding(106.1 + 2 * CLAIM_PERIOD_S - 0.01)  # a successor's next claim may still come
+    assert not hold.holding(106.1 + 2 * CLAIM_PERIOD_S)
+
+
+def test_a_hold_lasts_at_least_the_rehear_time() -> None:
+    hold = Rehear(woke_t=T0, woke_mono=100.0)
+    hold.heard(T0 + 0.01, 100.01)  # the fabric at once
+    assert hold.holding(100.0 + REHEAR_S - 0.01)
+    assert not hold.holding(100.0 + REHEAR_S)

@@ -49,7 +49,7 @@ def service_roles(keys: Keys) -> list[Role]:
     return [
         Role("ingest", (f"{p}/obs/**", keys.ingest_status(), keys.surveillance(), keys.alive("ingest"))),
         Role("tracker", (f"{p}/twin/**", keys.handoff(), keys.sync(), f"{p}/shard/**", keys.alive("tracker"))),
-        Role("deconflict", (keys.cmd(), keys.heartbeat(), f"{p}/zones/**", keys.alert(), keys.protection(),
+        Role("deconflict", (keys.cmd(), keys.heartbeat(), f"{p}/zones/**", keys.bands(), keys.alert(), keys.protection(),
                             keys.conformance(), keys.unknown(), f"{p}/deconflict/**", keys.drone_state(), keys.alive("deconflict"))),
         # The api raises ``unprotected`` for drones that no deconflict judges any more, and answers
         # a restarted deconflict group's query for the drones' last states.

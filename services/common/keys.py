@@ -60,6 +60,10 @@ class Keys:
     def zones(self, region: str = "*", track: str = "*") -> str:
         return f"{self.prefix}/zones/{region}/{track}"
 
+    def bands(self, region: str = "*", drone: str = "*") -> str:
+        """A drone's guidance bands while it is in an alert state (deconflict, every step)."""
+        return f"{self.prefix}/bands/{region}/{drone}"
+
     def alert(self, region: str = "*", drone: str = "*") -> str:
         return f"{self.prefix}/alert/{region}/{drone}"
 

@@ -320,6 +320,34 @@ class Alert(Message, kw_only=True):
     reason: str = ""
 
 
+class BandRange(Message, kw_only=True):
+    """One run of a guidance band: values ``lo`` to ``hi`` (direction: degrees true, clockwise
+    from ``lo``; speed: m/s over ground; vertical: m/s, up positive) in one region."""
+
+    lo: float
+    hi: float
+    region: Literal["none", "far", "near", "recovery"]
+    """``none``: free within the lookahead; ``far``: a loss of separation within the lookahead
+    (advisory); ``near``: within the resolution horizon (manoeuvre); ``recovery``: nothing in
+    this dimension is free, these postpone the loss of separation longest."""
+
+
+class GuidanceBands(Message, kw_only=True):
+    """A drone's guidance bands (DAIDALUS-style, :mod:`services.deconflict.bands`): each
+    dimension varied alone from the drone's present state, against all traffic."""
+
+    t: float
+    drone: str
+    region: str
+    heading_deg: float
+    speed_ms: float
+    vs_ms: float
+    lookahead_s: float
+    horizontal: list[BandRange]
+    speed: list[BandRange]
+    vertical: list[BandRange]
+
+
 class Zone(Message, kw_only=True):
     t: float
     drone: str

@@ -27,7 +27,8 @@ import numpy as np
 
 from services.common.config import DeconflictConfig
 from services.common.geodesy import near_any, to_enu
-from services.common.schemas import DroneInfo, FlightInfo, GeofenceInfo, Twin
+from services.common.schemas import DroneInfo, FlightInfo, GeofenceInfo, GuidanceBands, Twin
+from services.deconflict.bands import ALERT_LEVELS, guidance_bands
 from services.deconflict.intent import Intent, next_leg
 from services.deconflict.picture import (
     Picture,
@@ -62,6 +63,8 @@ class Outcome:
     state: DroneState
     transitions: list[Transition]
     responses: list[Response]
+    bands: GuidanceBands | None = None
+    """The drone's guidance bands, when it is in an alert state and they were asked for."""
 
 
 @dataclass
@@ -203,7 +206,7 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
           fences: list[GeofenceInfo] | None = None, stats: CycleStats | None = None,
           stagger: bool = True, step: set[str] | None = None, foreign: dict[str, DroneState] | None = None,
           foreign_t: dict[str, float] | None = None, waiting: dict[str, Wait] | None = None,
-          wait_s: float = 0.0, others: set[str] | None = None) -> list[Outcome]:
+          wait_s: float = 0.0, others: set[str] | None = None, bands: bool = False) -> list[Outcome]:
     """Advance every protected drone that has a twin; ``states`` is updated in place.
 
     A shard (:mod:`services.deconflict.shards`) steps only the drones it commands (``step``;
@@ -213,6 +216,9 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
     holds the drones that wait for such a drone to decide first, at most ``wait_s``; ``others``:
     the registered drones other shards command (default: those in ``foreign``), published state
     or not (one not published yet has decided nothing yet either).
+
+    ``bands``: each stepped drone in an alert state gets its guidance bands
+    (:mod:`services.deconflict.bands`) against the same neighbours' paths its sweep used.
 
     ``stagger``: quiet drones only on their own slot (``resolve_hz``); off for the
     fast lane's cycles of a few drones, where a new threat must not wait for it.
@@ -317,7 +323,12 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
         plans.made.pop(drone_id, None)
         if state.plan is not None and state.level == "manoeuvring":
             plans[drone_id] = state.plan
-        out.append(Outcome(drone_id, twins[rows[k]], state, transitions, responses))
+        guidance = None
+        if bands and state.level in ALERT_LEVELS:
+            paths_k, h_k, v_k, _ids = sit.others_paths()
+            guidance = guidance_bands(pic.vel[rows[k]], drones[drone_id], paths_k, h_k, v_k, cfg, now,
+                                      twins[rows[k]].region)
+        out.append(Outcome(drone_id, twins[rows[k]], state, transitions, responses, guidance))
     if stats is not None:
         stats.waiting = waited
     return out

@@ -42,9 +42,9 @@ ZENOH_DEFAULT_LEASE_S = 10.0
 """zenoh's transport lease when none is configured (``transport/link/tx/lease``, 10000 ms in
 zenoh 1.x's DEFAULT_CONFIG.json5): a peer silent this long is dropped, its tokens with it."""
 REHEAR_S = 3 * CLAIM_PERIOD_S
-"""After a pause, how long an active hears its group before it acts again: three claim periods,
-time for its session to be back and a successor's claim to reach it (0.6 s measured after a
-3.5 s SIGSTOP in tests/test_distributed_shards.py)."""
+"""After a pause, the least an active hears its group before it acts again: three claim periods
+(a successor's claim reached one 0.6 s after a 3.5 s SIGSTOP in tests/test_distributed_shards.py).
+It acts again only once it has also heard the fabric since it woke (:class:`Rehear`)."""
 FULL_STATE_S = 2.0
 """Every drone's state is published in full this often, besides each change (a new standby, or
 the api after a restart, has them all within this)."""
@@ -109,6 +109,34 @@ def paused(gap_s: float, lease_s: float | None) -> bool:
     until it has heard its group again, what it would say is a deposed active's: alerts,
     statuses and commands the link agents would refuse (the fencing) but operators would read."""
     return gap_s > 0.7 * (lease_s or ZENOH_DEFAULT_LEASE_S)
+
+
+@dataclass
+class Rehear:
+    """A woken active's hold: it acts again only when its group can have told it that it was
+    deposed. Time alone does not prove that: a session the router dropped during the freeze
+    takes its own while to come back, and until then a newer claim cannot reach it. So the hold
+    ends when both (a) ``REHEAR_S`` has passed since the wake and (b) two claim periods have
+    passed since the first message stamped after the wake arrived from another process (a twin
+    batch, a link agent's state, a surveillance status, a claim): the fabric is delivering again,
+    and a successor's claim, sent every claim period, would have come with it. A newer claim
+    ends it at once (the member is deposed, :meth:`Failover.decide`). A message another host
+    stamped with a clock behind this one's lengthens the hold by that skew; one ahead shortens
+    it by at most that skew."""
+
+    woke_t: float
+    """Wall time of the wake (stamps are compared with it)."""
+    woke_mono: float
+    back_mono: float | None = None
+    """Monotonic time of the first message stamped after the wake."""
+
+    def heard(self, stamp: float, mono: float) -> None:
+        if self.back_mono is None and stamp > self.woke_t:
+            self.back_mono = mono
+
+    def holding(self, mono: float) -> bool:
+        return mono - self.woke_mono < REHEAR_S or self.back_mono is None or \
+            mono - self.back_mono < 2 * CLAIM_PERIOD_S
 
 
 # -- a DroneState on the wire -------------------------------------------------------------

@@ -35,6 +35,8 @@ from services.common.geodesy import (
     to_enu,
 )
 from services.common.schemas import DroneInfo, FlightInfo, GeofenceInfo, Level, Twin, Waypoint
+from services.deconflict.bands import guidance_bands
+from services.deconflict.bands import summary as bands_summary
 from services.deconflict.intent import (
     Intent,
     along,
@@ -778,7 +780,9 @@ def _advise_pilot(state: DroneState, sit: Situation, kin: Kinematics, go) -> Non
     state.suggested = advice
     state.last_advisory_t = sit.now
     pair = next((p for p in state.pairs if p.other == other), None)
-    go("advisory", f"conflict with {other} in {t_first:.0f} s: pilot advised {advice}", pair)
+    paths, h_min, v_min, _ids = sit.others_paths()
+    guidance = bands_summary(guidance_bands(sit.pic.vel[sit.row], sit.drone, paths, h_min, v_min, sit.cfg, sit.now))
+    go("advisory", f"conflict with {other} in {t_first:.0f} s: pilot advised {advice} ({guidance})", pair)
 
 
 # -- one drone against a list of twins (tests, tools) --------------------------------------

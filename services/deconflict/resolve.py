@@ -111,22 +111,47 @@ def candidates(vel_now: np.ndarray, pref_heading: float, pref_speed: float, dron
     heading = (pref_heading + off) % 360.0
     v_c = speed * factor
     current = _heading_of(vel_now) if math.hypot(vel_now[0], vel_now[1]) > 0.5 else pref_heading
+    rate = np.where(dz > 0, drone.climb_ms, np.where(dz < 0, -drone.descent_ms, 0.0))
+    path = flown_paths(vel_now, heading, v_c, dz, rate, drone, cfg, times, current)
+    cost = (np.abs(off) - RIGHT_BIAS * (off > 0) + SLOW_COST * (factor == SLOW_FACTOR)
+            + CLIMB_COST_PER_M * np.abs(dz) + STOP_COST * (factor == 0.0))
+    kind = np.select([factor == 0.0, dz > 0, dz < 0, factor == SLOW_FACTOR, off != 0],
+                     ["stop", "climb", "descend", "slow", "turn"], "none")
+    return {"offset": off, "heading": heading, "speed": v_c, "climb": dz, "cost": cost,
+            "side": np.sign(off).astype(int), "kind": kind, "path": path}
+
+
+def flown_paths(vel_now: np.ndarray, heading: np.ndarray, speed: np.ndarray, dz: np.ndarray, rate: np.ndarray,
+                drone: DroneInfo, cfg: DeconflictConfig, times: np.ndarray, current: float) -> np.ndarray:
+    """Each candidate's path ``[C, K, 3]`` from the drone (origin): its present velocity for the
+    response delay plus the turn from ``current`` at its turn rate, then ``heading`` at ``speed``,
+    climbing at ``rate`` until it has changed altitude by ``dz`` (the sweep's and the bands' model)."""
     turn = np.abs(heading_offset_deg(heading, current))
     delay = cfg.response_time_s + turn / max(drone.turn_rate_dps, 1.0)
     t = times[None, :]
     before = np.minimum(t, delay[:, None])
     after = np.maximum(t - delay[:, None], 0.0)
     rad = np.radians(heading)[:, None]
-    east = vel_now[0] * before + v_c[:, None] * np.sin(rad) * after
-    north = vel_now[1] * before + v_c[:, None] * np.cos(rad) * after
-    rate = np.where(dz > 0, drone.climb_ms, np.where(dz < 0, -drone.descent_ms, 0.0))[:, None]
-    up = vel_now[2] * before + np.clip(rate * after, np.minimum(dz, 0)[:, None], np.maximum(dz, 0)[:, None])
-    cost = (np.abs(off) - RIGHT_BIAS * (off > 0) + SLOW_COST * (factor == SLOW_FACTOR)
-            + CLIMB_COST_PER_M * np.abs(dz) + STOP_COST * (factor == 0.0))
-    kind = np.select([factor == 0.0, dz > 0, dz < 0, factor == SLOW_FACTOR, off != 0],
-                     ["stop", "climb", "descend", "slow", "turn"], "none")
-    return {"offset": off, "heading": heading, "speed": v_c, "climb": dz, "cost": cost,
-            "side": np.sign(off).astype(int), "kind": kind, "path": np.stack([east, north, up], axis=-1)}
+    east = vel_now[0] * before + speed[:, None] * np.sin(rad) * after
+    north = vel_now[1] * before + speed[:, None] * np.cos(rad) * after
+    up = vel_now[2] * before + np.clip(rate[:, None] * after, np.minimum(dz, 0)[:, None], np.maximum(dz, 0)[:, None])
+    return np.stack([east, north, up], axis=-1)
+
+
+def judge(paths: np.ndarray, others: np.ndarray, h_min: np.ndarray, v_min: np.ndarray, cfg: DeconflictConfig
+          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each candidate path's earliest loss of separation against ``others`` ``[N, K, 3]`` (inf:
+    none), its least horizontal distance, and how far from the nearest flight it ends (the way
+    out of a conflict that can no longer be avoided)."""
+    if not len(others):
+        never = np.full(len(paths), np.inf)
+        return never, never, never
+    v_min = np.asarray(v_min, dtype=float)
+    rel = others[None, :, :, :] - paths[:, None, :, :]
+    t_first, min_h = first_conflict(rel, cfg.sample_s, np.asarray(h_min)[None, :], v_min[None, :])
+    end = rel[:, :, -1, :]
+    apart = np.hypot(end[..., 0], end[..., 1]) + np.maximum(np.abs(end[..., 2]) - v_min[None, :], 0.0) * 3.0
+    return t_first.min(axis=1), min_h.min(axis=1), apart.min(axis=1)
 
 
 def persistence_cost(side: np.ndarray, kind: np.ndarray, keep_side: int, keep_kind: str) -> np.ndarray:
@@ -175,19 +200,7 @@ def sweep(vel_now: np.ndarray, pref_heading: float, pref_speed: float, drone: Dr
     climb = float(min(v_min.max() + 5.0, MAX_CLIMB_M)) if v_min.size else cfg.separation_v_m + cfg.resolve_margin_v_m + 5.0
     c = candidates(vel_now, pref_heading, pref_speed, drone, cfg, times, climb)
     paths = c["path"]
-    if len(others):
-        rel = others[None, :, :, :] - paths[:, None, :, :]
-        t_first, min_h = first_conflict(rel, cfg.sample_s, np.asarray(h_min)[None, :], v_min[None, :])
-        earliest, closest = t_first.min(axis=1), min_h.min(axis=1)
-        # How far from the nearest flight each candidate ends: the way out of a conflict
-        # that can no longer be avoided.
-        end = rel[:, :, -1, :]
-        apart = np.hypot(end[..., 0], end[..., 1]) + np.maximum(np.abs(end[..., 2]) - v_min[None, :], 0.0) * 3.0
-        exit_m = apart.min(axis=1)
-    else:
-        earliest = np.full(len(paths), np.inf)
-        closest = np.full(len(paths), np.inf)
-        exit_m = closest
+    earliest, closest, exit_m = judge(paths, others, h_min, v_min, cfg)
     blocked, names = fenced(paths, origin, now, times, fences)
     free = np.isinf(earliest) & ~blocked
     keep = persistence_cost(c["side"], c["kind"], keep_side, keep_kind)

@@ -46,8 +46,8 @@ from services.deconflict.cycle import CycleStats, cycle, fresh_twins, within_rea
 from services.deconflict.failover import (
     CLAIM_PERIOD_S,
     FULL_STATE_S,
-    REHEAR_S,
     Failover,
+    Rehear,
     decode_state,
     encode_state,
     paused,
@@ -206,6 +206,8 @@ class Deconflict:
         self.stepped: set[str] = set()
         """Drones whose state a cycle stepped since the last replication (only these can change)."""
         self.next_claim = self.next_full = 0.0
+        self.rehear: Rehear | None = None
+        """Set while an active woken from a pause holds (see :class:`Rehear`)."""
         self.conform = ConformanceMonitor(settings.conformance)
         self.next_conformance = 0.0
 
@@ -383,6 +385,21 @@ class Deconflict:
                 out.add(drone)
         return out
 
+    def held(self, mono: float) -> bool:
+        """Whether a woken active still holds: it hears, says nothing (see :class:`Rehear`)."""
+        if self.rehear is not None and (not self.failover.active or not self.rehear.holding(mono)):
+            if self.failover.active:
+                log(logger, logging.INFO, "heard its group again after a pause: acts again", group=self.group,
+                    held_s=round(mono - self.rehear.woke_mono, 2))
+            self.rehear = None
+        return self.rehear is not None
+
+    def heard(self, stamp: float) -> None:
+        """A message another process stamped ``stamp`` arrived (a woken active's proof that the
+        fabric delivers again)."""
+        if self.rehear is not None:
+            self.rehear.heard(stamp, time.monotonic())
+
     def handle(self, key: str, payload: bytes) -> None:
         kind = self.keys.chunk(key, 0)
         if kind == "alive":  # a link agent's token: payload LINK_UP or LINK_GONE (see run)
@@ -397,6 +414,8 @@ class Deconflict:
                 claim = decode(payload, Claim)
                 if claim.group == self.group and key == self.keys.deconflict_claim(self.group):
                     self.failover.on_claim(claim)  # another group's (another shard's) is not ours
+                if claim.instance != self.instance:
+                    self.heard(claim.t)
                 return
             if kind == "dstate":
                 self.keep_state(decode(payload, DroneStateRecord))
@@ -407,11 +426,13 @@ class Deconflict:
                     return
                 if not self.urgent_pending:
                     self.urgent_since = (urgent.t, time.time())
+                self.heard(urgent.t)
                 for tw in urgent.twins:
                     self.urgent[tw.id] = tw
                     self.urgent_pending.append(tw)
             elif kind == "twin":
                 batch = decode(payload, TwinBatch)
+                self.heard(batch.t)
                 if not self.owns_or_neighbours(batch.region):
                     return  # beyond its halo
                 if not self.own.owns(batch.region) and batch.twins:
@@ -420,9 +441,11 @@ class Deconflict:
                 self.batch_rx[batch.region] = time.time()
             elif kind == "surveillance":
                 status = decode(payload, Surveillance)
+                self.heard(status.t)
                 self.surveillance[status.instance] = (time.time(), status)
             elif kind == "link":
                 state = decode(payload, LinkState)
+                self.heard(state.t)
                 if state.drone == self.keys.last_chunk(key):  # the sender the key proves
                     self.link_states[state.drone] = (time.time(), state)
                     self.paths.setdefault(state.drone, CommandPath()).echoed(state.heartbeat_t)
@@ -522,7 +545,7 @@ class Deconflict:
                          fences=list(registry.geofences.values()), stats=stats, stagger=only is None,
                          step=set(drones) if sharded else None, foreign=foreign, foreign_t=published,
                          waiting=self.waiting if sharded else None, wait_s=self.settings.deconflict.coord_wait_s,
-                         others=set(registry.drones) - self.owner.mine if sharded else None)
+                         others=set(registry.drones) - self.owner.mine if sharded else None, bands=True)
         WAITS.inc(stats.waiting)
         for drone in self.waiting.keys() - waited_before.keys():
             log(logger, logging.INFO, "waits for another shard's drone to decide first", drone=drone)
@@ -537,6 +560,8 @@ class Deconflict:
                                 pctd_m=pair.other_pctd, risk=RISK_NAMES[pair.risk], p_c=pair.p_c,
                                 distance_m=pair.distance_m)
                     puts.append((self.keys.zones(o.me.region, pair.other), encode(zone)))
+            if o.bands is not None:
+                puts.append((self.keys.bands(o.me.region, o.drone), encode(o.bands)))
             for tr in o.transitions:
                 puts.append(self._alert(o.drone, o.me.region, tr, now))
             if o.responses and o.drone not in self.links:
@@ -844,17 +869,16 @@ class Deconflict:
 
             lease_s = self.settings.zenoh.lease_ms / 1000 if self.settings.zenoh.lease_ms else None
             last_pass = time.monotonic()
-            hold_until = 0.0
             try:
                 while not stop.is_set():
                     tick = time.monotonic()
                     if paused(tick - last_pass, lease_s) and self.failover.active:
-                        hold_until = tick + REHEAR_S
+                        self.rehear = Rehear(woke_t=time.time(), woke_mono=tick)
                         PAUSES.inc()
                         log(logger, logging.WARNING, "paused: acts again once it has heard its group",
                             paused_s=round(tick - last_pass, 2), group=self.group, epoch=self.failover.epoch)
                     last_pass = tick
-                    held = tick < hold_until
+                    held = self.held(tick)
                     if urgent_due() and (held or not self.failover.active):
                         self.urgent_pending = []  # a standby commands nothing
                     if urgent_due():  # the fast lane first, whatever woke the loop
