@@ -9,7 +9,14 @@ import numpy as np
 
 from services.common.config import DeconflictConfig
 from services.common.schemas import DroneInfo
-from services.deconflict.bands import HEADING_STEP_DEG, compute, guidance_bands, in_band, ranges, summary
+from services.deconflict.bands import (
+    HEADING_STEP_DEG,
+    compute,
+    guidance_bands,
+    in_band,
+    ranges,
+    summary,
+)
 from services.deconflict.resolve import plan_horizon_s, sample_times, sweep
 
 DRONE = DroneInfo(id="d1", operator="op", transponder="t1", max_speed_ms=15.0, climb_ms=3.0, descent_ms=2.0)
