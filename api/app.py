@@ -33,7 +33,7 @@ from api.access import (
     document_access,
 )
 from api.airspace import PolicyRefusal
-from api.bridge import Bridge
+from api.bridge import BANDS_FRESH_S, Bridge
 from api.events import Broadcaster, Event
 from api.exact import ExactPool
 from api.limits import LARGE_BODY, BodyGuard, header_timeout_protocol
@@ -73,7 +73,7 @@ AUTH = {401: {"model": Problem, "description": "no valid API key"},
         403: {"model": Problem, "description": "the caller's role may not call this"}}
 MISSING = {404: {"model": Problem, "description": "no such thing visible to the caller"}}
 CONFLICT = {409: {"model": ConflictProblem, "description": "conflict; the ids of what conflicts"}}
-EVENT_KINDS = ("alert", "cmd", "cmd_ack", "drone", "flight", "geofence", "flag", "traffic", "protection")
+EVENT_KINDS = ("alert", "cmd", "cmd_ack", "drone", "flight", "geofence", "flag", "traffic", "protection", "bands")
 DEFAULT_KINDS = tuple(k for k in EVENT_KINDS if k not in ("traffic", "protection"))
 """``traffic`` (a frame of every twin of a region each second) only when asked for."""
 DASHBOARD = Path(__file__).parent / "dashboard" / "static"
@@ -188,6 +188,18 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
     def get_drone(drone_id: str, caller: Anyone) -> dict:
         """The owner, traffic operators and admins."""
         return _found(lambda: store.get_drone(drone_id, caller), "drone", drone_id)
+
+    @app.get("/v1/drones/{drone_id}/bands", responses={**AUTH, **MISSING}, tags=["drones"])
+    def drone_bands(drone_id: str, caller: Anyone) -> dict:
+        """The owner (the pilot of a pilot-controlled drone), traffic operators and admins: the
+        drone's guidance bands now, while it is in an alert state (direction, speed and vertical
+        speed ranges, each ``none`` (free), ``far``, ``near`` or ``recovery``; see
+        ``GuidanceBands``). 404 when the drone is not the caller's or has no current bands."""
+        _found(lambda: store.get_drone(drone_id, caller), "drone", drone_id)
+        body = bridge.bands.get(drone_id)
+        if body is None or time.time() - float(body.get("t", 0.0)) > BANDS_FRESH_S:
+            raise HTTPException(404, f"no current guidance bands for drone {drone_id}: it is in no alert state")
+        return body
 
     @app.get("/v1/drones/{drone_id}/keys", response_model=DroneSecrets, responses={**AUTH, **MISSING},
              tags=["drones"])
@@ -394,7 +406,10 @@ def create_app(settings: Settings, with_bridge: bool = True) -> FastAPI:
         registry changes (drones, flights, geofences) as they happen; with ``kind=traffic``
         (traffic operators and admins) a frame of each region's twins and zones every second, and
         with ``kind=protection`` each region's drones as deconflict judges them now (protected,
-        unprotected with the cause, on the ground), every second."""
+        unprotected with the cause, on the ground), every second. ``bands`` (by default): the
+        guidance bands of each of the caller's drones in an alert state, at every deconflict
+        step (for the pilot of a pilot-controlled drone: which headings, speeds and vertical
+        speeds are free; ``GET /v1/drones/{id}/bands`` gives the newest)."""
         kinds = set(kind or DEFAULT_KINDS)
         unknown = kinds - set(EVENT_KINDS)
         if unknown:

@@ -112,6 +112,9 @@ def traffic_frame(batch: TwinBatch, zones: list[dict], settings: Settings) -> di
                       for z in zones]}
 
 
+BANDS_FRESH_S = 2.0
+"""Guidance bands older than this are no longer shown: deconflict renews them at every step of
+a drone in an alert state, and stops when the alert is over."""
 STATUS_FRESH_S = 2.0
 """A deconflict status older than this says nothing of now (they come twice a second)."""
 
@@ -179,6 +182,8 @@ class Bridge:
         self.last_fabric = 0.0
         """When the api last heard the fabric (twins, protection): cut off itself, it judges nobody."""
         self._monitor: Operator | None = None
+        self.bands: dict[str, dict] = {}
+        """Each drone's newest guidance bands as deconflict published them (while in an alert)."""
         self.drone_states: dict[str, tuple[int, float, bytes]] = {}
         """Each drone's last deconfliction state (epoch, t, the record as published): a restarted
         deconflict group asks for them (``keys.drone_state``), and goes on from there."""
@@ -197,6 +202,7 @@ class Bridge:
             s.declare_subscriber(self.keys.registry_all(), to_queue(self.events)),
             s.declare_subscriber(self.keys.twin(), self._on_twins),
             s.declare_subscriber(self.keys.zones(), self._on_zone),
+            s.declare_subscriber(self.keys.bands(), to_queue(self.events)),
             s.declare_subscriber(self.keys.protection(), self._on_protection),
             s.declare_subscriber(self.keys.conformance(), to_queue(self.events)),
             s.declare_subscriber(self.keys.unknown(), to_queue(self.events)),
@@ -427,6 +433,8 @@ class Bridge:
                     continue
                 frame = traffic_frame(batch, [z for z in zones if z.get("t", 0) >= batch.t - 2.0],
                                       self.settings)
+                frame["bands"] = [b for b in list(self.bands.values())
+                                  if b.get("region") == region and b.get("t", 0) >= batch.t - BANDS_FRESH_S]
                 self.broadcaster.publish(Event("traffic", frame, region=region))
                 for tw in batch.twins:
                     if tw.drone:
@@ -517,6 +525,11 @@ class Bridge:
                     MISFILED.inc()
                     log(logger, logging.WARNING, "event naming another drone refused", key=key,
                         drone=str(body.get("drone", ""))[:64])
+                    continue
+                if topic == "bands":  # live guidance, not an event of record: kept and streamed, not audited
+                    self.bands[drone] = body
+                    announce.append(Event("bands", body, drone, self.owner(drone) or "?",
+                                          region=str(body.get("region", ""))))
                     continue
                 if topic == "alert":
                     self.regions[drone] = str(body.get("region", ""))

@@ -15,11 +15,13 @@ import pytest
 from services.common.geodesy import haversine_m, initial_bearing_deg
 from services.common.keys import Keys
 from services.common.routes import route_arg
+from services.deconflict.bands import in_band
 from services.common.schemas import (
     Alert,
     Claim,
     Command,
     CommandAck,
+    GuidanceBands,
     LinkState,
     SyncOffset,
     Telemetry,
@@ -99,7 +101,8 @@ def fly_encounter(stack: Stack, with_deconflict: bool, deconflicts: int = 1,
     subs = {name: stack.subscribe(session, key) for name, key in {
         "alert": keys.alert("*", drone), "cmd": keys.cmd(drone), "ack": keys.cmd_ack(drone),
         "tel": keys.telemetry(drone), "link": keys.link(drone), "sync": keys.sync(drone),
-        "claim": keys.deconflict_claim("*"), "beat": keys.heartbeat(drone)}.items()}
+        "claim": keys.deconflict_claim("*"), "beat": keys.heartbeat(drone),
+        "bands": keys.bands("*", drone)}.items()}
 
     mav_port = free_port(socket.SOCK_DGRAM)
     lat, lon, alt = sc.start
@@ -114,12 +117,12 @@ def fly_encounter(stack: Stack, with_deconflict: bool, deconflicts: int = 1,
 
     telemetry: list[Telemetry] = []
     events: dict[str, list] = {"alert": [], "cmd": [], "ack": [], "link": [], "sync": [], "claim": [],
-                               "beat": []}
+                               "beat": [], "bands": []}
     kinds = {"alert": Alert, "cmd": Command, "ack": CommandAck, "link": LinkState,
-             "sync": SyncOffset, "claim": Claim, "beat": Command}
+             "sync": SyncOffset, "claim": Claim, "beat": Command, "bands": GuidanceBands}
     run = {"events": events, "stack": stack, "gone": set(), "deconflicts": names, "t0": t0,
            "ingests": ["ingest"] if ingests == 1 else [f"ingest-{i + 1}" for i in range(ingests)],
-           "command_key": command_key}
+           "command_key": command_key, "http": http, "drone": drone}
     kinds["tel"] = Telemetry
     events["tel"] = telemetry
     gather(subs, kinds, events, sc.t_cpa + 30.0, 0.2, (lambda: fault(run)) if fault else None)
@@ -148,9 +151,51 @@ def turned(cmd, telemetry, threshold_deg: float = 20.0) -> bool:
     return abs((bearing - course + 180.0) % 360.0 - 180.0) > threshold_deg
 
 
+def poll_bands(run: dict) -> None:
+    """Twice a second: the drone's bands as its pilot reads them over REST (200 while an alert
+    is on, 404 otherwise)."""
+    r = run["http"].get(f"/v1/drones/{run['drone']}/bands")
+    assert r.status_code in (200, 404), r.text
+    run.setdefault("rest_bands", []).append((time.time(), r.status_code, r.json()))
+
+
+def check_bands(out: dict, stack: Stack) -> None:
+    """Guidance bands came while the drone was in an alert: at the step that commanded the
+    avoidance the course flown was in conflict, and once the drone flew the avoidance (its
+    heading and speed, the bands' "present state") its course was in a free band. The pilot
+    reads them over REST; another operator cannot."""
+    bands = out["bands"]
+    assert bands, "no guidance bands published"
+    first = next(c for c in out["cmd"] if c.type == "reposition")
+    at = min(out["telemetry"], key=lambda t: abs(t.t - first.t))
+    heading = initial_bearing_deg(at.lat, at.lon, first.lat, first.lon)
+    step = min(bands, key=lambda b: abs(b.t - first.t))
+    assert abs(step.t - first.t) < 1e-3, (step.t, first.t)  # the step that commanded it
+    assert in_band(step.horizontal, step.heading_deg, circular=True) in ("near", "far"), step
+    following = next((c.t for c in out["cmd"] if c.t > first.t and c.type != "heartbeat"), math.inf)
+    flying = [b for b in bands if first.t < b.t < following and abs(b.speed_ms - first.speed_ms) < 0.1 * first.speed_ms
+              and abs((b.heading_deg - heading + 180) % 360 - 180) < 5.0]
+    assert flying, [(round(b.t - first.t, 1), b.heading_deg, b.speed_ms) for b in bands]
+    wrong = [(round(b.t - first.t, 1), b.heading_deg, [(r.lo, r.hi, r.region) for r in b.horizontal])
+             for b in flying if in_band(b.horizontal, b.heading_deg, circular=True) != "none"]
+    assert not wrong, wrong
+    rest = out["run"]["rest_bands"]
+    served = [body for _t, code, body in rest if code == 200]
+    assert served and all(b["drone"] == out["run"]["drone"] and b["horizontal"] for b in served), rest[:3]
+    assert rest[-1][1] == 404 and "no alert state" in rest[-1][2]["detail"], rest[-1]  # over: none
+    other = json.loads(stack.run("admin", "create-operator", "other-operator"))["api_key"]
+    r = httpx.get(f"http://127.0.0.1:{stack.api_port}/v1/drones/{out['run']['drone']}/bands",
+                  headers={"Authorization": f"Bearer {other}"}, timeout=10)
+    assert r.status_code == 404, r.text
+    print(f"guidance bands: {len(bands)} published, {len(served)} read over REST; course "
+          f"{step.heading_deg:.0f} in conflict at the first command, the avoidance course {heading:.0f} "
+          f"free in all {len(flying)} bands while flown")
+
+
 @pytest.mark.timeout(180)
 def test_head_on_is_avoided_and_drone_returns_to_route(stack: Stack) -> None:
-    out = fly_encounter(stack, with_deconflict=True)
+    out = fly_encounter(stack, with_deconflict=True, fault=poll_bands)
+    check_bands(out, stack)
     sc = out["scenario"]
     flight_levels = {"nonconforming", "conforming", "contingent", "threatened"}
     levels = [a.level for a in out["alert"] if a.level not in flight_levels]
