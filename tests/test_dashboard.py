@@ -286,12 +286,22 @@ def test_dashboard_live_over_the_demo(stack: Stack) -> None:
             cpa = wait_js(page, "(window.dacm.draw(), window.dacm.S.cpa.length && window.dacm.S.cpa[0])", 30,
                           "the predicted closest approach drawn")
             assert cpa["text"].startswith("CPA in ") and cpa["horizontal"] >= 0 and cpa["other"], cpa
+            # The drone's guidance bands: a compass ring on the map, and in its details.
+            wait_js(page, "(window.dacm.draw(), window.dacm.S.bandsShown > 0)", 30, "guidance bands drawn")
+            banded = page.evaluate("[...window.dacm.S.bands.keys()][0]")
+            page.evaluate(f"window.dacm.select([...window.dacm.S.tracks.values()].find(t => t.drone === '{banded}').id)")
+            details = wait_js(page, "(t => /bands .*s ahead/.test(t) && t)(document.querySelector('#details').textContent)",
+                              5, "the bands in the drone's details")
+            assert re.search(r"heading (free \d|none free)", details), details
+            regions = page.evaluate(f"[...new Set(window.dacm.S.bands.get('{banded}').horizontal.map(r => r.region))]")
+            assert set(regions) <= {"none", "far", "near", "recovery"} and set(regions) & {"far", "near"}, regions
             page.click(f"#conflicts li[data-drone='{cpa['drone']}']")  # zooms to the conflict
             scale = page.evaluate("window.dacm.S.view.scale")
             assert scale > 1e6, scale  # a few kilometres across, not the whole region
             page.evaluate("window.dacm.draw()")
             ARTIFACTS.mkdir(exist_ok=True)
             page.screenshot(path=str(ARTIFACTS / "dashboard-conflict.png"))
+
             if os.environ.get("DACM_README_SCREENSHOT"):
                 page.screenshot(path=os.environ["DACM_README_SCREENSHOT"])
 

@@ -4,6 +4,7 @@ the resolution sweep with geofences, central coordination and the state machine.
 from __future__ import annotations
 
 import math
+import re
 
 import msgspec
 import numpy as np
@@ -358,6 +359,13 @@ def test_pilot_controlled_drone_is_advised_not_commanded() -> None:
     state, tr, resp = step(DroneState(), me, [other], info("d1", control="PC"), flight("d1", (-100, 0), (2000, 0)),
                            CFG, 0.0)
     assert [t.level for t in tr] == ["advisory"] and "pilot advised heading" in tr[0].reason and not resp
+    # With the bands: head-on, the course flown is in conflict, so it is not among the free headings.
+    free = re.search(r"free headings ([\d\-, ]+);", tr[0].reason)
+    assert free, tr[0].reason
+    runs = [tuple(float(x) for x in r.split("-")) for r in free.group(1).split(", ")]
+    assert runs and not any(lo <= 90.0 <= hi if lo <= hi else (90.0 >= lo or 90.0 <= hi) for lo, hi in runs), runs
+    advised = float(re.search(r"pilot advised heading (\d+)", tr[0].reason).group(1))
+    assert any(lo <= advised <= hi if lo <= hi else (advised >= lo or advised <= hi) for lo, hi in runs), tr[0].reason
 
 
 def test_fully_autonomous_drone_resolves_on_the_lookahead_before_any_zone() -> None:

@@ -6,6 +6,8 @@ const S = {
   key: "", me: null,
   tracks: new Map(),      // id -> track (fields of the frame) + trail
   zones: [],              // deconflict's zones of the last frame
+  bands: new Map(),       // drone -> its guidance bands (deconflict, while it is in an alert state)
+  bandsShown: 0,
   alerts: [], commands: new Map(), acks: new Map(),
   flights: new Map(), geofences: new Map(), stations: [],
   lastLevel: new Map(),   // drone -> last alert
@@ -13,7 +15,7 @@ const S = {
   selected: null, frameT: 0, frames: 0, stream: "connecting", dropped: 0,
   replay: null, basemap: null, fitted: false, userMoved: false,
   opts: { labels: true, rings: false, follow: false, units: "metric", muted: false,
-          layers: new Set(["trails", "zones", "flights", "fences", "stations"]) },
+          layers: new Set(["trails", "zones", "bands", "flights", "fences", "stations"]) },
   flightLog: [],          // flight state changes seen live: {t, drone, text}
   sort: { key: "alt", dir: -1 },
   protection: new Map(),  // drone -> its last protection alert (protected, unprotected, safe_state)
@@ -270,6 +272,8 @@ function onFrame(f) {
   }
   for (const [id, t] of S.tracks) if (t.region === f.region && !seen.has(id)) S.tracks.delete(id);
   S.zones = f.zones;
+  for (const [d, b] of S.bands) if (b.region === f.region) S.bands.delete(d);
+  for (const b of f.bands || []) S.bands.set(b.drone, b);
   S.frameT = f.t; S.frames += 1;
   // Until the operator moves the map: the registered drones and what is near them (else all).
   if (!S.fitted && !S.userMoved && S.tracks.size) {
@@ -487,6 +491,7 @@ function draw(perItem = true) {
     const t = S.tracks.get(S.selected); const [x, y] = screen(t.lon, t.lat);
     ctx.strokeStyle = "#ffffff"; ctx.lineWidth = 2; ctx.beginPath(); ctx.arc(x, y, 11, 0, 2 * Math.PI); ctx.stroke(); ctx.lineWidth = 1;
   }
+  S.bandsShown = layer("bands") ? drawBands(list) : 0;
   drawConflicts();
   if (S.opts.rings) drawRangeRings();
   S.labelsShown = S.opts.labels ? drawLabels(list) : 0;
@@ -498,6 +503,40 @@ function draw(perItem = true) {
   S.drawMs = performance.now() - started;
 }
 function loop() { if (needDraw) draw(); requestAnimationFrame(loop); }
+
+// Guidance bands (deconflict's, DAIDALUS-style) as a compass ring around each drone in an
+// alert: red where the direction loses separation within the resolution horizon, amber
+// within the lookahead, green free, cyan the recovery directions when none is free.
+const BAND_COLOURS = { near: "rgba(255,60,60,0.95)", far: "rgba(255,190,0,0.9)", none: "rgba(60,220,90,0.9)",
+  recovery: "rgba(0,220,255,0.95)" };
+function drawBands(list) {
+  let shown = 0;
+  const byDrone = new Map(list.filter(t => t.drone).map(t => [t.drone, t]));
+  for (const [drone, b] of S.bands) {
+    const t = byDrone.get(drone);
+    if (!t || S.frameT - b.t > 2.5) continue;
+    const [x, y] = screen(t.lon, t.lat);
+    ctx.lineWidth = 4;
+    for (const r of b.horizontal) {
+      // Headings are clockwise from north; the canvas's angles clockwise from east.
+      const from = (r.lo - 90) * Math.PI / 180, width = (((r.hi - r.lo) % 360) + 360) % 360 || 360;
+      ctx.strokeStyle = BAND_COLOURS[r.region] || "#888";
+      ctx.beginPath(); ctx.arc(x, y, 24, from, from + width * Math.PI / 180); ctx.stroke();
+    }
+    ctx.lineWidth = 1;
+    shown += 1;
+  }
+  return shown;
+}
+function bandText(b) {
+  const runs = (list, region, unit) => list.filter(r => r.region === region).map(r => `${r.lo.toFixed(0)}-${r.hi.toFixed(0)}${unit}`).join(", ");
+  const dim = (name, list, unit) => {
+    const free = runs(list, "none", unit);
+    return `${name} ${free ? "free " + free : "none free" + (runs(list, "recovery", unit) ? ", recovery " + runs(list, "recovery", unit) : "")}`;
+  };
+  return [`bands     (${b.lookahead_s.toFixed(0)} s ahead)`, "  " + dim("heading", b.horizontal, ""),
+    "  " + dim("speed", b.speed, " m/s"), "  " + dim("vertical", b.vertical, " m/s")].join("\n");
+}
 
 // Labels: name, altitude and speed beside each symbol, decluttered: placed in order of
 // importance (the selected, drones in an alert state, registered drones, the rest) and
@@ -846,7 +885,8 @@ function showDetails(id) {
     `position  ${t.lat.toFixed(5)}, ${t.lon.toFixed(5)}`, `altitude  ${fmtAlt(t.alt_m)}`,
     `speed     ${fmtSpeed(speedOf(t))}  track ${((Math.atan2(t.ve, t.vn) * 180 / Math.PI + 360) % 360).toFixed(0)}`,
     `climb     ${t.vu.toFixed(1)} m/s`, `ICTD/PCTD ${fmtDist(t.ictd_m)} / ${fmtDist(t.pctd_m)}`, `sigma     ${fmtDist(t.sigma_h_m)}${t.coasting ? "  (coasting)" : ""}`,
-    `region    ${t.region}`, last ? `state     ${last.level}: ${last.reason}` : null].filter(Boolean).join("\n");
+    `region    ${t.region}`, last ? `state     ${last.level}: ${last.reason}` : null,
+    t.drone && S.bands.has(t.drone) && S.frameT - S.bands.get(t.drone).t <= 2.5 ? bandText(S.bands.get(t.drone)) : null].filter(Boolean).join("\n");
   const actions = document.getElementById("drone-actions");
   if (actions.dataset.drone !== (t.drone || "")) {  // a new drone selected: its button, no timeline yet
     actions.dataset.drone = t.drone || "";
