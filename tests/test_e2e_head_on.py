@@ -15,7 +15,6 @@ import pytest
 from services.common.geodesy import haversine_m, initial_bearing_deg
 from services.common.keys import Keys
 from services.common.routes import route_arg
-from services.deconflict.bands import in_band
 from services.common.schemas import (
     Alert,
     Claim,
@@ -27,6 +26,7 @@ from services.common.schemas import (
     Telemetry,
     decode,
 )
+from services.deconflict.bands import in_band
 from services.sim.scenario import head_on
 from tests.stack import Stack, free_port
 

@@ -363,7 +363,7 @@ def test_pilot_controlled_drone_is_advised_not_commanded() -> None:
     free = re.search(r"free headings ([\d\-, ]+);", tr[0].reason)
     assert free, tr[0].reason
     runs = [tuple(float(x) for x in r.split("-")) for r in free.group(1).split(", ")]
-    assert runs and not any(lo <= 90.0 <= hi if lo <= hi else (90.0 >= lo or 90.0 <= hi) for lo, hi in runs), runs
+    assert runs and not any(lo <= 90.0 <= hi if lo <= hi else (lo <= 90.0 or hi >= 90.0) for lo, hi in runs), runs
     advised = float(re.search(r"pilot advised heading (\d+)", tr[0].reason).group(1))
     assert any(lo <= advised <= hi if lo <= hi else (advised >= lo or advised <= hi) for lo, hi in runs), tr[0].reason
 
