@@ -15,6 +15,10 @@ the longest time to the conflict, then the farthest apart at the end).
 The candidate paths and the conflict test are the sweep's own
 (:func:`services.deconflict.resolve.flown_paths`, :func:`services.deconflict.resolve.judge`):
 a heading the sweep commands as conflict free lies in a ``none`` band of the same picture.
+And the sweep uses the bands where its own candidates run out: when no manoeuvre within the
+drone's diversion keeps separation, :func:`beyond_diversion` takes the free direction of the
+full circle nearest the preferred course (at the resolution's speed, fences respected), as a
+pilot reading the bands would, rather than only postponing the conflict.
 """
 
 from __future__ import annotations
@@ -25,8 +29,17 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.common.config import DeconflictConfig
-from services.common.schemas import BandRange, DroneInfo, GuidanceBands
-from services.deconflict.resolve import flown_paths, judge, plan_horizon_s, sample_times
+from services.common.schemas import BandRange, DroneInfo, GeofenceInfo, GuidanceBands
+from services.deconflict.resolve import (
+    RIGHT_BIAS,
+    Resolution,
+    fenced,
+    flown_paths,
+    judge,
+    persistence_cost,
+    plan_horizon_s,
+    sample_times,
+)
 
 HEADING_STEP_DEG = 5.0
 """Direction bands' resolution (half the sweep's step, so every sweep heading is a band value)."""
@@ -141,3 +154,36 @@ def summary(bands: GuidanceBands) -> str:
     return f"{label} headings {heads}; free speeds {sp} m/s"
 
 
+
+
+def beyond_diversion(vel_now: np.ndarray, pref_heading: float, speed_ms: float, drone: DroneInfo,
+                     others: np.ndarray, h_min: np.ndarray, v_min: np.ndarray, cfg: DeconflictConfig,
+                     origin: tuple[float, float, float], now: float, fences: list[GeofenceInfo],
+                     keep_side: int = 0) -> Resolution | None:
+    """The direction band's free heading beyond the drone's diversion nearest its preferred
+    course (the other side only where its own has none), at ``speed_ms``; None when the whole
+    circle is in conflict or fenced off. For the sweep when nothing within the diversion keeps
+    separation (see the module's docstring)."""
+    vel_now = np.asarray(vel_now, dtype=float)
+    div = min(drone.diversion_deg, 90.0)
+    offsets = np.arange(-180.0 + HEADING_STEP_DEG, 180.0 + 1e-9, HEADING_STEP_DEG)
+    offsets = offsets[np.abs(offsets) > div + 1e-9]
+    if not len(offsets):
+        return None
+    heading = (pref_heading + offsets) % 360.0
+    times = sample_times(cfg)
+    zero = np.zeros(len(offsets))
+    paths = flown_paths(vel_now, heading, np.full(len(offsets), max(speed_ms, 0.5)), zero, zero, drone, cfg,
+                        times, heading_now(vel_now, pref_heading))
+    t_first, closest, _exit = judge(paths, others, h_min, v_min, cfg)
+    blocked, names = fenced(paths, origin, now, times, fences)
+    free = np.isinf(t_first) & ~blocked
+    if not free.any():
+        return None
+    side = np.sign(offsets).astype(int)
+    cost = np.abs(offsets) - RIGHT_BIAS * (offsets > 0) + persistence_cost(side, np.full(len(offsets), "turn"),
+                                                                           keep_side, "")
+    i = int(np.argmin(np.where(free, cost, np.inf)))
+    return Resolution(float(heading[i]), max(speed_ms, 0.5), 0.0, float(offsets[i]), True, float(t_first[i]),
+                      float(closest[i]), float(cost[i]), paths[i], tuple(names), int(side[i]), "turn",
+                      beyond_diversion=True)

@@ -35,7 +35,7 @@ from services.common.geodesy import (
     to_enu,
 )
 from services.common.schemas import DroneInfo, FlightInfo, GeofenceInfo, Level, Twin, Waypoint
-from services.deconflict.bands import guidance_bands
+from services.deconflict.bands import beyond_diversion, guidance_bands
 from services.deconflict.bands import summary as bands_summary
 from services.deconflict.intent import (
     Intent,
@@ -624,7 +624,15 @@ def _sweep(state: DroneState, sit: Situation, kin: Kinematics, easing: bool = Fa
     wide = swept(CHANGE_MARGIN_M)
     if easing or (wide is not None and wide.conflict_free):
         return wide
-    return swept(0.0)
+    res = swept(0.0)
+    if res is not None and not res.conflict_free:
+        # Nothing within the diversion keeps separation: the bands' nearest free direction.
+        for extra_m in (CHANGE_MARGIN_M, 0.0):
+            out = beyond_diversion(sit.pic.vel[sit.row], heading, cruise_speed(sit.drone, sit.flight), sit.drone,
+                                   paths, h_min + extra_m, v_min, sit.cfg, sit.here, sit.now, sit.fences, state.side)
+            if out is not None:
+                return out
+    return res
 
 
 def _ahead(here: tuple[float, float, float], heading_deg: float, speed_ms: float, climb_m: float,
@@ -654,6 +662,8 @@ def _fly(state: DroneState, sit: Situation, res, responses: list[Response], why:
     turn = f"{res.offset_deg:+.0f}" if res.offset_deg else "0"
     climb = f", {res.climb_m:+.0f} m" if res.climb_m else ""
     safe = "" if res.conflict_free else " (no conflict-free path: latest conflict)"
+    if res.beyond_diversion:
+        safe = " (beyond its diversion: nothing within it keeps separation)"
     fence = f"; geofence {', '.join(res.blocked)} avoided" if res.blocked else ""
     responses.append(Response("reposition", target.lat, target.lon, target.alt_m, res.speed_ms,
                               reason=f"{why}: heading {res.heading_deg:.0f} ({turn}), "

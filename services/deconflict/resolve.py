@@ -68,6 +68,9 @@ class Resolution:
     """+1 right of the preferred course, -1 left, 0 neither (straight on, vertical, a stop)."""
     kind: str = "none"
     """'turn', 'slow', 'climb', 'descend', 'stop' or 'none' (the preferred course as it is)."""
+    beyond_diversion: bool = False
+    """A turn past the drone's diversion, taken from the bands because nothing within it keeps
+    separation (:func:`services.deconflict.bands.beyond_diversion`)."""
 
 
 def plan_horizon_s(cfg: DeconflictConfig) -> float:
