@@ -153,12 +153,12 @@ def test_a_heading_the_sweep_commands_as_free_lies_in_a_free_band() -> None:
 
 
 def test_where_nothing_within_the_diversion_is_free_the_sweep_takes_the_bands_free_direction() -> None:
-    """A wall of hovering traffic 300 m ahead, wider than any turn within the drone's 60 degree
+    """A wall of hovering traffic 200 m ahead, wider than any turn within the drone's 60 degree
     diversion can clear, and a fixed-wing drone that can neither stop nor climb in time: the
     resolution turns past the diversion to the bands' nearest free direction (it used to fly
     the candidate that only postponed the conflict)."""
     me = twin("T-d1", 0, 0, vn=10.0, drone="d1")
-    wall: list[Twin] = [twin(f"W{k}", x, 300.0) for k, x in enumerate(range(-800, 801, 50))]
+    wall: list[Twin] = [twin(f"W{k}", x, 200.0) for k, x in enumerate(range(-800, 801, 50))]
     drone = info("d1", model="fixed_wing", climb_ms=0.1, descent_ms=0.1, diversion_deg=60.0)
     _state, transitions, responses = step(DroneState(), me, wall, drone, flight("d1", (0, -100), (0, 3000)), CFG, 0.0)
     assert "manoeuvring" in [t.level for t in transitions], transitions
@@ -169,7 +169,7 @@ def test_where_nothing_within_the_diversion_is_free_the_sweep_takes_the_bands_fr
     off = (bearing + 180) % 360 - 180
     assert 60.0 < abs(off) <= 120.0, (bearing, turn.reason)
     # The bands agree: that direction is free, the drone's own course is not.
-    b = guidance_bands(np.array([0.0, 10.0, 0.0]), drone, np.stack([straight((x, 300.0, 0.0), (0, 0, 0), CFG)
+    b = guidance_bands(np.array([0.0, 10.0, 0.0]), drone, np.stack([straight((x, 200.0, 0.0), (0, 0, 0), CFG)
                                                                       for x in range(-800, 801, 50)]),
                        np.full(33, 65.0), np.full(33, 20.0), CFG, 0.0)
     assert in_band(b.horizontal, 0.0, circular=True) == "near"

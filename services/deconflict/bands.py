@@ -46,6 +46,10 @@ HEADING_STEP_DEG = 5.0
 SPEED_STEP_MS = 1.0
 VERTICAL_STEP_MS = 0.5
 RECOVERY_TIE_M = 10.0
+WIDEST_TURN_DEG = 120.0
+"""The widest turn :func:`beyond_diversion` takes: past it a drone flies back into the traffic
+behind it (in the rings of 16 and 32, turns to 180 degrees doubled the extra path and tripled
+the changes of side for two losses of separation fewer in five runs)."""
 ALERT_LEVELS = ("advisory", "probable", "manoeuvring", "imminent")
 """The states in which a drone's bands are computed and published (DAIDALUS shows bands
 whenever an alert is on)."""
@@ -161,13 +165,14 @@ def beyond_diversion(vel_now: np.ndarray, pref_heading: float, speed_ms: float, 
                      origin: tuple[float, float, float], now: float, fences: list[GeofenceInfo],
                      keep_side: int = 0) -> Resolution | None:
     """The direction band's free heading beyond the drone's diversion nearest its preferred
-    course (the other side only where its own has none), at ``speed_ms``; None when the whole
-    circle is in conflict or fenced off. For the sweep when nothing within the diversion keeps
-    separation (see the module's docstring)."""
+    course, at ``speed_ms``, up to ``WIDEST_TURN_DEG`` off it and on the side being flown
+    (``keep_side``; either side for a first manoeuvre); None when there is none free or all are
+    fenced off. For the sweep when nothing within the diversion keeps separation and the loss
+    comes within the resolution horizon (see the module's docstring)."""
     vel_now = np.asarray(vel_now, dtype=float)
     div = min(drone.diversion_deg, 90.0)
-    offsets = np.arange(-180.0 + HEADING_STEP_DEG, 180.0 + 1e-9, HEADING_STEP_DEG)
-    offsets = offsets[np.abs(offsets) > div + 1e-9]
+    offsets = np.arange(-WIDEST_TURN_DEG, WIDEST_TURN_DEG + 1e-9, HEADING_STEP_DEG)
+    offsets = offsets[(np.abs(offsets) > div + 1e-9) & ((keep_side == 0) | (np.sign(offsets) == keep_side))]
     if not len(offsets):
         return None
     heading = (pref_heading + offsets) % 360.0

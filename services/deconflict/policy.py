@@ -625,8 +625,9 @@ def _sweep(state: DroneState, sit: Situation, kin: Kinematics, easing: bool = Fa
     if easing or (wide is not None and wide.conflict_free):
         return wide
     res = swept(0.0)
-    if res is not None and not res.conflict_free:
-        # Nothing within the diversion keeps separation: the bands' nearest free direction.
+    if res is not None and not res.conflict_free and res.t_first_s < sit.cfg.resolve_horizon_s:
+        # Nothing within the diversion keeps separation, and the loss is near: the bands'
+        # nearest free direction beyond it.
         for extra_m in (CHANGE_MARGIN_M, 0.0):
             out = beyond_diversion(sit.pic.vel[sit.row], heading, cruise_speed(sit.drone, sit.flight), sit.drone,
                                    paths, h_min + extra_m, v_min, sit.cfg, sit.here, sit.now, sit.fences, state.side)

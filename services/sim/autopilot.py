@@ -273,6 +273,17 @@ class FlightLogic:
         return mavlink.MAV_LANDED_STATE_IN_AIR
 
     def tick(self, dt: float, now: float = 0.0) -> None:
+        move = self.prepare()
+        if move is not None:
+            target, speed = move
+            self.flown(step_towards(self.state, target, speed, self.model, dt), dt, now)
+        else:
+            self.grounded(now)
+
+    def prepare(self) -> tuple[tuple[float, float, float] | None, float] | None:
+        """The first half of a tick: the mission's next item, a takeoff from the ground; then
+        where to fly and how fast, or None when the vehicle does not fly this tick (fast time
+        steps every vehicle's kinematics at once between :meth:`prepare` and :meth:`flown`)."""
         if self.armed and not self.landed and self.mode == self.family.mission_mode and self.mission:
             wp = self.mission[self.current]
             reached = ACCEPT_RADIUS_M if self.model.min_speed_ms == 0 else self.model.loiter_radius_m
@@ -287,22 +298,29 @@ class FlightLogic:
             # mode; ArduCopter waits for the pilot's throttle (auto_armed), and so disarms.
             self.landed, self.takeoff_alt = False, self.mission[0][2]
         target, speed = self.target()
-        if self.armed and not self.landed:
-            self.state = step_towards(self.state, target, speed, self.model, dt)
-            self.battery_v = max(BATTERY_EMPTY_V, self.battery_v - 0.0005 * dt)
-            if self.takeoff_alt is not None and self.state.alt_m >= self.takeoff_alt - 0.2:
-                self.takeoff_alt = None
-                if self.family.name == "px4":  # PX4 holds after its takeoff
-                    self.mode, self.hold_target = self.family.hold_mode, self.here
-                else:
-                    self.guided_target = self.here
-            if self.takeoff_alt is None and self.state.alt_m <= self.ground_alt + GROUND_M and \
-                    self.state.vu <= 0 and self.model.min_speed_ms == 0:
-                self.state = replace(self.state, alt_m=self.ground_alt, ve=0.0, vn=0.0, vu=0.0)
-                self.landed, self.landed_since = True, now
-                if self.mode == self.family.land_mode:
-                    self.armed = False  # LAND disarms once it is down
-        elif self.armed and self.landed and now - self.landed_since > DISARM_DELAY_S:
+        return (target, speed) if self.armed and not self.landed else None
+
+    def flown(self, state: VehicleState, dt: float, now: float = 0.0) -> None:
+        """The second half of a tick in the air: the new kinematic state, the battery, the end
+        of a takeoff, a touchdown."""
+        self.state = state
+        self.battery_v = max(BATTERY_EMPTY_V, self.battery_v - 0.0005 * dt)
+        if self.takeoff_alt is not None and self.state.alt_m >= self.takeoff_alt - 0.2:
+            self.takeoff_alt = None
+            if self.family.name == "px4":  # PX4 holds after its takeoff
+                self.mode, self.hold_target = self.family.hold_mode, self.here
+            else:
+                self.guided_target = self.here
+        if self.takeoff_alt is None and self.state.alt_m <= self.ground_alt + GROUND_M and \
+                self.state.vu <= 0 and self.model.min_speed_ms == 0:
+            self.state = replace(self.state, alt_m=self.ground_alt, ve=0.0, vn=0.0, vu=0.0)
+            self.landed, self.landed_since = True, now
+            if self.mode == self.family.land_mode:
+                self.armed = False  # LAND disarms once it is down
+
+    def grounded(self, now: float) -> None:
+        """A tick on the ground: an armed vehicle left there disarms."""
+        if self.armed and self.landed and now - self.landed_since > DISARM_DELAY_S:
             self.armed = False
             self.messages.append("Disarming motors (auto disarm)")
 

@@ -34,7 +34,7 @@ from services.drone_link.translate import plan_for
 from services.sim.autopilot import FlightLogic
 from services.sim.feed import read_recording, select_recording
 from services.sim.intruders import RouteIntruder
-from services.sim.kinematics import VehicleModel, VehicleState
+from services.sim.kinematics import MODEL_COLUMNS, Fleet, VehicleModel, VehicleState, step_many
 from services.sim.scenarios import Drone, Resolved
 from services.tracker.twins import TwinTable
 
@@ -157,6 +157,8 @@ def run(sc: Resolved, resolution: bool = True, seed: int | None = None, record_e
     enu = np.full((len(ids), n_rec, 3), np.nan)
     times = np.arange(n_rec) * dt * record_every
     transponder_of = {d.id: d.transponder for d in sc.drones}
+    sender_ids = [transponder_of.get(i, i) for i in ids]
+    noncoop = np.array([k in ("noncoop", "hovering") for k in kinds])
     # Each station samples each aircraft at its rate with its own phase.
     next_sample = rng.uniform(0, 1, (len(sc.stations), len(ids))) / np.array(
         [[stn.rate_hz] for stn in sc.stations])
@@ -171,6 +173,7 @@ def run(sc: Resolved, resolution: bool = True, seed: int | None = None, record_e
     cycle_every = max(1, int(round(1.0 / (cfg.cycle_hz * dt))))
     sens = sc.sensors
     imminent_seen: set[tuple[str, str]] = set()
+    fleet = Fleet.of([logics[d.id].state for d in sc.drones], [logics[d.id].model for d in sc.drones])
 
     for k in range(steps):
         t = k * dt
@@ -195,48 +198,39 @@ def run(sc: Resolved, resolution: bool = True, seed: int | None = None, record_e
                 continue
             lat, lon, alt, gs, track = st
             truth.append((lat, lon, alt, gs * math.sin(math.radians(track)), gs * math.cos(math.radians(track)), 0.0))
-        if k % record_every == 0:
-            row = k // record_every
-            for a, tr in enumerate(truth):
-                if tr is not None:
-                    enu[a, row] = _enu(np.array([tr[:3]]), sc.origin)[0]
+        alive = np.array([tr is not None for tr in truth])
+        cols = np.array([tr if tr is not None else (np.nan,) * 6 for tr in truth], dtype=float).reshape(-1, 6)
+        if k % record_every == 0 and alive.any():
+            enu[alive, k // record_every] = _enu(cols[alive, :3], sc.origin)
         # 2. Sensors: station samples and telemetry, delivered after their latency.
         for si, stn in enumerate(sc.stations):
-            for a, tr in enumerate(truth):
-                if tr is None or t + 1e-9 < next_sample[si, a]:
-                    continue
-                next_sample[si, a] += 1.0 / stn.rate_hz
-                if haversine_m(stn.at[0], stn.at[1], tr[0], tr[1]) > stn.range_m or rng.random() < stn.drop_rate:
-                    continue
-                kind = kinds[a]
-                noise = sens.noncooperative_noise_m if kind in ("noncoop", "hovering") else stn.noise_m
-                lat, lon = _jitter(tr[0], tr[1], rng.normal(0, noise, 2) if noise else (0.0, 0.0))
-                gs, track = speed_track(tr[3], tr[4])
-                ident = transponder_of.get(ids[a], ids[a])
-                obs = Observation(t=t, id=ident, source={"drone": "ec", "manned": "adsb"}.get(kind, "other"),
-                                  lat=lat, lon=lon, alt_m=tr[2] + float(rng.normal(0, noise / 3 if noise else 0)),
-                                  gs_ms=float(gs), track_deg=float(track), vs_ms=tr[5],
-                                  stations=[stn.id], rx_t=t + stn.latency_s,
-                                  accuracy_m=noise * EPU_PER_SIGMA if noise else 0.0)
+            for obs in sample_station(stn, si, cols, alive, next_sample, t, rng, kinds, sender_ids,
+                                      noncoop, sens.noncooperative_noise_m):
                 heapq.heappush(events, (t + stn.latency_s, seq, "obs", obs))
                 seq += 1
         if sens.telemetry_hz > 0:
-            for di, d in enumerate(sc.drones):
-                if t + 1e-9 >= next_tel[di]:
-                    next_tel[di] += 1.0 / sens.telemetry_hz
-                    tr = truth[di]
-                    if tr is None:
-                        continue
-                    lat, lon = _jitter(tr[0], tr[1], rng.normal(0, sens.telemetry_noise_m, 2))
-                    tel = Telemetry(t=t, drone=d.id, lat=lat, lon=lon, alt_m=tr[2], ve=tr[3], vn=tr[4], vu=tr[5])
+            n_d = len(sc.drones)
+            due = np.flatnonzero(t + 1e-9 >= next_tel)
+            next_tel[due] += 1.0 / sens.telemetry_hz
+            due = due[alive[due]] if n_d else due
+            if len(due):
+                c = cols[due]
+                d_en = rng.normal(0.0, sens.telemetry_noise_m, (len(due), 2))
+                lat, lon, _ = from_enu(np.column_stack([d_en, np.zeros(len(due))]), c[:, 0], c[:, 1], 0.0)
+                for k2, di in enumerate(due.tolist()):
+                    tel = Telemetry(t=t, drone=sc.drones[di].id, lat=float(lat[k2]), lon=float(lon[k2]),
+                                    alt_m=float(c[k2, 2]), ve=float(c[k2, 3]), vn=float(c[k2, 4]), vu=float(c[k2, 5]))
                     heapq.heappush(events, (t + sens.telemetry_latency_s, seq, "tel", tel))
                     seq += 1
+        due_tel: list[Telemetry] = []
+        due_obs: list[Observation] = []
         while events and events[0][0] <= t + 1e-9:
             _at, _s, what, msg = heapq.heappop(events)
-            if what == "obs":
-                table.observe(msg)
-            else:
-                table.observe_telemetry(msg)
+            (due_obs if what == "obs" else due_tel).append(msg)
+        if due_tel:  # the drones' own first: a grid report of one is then judged against it
+            table.observe_telemetry_batch(due_tel)
+        if due_obs:
+            table.observe_batch(due_obs)
         # 3. Deconflict on its cycle.
         if k % cycle_every == 0:
             if k % int(round(1.0 / dt)) == 0:
@@ -265,9 +259,69 @@ def run(sc: Resolved, resolution: bool = True, seed: int | None = None, record_e
         while pending and pending[0][0] <= t + 1e-9:
             _due, _s, drone, resp = heapq.heappop(pending)
             apply(logics[drone], resp)
-        # 4. Fly on.
-        for d in sc.drones:
-            logics[d.id].tick(dt)
+        # 4. Fly on: each autopilot's logic says where to, one vectorised step flies them all.
+        fly_fleet(fleet, [logics[d.id] for d in sc.drones], dt)
+    return out
+
+
+def fly_fleet(fleet: Fleet, logics: list[FlightLogic], dt: float, now: float = 0.0) -> None:
+    """One tick of every autopilot: :meth:`FlightLogic.prepare` each, :func:`step_many` for all
+    that fly (the same dynamics :func:`step_towards` gives one vehicle), then
+    :meth:`FlightLogic.flown` each. ``fleet`` holds the vehicles' models (and is reused)."""
+    rows, targets, speeds = [], [], []
+    for i, lg in enumerate(logics):
+        move = lg.prepare()
+        if move is None:
+            lg.grounded(now)
+            continue
+        target, speed = move
+        s = lg.state
+        rows.append((s.lat, s.lon, s.alt_m, s.ve, s.vn, s.vu, i))
+        targets.append(target if target is not None else (s.lat, s.lon, s.alt_m))
+        speeds.append(speed)
+    if not rows:
+        return
+    cols = np.array(rows, dtype=float)
+    idx = cols[:, 6].astype(np.int64)
+    tg = np.array(targets, dtype=float)
+    part = Fleet(*cols[:, :6].T.copy(), *(getattr(fleet, name)[idx] for name in MODEL_COLUMNS))
+    step_many(part, tg[:, 0], tg[:, 1], tg[:, 2], np.array(speeds, dtype=float), dt)
+    for k, i in enumerate(idx.tolist()):
+        logics[i].flown(part.state(k), dt, now)
+
+
+SOURCE_OF_KIND = {"drone": "ec", "manned": "adsb"}
+
+
+def sample_station(stn, si: int, cols: np.ndarray, alive: np.ndarray, next_sample: np.ndarray, t: float,
+                   rng: np.random.Generator, kinds: list[str], sender_ids: list[str], noncoop: np.ndarray,
+                   noncoop_noise_m: float) -> list[Observation]:
+    """One station's reports this step, as arrays: every aircraft due at its rate (its own
+    phase), in range, not dropped, with the station's noise (a non-cooperative one's
+    detection noise); ``cols``: every aircraft's lat, lon, alt, ve, vn, vu."""
+    due = alive & (t + 1e-9 >= next_sample[si])
+    rows = np.flatnonzero(due)
+    if not len(rows):
+        return []
+    next_sample[si, rows] += 1.0 / stn.rate_hz
+    c = cols[rows]
+    heard = haversine_m(stn.at[0], stn.at[1], c[:, 0], c[:, 1]) <= stn.range_m
+    heard &= rng.random(len(rows)) >= stn.drop_rate
+    rows, c = rows[heard], c[heard]
+    if not len(rows):
+        return []
+    noise = np.where(noncoop[rows], noncoop_noise_m, stn.noise_m)
+    d_en = rng.normal(0.0, 1.0, (len(rows), 2)) * noise[:, None]
+    lat, lon, _ = from_enu(np.column_stack([d_en, np.zeros(len(rows))]), c[:, 0], c[:, 1], 0.0)
+    alt = c[:, 2] + rng.normal(0.0, 1.0, len(rows)) * noise / 3
+    gs, track = speed_track(c[:, 3], c[:, 4])
+    out = []
+    for k, a in enumerate(rows.tolist()):
+        nz = float(noise[k])
+        out.append(Observation(t=t, id=sender_ids[a], source=SOURCE_OF_KIND.get(kinds[a], "other"),
+                               lat=float(lat[k]), lon=float(lon[k]), alt_m=float(alt[k]), gs_ms=float(gs[k]),
+                               track_deg=float(track[k]), vs_ms=float(c[k, 5]), stations=[stn.id],
+                               rx_t=t + stn.latency_s, accuracy_m=nz * EPU_PER_SIGMA if nz else 0.0))
     return out
 
 
@@ -291,8 +345,3 @@ def apply(logic: FlightLogic, resp: Response) -> None:
 
 def _enu(latlonalt: np.ndarray, origin: tuple[float, float, float]) -> np.ndarray:
     return to_enu(latlonalt[:, 0], latlonalt[:, 1], latlonalt[:, 2], *origin)
-
-
-def _jitter(lat: float, lon: float, d_en) -> tuple[float, float]:
-    la, lo, _ = from_enu([float(d_en[0]), float(d_en[1]), 0.0], lat, lon, 0.0)
-    return float(la), float(lo)

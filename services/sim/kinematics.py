@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
-from services.common.geodesy import from_enu, haversine_m, to_enu
+from services.common.geodesy import from_enu, haversine_scalar_m, to_enu
 
 
 @dataclass(frozen=True)
@@ -41,82 +41,117 @@ class VehicleState:
         return math.degrees(math.atan2(self.ve, self.vn)) % 360.0
 
     def distance_to(self, lat: float, lon: float, alt_m: float) -> float:
-        return float(math.hypot(haversine_m(self.lat, self.lon, lat, lon), self.alt_m - alt_m))
+        return math.hypot(haversine_scalar_m(self.lat, self.lon, lat, lon), self.alt_m - alt_m)
+
+
+MODEL_COLUMNS = ("max_speed", "accel", "climb", "descent", "turn_rate_dps", "min_speed", "loiter_radius")
+
+
+@dataclass
+class Fleet:
+    """Many vehicles' states and models as columns, for :func:`step_many` (fast time at scale)."""
+
+    lat: np.ndarray
+    lon: np.ndarray
+    alt: np.ndarray
+    ve: np.ndarray
+    vn: np.ndarray
+    vu: np.ndarray
+    max_speed: np.ndarray
+    accel: np.ndarray
+    climb: np.ndarray
+    descent: np.ndarray
+    turn_rate_dps: np.ndarray
+    min_speed: np.ndarray
+    loiter_radius: np.ndarray
+
+    @classmethod
+    def of(cls, states: list[VehicleState], models: list[VehicleModel]) -> Fleet:
+        col = np.array([[s.lat, s.lon, s.alt_m, s.ve, s.vn, s.vu] for s in states], dtype=float).reshape(-1, 6)
+        mod = np.array([[m.max_speed_ms, m.accel_ms2, m.climb_ms, m.descent_ms, m.turn_rate_dps, m.min_speed_ms,
+                         m.loiter_radius_m] for m in models], dtype=float).reshape(-1, 7)
+        return cls(*col.T.copy(), *mod.T.copy())
+
+    def state(self, i: int) -> VehicleState:
+        return VehicleState(float(self.lat[i]), float(self.lon[i]), float(self.alt[i]), float(self.ve[i]),
+                            float(self.vn[i]), float(self.vu[i]))
+
+
+def step_many(f: Fleet, t_lat: np.ndarray, t_lon: np.ndarray, t_alt: np.ndarray, speed_ms: np.ndarray,
+              dt: float) -> None:
+    """Advance every vehicle of ``f`` ``dt`` seconds towards its target, in place (vectorised):
+    what :func:`step_towards` does for one, element by element. A multirotor flies at most
+    ``speed_ms`` and brakes to stop at the target (``v <= sqrt(2 a d)``), its velocity changing
+    by at most ``accel * dt`` a step and its course by its turn rate; a fixed wing
+    (``min_speed > 0``) flies on at its cruise, steering at its turn rate, and circles a target
+    it has come near."""
+    if dt <= 0 or not len(f.lat):
+        return
+    rel = to_enu(t_lat, t_lon, t_alt, f.lat, f.lon, f.alt)
+    rx, ry, rz = rel[:, 0], rel[:, 1], rel[:, 2]
+    horiz = np.hypot(rx, ry)
+    wing = f.min_speed > 0
+    safe_h = np.maximum(horiz, 1e-6)
+    ux, uy = rx / safe_h, ry / safe_h
+    # Multirotor: towards the target, braking.
+    m_speed = np.minimum(np.minimum(speed_ms, f.max_speed), np.sqrt(2.0 * f.accel * horiz))
+    still = horiz < 1e-6
+    want_x = np.where(still, 0.0, ux * m_speed)
+    want_y = np.where(still, 0.0, uy * m_speed)
+    # Fixed wing: cruise, circling clockwise near the target.
+    w_speed = np.maximum(np.minimum(speed_ms, f.max_speed), f.min_speed)
+    circle = (horiz < f.loiter_radius * 1.2) & (horiz > 1e-6)
+    inside = horiz < f.loiter_radius
+    cx = uy * w_speed - np.where(inside, ux * w_speed * 0.5, 0.0)
+    cy = -ux * w_speed - np.where(inside, uy * w_speed * 0.5, 0.0)
+    want_x = np.where(wing, np.where(circle, cx, ux * w_speed), want_x)
+    want_y = np.where(wing, np.where(circle, cy, uy * w_speed), want_y)
+    speed = np.where(wing, w_speed, m_speed)
+    want_u = np.clip(rz / max(dt, 0.5), -f.descent, f.climb)
+    limit = f.accel * dt
+    # Multirotor: the velocity change capped at accel * dt, then the turn at the turn rate.
+    dvx, dvy = want_x - f.ve, want_y - f.vn
+    norm = np.hypot(dvx, dvy)
+    scale = np.where(norm > limit, limit / np.maximum(norm, 1e-12), 1.0)
+    nx, ny = f.ve + dvx * scale, f.vn + dvy * scale
+    old_speed, new_speed = np.hypot(f.ve, f.vn), np.hypot(nx, ny)
+    turn = np.arctan2(f.ve * ny - f.vn * nx, f.ve * nx + f.vn * ny)
+    lim = np.radians(f.turn_rate_dps) * dt
+    capped = (old_speed > 1.0) & (new_speed > 1.0) & (np.abs(turn) > lim)
+    a = np.copysign(lim, turn)
+    c, sn = np.cos(a), np.sin(a)
+    k = new_speed / np.maximum(old_speed, 1e-12)
+    mx = np.where(capped, (c * f.ve - sn * f.vn) * k, nx)
+    my = np.where(capped, (sn * f.ve + c * f.vn) * k, ny)
+    # Fixed wing: course towards the wanted one at the turn rate, speed by the acceleration.
+    w_now = np.hypot(f.ve, f.vn)
+    course = np.where(w_now > 1e-6, np.arctan2(f.ve, f.vn), np.arctan2(want_x, want_y))
+    diff = (np.arctan2(want_x, want_y) - course + np.pi) % (2 * np.pi) - np.pi
+    course = course + np.clip(diff, -lim, lim)
+    target_speed = np.maximum(np.hypot(want_x, want_y), f.min_speed)
+    w_new = np.maximum(w_now + np.clip(target_speed - w_now, -limit, limit), f.min_speed)
+    vx = np.where(wing, np.sin(course) * w_new, mx)
+    vy = np.where(wing, np.cos(course) * w_new, my)
+    vu = f.vu + np.clip(want_u - f.vu, -limit, limit)
+    mx_, my_ = vx * dt, vy * dt
+    settle = ~wing & (horiz > 1e-6) & (np.hypot(mx_, my_) > horiz) & (speed < 0.5)
+    mx_, my_ = np.where(settle, rx, mx_), np.where(settle, ry, my_)
+    lat, lon, alt = from_enu(np.stack([mx_, my_, vu * dt], axis=-1), f.lat, f.lon, f.alt)
+    f.lat, f.lon, f.alt, f.ve, f.vn, f.vu = lat, lon, alt, vx, vy, vu
 
 
 def step_towards(state: VehicleState, target: tuple[float, float, float] | None, speed_ms: float,
                  model: VehicleModel, dt: float) -> VehicleState:
-    """Advance ``dt`` seconds flying at most ``speed_ms`` towards ``target`` (None: hold).
-
-    The vehicle brakes so as to stop at the target (``v <= sqrt(2 a d)``), and
-    its velocity changes by at most ``accel * dt`` a step.
-    """
+    """Advance ``dt`` seconds flying at most ``speed_ms`` towards ``target`` (None: hold):
+    :func:`step_many` for one vehicle (one home for the dynamics)."""
     if dt <= 0:
         return state
     if target is None:
         target = (state.lat, state.lon, state.alt_m)
-    rel = to_enu(target[0], target[1], target[2], state.lat, state.lon, state.alt_m)
-    horiz = math.hypot(rel[0], rel[1])
-    if model.min_speed_ms > 0:
-        # A fixed wing flies on at its cruise; near its target it circles it.
-        speed = max(min(speed_ms, model.max_speed_ms), model.min_speed_ms)
-        if horiz < model.loiter_radius_m * 1.2 and horiz > 1e-6:
-            radial = rel[:2] / horiz
-            want_h = np.array([radial[1], -radial[0]]) * speed  # clockwise tangent
-            if horiz < model.loiter_radius_m:
-                want_h -= radial * speed * 0.5
-        else:
-            want_h = rel[:2] / max(horiz, 1e-6) * speed
-    else:
-        speed = min(speed_ms, model.max_speed_ms, math.sqrt(2.0 * model.accel_ms2 * horiz))
-        want_h = np.zeros(2) if horiz < 1e-6 else rel[:2] / horiz * speed
-    want_u = float(np.clip(rel[2] / max(dt, 0.5), -model.descent_ms, model.climb_ms))
-    vel_h = np.array([state.ve, state.vn])
-    limit = model.accel_ms2 * dt
-    if model.min_speed_ms > 0:
-        vel_h = _steer(vel_h, want_h, model, dt)
-    else:
-        dv = want_h - vel_h
-        norm = float(np.linalg.norm(dv))
-        if norm > limit:
-            dv *= limit / norm
-        vel_h = _limit_turn(vel_h, vel_h + dv, model.turn_rate_dps, dt)
-    vu = state.vu + float(np.clip(want_u - state.vu, -limit, limit))
-    move = np.array([vel_h[0], vel_h[1], vu]) * dt
-    if model.min_speed_ms == 0 and horiz > 1e-6 and np.linalg.norm(move[:2]) > horiz and speed < 0.5:
-        move[:2] = rel[:2]  # settle on the target
-    lat, lon, alt = from_enu(move, state.lat, state.lon, state.alt_m)
-    return replace(state, lat=float(lat), lon=float(lon), alt_m=float(alt),
-                   ve=float(vel_h[0]), vn=float(vel_h[1]), vu=vu)
-
-
-def _limit_turn(old: np.ndarray, new: np.ndarray, turn_rate_dps: float, dt: float) -> np.ndarray:
-    """The course changes by at most ``turn_rate * dt`` (while moving)."""
-    old_speed, new_speed = float(np.linalg.norm(old)), float(np.linalg.norm(new))
-    if old_speed <= 1.0 or new_speed <= 1.0:
-        return new
-    turn = math.atan2(old[0] * new[1] - old[1] * new[0], float(old @ new))
-    limit = math.radians(turn_rate_dps) * dt
-    if abs(turn) <= limit:
-        return new
-    a = math.copysign(limit, turn)
-    c, s = math.cos(a), math.sin(a)
-    return np.array([c * old[0] - s * old[1], s * old[0] + c * old[1]]) / old_speed * new_speed
-
-
-def _steer(vel: np.ndarray, want: np.ndarray, model: VehicleModel, dt: float) -> np.ndarray:
-    """A fixed wing turns its course towards the wanted one at its turn rate, and changes
-    speed by its acceleration, never below its minimum speed."""
-    speed = float(np.linalg.norm(vel))
-    course = math.atan2(vel[0], vel[1]) if speed > 1e-6 else math.atan2(want[0], want[1])
-    wanted = math.atan2(want[0], want[1])
-    diff = (wanted - course + math.pi) % (2 * math.pi) - math.pi
-    step = math.radians(model.turn_rate_dps) * dt
-    course += max(-step, min(step, diff))
-    target_speed = max(float(np.linalg.norm(want)), model.min_speed_ms)
-    speed += max(-model.accel_ms2 * dt, min(model.accel_ms2 * dt, target_speed - speed))
-    speed = max(speed, model.min_speed_ms)
-    return np.array([math.sin(course), math.cos(course)]) * speed
+    f = Fleet.of([state], [model])
+    step_many(f, np.array([target[0]], dtype=float), np.array([target[1]], dtype=float),
+              np.array([target[2]], dtype=float), np.array([speed_ms], dtype=float), dt)
+    return f.state(0)
 
 
 def fly_route(start: VehicleState, route: list[tuple[float, float, float]], speed_ms: float,

@@ -90,11 +90,11 @@ class StationSpec(Strict):
 
 
 class Generate(Strict):
-    kind: Literal["ring", "random", "pair"]
+    kind: Literal["ring", "random", "uniform", "pair"]
     count: int = Field(8, ge=1, le=500, description="ring: drones on the ring")
     radius_m: float = Field(400.0, gt=0, description="ring radius")
-    density_per_km2: float = Field(10.0, gt=0, le=200, description="random: drones per km2")
-    side_m: float = Field(1000.0, gt=0, le=20_000, description="random: side of the square area")
+    density_per_km2: float = Field(10.0, gt=0, le=200, description="random, uniform: drones per km2")
+    side_m: float = Field(1000.0, gt=0, le=50_000, description="random: side of the square area (the 50 km station range covers a 50 km square from its centre)")
     alt_m: float = Field(100.0, ge=0, description="flight level above the origin")
     alt_spread_m: float = Field(0.0, ge=0, description="random: altitudes spread this much")
     speed_ms: float = Field(10.0, gt=0)
@@ -302,6 +302,21 @@ def _generate(g: Generate, o: Origin, rng: random.Random, base: int) -> tuple[li
             alt = g.alt_m + rng.uniform(-g.alt_spread_m, g.alt_spread_m) / 2
             speed = g.speed_ms + rng.uniform(-g.speed_spread_ms, g.speed_spread_ms) / 2
             out.append(drone(k, [(a[0], a[1], alt), (b[0], b[1], alt)], speed, start))
+        return out, []
+    if g.kind == "uniform":
+        # BlueSky's random airspace: every drone in the air at the start, at a uniform position
+        # in the square on a uniform heading, flying straight on (out of the square, on).
+        n = max(1, round(g.density_per_km2 * (g.side_m / 1000.0) ** 2))
+        half = g.side_m / 2
+        out = []
+        for k in range(n):
+            x, y = rng.uniform(-half, half), rng.uniform(-half, half)
+            heading = rng.uniform(0.0, 2 * math.pi)
+            alt = g.alt_m + rng.uniform(-g.alt_spread_m, g.alt_spread_m) / 2
+            speed = g.speed_ms + rng.uniform(-g.speed_spread_ms, g.speed_spread_ms) / 2
+            run = 2.0 * g.side_m + speed * 600.0
+            out.append(drone(k, [(x, y, alt), (x + run * math.sin(heading), y + run * math.cos(heading), alt)],
+                             speed, 0.0))
         return out, []
     # pair: the drone flies north through the origin, reaching it at cpa_s; the intruder
     # crosses the origin at the same time on a course angle_deg from the drone's.

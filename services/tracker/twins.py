@@ -261,19 +261,37 @@ class TwinTable:
 
     def observe_telemetry(self, tel: Telemetry) -> bool:
         """Fuse a drone's own telemetry into the twin of its EC transponder."""
-        ident = self.transponder_of_drone.get(tel.drone, f"drone:{tel.drone}")
-        hist = self.telemetry_seen.setdefault(tel.drone, deque(maxlen=64))
-        hist.append((tel.t, tel.lat, tel.lon, tel.alt_m))
+        return self.observe_telemetry_batch([tel]) == 1
+
+    def observe_telemetry_batch(self, tels: list[Telemetry]) -> int:
+        """Fuse drones' own telemetry, each into the twin of its EC transponder, one vectorised
+        pass per round (a drone's later samples in the next round); returns how many were fused."""
+        rounds: list[list[Telemetry]] = []
+        seen: dict[str, int] = {}
+        for tel in sorted(tels, key=lambda x: x.t):
+            hist = self.telemetry_seen.setdefault(tel.drone, deque(maxlen=64))
+            hist.append((tel.t, tel.lat, tel.lon, tel.alt_m))
+            k = seen.get(tel.drone, 0)
+            seen[tel.drone] = k + 1
+            if k == len(rounds):
+                rounds.append([])
+            rounds[k].append(tel)
         nz = self.noise["telemetry"]
-        m = Measurements(ids=[ident], t=np.array([tel.t]), lat=np.array([tel.lat]),
-                         lon=np.array([tel.lon]), alt=np.array([tel.alt_m]),
-                         vel=np.array([[tel.ve, tel.vn, tel.vu]]), has_vel=np.array([True]),
-                         sigma_h=np.array([nz.sigma_h_m]), sigma_v=np.array([nz.sigma_v_m]),
-                         sigma_vel=np.array([nz.sigma_vel_ms]), accel=np.array([nz.accel_ms2]),
-                         source=np.array([TELEMETRY], dtype=np.int8), callsign=[""])
-        ok = self.fuse(m) == 1
-        self.drone[self.index[ident]] = tel.drone
-        return ok
+        fused = 0
+        for group in rounds:
+            n = len(group)
+            ids = [self.transponder_of_drone.get(tel.drone, f"drone:{tel.drone}") for tel in group]
+            cols = np.array([(tel.t, tel.lat, tel.lon, tel.alt_m, tel.ve, tel.vn, tel.vu) for tel in group],
+                            dtype=float)
+            m = Measurements(ids=ids, t=cols[:, 0], lat=cols[:, 1], lon=cols[:, 2], alt=cols[:, 3],
+                             vel=cols[:, 4:7].copy(), has_vel=np.ones(n, bool),
+                             sigma_h=np.full(n, nz.sigma_h_m), sigma_v=np.full(n, nz.sigma_v_m),
+                             sigma_vel=np.full(n, nz.sigma_vel_ms), accel=np.full(n, nz.accel_ms2),
+                             source=np.full(n, TELEMETRY, dtype=np.int8), callsign=[""] * n)
+            fused += self.fuse(m)
+            for ident, tel in zip(ids, group, strict=True):
+                self.drone[self.index[ident]] = tel.drone
+        return fused
 
     def _telemetry_fresh(self, drone: str, t: float) -> bool:
         hist = self.telemetry_seen.get(drone)
