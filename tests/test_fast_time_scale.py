@@ -1,0 +1,105 @@
+"""Fast time at scale: the vectorised fleet step, the batched telemetry fusion and the
+BlueSky-geometry scenarios give what their one-at-a-time forms give."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from services.common.config import TrackerConfig
+from services.common.geodesy import to_enu
+from services.common.schemas import Telemetry
+from services.sim.autopilot import FlightLogic
+from services.sim.fasttime import fly_fleet
+from services.sim.kinematics import Fleet, VehicleModel, VehicleState, step_many, step_towards
+from services.sim.scenarios import load
+from services.tracker.twins import TwinTable
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_one_vectorised_step_of_a_mixed_fleet_is_each_vehicle_s_own_step() -> None:
+    rng = np.random.default_rng(3)
+    models = [VehicleModel(), VehicleModel.fixed_wing(), VehicleModel(turn_rate_dps=30.0, accel_ms2=1.5)] * 40
+    states = [VehicleState(47 + rng.uniform(-0.1, 0.1), 8 + rng.uniform(-0.1, 0.1), rng.uniform(50, 300),
+                           *rng.normal(0, 8, 2), rng.normal(0, 1)) for _ in models]
+    offsets = rng.normal(0, 1, (len(models), 3)) * np.array([[300, 300, 20]]) * rng.uniform(0, 2, (len(models), 1))
+    targets = [(s.lat + o[1] / 111_000, s.lon + o[0] / 75_000, s.alt_m + o[2]) for s, o in zip(states, offsets, strict=True)]
+    speeds = rng.uniform(0, 20, len(models))
+    for dt in (0.05, 0.1, 1.0):
+        fleet = Fleet.of(states, models)
+        tg = np.array(targets)
+        step_many(fleet, tg[:, 0], tg[:, 1], tg[:, 2], speeds, dt)
+        for i, (s, m) in enumerate(zip(states, models, strict=True)):
+            one = step_towards(s, targets[i], float(speeds[i]), m, dt)
+            got = fleet.state(i)
+            assert math.isclose(got.lat, one.lat, abs_tol=1e-12) and math.isclose(got.lon, one.lon, abs_tol=1e-12)
+            assert np.allclose([got.alt_m, got.ve, got.vn, got.vu], [one.alt_m, one.ve, one.vn, one.vu], atol=1e-9)
+    # A multirotor brakes onto its target and stops there; a fixed wing never drops below its minimum.
+    rotor = VehicleState(47.0, 8.0, 100.0, 5.0, 0.0, 0.0)
+    for _ in range(300):
+        rotor = step_towards(rotor, (47.0, 8.0003, 100.0), 10.0, VehicleModel(), 0.1)
+    assert float(np.hypot(*to_enu(47.0, 8.0003, 100.0, rotor.lat, rotor.lon, rotor.alt_m)[:2])) < 0.5
+    assert math.hypot(rotor.ve, rotor.vn) < 0.5
+    wing = VehicleState(47.0, 8.0, 100.0, 15.0, 0.0, 0.0)
+    for _ in range(300):
+        wing = step_towards(wing, (47.0, 8.0003, 100.0), 5.0, VehicleModel.fixed_wing(), 0.1)
+    assert math.hypot(wing.ve, wing.vn) >= VehicleModel.fixed_wing().min_speed_ms - 1e-9
+
+
+def test_the_fleet_tick_flies_each_autopilot_as_its_own_tick_does() -> None:
+    """fly_fleet (prepare, one step for all, flown) against FlightLogic.tick one by one."""
+    route = [(47.0, 8.0, 100.0), (47.002, 8.0, 100.0), (47.002, 8.003, 100.0)]
+    def fresh() -> list[FlightLogic]:
+        out = []
+        for k in range(6):
+            lg = FlightLogic(VehicleState(47.0 + k * 1e-4, 8.0, 100.0), VehicleModel(), list(route), cruise_ms=10.0,
+                             armed=True, mission_takeoff=True)
+            lg.in_air()
+            lg.set_mode(lg.family.mission_mode)
+            out.append(lg)
+        return out
+    alone, together = fresh(), fresh()
+    fleet = Fleet.of([lg.state for lg in together], [lg.model for lg in together])
+    for _ in range(400):
+        for lg in alone:
+            lg.tick(0.1)
+        fly_fleet(fleet, together, 0.1)
+    for a, b in zip(alone, together, strict=True):
+        assert a.current == b.current and a.current == 2  # both reached the second leg
+        assert abs(a.state.lat - b.state.lat) < 1e-10 and abs(a.state.lon - b.state.lon) < 1e-10
+
+
+def test_telemetry_in_one_batch_fuses_as_one_sample_at_a_time() -> None:
+    a, b = TwinTable(TrackerConfig()), TwinTable(TrackerConfig())
+    for table in (a, b):
+        table.register_drone("d1", "EC1")
+        table.register_drone("d2", "EC2")
+    tels = [Telemetry(t=100.0 + k * 0.2, drone=d, lat=47.0 + k * 1e-5, lon=8.0 + (d == "d2") * 0.01, alt_m=100.0,
+                      ve=0.0, vn=1.1, vu=0.0) for k in range(5) for d in ("d1", "d2")]
+    for tel in tels:
+        a.observe_telemetry(tel)
+    assert b.observe_telemetry_batch(list(reversed(tels))) == len(tels)  # order within a batch does not matter
+    ta = {tw.id: tw for ts in a.snapshot(101.0).values() for tw in ts}
+    tb = {tw.id: tw for ts in b.snapshot(101.0).values() for tw in ts}
+    assert ta.keys() == tb.keys() == {"EC1", "EC2"}
+    for ident in ta:
+        assert abs(ta[ident].lat - tb[ident].lat) < 1e-12 and ta[ident].drone == tb[ident].drone
+        assert ta[ident].updates == tb[ident].updates == 5
+
+
+def test_bluesky_geometry_uniform_positions_and_headings_all_in_the_air_at_the_start() -> None:
+    sc = load(ROOT / "scenarios/scale/bluesky-500.toml")
+    assert len(sc.drones) == 500 and all(d.start_s == 0.0 for d in sc.drones)
+    first = np.array([to_enu(d.route[0][0], d.route[0][1], 0.0, sc.origin[0], sc.origin[1]) for d in sc.drones])
+    half = math.sqrt(500) * 1000 / 2
+    assert (np.abs(first[:, :2]) <= half + 1.0).all()
+    # Uniform: each quadrant holds about a quarter; headings spread round the whole circle.
+    quarter = np.histogram2d(first[:, 0], first[:, 1], bins=2)[0].ravel()
+    assert (np.abs(quarter - 125) < 40).all(), quarter
+    ends = np.array([to_enu(d.route[1][0], d.route[1][1], 0.0, d.route[0][0], d.route[0][1]) for d in sc.drones])
+    headings = np.degrees(np.arctan2(ends[:, 0], ends[:, 1])) % 360
+    assert (np.histogram(headings, bins=4, range=(0, 360))[0] > 90).all()
+    assert {d.cruise_ms for d in sc.drones} == {15.4} and {round(d.route[0][2] - sc.origin[2], 1) for d in sc.drones} == {91.4}
