@@ -11,6 +11,7 @@ import numpy as np
 from services.common.config import TrackerConfig
 from services.common.geodesy import to_enu
 from services.common.schemas import Telemetry
+from services.sim import study
 from services.sim.autopilot import FlightLogic
 from services.sim.fasttime import fly_fleet
 from services.sim.kinematics import Fleet, VehicleModel, VehicleState, step_many, step_towards
@@ -103,3 +104,25 @@ def test_bluesky_geometry_uniform_positions_and_headings_all_in_the_air_at_the_s
     headings = np.degrees(np.arctan2(ends[:, 0], ends[:, 1])) % 360
     assert (np.histogram(headings, bins=4, range=(0, 360))[0] > 90).all()
     assert {d.cruise_ms for d in sc.drones} == {15.4} and {round(d.route[0][2] - sc.origin[2], 1) for d in sc.drones} == {91.4}
+
+
+def test_the_study_judges_ours_and_unresolved_on_one_set_of_metrics_and_says_when_bluesky_is_absent(tmp_path) -> None:
+    out = tmp_path / "study.md"
+    assert study.main(["--scenarios", "scenarios/head-on.toml", "--out", str(out)]) == 0
+    text = out.read_text()
+    row = next(line for line in text.splitlines() if line.startswith("| head-on "))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    los = cells[2].split(" / ")
+    assert cells[1] == "2" and los[0] == "1" and los[1] == "0", row  # unresolved 1, ours 0
+    assert los[2].startswith("-" if study.bluesky_python(None) is None else "0"), row
+    assert float(cells[4].split(" / ")[0]) > 50.0  # ours keeps the 50 m separation
+    if study.bluesky_python(None) is None:
+        assert "BlueSky: not installed here" in text
+
+
+def test_bluesky_flies_only_all_drone_straight_scenarios_and_its_tracks_stop_at_the_route_end() -> None:
+    assert study.flyable_in_bluesky(load(ROOT / "scenarios/ring-8.toml"))
+    assert not study.flyable_in_bluesky(load(ROOT / "scenarios/light-aircraft-100kt.toml"))  # a manned intruder
+    route = np.array([[0.0, 0.0, 0.0], [100.0, 0.0, 0.0]])
+    track = np.array([[np.nan] * 3, [0.0, 0.0, 0.0], [60.0, 5.0, 0.0], [100.0, 30.0, 0.0], [160.0, 30.0, 0.0]])
+    assert len(study.until_route_end(track, route)) == 4  # up to the first sample as far along as the end
