@@ -19,6 +19,7 @@ from services.common.geodesy import (
     EARTH_RADIUS_M,
     from_enu,
     near_any,
+    plane_offset_m,
     regions_of,
     to_enu,
     velocity_enu,
@@ -298,14 +299,22 @@ class TwinTable:
         return bool(hist) and abs(t - hist[-1][0]) <= self.cfg.telemetry_fresh_s
 
     def _measure_offset(self, drone: str, o: Observation) -> None:
-        hist = list(self.telemetry_seen[drone])
-        times = np.array([h[0] for h in hist])
-        if o.t < times[0] or len(hist) < 2:
+        hist = self.telemetry_seen[drone]
+        if len(hist) < 2 or o.t < hist[0][0]:
             return
-        lat = float(np.interp(o.t, times, [h[1] for h in hist]))
-        lon = float(np.interp(o.t, times, [h[2] for h in hist]))
-        alt = float(np.interp(o.t, times, [h[3] for h in hist]))
-        e, n, u = to_enu(o.lat, o.lon, o.alt_m, lat, lon, alt)
+        # The drone's own position at the report's time: linear between the two samples
+        # around it (the newest when the report is later), found from the newest back.
+        j = len(hist) - 1
+        if o.t >= hist[j][0]:
+            lat, lon, alt = hist[j][1], hist[j][2], hist[j][3]
+        else:
+            while hist[j - 1][0] > o.t:
+                j -= 1
+            (t0, la0, lo0, al0), (t1, la1, lo1, al1) = hist[j - 1], hist[j]
+            f = (o.t - t0) / (t1 - t0) if t1 > t0 else 1.0
+            lat, lon, alt = la0 + f * (la1 - la0), lo0 + f * (lo1 - lo0), al0 + f * (al1 - al0)
+        e, n = plane_offset_m(o.lat, o.lon, lat, lon)
+        u = o.alt_m - alt
         prev = self.offsets.get(drone)
         a = OFFSET_SMOOTHING
         smooth = ((e, n, u) if prev is None else
