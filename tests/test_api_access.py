@@ -65,6 +65,10 @@ TABLE = [
     ("GET", "/v1/drones/{drone_id}", lambda a: (f"/v1/drones/{_drone(a)}", None), {"bob": 404}),
     ("GET", "/v1/drones/{drone_id}/keys", lambda a: (f"/v1/drones/{_drone(a)}/keys", None),
      {"bob": 404, "tower": 403}),
+    # No deconflict here, so no drone has current bands: 404 for every caller, never another's
+    # data (the owner's 200 and another operator's 404 with live bands: tests/test_e2e_head_on.py).
+    ("GET", "/v1/drones/{drone_id}/bands", lambda a: (f"/v1/drones/{_drone(a)}/bands", None),
+     {"alice": 404, "bob": 404, "tower": 404, "root": 404}),
     ("PATCH", "/v1/drones/{drone_id}", lambda a: (f"/v1/drones/{_drone(a)}", {"max_speed_ms": 9}),
      {"bob": 404, "tower": 403}),
     ("DELETE", "/v1/drones/{drone_id}", lambda a: (f"/v1/drones/{_drone(a)}", None),
