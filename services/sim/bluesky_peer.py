@@ -29,7 +29,8 @@ FT = 0.3048
 
 
 def main(src: str, dst: str) -> int:
-    spec = json.loads(open(src).read())
+    with open(src) as f:
+        spec = json.load(f)
     import bluesky as bs  # noqa: PLC0415 - the interpreter that runs this has it
 
     bs.init(mode="sim", detached=True)
