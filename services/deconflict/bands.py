@@ -16,9 +16,10 @@ The candidate paths and the conflict test are the sweep's own
 (:func:`services.deconflict.resolve.flown_paths`, :func:`services.deconflict.resolve.judge`):
 a heading the sweep commands as conflict free lies in a ``none`` band of the same picture.
 And the sweep uses the bands where its own candidates run out: when no manoeuvre within the
-drone's diversion keeps separation, :func:`beyond_diversion` takes the free direction of the
-full circle nearest the preferred course (at the resolution's speed, fences respected), as a
-pilot reading the bands would, rather than only postponing the conflict.
+drone's diversion keeps separation and the loss comes within the resolution horizon,
+:func:`beyond_diversion` takes the direction band's free heading nearest the preferred course
+(at the resolution's speed, at most ``WIDEST_TURN_DEG`` off, on the side being flown, fences
+respected), as a pilot reading the bands would, rather than only postponing the conflict.
 """
 
 from __future__ import annotations
@@ -48,8 +49,9 @@ VERTICAL_STEP_MS = 0.5
 RECOVERY_TIE_M = 10.0
 WIDEST_TURN_DEG = 120.0
 """The widest turn :func:`beyond_diversion` takes: past it a drone flies back into the traffic
-behind it (in the rings of 16 and 32, turns to 180 degrees doubled the extra path and tripled
-the changes of side for two losses of separation fewer in five runs)."""
+behind it (in five runs of the 32-drone ring, turns to 180 degrees on either side took the
+median extra path from 28% to 62% and the most changes of side of one drone from 8 to 19, for
+4 losses of separation against 6)."""
 ALERT_LEVELS = ("advisory", "probable", "manoeuvring", "imminent")
 """The states in which a drone's bands are computed and published (DAIDALUS shows bands
 whenever an alert is on)."""
