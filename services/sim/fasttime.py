@@ -269,8 +269,9 @@ def fly_fleet(fleet: Fleet, logics: list[FlightLogic], dt: float, now: float = 0
     that fly (the same dynamics :func:`step_towards` gives one vehicle), then
     :meth:`FlightLogic.flown` each. ``fleet`` holds the vehicles' models (and is reused)."""
     rows, targets, speeds = [], [], []
+    distances = mission_distances(logics)
     for i, lg in enumerate(logics):
-        move = lg.prepare()
+        move = lg.prepare(distances[i])
         if move is None:
             lg.grounded(now)
             continue
@@ -286,8 +287,23 @@ def fly_fleet(fleet: Fleet, logics: list[FlightLogic], dt: float, now: float = 0
     tg = np.array(targets, dtype=float)
     part = Fleet(*cols[:, :6].T.copy(), *(getattr(fleet, name)[idx] for name in MODEL_COLUMNS))
     step_many(part, tg[:, 0], tg[:, 1], tg[:, 2], np.array(speeds, dtype=float), dt)
-    for k, i in enumerate(idx.tolist()):
-        logics[i].flown(part.state(k), dt, now)
+    for i, state in zip(idx.tolist(), part.states(), strict=True):
+        logics[i].flown(state, dt, now)
+
+
+def mission_distances(logics: list[FlightLogic]) -> list[float | None]:
+    """Each autopilot's distance to its current mission item (None where it flies no mission),
+    in one vectorised pass: the test :meth:`FlightLogic.prepare` makes for each at every tick."""
+    out: list[float | None] = [None] * len(logics)
+    which = [i for i, lg in enumerate(logics) if lg.flying_mission()]
+    if not which:
+        return out
+    cols = np.array([(lg.state.lat, lg.state.lon, lg.state.alt_m, *lg.mission[lg.current])
+                     for lg in (logics[i] for i in which)], dtype=float)
+    ground = haversine_m(cols[:, 0], cols[:, 1], cols[:, 3], cols[:, 4])
+    for i, d in zip(which, np.hypot(ground, cols[:, 2] - cols[:, 5]).tolist(), strict=True):
+        out[i] = d
+    return out
 
 
 SOURCE_OF_KIND = {"drone": "ec", "manned": "adsb"}
