@@ -132,8 +132,11 @@ def aircraft(sc: Resolved) -> tuple[list[Recorded], list[tuple[int, str]], list[
 
 
 # -- the run -------------------------------------------------------------------------------
-def run(sc: Resolved, resolution: bool = True, seed: int | None = None, record_every: int = 1) -> Run:
-    """Fly a scenario in fast time; ``resolution=False`` alerts but never commands."""
+def run(sc: Resolved, resolution: bool = True, seed: int | None = None, record_every: int = 1,
+        per_vehicle: bool = False) -> Run:
+    """Fly a scenario in fast time; ``resolution=False`` alerts but never commands.
+    ``per_vehicle``: each autopilot ticks on its own (:meth:`FlightLogic.tick`), as before the
+    fleet step: the same flight, the baseline of ``bench/fasttime.py``."""
     seed = sc.seed if seed is None else seed
     rng = np.random.default_rng(seed)
     dt = sc.dt_s
@@ -260,7 +263,11 @@ def run(sc: Resolved, resolution: bool = True, seed: int | None = None, record_e
             _due, _s, drone, resp = heapq.heappop(pending)
             apply(logics[drone], resp)
         # 4. Fly on: each autopilot's logic says where to, one vectorised step flies them all.
-        fly_fleet(fleet, [logics[d.id] for d in sc.drones], dt)
+        if per_vehicle:
+            for d in sc.drones:
+                logics[d.id].tick(dt)
+        else:
+            fly_fleet(fleet, [logics[d.id] for d in sc.drones], dt)
     return out
 
 
