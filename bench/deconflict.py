@@ -54,6 +54,7 @@ from services.deconflict.picture import (  # noqa: E402
     reach_pair_m,
 )
 from services.deconflict.policy import DroneState  # noqa: E402
+from services.sim.study import bluesky_python  # noqa: E402
 
 LAT0, LON0 = 47.0, 8.0
 KINDS = (("protected", 0.10, (5, 20), (30, 150)), ("drone", 0.60, (5, 20), (30, 150)),
@@ -291,16 +292,6 @@ def time_bluesky(w: dict, python: str) -> tuple[float, float, str] | None:
             return None
     full, same, how = out.stdout.strip().splitlines()[-1].split()
     return float(full), float(same), how
-
-
-def bluesky_python(given: str | None) -> str | None:
-    if given:
-        return given
-    try:
-        import bluesky.traffic.asas.cstatebased  # noqa: F401
-    except ImportError:
-        return None
-    return sys.executable
 
 
 def main(argv: list[str] | None = None) -> int:

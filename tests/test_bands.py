@@ -18,7 +18,7 @@ from services.deconflict.bands import (
     ranges,
     summary,
 )
-from services.deconflict.policy import DroneState, step
+from services.deconflict.policy import DroneState, situation, step
 from services.deconflict.resolve import plan_horizon_s, sample_times, sweep
 from tests.test_resolution import CFG, at, flight, info, twin
 
@@ -174,3 +174,15 @@ def test_where_nothing_within_the_diversion_is_free_the_sweep_takes_the_bands_fr
                        np.full(33, 65.0), np.full(33, 20.0), CFG, 0.0)
     assert in_band(b.horizontal, 0.0, circular=True) == "near"
     assert not any(in_band(b.horizontal, h % 360, circular=True) == "none" for h in range(-60, 61, 5))
+
+
+def test_traffic_only_the_drone_s_top_speed_can_reach_is_in_its_speed_bands() -> None:
+    """A drone creeping at 5 m/s (top speed 15) with a hovering drone 800 m ahead: at its present
+    speed that traffic is beyond its reach in the lookahead, at 15 m/s it is met in about 50 s.
+    The neighbours are searched at the top speed, so the speed band says so instead of calling
+    the fast speeds free."""
+    me = twin("T-d1", 0, 0, vn=5.0, drone="d1")
+    ahead = twin("H1", 0, 800.0)
+    b = situation(me, [ahead], info("d1", max_speed_ms=15.0), None, CFG, 0.0).guidance()
+    assert in_band(b.speed, 15.0) == "far", b.speed
+    assert in_band(b.speed, 5.0) == "none", b.speed

@@ -28,7 +28,7 @@ import numpy as np
 from services.common.config import DeconflictConfig
 from services.common.geodesy import near_any, to_enu
 from services.common.schemas import DroneInfo, FlightInfo, GeofenceInfo, GuidanceBands, Twin
-from services.deconflict.bands import ALERT_LEVELS, guidance_bands
+from services.deconflict.bands import ALERT_LEVELS
 from services.deconflict.intent import Intent, next_leg
 from services.deconflict.picture import (
     Picture,
@@ -252,7 +252,8 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
              if drones[d].transponder and twins[r].id != drones[d].transponder}
     row_of_id = {tw.id: i for i, tw in enumerate(twins) if tw.id in apart} if apart else {}
     exclude = np.array([row_of_id.get(drones[d].transponder, -1) for d in ids], dtype=np.int64)
-    me, other = neighbours(pic, protected, exclude, cfg)
+    top_speed = np.array([drones[d].max_speed_ms for d in ids], dtype=float)
+    me, other = neighbours(pic, protected, exclude, cfg, top_speed=top_speed)
     table = assess_pairs(pic, me, other, cfg)
     order = np.argsort(table.me, kind="stable")
     starts = np.searchsorted(table.me[order], protected, side="left")
@@ -323,11 +324,7 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
         plans.made.pop(drone_id, None)
         if state.plan is not None and state.level == "manoeuvring":
             plans[drone_id] = state.plan
-        guidance = None
-        if bands and state.level in ALERT_LEVELS:
-            paths_k, h_k, v_k, _ids = sit.others_paths()
-            guidance = guidance_bands(pic.vel[rows[k]], drones[drone_id], paths_k, h_k, v_k, cfg, now,
-                                      twins[rows[k]].region)
+        guidance = sit.guidance() if bands and state.level in ALERT_LEVELS else None
         out.append(Outcome(drone_id, twins[rows[k]], state, transitions, responses, guidance))
     if stats is not None:
         stats.waiting = waited

@@ -108,7 +108,7 @@ def _groups(speed: np.ndarray, alt: np.ndarray) -> list[np.ndarray]:
 
 
 def neighbours(pic: Picture, protected: np.ndarray, exclude: np.ndarray, cfg: DeconflictConfig,
-               index: type = GridIndex) -> tuple[np.ndarray, np.ndarray]:
+               index: type = GridIndex, top_speed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(me, other) rows of every pair that can matter: within reach horizontally and vertically.
 
     ``protected``: rows of the protected drones; ``exclude``: per protected
@@ -117,11 +117,17 @@ def neighbours(pic: Picture, protected: np.ndarray, exclude: np.ndarray, cfg: De
     grid, searched only by the drones that can reach its heights, with a radius
     from the group's fastest track; then every candidate is checked with both
     actual speeds. ``index``: the spatial index class (``build(xy, cell)`` then
-    ``query_distances(centres, radii)``); another one only in benchmarks.
+    ``query_distances(centres, radii)``); another one only in benchmarks. ``top_speed``: per
+    protected drone the fastest it may be sent (its registered top speed): its reach is searched
+    at that speed, since a resolution, a return or a pilot reading its speed bands may fly it so
+    (the picture's own speeds only say how fast it goes now).
     """
     if len(protected) == 0 or len(pic.twins) < 2:
         return np.empty(0, np.int64), np.empty(0, np.int64)
     speed = np.maximum(np.hypot(pic.intent[:, 0], pic.intent[:, 1]), np.hypot(pic.vel[:, 0], pic.vel[:, 1]))
+    if top_speed is not None:
+        speed = speed.copy()
+        speed[protected] = np.maximum(speed[protected], top_speed)
     horizon = max(cfg.lookahead_s, cfg.resolve_horizon_s)
     v_floor = max(cfg.advisory_v_m, cfg.separation_v_m)
     mine = speed[protected]

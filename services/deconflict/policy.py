@@ -34,7 +34,15 @@ from services.common.geodesy import (
     plane_offset_m,
     to_enu,
 )
-from services.common.schemas import DroneInfo, FlightInfo, GeofenceInfo, Level, Twin, Waypoint
+from services.common.schemas import (
+    DroneInfo,
+    FlightInfo,
+    GeofenceInfo,
+    GuidanceBands,
+    Level,
+    Twin,
+    Waypoint,
+)
 from services.deconflict.bands import beyond_diversion, guidance_bands
 from services.deconflict.bands import summary as bands_summary
 from services.deconflict.intent import (
@@ -203,6 +211,16 @@ class Situation:
     straight: tuple[np.ndarray, np.ndarray] | None = None
     """This drone's rows of the cycle's batched straight paths and their prefilter."""
     _paths: tuple | None = None
+    _bands: GuidanceBands | None = None
+
+    def guidance(self) -> GuidanceBands:
+        """This drone's guidance bands against the same neighbours' paths its sweep uses
+        (computed once per step: the pilot's advisory and the published bands are one)."""
+        if self._bands is None:
+            paths, h_min, v_min, _ids = self.others_paths()
+            self._bands = guidance_bands(self.pic.vel[self.row], self.drone, paths, h_min, v_min, self.cfg,
+                                         self.now, self.pic.twins[self.row].region)
+        return self._bands
 
     @property
     def may_conflict(self) -> bool:
@@ -791,8 +809,7 @@ def _advise_pilot(state: DroneState, sit: Situation, kin: Kinematics, go) -> Non
     state.suggested = advice
     state.last_advisory_t = sit.now
     pair = next((p for p in state.pairs if p.other == other), None)
-    paths, h_min, v_min, _ids = sit.others_paths()
-    guidance = bands_summary(guidance_bands(sit.pic.vel[sit.row], sit.drone, paths, h_min, v_min, sit.cfg, sit.now))
+    guidance = bands_summary(sit.guidance())
     go("advisory", f"conflict with {other} in {t_first:.0f} s: pilot advised {advice} ({guidance})", pair)
 
 
@@ -802,9 +819,9 @@ def situation(me: Twin, others: list[Twin], drone: DroneInfo | None, flight: Fli
     pic = build_picture([me, *others], now)
     protected = np.array([0])
     exclude = np.array([next((i for i, o in enumerate([me, *others]) if drone and i and o.id == drone.transponder), -1)])
-    a, b = neighbours(pic, protected, exclude, cfg)
-    table = assess_pairs(pic, a, b, cfg)
     info = drone or DroneInfo(id=me.drone or me.id, operator="", transponder=me.id)
+    a, b = neighbours(pic, protected, exclude, cfg, top_speed=np.array([info.max_speed_ms]) if drone else None)
+    table = assess_pairs(pic, a, b, cfg)
     return Situation(now, pic, 0, table, np.arange(len(table)), info, flight, cfg, {}, fences or [])
 
 

@@ -560,7 +560,10 @@ class Deconflict:
                                 pctd_m=pair.other_pctd, risk=RISK_NAMES[pair.risk], p_c=pair.p_c,
                                 distance_m=pair.distance_m)
                     puts.append((self.keys.zones(o.me.region, pair.other), encode(zone)))
-            if o.bands is not None:
+            if o.bands is not None and o.drone in self.watch.now_protected:
+                # Bands say which ways are free: only for a drone whose chain was whole at the
+                # last judgement; for one whose chain is broken this picture is not to be trusted,
+                # so none are said (the api's last ones age out in 2 s).
                 puts.append((self.keys.bands(o.me.region, o.drone), encode(o.bands)))
             for tr in o.transitions:
                 puts.append(self._alert(o.drone, o.me.region, tr, now))

@@ -142,10 +142,11 @@ def bluesky_sides(sc: Resolved, python: str, record_s: float) -> tuple[Side, Sid
 
 
 def bluesky_python(given: str | None) -> str | None:
+    """The interpreter that has BlueSky: ``given``, else this one if it imports, else None."""
     if given:
         return given
     try:
-        import bluesky  # noqa: F401, PLC0415
+        import bluesky.traffic.asas.cstatebased  # noqa: F401, PLC0415 - its C++ detection, which bench/deconflict times
     except ImportError:
         return None
     return sys.executable
