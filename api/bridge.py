@@ -116,7 +116,7 @@ BANDS_FRESH_S = 2.0
 """Guidance bands older than this are no longer shown: deconflict renews them at every step of
 a drone in an alert state, and stops when the alert is over."""
 STATUS_FRESH_S = 2.0
-"""A deconflict status older than this says nothing of now (they come twice a second)."""
+"""A deconflict status older than this says nothing of now (they come at most 0.5 s apart)."""
 
 
 def protection_by_region(now: float, statuses: list[tuple[float, Protection]],

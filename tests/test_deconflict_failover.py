@@ -79,7 +79,7 @@ def test_sigkill_of_the_active_mid_manoeuvre_the_standby_goes_on(stack: Stack) -
     gap = beat_gap(out, done["t"])
     print(f"SIGKILL of the active: standby active after {takeover:.2f} s, longest heartbeat gap {gap:.2f} s, "
           f"closest approach {out['min_sep']:.1f} m")
-    assert takeover <= 1.0 and gap <= 1.5, (takeover, gap)
+    assert takeover <= 1.0 and gap <= 1.0, (takeover, gap)  # the 1 s for a SIGKILL (measured 0.42 s)
     # The manoeuvre went on under the new epoch, and the drone came back to its route.
     assert any(c.epoch == newer[0].epoch for c in out["cmd"] if c.type in ("reposition", "resume"))
     assert_returned(out)

@@ -13,6 +13,8 @@ import time
 
 import pytest
 
+from api.bridge import DECONFLICT_SILENT_S
+from tests.netns import longest_gap
 from tests.stack import Stack
 from tests.test_deconflict_shards_live import (
     WEST,
@@ -47,6 +49,13 @@ def test_the_standby_of_a_shard_goes_on_with_the_manoeuvre_after_its_active_is_k
     takeover = newer[0].t - done["t"]
     print(f"SIGKILL of the west active: its standby active after {takeover:.2f} s")
     assert takeover <= 1.0, takeover
+    # The longest a drone went unjudged across the kill, as the api's watchdog sees it (the
+    # statuses of every instance): within its tolerance, or it alerts ``unprotected``.
+    for drone in ("d1", "d2"):
+        judged = sorted(p.t for p in out["prot"] if drone in p.protected or drone in p.unprotected)
+        gap = longest_gap(judged, done["t"] - 1.0, done["t"] + 3.0)
+        print(f"{drone}: longest time unjudged across the kill {gap:.2f} s")
+        assert gap <= DECONFLICT_SILENT_S, (drone, gap)
     assert_decided_together(out)
     survivor = next(n for n in out["run"]["names"]["west"] if n != done["name"])
     line = next(ln for ln in stack.log(survivor).splitlines() if "became active" in ln)

@@ -21,7 +21,15 @@ import pytest
 from services.common.geodesy import destination, haversine_m, region_of
 from services.common.keys import Keys
 from services.common.routes import route_arg
-from services.common.schemas import Alert, Claim, Command, CommandAck, LinkState, Telemetry
+from services.common.schemas import (
+    Alert,
+    Claim,
+    Command,
+    CommandAck,
+    LinkState,
+    Protection,
+    Telemetry,
+)
 from tests.stack import Stack, free_port
 from tests.test_e2e_head_on import SEPARATION_M, gather
 
@@ -88,7 +96,8 @@ def fly_across(stack: Stack, fault=None) -> dict:
     session = stack.session()
     subs = {name: stack.subscribe(session, key) for name, key in {
         "alert": keys.alert(), "cmd": keys.cmd(), "ack": keys.cmd_ack(), "tel": keys.telemetry(),
-        "claim": keys.deconflict_claim("*"), "beat": keys.heartbeat(), "link": keys.link()}.items()}
+        "claim": keys.deconflict_claim("*"), "beat": keys.heartbeat(), "link": keys.link(),
+        "prot": keys.protection()}.items()}
     t0 = time.time() + DELAY_S
     for k, (drone, route) in enumerate(plans.items(), start=1):
         register(http, drone, f"EC000{k}", route, k - 1)
@@ -100,7 +109,7 @@ def fly_across(stack: Stack, fault=None) -> dict:
                     "--transponder", f"EC000{k}", "--start-at", str(t0))
         stack.start(f"link-{drone}", "link", "--drone", drone, "--mavlink", f"udpout:127.0.0.1:{port}")
     kinds = {"alert": Alert, "cmd": Command, "ack": CommandAck, "tel": Telemetry, "claim": Claim,
-             "beat": Command, "link": LinkState}
+             "beat": Command, "link": LinkState, "prot": Protection}
     events: dict[str, list] = {name: [] for name in kinds}
     run = {"events": events, "stack": stack, "names": names, "gone": set()}
     gather(subs, kinds, events, t0 + 2 * HALF_M / SPEED + 25.0, 0.5, (lambda: fault(run)) if fault else None)

@@ -32,6 +32,9 @@ DRONE = "mesh-d1"
 TRANSPONDER = "EC7701"
 ENCOUNTER_S = 25.0
 MAX_UNPROTECTED_S = 3.0
+ONE_PROCESS_KILLED_S = 1.0
+"""The issue's bound for a SIGKILL of any one process (measured 0.43 s), also held by a cut
+link the mesh routes around (0.43 s); a restarted router (2.8 s) gets MAX_UNPROTECTED_S."""
 
 reason = available()
 pytestmark = [pytest.mark.timeout(240),
@@ -138,13 +141,13 @@ def active_tracker(hosts: Hosts) -> str:
     return actives[0]
 
 
-def report(fault: str, mesh, start: float, end: float) -> float:
+def report(fault: str, mesh, start: float, end: float, limit: float = MAX_UNPROTECTED_S) -> float:
     """The figure of one fault (printed with ``-s``; the note quotes it), and the check."""
     gap = longest_unprotected(mesh, start, end)
     alerts = [f"{a['level']}: {a['reason']}" for a in drone_alerts(mesh, start)
               if a["level"] in ("unprotected", "protected")]
     print(f"\n{fault}: longest without protection {gap:.2f} s; alerts {alerts or 'none'}")
-    assert gap <= MAX_UNPROTECTED_S, (fault, gap)
+    assert gap <= limit, (fault, gap)
     return gap
 
 
@@ -197,7 +200,7 @@ def test_sigkill_of_the_active_tracker_shard_the_standby_takes_over(mesh) -> Non
     hosts.procs.pop(victim)
     assert active_tracker(hosts) == survivor
     end = time.time()
-    report("SIGKILL active tracker", mesh, start, end)
+    report("SIGKILL active tracker", mesh, start, end, ONE_PROCESS_KILLED_S)
     assert_alerts_paired(drone_alerts(mesh, start))
     # A new standby for the next faults (it joins as the younger one).
     hosts.start("b", victim, "tracker", "tracker")
@@ -236,7 +239,7 @@ def test_cut_link_between_b_and_c_reroutes_through_a(mesh) -> None:
     hosts.set_link("b", "c", up=True)
     time.sleep(4.0)
     end = time.time()
-    report("link b-c down 8 s", mesh, start, end)
+    report("link b-c down 8 s", mesh, start, end, ONE_PROCESS_KILLED_S)
     assert_alerts_paired(drone_alerts(mesh, start))
     # Commands still flowed b -> c while the direct link was down: protection needs the link token.
     during = [r for r in rows(mesh) if r["kind"] == "protection" and start + 4 <= r["rx"] <= cut_end]

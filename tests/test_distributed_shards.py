@@ -51,8 +51,10 @@ from tests.test_deconflict_shards_live import (
 from tests.test_e2e_head_on import SEPARATION_M
 
 DRONES = ["shard-d1", "shard-d2"]
-MAX_UNPROTECTED_S = 1.5
-"""Statuses come every 0.5 s: a takeover or handoff that costs one status is 1.0 s apart."""
+MAX_UNPROTECTED_S = 1.0
+"""The issue's bound for a SIGKILL of any one process. Statuses come at most 0.5 s apart (0.4 s
+at 5 Hz cycles: services.deconflict.service.STATUS_PERIOD_S): a takeover or handoff that costs
+one status leaves 0.8 s (measured here 0.47-0.58 s)."""
 
 reason = available()
 pytestmark = [pytest.mark.timeout(300),

@@ -76,7 +76,7 @@ class Keys:
         return f"{self.prefix}/unknown/{region}/{track}"
 
     def protection(self, instance: str = "*") -> str:
-        """Which drones a deconflict instance protects now (a status, twice a second)."""
+        """Which drones a deconflict instance protects now (a status, at most 0.5 s apart)."""
         return f"{self.prefix}/protection/{instance}"
 
     def cmd(self, drone: str = "*") -> str:

@@ -119,9 +119,13 @@ FOREIGN_MAX_AGE_S = 3 * FULL_STATE_S
 """Another shard's drone state is used for its plan while this fresh (its owner publishes it every
 FULL_STATE_S, and at each change)."""
 STATUS_PERIOD_S = 0.5
+"""The protection status (and each drone's heartbeat) is published at most this far apart: at the
+cycle before which this would be exceeded (at 5 Hz cycles, every 0.4 s). Waiting for the first
+cycle at or past it spaced them 0.6 s, and the api's watchdog (api.bridge.DECONFLICT_SILENT_S,
+1.25 s) then had 0.65 s left for a standby's takeover and first cycle after a SIGKILL: a loaded
+machine used it up (tests/test_deconflict_shards_failover.py)."""
 GROUND_SPEED_MS = 3.0
 """A drone whose twin moves faster than this is not on the ground, whatever its agent says."""
-"""The protection status is published this often."""
 
 
 def planned_start(flight: FlightInfo | None) -> tuple[float, float] | None:
@@ -622,7 +626,7 @@ class Deconflict:
 
     def protection(self, registry: RegistryView, now: float, twins: list[Twin],
                    grounded: set[str] = frozenset()) -> list[tuple[str, bytes]]:
-        """Alerts for drones that lost (or regained) protection; twice a second the status, and a
+        """Alerts for drones that lost (or regained) protection; at most STATUS_PERIOD_S apart the status, and a
         signed heartbeat to each drone with an active flight saying whether it is protected (its
         link agent's dead-man's switch, and the command path's echo). A drone on the ground is
         listed ``on_ground``: its chain is judged (its heartbeat says whether it would be
@@ -653,7 +657,7 @@ class Deconflict:
         protected = sorted(self.watch.now_protected)
         unprotected = sorted(flying - self.watch.now_protected)
         UNPROTECTED.set(len(unprotected))
-        if now >= self.next_status:
+        if now + 1.0 / self.settings.deconflict.cycle_hz > self.next_status:  # the next cycle is too late
             self.next_status = now + STATUS_PERIOD_S
             puts.append((self.keys.protection(self.instance),
                          encode(Protection(t=now, instance=self.instance, protected=protected,
