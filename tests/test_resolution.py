@@ -25,7 +25,15 @@ from services.deconflict.conflicts import conflict_times, first_conflict, straig
 from services.deconflict.cycle import CycleStats, cycle
 from services.deconflict.failover import decode_state, encode_state
 from services.deconflict.index import GridIndex
-from services.deconflict.intent import along, next_leg, route_intent, sample
+from services.deconflict.intent import (
+    Intent,
+    along,
+    next_leg,
+    route_intent,
+    route_points,
+    sample,
+    sample_many,
+)
 from services.deconflict.policy import DroneState, Response, assess, step
 from services.deconflict.resolve import icrz_target, sample_times, sweep
 
@@ -600,3 +608,35 @@ def test_advisory_and_manoeuvre_are_within_5_s_before_daidalus_levels(name: str)
     assert advisory is not None and manoeuvre is not None, (advisory, manoeuvre)
     assert level_1 - 5.0 <= advisory <= level_1 + dt, (name, level_1, advisory)
     assert level_2 - 5.0 <= manoeuvre <= level_2 + dt, (name, level_2, manoeuvre)
+
+
+def test_sampling_many_plans_at_once_is_sampling_each() -> None:
+    """``sample_many`` (the neighbours' plans of a step in one pass) against ``sample`` one plan
+    at a time: hovering, straight and multi-leg plans, repeated points, speeds from 0 to 60 m/s."""
+    rng = np.random.default_rng(7)
+    times = sample_times(CFG)
+    origin = (47.4, 8.5, 90.0)
+    for _trial in range(200):
+        plans = []
+        for _k in range(int(rng.integers(1, 25))):
+            n = int(rng.integers(1, 6))
+            pts = np.column_stack([47.4 + rng.normal(0, 0.01, n), 8.5 + rng.normal(0, 0.01, n),
+                                   100 + rng.normal(0, 20, n)])
+            if n > 2 and rng.random() < 0.3:
+                pts[2] = pts[1]
+            plans.append(Intent(pts, float(rng.choice([0.0, 5.0, 15.0, 60.0]))))
+        want = np.stack([sample(p, origin, times) for p in plans])
+        assert np.abs(sample_many(plans, origin, times) - want).max() < 1e-6
+    assert sample_many([], origin, times).shape == (0, len(times), 3)
+
+
+def test_a_route_intent_is_the_route_ahead_from_here_and_a_new_route_is_read_anew() -> None:
+    f = flight("d1", (0.0, 0.0), (1000.0, 0.0))
+    f = msgspec.structs.replace(f, route=[*f.route, Waypoint(lat=f.route[-1].lat + 0.01, lon=f.route[-1].lon,
+                                                             alt_m=120.0)])
+    here = (f.route[0].lat, f.route[0].lon + 0.001, 100.0)
+    got = route_intent(f, 1, here, 10.0, CFG.on_route_m)
+    assert np.array_equal(got.points, along(f.route[1:], here, 10.0, "route").points) and got.kind == "route"
+    moved = msgspec.structs.replace(f, route=[msgspec.structs.replace(w, alt_m=w.alt_m + 50) for w in f.route])
+    assert route_points(moved.route)[:, 2].tolist() == [w.alt_m for w in moved.route]
+    assert not route_points(f.route).flags.writeable

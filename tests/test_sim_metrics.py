@@ -3,7 +3,9 @@ determinism of fast time, and the DAIDALUS export."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,6 +18,7 @@ from services.sim.metrics import (
     episodes,
     extra_path,
     pair_result,
+    pairs_of,
     progress_along,
     reversals,
 )
@@ -204,3 +207,21 @@ def test_scale_scenarios_load_outside_the_library(name: str, drones: int) -> Non
 
     sc = load(LIBRARY / "scale" / f"{name}.toml")
     assert len(sc.drones) == drones and not list(LIBRARY.glob(f"{name}.toml"))
+
+
+ENCOUNTERS = sorted(p.stem for p in (Path(__file__).parents[1] / "scenarios").glob("*.toml")
+                    if not p.stem.startswith(("random-", "ring-")))
+
+
+@pytest.mark.parametrize("name", ENCOUNTERS)
+def test_library_encounters_start_at_least_120_s_before_their_closest_approach(name: str) -> None:
+    """Flown without resolution, every loss of separation of a library encounter comes at least
+    120 s into the run: the alert and decision leads then measure a decision, not the first
+    track (the paper's scenarios started 60 s before it, the lookahead itself). Half-second
+    steps and no recorded traffic: only when the scenario's own aircraft meet is asked."""
+    sc = load(Path(__file__).parents[1] / "scenarios" / f"{name}.toml")
+    flown = run(dataclasses.replace(sc, dt_s=0.5, traffic=[]), False)
+    conflicts = [p for p in pairs_of(flown, sc.metrics) if p.los_events]
+    assert conflicts or name == "paper-three-heterogeneous", name  # that one converges without a loss
+    for p in conflicts:
+        assert p.first_los_t is not None and p.t_cpa >= 120.0 - 1.0, (name, p.a, p.b, p.t_cpa)

@@ -130,13 +130,13 @@ def near_any(lat: ArrayLike, lon: ArrayLike, lat_pts: ArrayLike, lon_pts: ArrayL
 
 
 def points_to_enu(points: np.ndarray, origin: tuple[float, float, float]) -> np.ndarray:
-    """:func:`to_enu` of a few (lat, lon, alt) rows ``[N, 3]`` around one origin, without its
+    """:func:`to_enu` of (lat, lon, alt) rows ``[..., 3]`` around one origin, without its
     broadcasting overhead."""
     k = math.pi / 180.0 * EARTH_RADIUS_M
     out = np.empty_like(points, dtype=float)
-    out[:, 0] = (points[:, 1] - origin[1]) * (k * math.cos(math.radians(origin[0])))
-    out[:, 1] = (points[:, 0] - origin[0]) * k
-    out[:, 2] = points[:, 2] - origin[2]
+    out[..., 0] = (points[..., 1] - origin[1]) * (k * math.cos(math.radians(origin[0])))
+    out[..., 1] = (points[..., 0] - origin[0]) * k
+    out[..., 2] = points[..., 2] - origin[2]
     return out
 
 

@@ -79,6 +79,36 @@ def sample(intent: Intent, origin: tuple[float, float, float], times: np.ndarray
     return np.stack([np.interp(s, cum, pts[:, c]) for c in range(3)], axis=-1)
 
 
+def sample_many(intents: list[Intent], origin: tuple[float, float, float], times: np.ndarray) -> np.ndarray:
+    """:func:`sample` of many intents around one origin at once, ``[N, K, 3]``: one pass over
+    all of them padded to the longest (each padded with its last point, a segment of length 0
+    that no distance flown reaches past), the segment found by counting the breakpoints below
+    each distance, as ``np.interp`` does. A drone sees a few dozen planned neighbours in a
+    cycle; one call each was the fast time's largest single cost at 1000 drones."""
+    times = np.asarray(times, dtype=float)
+    if not intents:
+        return np.empty((0, len(times), 3))
+    longest = max(len(it.points) for it in intents)
+    geo = np.empty((len(intents), longest, 3))
+    for i, it in enumerate(intents):
+        n = len(it.points)
+        geo[i, :n] = it.points
+        geo[i, n:] = it.points[-1]
+    pts = points_to_enu(geo, origin)
+    if longest == 1:
+        return np.repeat(pts, len(times), axis=1)
+    seg = np.sqrt((np.diff(pts, axis=1) ** 2).sum(axis=2))  # [N, P-1]
+    cum = np.concatenate([np.zeros((len(intents), 1)), np.cumsum(seg, axis=1)], axis=1)
+    speed = np.array([max(it.speed_ms, 0.0) for it in intents])
+    dist = np.minimum(times[None, :] * speed[:, None], cum[:, -1:])  # [N, K]
+    j = np.minimum((cum[:, None, 1:] < dist[:, :, None]).sum(axis=2), longest - 2)  # segment of each sample
+    rows = np.arange(len(intents))[:, None]
+    start, length = cum[rows, j], seg[rows, j]
+    frac = np.divide(dist - start, length, out=np.zeros_like(dist), where=length > 0)
+    a = pts[rows, j]
+    return a + frac[..., None] * (pts[rows, j + 1] - a)
+
+
 def next_leg(route: list[Waypoint], leg: int, lat: float, lon: float, tolerance_m: float) -> int:
     """The waypoint a drone on its route flies to, advanced past those it has reached or passed."""
     leg = max(1, min(leg, len(route) - 1)) if len(route) > 1 else 0
@@ -134,4 +164,29 @@ def route_intent(flight: FlightInfo | None, leg: int, here: tuple[float, float, 
         norm = math.hypot(abe, abn) * speed
         if norm > 0 and (abe * vel[0] + abn * vel[1]) / norm < math.cos(math.radians(CONFORM_HEADING_DEG)):
             return None
-    return along(flight.route[leg:], here, speed, "route")
+    rest = route_points(flight.route)[leg:]
+    pts = np.empty((len(rest) + 1, 3))
+    pts[0], pts[1:] = here, rest
+    return Intent(pts, speed, "route")
+
+
+_ROUTE_POINTS: dict[int, tuple[list[Waypoint], np.ndarray]] = {}
+ROUTE_POINTS_KEPT = 20_000
+"""Routes whose points are kept as arrays (far more than a shard's active flights)."""
+
+
+def route_points(route: list[Waypoint]) -> np.ndarray:
+    """A route's (lat, lon, alt) rows, made once per route list: every protected drone's intent
+    and every neighbour's planned path is built along its route each cycle (at 1000 drones one
+    array of Waypoints each was a tenth of fast time). Keyed by the list's identity, the list
+    held with it (its id cannot be reused while it is here); a flight changed in the registry
+    is a new list. Read only."""
+    held = _ROUTE_POINTS.get(id(route))
+    if held is not None and held[0] is route and len(held[1]) == len(route):
+        return held[1]
+    if len(_ROUTE_POINTS) >= ROUTE_POINTS_KEPT:
+        _ROUTE_POINTS.clear()
+    arr = np.array([(w.lat, w.lon, w.alt_m) for w in route], dtype=float).reshape(-1, 3)
+    arr.flags.writeable = False
+    _ROUTE_POINTS[id(route)] = (route, arr)
+    return arr

@@ -51,6 +51,7 @@ from services.deconflict.intent import (
     next_leg,
     route_intent,
     sample,
+    sample_many,
     straight,
 )
 from services.deconflict.manoeuvre import Capability, Kinematics, manoeuvre
@@ -263,10 +264,10 @@ class Situation:
             paths, keep = straight_paths(self.pic, np.full(len(other), self.row), other, h_min,
                                          np.array([self.drone.max_speed_ms]), times)
         registered = np.flatnonzero(self.pic.registered[other])
-        for k in registered:
-            plan = self.plans.get(self.pic.twins[int(other[k])].drone or "")
-            if plan is not None:
-                paths[k] = sample(plan, self.here, times)
+        planned = [(int(k), self.plans.get(self.pic.twins[int(other[k])].drone or "")) for k in registered]
+        planned = [(k, plan) for k, plan in planned if plan is not None]
+        if planned:
+            paths[[k for k, _p in planned]] = sample_many([p for _k, p in planned], self.here, times)
         if len(registered):
             mine = max(self.drone.max_speed_ms, float(np.linalg.norm(self.pic.vel[self.row]))) * times
             gap = np.hypot(paths[registered, :, 0], paths[registered, :, 1]) - mine[None, :]
