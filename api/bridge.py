@@ -338,12 +338,20 @@ class Bridge:
             status = decode(sample.payload.to_bytes(), Protection)
         except Exception:  # a bad status is no status
             return
-        now = self.last_fabric = time.time()
+        self.note_status(status, time.time())
+
+    def note_status(self, status: Protection, now: float) -> None:
+        """Who deconflict judged, and how. A drone said not protected loses its guidance bands
+        at once: bands say which ways are free, and once its chain is broken nobody vouches for
+        that (deconflict stops sending them; the last ones would otherwise be served 2 s more)."""
+        self.last_fabric = now
         for verdict, drones in (("protected", status.protected), ("on_ground", status.on_ground),
                                 ("unprotected", status.unprotected)):
             for drone in drones:
                 self.judged[drone] = now
                 self.verdicts[drone] = verdict
+                if verdict != "protected":
+                    self.bands.pop(drone, None)
         self.statuses[status.instance] = (now, status)
 
     def _watch_deconflict(self) -> None:
@@ -407,6 +415,8 @@ class Bridge:
             region_of(route[0]["lat"], route[0]["lon"], self.settings.grid.tile_deg) if route else "unknown")
         alert = Alert(t=time.time(), id=uuid.uuid4().hex, drone=drone, region=region, level=level,
                       previous=previous, reason=reason)
+        if level == "unprotected":  # no deconflict vouches for its bands now (note_status)
+            self.bands.pop(drone, None)
         log(logger, logging.WARNING if level == "unprotected" else logging.INFO, "alert",
             drone=drone, level=level, reason=reason, by="api watchdog")
         self._put_alert(alert)

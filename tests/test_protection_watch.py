@@ -262,3 +262,22 @@ def test_the_traffic_operators_protection_stream_groups_by_region_and_unprotecte
     assert out["n47e008"]["unprotected"] == {"d2": "ingest silent for 1.6 s"}  # any live instance's no
     assert out["n46e007"]["on_ground"] == ["d4"] and set(out) == {"n47e008", "n46e007"}
     assert protection_by_region(NOW, [(NOW - 3.0, a)], {}) == {}
+
+
+def test_the_api_drops_a_drones_guidance_bands_once_it_is_said_not_protected(tmp_path) -> None:
+    """Bands say which ways are free: the api serves them (REST, streams, frames) only while the
+    drone is judged protected; a status naming it unprotected, or the api's own watchdog
+    alerting it, drops them at once instead of 2 s later."""
+    from api.bridge import Bridge
+    from services.common.config import Settings
+    from services.common.schemas import Protection
+
+    bridge = Bridge(Settings(), None, None)
+    bridge.bands = {"d1": {"t": NOW}, "d2": {"t": NOW}, "d3": {"t": NOW}}
+    bridge.note_status(Protection(t=NOW, instance="i1", protected=["d1"], unprotected=["d2"],
+                                  on_ground=["d3"]), NOW)
+    assert set(bridge.bands) == {"d1"} and bridge.verdicts == {"d1": "protected", "d2": "unprotected",
+                                                              "d3": "on_ground"}
+    bridge._put_alert = lambda alert: None  # what the alert goes on to (zenoh, the store) is not under test
+    bridge._watchdog_alert("d1", {"route": []}, "unprotected", "protected", "no deconflict has judged it")
+    assert bridge.bands == {}

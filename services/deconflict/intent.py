@@ -57,9 +57,13 @@ def straight(lat: float, lon: float, alt: float, vel: np.ndarray) -> Intent:
 
 def along(points: list[Waypoint] | np.ndarray, start: tuple[float, float, float], speed: float,
           kind: str) -> Intent:
-    """From ``start`` through ``points`` at ``speed``."""
-    pts = np.array([(w.lat, w.lon, w.alt_m) if isinstance(w, Waypoint) else tuple(w) for w in points])
-    return Intent(np.vstack([np.array(start)[None, :], pts.reshape(-1, 3)]), speed, kind)
+    """From ``start`` through ``points`` (Waypoints, or (lat, lon, alt) rows) at ``speed``."""
+    if not isinstance(points, np.ndarray):
+        points = np.array([(w.lat, w.lon, w.alt_m) if isinstance(w, Waypoint) else tuple(w) for w in points])
+    rows = points.reshape(-1, 3)
+    pts = np.empty((len(rows) + 1, 3))
+    pts[0], pts[1:] = start, rows
+    return Intent(pts, speed, kind)
 
 
 def sample(intent: Intent, origin: tuple[float, float, float], times: np.ndarray) -> np.ndarray:
@@ -164,10 +168,7 @@ def route_intent(flight: FlightInfo | None, leg: int, here: tuple[float, float, 
         norm = math.hypot(abe, abn) * speed
         if norm > 0 and (abe * vel[0] + abn * vel[1]) / norm < math.cos(math.radians(CONFORM_HEADING_DEG)):
             return None
-    rest = route_points(flight.route)[leg:]
-    pts = np.empty((len(rest) + 1, 3))
-    pts[0], pts[1:] = here, rest
-    return Intent(pts, speed, "route")
+    return along(route_points(flight.route)[leg:], here, speed, "route")
 
 
 _ROUTE_POINTS: dict[int, tuple[list[Waypoint], np.ndarray]] = {}
