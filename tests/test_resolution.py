@@ -188,6 +188,21 @@ def test_sweep_turns_right_by_the_least_that_keeps_separation() -> None:
     assert gap.min() >= 65.0 - 1.0
 
 
+def test_inside_the_minimum_the_way_out_does_not_cross_the_front_of_the_drone_beside() -> None:
+    """Two drones side by side, 72 m apart, inside their grown 75 m minimum: every candidate is
+    "in conflict at 0 s". The way out must not come closer on the way (bluesky-500: g424 was
+    sent at full speed across the front of g329 because that path ended farthest away)."""
+    times = sample_times(CFG)
+    # The other: 57 m east and 45 m south, flying north at 7.7 m/s (its plan).
+    others = np.stack([57.0 + 0 * times, -45.0 + 7.7 * times, 0 * times], axis=-1)[None]
+    now_m = math.hypot(57.0, 45.0)
+    res = sweep(np.array([1.0, 7.6, 0.0]), 8.0, 15.4, info("d1", diversion_deg=60.0), others,
+                np.array([75.0]), np.array([15.0]), CFG, (LAT0, LON0, 100.0), 0.0, [])
+    assert res is not None and not res.conflict_free and res.t_first_s == 0.0
+    gap = np.hypot(*(others[0][:, :2] - res.path[:, :2]).T)
+    assert gap.min() >= now_m - 5.0, f"the way out came to {gap.min():.0f} m (now {now_m:.0f} m)"
+
+
 def _fence(name: str, corners: list[tuple[float, float]]) -> GeofenceInfo:
     return GeofenceInfo(id=name, name=name, extents=[Extent(t0=-1e9, t1=1e9, alt_lo=0.0, alt_hi=500.0,
                                                             polygon=tuple(at(e, n) for e, n in corners))])

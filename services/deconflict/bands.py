@@ -96,7 +96,8 @@ def compute(vel_now: np.ndarray, drone: DroneInfo, others: np.ndarray, h_min: np
     vs = np.concatenate([np.full(n_h + n_s, vs_now), rates])
     times = sample_times(cfg)
     paths = flown_paths(vel_now, heading, speed, vs * times[-1], vs, drone, cfg, times, course)
-    t_first, _closest, exit_m = judge(paths, others, h_min, v_min, cfg)
+    j = judge(paths, others, h_min, v_min, cfg)
+    t_first, exit_m = j.t_first, j.exit_m
     cuts = {"horizontal": (heads, 0, n_h), "speed": (speeds, n_h, n_h + n_s),
             "vertical": (rates, n_h + n_s, n_h + n_s + n_v)}
     return {name: Dimension(values, _regions(t_first[lo:hi], exit_m[lo:hi], cfg))
@@ -182,7 +183,8 @@ def beyond_diversion(vel_now: np.ndarray, pref_heading: float, speed_ms: float, 
     zero = np.zeros(len(offsets))
     paths = flown_paths(vel_now, heading, np.full(len(offsets), max(speed_ms, 0.5)), zero, zero, drone, cfg,
                         times, heading_now(vel_now, pref_heading))
-    t_first, closest, _exit = judge(paths, others, h_min, v_min, cfg)
+    j = judge(paths, others, h_min, v_min, cfg)
+    t_first, closest = j.t_first, j.closest
     blocked, names = fenced(paths, origin, now, times, fences)
     free = np.isinf(t_first) & ~blocked
     if not free.any():

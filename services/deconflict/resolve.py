@@ -47,6 +47,9 @@ KIND_CHANGE_COST = 30.0
 being flown: a turning drone keeps turning rather than swapping to a climb for a small gain."""
 SIDE_CHANGE_GAIN_S = 10.0
 """Where nothing keeps separation, the other side must postpone the conflict this much longer."""
+POSTPONE_TIE_S = 1.0
+"""Where nothing keeps separation, losses this close to the latest one count as equally late
+(then the way out that comes least close wins)."""
 
 
 @dataclass(frozen=True)
@@ -141,20 +144,39 @@ def flown_paths(vel_now: np.ndarray, heading: np.ndarray, speed: np.ndarray, dz:
     return np.stack([east, north, up], axis=-1)
 
 
+@dataclass(frozen=True)
+class Judgement:
+    """How each candidate path fares against every other flight (arrays over candidates)."""
+
+    t_first: np.ndarray
+    """Earliest predicted loss of separation (inf: none within the horizon)."""
+    closest: np.ndarray
+    """Least horizontal distance to any flight along the path."""
+    least_apart: np.ndarray
+    """Least :func:`apart` to any flight at any sample: how close the way out comes."""
+    exit_m: np.ndarray
+    """:func:`apart` from the nearest flight where the path ends."""
+
+
+def apart(rel: np.ndarray, v_min: np.ndarray) -> np.ndarray:
+    """Horizontal distance plus three times the vertical distance beyond the vertical minimum:
+    one figure for how far apart two aircraft are, where either separation counts."""
+    return np.hypot(rel[..., 0], rel[..., 1]) + np.maximum(np.abs(rel[..., 2]) - v_min, 0.0) * 3.0
+
+
 def judge(paths: np.ndarray, others: np.ndarray, h_min: np.ndarray, v_min: np.ndarray, cfg: DeconflictConfig
-          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Each candidate path's earliest loss of separation against ``others`` ``[N, K, 3]`` (inf:
-    none), its least horizontal distance, and how far from the nearest flight it ends (the way
-    out of a conflict that can no longer be avoided)."""
+          ) -> Judgement:
+    """Each candidate path's earliest loss of separation against ``others`` ``[N, K, 3]``, its
+    least horizontal distance, the least and the final distance from the nearest flight (the
+    way out of a conflict that can no longer be avoided)."""
     if not len(others):
         never = np.full(len(paths), np.inf)
-        return never, never, never
+        return Judgement(never, never, never, never)
     v_min = np.asarray(v_min, dtype=float)
     rel = others[None, :, :, :] - paths[:, None, :, :]
     t_first, min_h = first_conflict(rel, cfg.sample_s, np.asarray(h_min)[None, :], v_min[None, :])
-    end = rel[:, :, -1, :]
-    apart = np.hypot(end[..., 0], end[..., 1]) + np.maximum(np.abs(end[..., 2]) - v_min[None, :], 0.0) * 3.0
-    return t_first.min(axis=1), min_h.min(axis=1), apart.min(axis=1)
+    every = apart(rel, v_min[None, :, None])
+    return Judgement(t_first.min(axis=1), min_h.min(axis=1), every.min(axis=(1, 2)), every[:, :, -1].min(axis=1))
 
 
 def persistence_cost(side: np.ndarray, kind: np.ndarray, keep_side: int, keep_kind: str) -> np.ndarray:
@@ -203,25 +225,39 @@ def sweep(vel_now: np.ndarray, pref_heading: float, pref_speed: float, drone: Dr
     climb = float(min(v_min.max() + 5.0, MAX_CLIMB_M)) if v_min.size else cfg.separation_v_m + cfg.resolve_margin_v_m + 5.0
     c = candidates(vel_now, pref_heading, pref_speed, drone, cfg, times, climb)
     paths = c["path"]
-    earliest, closest, exit_m = judge(paths, others, h_min, v_min, cfg)
+    j = judge(paths, others, h_min, v_min, cfg)
+    earliest, closest = j.t_first, j.closest
     blocked, names = fenced(paths, origin, now, times, fences)
     free = np.isinf(earliest) & ~blocked
     keep = persistence_cost(c["side"], c["kind"], keep_side, keep_kind)
     if free.any():
         pick = int(np.argmin(np.where(free, c["cost"] + keep, np.inf)))
     elif (~blocked).any():
-        # No candidate keeps separation: postpone the conflict longest, then end farthest away
-        # (the other side only when it postpones it clearly longer).
-        flip = SIDE_CHANGE_GAIN_S * (c["side"] == -keep_side) if keep_side else 0.0
-        score = np.where(blocked, -np.inf,
-                         (np.minimum(earliest, 1e6) - flip) * 1e3 + np.minimum(exit_m, 900.0))
-        pick = int(np.argmax(score))
+        pick = _way_out(earliest, j, blocked, c["side"], keep_side)
     else:
         return None
     return Resolution(float(c["heading"][pick]), float(c["speed"][pick]), float(c["climb"][pick]),
                       float(c["offset"][pick]), bool(free[pick]), float(earliest[pick]),
                       float(closest[pick]), float(c["cost"][pick]), paths[pick], tuple(names),
                       int(c["side"][pick]), str(c["kind"][pick]))
+
+
+def _way_out(earliest: np.ndarray, j: Judgement, blocked: np.ndarray, side: np.ndarray, keep_side: int) -> int:
+    """The candidate to fly when none keeps separation: the one that postpones the loss longest
+    (the other side only when it postpones it clearly longer), of those within
+    ``POSTPONE_TIE_S`` of it the one that comes least close on the way, then the one that ends
+    farthest away.
+
+    The least distance on the way decides before the final one: a pair already inside its
+    minimum has every candidate "in conflict at 0 s", and the farthest end alone sent a drone
+    at full speed across the front of the one beside it (bluesky-500, g424 and g329). DAIDALUS's
+    recovery bands likewise keep a reduced cylinder along the whole way out (Munoz et al.,
+    DASC 2015)."""
+    flip = SIDE_CHANGE_GAIN_S * (side == -keep_side) if keep_side else 0.0
+    later = np.where(blocked, -np.inf, np.minimum(earliest, 1e6) - flip)
+    near = later >= later.max() - POSTPONE_TIE_S
+    score = np.minimum(j.least_apart, 900.0) * 1e3 + np.minimum(j.exit_m, 900.0)
+    return int(np.argmax(np.where(near, score, -np.inf)))
 
 
 def path_conflicts(path: np.ndarray, others: np.ndarray, h_min: np.ndarray, v_min: np.ndarray,
