@@ -41,6 +41,7 @@ from services.common.schemas import (
     Waypoint,
     decode,
     encode,
+    keyed,
 )
 from services.common.session import get_all, is_delete, open_session, to_queue
 from services.deconflict.protection import silent_deconflict
@@ -265,7 +266,7 @@ class Bridge:
             except Exception:  # a bad batch: ask the tracker instead
                 missing.append(region)
                 continue
-            out.extend(msgspec.to_builtins(batch.twins))
+            out.extend(keyed(batch.twins))
         return out, missing
 
     def traffic(self, regions: list[str], timeout_s: float = 2.0) -> list[dict]:
@@ -283,7 +284,7 @@ class Bridge:
                     batch = decode(reply.ok.payload.to_bytes(), TwinBatch)
                 except Exception:  # a bad reply is skipped, not fatal
                     continue
-                out.extend(msgspec.to_builtins(batch.twins))
+                out.extend(keyed(batch.twins))
         return out
 
     def stations(self, timeout_s: float = 2.0) -> list[dict]:

@@ -2,8 +2,9 @@
 
 Prints the rates of the batched filter core (arrays in, arrays out), of the
 shard's whole table path (ids, frames, filter, bookkeeping), of the table path
-with one snapshot of every twin per round (the Twin messages a shard publishes,
-counted: every twin updated once and published once), and of filterpy's
+with one snapshot of every twin per round (the columns a shard publishes:
+every twin updated once and published once), of the same with the snapshot
+encoded (the bytes put), and of filterpy's
 ``KalmanFilter`` stepping one track at a time (the baseline, same run), the
 memory per twin, and on its last line the speed-up with the snapshot over filterpy.
 
@@ -78,7 +79,8 @@ def core_rate(n: int, rounds: int, rng: np.random.Generator) -> float:
     return n * rounds / (time.perf_counter() - start)
 
 
-def table_rate(n: int, rounds: int, rng: np.random.Generator) -> tuple[float, float, float]:
+def table_rate(n: int, rounds: int, rng: np.random.Generator) -> tuple[float, float, float, float, int]:
+    """(table path, with the snapshot, with the snapshot encoded, bytes per twin, memory per twin)."""
     ids = [f"{i:06X}" for i in range(n)]
     tracemalloc.start()
     table = TwinTable(TrackerConfig(), capacity=n)
@@ -88,15 +90,20 @@ def table_rate(n: int, rounds: int, rng: np.random.Generator) -> tuple[float, fl
     for k in range(WARM_UP):  # steady state: twins tracked for a while
         table.fuse(measurements(n, float(k + 1), rng, ids))
     batches = [measurements(n, float(WARM_UP + k + 1), rng, ids) for k in range(rounds)]
-    fused = snapped = 0.0
+    fused = snapped = encoded = 0.0
+    size = 0
     for k, m in enumerate(batches):  # each round: every twin updated, then published once
         start = time.perf_counter()
         table.fuse(m)
         middle = time.perf_counter()
-        table.snapshot(float(WARM_UP + k + 1) + 0.05)
+        columns = table.columns(float(WARM_UP + k + 1) + 0.05)
+        snap = time.perf_counter()
+        size = sum(len(cols.encode()) for cols in columns.values())
         fused += middle - start
-        snapped += time.perf_counter() - middle
-    return n * rounds / fused, n * rounds / (fused + snapped), peak / n
+        snapped += snap - middle
+        encoded += time.perf_counter() - snap
+    return (n * rounds / fused, n * rounds / (fused + snapped), n * rounds / (fused + snapped + encoded),
+            size / n, peak / n)
 
 
 def main() -> None:
@@ -105,15 +112,17 @@ def main() -> None:
     rng = np.random.default_rng(0)
     base = filterpy_rate(3000)
     core = core_rate(n, rounds, rng)
-    table, with_snapshot, per_twin = table_rate(n, rounds, rng)
+    table, with_snapshot, published, size, per_twin = table_rate(n, rounds, rng)
     print(f"twins: {n}, rounds: {rounds}")
     print(f"filterpy one track at a time: {base:,.0f} updates/s")
     print(f"batched filter core: {core:,.0f} updates/s ({core / base:.0f}x filterpy)")
     print(f"shard table path (ids, frames, filter, bookkeeping): {table:,.0f} updates/s")
-    print(f"table path and one snapshot of every twin a round (the twins published): {with_snapshot:,.0f} updates/s")
+    print(f"table path and one snapshot of every twin a round (the columns published): {with_snapshot:,.0f} updates/s")
+    print(f"table path, snapshot and its encoding (the bytes put): {published:,.0f} updates/s, {size:.0f} bytes/twin")
     print(f"memory per twin (table, first fill): {per_twin:,.0f} bytes")
     print(f"speed-up table path with its snapshot / filterpy: {with_snapshot / base:.0f}x "
-          f"({with_snapshot / 1e6:.2f}M updates/s; the table path alone {table / 1e6:.2f}M)")
+          f"({with_snapshot / 1e6:.2f}M updates/s; encoded too {published / 1e6:.2f}M; the table path alone "
+          f"{table / 1e6:.2f}M)")
 
 
 if __name__ == "__main__":

@@ -51,8 +51,8 @@ def test_near_drones_picks_only_twins_within_the_radius_of_a_registered_drone() 
     table.observe_batch([obs("NEAR01", float(near_lat), float(near_lon)), obs("FAR001", float(far_lat), float(far_lon))])
     drone_ident = next(i for i in table.index if i != "NEAR01" and i != "FAR001")
     got = table.near_drones({"NEAR01", "FAR001", drone_ident, "UNKNOWN"}, 3_000.0, T + 0.1)
-    assert [tw.id for tw in got] == ["NEAR01"]
-    assert table.near_drones({"NEAR01"}, 1_000.0, T + 0.1) == []
+    assert [(region, list(cols.ids)) for region, cols in got.items()] == [("n47e008", ["NEAR01"])]
+    assert table.near_drones({"NEAR01"}, 1_000.0, T + 0.1) == {}
 
 
 def flight(drone: str, lat: float, lon: float) -> FlightInfo:

@@ -160,3 +160,42 @@ def test_a_deleted_registration_leaves_its_transponders_twin_unregistered() -> N
     assert table.twin("EC0009", 1.0).drone == "d1"
     table.forget_drone("d1")
     assert table.twin("EC0009", 1.0).drone is None
+
+
+def test_published_columns_are_the_twins_predicted_by_the_filter_and_decode_as_twin_batches() -> None:
+    """The columns a shard publishes (position and variance predicted alone) equal the full
+    filter prediction (batch.predict), their bytes are those of a TwinBatch of Twin messages,
+    and they decode, twin for twin, into what the table's per-twin path gives."""
+    from services.common.geodesy import from_enu
+    from services.common.schemas import TwinBatch, decode, encode, keyed
+    from services.tracker import batch
+
+    table = TwinTable(TrackerConfig())
+    table.register_drone("d1", "EC0001")
+    for k in range(5):  # three twins in n47e008, one in n47e009; one coasting, one a drone's
+        t = 1_000.0 + k
+        table.observe_batch([obs(t, "A", 47.5, 8.5), obs(t, "B", 47.6, 8.6, source="mlat"),
+                             obs(t, "C", 47.2, 9.5), obs(t, "EC0001", 47.3, 8.2, alt=600.0, gs=10.0)]
+                            + ([obs(t, "D", 47.1, 8.1)] if k == 0 else []))
+    now = 1_004.7
+    columns = table.columns(now)
+    assert sorted(columns) == ["n47e008", "n47e009"]
+    assert sorted(columns["n47e008"].ids) == ["A", "B", "D", "EC0001"]
+    rows = np.array([table.index[i] for i in columns["n47e008"].ids])
+    x, P = batch.predict(table.x[rows], table.P[rows], now - table.t[rows], table.accel[rows])
+    lat, lon, alt = from_enu(x[:, :, 0], table.origin[rows, 0], table.origin[rows, 1], table.origin[rows, 2])
+    cols = columns["n47e008"]
+    np.testing.assert_allclose(cols.lat, lat, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(cols.alt, alt, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(cols.sigma_h, np.sqrt(np.maximum(P[:, 0, 0], P[:, 1, 0])), rtol=1e-12)
+    np.testing.assert_allclose(cols.sigma_v, np.sqrt(P[:, 2, 0]), rtol=1e-12)
+    got = decode(cols.encode(), TwinBatch)
+    assert cols.encode() == encode(TwinBatch(t=now, region="n47e008", twins=got.twins))
+    by_id = {tw.id: tw for tw in got.twins}
+    assert by_id["D"].coasting and not by_id["A"].coasting
+    assert by_id["B"].source == "mlat" and by_id["EC0001"].drone == "d1" and by_id["A"].updates == 5
+    assert by_id["A"] == table.twin("A", now)
+    assert sorted(cols.without({"D", "A"}).ids) == ["B", "EC0001"]
+    assert decode(cols.without({"D", "A"}).encode(), TwinBatch).twins == [by_id[i] for i in cols.ids if i in ["B", "EC0001"]]
+    # People and REST clients get keyed twins, not the wire's arrays.
+    assert keyed(got)["twins"][0]["id"] == got.twins[0].id

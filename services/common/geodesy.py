@@ -193,16 +193,23 @@ def region_of(lat: float, lon: float, tile_deg: float = 1.0) -> str:
                       tile_deg)
 
 
-def regions_of(lat: ArrayLike, lon: ArrayLike, tile_deg: float = 1.0) -> list[str]:
-    """:func:`region_of` of many points: the tiles as arrays, each tile's name made once."""
+def region_groups(lat: ArrayLike, lon: ArrayLike, tile_deg: float = 1.0) -> tuple[list[str], np.ndarray]:
+    """The tiles of many points as (each tile's name, made once; per point its tile's index
+    into those names): points grouped by region with numpy alone."""
     i = np.floor(np.asarray(lat, dtype=float) / tile_deg).astype(np.int64)
     j = np.floor(((np.asarray(lon, dtype=float) + 180.0) % 360.0 - 180.0) / tile_deg).astype(np.int64)
     if not i.size:
-        return []
+        return [], np.empty(0, dtype=np.int64)
     span = int(np.abs(j).max()) * 2 + 1  # one integer per tile
-    cells, first, which = np.unique(i * span + j, return_index=True, return_inverse=True)
+    _cells, first, which = np.unique(i * span + j, return_index=True, return_inverse=True)
     names = [_tile_name(a, b, tile_deg) for a, b in zip(i[first].tolist(), j[first].tolist(), strict=True)]
-    return [names[k] for k in which.ravel().tolist()]
+    return names, which.ravel()
+
+
+def regions_of(lat: ArrayLike, lon: ArrayLike, tile_deg: float = 1.0) -> list[str]:
+    """:func:`region_of` of many points: the tiles as arrays, each tile's name made once."""
+    names, which = region_groups(lat, lon, tile_deg)
+    return [names[k] for k in which.tolist()]
 
 
 def regions_within(lat: float, lon: float, radius_m: float, tile_deg: float = 1.0) -> set[str]:

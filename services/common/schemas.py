@@ -118,8 +118,13 @@ class Telemetry(Message, kw_only=True):
     mission_item: int = -1
 
 
-class Twin(Message, kw_only=True):
-    """The filtered state of one track, valid at ``t``."""
+class Twin(Message, kw_only=True, array_like=True, gc=False):
+    """The filtered state of one track, valid at ``t``.
+
+    On the wire a JSON array in field order (``array_like``, msgspec), not an object: a batch
+    holds thousands, and the keys were a third of its bytes and of its encoding time. Not
+    tracked by the garbage collector (``gc=False``): numbers and strings only, and consumers
+    decode hundreds of thousands a second. :func:`keyed` gives the keyed form for people."""
 
     t: float
     id: str
@@ -145,6 +150,19 @@ class TwinBatch(Message, kw_only=True):
     t: float
     region: str
     twins: list[Twin]
+
+
+TWIN_FIELDS: tuple[str, ...] = Twin.__struct_fields__
+"""A twin's fields in wire order (``v`` first)."""
+
+
+class _TwinRows(Message, kw_only=True):
+    """:class:`TwinBatch` with its twins as tuples in ``TWIN_FIELDS`` order: the same bytes,
+    encoded from columns without a :class:`Twin` per twin (:func:`encode_twin_rows`)."""
+
+    t: float
+    region: str
+    twins: list[tuple]
 
 
 class TwinHandoff(Message, kw_only=True):
@@ -501,6 +519,24 @@ _decoders: dict[type, msgspec.json.Decoder] = {}
 
 def encode(message: msgspec.Struct) -> bytes:
     return _encoder.encode(message)
+
+
+def encode_twin_rows(t: float, region: str, rows: list[tuple]) -> bytes:
+    """The bytes of ``encode(TwinBatch(t=t, region=region, twins=...))`` from rows in
+    ``TWIN_FIELDS`` order (the tracker's columns zipped): its publish path."""
+    return _encoder.encode(_TwinRows(t=t, region=region, twins=rows))
+
+
+def keyed(value: object) -> object:
+    """A message as plain data with every struct keyed by its field names, array-like ones
+    (:class:`Twin`) included: for JSON meant for people and REST clients."""
+    if isinstance(value, msgspec.Struct):
+        return {f: keyed(getattr(value, f)) for f in value.__struct_fields__}
+    if isinstance(value, list | tuple):
+        return [keyed(v) for v in value]
+    if isinstance(value, dict):
+        return {k: keyed(v) for k, v in value.items()}
+    return msgspec.to_builtins(value)
 
 
 def decode(data: bytes | memoryview, kind: type[M]) -> M:

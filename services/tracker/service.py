@@ -30,7 +30,6 @@ from services.common.schemas import (
     ObsBatch,
     Observation,
     Telemetry,
-    TwinBatch,
     TwinHandoff,
     decode,
     encode,
@@ -160,15 +159,13 @@ class Tracker:
             return
         now = time.time()
         urgent = self.table.near_drones(idents, radius, now)
-        by_region: dict[str, list] = {}
-        for tw in urgent:
-            by_region.setdefault(tw.region, []).append(tw)
-        for region, twins in by_region.items():
-            self.session.put(self.keys.twin_urgent(region), encode(TwinBatch(t=now, region=region, twins=twins)))
-        URGENT.inc(len(urgent))
+        for region, cols in urgent.items():
+            self.session.put(self.keys.twin_urgent(region), cols.encode())
+        count = sum(len(cols) for cols in urgent.values())
+        URGENT.inc(count)
         if urgent and logger.isEnabledFor(logging.DEBUG):  # where the fast lane's time goes
             logger.debug("fast lane", extra={"fields": {
-                "twins": len(urgent), "batches": batches,
+                "twins": count, "batches": batches,
                 "delivered_ms": round((received - sent) * 1e3, 1),
                 "fused_ms": round((now - received) * 1e3, 1),
                 "published_ms": round((time.time() - now) * 1e3, 1)}})
@@ -192,18 +189,17 @@ class Tracker:
         self.table.expire(now)
         wait = 0.0 if self.own.everything else HANDOFF_WAIT_S
         held = self.table.provisional(now, wait) if wait else set()
-        for region, twins in self.table.snapshot(now).items():
+        for region, cols in self.table.columns(now).items():
             if self.own.owns(region):
                 if active:
-                    shown = [tw for tw in twins if tw.id not in held] if held else twins
-                    puts.append((self.keys.twin(region), encode(TwinBatch(t=now, region=region, twins=shown))))
+                    puts.append((self.keys.twin(region), cols.without(held).encode()))
                 continue
-            for tw in twins:
+            for ident in cols.ids:
                 if active:
-                    h = self.table.export(tw.id, region, sender=self.group)
+                    h = self.table.export(ident, region, sender=self.group)
                     puts.append((self.keys.handoff(region), encode(h)))
                     HANDOFFS.labels("out").inc()
-                self.table.remove(tw.id)
+                self.table.remove(ident)
         if active:
             for drone, offset in self.table.offsets.items():
                 puts.append((self.keys.sync(drone), encode(offset)))
@@ -221,10 +217,10 @@ class Tracker:
     def answer(self, query: zenoh.Query, now: float) -> None:
         if not self.was_active:
             return
-        for region, twins in self.table.snapshot(now).items():
+        for region, cols in self.table.columns(now).items():
             key = self.keys.twin_snapshot(region)
             if self.own.owns(region) and zenoh.KeyExpr(key).intersects(query.key_expr):
-                query.reply(key, encode(TwinBatch(t=now, region=region, twins=twins)))
+                query.reply(key, cols.encode())
 
     def run(self, stop: threading.Event) -> None:
         period = 1.0 / self.settings.tracker.publish_hz

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
+from itertools import repeat
 
 import numpy as np
 
@@ -20,16 +21,16 @@ from services.common.geodesy import (
     from_enu,
     near_any,
     plane_offset_m,
-    regions_of,
+    region_groups,
     to_enu,
     velocity_enu,
 )
 from services.common.schemas import Observation, SyncOffset, Telemetry, Twin, TwinHandoff
 from services.tracker import batch
+from services.tracker.columns import KINDS, TwinColumns, gather
 
 RECENTRE_M = 20_000.0
 """Past this distance from its frame origin a twin's frame is moved under it."""
-KINDS = ("adsb", "mlat", "ec", "telemetry", "other", "rid")
 KIND_CODE = {k: i for i, k in enumerate(KINDS)}
 TELEMETRY = KIND_CODE["telemetry"]
 RECENT = 4
@@ -332,7 +333,7 @@ class TwinTable:
         """One vectorised pass: new twins start, known ones predict and update."""
         n = len(m.ids)
         index = self.index
-        rows = np.fromiter((index.get(i, -1) for i in m.ids), dtype=np.int64, count=n)
+        rows = np.fromiter(map(index.get, m.ids, repeat(-1)), dtype=np.int64, count=n)
         new = rows < 0
         for i in np.flatnonzero(new):
             rows[i] = self._allocate(m.ids[i])
@@ -360,8 +361,9 @@ class TwinTable:
         if upd.any():
             idx = np.flatnonzero(upd)
             r = rows[idx]
-            xn, Pn, nis = self._step(self.x[r], self.P[r], m.t[idx] - self.t[r], m.accel[idx], z[idx],
-                                     r_pos[idx], r_vel[idx], m.has_vel[idx])
+            sel = slice(None) if len(idx) == n else idx  # every report updates a twin: views, not copies
+            xn, Pn, nis = self._step(self.x[r], self.P[r], m.t[sel] - self.t[r], m.accel[sel], z[sel],
+                                     r_pos[sel], r_vel[sel], m.has_vel[sel])
             bad = nis > GATE_NIS
             if bad.any():
                 run = self.gate_run[r]
@@ -369,7 +371,7 @@ class TwinTable:
                                                         & (m.t[idx] - self.gate_since[r] >= GATE_RESET_S)))
                 refuse = bad & ~again
                 first = refuse & (run == 0)
-                self.gate_since[r[first]] = m.t[idx][first]
+                self.gate_since[r[first]] = m.t[sel][first]
                 self.gate_run[r[refuse]] += 1
                 self.gate_run[r[~refuse]] = 0
                 self.gated += int(refuse.sum())
@@ -452,38 +454,49 @@ class TwinTable:
                                  self.origin[rows, 2])
         return x, P, lat, lon, alt
 
-    def _twins(self, rows: np.ndarray, now: float) -> list[Twin]:
-        """The twins of these rows predicted to ``now``.
-
-        Column by column (``tolist`` and one region name per tile, not per twin): the
-        snapshot of every twin runs five times a second and holds up the fast lane while
-        it runs."""
+    def _columns(self, rows: np.ndarray, now: float) -> dict[str, TwinColumns]:
+        """The twins of these rows predicted to ``now``, as columns per region (a few numpy
+        calls for all of them: the snapshot runs five times a second and holds up the fast
+        lane while it runs)."""
         if not len(rows):
-            return []
-        x, P, lat, lon, alt = self._predicted(rows, now)
-        sig_h = np.sqrt(np.maximum(P[:, 0, 0], P[:, 1, 0])).tolist()
-        sig_v = np.sqrt(P[:, 2, 0]).tolist()
-        coast = (now - self.t[rows] > self.cfg.coast_s).tolist()
-        regions = regions_of(lat, lon, self.tile_deg)
-        ids, callsign, drone = self.ids, self.callsign, self.drone
-        t_meas, updates, source = self.t[rows].tolist(), self.updates[rows].tolist(), self.source[rows].tolist()
-        lat_l, lon_l, alt_l = lat.tolist(), lon.tolist(), alt.tolist()
-        ve, vn, vu = x[:, 0, 1].tolist(), x[:, 1, 1].tolist(), x[:, 2, 1].tolist()
-        out = []
-        for k, row in enumerate(rows.tolist()):
-            out.append(Twin(
-                t=now, id=ids[row], lat=lat_l[k], lon=lon_l[k], alt_m=alt_l[k],
-                ve=ve[k], vn=vn[k], vu=vu[k], sigma_h_m=sig_h[k], sigma_v_m=sig_v[k], t_meas=t_meas[k],
-                source=KINDS[source[k]], region=regions[k], callsign=callsign[row], drone=drone[row],
-                updates=updates[k], coasting=coast[k]))
+            return {}
+        t_meas = self.t[rows]
+        dt = np.maximum(now - t_meas, 0.0)[:, None]
+        x, P = self.x[rows], self.P[rows]
+        vel = x[:, :, 1]
+        # Only the position and its variance are needed: batch.predict's first rows, alone.
+        var = (self.accel[rows] ** 2)[:, None]
+        pp = P[..., 0] + dt * (2.0 * P[..., 1] + dt * (P[..., 2] + var * dt * dt * 0.25))
+        lat, lon, alt = from_enu(x[:, :, 0] + dt * vel, self.origin[rows, 0], self.origin[rows, 1],
+                                 self.origin[rows, 2])
+        names, which = region_groups(lat, lon, self.tile_deg)
+        # A radix sort where the regions fit 16 bits (numpy's stable sort of small integers).
+        order = np.argsort(which.astype(np.int16) if len(names) < 2**15 else which, kind="stable")
+        cuts = np.flatnonzero(np.diff(which[order])) + 1
+        sig_h = np.sqrt(np.maximum(pp[:, 0], pp[:, 1]))
+        sig_v = np.sqrt(pp[:, 2])
+        coast = now - t_meas > self.cfg.coast_s
+        out = {}
+        for part in np.split(order, cuts):
+            mine = rows[part].tolist()
+            region = names[int(which[part[0]])]
+            out[region] = TwinColumns(
+                now, region, gather(self.ids, mine), lat[part], lon[part], alt[part], vel[part], sig_h[part],
+                sig_v[part], t_meas[part], self.source[rows[part]], gather(self.callsign, mine),
+                gather(self.drone, mine), self.updates[rows[part]], coast[part])
         return out
+
+    def _twins(self, rows: np.ndarray, now: float) -> list[Twin]:
+        """The twins of these rows predicted to ``now``, one :class:`Twin` each."""
+        return [tw for cols in self._columns(rows, now).values() for tw in cols.twins()]
+
+    def columns(self, now: float) -> dict[str, TwinColumns]:
+        """Every twin predicted to ``now``, as columns per current region (what is published)."""
+        return self._columns(np.flatnonzero(self.live), now)
 
     def snapshot(self, now: float) -> dict[str, list[Twin]]:
-        """Every twin predicted to ``now``, grouped by its current region."""
-        out: dict[str, list[Twin]] = {}
-        for tw in self._twins(np.flatnonzero(self.live), now):
-            out.setdefault(tw.region, []).append(tw)
-        return out
+        """Every twin predicted to ``now``, grouped by its current region, one :class:`Twin` each."""
+        return {region: cols.twins() for region, cols in self.columns(now).items()}
 
     def provisional(self, now: float, wait_s: float) -> set[str]:
         """Twins born here less than ``wait_s`` ago near a tile edge: maybe the far side of a
@@ -501,16 +514,16 @@ class TwinTable:
                             np.radians(to_lon) * EARTH_RADIUS_M * np.cos(np.radians(lat)))
         return {self.ids[r] for r in rows[edge_m < margin]}
 
-    def near_drones(self, idents: set[str], radius_m: float, now: float) -> list[Twin]:
+    def near_drones(self, idents: set[str], radius_m: float, now: float) -> dict[str, TwinColumns]:
         """The twins among ``idents`` (predicted to ``now``) within ``radius_m`` of a registered
-        drone's twin, the drones' own excluded: what the fast lane publishes at once."""
+        drone's twin, the drones' own excluded, per region: what the fast lane publishes at once."""
         rows = np.array([r for r in (self.index.get(i, -1) for i in idents) if r >= 0 and self.drone[r] is None],
                         dtype=np.int64)
         dlat, dlon = self.drone_positions(now)
         if not len(rows) or not len(dlat):
-            return []
+            return {}
         _x, _P, lat, lon, _alt = self._predicted(rows, now)
-        return self._twins(rows[near_any(lat, lon, dlat, dlon, radius_m)], now)
+        return self._columns(rows[near_any(lat, lon, dlat, dlon, radius_m)], now)
 
     def drone_positions(self, now: float) -> tuple[np.ndarray, np.ndarray]:
         """Where the registered drones' twins are predicted at ``now`` (lat, lon arrays)."""
