@@ -33,6 +33,7 @@ from services.common.config import DeconflictConfig
 from services.common.schemas import BandRange, DroneInfo, GeofenceInfo, GuidanceBands
 from services.deconflict.resolve import (
     RIGHT_BIAS,
+    Judgement,
     Resolution,
     fenced,
     flown_paths,
@@ -40,13 +41,13 @@ from services.deconflict.resolve import (
     persistence_cost,
     plan_horizon_s,
     sample_times,
+    way_out,
 )
 
 HEADING_STEP_DEG = 5.0
 """Direction bands' resolution (half the sweep's step, so every sweep heading is a band value)."""
 SPEED_STEP_MS = 1.0
 VERTICAL_STEP_MS = 0.5
-RECOVERY_TIE_M = 10.0
 WIDEST_TURN_DEG = 120.0
 """The widest turn :func:`beyond_diversion` takes: past it a drone flies back into the traffic
 behind it (in five runs of the 32-drone ring, turns to 180 degrees on either side took the
@@ -63,14 +64,13 @@ class Dimension:
     regions: list[str]
 
 
-def _regions(t_first: np.ndarray, exit_m: np.ndarray, cfg: DeconflictConfig) -> list[str]:
-    """One dimension's values as regions; where none is free, the recovery values."""
+def _regions(j: Judgement, cfg: DeconflictConfig) -> list[str]:
+    """One dimension's values as regions; where none is free, the recovery values (the sweep's
+    own way out: :func:`services.deconflict.resolve.way_out`)."""
+    t_first = j.t_first
     label = np.where(t_first < cfg.resolve_horizon_s, "near", np.where(np.isfinite(t_first), "far", "none"))
     if len(label) and not (label == "none").any():
-        # The values that postpone the conflict longest (within one sample), and of those the
-        # ones that end within 10 m of the farthest apart.
-        late = t_first >= t_first.max() - cfg.sample_s
-        label = np.where(late & (exit_m >= exit_m[late].max() - RECOVERY_TIE_M), "recovery", label)
+        label = np.where(way_out(np.minimum(t_first, 1e6), j), "recovery", label)
     return label.tolist()
 
 
@@ -97,10 +97,10 @@ def compute(vel_now: np.ndarray, drone: DroneInfo, others: np.ndarray, h_min: np
     times = sample_times(cfg)
     paths = flown_paths(vel_now, heading, speed, vs * times[-1], vs, drone, cfg, times, course)
     j = judge(paths, others, h_min, v_min, cfg)
-    t_first, exit_m = j.t_first, j.exit_m
     cuts = {"horizontal": (heads, 0, n_h), "speed": (speeds, n_h, n_h + n_s),
             "vertical": (rates, n_h + n_s, n_h + n_s + n_v)}
-    return {name: Dimension(values, _regions(t_first[lo:hi], exit_m[lo:hi], cfg))
+    return {name: Dimension(values, _regions(Judgement(*(a[lo:hi] for a in (j.t_first, j.closest, j.least_apart,
+                                                                           j.exit_m))), cfg))
             for name, (values, lo, hi) in cuts.items()}
 
 

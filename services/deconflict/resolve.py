@@ -50,6 +50,8 @@ SIDE_CHANGE_GAIN_S = 10.0
 POSTPONE_TIE_S = 1.0
 """Where nothing keeps separation, losses this close to the latest one count as equally late
 (then the way out that comes least close wins)."""
+WAY_OUT_TIE_M = 10.0
+"""Distances this close count as equal in choosing the way out (:func:`way_out`)."""
 
 
 @dataclass(frozen=True)
@@ -242,22 +244,33 @@ def sweep(vel_now: np.ndarray, pref_heading: float, pref_speed: float, drone: Dr
                       int(c["side"][pick]), str(c["kind"][pick]))
 
 
-def _way_out(earliest: np.ndarray, j: Judgement, blocked: np.ndarray, side: np.ndarray, keep_side: int) -> int:
-    """The candidate to fly when none keeps separation: the one that postpones the loss longest
-    (the other side only when it postpones it clearly longer), of those within
-    ``POSTPONE_TIE_S`` of it the one that comes least close on the way, then the one that ends
-    farthest away.
+def way_out(later: np.ndarray, j: Judgement) -> np.ndarray:
+    """Where nothing keeps separation, the candidates that are the way out (a mask): of those
+    whose loss comes within ``POSTPONE_TIE_S`` of the latest (``later``: each candidate's loss
+    time, -inf where it is ruled out), the ones that come within ``WAY_OUT_TIE_M`` of the least
+    close on the way, and of those the ones that end within it of the farthest apart.
 
     The least distance on the way decides before the final one: a pair already inside its
     minimum has every candidate "in conflict at 0 s", and the farthest end alone sent a drone
     at full speed across the front of the one beside it (bluesky-500, g424 and g329). DAIDALUS's
     recovery bands likewise keep a reduced cylinder along the whole way out (Munoz et al.,
-    DASC 2015)."""
+    DASC 2015). The sweep flies the farthest-ending of them; the bands call them all recovery."""
+    ok = later > -np.inf
+    if not ok.any():
+        return ok
+    late = ok & (later >= later[ok].max() - POSTPONE_TIE_S)
+    least = np.minimum(j.least_apart, 900.0)
+    late &= least >= least[late].max() - WAY_OUT_TIE_M
+    end = np.minimum(j.exit_m, 900.0)
+    return late & (end >= end[late].max() - WAY_OUT_TIE_M)
+
+
+def _way_out(earliest: np.ndarray, j: Judgement, blocked: np.ndarray, side: np.ndarray, keep_side: int) -> int:
+    """The candidate to fly when none keeps separation (:func:`way_out`; the other side only
+    when it postpones the loss clearly longer): the one of them that ends farthest apart."""
     flip = SIDE_CHANGE_GAIN_S * (side == -keep_side) if keep_side else 0.0
     later = np.where(blocked, -np.inf, np.minimum(earliest, 1e6) - flip)
-    near = later >= later.max() - POSTPONE_TIE_S
-    score = np.minimum(j.least_apart, 900.0) * 1e3 + np.minimum(j.exit_m, 900.0)
-    return int(np.argmax(np.where(near, score, -np.inf)))
+    return int(np.argmax(np.where(way_out(later, j), j.exit_m, -np.inf)))
 
 
 def path_conflicts(path: np.ndarray, others: np.ndarray, h_min: np.ndarray, v_min: np.ndarray,
