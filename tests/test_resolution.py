@@ -655,3 +655,32 @@ def test_a_route_intent_is_the_route_ahead_from_here_and_a_new_route_is_read_ane
     moved = msgspec.structs.replace(f, route=[msgspec.structs.replace(w, alt_m=w.alt_m + 50) for w in f.route])
     assert route_points(moved.route)[:, 2].tolist() == [w.alt_m for w in moved.route]
     assert not route_points(f.route).flags.writeable
+
+
+def test_the_cycles_intended_velocity_is_the_plan_a_neighbour_is_checked_against() -> None:
+    """The cycle's vectorised intent (its straight check) and the plan each neighbour is sampled
+    on (``route_intent``) apply one conformance rule: a drone flying across its route is
+    predicted straight on by both (the cycle used to aim it at its next waypoint), and one on a
+    leg longer than the planning horizon has the straight line along its intent as its plan."""
+    from services.deconflict.cycle import Plans, _intended_velocities
+    from services.deconflict.picture import build_picture
+    from services.deconflict.resolve import plan_horizon_s
+
+    far = 10.0 * plan_horizon_s(CFG) * 2
+    north = FlightInfo(id="f", drone="x", operator="op", state="Activated", speed_ms=10.0,
+                       route=[Waypoint(lat=at(0, -100)[0], lon=at(0, -100)[1], alt_m=100.0),
+                              Waypoint(lat=at(0, far)[0], lon=at(0, far)[1], alt_m=100.0)])
+    flights = {d: msgspec.structs.replace(north, id=f"f-{d}", drone=d) for d in ("along", "across")}
+    twins = [twin("T-along", 0, 0, vn=10.0, drone="along"), twin("T-across", 5, 0, ve=10.0, drone="across")]
+    pic = build_picture(twins, 0.0)
+    drones = {d: info(d, max_speed_ms=15.0) for d in flights}
+    states: dict[str, DroneState] = {}
+    plans = Plans(pic, states, drones, flights.get, CFG)
+    rows = [pic.row_of_drone[d] for d in ("along", "across")]
+    _intended_velocities(pic, rows, ["along", "across"], states, drones, [flights["along"], flights["across"]],
+                         plans, CFG)
+    for drone, row in zip(("along", "across"), rows, strict=True):
+        plan = plans.get(drone)
+        np.testing.assert_allclose(pic.intent[row], plan.velocity(), atol=1e-6)
+    assert pic.straight_plan[rows[0]] and not pic.straight_plan[rows[1]]
+    np.testing.assert_allclose(pic.intent[rows[1]], [10.0, 0.0, 0.0], atol=1e-9)

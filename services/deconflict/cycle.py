@@ -29,7 +29,7 @@ from services.common.config import DeconflictConfig
 from services.common.geodesy import near_any, to_enu
 from services.common.schemas import DroneInfo, FlightInfo, GeofenceInfo, GuidanceBands, Twin
 from services.deconflict.bands import ALERT_LEVELS
-from services.deconflict.intent import Intent, next_leg
+from services.deconflict.intent import CONFORM_HEADING_DEG, CONFORM_SPEED_FACTOR, Intent, next_leg
 from services.deconflict.picture import (
     Picture,
     active_rows,
@@ -50,7 +50,7 @@ from services.deconflict.policy import (
     step_situation,
     straight_paths,
 )
-from services.deconflict.resolve import sample_times
+from services.deconflict.resolve import plan_horizon_s, sample_times
 from services.deconflict.shards import Wait, must_wait
 
 FOLLOWING = ("clear", "advisory", "probable")
@@ -118,6 +118,8 @@ class Plans:
                  flight_of: Callable[[str], FlightInfo | None], cfg: DeconflictConfig) -> None:
         self.pic, self.states, self.drones, self.flight_of, self.cfg = pic, states, drones, flight_of, cfg
         self.made: dict[str, Intent] = {}
+        self.replaced: set[str] = set()
+        """Drones planned in this cycle (their plans are no longer the picture's intent)."""
 
     def get(self, drone: str, default: Intent | None = None) -> Intent | None:
         if drone in self.made:
@@ -134,6 +136,7 @@ class Plans:
 
     def __setitem__(self, drone: str, plan: Intent) -> None:
         self.made[drone] = plan
+        self.replaced.add(drone)
 
 
 def _intended_velocities(pic: Picture, rows: list[int], ids: list[str], states: dict[str, DroneState],
@@ -145,7 +148,7 @@ def _intended_velocities(pic: Picture, rows: list[int], ids: list[str], states: 
     then one vectorised direction); the few in a resolution or return ask
     their plan.
     """
-    follow_rows, follow = [], []
+    follow_rows, follow, follow_top = [], [], []
     speeds_all = np.hypot(pic.vel[:, 0], pic.vel[:, 1])
     speeds = speeds_all[np.asarray(rows, dtype=np.int64)].tolist() if rows else []
     get = states.get
@@ -159,6 +162,7 @@ def _intended_velocities(pic: Picture, rows: list[int], ids: list[str], states: 
                 state.leg = nearest_route_index(flight.route, float(pic.lat[row]), float(pic.lon[row]))
             follow_rows.append(row)
             follow.append((state, flight))
+            follow_top.append(drones[drone].max_speed_ms if drone in drones else math.inf)
             continue
         if level == "clear" and speed < HOVER_MS:
             pic.intent[row] = 0.0
@@ -194,10 +198,17 @@ def _intended_velocities(pic: Picture, rows: list[int], ids: list[str], states: 
     dist = np.linalg.norm(to_target, axis=1)
     frac = np.clip(np.einsum("ij,ij->i", -leg_start, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-9), 0, 1)
     cross = np.linalg.norm(leg_start + ab * frac[:, None], axis=1)
-    on = cross <= cfg.on_route_m
+    # intent.route_intent's conformance, as arrays: near the leg, along it, not too fast.
+    along_leg = np.einsum("ij,ij->i", ab, pic.vel[r, :2]) / np.maximum(np.linalg.norm(ab, axis=1) * speeds, 1e-9)
+    on = ((cross <= cfg.on_route_m) & (speeds <= np.array(follow_top) * CONFORM_SPEED_FACTOR)
+          & ((speeds <= 1.0) | (along_leg >= math.cos(math.radians(CONFORM_HEADING_DEG)))))
     v = to_target / np.maximum(dist, 1e-6)[:, None] * speeds[:, None]
     pic.intent[r[on]] = v[on]
     pic.bends[r] = on & more & (dist < speeds * cfg.resolve_horizon_s)
+    # Their route's plan is the line to the next waypoint at this speed (intent.route_intent,
+    # on route): where that waypoint lies beyond the planning horizon, the line is the plan.
+    pic.straight_plan = np.zeros(len(pic.twins), bool)
+    pic.straight_plan[r] = on & (dist >= speeds * plan_horizon_s(cfg))
 
 
 def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, DroneInfo],

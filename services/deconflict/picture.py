@@ -59,6 +59,9 @@ class Picture:
     row_of_drone: dict[str, int]
     registered: np.ndarray
     """Tracks that are registered drones (their plans are known)."""
+    straight_plan: np.ndarray | None = None
+    """Registered drones following their route on a leg longer than the planning horizon: their
+    planned path over it is the straight line along ``intent`` (set by the cycle)."""
 
 
 def build_picture(twins: list[Twin], now: float) -> Picture:

@@ -264,7 +264,20 @@ class Situation:
             paths, keep = straight_paths(self.pic, np.full(len(other), self.row), other, h_min,
                                          np.array([self.drone.max_speed_ms]), times)
         registered = np.flatnonzero(self.pic.registered[other])
-        planned = [(int(k), self.plans.get(self.pic.twins[int(other[k])].drone or "")) for k in registered]
+        # A drone on a long straight leg, not replanned in this cycle, flies the line along its
+        # intent: that is its plan's sample, without making and sampling the plan.
+        replaced = getattr(self.plans, "replaced", None)
+        lined = self.pic.straight_plan
+        if lined is not None and replaced is not None and len(registered):
+            straight = lined[other[registered]] & np.array(
+                [self.pic.twins[int(other[k])].drone not in replaced for k in registered.tolist()], dtype=bool)
+            on_line = registered[straight]
+            paths[on_line] += (self.pic.intent[other[on_line]] - self.pic.vel[other[on_line]])[:, None, :] \
+                * times[None, :, None]
+            registered_planned = registered[~straight]
+        else:
+            registered_planned = registered
+        planned = [(int(k), self.plans.get(self.pic.twins[int(other[k])].drone or "")) for k in registered_planned]
         planned = [(k, plan) for k, plan in planned if plan is not None]
         if planned:
             paths[[k for k, _p in planned]] = sample_many([p for _k, p in planned], self.here, times)
