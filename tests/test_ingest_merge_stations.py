@@ -112,14 +112,28 @@ def test_a_flooding_station_overflows_only_its_own_queue() -> None:
     st = stations(queue_limit=100)
     assert st.enqueue("a", list(range(10_000)), 1.0) == 9_900
     assert st.enqueue("b", list(range(50)), 1.0) == 0
-    taken = st.drain(60)
+    taken, stale = st.drain(60)
     per = defaultdict(int)
     for s, _ in taken:
         per[s] += 1
-    assert per["b"] == 30 and per["a"] == 30  # round robin, not first come
-    rest = st.drain(1000)
+    assert per["b"] == 30 and per["a"] == 30 and stale == 0  # round robin, not first come
+    assert [e for s, e in taken if s == "a"][:3] == [9_900, 9_901, 9_902], "the newest are kept"
+    rest, _stale = st.drain(1000)
     assert sum(1 for s, _ in rest if s == "b") == 20
     assert st.health["a"].dropped_flow == 9_900 and st.health["b"].dropped_flow == 0
+
+
+def test_a_full_queue_drops_its_oldest_and_what_waited_too_long_is_shed_unmerged() -> None:
+    """Under overload the newest reports win: a full queue makes room at its head, and entries
+    that waited past the bound (from their arrival time) are dropped, not merged late."""
+    st = stations(queue_limit=6)
+    for k in range(5):  # five datagrams of two records, arriving 0.5 s apart
+        st.enqueue("a", [("atom", [f"r{k}a", f"r{k}b"], 10.0 + 0.5 * k)], 10.0 + 0.5 * k, 2)
+    assert st.health["a"].dropped_flow == 4  # the two oldest datagrams made room
+    taken, stale = st.drain(10, now=12.4, max_wait_s=1.0)
+    assert stale == 2, "r2 arrived at 11.0: waited 1.4 s"
+    assert [e[1][0] for _s, e in taken] == ["r3a", "r4a"]
+    assert st.queued["a"] == 0
 
 
 def test_station_lookup_by_address_and_credential() -> None:

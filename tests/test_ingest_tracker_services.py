@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import queue
 import random
+import signal
 import socket
 import time
 import urllib.request
@@ -86,6 +89,47 @@ def test_ingest_survives_bad_input_counts_it_and_publishes_good_records(stack: S
     sub.undeclare()
     sock.close()
     stranger.close()
+
+
+def test_a_backlog_that_waited_past_the_bound_is_shed_and_the_next_report_goes_out_at_once(stack: Stack) -> None:
+    """Ingest frozen 1.6 s while 300 datagrams reach its socket (a machine short of CPU): woken,
+    it drops them unmerged as ``overload`` (their age counts from the kernel's receive time, past
+    ``queue_wait_s``) instead of publishing seconds-old reports ahead of new ones, and the report
+    sent after it woke is published within a few flushes."""
+    mport = free_port()
+    stack.start("router", "router")
+    stack.start("ingest", "ingest", "--metrics-port", str(mport))
+    session = stack.session()
+    obs_q, sub = stack.subscribe(session, Keys().obs())
+    time.sleep(1.5)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    ingest = stack.procs["ingest"]
+    os.kill(ingest.pid, signal.SIGSTOP)
+    try:
+        for k in range(300):
+            sock.sendto(format_record(time.time(), f"BK{k:04d}", "ADB", 47.5, 8.5 + k * 1e-4, 3000, 90, 120,
+                                      "X").encode(), ("127.0.0.1", stack.udp_port))
+        time.sleep(1.6)
+    finally:
+        os.kill(ingest.pid, signal.SIGCONT)
+    sent = time.time()
+    sock.sendto(format_record(sent, "FRESH1", "ADB", 47.5, 8.5, 3000, 90, 120, "NEW").encode(),
+                ("127.0.0.1", stack.udp_port))
+    seen: dict[str, float] = {}
+    deadline = time.time() + 3
+    while time.time() < deadline and "FRESH1" not in seen:
+        try:
+            _key, payload, _ = obs_q.get(timeout=1)
+        except queue.Empty:
+            continue
+        for o in decode(payload, ObsBatch).obs:
+            seen.setdefault(o.id, time.time())
+    assert "FRESH1" in seen and seen["FRESH1"] - sent < 0.5, seen.get("FRESH1")
+    assert not [i for i in seen if i.startswith("BK")], "the backlog was merged and published"
+    dropped = metrics(mport)
+    assert dropped['dacm_ingest_dropped_total{reason="overload"}'] == 300
+    sub.undeclare()
+    sock.close()
 
 
 def test_tracker_publishes_twins_and_answers_snapshots(stack: Stack) -> None:

@@ -138,7 +138,14 @@ class IngestConfig(Section):
     quarantine_min: int = Field(20, ge=1)
     quarantine_s: float = Field(300.0, gt=0)
     station_queue: int = Field(20_000, ge=1)
-    """Records queued per station before its own excess is dropped (flow control)."""
+    """Records queued per station; past it the station's oldest entries make room for its new
+    ones (flow control: counted as ``flow_control``)."""
+    queue_wait_s: float = Field(1.0, gt=0)
+    """A datagram that has waited longer than this since it reached this host (the kernel's
+    receive time) is dropped unmerged, counted as ``overload`` and not against its station:
+    ingest is behind, and the same aircraft's next reports (every second or faster) are worth
+    more than a backlog that would hold them up (bench/e2e: seconds of latency when the
+    machine was short of CPU)."""
 
 
 class TrackerConfig(Section):

@@ -15,6 +15,8 @@ import json
 import logging
 import select
 import socket
+import struct
+import sys
 import threading
 import time
 import urllib.request
@@ -59,6 +61,36 @@ UDP_BURST = 2 * DRAIN_BUDGET
 """Datagrams read per pass of the main loop, between merges of DRAIN_BUDGET entries: more
 than a pass merges, so a backlog moves into the stations' own queues (each bounded, and
 fair) rather than overflowing the kernel's one buffer for all of them."""
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+"""Linux's SO_TIMESTAMPNS (35 in include/uapi/asm-generic/socket.h, also SCM_TIMESTAMPNS:
+socket(7)): each datagram comes with the kernel's receive time as a struct timespec. Python's
+socket module does not name it."""
+STAMP_SPACE = socket.CMSG_SPACE(16) if hasattr(socket, "CMSG_SPACE") else 0
+
+
+def stamp_arrivals(sock: socket.socket) -> bool:
+    """Ask the kernel to stamp each datagram's arrival (Linux); False where it cannot.
+
+    A datagram's age then counts from when it reached this host, not from when ingest got to
+    it: the wait in the socket buffer is ingest's own (``queue_wait_s``), not its station's."""
+    if not sys.platform.startswith("linux") or not STAMP_SPACE:
+        return False
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+    except OSError:
+        return False
+    return True
+
+
+def kernel_time(ancillary: list[tuple[int, int, bytes]]) -> float:
+    """The kernel's receive time in a datagram's ancillary data (now, where there is none)."""
+    for level, kind, data in ancillary:
+        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(data) >= 16:
+            sec, nsec = struct.unpack("qq", data[:16])
+            return sec + nsec * 1e-9
+    return time.time()
+
+
 SURVEILLANCE_PERIOD_S = 0.25
 """Ingest says it runs, and how its stations are, this often (from its main loop: a frozen
 ingest goes silent)."""
@@ -79,6 +111,7 @@ class Ingest:
         self.lock = threading.Lock()
         self.threads: list[threading.Thread] = []
         self.udp_port = 0
+        self.kernel_stamps = False
         self.tcp_port = 0
         self.verifier = Verifier()
         self.instance = instance_id()
@@ -204,7 +237,9 @@ class Ingest:
     # -- merge (main loop) ---------------------------------------------------------------
     def process(self, now: float) -> int:
         with self.lock:
-            entries = self.stations.drain(DRAIN_BUDGET)
+            entries, stale = self.stations.drain(DRAIN_BUDGET, now, self.settings.ingest.queue_wait_s)
+        if stale:
+            self.drop("overload", stale)
         n = 0
         merger, stations = self.merger, self.stations
         dropped: dict[str, int] = {}
@@ -327,6 +362,7 @@ class Ingest:
         udp.bind((cfg.udp_host, cfg.udp_port))
         udp.settimeout(0.2)
         self.udp_port = udp.getsockname()[1]
+        self.kernel_stamps = stamp_arrivals(udp)
         tcp = None
         if cfg.tcp_port:
             tcp = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -391,15 +427,19 @@ class Ingest:
         switch interval (5 ms) while the merge held it, so it took one datagram per 5 ms and
         the kernel's buffer overflowed at a fraction of what the merge could do."""
         n = 0
+        stamped = self.kernel_stamps
         while n < budget:
             try:
-                data, (ip, _port) = sock.recvfrom(65535)
+                if stamped:
+                    data, ancillary, _flags, (ip, _port) = sock.recvmsg(65535, STAMP_SPACE)
+                else:
+                    data, (ip, _port) = sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:
                 self.drop("receive_error")
                 break
-            self.handle_datagram(data, ip, time.time())
+            self.handle_datagram(data, ip, kernel_time(ancillary) if stamped else time.time())
             n += 1
         return n
 

@@ -12,6 +12,7 @@ station fills and overflows only its own queue.
 from __future__ import annotations
 
 import hmac
+import math
 from collections import deque
 from dataclasses import dataclass, field
 from itertools import islice, repeat
@@ -161,31 +162,48 @@ class Stations:
         h = self.health[station]
         per = (records or len(items)) / max(len(items), 1)
         h.seen(records or len(items), now)
-        room = int((self.queue_limit - self.queued[station]) // per) if per else len(items)
-        take = items[:max(room, 0)]
-        q.extend(take)
-        self.queued[station] += int(len(take) * per)
+        fits = int(self.queue_limit // per) if per else len(items)
+        take = items[-fits:] if fits > 0 else []  # the newest, where even they do not all fit
         over = int((len(items) - len(take)) * per)
+        # The oldest queued entries make room: a real-time feed's newest reports matter most.
+        need = int(len(take) * per)
+        while q and self.queued[station] + need > self.queue_limit:
+            dropped = _records(q.popleft())
+            self.queued[station] -= dropped
+            over += dropped
+        q.extend(take)
+        self.queued[station] += need
         h.dropped_flow += over
         return over
 
-    def drain(self, budget: int) -> list[tuple[str, object]]:
-        """Up to ``budget`` queued records, round robin over the stations."""
+    def drain(self, budget: int, now: float | None = None, max_wait_s: float = math.inf
+              ) -> tuple[list[tuple[str, object]], int]:
+        """Up to ``budget`` queued entries, round robin over the stations; and how many records
+        were dropped unmerged for having waited longer than ``max_wait_s`` since they arrived
+        (an entry's last element is its arrival time)."""
         out: list[tuple[str, object]] = []
+        stale = 0
+        oldest = -math.inf if now is None else now - max_wait_s
         active = [s for s, q in self.queues.items() if q]
         while active and len(out) < budget:
             share = max(1, (budget - len(out)) // len(active))
             still = []
             for s in active:
                 q = self.queues[s]
-                for _ in range(min(share, len(q))):
+                taken = 0
+                while q and taken < share:
                     entry = q.popleft()
+                    n = _records(entry)
+                    self.queued[s] -= n
+                    if isinstance(entry, tuple) and entry[-1] < oldest:
+                        stale += n
+                        continue
                     out.append((s, entry))
-                    self.queued[s] -= _records(entry)
+                    taken += 1
                 if q:
                     still.append(s)
             active = still
-        return out
+        return out, stale
 
     # -- health --------------------------------------------------------------------------
     def quarantined(self, station: str, now: float) -> bool:
