@@ -178,3 +178,24 @@ def test_a_batch_with_a_report_out_of_range_is_refused_whole_and_counted() -> No
     tracker.handle(Keys().obs("n47e008"), payload)
     tracker.fuse_pending()
     assert tracker.pending == [] and len(tracker.table) == 0
+
+
+def test_a_batch_that_waited_past_the_bound_is_shed_undecoded_and_counted() -> None:
+    """A shard that fell behind skips the observation batches that waited in its inbox past
+    ``tracker.queue_wait_s`` (by their arrival on this host, never by the sender's clock), and
+    fuses the fresh ones: the next reports bring it back to now, a backlog would not. (The
+    running shard's subscriber stamps arrivals, session.to_stamped_queue: every stack test's
+    tracker takes its observations through it.)"""
+    from services.tracker.service import SHED
+
+    tracker = Tracker(Settings())
+    keys = Keys()
+    before = SHED._value.get()
+    stale = encode(ObsBatch(t=T, region="n47e008", obs=[obs("STALE1", 47.4, 8.6)]))
+    fresh = encode(ObsBatch(t=T, region="n47e008", obs=[obs("FRESH1", 47.4, 8.7)]))
+    tracker.handle(keys.obs("n47e008"), stale, time.time() - 1.5)
+    tracker.handle(keys.obs("n47e008"), fresh, time.time() - 0.2)
+    tracker.handle(keys.obs("n47e008"), b"not even json", time.time() - 5.0)  # shed before decoding
+    tracker.fuse_pending()
+    assert set(tracker.table.index) == {"FRESH1"}
+    assert SHED._value.get() - before == 2

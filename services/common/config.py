@@ -164,6 +164,11 @@ class TrackerConfig(Section):
     """A twin with no measurement for this long is removed."""
     coast_s: float = Field(3.0, gt=0)
     """A twin with no measurement for this long is marked coasting."""
+    queue_wait_s: float = Field(1.0, gt=0)
+    """An observation batch that has waited in the shard's inbox longer than this (from its
+    arrival here) is dropped undecoded and counted (``dacm_tracker_shed_batches_total``): the
+    shard is behind, and the next reports (every second or faster) bring it back to now sooner
+    than fusing a backlog would (as ingest's ``queue_wait_s``)."""
     telemetry_fresh_s: float = Field(2.0, gt=0)
     """While a drone's own telemetry is this fresh, grid reports of it only measure the offset."""
     accel_noise: dict[str, float] = {

@@ -81,9 +81,11 @@ def start_service(name: str, settings: Settings) -> threading.Event:
     return stop_event()
 
 
-def handle_until(inbox: queue.Queue, deadline: float, handle: Callable[[str, bytes], None],
+def handle_until(inbox: queue.Queue, deadline: float, handle: Callable[..., None],
                  stop: threading.Event, wake: Callable[[], bool] | None = None) -> None:
-    """Hand queued (key, payload, kind) messages to ``handle`` until ``deadline`` (epoch s).
+    """Hand queued (key, payload, kind) messages to ``handle`` until ``deadline`` (epoch s)
+    (``(key, payload, kind, arrived)`` from :func:`~services.common.session.to_stamped_queue`:
+    ``handle`` then gets the arrival time too).
 
     The loop of every service that works in cycles: messages are handled as
     they come, the cycle's own work runs at the deadline (or as soon as ``wake``
@@ -94,10 +96,13 @@ def handle_until(inbox: queue.Queue, deadline: float, handle: Callable[[str, byt
         if timeout <= 0:
             return
         try:
-            key, payload, _kind = inbox.get(timeout=min(timeout, 0.05))
+            item = inbox.get(timeout=min(timeout, 0.05))
         except queue.Empty:
             continue
-        handle(key, payload)
+        if len(item) == 4:
+            handle(item[0], item[1], item[3])
+        else:
+            handle(item[0], item[1])
         if wake is not None and wake():
             return
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import queue
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -86,6 +87,17 @@ def to_queue(q: queue.Queue) -> Callable[[zenoh.Sample], None]:
 
     def callback(sample: zenoh.Sample) -> None:
         q.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), sample.kind))
+
+    return callback
+
+
+def to_stamped_queue(q: queue.Queue) -> Callable[[zenoh.Sample], None]:
+    """:func:`to_queue` with each message's arrival time (this host's clock) as a fourth
+    element: for a consumer that sheds what waited too long (never judged by a sender's clock,
+    which may be skewed)."""
+
+    def callback(sample: zenoh.Sample) -> None:
+        q.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), sample.kind, time.time()))
 
     return callback
 

@@ -34,7 +34,7 @@ from services.common.schemas import (
     decode,
     encode,
 )
-from services.common.session import is_delete, open_session, to_queue
+from services.common.session import is_delete, open_session, to_queue, to_stamped_queue
 from services.tracker.shards import Election, Ownership
 from services.tracker.twins import TwinTable, nearest_first
 
@@ -43,6 +43,8 @@ logger = logging.getLogger("dacm.tracker")
 UPDATES = Counter("dacm_tracker_updates_total", "Measurements fused")
 REJECTED = Counter("dacm_tracker_rejected_total", "Messages not fused", ["reason"])
 TWINS = Gauge("dacm_tracker_twins", "Twins held by this shard")
+SHED = Counter("dacm_tracker_shed_batches_total",
+               "Observation batches dropped undecoded for having waited past tracker.queue_wait_s")
 URGENT = Counter("dacm_tracker_urgent_twins_total", "Twins published at once through the fast lane")
 ACTIVE = Gauge("dacm_tracker_active", "1 when this shard is its group's active publisher")
 HANDOFFS = Counter("dacm_tracker_handoffs_total", "Twins handed over at region borders",
@@ -79,11 +81,14 @@ class Tracker:
         """Observation batches decoded, not yet fused (with when each was received)."""
         self.pending_obs = 0
 
-    def handle(self, key: str, payload: bytes) -> None:
+    def handle(self, key: str, payload: bytes, arrived: float | None = None) -> None:
         kind = self.keys.chunk(key, 0)
         try:
             if kind == "obs":
                 received = time.time()
+                if arrived is not None and received - arrived > self.settings.tracker.queue_wait_s:
+                    SHED.inc()  # behind: the backlog is skipped undecoded, the next reports bring it to now
+                    return
                 obs_batch = decode(payload, ObsBatch)
                 if self.own.owns(obs_batch.region):
                     self.pending.append((received, obs_batch))
@@ -227,7 +232,7 @@ class Tracker:
         chunks = self.own.subscriptions()
         with open_session(self.settings.zenoh) as session:
             self.session = session
-            subs = [session.declare_subscriber(self.keys.obs(r), to_queue(self.inbox)) for r in chunks]
+            subs = [session.declare_subscriber(self.keys.obs(r), to_stamped_queue(self.inbox)) for r in chunks]
             subs += [session.declare_subscriber(self.keys.handoff(r), to_queue(self.inbox)) for r in chunks]
             subs.append(session.declare_subscriber(self.keys.telemetry(), to_queue(self.inbox)))
             queryables = [session.declare_queryable(self.keys.twin_snapshot(r), self.queries.put_nowait)
