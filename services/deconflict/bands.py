@@ -70,7 +70,7 @@ def _regions(j: Judgement, cfg: DeconflictConfig) -> list[str]:
     t_first = j.t_first
     label = np.where(t_first < cfg.resolve_horizon_s, "near", np.where(np.isfinite(t_first), "far", "none"))
     if len(label) and not (label == "none").any():
-        label = np.where(way_out(np.minimum(t_first, 1e6), j), "recovery", label)
+        label = np.where(way_out(np.minimum(t_first, 1e6), j, cfg.separation_h_m), "recovery", label)
     return label.tolist()
 
 

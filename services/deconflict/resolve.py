@@ -47,9 +47,12 @@ KIND_CHANGE_COST = 30.0
 being flown: a turning drone keeps turning rather than swapping to a climb for a small gain."""
 SIDE_CHANGE_GAIN_S = 10.0
 """Where nothing keeps separation, the other side must postpone the conflict this much longer."""
-POSTPONE_TIE_S = 1.0
-"""Where nothing keeps separation, losses this close to the latest one count as equally late
-(then the way out that comes least close wins)."""
+POSTPONE_TIE_S = 0.0
+"""Where nothing keeps separation, losses this close to the latest one count as equally late.
+None: the latest wins, and only candidates that tie exactly (every one "in conflict at 0 s",
+inside the minimum) are told apart by the way out. A 1 s tie, tried, let the farthest end
+choose among later losses too: ring-16's extra path went from 14.4% to 22.2%, ring-32 kept a
+loss of separation (``dacm sim run scenarios/ring-16.toml``)."""
 WAY_OUT_TIE_M = 10.0
 """Distances this close count as equal in choosing the way out (:func:`way_out`)."""
 
@@ -235,7 +238,7 @@ def sweep(vel_now: np.ndarray, pref_heading: float, pref_speed: float, drone: Dr
     if free.any():
         pick = int(np.argmin(np.where(free, c["cost"] + keep, np.inf)))
     elif (~blocked).any():
-        pick = _way_out(earliest, j, blocked, c["side"], keep_side)
+        pick = _way_out(earliest, j, blocked, c["side"], keep_side, cfg.separation_h_m)
     else:
         return None
     return Resolution(float(c["heading"][pick]), float(c["speed"][pick]), float(c["climb"][pick]),
@@ -244,33 +247,38 @@ def sweep(vel_now: np.ndarray, pref_heading: float, pref_speed: float, drone: Dr
                       int(c["side"][pick]), str(c["kind"][pick]))
 
 
-def way_out(later: np.ndarray, j: Judgement) -> np.ndarray:
+def way_out(later: np.ndarray, j: Judgement, floor_m: float) -> np.ndarray:
     """Where nothing keeps separation, the candidates that are the way out (a mask): of those
     whose loss comes within ``POSTPONE_TIE_S`` of the latest (``later``: each candidate's loss
-    time, -inf where it is ruled out), the ones that come within ``WAY_OUT_TIE_M`` of the least
-    close on the way, and of those the ones that end within it of the farthest apart.
+    time, -inf where it is ruled out), the ones that come no closer on the way than ``floor_m``
+    (the separation itself) or, where none keeps that, within ``WAY_OUT_TIE_M`` of the least
+    close; and of those the ones that end within it of the farthest apart.
 
-    The least distance on the way decides before the final one: a pair already inside its
-    minimum has every candidate "in conflict at 0 s", and the farthest end alone sent a drone
-    at full speed across the front of the one beside it (bluesky-500, g424 and g329). DAIDALUS's
-    recovery bands likewise keep a reduced cylinder along the whole way out (Munoz et al.,
-    DASC 2015). The sweep flies the farthest-ending of them; the bands call them all recovery."""
+    The distance on the way is a floor, not a goal: a pair already inside its grown minimum has
+    every candidate "in conflict at 0 s", and the farthest end alone sent a drone at full speed
+    across the front of the one beside it, within 40 m (bluesky-500, g424 and g329). With the
+    floor at the separation (50 m) the rings keep more room than with the farthest end alone
+    (ring-16 least separation 64.4 m against 43.2, ring-32 no loss against one, for 14.4%
+    extra path against 10.7% and 36.1% against 35.6%). DAIDALUS's recovery bands likewise keep a reduced
+    cylinder along the whole way out (Munoz et al., DASC 2015). The sweep flies the
+    farthest-ending of them; the bands call them all recovery."""
     ok = later > -np.inf
     if not ok.any():
         return ok
     late = ok & (later >= later[ok].max() - POSTPONE_TIE_S)
     least = np.minimum(j.least_apart, 900.0)
-    late &= least >= least[late].max() - WAY_OUT_TIE_M
+    late &= least >= min(floor_m, least[late].max() - WAY_OUT_TIE_M)
     end = np.minimum(j.exit_m, 900.0)
     return late & (end >= end[late].max() - WAY_OUT_TIE_M)
 
 
-def _way_out(earliest: np.ndarray, j: Judgement, blocked: np.ndarray, side: np.ndarray, keep_side: int) -> int:
+def _way_out(earliest: np.ndarray, j: Judgement, blocked: np.ndarray, side: np.ndarray, keep_side: int,
+             floor_m: float) -> int:
     """The candidate to fly when none keeps separation (:func:`way_out`; the other side only
     when it postpones the loss clearly longer): the one of them that ends farthest apart."""
     flip = SIDE_CHANGE_GAIN_S * (side == -keep_side) if keep_side else 0.0
     later = np.where(blocked, -np.inf, np.minimum(earliest, 1e6) - flip)
-    return int(np.argmax(np.where(way_out(later, j), j.exit_m, -np.inf)))
+    return int(np.argmax(np.where(way_out(later, j, floor_m), j.exit_m, -np.inf)))
 
 
 def path_conflicts(path: np.ndarray, others: np.ndarray, h_min: np.ndarray, v_min: np.ndarray,
