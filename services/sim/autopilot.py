@@ -11,7 +11,9 @@ through the link agent's own plans.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
+
+import msgspec
 
 from services.common.autopilots import ARDUCOPTER, Autopilot
 from services.common.geodesy import initial_bearing_deg
@@ -318,7 +320,7 @@ class FlightLogic:
                 self.guided_target = self.here
         if self.takeoff_alt is None and self.state.alt_m <= self.ground_alt + GROUND_M and \
                 self.state.vu <= 0 and self.model.min_speed_ms == 0:
-            self.state = replace(self.state, alt_m=self.ground_alt, ve=0.0, vn=0.0, vu=0.0)
+            self.state = msgspec.structs.replace(self.state, alt_m=self.ground_alt, ve=0.0, vn=0.0, vu=0.0)
             self.landed, self.landed_since = True, now
             if self.mode == self.family.land_mode:
                 self.armed = False  # LAND disarms once it is down
@@ -336,7 +338,8 @@ class FlightLogic:
         if ahead is None or self.state.distance_to(*ahead) < 1.0:
             return
         track = math.radians(float(initial_bearing_deg(self.state.lat, self.state.lon, ahead[0], ahead[1])))
-        self.state = replace(self.state, ve=self.cruise_ms * math.sin(track), vn=self.cruise_ms * math.cos(track))
+        self.state = msgspec.structs.replace(self.state, ve=self.cruise_ms * math.sin(track),
+                                             vn=self.cruise_ms * math.cos(track))
         self.current = min(1, len(self.mission) - 1)
 
     @property

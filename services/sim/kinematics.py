@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import msgspec
 import numpy as np
 
 from services.common.geodesy import from_enu, haversine_scalar_m, to_enu
@@ -27,8 +28,10 @@ class VehicleModel:
                    turn_rate_dps=20.0, min_speed_ms=12.0, loiter_radius_m=60.0)
 
 
-@dataclass(frozen=True)
-class VehicleState:
+class VehicleState(msgspec.Struct, frozen=True, gc=False):
+    """Where a vehicle is and how it moves (immutable; a msgspec struct: fast time makes a
+    thousand of them every tick, and a frozen dataclass cost five times as much to make)."""
+
     lat: float
     lon: float
     alt_m: float
