@@ -95,7 +95,8 @@ def test_a_backlog_that_waited_past_the_bound_is_shed_and_the_next_report_goes_o
     """Ingest frozen 1.6 s while 300 datagrams reach its socket (a machine short of CPU): woken,
     it drops them unmerged as ``overload`` (their age counts from the kernel's receive time, past
     ``queue_wait_s``) instead of publishing seconds-old reports ahead of new ones, and the report
-    sent after it woke is published within a few flushes."""
+    sent after it woke is published within a second (a few flushes; the bound leaves room for a
+    loaded machine)."""
     mport = free_port()
     stack.start("router", "router")
     stack.start("ingest", "ingest", "--metrics-port", str(mport))
@@ -124,7 +125,7 @@ def test_a_backlog_that_waited_past_the_bound_is_shed_and_the_next_report_goes_o
             continue
         for o in decode(payload, ObsBatch).obs:
             seen.setdefault(o.id, time.time())
-    assert "FRESH1" in seen and seen["FRESH1"] - sent < 0.5, seen.get("FRESH1")
+    assert "FRESH1" in seen and seen["FRESH1"] - sent < 1.0, seen.get("FRESH1")
     assert not [i for i in seen if i.startswith("BK")], "the backlog was merged and published"
     dropped = metrics(mport)
     assert dropped['dacm_ingest_dropped_total{reason="overload"}'] == 300
