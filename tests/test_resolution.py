@@ -684,3 +684,16 @@ def test_the_cycles_intended_velocity_is_the_plan_a_neighbour_is_checked_against
         np.testing.assert_allclose(pic.intent[row], plan.velocity(), atol=1e-6)
     assert pic.straight_plan[rows[0]] and not pic.straight_plan[rows[1]]
     np.testing.assert_allclose(pic.intent[rows[1]], [10.0, 0.0, 0.0], atol=1e-9)
+
+
+def test_a_drone_about_to_stop_at_its_route_end_is_no_straight_line() -> None:
+    """b reaches the end of its route in 10 s and holds there; a will pass that point in 30 s.
+    Straight on, b would be 200 m past by then (no conflict); its plan holds it at the end, so
+    a route that ends within the horizon counts as bending, the sampled check runs and the
+    conflict is resolved (it was missed by both: only a turn counted, not the stop)."""
+    drones = {k: info(k) for k in ("a", "b")}
+    flights = {"a": flight("a", (0, -400), (0, 2000)), "b": flight("b", (-300, 0), (0, 0))}
+    twins = [twin("T-a", 0, -300, vn=10.0, drone="a"), twin("T-b", -100, 0, ve=10.0, drone="b")]
+    out = cycle({}, twins, drones, flights.get, EVERY_CYCLE, 0.0)
+    moves = [(o.drone, tr.reason) for o in out for tr in o.transitions if tr.level == "manoeuvring"]
+    assert moves and all("conflict with T-" in why for _d, why in moves), out

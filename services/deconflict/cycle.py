@@ -194,7 +194,6 @@ def _intended_velocities(pic: Picture, rows: list[int], ids: list[str], states: 
         if not moved:
             break
     speeds = speeds_all[r]
-    more = np.array([s.leg < len(f.route) - 1 for s, f in follow])
     dist = np.linalg.norm(to_target, axis=1)
     frac = np.clip(np.einsum("ij,ij->i", -leg_start, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-9), 0, 1)
     cross = np.linalg.norm(leg_start + ab * frac[:, None], axis=1)
@@ -204,7 +203,8 @@ def _intended_velocities(pic: Picture, rows: list[int], ids: list[str], states: 
           & ((speeds <= 1.0) | (along_leg >= math.cos(math.radians(CONFORM_HEADING_DEG)))))
     v = to_target / np.maximum(dist, 1e-6)[:, None] * speeds[:, None]
     pic.intent[r[on]] = v[on]
-    pic.bends[r] = on & more & (dist < speeds * cfg.resolve_horizon_s)
+    # A route that turns, or ends (the drone holds at its last point), within the horizon.
+    pic.bends[r] = on & (dist < speeds * cfg.resolve_horizon_s)
     # Their route's plan is the line to the next waypoint at this speed (intent.route_intent,
     # on route): where that waypoint lies beyond the planning horizon, the line is the plan.
     pic.straight_plan = np.zeros(len(pic.twins), bool)

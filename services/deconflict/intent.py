@@ -39,8 +39,10 @@ class Intent:
         return d * (self.speed_ms / max(math.sqrt(float(d @ d)), 1e-9))
 
     def bends_within(self, seconds: float) -> bool:
-        """Whether the path turns before ``seconds`` from now."""
-        if len(self.points) < 3 or self.speed_ms <= 0:
+        """Whether the path turns, or ends (the drone stops there: :func:`sample` holds at the
+        last point), before ``seconds`` from now: either way it is no longer the straight line
+        along its first leg that the cycle's straight check assumes."""
+        if len(self.points) < 2 or self.speed_ms <= 0:
             return False
         first = points_to_enu(self.points[1:2], tuple(self.points[0]))[0]
         return math.sqrt(float(first @ first)) < self.speed_ms * seconds

@@ -253,13 +253,35 @@ class Situation:
     def others_paths(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
         """The planned path around this drone ``[N, K, 3]`` of every neighbour that any of its
         own paths could meet, the minima, the ids (computed once per step)."""
-        if self._paths is not None:
-            return self._paths
+        if self._paths is None:
+            self._paths = self.paths_among(np.arange(len(self.rows)))
+        return self._paths
+
+    def changed_neighbours(self) -> np.ndarray | None:
+        """For a drone flying its intent (clear, advisory, probable) whose own path does not bend
+        and whose straight check found no conflict: the neighbours (indices into ``rows``) whose
+        planned paths are not the straight lines along their intents the cycle's straight check
+        used (bending, or replanned in this cycle). Only they can hold a conflict that check did
+        not see. None where every neighbour must be sampled."""
+        replaced = getattr(self.plans, "replaced", None)
+        t, r = self.table, self.rows
+        if (replaced is None or self.pic.straight_plan is None or self.pic.bends[self.row]
+                or np.isfinite(t.t_conflict_s[r]).any()):
+            return None
+        other = t.other[r]
+        changed = self.pic.bends[other].copy()
+        for k in np.flatnonzero(self.pic.registered[other] & ~changed).tolist():
+            changed[k] = self.pic.twins[int(other[k])].drone in replaced
+        return np.flatnonzero(changed)
+
+    def paths_among(self, sel: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
+        """:meth:`others_paths` of the neighbours ``sel`` (indices into ``rows``) alone."""
         times = sample_times(self.cfg)
-        other = self.table.other[self.rows]
-        h_min, v_min = self.table.h_min_m[self.rows], self.table.v_min_m[self.rows]
+        rows = self.rows[sel]
+        other = self.table.other[rows]
+        h_min, v_min = self.table.h_min_m[rows], self.table.v_min_m[rows]
         if self.straight is not None:
-            paths, keep = self.straight[0].copy(), self.straight[1].copy()
+            paths, keep = self.straight[0][sel], self.straight[1][sel]
         else:
             paths, keep = straight_paths(self.pic, np.full(len(other), self.row), other, h_min,
                                          np.array([self.drone.max_speed_ms]), times)
@@ -285,8 +307,7 @@ class Situation:
             mine = max(self.drone.max_speed_ms, float(np.linalg.norm(self.pic.vel[self.row]))) * times
             gap = np.hypot(paths[registered, :, 0], paths[registered, :, 1]) - mine[None, :]
             keep[registered] = (gap <= h_min[registered, None]).any(axis=1)
-        self._paths = (paths[keep], h_min[keep], v_min[keep], [self.pic.twins[int(o)].id for o in other[keep]])
-        return self._paths
+        return paths[keep], h_min[keep], v_min[keep], [self.pic.twins[int(o)].id for o in other[keep]]
 
 
 def straight_paths(pic: Picture, me: np.ndarray, other: np.ndarray, h_min: np.ndarray,
@@ -452,7 +473,7 @@ def step_situation(state: DroneState, sit: Situation) -> tuple[DroneState, list[
             state.leg = state.resume_waypoint
             _end_manoeuvre(state)
             go("clear", "back on the route, mission resumed", None)
-    elif lookahead and sit.may_conflict and _blocked(state, sit):
+    elif lookahead and sit.may_conflict and _blocked(state, sit, among=sit.changed_neighbours()):
         if drone.control == "FA":
             _resolve(state, sit, kin, responses, go, "")
         else:
@@ -609,10 +630,11 @@ def _way_back(state: DroneState, sit: Situation, here: Kinematics, responses: li
 
 
 # -- the lookahead layer -------------------------------------------------------------------
-def _blocked(state: DroneState, sit: Situation, extra_m: float = 0.0) -> bool:
+def _blocked(state: DroneState, sit: Situation, extra_m: float = 0.0, among: np.ndarray | None = None) -> bool:
     """Whether the drone's own planned path loses separation within the horizon
-    (``extra_m`` wider: a change of plan must clear with room to spare)."""
-    paths, h_min, v_min, _ids = sit.others_paths()
+    (``extra_m`` wider: a change of plan must clear with room to spare; ``among``: against
+    these neighbours alone, :meth:`Situation.changed_neighbours`)."""
+    paths, h_min, v_min, _ids = sit.others_paths() if among is None else sit.paths_among(among)
     h_min = h_min + extra_m
     if len(paths) == 0:
         return False
