@@ -191,11 +191,23 @@ def test_a_batch_that_waited_past_the_bound_is_shed_undecoded_and_counted() -> N
     tracker = Tracker(Settings())
     keys = Keys()
     before = SHED._value.get()
-    stale = encode(ObsBatch(t=T, region="n47e008", obs=[obs("STALE1", 47.4, 8.6)]))
-    fresh = encode(ObsBatch(t=T, region="n47e008", obs=[obs("FRESH1", 47.4, 8.7)]))
+    t0 = time.time()
+    stale = encode(ObsBatch(t=t0, region="n47e008", obs=[obs("STALE1", 47.4, 8.6, t0)]))
+    fresh = encode(ObsBatch(t=t0, region="n47e008", obs=[obs("FRESH1", 47.4, 8.7, t0)]))
     tracker.handle(keys.obs("n47e008"), stale, time.time() - 1.5)
     tracker.handle(keys.obs("n47e008"), fresh, time.time() - 0.2)
     tracker.handle(keys.obs("n47e008"), b"not even json", time.time() - 5.0)  # shed before decoding
     tracker.fuse_pending()
     assert set(tracker.table.index) == {"FRESH1"}
     assert SHED._value.get() - before == 2
+    # Its twin batches say it is behind (deconflict then calls none of the region's drones
+    # protected), for SHEDDING_HOLD_S after the last drop.
+    from services.tracker.service import SHEDDING_HOLD_S
+
+    tracker.started = time.time() - 60.0  # past the election's grace: the active publisher
+    now = time.time()
+    batches = [decode(p, TwinBatch) for k, p in tracker.cycle(now) if k == keys.twin("n47e008")]
+    assert [b.shedding for b in batches] == [True] and [tw.id for tw in batches[0].twins] == ["FRESH1"]
+    later = [decode(p, TwinBatch) for k, p in tracker.cycle(now + SHEDDING_HOLD_S + 0.1)
+             if k == keys.twin("n47e008")]
+    assert [b.shedding for b in later] == [False]

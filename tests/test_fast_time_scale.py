@@ -126,3 +126,27 @@ def test_bluesky_flies_only_all_drone_straight_scenarios_and_its_tracks_stop_at_
     route = np.array([[0.0, 0.0, 0.0], [100.0, 0.0, 0.0]])
     track = np.array([[np.nan] * 3, [0.0, 0.0, 0.0], [60.0, 5.0, 0.0], [100.0, 30.0, 0.0], [160.0, 30.0, 0.0]])
     assert len(study.until_route_end(track, route)) == 4  # up to the first sample as far along as the end
+
+
+def test_checking_a_clear_drone_only_against_changed_neighbours_gives_the_full_checks_answer(monkeypatch) -> None:
+    """``Situation.changed_neighbours`` narrows a clear drone's sampled check to the neighbours
+    whose plans are not their straight intents; the rest the cycle's straight check already
+    cleared. Over a whole random-20 flight (turns, route ends, resolutions, returns) every such
+    narrowed check must say what the full one says (a route's end not counted as a bend made
+    them differ once)."""
+    from services.deconflict import policy
+    from services.sim import fasttime
+
+    full_check = policy._blocked
+    narrowed = []
+
+    def both(state, sit, extra_m=0.0, among=None):
+        full = full_check(state, sit, extra_m)
+        if among is not None:
+            narrowed.append((full_check(state, sit, extra_m, among), full))
+        return full
+
+    monkeypatch.setattr(policy, "_blocked", both)
+    fasttime.run(load(ROOT / "scenarios/random-20.toml"), True)
+    assert len(narrowed) > 300, len(narrowed)
+    assert [pair for pair in narrowed if pair[0] != pair[1]] == []

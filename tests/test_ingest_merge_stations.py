@@ -134,6 +134,12 @@ def test_a_full_queue_drops_its_oldest_and_what_waited_too_long_is_shed_unmerged
     assert stale == 2, "r2 arrived at 11.0: waited 1.4 s"
     assert [e[1][0] for _s, e in taken] == ["r3a", "r4a"]
     assert st.queued["a"] == 0
+    # Its reports did not reach the merge: not healthy (it covers no drone) until that is over.
+    assert st.judge_health("a", 12.4, 1.25) == (False, "overload: ingest is behind, its reports waited too long "
+                                                       "and were dropped")
+    assert st.health["a"].shed == 2 and st.judge_health("b", 12.4, 1.25)[0] is False  # b: never heard
+    st.enqueue("a", [("atom", ["r5a"], 13.5)], 13.5, 1)
+    assert st.judge_health("a", 13.7, 1.25) == (True, "")
 
 
 def test_station_lookup_by_address_and_credential() -> None:

@@ -13,7 +13,7 @@ import urllib.request
 import pytest
 
 from services.common.keys import Keys
-from services.common.schemas import ObsBatch, TwinBatch, decode
+from services.common.schemas import ObsBatch, Surveillance, TwinBatch, decode
 from services.common.session import get_all
 from services.ingest.parse import format_record
 from tests.stack import Stack, free_port
@@ -102,6 +102,7 @@ def test_a_backlog_that_waited_past_the_bound_is_shed_and_the_next_report_goes_o
     stack.start("ingest", "ingest", "--metrics-port", str(mport))
     session = stack.session()
     obs_q, sub = stack.subscribe(session, Keys().obs())
+    health_q, health_sub = stack.subscribe(session, Keys().surveillance())
     time.sleep(1.5)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     ingest = stack.procs["ingest"]
@@ -129,6 +130,17 @@ def test_a_backlog_that_waited_past_the_bound_is_shed_and_the_next_report_goes_o
     assert not [i for i in seen if i.startswith("BK")], "the backlog was merged and published"
     dropped = metrics(mport)
     assert dropped['dacm_ingest_dropped_total{reason="overload"}'] == 300
+    # Its station's reports did not reach the tracker: ingest says so (the drones it covers are
+    # not called protected meanwhile), not "healthy" because the station is heard.
+    said: list[tuple[bool, str]] = []
+    deadline = time.time() + 1.0  # surveillance comes four times a second
+    while time.time() < deadline and not any("overload" in why for _ok, why in said):
+        try:
+            said += [(st.healthy, st.reason) for st in decode(health_q.get(timeout=0.5)[1], Surveillance).stations]
+        except queue.Empty:
+            continue
+    assert (False, "overload: ingest is behind, its reports waited too long and were dropped") in said, said
+    health_sub.undeclare()
     sub.undeclare()
     sock.close()
 

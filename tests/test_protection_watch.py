@@ -58,6 +58,8 @@ def test_each_broken_link_is_named() -> None:
     assert breaks(surveillance=[ingest(lat=None, lon=None, everywhere=True)]) == []
     assert breaks(tracker_rx=NOW - 2.5) == ["tracker of region n47e008 silent for 2.5 s"]
     assert breaks(tracker_rx=None) == ["no tracker for region n47e008"]
+    # A fresh batch from a shard that is dropping observations does not make the chain whole.
+    assert breaks(tracker_shedding=True) == ["tracker of region n47e008 behind (dropping observations)"]
     assert breaks(twin=twin(t_meas=NOW - 3.0)) == ["no fresh twin of the drone (3.0 s old)"]
     assert breaks(link_token=False) == ["no command link (link agent gone)"]
     assert breaks(link=link(received=NOW - 4.0)) == ["link agent silent for 4.0 s"]
@@ -186,6 +188,13 @@ def test_deconflict_judges_the_chain_from_what_it_hears_and_heartbeats_say_so() 
     d.handle(keys.link("d2"), encode(link(connected=False)[1]))
     d.handle(keys.cmd_ack("d2"), encode(CommandAck(t=now, id="x", drone="d1", result="timeout")))
     assert d.link_states["d1"][1].connected and "d2" not in d.link_states
+    # The region's tracker says it is dropping observations: its fresh batch does not protect.
+    d.handle(keys.twin("n47e008"), encode(TwinBatch(t=now, region="n47e008", twins=[twin(t_meas=now - 0.1)],
+                                                    shedding=True)))
+    d.next_status = 0.0
+    status = decode(dict(d.protection(registry, now, d.twins(now)))[keys.protection(d.instance)], Protection)
+    assert status.protected == [] and "behind (dropping observations)" in status.causes["d1"], status
+    hear(now)
     # The link agent goes: unprotected, said once with the cause, and the heartbeat says so.
     d.links.discard("d1")
     d.next_status = 0.0

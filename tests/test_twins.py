@@ -191,6 +191,7 @@ def test_published_columns_are_the_twins_predicted_by_the_filter_and_decode_as_t
     np.testing.assert_allclose(cols.sigma_v, np.sqrt(P[:, 2, 0]), rtol=1e-12)
     got = decode(cols.encode(), TwinBatch)
     assert cols.encode() == encode(TwinBatch(t=now, region="n47e008", twins=got.twins))
+    assert cols.encode(shedding=True) == encode(TwinBatch(t=now, region="n47e008", twins=got.twins, shedding=True))
     by_id = {tw.id: tw for tw in got.twins}
     assert by_id["D"].coasting and not by_id["A"].coasting
     assert by_id["B"].source == "mlat" and by_id["EC0001"].drone == "d1" and by_id["A"].updates == 5

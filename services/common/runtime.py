@@ -99,10 +99,7 @@ def handle_until(inbox: queue.Queue, deadline: float, handle: Callable[..., None
             item = inbox.get(timeout=min(timeout, 0.05))
         except queue.Empty:
             continue
-        if len(item) == 4:
-            handle(item[0], item[1], item[3])
-        else:
-            handle(item[0], item[1])
+        handle(item[0], item[1], *item[3:])  # the arrival time, where the queue stamps it
         if wake is not None and wake():
             return
 

@@ -150,6 +150,9 @@ class TwinBatch(Message, kw_only=True):
     t: float
     region: str
     twins: list[Twin]
+    shedding: bool = False
+    """The shard dropped observation batches unfused lately (it is behind, so these twins miss
+    reports): the drones of the region are not protected while it says so."""
 
 
 TWIN_FIELDS: tuple[str, ...] = Twin.__struct_fields__
@@ -163,6 +166,7 @@ class _TwinRows(Message, kw_only=True):
     t: float
     region: str
     twins: list[tuple]
+    shedding: bool = False
 
 
 class TwinHandoff(Message, kw_only=True):
@@ -521,10 +525,10 @@ def encode(message: msgspec.Struct) -> bytes:
     return _encoder.encode(message)
 
 
-def encode_twin_rows(t: float, region: str, rows: list[tuple]) -> bytes:
-    """The bytes of ``encode(TwinBatch(t=t, region=region, twins=...))`` from rows in
-    ``TWIN_FIELDS`` order (the tracker's columns zipped): its publish path."""
-    return _encoder.encode(_TwinRows(t=t, region=region, twins=rows))
+def encode_twin_rows(t: float, region: str, rows: list[tuple], shedding: bool = False) -> bytes:
+    """The bytes of ``encode(TwinBatch(t=t, region=region, twins=..., shedding=...))`` from rows
+    in ``TWIN_FIELDS`` order (the tracker's columns zipped): its publish path."""
+    return _encoder.encode(_TwinRows(t=t, region=region, twins=rows, shedding=shedding))
 
 
 def keyed(value: object) -> object:

@@ -99,8 +99,7 @@ def compute(vel_now: np.ndarray, drone: DroneInfo, others: np.ndarray, h_min: np
     j = judge(paths, others, h_min, v_min, cfg)
     cuts = {"horizontal": (heads, 0, n_h), "speed": (speeds, n_h, n_h + n_s),
             "vertical": (rates, n_h + n_s, n_h + n_s + n_v)}
-    return {name: Dimension(values, _regions(Judgement(*(a[lo:hi] for a in (j.t_first, j.closest, j.least_apart,
-                                                                           j.exit_m))), cfg))
+    return {name: Dimension(values, _regions(j.part(lo, hi), cfg))
             for name, (values, lo, hi) in cuts.items()}
 
 

@@ -263,16 +263,21 @@ class Situation:
         planned paths are not the straight lines along their intents the cycle's straight check
         used (bending, or replanned in this cycle). Only they can hold a conflict that check did
         not see. None where every neighbour must be sampled."""
-        replaced = getattr(self.plans, "replaced", None)
         t, r = self.table, self.rows
-        if (replaced is None or self.pic.straight_plan is None or self.pic.bends[self.row]
-                or np.isfinite(t.t_conflict_s[r]).any()):
-            return None
         other = t.other[r]
-        changed = self.pic.bends[other].copy()
-        for k in np.flatnonzero(self.pic.registered[other] & ~changed).tolist():
-            changed[k] = self.pic.twins[int(other[k])].drone in replaced
-        return np.flatnonzero(changed)
+        replanned = self._replanned(other)
+        if (replanned is None or self.pic.bends[self.row] or np.isfinite(t.t_conflict_s[r]).any()):
+            return None
+        return np.flatnonzero(self.pic.bends[other] | replanned)
+
+    def _replanned(self, other: np.ndarray) -> np.ndarray | None:
+        """Which of these tracks are drones planned in this cycle (so not on the picture's
+        intent); None outside a cycle (``plans`` a plain dict, no straight plans known)."""
+        replaced = getattr(self.plans, "replaced", None)  # cycle.Plans; policy.situation passes a dict
+        if replaced is None or self.pic.straight_plan is None:
+            return None
+        twins = self.pic.twins
+        return np.array([twins[o].drone in replaced for o in other.tolist()], dtype=bool).reshape(len(other))
 
     def paths_among(self, sel: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
         """:meth:`others_paths` of the neighbours ``sel`` (indices into ``rows``) alone."""
@@ -288,11 +293,9 @@ class Situation:
         registered = np.flatnonzero(self.pic.registered[other])
         # A drone on a long straight leg, not replanned in this cycle, flies the line along its
         # intent: that is its plan's sample, without making and sampling the plan.
-        replaced = getattr(self.plans, "replaced", None)
-        lined = self.pic.straight_plan
-        if lined is not None and replaced is not None and len(registered):
-            straight = lined[other[registered]] & np.array(
-                [self.pic.twins[int(other[k])].drone not in replaced for k in registered.tolist()], dtype=bool)
+        replanned = self._replanned(other[registered]) if len(registered) else None
+        if replanned is not None:
+            straight = self.pic.straight_plan[other[registered]] & ~replanned
             on_line = registered[straight]
             paths[on_line] += (self.pic.intent[other[on_line]] - self.pic.vel[other[on_line]])[:, None, :] \
                 * times[None, :, None]

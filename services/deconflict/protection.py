@@ -160,11 +160,14 @@ def surveillance_break(now: float, lat: float, lon: float,
 
 def chain_breaks(now: float, limits: ChainLimits, twin: Twin | None, tracker_rx: float | None,
                  surveillance: list[tuple[float, Surveillance]], link_token: bool,
-                 link: tuple[float, LinkState] | None, path: CommandPath | None) -> list[str]:
+                 link: tuple[float, LinkState] | None, path: CommandPath | None,
+                 tracker_shedding: bool = False) -> list[str]:
     """Every broken link of one flying drone's protection chain, as causes ('' none: protected).
 
     ``tracker_rx``: when the tracker's last batch of the drone's region arrived;
-    ``link``: the link agent's last :class:`LinkState` with when it arrived."""
+    ``link``: the link agent's last :class:`LinkState` with when it arrived;
+    ``tracker_shedding``: that batch says its shard is dropping observations (behind: its
+    twins of the traffic around the drone miss reports, however fresh the batch is)."""
     causes: list[str] = []
     if twin is None:
         causes.append("no twin of the drone")
@@ -176,6 +179,8 @@ def chain_breaks(now: float, limits: ChainLimits, twin: Twin | None, tracker_rx:
             causes.append(f"no tracker for region {twin.region}")
         elif now - tracker_rx > limits.tracker_max_age_s:
             causes.append(f"tracker of region {twin.region} silent for {now - tracker_rx:.1f} s")
+        elif tracker_shedding:
+            causes.append(f"tracker of region {twin.region} behind (dropping observations)")
         cause = surveillance_break(now, twin.lat, twin.lon, surveillance, limits.surveillance_max_age_s)
         if cause:
             causes.append(cause)

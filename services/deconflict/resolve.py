@@ -47,12 +47,6 @@ KIND_CHANGE_COST = 30.0
 being flown: a turning drone keeps turning rather than swapping to a climb for a small gain."""
 SIDE_CHANGE_GAIN_S = 10.0
 """Where nothing keeps separation, the other side must postpone the conflict this much longer."""
-POSTPONE_TIE_S = 0.0
-"""Where nothing keeps separation, losses this close to the latest one count as equally late.
-None: the latest wins, and only candidates that tie exactly (every one "in conflict at 0 s",
-inside the minimum) are told apart by the way out. A 1 s tie, tried, let the farthest end
-choose among later losses too: ring-16's extra path went from 14.4% to 22.2%, ring-32 kept a
-loss of separation (``dacm sim run scenarios/ring-16.toml``)."""
 WAY_OUT_TIE_M = 10.0
 """Distances this close count as equal in choosing the way out (:func:`way_out`)."""
 
@@ -162,6 +156,10 @@ class Judgement:
     exit_m: np.ndarray
     """:func:`apart` from the nearest flight where the path ends."""
 
+    def part(self, lo: int, hi: int) -> Judgement:
+        """The judgement of candidates ``lo`` to ``hi`` alone."""
+        return Judgement(self.t_first[lo:hi], self.closest[lo:hi], self.least_apart[lo:hi], self.exit_m[lo:hi])
+
 
 def apart(rel: np.ndarray, v_min: np.ndarray) -> np.ndarray:
     """Horizontal distance plus three times the vertical distance beyond the vertical minimum:
@@ -249,8 +247,8 @@ def sweep(vel_now: np.ndarray, pref_heading: float, pref_speed: float, drone: Dr
 
 def way_out(later: np.ndarray, j: Judgement, floor_m: float) -> np.ndarray:
     """Where nothing keeps separation, the candidates that are the way out (a mask): of those
-    whose loss comes within ``POSTPONE_TIE_S`` of the latest (``later``: each candidate's loss
-    time, -inf where it is ruled out), the ones that come no closer on the way than ``floor_m``
+    whose loss comes latest (``later``: each candidate's loss time, -inf where it is ruled out;
+    they tie where every one is "in conflict at 0 s"), the ones that come no closer on the way than ``floor_m``
     (the separation itself) or, where none keeps that, within ``WAY_OUT_TIE_M`` of the least
     close; and of those the ones that end within it of the farthest apart.
 
@@ -259,13 +257,16 @@ def way_out(later: np.ndarray, j: Judgement, floor_m: float) -> np.ndarray:
     across the front of the one beside it, within 40 m (bluesky-500, g424 and g329). With the
     floor at the separation (50 m) the rings keep more room than with the farthest end alone
     (ring-16 least separation 64.4 m against 43.2, ring-32 no loss against one, for 14.4%
-    extra path against 10.7% and 36.1% against 35.6%). DAIDALUS's recovery bands likewise keep a reduced
-    cylinder along the whole way out (Munoz et al., DASC 2015). The sweep flies the
-    farthest-ending of them; the bands call them all recovery."""
+    extra path against 10.7% and 36.1% against 35.6%). Losses within 1 s of the latest counted
+    as tied, tried, let the farthest end choose among later losses too: ring-16's extra path
+    went from 14.4% to 22.2% and ring-32 kept a loss (``dacm sim run scenarios/ring-16.toml``).
+    DAIDALUS's recovery bands likewise keep a reduced cylinder along the whole way out (Munoz
+    et al., DASC 2015). The sweep flies the farthest-ending of them; the bands call them all
+    recovery."""
     ok = later > -np.inf
     if not ok.any():
         return ok
-    late = ok & (later >= later[ok].max() - POSTPONE_TIE_S)
+    late = ok & (later >= later[ok].max())
     least = np.minimum(j.least_apart, 900.0)
     late &= least >= min(floor_m, least[late].max() - WAY_OUT_TIE_M)
     end = np.minimum(j.exit_m, 900.0)

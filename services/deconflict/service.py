@@ -643,9 +643,10 @@ class Deconflict:
                 self.regions[drone] = tw.region
             if drone in self.paths:
                 self.paths[drone].prune(self.limits.ack_deadline_s)
+            batch = self.batches.get(tw.region) if tw else None
             breaks[drone] = chain_breaks(now, self.limits, tw, self.batch_rx.get(tw.region) if tw else None,
                                          surveillance, drone in self.links, self.link_states.get(drone),
-                                         self.paths.get(drone))
+                                         self.paths.get(drone), batch is not None and batch.shedding)
             if drone in self.failed:
                 breaks[drone].append(f"its deconfliction failed ({self.failed[drone]})")
         events = self.watch.update(now, {d: c for d, c in breaks.items() if d in flying})

@@ -43,6 +43,11 @@ class Health:
     accepted: int = 0
     implausible: int = 0
     dropped_flow: int = 0
+    shed: int = 0
+    """Records dropped unmerged for having waited past ``queue_wait_s`` (ingest was behind)."""
+    shed_t: float = 0.0
+    """When that last happened: the station counts as not healthy for ``station_silent_s`` after
+    (its reports did not reach the tracker, however well it sends)."""
     rate_hz: float = 0.0
     last_seen: float = 0.0
     delay_s: float = 0.0
@@ -94,7 +99,7 @@ class Health:
 
     def status(self, now: float) -> dict:
         return {"id": self.id, "records": self.records, "accepted": self.accepted,
-                "implausible": self.implausible, "dropped_flow": self.dropped_flow,
+                "implausible": self.implausible, "dropped_flow": self.dropped_flow, "shed": self.shed,
                 "rate_hz": round(self.rate_hz, 2), "last_seen": self.last_seen,
                 "age_s": round(now - self.last_seen, 2) if self.last_seen else None,
                 "delay_s": round(self.delay_s, 3),
@@ -197,6 +202,9 @@ class Stations:
                     self.queued[s] -= n
                     if isinstance(entry, tuple) and entry[-1] < oldest:
                         stale += n
+                        h = self.health[s]
+                        h.shed += n
+                        h.shed_t = now
                         continue
                     out.append((s, entry))
                     taken += 1
@@ -264,7 +272,8 @@ class Stations:
             h.plain(run)
 
     def judge_health(self, station: str, now: float, silent_s: float) -> tuple[bool, str]:
-        """(healthy, why not): heard within ``silent_s`` and not quarantined."""
+        """(healthy, why not): heard within ``silent_s``, not quarantined, and none of its reports
+        dropped for ingest's overload within ``silent_s``."""
         h = self.health[station]
         if now < h.quarantined_until:
             return False, "quarantined"
@@ -274,6 +283,8 @@ class Stations:
             return False, "never heard"
         if now - h.last_seen > silent_s:
             return False, f"silent for {now - h.last_seen:.1f} s"
+        if h.shed_t and now - h.shed_t <= silent_s:
+            return False, "overload: ingest is behind, its reports waited too long and were dropped"
         return True, ""
 
     def status(self, now: float) -> list[dict]:

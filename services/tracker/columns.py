@@ -95,9 +95,9 @@ class TwinColumns:
             if enabled:
                 gc.enable()
 
-    def encode(self) -> bytes:
+    def encode(self, shedding: bool = False) -> bytes:
         """The :class:`~services.common.schemas.TwinBatch` of these twins, as bytes."""
-        return encode_twin_rows(self.t, self.region, self.rows())
+        return encode_twin_rows(self.t, self.region, self.rows(), shedding)
 
     def twins(self) -> list[Twin]:
         """One :class:`Twin` per twin (for code that works twin by twin: the simulator, a query)."""

@@ -45,6 +45,9 @@ REJECTED = Counter("dacm_tracker_rejected_total", "Messages not fused", ["reason
 TWINS = Gauge("dacm_tracker_twins", "Twins held by this shard")
 SHED = Counter("dacm_tracker_shed_batches_total",
                "Observation batches dropped undecoded for having waited past tracker.queue_wait_s")
+SHEDDING_HOLD_S = 2.0
+"""After dropping observation batches the shard says ``shedding`` in its twin batches this long:
+its twins miss reports, and the drones of its regions are not called protected meanwhile."""
 URGENT = Counter("dacm_tracker_urgent_twins_total", "Twins published at once through the fast lane")
 ACTIVE = Gauge("dacm_tracker_active", "1 when this shard is its group's active publisher")
 HANDOFFS = Counter("dacm_tracker_handoffs_total", "Twins handed over at region borders",
@@ -80,6 +83,8 @@ class Tracker:
         self.pending: list[tuple[float, ObsBatch]] = []
         """Observation batches decoded, not yet fused (with when each was received)."""
         self.pending_obs = 0
+        self.shed_t = -float("inf")
+        """When observation batches were last dropped unfused (this host's clock)."""
 
     def handle(self, key: str, payload: bytes, arrived: float | None = None) -> None:
         kind = self.keys.chunk(key, 0)
@@ -88,6 +93,7 @@ class Tracker:
                 received = time.time()
                 if arrived is not None and received - arrived > self.settings.tracker.queue_wait_s:
                     SHED.inc()  # behind: the backlog is skipped undecoded, the next reports bring it to now
+                    self.shed_t = received
                     return
                 obs_batch = decode(payload, ObsBatch)
                 if self.own.owns(obs_batch.region):
@@ -165,7 +171,7 @@ class Tracker:
         now = time.time()
         urgent = self.table.near_drones(idents, radius, now)
         for region, cols in urgent.items():
-            self.session.put(self.keys.twin_urgent(region), cols.encode())
+            self.session.put(self.keys.twin_urgent(region), cols.encode(self.shedding(now)))
         count = sum(len(cols) for cols in urgent.values())
         URGENT.inc(count)
         if urgent and logger.isEnabledFor(logging.DEBUG):  # where the fast lane's time goes
@@ -174,6 +180,10 @@ class Tracker:
                 "delivered_ms": round((received - sent) * 1e3, 1),
                 "fused_ms": round((now - received) * 1e3, 1),
                 "published_ms": round((time.time() - now) * 1e3, 1)}})
+
+    def shedding(self, now: float) -> bool:
+        """Whether the shard dropped observation batches within ``SHEDDING_HOLD_S``."""
+        return now - self.shed_t < SHEDDING_HOLD_S
 
     def on_member(self, key: str, deleted: bool) -> None:
         member = self.keys.last_chunk(key)
@@ -197,7 +207,7 @@ class Tracker:
         for region, cols in self.table.columns(now).items():
             if self.own.owns(region):
                 if active:
-                    puts.append((self.keys.twin(region), cols.without(held).encode()))
+                    puts.append((self.keys.twin(region), cols.without(held).encode(self.shedding(now))))
                 continue
             for ident in cols.ids:
                 if active:
@@ -225,7 +235,7 @@ class Tracker:
         for region, cols in self.table.columns(now).items():
             key = self.keys.twin_snapshot(region)
             if self.own.owns(region) and zenoh.KeyExpr(key).intersects(query.key_expr):
-                query.reply(key, cols.encode())
+                query.reply(key, cols.encode(self.shedding(now)))
 
     def run(self, stop: threading.Event) -> None:
         period = 1.0 / self.settings.tracker.publish_hz
