@@ -10,10 +10,11 @@ import numpy as np
 
 from services.common.config import TrackerConfig
 from services.common.geodesy import to_enu
+from services.common.mavlink import mavlink
 from services.common.schemas import Telemetry
 from services.sim import study
 from services.sim.autopilot import FlightLogic
-from services.sim.fasttime import fly_fleet
+from services.sim.fleet import Autopilots
 from services.sim.kinematics import Fleet, VehicleModel, VehicleState, step_many, step_towards
 from services.sim.scenarios import load
 from services.tracker.twins import TwinTable
@@ -51,26 +52,64 @@ def test_one_vectorised_step_of_a_mixed_fleet_is_each_vehicle_s_own_step() -> No
 
 
 def test_the_fleet_tick_flies_each_autopilot_as_its_own_tick_does() -> None:
-    """fly_fleet (prepare, one step for all, flown) against FlightLogic.tick one by one."""
+    """Autopilots.tick (missions and steady targets as arrays, the rest through each logic)
+    against FlightLogic.tick one by one, through a mission, a GUIDED reposition, RTL, LAND to
+    the ground and its disarm, a GUIDED takeoff, and a fixed wing's loiter."""
     route = [(47.0, 8.0, 100.0), (47.002, 8.0, 100.0), (47.002, 8.003, 100.0)]
+
     def fresh() -> list[FlightLogic]:
         out = []
         for k in range(6):
-            lg = FlightLogic(VehicleState(47.0 + k * 1e-4, 8.0, 100.0), VehicleModel(), list(route), cruise_ms=10.0,
-                             armed=True, mission_takeoff=True)
+            model = VehicleModel.fixed_wing() if k == 5 else VehicleModel()
+            lg = FlightLogic(VehicleState(47.0 + k * 1e-4, 8.0, 100.0), model, list(route), cruise_ms=10.0,
+                             armed=True, mission_takeoff=True, loop=k == 4)
             lg.in_air()
             lg.set_mode(lg.family.mission_mode)
             out.append(lg)
         return out
+
     alone, together = fresh(), fresh()
-    fleet = Fleet.of([lg.state for lg in together], [lg.model for lg in together])
-    for _ in range(400):
+    fleet = Autopilots(together)
+    disarmed_at = None
+    for step in range(1000):
+        now = step * 0.1
+        if step in (150, 700):
+            for i, lg in enumerate(alone):
+                order(lg, i, step)
+                with fleet.editing(i) as edited:
+                    order(edited, i, step)
         for lg in alone:
-            lg.tick(0.1)
-        fly_fleet(fleet, together, 0.1)
-    for a, b in zip(alone, together, strict=True):
-        assert a.current == b.current and a.current == 2  # both reached the second leg
-        assert abs(a.state.lat - b.state.lat) < 1e-10 and abs(a.state.lon - b.state.lon) < 1e-10
+            lg.tick(0.1, now)
+        fleet.tick(0.1, now)
+        if disarmed_at is None and not fleet.logic(3).armed:
+            disarmed_at = now
+        for i, a in enumerate(alone):
+            b = fleet.logic(i)
+            assert (a.current, a.mode, a.armed, a.landed, a.takeoff_alt) == (b.current, b.mode, b.armed, b.landed,
+                                                                             b.takeoff_alt), (step, i)
+            assert abs(a.state.lat - b.state.lat) < 1e-10 and abs(a.state.lon - b.state.lon) < 1e-10, (step, i)
+            assert abs(a.state.alt_m - b.state.alt_m) < 1e-9 and abs(a.battery_v - b.battery_v) < 1e-12
+    assert alone[0].current == 2 and alone[4].current in (0, 1, 2)
+    assert fleet.logic(1).landed and not fleet.logic(1).armed  # came down in GUIDED, then disarmed
+    assert disarmed_at is not None and fleet.logic(3).takeoff_alt is None and not fleet.logic(3).landed
+    assert fleet.logic(3).state.alt_m > fleet.logic(3).home[2] + 19.0  # the takeoff flew up
+
+
+def order(lg: FlightLogic, i: int, step: int) -> None:
+    """The test above's orders: at 15 s, GUIDED to a point under the ground, RTL and LAND; at 70 s the landed
+    one, armed again, takes off in GUIDED."""
+    f = lg.family
+    if step == 150:
+        if i == 1:
+            lg.reposition(47.001, 8.002, 60.0, 0.0, True)  # below the ground: a touchdown in GUIDED
+        elif i == 2:
+            lg.set_mode(f.rtl_mode)
+        elif i == 3:
+            lg.set_mode(f.land_mode)
+    if step == 700 and i == 3:
+        lg.arm(True, step * 0.1)
+        lg.set_mode(f.takeoff_mode)
+        assert lg.takeoff(lg.home[2] + 20.0) == mavlink.MAV_RESULT_ACCEPTED
 
 
 def test_telemetry_in_one_batch_fuses_as_one_sample_at_a_time() -> None:

@@ -14,6 +14,7 @@ import math
 from dataclasses import dataclass, field
 
 import msgspec
+import numpy as np
 
 from services.common.autopilots import ARDUCOPTER, Autopilot
 from services.common.geodesy import initial_bearing_deg
@@ -35,6 +36,13 @@ DISARM_DELAY_S = 10.0
 PX4 COM_DISARM_PRFLT, both 10 s by default). SITL disarmed itself so after refusing AUTO."""
 GROUND_M = 0.3
 LAUNCHED_AGL_M = 30.0
+DRAIN_V_PER_S = 0.0005
+"""The battery's fall in flight (a 4S pack over about two hours: a figure for the display)."""
+
+
+def drained(battery_v, dt: float):
+    """The battery after ``dt`` s of flight (a float or, in fast time, an array of them)."""
+    return np.maximum(BATTERY_EMPTY_V, battery_v - DRAIN_V_PER_S * dt)
 
 
 @dataclass
@@ -231,27 +239,39 @@ class FlightLogic:
 
     def target(self) -> tuple[tuple[float, float, float] | None, float]:
         """Where it is going and how fast."""
+        target, speed, _steady = self._aim()
+        return target, speed
+
+    def steady_target(self) -> tuple[tuple[float, float, float], float] | None:
+        """:meth:`target` where it stays put while nothing is commanded: GUIDED's destination,
+        RTL's home, a hold point. None where the target moves with the vehicle or the mission
+        moves it on (a takeoff, LAND, a sinking LOITER, AUTO). Fast time flies the steady ones
+        and the mission as arrays (:class:`services.sim.fleet.Autopilots`), the rest one by one."""
+        target, speed, steady = self._aim()
+        return (target, speed) if steady and target is not None else None
+
+    def _aim(self) -> tuple[tuple[float, float, float] | None, float, bool]:
         f = self.family
         speed = self.speed_ms or self.cruise_ms
         if not self.armed or self.landed:
-            return None, 0.0
+            return None, 0.0, False
         if self.takeoff_alt is not None:
-            return (self.state.lat, self.state.lon, self.takeoff_alt), TAKEOFF_CLIMB_MS
+            return (self.state.lat, self.state.lon, self.takeoff_alt), TAKEOFF_CLIMB_MS, False
         if self.mode == f.mission_mode and self.mission:
-            return self.mission[self.current], speed
+            return self.mission[self.current], speed, False
         if self.mode == f.reposition_mode and self.mode != f.hold_mode:
-            return self.guided_target, speed
+            return self.guided_target, speed, True
         if self.mode == f.rtl_mode:
-            return self.home, self.cruise_ms
+            return self.home, self.cruise_ms, True
         if self.mode == f.land_mode and f.name != "arduplane":
             rel = self.state.alt_m - self.ground_alt
             down = LAND_SPEED_HIGH_MS if rel > LAND_ALT_LOW_M else LAND_SPEED_MS
-            return (self.state.lat, self.state.lon, self.state.alt_m - down * 0.5), 0.0  # m/s
+            return (self.state.lat, self.state.lon, self.state.alt_m - down * 0.5), 0.0, False  # m/s
         if self.mode == f.hold_mode and self.ardupilot and self.model.min_speed_ms == 0:
-            return (self.state.lat, self.state.lon, self.state.alt_m - LOITER_SINK_MS * 0.5), 0.0
+            return (self.state.lat, self.state.lon, self.state.alt_m - LOITER_SINK_MS * 0.5), 0.0, False
         if self.mode in (f.hold_mode, "BRAKE"):
-            return self.hold_target, speed
-        return self.hold_target or self.here, self.cruise_ms
+            return self.hold_target, speed, True
+        return self.hold_target or self.here, self.cruise_ms, self.hold_target is not None
 
     def position_target(self) -> tuple[float, float, float] | None:
         """What POSITION_TARGET_GLOBAL_INT reports: ArduCopter sends its waypoint target in
@@ -311,7 +331,18 @@ class FlightLogic:
         """The second half of a tick in the air: the new kinematic state, the battery, the end
         of a takeoff, a touchdown."""
         self.state = state
-        self.battery_v = max(BATTERY_EMPTY_V, self.battery_v - 0.0005 * dt)
+        self.battery_v = float(drained(self.battery_v, dt))
+        self.settle(now)
+
+    def may_settle(self) -> bool:
+        """Whether :meth:`settle` can change anything: a takeoff to end, or a multirotor at
+        the ground descending (fast time asks this of its array rows, as arrays)."""
+        s = self.state
+        return self.takeoff_alt is not None or (s.alt_m <= self.ground_alt + GROUND_M and s.vu <= 0
+                                                and self.model.min_speed_ms == 0)
+
+    def settle(self, now: float) -> None:
+        """After a move: the end of a takeoff, a touchdown."""
         if self.takeoff_alt is not None and self.state.alt_m >= self.takeoff_alt - 0.2:
             self.takeoff_alt = None
             if self.family.name == "px4":  # PX4 holds after its takeoff

@@ -33,8 +33,9 @@ from services.deconflict.policy import DroneState, Response
 from services.drone_link.translate import plan_for
 from services.sim.autopilot import FlightLogic
 from services.sim.feed import read_recording, select_recording
+from services.sim.fleet import Autopilots
 from services.sim.intruders import RouteIntruder
-from services.sim.kinematics import MODEL_COLUMNS, Fleet, VehicleModel, VehicleState, step_many
+from services.sim.kinematics import VehicleModel, VehicleState
 from services.sim.scenarios import Drone, Resolved
 from services.tracker.twins import TwinTable
 
@@ -176,22 +177,20 @@ def run(sc: Resolved, resolution: bool = True, seed: int | None = None, record_e
     cycle_every = max(1, int(round(1.0 / (cfg.cycle_hz * dt))))
     sens = sc.sensors
     imminent_seen: set[tuple[str, str]] = set()
-    fleet = Fleet.of([logics[d.id].state for d in sc.drones], [logics[d.id].model for d in sc.drones])
+    autopilots = Autopilots([logics[d.id] for d in sc.drones])
+    starts = np.array([d.start_s for d in sc.drones], dtype=float)
+    n_d = len(sc.drones)
+    drone_row = {d.id: i for i, d in enumerate(sc.drones)}
 
     for k in range(steps):
         t = k * dt
         # 1. Truth: where everything is now.
-        truth: list[tuple[float, float, float, float, float, float] | None] = []
-        for d in sc.drones:
-            lg = logics[d.id]
-            if abs(t - d.start_s) < dt / 2:
+        for i in np.flatnonzero(np.abs(t - starts) < dt / 2).tolist():
+            with autopilots.editing(i) as lg:
                 lg.set_mode(lg.family.mission_mode)
                 lg.take_off_at_cruise()
-            if t < d.start_s - dt / 2:
-                truth.append(None)  # not in the air yet: entering the area at its start time
-                continue
-            s = lg.state
-            truth.append((s.lat, s.lon, s.alt_m, s.ve, s.vn, s.vu))
+        f = autopilots.fleet
+        truth: list[tuple[float, float, float, float, float, float] | None] = []
         for i in sc.intruders:
             truth.append(paths[i.id].state(t))
         for rk, ident in rec_ids:
@@ -201,8 +200,10 @@ def run(sc: Resolved, resolution: bool = True, seed: int | None = None, record_e
                 continue
             lat, lon, alt, gs, track = st
             truth.append((lat, lon, alt, gs * math.sin(math.radians(track)), gs * math.cos(math.radians(track)), 0.0))
-        alive = np.array([tr is not None for tr in truth])
-        cols = np.array([tr if tr is not None else (np.nan,) * 6 for tr in truth], dtype=float).reshape(-1, 6)
+        alive = np.concatenate([t >= starts - dt / 2, [tr is not None for tr in truth]]).astype(bool)
+        cols = np.concatenate([np.column_stack([f.lat, f.lon, f.alt, f.ve, f.vn, f.vu]),
+                               np.array([tr if tr is not None else (np.nan,) * 6 for tr in truth],
+                                        dtype=float).reshape(-1, 6)])
         if k % record_every == 0 and alive.any():
             enu[alive, k // record_every] = _enu(cols[alive, :3], sc.origin)
         # 2. Sensors: station samples and telemetry, delivered after their latency.
@@ -212,7 +213,6 @@ def run(sc: Resolved, resolution: bool = True, seed: int | None = None, record_e
                 heapq.heappush(events, (t + stn.latency_s, seq, "obs", obs))
                 seq += 1
         if sens.telemetry_hz > 0:
-            n_d = len(sc.drones)
             due = np.flatnonzero(t + 1e-9 >= next_tel)
             next_tel[due] += 1.0 / sens.telemetry_hz
             due = due[alive[due]] if n_d else due
@@ -261,55 +261,13 @@ def run(sc: Resolved, resolution: bool = True, seed: int | None = None, record_e
                         seq += 1
         while pending and pending[0][0] <= t + 1e-9:
             _due, _s, drone, resp = heapq.heappop(pending)
-            apply(logics[drone], resp)
-        # 4. Fly on: each autopilot's logic says where to, one vectorised step flies them all.
+            with autopilots.editing(drone_row[drone]) as lg:
+                apply(lg, resp)
+        # 4. Fly on: the autopilots as arrays (their logic where it cannot be).
         if per_vehicle:
-            for d in sc.drones:
-                logics[d.id].tick(dt)
+            autopilots.tick_one_by_one(dt, t)
         else:
-            fly_fleet(fleet, [logics[d.id] for d in sc.drones], dt)
-    return out
-
-
-def fly_fleet(fleet: Fleet, logics: list[FlightLogic], dt: float, now: float = 0.0) -> None:
-    """One tick of every autopilot: :meth:`FlightLogic.prepare` each, :func:`step_many` for all
-    that fly (the same dynamics :func:`step_towards` gives one vehicle), then
-    :meth:`FlightLogic.flown` each. ``fleet`` holds the vehicles' models (and is reused)."""
-    rows, targets, speeds = [], [], []
-    distances = mission_distances(logics)
-    for i, lg in enumerate(logics):
-        move = lg.prepare(distances[i])
-        if move is None:
-            lg.grounded(now)
-            continue
-        target, speed = move
-        s = lg.state
-        rows.append((s.lat, s.lon, s.alt_m, s.ve, s.vn, s.vu, i))
-        targets.append(target if target is not None else (s.lat, s.lon, s.alt_m))
-        speeds.append(speed)
-    if not rows:
-        return
-    cols = np.array(rows, dtype=float)
-    idx = cols[:, 6].astype(np.int64)
-    tg = np.array(targets, dtype=float)
-    part = Fleet(*cols[:, :6].T.copy(), *(getattr(fleet, name)[idx] for name in MODEL_COLUMNS))
-    step_many(part, tg[:, 0], tg[:, 1], tg[:, 2], np.array(speeds, dtype=float), dt)
-    for i, state in zip(idx.tolist(), part.states(), strict=True):
-        logics[i].flown(state, dt, now)
-
-
-def mission_distances(logics: list[FlightLogic]) -> list[float | None]:
-    """Each autopilot's distance to its current mission item (None where it flies no mission),
-    in one vectorised pass: the test :meth:`FlightLogic.prepare` makes for each at every tick."""
-    out: list[float | None] = [None] * len(logics)
-    which = [i for i, lg in enumerate(logics) if lg.flying_mission()]
-    if not which:
-        return out
-    cols = np.array([(lg.state.lat, lg.state.lon, lg.state.alt_m, *lg.mission[lg.current])
-                     for lg in (logics[i] for i in which)], dtype=float)
-    ground = haversine_m(cols[:, 0], cols[:, 1], cols[:, 3], cols[:, 4])
-    for i, d in zip(which, np.hypot(ground, cols[:, 2] - cols[:, 5]).tolist(), strict=True):
-        out[i] = d
+            autopilots.tick(dt, t)
     return out
 
 
