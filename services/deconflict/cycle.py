@@ -118,8 +118,7 @@ class Plans:
                  flight_of: Callable[[str], FlightInfo | None], cfg: DeconflictConfig) -> None:
         self.pic, self.states, self.drones, self.flight_of, self.cfg = pic, states, drones, flight_of, cfg
         self.made: dict[str, Intent] = {}
-        self.replaced: set[str] = set()
-        """Drones planned in this cycle (their plans are no longer the picture's intent)."""
+        pic.replanned = np.zeros(len(pic.twins), bool)  # the drones planned in this cycle, by row
 
     def get(self, drone: str, default: Intent | None = None) -> Intent | None:
         if drone in self.made:
@@ -136,7 +135,8 @@ class Plans:
 
     def __setitem__(self, drone: str, plan: Intent) -> None:
         self.made[drone] = plan
-        self.replaced.add(drone)
+        if drone in self.pic.row_of_drone:  # its plan is no longer the picture's intent
+            self.pic.replanned[self.pic.row_of_drone[drone]] = True
 
 
 def _intended_velocities(pic: Picture, rows: list[int], ids: list[str], states: dict[str, DroneState],

@@ -62,6 +62,14 @@ class Picture:
     straight_plan: np.ndarray | None = None
     """Registered drones following their route on a leg longer than the planning horizon: their
     planned path over it is the straight line along ``intent`` (set by the cycle)."""
+    cos_lat: np.ndarray | None = None
+    """cos of each track's latitude: its east scale, once per track, not once per pair."""
+    replanned: np.ndarray | None = None
+    """Registered drones planned in this cycle, by row (kept by the cycle's plans)."""
+
+    def __post_init__(self) -> None:
+        if self.cos_lat is None:
+            self.cos_lat = np.cos(np.radians(self.lat))
 
 
 def build_picture(twins: list[Twin], now: float) -> Picture:
@@ -87,8 +95,13 @@ def build_picture(twins: list[Twin], now: float) -> Picture:
 
 
 def relative(pic: Picture, me: np.ndarray, other: np.ndarray) -> np.ndarray:
-    """``[P, 3]`` position of ``other`` in the east-north-up frame of ``me`` (per pair)."""
-    return to_enu(pic.lat[other], pic.lon[other], pic.alt[other], pic.lat[me], pic.lon[me], pic.alt[me])
+    """``[P, 3]`` position of ``other`` in the east-north-up frame of ``me`` (per pair):
+    :func:`to_enu` term for term, with each track's east scale computed once."""
+    out = np.empty((len(other), 3))
+    out[:, 0] = np.radians(pic.lon[other] - pic.lon[me]) * EARTH_RADIUS_M * pic.cos_lat[me]
+    out[:, 1] = np.radians(pic.lat[other] - pic.lat[me]) * EARTH_RADIUS_M
+    out[:, 2] = pic.alt[other] - pic.alt[me]
+    return out
 
 
 def reach_m(speed_me: np.ndarray, speed_other_max: float, cfg: DeconflictConfig) -> np.ndarray:
@@ -231,29 +244,37 @@ def assess_pairs(pic: Picture, me: np.ndarray, other: np.ndarray, cfg: Deconflic
     Zones are evaluated now and ``response_time_s`` ahead (the worse counts, so
     that a response lands before the zones meet); they grow by the twins'
     position uncertainty and by the distance the data delay hides (section 7.2).
+
+    Written over contiguous columns (x, y, z apart), not ``[P, 3]`` rows: tens of thousands
+    of pairs a cycle, where each strided column of a row array costs as much as its arithmetic.
     """
-    rel = relative(pic, me, other)
-    v_me, v_other = pic.vel[me], pic.vel[other]
-    s = zone_settings(cfg)
-    me_ictd, me_pctd = travel_distances(np.hypot(v_me[:, 0], v_me[:, 1]), s)
-    o_ictd, o_pctd = travel_distances(np.hypot(v_other[:, 0], v_other[:, 1]), s)
+    rx = np.radians(pic.lon[other] - pic.lon[me]) * EARTH_RADIUS_M * pic.cos_lat[me]  # relative(), by column
+    ry = np.radians(pic.lat[other] - pic.lat[me]) * EARTH_RADIUS_M
+    rz = pic.alt[other] - pic.alt[me]
+    ve, vn, vu = (np.ascontiguousarray(pic.vel[:, c]) for c in range(3))
+    ie, in_, iu = (np.ascontiguousarray(pic.intent[:, c]) for c in range(3))
+    ictd, pctd = travel_distances(np.hypot(ve, vn), zone_settings(cfg))  # per track, then per pair
+    me_ictd, me_pctd, o_ictd, o_pctd = ictd[me], pctd[me], ictd[other], pctd[other]
     grow = growth_m(pic, me, other, cfg)
     isum, psum = me_ictd + o_ictd + grow, me_pctd + o_pctd + grow
-    vrel = v_other - v_me
-    d_now = np.linalg.norm(rel, axis=1)
-    d_ahead = np.linalg.norm(rel + vrel * cfg.response_time_s, axis=1)
+    wx, wy, wz = ve[other] - ve[me], vn[other] - vn[me], vu[other] - vu[me]
+    d_h2 = rx * rx + ry * ry
+    d_now = np.sqrt(d_h2 + rz * rz)
+    T = cfg.response_time_s
+    ax, ay, az = rx + wx * T, ry + wy * T, rz + wz * T
+    d_ahead = np.sqrt(ax * ax + ay * ay + az * az)
     risk_now, p_now = classify(d_now, isum, psum)
     risk_ahead, p_ahead = classify(d_ahead, isum, psum)
     risk = np.maximum(risk_now, risk_ahead)
     p_c = np.maximum(p_now, p_ahead)
-    range_rate = np.einsum("ij,ij->i", rel, vrel) / np.maximum(d_now, 1e-6)
+    range_rate = (rx * wx + ry * wy + rz * wz) / np.maximum(d_now, 1e-6)
     # Lookahead on intended velocities: state-based CPA for traffic, intent for registered drones.
-    vint = pic.intent[other] - pic.intent[me]
-    speed2 = np.maximum(np.einsum("ij,ij->i", vint, vint), 1e-9)
-    t_cpa = np.clip(-np.einsum("ij,ij->i", rel, vint) / speed2, 0.0, cfg.lookahead_s)
-    at_cpa = rel + vint * t_cpa[:, None]
-    cpa_h = np.hypot(at_cpa[:, 0], at_cpa[:, 1])
-    advisory = ((t_cpa > 0) & (cpa_h < cfg.advisory_h_m + grow) & (np.abs(at_cpa[:, 2]) < cfg.advisory_v_m)
+    jx, jy, jz = ie[other] - ie[me], in_[other] - in_[me], iu[other] - iu[me]
+    j_h2 = jx * jx + jy * jy
+    t_cpa = np.clip(-(rx * jx + ry * jy + rz * jz) / np.maximum(j_h2 + jz * jz, 1e-9), 0.0, cfg.lookahead_s)
+    cx, cy = rx + jx * t_cpa, ry + jy * t_cpa
+    cpa_h = np.sqrt(cx * cx + cy * cy)
+    advisory = ((t_cpa > 0) & (cpa_h < cfg.advisory_h_m + grow) & (np.abs(rz + jz * t_cpa) < cfg.advisory_v_m)
                 & (cfg.lookahead_s > 0))
     h_min, v_min = separation_minima(cfg, grow, me_ictd + o_ictd)
     # A pair already closer than its minimum (it passed just outside the separation, or came
@@ -262,17 +283,18 @@ def assess_pairs(pic: Picture, me: np.ndarray, other: np.ndarray, cfg: Deconflic
     # minimum sent a useless "conflict in 0 s" after every close pass), closing it is one at
     # once, and the sweep looks for the way out. DAIDALUS's recovery bands likewise resolve
     # against a reduced minimum once the full one is lost.
-    d_h = np.hypot(rel[:, 0], rel[:, 1])
+    d_h = np.sqrt(d_h2)
     h_min = np.where(d_h < h_min, np.maximum(d_h - RECOVERY_SLACK_M, cfg.separation_h_m + grow), h_min)
     # Only pairs whose horizontal closest approach within the horizon is inside the minimum
     # can lose separation; the exact window is computed for those alone.
-    t_h = np.clip(-np.einsum("ij,ij->i", rel[:, :2], vint[:, :2])
-                  / np.maximum(np.einsum("ij,ij->i", vint[:, :2], vint[:, :2]), 1e-9), 0.0, cfg.resolve_horizon_s)
-    near = np.hypot(rel[:, 0] + vint[:, 0] * t_h, rel[:, 1] + vint[:, 1] * t_h) < h_min
-    t_conflict = np.full(len(rel), np.inf)
+    t_h = np.clip(-(rx * jx + ry * jy) / np.maximum(j_h2, 1e-9), 0.0, cfg.resolve_horizon_s)
+    hx, hy = rx + jx * t_h, ry + jy * t_h
+    near = hx * hx + hy * hy < h_min * h_min
+    t_conflict = np.full(len(rx), np.inf)
     if near.any():
-        t_conflict[near] = straight_conflict(rel[near], vint[near], cfg.resolve_horizon_s, h_min[near],
-                                             v_min[near])[0]
+        rel = np.column_stack([rx[near], ry[near], rz[near]])
+        vint = np.column_stack([jx[near], jy[near], jz[near]])
+        t_conflict[near] = straight_conflict(rel, vint, cfg.resolve_horizon_s, h_min[near], v_min[near])[0]
     return PairTable(me, other, risk.astype(np.int8), p_c, d_now, me_ictd, me_pctd, o_ictd, o_pctd,
                      range_rate, t_cpa, cpa_h, advisory, t_conflict, grow, h_min, v_min)
 

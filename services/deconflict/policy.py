@@ -273,11 +273,9 @@ class Situation:
     def _replanned(self, other: np.ndarray) -> np.ndarray | None:
         """Which of these tracks are drones planned in this cycle (so not on the picture's
         intent); None outside a cycle (``plans`` a plain dict, no straight plans known)."""
-        replaced = getattr(self.plans, "replaced", None)  # cycle.Plans; policy.situation passes a dict
-        if replaced is None or self.pic.straight_plan is None:
-            return None
-        twins = self.pic.twins
-        return np.array([twins[o].drone in replaced for o in other.tolist()], dtype=bool).reshape(len(other))
+        if self.pic.replanned is None or self.pic.straight_plan is None:
+            return None  # (cycle.Plans keeps pic.replanned; policy.situation passes a dict)
+        return self.pic.replanned[other]
 
     def paths_among(self, sel: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
         """:meth:`others_paths` of the neighbours ``sel`` (indices into ``rows``) alone."""
