@@ -317,10 +317,13 @@ def straight_paths(pic: Picture, me: np.ndarray, other: np.ndarray, h_min: np.nd
     can meet any path of ``me``: none of them gets farther than its top speed allows, so a
     flight that never comes within that (plus the minimum) of where it is now cannot."""
     rel = relative(pic, me, other)
-    paths = rel[:, None, :] + pic.vel[other][:, None, :] * times[None, :, None]
+    v = pic.vel[other]
+    paths = np.empty((len(other), len(times), 3))
+    for c in range(3):  # by column: contiguous [P, K] arrays, not strided views of [P, K, 3]
+        paths[..., c] = rel[:, c, None] + v[:, c, None] * times[None, :]
+    px, py = rel[:, 0, None] + v[:, 0, None] * times[None, :], rel[:, 1, None] + v[:, 1, None] * times[None, :]
     reach = np.maximum(max_speed, np.linalg.norm(pic.vel[me], axis=1))[:, None] * times[None, :]
-    gap = np.hypot(paths[..., 0], paths[..., 1]) - reach
-    return paths, (gap <= h_min[:, None]).any(axis=1)
+    return paths, (np.sqrt(px * px + py * py) - reach <= h_min[:, None]).any(axis=1)
 
 
 def _kin(sit: Situation) -> Kinematics:

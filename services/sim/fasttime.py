@@ -181,6 +181,7 @@ def run(sc: Resolved, resolution: bool = True, seed: int | None = None, record_e
     starts = np.array([d.start_s for d in sc.drones], dtype=float)
     n_d = len(sc.drones)
     drone_row = {d.id: i for i, d in enumerate(sc.drones)}
+    drone_ids = [d.id for d in sc.drones]
 
     for k in range(steps):
         t = k * dt
@@ -206,11 +207,13 @@ def run(sc: Resolved, resolution: bool = True, seed: int | None = None, record_e
                                         dtype=float).reshape(-1, 6)])
         if k % record_every == 0 and alive.any():
             enu[alive, k // record_every] = _enu(cols[alive, :3], sc.origin)
-        # 2. Sensors: station samples and telemetry, delivered after their latency.
+        # 2. Sensors: station samples and telemetry, delivered after their latency (each
+        # station's sample of a step, and a step's telemetry, one event: they arrive together).
         for si, stn in enumerate(sc.stations):
-            for obs in sample_station(stn, si, cols, alive, next_sample, t, rng, kinds, sender_ids,
-                                      noncoop, sens.noncooperative_noise_m):
-                heapq.heappush(events, (t + stn.latency_s, seq, "obs", obs))
+            sampled = sample_station(stn, si, cols, alive, next_sample, t, rng, kinds, sender_ids,
+                                     noncoop, sens.noncooperative_noise_m)
+            if sampled:
+                heapq.heappush(events, (t + stn.latency_s, seq, "obs", sampled))
                 seq += 1
         if sens.telemetry_hz > 0:
             due = np.flatnonzero(t + 1e-9 >= next_tel)
@@ -220,16 +223,16 @@ def run(sc: Resolved, resolution: bool = True, seed: int | None = None, record_e
                 c = cols[due]
                 d_en = rng.normal(0.0, sens.telemetry_noise_m, (len(due), 2))
                 lat, lon, _ = from_enu(np.column_stack([d_en, np.zeros(len(due))]), c[:, 0], c[:, 1], 0.0)
-                for k2, di in enumerate(due.tolist()):
-                    tel = Telemetry(t=t, drone=sc.drones[di].id, lat=float(lat[k2]), lon=float(lon[k2]),
-                                    alt_m=float(c[k2, 2]), ve=float(c[k2, 3]), vn=float(c[k2, 4]), vu=float(c[k2, 5]))
-                    heapq.heappush(events, (t + sens.telemetry_latency_s, seq, "tel", tel))
-                    seq += 1
+                sent = [Telemetry(t=t, drone=drone_ids[i], lat=la, lon=lo, alt_m=al, ve=ve, vn=vn, vu=vu)
+                        for i, la, lo, al, ve, vn, vu in zip(due.tolist(), lat.tolist(), lon.tolist(),
+                                                            *c[:, 2:6].T.tolist(), strict=True)]
+                heapq.heappush(events, (t + sens.telemetry_latency_s, seq, "tel", sent))
+                seq += 1
         due_tel: list[Telemetry] = []
         due_obs: list[Observation] = []
         while events and events[0][0] <= t + 1e-9:
-            _at, _s, what, msg = heapq.heappop(events)
-            (due_obs if what == "obs" else due_tel).append(msg)
+            _at, _s, what, msgs = heapq.heappop(events)
+            (due_obs if what == "obs" else due_tel).extend(msgs)
         if due_tel:  # the drones' own first: a grid report of one is then judged against it
             table.observe_telemetry_batch(due_tel)
         if due_obs:
