@@ -269,8 +269,8 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
     order = np.argsort(table.me, kind="stable")
     starts = np.searchsorted(table.me[order], protected, side="left")
     ends = np.searchsorted(table.me[order], protected, side="right")
-    hot = set(active_rows(table).tolist())
-    urgent = set(urgent_rows(table, cfg).tolist())
+    hot = active_rows(table, len(twins))
+    urgent = urgent_rows(table, cfg, len(twins))
     slots = max(1, int(round(cfg.cycle_hz / cfg.resolve_hz))) if stagger else 1
     slot = int(math.floor(now * cfg.cycle_hz + 1e-6)) % slots
     candidates = []
@@ -279,14 +279,14 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
         state = states.get(drone_id)
         has_pairs = ends[k] > starts[k]
         busy = state is not None and state.level != "clear"
-        if row in hot or busy or (has_pairs and pic.bends[row]):
+        if hot[row] or busy or (has_pairs and pic.bends[row]):
             mine = order[starts[k]:ends[k]]
             partners: set[str] = set()
             if foreign_rows and len(mine):  # a pair across a shard border: every cycle, on both sides
                 live = (table.risk[mine] > 0) | table.advisory[mine] | np.isfinite(table.t_conflict_s[mine])
                 partners = {foreign_rows[r] for r in table.other[mine][live].tolist() if r in foreign_rows}
             # Zones, IcRz and near conflicts every cycle; the rest on the drone's own slot.
-            due = (row in urgent or slots == 1 or zlib.crc32(drone_id.encode()) % slots == slot
+            due = (urgent[row] or slots == 1 or zlib.crc32(drone_id.encode()) % slots == slot
                    or (state is not None and state.level in ("imminent", "returning")) or bool(partners))
             if not due:
                 continue
@@ -323,7 +323,7 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
             on_error(drone_id, exc)
             continue
         if waiting is not None:
-            if before is not None and responses and rows[k] not in urgent and must_wait(
+            if before is not None and responses and not urgent[rows[k]] and must_wait(
                     drone_id, partners, foreign_t or {}, waiting.get(drone_id), now, wait_s):
                 states[drone_id] = before  # not yet: the other shard's drone decides first
                 if drone_id not in waiting:

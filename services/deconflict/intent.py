@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -31,12 +32,19 @@ class Intent:
     kind: str = "state"
     """'route', 'resolution', 'return', 'hover' or 'state' (straight on the filtered velocity)."""
 
+    @cached_property
+    def _first_leg(self) -> tuple[np.ndarray, float]:
+        """The first leg in the frame of its start, and its length (once per intent: the
+        cycle asks both :meth:`velocity` and :meth:`bends_within` of every plan)."""
+        d = points_to_enu(self.points[1:2], tuple(self.points[0]))[0]
+        return d, math.sqrt(float(d @ d))
+
     def velocity(self) -> np.ndarray:
         """East, north, up velocity at the start of the path."""
         if len(self.points) < 2 or self.speed_ms <= 0:
             return np.zeros(3)
-        d = points_to_enu(self.points[1:2], tuple(self.points[0]))[0]
-        return d * (self.speed_ms / max(math.sqrt(float(d @ d)), 1e-9))
+        d, length = self._first_leg
+        return d * (self.speed_ms / max(length, 1e-9))
 
     def bends_within(self, seconds: float) -> bool:
         """Whether the path turns, or ends (the drone stops there: :func:`sample` holds at the
@@ -44,8 +52,7 @@ class Intent:
         along its first leg that the cycle's straight check assumes."""
         if len(self.points) < 2 or self.speed_ms <= 0:
             return False
-        first = points_to_enu(self.points[1:2], tuple(self.points[0]))[0]
-        return math.sqrt(float(first @ first)) < self.speed_ms * seconds
+        return self._first_leg[1] < self.speed_ms * seconds
 
 
 def straight(lat: float, lon: float, alt: float, vel: np.ndarray) -> Intent:

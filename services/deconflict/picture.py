@@ -299,15 +299,20 @@ def assess_pairs(pic: Picture, me: np.ndarray, other: np.ndarray, cfg: Deconflic
                      range_rate, t_cpa, cpa_h, advisory, t_conflict, grow, h_min, v_min)
 
 
-def active_rows(table: PairTable) -> np.ndarray:
-    """Protected drones' rows with any risk, advisory, or predicted conflict in the table."""
+def active_rows(table: PairTable, n: int) -> list[bool]:
+    """Per track row (``n`` of them): whether it is a protected drone with any risk, advisory,
+    or predicted conflict in the table (a mask: no sort of the whole table to find them)."""
     hot = (table.risk > NONE) | table.advisory | np.isfinite(table.t_conflict_s)
-    return np.unique(table.me[hot])
+    mask = np.zeros(n, bool)
+    mask[table.me[hot]] = True
+    return mask.tolist()
 
 
-def urgent_rows(table: PairTable, cfg: DeconflictConfig) -> np.ndarray:
-    """Protected drones' rows that must be looked at this very cycle: an IcRz, or a loss of
-    separation predicted within half the resolution horizon (a PcRz, a warning, can wait for
-    the drone's own slot)."""
+def urgent_rows(table: PairTable, cfg: DeconflictConfig, n: int) -> list[bool]:
+    """Per track row: whether it is a protected drone that must be looked at this very cycle:
+    an IcRz, or a loss of separation predicted within half the resolution horizon (a PcRz, a
+    warning, can wait for the drone's own slot)."""
     hot = (table.risk >= ICRZ) | (table.t_conflict_s <= cfg.resolve_horizon_s / 2)
-    return np.unique(table.me[hot])
+    mask = np.zeros(n, bool)
+    mask[table.me[hot]] = True
+    return mask.tolist()
