@@ -189,3 +189,38 @@ def test_checking_a_clear_drone_only_against_changed_neighbours_gives_the_full_c
     fasttime.run(load(ROOT / "scenarios/random-20.toml"), True)
     assert len(narrowed) > 300, len(narrowed)
     assert [pair for pair in narrowed if pair[0] != pair[1]] == []
+
+
+def test_neighbours_left_unsampled_by_the_reach_bound_are_those_sampling_would_drop(monkeypatch) -> None:
+    """``Situation.paths_among`` does not sample a registered neighbour's plan when it cannot
+    come within the minimum even flown straight at this drone at the plan's speed. Over 20 s of
+    100 BlueSky drones, every step's paths must be what sampling every plan gives, and the bound
+    must have spared a quarter of the samples or more (else this test shows nothing)."""
+    import dataclasses
+
+    from services.deconflict import policy
+    from services.sim import fasttime
+
+    bounded, sample_many = policy.Situation.paths_among, policy.sample_many
+    sampled = {1.0: 0, math.inf: 0}
+    slack = [1.0]
+
+    def counted(intents, origin, times):
+        sampled[slack[0]] += len(intents)
+        return sample_many(intents, origin, times)
+
+    def both(self, sel):
+        got = bounded(self, sel)
+        slack[0] = math.inf  # every plan sampled
+        monkeypatch.setattr(policy, "UNREACHABLE_SLACK_M", math.inf)
+        want = bounded(self, sel)
+        slack[0] = 1.0
+        monkeypatch.setattr(policy, "UNREACHABLE_SLACK_M", 1.0)
+        assert got[3] == want[3] and np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+        return got
+
+    monkeypatch.setattr(policy, "sample_many", counted)
+    monkeypatch.setattr(policy.Situation, "paths_among", both)
+    sc = load(ROOT / "scenarios/scale/bluesky-100.toml")
+    fasttime.run(dataclasses.replace(sc, duration_s=20.0), True)
+    assert sampled[math.inf] > 200 and sampled[1.0] <= 0.75 * sampled[math.inf], sampled

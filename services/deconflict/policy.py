@@ -302,13 +302,30 @@ class Situation:
             registered_planned = registered
         planned = [(int(k), self.plans.get(self.pic.twins[int(other[k])].drone or "")) for k in registered_planned]
         planned = [(k, plan) for k, plan in planned if plan is not None]
+        mine = max(self.drone.max_speed_ms, float(np.linalg.norm(self.pic.vel[self.row]))) * times
+        beyond: list[int] = []
         if planned:
-            paths[[k for k, _p in planned]] = sample_many([p for _k, p in planned], self.here, times)
+            # A plan flown at s m/s is never farther than s t from where its drone is now, so a
+            # neighbour that cannot come within the minimum even so (at the horizon's end, where
+            # both reaches are largest) is not kept whatever its plan: it is not sampled.
+            at = np.array([k for k, _p in planned])
+            d0 = np.hypot(paths[at, 0, 0], paths[at, 0, 1])
+            far = d0 - np.array([max(p.speed_ms, 0.0) for _k, p in planned]) * times[-1] - mine[-1] \
+                > h_min[at] + UNREACHABLE_SLACK_M
+            beyond = at[far].tolist()
+            near = [(k, p) for (k, p), f in zip(planned, far.tolist(), strict=True) if not f]
+            if near:
+                paths[[k for k, _p in near]] = sample_many([p for _k, p in near], self.here, times)
         if len(registered):
-            mine = max(self.drone.max_speed_ms, float(np.linalg.norm(self.pic.vel[self.row]))) * times
             gap = np.hypot(paths[registered, :, 0], paths[registered, :, 1]) - mine[None, :]
             keep[registered] = (gap <= h_min[registered, None]).any(axis=1)
+            keep[beyond] = False
         return paths[keep], h_min[keep], v_min[keep], [self.pic.twins[int(o)].id for o in other[keep]]
+
+
+UNREACHABLE_SLACK_M = 1.0
+"""Slack on :meth:`Situation.paths_among`'s reach bound (the bound's start point and the
+plan's sampled start differ by rounding)."""
 
 
 def straight_paths(pic: Picture, me: np.ndarray, other: np.ndarray, h_min: np.ndarray,

@@ -143,7 +143,13 @@ class Autopilots:
         baseline: the same flight, one Python tick per vehicle)."""
         for i in range(len(self.logics)):
             self.logic(i).tick(dt, now)
-            self._read(i)
+        f, lgs = self.fleet, self.logics
+        cols = np.array([(lg.state.lat, lg.state.lon, lg.state.alt_m, lg.state.ve, lg.state.vn, lg.state.vu,
+                          lg.battery_v, lg.ground_alt, lg.current) for lg in lgs], dtype=float).reshape(-1, 9)
+        f.lat, f.lon, f.alt, f.ve, f.vn, f.vu = (cols[:, c].copy() for c in range(6))
+        self.battery, self.ground, self.current = cols[:, 6].copy(), cols[:, 7].copy(), cols[:, 8].astype(np.int64)
+        self.behind[:] = False
+        self.way[:] = ONE_BY_ONE  # (each row then flown one by one, until an edit reads it again)
 
     def states(self) -> list[VehicleState]:
         return self.fleet.states()
