@@ -168,11 +168,11 @@ def test_bluesky_flies_only_all_drone_straight_scenarios_and_its_tracks_stop_at_
 
 
 def test_checking_a_clear_drone_only_against_changed_neighbours_gives_the_full_checks_answer(monkeypatch) -> None:
-    """``Situation.changed_neighbours`` narrows a clear drone's sampled check to the neighbours
-    whose plans are not their straight intents; the rest the cycle's straight check already
-    cleared. Over a whole random-20 flight (turns, route ends, resolutions, returns) every such
-    narrowed check must say what the full one says (a route's end not counted as a bend made
-    them differ once)."""
+    """``Situation.changed_neighbours`` narrows a drone's sampled check of the plan it flies (its
+    route, its resolution, its return) to the neighbours whose plans are not their straight
+    intents; the rest the cycle's straight check already cleared. Over a whole random-20 flight
+    (turns, route ends, resolutions, returns) every such narrowed check must say what the full
+    one says (a route's end not counted as a bend made them differ once), in every state."""
     from services.deconflict import policy
     from services.sim import fasttime
 
@@ -182,12 +182,13 @@ def test_checking_a_clear_drone_only_against_changed_neighbours_gives_the_full_c
     def both(state, sit, extra_m=0.0, among=None):
         full = full_check(state, sit, extra_m)
         if among is not None:
-            narrowed.append((full_check(state, sit, extra_m, among), full))
+            narrowed.append((full_check(state, sit, extra_m, among), full, state.level))
         return full
 
     monkeypatch.setattr(policy, "_blocked", both)
     fasttime.run(load(ROOT / "scenarios/random-20.toml"), True)
-    assert len(narrowed) > 300, len(narrowed)
+    levels = {level for _n, _f, level in narrowed}
+    assert len(narrowed) > 1000 and {"advisory", "manoeuvring", "returning"} <= levels, (len(narrowed), levels)
     assert [pair for pair in narrowed if pair[0] != pair[1]] == []
 
 

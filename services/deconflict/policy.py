@@ -258,7 +258,8 @@ class Situation:
         return self._paths
 
     def changed_neighbours(self) -> np.ndarray | None:
-        """For a drone flying its intent (clear, advisory, probable) whose own path does not bend
+        """For a drone flying the plan the cycle's intents were made from (its route, its
+        resolution or its return: what ``pic.intent`` holds for it), whose own path does not bend
         and whose straight check found no conflict: the neighbours (indices into ``rows``) whose
         planned paths are not the straight lines along their intents the cycle's straight check
         used (bending, or replanned in this cycle). Only they can hold a conflict that check did
@@ -480,7 +481,7 @@ def step_situation(state: DroneState, sit: Situation) -> tuple[DroneState, list[
     elif state.level == "manoeuvring":
         _resolving(state, sit, kin, responses, go)
     elif state.level == "returning":
-        if lookahead and sit.may_conflict and _blocked(state, sit):
+        if lookahead and sit.may_conflict and _blocked(state, sit, among=sit.changed_neighbours()):
             _resolve(state, sit, kin, responses, go, "the way back is not clear")
             return state, transitions, responses
         tgt = state.return_target
@@ -798,7 +799,7 @@ def _resolving(state: DroneState, sit: Situation, kin: Kinematics, responses: li
         return
     # The cycle's straight check already covers the plan (it is this drone's intended
     # velocity); the sampled one is needed only where a path turns or that check found one.
-    if not (sit.may_conflict and _blocked(state, sit)):
+    if not (sit.may_conflict and _blocked(state, sit, among=sit.changed_neighbours())):
         if not (now - state.plan_t >= cfg.resolve_refresh_s and _relaxed(state, sit, kin, responses)):
             _renew_if_due(state, sit, responses)
         return

@@ -12,6 +12,7 @@ import math
 from collections import deque
 from dataclasses import dataclass, field
 from itertools import repeat
+from operator import attrgetter
 
 import numpy as np
 
@@ -270,8 +271,11 @@ class TwinTable:
         pass per round (a drone's later samples in the next round); returns how many were fused."""
         rounds: list[list[Telemetry]] = []
         seen: dict[str, int] = {}
-        for tel in sorted(tels, key=lambda x: x.t):
-            hist = self.telemetry_seen.setdefault(tel.drone, deque(maxlen=64))
+        history = self.telemetry_seen
+        for tel in sorted(tels, key=attrgetter("t")):
+            hist = history.get(tel.drone)
+            if hist is None:
+                hist = history[tel.drone] = deque(maxlen=64)
             hist.append((tel.t, tel.lat, tel.lon, tel.alt_m))
             k = seen.get(tel.drone, 0)
             seen[tel.drone] = k + 1
@@ -280,9 +284,12 @@ class TwinTable:
             rounds[k].append(tel)
         nz = self.noise["telemetry"]
         fused = 0
+        transponder = self.transponder_of_drone
         for group in rounds:
             n = len(group)
-            ids = [self.transponder_of_drone.get(tel.drone, f"drone:{tel.drone}") for tel in group]
+            drones = [tel.drone for tel in group]
+            # (not .get(d, f"drone:{d}"): that formats the default for every sample)
+            ids = [transponder[d] if d in transponder else f"drone:{d}" for d in drones]  # noqa: SIM401
             cols = np.array([(tel.t, tel.lat, tel.lon, tel.alt_m, tel.ve, tel.vn, tel.vu) for tel in group],
                             dtype=float)
             m = Measurements(ids=ids, t=cols[:, 0], lat=cols[:, 1], lon=cols[:, 2], alt=cols[:, 3],
@@ -291,8 +298,9 @@ class TwinTable:
                              sigma_vel=np.full(n, nz.sigma_vel_ms), accel=np.full(n, nz.accel_ms2),
                              source=np.full(n, TELEMETRY, dtype=np.int8), callsign=[""] * n)
             fused += self.fuse(m)
-            for ident, tel in zip(ids, group, strict=True):
-                self.drone[self.index[ident]] = tel.drone
+            index, drone_of_row = self.index, self.drone
+            for ident, drone in zip(ids, drones, strict=True):
+                drone_of_row[index[ident]] = drone
         return fused
 
     def _telemetry_fresh(self, drone: str, t: float) -> bool:
