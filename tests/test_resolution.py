@@ -627,14 +627,15 @@ def test_advisory_and_manoeuvre_are_within_5_s_before_daidalus_levels(name: str)
 
 def test_sampling_many_plans_at_once_is_sampling_each() -> None:
     """``sample_many`` (the neighbours' plans of a step in one pass) against ``sample`` one plan
-    at a time: hovering, straight and multi-leg plans, repeated points, speeds from 0 to 60 m/s."""
+    at a time: hovering, straight and multi-leg plans, repeated points, speeds from 0 to 60 m/s;
+    half the trials of single legs and hovers alone (its one-leg pass)."""
     rng = np.random.default_rng(7)
     times = sample_times(CFG)
     origin = (47.4, 8.5, 90.0)
     for _trial in range(200):
         plans = []
         for _k in range(int(rng.integers(1, 25))):
-            n = int(rng.integers(1, 6))
+            n = int(rng.integers(1, 6 if _trial % 2 else 3))
             pts = np.column_stack([47.4 + rng.normal(0, 0.01, n), 8.5 + rng.normal(0, 0.01, n),
                                    100 + rng.normal(0, 20, n)])
             if n > 2 and rng.random() < 0.3:

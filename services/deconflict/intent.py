@@ -110,9 +110,14 @@ def sample_many(intents: list[Intent], origin: tuple[float, float, float], times
     pts = points_to_enu(geo, origin)
     if longest == 1:
         return np.repeat(pts, len(times), axis=1)
+    speed = np.array([max(it.speed_ms, 0.0) for it in intents])
+    if longest == 2:  # every one a single leg (a resolution, a return, a last leg): as sample() does
+        d = pts[:, 1] - pts[:, 0]
+        length = np.sqrt(np.einsum("ij,ij->i", d, d))
+        frac = np.minimum(times[None, :] * (speed / np.maximum(length, 1e-9))[:, None], 1.0)
+        return pts[:, :1] + frac[..., None] * d[:, None, :]
     seg = np.sqrt((np.diff(pts, axis=1) ** 2).sum(axis=2))  # [N, P-1]
     cum = np.concatenate([np.zeros((len(intents), 1)), np.cumsum(seg, axis=1)], axis=1)
-    speed = np.array([max(it.speed_ms, 0.0) for it in intents])
     dist = np.minimum(times[None, :] * speed[:, None], cum[:, -1:])  # [N, K]
     j = np.minimum((cum[:, None, 1:] < dist[:, :, None]).sum(axis=2), longest - 2)  # segment of each sample
     rows = np.arange(len(intents))[:, None]
