@@ -217,7 +217,9 @@ def test_neighbours_left_unsampled_by_the_reach_bound_are_those_sampling_would_d
         want = bounded(self, sel)
         slack[0] = 1.0
         monkeypatch.setattr(policy, "UNREACHABLE_SLACK_M", 1.0)
-        assert got[3] == want[3] and np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+        # (to a micrometre: a step's plans of one leg each are sampled by sample_many's one-leg pass)
+        assert got[3] == want[3] and np.array_equal(got[1], want[1])
+        assert np.allclose(got[0], want[0], rtol=0.0, atol=1e-6)
         return got
 
     monkeypatch.setattr(policy, "sample_many", counted)

@@ -19,7 +19,7 @@ import numpy as np
 
 from services.common.geodesy import haversine_m
 from services.sim.autopilot import ACCEPT_RADIUS_M, GROUND_M, FlightLogic, drained
-from services.sim.kinematics import MODEL_COLUMNS, Fleet, VehicleState, step_many
+from services.sim.kinematics import MODEL_COLUMNS, Fleet, step_many
 
 ONE_BY_ONE, MISSION, STEADY = 0, 1, 2
 """How a row is flown: through its logic; along its mission as arrays; to a fixed point as arrays."""
@@ -150,6 +150,3 @@ class Autopilots:
         self.battery, self.ground, self.current = cols[:, 6].copy(), cols[:, 7].copy(), cols[:, 8].astype(np.int64)
         self.behind[:] = False
         self.way[:] = ONE_BY_ONE  # (each row then flown one by one, until an edit reads it again)
-
-    def states(self) -> list[VehicleState]:
-        return self.fleet.states()

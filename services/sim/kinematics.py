@@ -75,11 +75,6 @@ class Fleet:
                          m.loiter_radius_m] for m in models], dtype=float).reshape(-1, 7)
         return cls(*col.T.copy(), *mod.T.copy())
 
-    def states(self) -> list[VehicleState]:
-        """Every vehicle's state (one conversion of the columns, not one per element)."""
-        return list(map(VehicleState, self.lat.tolist(), self.lon.tolist(), self.alt.tolist(), self.ve.tolist(),
-                        self.vn.tolist(), self.vu.tolist()))
-
     def state(self, i: int) -> VehicleState:
         return VehicleState(float(self.lat[i]), float(self.lon[i]), float(self.alt[i]), float(self.ve[i]),
                             float(self.vn[i]), float(self.vu[i]))
