@@ -336,10 +336,11 @@ def straight_paths(pic: Picture, me: np.ndarray, other: np.ndarray, h_min: np.nd
     flight that never comes within that (plus the minimum) of where it is now cannot."""
     rel = relative(pic, me, other)
     v = pic.vel[other]
-    paths = np.empty((len(other), len(times), 3))
-    for c in range(3):  # by column: contiguous [P, K] arrays, not strided views of [P, K, 3]
-        paths[..., c] = rel[:, c, None] + v[:, c, None] * times[None, :]
+    # By column: contiguous [P, K] arrays, not strided views of [P, K, 3].
     px, py = rel[:, 0, None] + v[:, 0, None] * times[None, :], rel[:, 1, None] + v[:, 1, None] * times[None, :]
+    paths = np.empty((len(other), len(times), 3))
+    paths[..., 0], paths[..., 1] = px, py
+    paths[..., 2] = rel[:, 2, None] + v[:, 2, None] * times[None, :]
     reach = np.maximum(max_speed, np.linalg.norm(pic.vel[me], axis=1))[:, None] * times[None, :]
     return paths, (np.sqrt(px * px + py * py) - reach <= h_min[:, None]).any(axis=1)
 
