@@ -403,7 +403,9 @@ def intent_of(state: DroneState, here: tuple[float, float, float], vel: np.ndarr
               flight: FlightInfo | None, cfg: DeconflictConfig) -> Intent:
     """Where the drone is expected to fly, given what it was told (section 7.1, intent)."""
     if state.level == "manoeuvring" and state.plan is not None:
-        return replace(state.plan, points=np.vstack([np.array(here)[None, :], state.plan.points[1:]]))
+        points = state.plan.points.copy()  # from here on (an Intent made directly: a hot path)
+        points[0] = here
+        return Intent(points, state.plan.speed_ms, state.plan.kind)
     if state.level == "returning" and state.return_target is not None:
         tail = flight.route[max(state.resume_waypoint, 0):] if flight and flight.route else []
         return along([state.return_target, *tail], here, cruise_speed(drone, flight), "return")
