@@ -47,14 +47,17 @@ def classify(distance_m: ArrayLike, ictd_sum: ArrayLike, pctd_sum: ArrayLike
     IcRz: ``0 <= d <= ICTDsum``, ``P_c = 0.5 + 0.5 (ICTDsum - d) / ICTDsum`` in (0.5, 1].
     PcRz: ``ICTDsum < d <= PCTDsum``, ``P_c = 0.5 (PCTDsum - d) / (PCTDsum - ICTDsum)`` in [0, 0.5).
     """
-    d = np.asarray(distance_m, dtype=float)
-    isum = np.asarray(ictd_sum, dtype=float)
-    psum = np.asarray(pctd_sum, dtype=float)
-    imminent = d <= isum
-    probable = ~imminent & (d <= psum)
-    risk = np.where(imminent, ICRZ, np.where(probable, PCRZ, NONE))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        p_icrz = 0.5 + 0.5 * np.clip((isum - d) / isum, 0.0, 1.0)
-        p_pcrz = 0.5 * np.clip((psum - d) / (psum - isum), 0.0, 1.0)
-    p_c = np.where(imminent, p_icrz, np.where(probable, p_pcrz, 0.0))
-    return risk, np.nan_to_num(p_c)
+    d, isum, psum = np.broadcast_arrays(np.asarray(distance_m, dtype=float), np.asarray(ictd_sum, dtype=float),
+                                        np.asarray(pctd_sum, dtype=float))
+    risk = np.full(d.shape, NONE, dtype=np.int64)
+    p_c = np.zeros(d.shape)
+    near = (d <= psum) | (d <= isum)  # most pairs of a cycle are farther: the bands of the rest alone
+    if near.any():
+        d, isum, psum = d[near], isum[near], psum[near]
+        imminent = d <= isum
+        with np.errstate(divide="ignore", invalid="ignore"):
+            p_icrz = 0.5 + 0.5 * np.clip((isum - d) / isum, 0.0, 1.0)
+            p_pcrz = 0.5 * np.clip((psum - d) / (psum - isum), 0.0, 1.0)
+        risk[near] = np.where(imminent, ICRZ, PCRZ)
+        p_c[near] = np.nan_to_num(np.where(imminent, p_icrz, p_pcrz))
+    return risk, p_c
