@@ -1,0 +1,147 @@
+"""Our alert times against NASA DAIDALUS's alert levels on the library's unresolved encounters.
+
+    python -m services.sim.daidalus --daidalus PATH/DaidalusAlerting [--step 0.1] [NAME ...]
+
+DAIDALUS (``DaidalusAlerting`` of its C++ release, built from NASA's source outside this
+repository) reads each encounter flown without resolution as a ``.daa`` file written every
+``--step`` seconds, with the project's minima as its alerter: two levels, each a ``CDCylinder``
+of the separation (D = ``separation_h_m``, H = ``separation_v_m``), level 1 (FAR) at the
+advisory lookahead (``lookahead_s``) and level 2 (NEAR) at the resolution horizon
+(``resolve_horizon_s``), lookahead ``lookahead_s``, no hysteresis, persistence or M-of-N (the
+rest of its ``cd3d`` configuration, as ``DaidalusAlerting --echo --conf cd3d`` prints it).
+
+DAIDALUS raises a level at the first sample it is given where the time to the volume is within
+the alerting time, so a 1 s file reports each onset up to 1 s late: at 1 s three of our alerts
+read 5.2 s early that are 4.3-4.6 s early at 0.1 s. Leads are before the unresolved closest
+approach; ours are the library's (``docs/simulation/library.json``: first alert, first
+avoidance command).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+from services.common.config import DeconflictConfig
+from services.sim import report
+from services.sim.evaluate import LIBRARY, evaluate
+from services.sim.scenarios import load
+
+ROOT = Path(__file__).resolve().parents[2]
+ENCOUNTERS = ("head-on", "crossing-45", "crossing-90", "crossing-135", "overtaking", "climbing-through",
+              "light-aircraft-100kt", "paper-138kt-vs-125kt", "paper-138kt-vs-138kt", "paper-fa-noncooperative",
+              "paper-two-drones-manned")
+"""The library's pair and paper encounters with a loss of separation without resolution (the
+random airspaces and rings are left out: their first alert and DAIDALUS's are of different pairs)."""
+
+
+def alerter(cfg: DeconflictConfig) -> str:
+    """The alerter block of a DAIDALUS configuration with the project's minima and alert times."""
+    lines = ["alerters = DACM"]
+    for level, region, time_s in ((1, "FAR", cfg.lookahead_s), (2, "NEAR", cfg.resolve_horizon_s)):
+        p = f"DACM_alert_{level}"
+        lines += [f"{p}_region = {region}", f"{p}_alerting_time = {time_s} [s]",
+                  f"{p}_early_alerting_time = {time_s} [s]", f"{p}_spread_hdir = 0.0 [deg]",
+                  f"{p}_spread_hs = 0.0 [knot]", f"{p}_spread_vs = 0.0 [fpm]", f"{p}_spread_alt = 0.0 [ft]",
+                  f"{p}_detector = det_{level}", f"DACM_det_{level}_D = {cfg.separation_h_m} [m]",
+                  f"DACM_det_{level}_H = {cfg.separation_v_m} [m]",
+                  f"DACM_load_core_detection_det_{level} = gov.nasa.larcfm.ACCoRD.CDCylinder"]
+    return "\n".join(lines) + "\n"
+
+
+def configuration(base: str, cfg: DeconflictConfig) -> str:
+    """DAIDALUS's own ``cd3d`` configuration text (``base``) with our lookahead and alerter, and
+    no hysteresis or persistence (its ``cd3d`` has none either; set here so that it stays so)."""
+    if "alerters =" not in base:
+        raise ValueError("not a DAIDALUS configuration (no 'alerters =' line)")
+    out = []
+    for line in base[:base.index("alerters =")].splitlines():
+        key = line.split("=")[0].strip()
+        if key == "lookahead_time":
+            line = f"lookahead_time = {cfg.lookahead_s} [s]"
+        elif key in ("hysteresis_time", "persistence_time"):
+            line = f"{key} = 0.0 [s]"
+        elif key in ("alerting_m", "alerting_n"):
+            line = f"{key} = 0"
+        out.append(line)
+    return "\n".join(out) + "\n" + alerter(cfg)
+
+
+def onsets(rows: list[list[str]]) -> dict[int, float]:
+    """The first time of each alert level (1, 2) in DaidalusAlerting's CSV rows (after its two
+    header lines: time, ownship, traffic, alerter, alert level, ...)."""
+    first: dict[int, float] = {}
+    for row in rows:
+        if len(row) < 5 or not row[4].strip().lstrip("-").isdigit():
+            raise ValueError(f"not a DaidalusAlerting row: {row[:5]}")
+        t, level = float(row[0]), int(row[4])
+        for k in (1, 2):
+            if level >= k and k not in first:
+                first[k] = t
+    return first
+
+
+def run_daidalus(binary: Path, conf: Path, daa: Path) -> dict[int, float]:
+    out = daa.with_suffix(".csv")
+    done = subprocess.run([str(binary), "--conf", str(conf), "--output", str(out), str(daa)],
+                          capture_output=True, text=True, timeout=120, cwd=daa.parent)
+    if done.returncode != 0 or not out.exists():
+        raise RuntimeError(f"DaidalusAlerting failed on {daa.name}: {done.stderr.strip()[-300:]}")
+    with out.open() as f:
+        return onsets(list(csv.reader(f))[2:])
+
+
+def compare(binary: Path, names: list[str], step_s: float, work: Path) -> list[dict]:
+    """Per encounter: DAIDALUS's level 1 and 2 leads before the unresolved closest approach, and ours."""
+    base = subprocess.run([str(binary), "--echo", "--conf", "cd3d"], capture_output=True, text=True,
+                          timeout=60).stdout
+    library = {e["scenario"]: e for e in json.loads((ROOT / "docs/simulation/library.json").read_text())["scenarios"]}
+    out = []
+    for name in names:
+        ev = evaluate(load(LIBRARY / f"{name}.toml"))
+        conf = work / f"{name}.conf"
+        conf.write_text(configuration(base, ev.scenario.deconflict))
+        closest = ev.comparison.pairs_unresolved[0]
+        drones = {i for i, k in zip(ev.resolved.ids, ev.resolved.kinds, strict=True) if k == "drone"}
+        own = closest["a"] if closest["a"] in drones or closest["b"] not in drones else closest["b"]
+        others = report.daa_traffic(ev.unresolved, own, ev.scenario.deconflict.lookahead_s,
+                                    ev.scenario.metrics.los_h_m)
+        daa = work / f"{name}.daa"
+        daa.write_text(report.to_daa(ev.unresolved, own, others, step_s=step_s))
+        levels = run_daidalus(binary, conf, daa)
+        ours = library.get(name, {})
+        out.append({"scenario": name, "level_1_lead_s": closest["t_cpa"] - levels[1] if 1 in levels else None,
+                    "level_2_lead_s": closest["t_cpa"] - levels[2] if 2 in levels else None,
+                    "advisory_lead_s": ours.get("median_lead_s"), "manoeuvre_lead_s": ours.get("median_decision_lead_s")})
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--daidalus", required=True, type=Path, help="DaidalusAlerting (C++) binary")
+    ap.add_argument("--step", type=float, default=0.1, help=".daa sample interval (s)")
+    ap.add_argument("names", nargs="*", default=list(ENCOUNTERS))
+    args = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        rows = compare(args.daidalus, args.names, args.step, Path(tmp))
+    print("| scenario | level 1 / advisory | early | level 2 / manoeuvre | early |\n|---|---|---|---|---|")
+    within = 0
+    for r in rows:
+        cells = []
+        for theirs, ours in (("level_1_lead_s", "advisory_lead_s"), ("level_2_lead_s", "manoeuvre_lead_s")):
+            a, b = r[theirs], r[ours]
+            early = None if a is None or b is None else b - a
+            within += early is not None and abs(early) <= 5.0
+            cells += [f"{a:.1f} / {b:.1f} s" if early is not None else "-", f"{early:+.1f} s" if early is not None else "-"]
+        print(f"| {r['scenario']} | " + " | ".join(cells) + " |")
+    print(f"DAIDALUS at {args.step:g} s: {within} of {2 * len(rows)} of our alert times within 5 s of its levels")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
