@@ -2,10 +2,11 @@
 airspace (``scenarios/scale/bluesky-N.toml``: uniform positions and headings, 1 drone/km2,
 30 kt, 300 ft), against two baselines in the same run: the same scenario with every autopilot
 ticking on its own through the same dynamics (``fasttime.run(per_vehicle=True)``: each tick
-one ``step_towards``, which is ``step_many`` for one vehicle and costs about three times the
-scalar code it replaced, so this ratio is the fleet step's gain over that, not over the tree
-before it), and, with ``--bluesky-python``, BlueSky 1.1.1 flying the same drones with MVP
-(:mod:`services.sim.study`), the issue's yardstick.
+one ``FlightLogic.tick``, whose ``step_towards`` is ``step_many`` for one vehicle and costs
+about three times the scalar code it replaced, then the columns rebuilt once; so this ratio is
+the array autopilots' gain over that, not over the tree before them), and, with
+``--bluesky-python``, BlueSky 1.1.1 flying the same drones with MVP (:mod:`services.sim.study`),
+the issue's yardstick.
 
     python bench/fasttime.py [--drones 1000] [--seconds 60] [--bluesky-python PATH]
 
