@@ -82,14 +82,20 @@ def sample(intent: Intent, origin: tuple[float, float, float], times: np.ndarray
     if len(pts) == 1 or intent.speed_ms <= 0:
         return np.repeat(pts[:1], len(times), axis=0)
     if len(pts) == 2:
-        d = pts[1] - pts[0]
-        length = math.sqrt(float(d @ d))
-        frac = np.minimum(times * (intent.speed_ms / max(length, 1e-9)), 1.0)
-        return pts[0] + frac[:, None] * d
+        return _along_legs(pts[None], np.array([intent.speed_ms]), times)[0]
     seg = np.sqrt((np.diff(pts, axis=0) ** 2).sum(axis=1))
     cum = np.concatenate([[0.0], np.cumsum(seg)])
     s = np.minimum(times * intent.speed_ms, cum[-1])
     return np.stack([np.interp(s, cum, pts[:, c]) for c in range(3)], axis=-1)
+
+
+def _along_legs(pts: np.ndarray, speed: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """Single legs ``pts`` ``[N, 2, 3]`` flown at ``speed`` ``[N]``, at ``times``: ``[N, K, 3]``,
+    holding at each leg's end."""
+    d = pts[:, 1] - pts[:, 0]
+    length = np.sqrt(np.einsum("ij,ij->i", d, d))
+    frac = np.minimum(times[None, :] * (speed / np.maximum(length, 1e-9))[:, None], 1.0)
+    return pts[:, :1] + frac[..., None] * d[:, None, :]
 
 
 def sample_many(intents: list[Intent], origin: tuple[float, float, float], times: np.ndarray) -> np.ndarray:
@@ -111,11 +117,8 @@ def sample_many(intents: list[Intent], origin: tuple[float, float, float], times
     if longest == 1:
         return np.repeat(pts, len(times), axis=1)
     speed = np.array([max(it.speed_ms, 0.0) for it in intents])
-    if longest == 2:  # every one a single leg (a resolution, a return, a last leg): as sample() does
-        d = pts[:, 1] - pts[:, 0]
-        length = np.sqrt(np.einsum("ij,ij->i", d, d))
-        frac = np.minimum(times[None, :] * (speed / np.maximum(length, 1e-9))[:, None], 1.0)
-        return pts[:, :1] + frac[..., None] * d[:, None, :]
+    if longest == 2:  # every one a single leg (a resolution, a return, a last leg)
+        return _along_legs(pts, speed, times)
     seg = np.sqrt((np.diff(pts, axis=1) ** 2).sum(axis=2))  # [N, P-1]
     cum = np.concatenate([np.zeros((len(intents), 1)), np.cumsum(seg, axis=1)], axis=1)
     dist = np.minimum(times[None, :] * speed[:, None], cum[:, -1:])  # [N, K]

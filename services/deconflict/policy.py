@@ -99,6 +99,9 @@ WAY_BACK_CHECK_S = 1.0
 WAY_BACK_MAX_S = 2.0
 """...and, while the way stays blocked, twice as long after each blocked look, up to this: most
 looks find it blocked (the conflict is still ahead), and a look is a full path check."""
+UNREACHABLE_SLACK_M = 1.0
+"""Slack on :meth:`Situation.paths_among`'s reach bound (the bound's start point and the
+plan's sampled start differ by rounding)."""
 CHANGE_MARGIN_M = 10.0
 """A return or a cheaper replan must keep this much more than the minimum: no flapping at the edge."""
 
@@ -322,11 +325,6 @@ class Situation:
             keep[registered] = (gap <= h_min[registered, None]).any(axis=1)
             keep[beyond] = False
         return paths[keep], h_min[keep], v_min[keep], [self.pic.twins[int(o)].id for o in other[keep]]
-
-
-UNREACHABLE_SLACK_M = 1.0
-"""Slack on :meth:`Situation.paths_among`'s reach bound (the bound's start point and the
-plan's sampled start differ by rounding)."""
 
 
 def straight_paths(pic: Picture, me: np.ndarray, other: np.ndarray, h_min: np.ndarray,

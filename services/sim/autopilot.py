@@ -305,20 +305,21 @@ class FlightLogic:
     def flying_mission(self) -> bool:
         return self.armed and not self.landed and self.mode == self.family.mission_mode and bool(self.mission)
 
-    def prepare(self, wp_distance_m: float | None = None) -> tuple[tuple[float, float, float] | None, float] | None:
+    @property
+    def accept_radius_m(self) -> float:
+        """How near a mission item counts as reached: a fixed wing circles it at its loiter radius."""
+        return ACCEPT_RADIUS_M if self.model.min_speed_ms == 0 else self.model.loiter_radius_m
+
+    def prepare(self) -> tuple[tuple[float, float, float] | None, float] | None:
         """The first half of a tick: the mission's next item, a takeoff from the ground; then
         where to fly and how fast, or None when the vehicle does not fly this tick (fast time
-        steps every vehicle's kinematics at once between :meth:`prepare` and :meth:`flown`, and
-        gives ``wp_distance_m``, the distance to the current mission item, computed for all)."""
-        if self.flying_mission():
-            wp = self.mission[self.current]
-            reached = ACCEPT_RADIUS_M if self.model.min_speed_ms == 0 else self.model.loiter_radius_m
-            distance = self.state.distance_to(*wp) if wp_distance_m is None else wp_distance_m
-            if distance <= reached:
-                if self.current < len(self.mission) - 1:
-                    self.current += 1
-                elif self.loop:
-                    self.current = 0
+        steps the kinematics of every vehicle that ticks alone between :meth:`prepare` and
+        :meth:`settle`: :class:`services.sim.fleet.Autopilots`)."""
+        if self.flying_mission() and self.state.distance_to(*self.mission[self.current]) <= self.accept_radius_m:
+            if self.current < len(self.mission) - 1:
+                self.current += 1
+            elif self.loop:
+                self.current = 0
         if self.armed and self.landed and self.mode == self.family.mission_mode and self.mission_takeoff \
                 and self.family.name != "arducopter":
             # PX4 and ArduPlane fly the mission's takeoff item from the ground in their mission

@@ -13,26 +13,23 @@ rest of its ``cd3d`` configuration, as ``DaidalusAlerting --echo --conf cd3d`` p
 DAIDALUS raises a level at the first sample it is given where the time to the volume is within
 the alerting time, so a 1 s file reports each onset up to 1 s late: at 1 s three of our alerts
 read 5.2 s early that are 4.3-4.6 s early at 0.1 s. Leads are before the unresolved closest
-approach; ours are the library's (``docs/simulation/library.json``: first alert, first
-avoidance command).
+approach; ours are those of the same flight with resolution (the library's seed: first alert,
+first avoidance command).
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
-import json
 import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
 from services.common.config import DeconflictConfig
-from services.sim import report
-from services.sim.evaluate import LIBRARY, evaluate
+from services.sim.evaluate import LIBRARY, daa_text, evaluate
 from services.sim.scenarios import load
 
-ROOT = Path(__file__).resolve().parents[2]
 ENCOUNTERS = ("head-on", "crossing-45", "crossing-90", "crossing-135", "overtaking", "climbing-through",
               "light-aircraft-100kt", "paper-138kt-vs-125kt", "paper-138kt-vs-138kt", "paper-fa-noncooperative",
               "paper-two-drones-manned")
@@ -100,24 +97,19 @@ def compare(binary: Path, names: list[str], step_s: float, work: Path) -> list[d
     """Per encounter: DAIDALUS's level 1 and 2 leads before the unresolved closest approach, and ours."""
     base = subprocess.run([str(binary), "--echo", "--conf", "cd3d"], capture_output=True, text=True,
                           timeout=60).stdout
-    library = {e["scenario"]: e for e in json.loads((ROOT / "docs/simulation/library.json").read_text())["scenarios"]}
     out = []
     for name in names:
         ev = evaluate(load(LIBRARY / f"{name}.toml"))
         conf = work / f"{name}.conf"
         conf.write_text(configuration(base, ev.scenario.deconflict))
-        closest = ev.comparison.pairs_unresolved[0]
-        drones = {i for i, k in zip(ev.resolved.ids, ev.resolved.kinds, strict=True) if k == "drone"}
-        own = closest["a"] if closest["a"] in drones or closest["b"] not in drones else closest["b"]
-        others = report.daa_traffic(ev.unresolved, own, ev.scenario.deconflict.lookahead_s,
-                                    ev.scenario.metrics.los_h_m)
         daa = work / f"{name}.daa"
-        daa.write_text(report.to_daa(ev.unresolved, own, others, step_s=step_s))
+        daa.write_text(daa_text(ev, ev.unresolved, step_s))
         levels = run_daidalus(binary, conf, daa)
-        ours = library.get(name, {})
-        out.append({"scenario": name, "level_1_lead_s": closest["t_cpa"] - levels[1] if 1 in levels else None,
-                    "level_2_lead_s": closest["t_cpa"] - levels[2] if 2 in levels else None,
-                    "advisory_lead_s": ours.get("median_lead_s"), "manoeuvre_lead_s": ours.get("median_decision_lead_s")})
+        t_cpa = ev.comparison.pairs_unresolved[0]["t_cpa"]
+        out.append({"scenario": name, "level_1_lead_s": t_cpa - levels[1] if 1 in levels else None,
+                    "level_2_lead_s": t_cpa - levels[2] if 2 in levels else None,
+                    "advisory_lead_s": ev.comparison.median_lead_s,
+                    "manoeuvre_lead_s": ev.comparison.median_decision_lead_s})
     return out
 
 

@@ -51,18 +51,22 @@ def write(ev: Evaluation, out: Path, daa: bool = False) -> list[Path]:
                        "speedup": round(2 * ev.scenario.duration_s / max(ev.seconds, 1e-9), 1)})
     paths = report.plot(ev.resolved, ev.unresolved, ev.comparison, out, ev.scenario.metrics.los_h_m)
     if daa and ev.comparison.pairs_unresolved:
-        # The protected drone of the closest encounter is the ownship, with every aircraft
-        # that comes within the lookahead of it (not only the closest one).
-        closest = ev.comparison.pairs_unresolved[0]
-        drones = {i for i, k in zip(ev.resolved.ids, ev.resolved.kinds, strict=True) if k == "drone"}
-        own = closest["a"] if closest["a"] in drones or closest["b"] not in drones else closest["b"]
-        lookahead = ev.scenario.deconflict.lookahead_s
         for tag, r in (("resolved", ev.resolved), ("unresolved", ev.unresolved)):
             p = out / f"{name}-{tag}.daa"
-            others = report.daa_traffic(r, own, lookahead, ev.scenario.metrics.los_h_m)
-            p.write_text(report.to_daa(r, own, others))
+            p.write_text(daa_text(ev, r))
             paths.append(p)
     return paths
+
+
+def daa_text(ev: Evaluation, r: Run, step_s: float = 1.0) -> str:
+    """The closest encounter of ``ev`` (flown as ``r``) as DAIDALUS ``.daa``: the protected
+    drone of the closest unresolved pair is the ownship, with every aircraft that comes within
+    the lookahead of it (not only the closest one)."""
+    closest = ev.comparison.pairs_unresolved[0]
+    drones = {i for i, k in zip(ev.resolved.ids, ev.resolved.kinds, strict=True) if k == "drone"}
+    own = closest["a"] if closest["a"] in drones or closest["b"] not in drones else closest["b"]
+    others = report.daa_traffic(r, own, ev.scenario.deconflict.lookahead_s, ev.scenario.metrics.los_h_m)
+    return report.to_daa(r, own, others, step_s=step_s)
 
 
 def progress(done: int, total: int, started: float, label: str = "") -> None:

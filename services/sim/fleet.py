@@ -18,7 +18,7 @@ from contextlib import contextmanager
 import numpy as np
 
 from services.common.geodesy import haversine_m
-from services.sim.autopilot import ACCEPT_RADIUS_M, GROUND_M, FlightLogic, drained
+from services.sim.autopilot import GROUND_M, FlightLogic, drained
 from services.sim.kinematics import MODEL_COLUMNS, Fleet, step_many
 
 ONE_BY_ONE, MISSION, STEADY = 0, 1, 2
@@ -42,7 +42,7 @@ class Autopilots:
         self.last = np.zeros(n, np.int64)
         self.loop = np.zeros(n, bool)
         self.waypoints = np.zeros((n, max([len(lg.mission) for lg in logics] + [1]), 3))
-        self.reached = np.where(self.fleet.min_speed == 0, ACCEPT_RADIUS_M, self.fleet.loiter_radius)
+        self.reached = np.array([lg.accept_radius_m for lg in logics], dtype=float).reshape(n)
         self.behind = np.zeros(n, bool)
         """Rows whose logic's state, battery and mission item lag the arrays."""
         for i in range(n):

@@ -26,17 +26,30 @@ def predict(x: np.ndarray, P: np.ndarray, dt: np.ndarray, accel: np.ndarray  # n
     """
     dt = np.maximum(dt, 0.0)[:, None]
     var = (accel * accel)[:, None]
-    pos, vel = x[..., 0], x[..., 1]
-    pp, pv, vv = P[..., 0], P[..., 1], P[..., 2]
+    vel = x[..., 1]
+    pv, vv = P[..., 1], P[..., 2]
     dt2 = dt * dt
     out_x = np.empty_like(x)
-    out_x[..., 0] = pos + dt * vel
-    out_x[..., 1] = vel
     out_p = np.empty_like(P)
-    out_p[..., 0] = pp + 2.0 * dt * pv + dt2 * vv + var * dt2 * dt2 * 0.25
+    out_x[..., 0], out_p[..., 0] = _position(x, P, dt, var)
+    out_x[..., 1] = vel
     out_p[..., 1] = pv + dt * vv + var * dt2 * dt * 0.5
     out_p[..., 2] = vv + var * dt2
     return out_x, out_p
+
+
+def predict_position(x: np.ndarray, P: np.ndarray, dt: np.ndarray, accel: np.ndarray  # noqa: N803
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`predict`'s position ``(n, 3)`` and its variance ``(n, 3)`` alone: what a snapshot
+    of the twins publishes, without the rest of the state and covariance."""
+    return _position(x, P, np.maximum(dt, 0.0)[:, None], (accel * accel)[:, None])
+
+
+def _position(x: np.ndarray, P: np.ndarray, dt: np.ndarray, var: np.ndarray  # noqa: N803
+              ) -> tuple[np.ndarray, np.ndarray]:
+    dt2 = dt * dt
+    return (x[..., 0] + dt * x[..., 1],
+            P[..., 0] + 2.0 * dt * P[..., 1] + dt2 * P[..., 2] + var * dt2 * dt2 * 0.25)
 
 
 def update(x: np.ndarray, P: np.ndarray, z: np.ndarray, r_pos: np.ndarray,  # noqa: N803

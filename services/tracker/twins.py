@@ -469,14 +469,10 @@ class TwinTable:
         if not len(rows):
             return {}
         t_meas = self.t[rows]
-        dt = np.maximum(now - t_meas, 0.0)[:, None]
-        x, P = self.x[rows], self.P[rows]
+        x = self.x[rows]
         vel = x[:, :, 1]
-        # Only the position and its variance are needed: batch.predict's first rows, alone.
-        var = (self.accel[rows] ** 2)[:, None]
-        pp = P[..., 0] + dt * (2.0 * P[..., 1] + dt * (P[..., 2] + var * dt * dt * 0.25))
-        lat, lon, alt = from_enu(x[:, :, 0] + dt * vel, self.origin[rows, 0], self.origin[rows, 1],
-                                 self.origin[rows, 2])
+        pos, pp = batch.predict_position(x, self.P[rows], now - t_meas, self.accel[rows])
+        lat, lon, alt = from_enu(pos, self.origin[rows, 0], self.origin[rows, 1], self.origin[rows, 2])
         names, which = region_groups(lat, lon, self.tile_deg)
         # A radix sort where the regions fit 16 bits (numpy's stable sort of small integers).
         order = np.argsort(which.astype(np.int16) if len(names) < 2**15 else which, kind="stable")
