@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import math
 import queue
+import re
 import signal
 import socket
 import time
@@ -24,7 +25,7 @@ import httpx
 import pytest
 
 from services.common.auth import command_seq, drone_key, sign
-from services.common.geodesy import haversine_m
+from services.common.geodesy import haversine_m, region_of
 from services.common.keys import Keys
 from services.common.routes import route_arg
 from services.common.schemas import (
@@ -36,6 +37,7 @@ from services.common.schemas import (
     decode,
     encode,
 )
+from services.common.shards import shard_of
 from services.ingest.datagram_auth import seal
 from services.ingest.parse import format_record
 from services.sim.scenario import head_on
@@ -101,15 +103,20 @@ def held_and_unprotected(run: Run) -> bool:
 
 def fly(stack: Stack, fault: Callable[[Run], None], vehicle_feeds: bool = True,
         min_telemetry: int = 30, heal: tuple[float, Callable[[Run], None]] | None = None,
-        done: Callable[[Run], bool] | None = None) -> Run:
+        done: Callable[[Run], bool] | None = None,
+        trackers: tuple[tuple[str, tuple[str, ...]], ...] = (("tracker", ()),)) -> Run:
     """A head-on encounter with ``fault`` injected FAULT_AT_S after take-off (and ``heal``'s
-    action that many seconds after the fault), until past the closest approach or ``done``."""
+    action that many seconds after the fault), until past the closest approach or ``done``;
+    ``trackers``: each tracker process's name and arguments (one for every region by default)."""
     keys = Keys()
     stack.env["DACM_INGEST__STATIONS"] = json.dumps([
         {"id": STATION, "key": KEYS[STATION], "lat": 47.4, "lon": 8.5, "range_m": 50_000},
         {"id": ROGUE, "key": KEYS[ROGUE], "lat": 47.41, "lon": 8.51, "range_m": 50_000}])
     stack.start("router", "router")
-    for name in ("ingest", "tracker", "deconflict", "api"):
+    stack.start("ingest", "ingest")
+    for name, args in trackers:
+        stack.start(name, "tracker", *args)
+    for name in ("deconflict", "api"):
         stack.start(name, name)
     stack.wait_api()
     api_key = json.loads(stack.run("admin", "create-operator", "adv-operator"))["api_key"]
@@ -232,6 +239,28 @@ def test_a_broken_chain_is_said_within_2_s_and_the_drone_holds(stack: Stack, con
     assert run.losses_while_protected() == []
     assert_safe_state_carried_out(run)
     report(case, run, said)
+
+
+@pytest.mark.timeout(150)
+def test_a_frozen_tracker_of_a_neighbouring_region_is_said_though_the_drones_own_is_live(stack: Stack, cont) -> None:
+    """Tiles of 0.1 degree in two hash shards: the drone's own tile (and the intruder's) is
+    shard 1's, the tiles 10-20 km west of it are shard 0's. Shard 0 frozen: traffic there would
+    reach the drone within the lookahead unseen, so it is unprotected though its own region's
+    tracker still publishes (it was listed protected before: a frozen neighbour was not a cause),
+    the cause names shard 0's regions, and the safe state is carried out."""
+    stack.env["DACM_GRID__TILE_DEG"] = "0.1"
+    sc = head_on(0.0, encounter_s=ENCOUNTER_S)
+    own = region_of(sc.start[0], sc.start[1], 0.1)
+    frozen = 1 - shard_of(own, 2)
+    assert shard_of(region_of(*sc.intruder.position(0.0)[:2], 0.1), 2) != frozen
+    run = fly(stack, pause(f"tracker-{frozen}"), done=held_and_unprotected,
+              trackers=tuple((f"tracker-{k}", ("--shard", f"{k}/2")) for k in range(2)))
+    said = said_in_time(run, "silent for")
+    named = re.findall(r"n\d+p\de\d+p\d", said.reason)
+    assert named and own not in named and all(shard_of(r, 2) == frozen for r in named), said.reason
+    assert run.losses_while_protected() == []
+    assert_safe_state_carried_out(run)
+    report("tracker of a neighbouring region frozen (SIGSTOP)", run, said)
 
 
 @pytest.mark.timeout(150)

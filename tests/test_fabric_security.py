@@ -92,6 +92,10 @@ def listen(session: zenoh.Session, key: str):
     ("link-d2", KEYS.cmd_ack("d1"), False),
     ("tracker", KEYS.twin("N47E008"), True),
     ("deconflict", KEYS.twin("N47E008"), False),
+    # A tracker shard's word that it tracks a region keeps the region's drones protected.
+    ("tracker", KEYS.tracking("shard-0-of-2"), True),
+    ("ingest", KEYS.tracking("shard-0-of-2"), False),
+    ("link-d1", KEYS.tracking("all"), False),
     ("api", KEYS.registry("drone", "d1"), True),
     ("tracker", KEYS.registry("drone", "d1"), False),
 ])

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 from services.common.config import DeconflictConfig
-from services.common.schemas import LinkState, StationStatus, Surveillance, Twin
+from services.common.schemas import LinkState, StationStatus, Surveillance, Tracking, Twin
+from services.common.shards import Ownership, regions_near, shard_of
 from services.deconflict.protection import (
     ChainLimits,
     CommandPath,
     ProtectionWatch,
+    RegionWatch,
     chain_breaks,
     silent_deconflict,
 )
@@ -67,6 +69,68 @@ def test_each_broken_link_is_named() -> None:
     assert breaks(link=link(position_ok=False, problem="lat 0, lon 0: no position fix yet")) == [
         "no valid position: lat 0, lon 0: no position fix yet"]
     assert breaks(twin=None) == ["no twin of the drone"]
+
+
+def tracker_status(received: float = NOW - 0.2, regions: tuple[str, ...] = ("*",), shard: str = "",
+                   shedding: bool = False, group: str = "all") -> tuple[float, Tracking, Ownership]:
+    st = Tracking(t=received, instance="t1", group=group, regions=list(regions), shard=shard,
+                  shedding=shedding)
+    return received, st, Ownership.of(st.regions, st.shard)
+
+
+def test_every_region_within_reach_of_the_drone_must_be_tracked_not_only_its_own() -> None:
+    """A drone 5 km south of its tile's northern edge (traffic from n48e008 reaches it within
+    the lookahead): it is protected only while a live shard says it tracks n48e008, an empty
+    region whose batches could not say so; one deep inside its tile needs only its own."""
+    edge = twin(lat=47.955)
+    near = regions_near(edge.lat, edge.lon, DeconflictConfig().halo_m, 1.0)
+    assert near == ["n47e008", "n48e008"]
+    assert regions_near(47.5, 8.5, DeconflictConfig().halo_m, 1.0) == ["n47e008"]
+
+    def at_edge(*tracking) -> list[str]:
+        watch = RegionWatch(NOW, list(tracking), LIMITS.tracker_max_age_s)
+        return breaks(twin=edge, surveillance=[ingest(lat=47.955)], near=near, regions=watch)
+
+    assert at_edge() == ["no tracker for region n48e008"]
+    assert at_edge(tracker_status()) == []
+    assert at_edge(tracker_status(received=NOW - 2.5)) == ["tracker of region n48e008 silent for 2.5 s"]
+    assert at_edge(tracker_status(shedding=True)) == ["tracker of region n48e008 behind (dropping observations)"]
+    # By name: a shard of the drone's own region only does not track the one beside it.
+    assert at_edge(tracker_status(regions=("n47e008",), group="n47e008")) == ["no tracker for region n48e008"]
+    assert at_edge(tracker_status(regions=("n47e008",), group="n47e008"),
+                   tracker_status(regions=("n48e008",), group="n48e008")) == []
+    # By hash: the shard that n48e008 hashes to, not the other.
+    k = shard_of("n48e008", 2)
+    assert at_edge(tracker_status(shard=f"{1 - k}/2", regions=())) == ["no tracker for region n48e008"]
+    assert at_edge(tracker_status(shard=f"{k}/2", regions=())) == []
+    # Two shards say they own it (a misconfiguration): one dropping observations is enough to break it.
+    assert at_edge(tracker_status(), tracker_status(shedding=True, group="other")) == [
+        "tracker of region n48e008 behind (dropping observations)"]
+    # The drone's own region is judged by its batch, as before, not by a status.
+    assert breaks(near=["n47e008"], regions=RegionWatch(NOW, [], 1.0)) == []
+
+
+def test_regions_are_tracked_everywhere_only_by_a_live_whole_set_of_shards_and_a_gap_is_said_once() -> None:
+    """The fast path (nothing listed per drone) holds only while every region has a live owner
+    that is not shedding; a dead hash shard of small tiles is one cause naming a few regions."""
+    def watch(*tracking) -> RegionWatch:
+        return RegionWatch(NOW, list(tracking), LIMITS.tracker_max_age_s)
+
+    assert watch(tracker_status()).everywhere
+    assert not watch(tracker_status(received=NOW - 2.0)).everywhere
+    assert not watch(tracker_status(), tracker_status(shedding=True, group="b")).everywhere
+    halves = [tracker_status(shard=f"{k}/2", regions=(), group=f"shard-{k}-of-2") for k in range(2)]
+    assert watch(*halves).everywhere and not watch(halves[0]).everywhere
+    assert not watch(tracker_status(regions=("n47e008", "n48e008"), group="named")).everywhere
+    # Shard 1 of 2 is dead: among 0.01-degree tiles within 20 km, about half are its own.
+    dead = tracker_status(received=NOW - 2.5, shard="1/2", regions=(), group="shard-1-of-2")
+    near = regions_near(47.4, 8.5, 20_000.0, 0.01)
+    w = watch(halves[0], dead)
+    lost = w.untracked(near)
+    assert lost == {r for r in near if shard_of(r, 2) == 1} and 0.4 < len(lost) / len(near) < 0.6
+    (cause,) = w.causes(near)
+    first = sorted(lost, key=near.index)[:3]
+    assert cause == f"tracker of regions {', '.join(first)} and {len(lost) - 3} more silent for 2.5 s"
 
 
 def test_only_a_station_said_to_hear_everywhere_does_and_one_healthy_station_is_enough() -> None:
@@ -203,6 +267,43 @@ def test_deconflict_judges_the_chain_from_what_it_hears_and_heartbeats_say_so() 
     assert b'"level":"unprotected"' in alert and b"no command link" in alert
     beat = decode(dict(puts)[keys.heartbeat("d1")], Command)
     assert not beat.protected
+
+
+def test_deconflict_hears_which_regions_trackers_track_and_refuses_a_status_under_another_groups_key() -> None:
+    """The service's shell, no fabric: a drone near the edge of its tile is unprotected until a
+    tracker's status covers the tile beside it; a status published under another group's key,
+    or naming a shard that is not ``k/n``, is not believed; the gauge counts the gap."""
+    import time as clock
+
+    from services.common.schemas import Protection, TwinBatch, decode, encode
+    from services.deconflict.service import LINK_UP, UNTRACKED
+
+    d, registry, keys = shell([(47.955, 8.5), (47.955, 8.51)])
+    now = clock.time()
+    d.handle(keys.twin("n47e008"), encode(TwinBatch(t=now, region="n47e008", twins=[twin(t_meas=now - 0.1,
+                                                                                      lat=47.955)])))
+    d.handle(keys.surveillance("i1"), encode(ingest(received=now, lat=47.955)[1]))
+    d.handle(keys.link("d1"), encode(link(received=now)[1]))
+    d.handle(keys.alive("link", "d1"), LINK_UP)
+    d.shard_step(registry, d.twins(now), now)
+
+    def judged() -> Protection:
+        d.next_status = 0.0
+        puts = dict(d.protection(registry, now, d.twins(now)))
+        return decode(puts[keys.protection(d.instance)], Protection)
+
+    status = judged()
+    assert status.protected == [] and status.causes["d1"] == "no tracker for region n48e008", status
+    assert UNTRACKED._value.get() == 2  # neither its own tile nor the one beside it has said so
+    lie = Tracking(t=now, instance="t9", group="all", regions=["*"])
+    d.handle(keys.tracking("n46e008"), encode(lie))
+    d.handle(keys.tracking("all"), encode(Tracking(t=now, instance="t9", group="all", regions=[], shard="2/1")))
+    assert d.tracking == {} and judged().protected == []
+    d.handle(keys.tracking("all"), encode(lie))
+    assert judged().protected == ["d1"] and UNTRACKED._value.get() == 0
+    d.handle(keys.tracking("all"), encode(Tracking(t=now, instance="t9", group="all", regions=["*"],
+                                                   shedding=True)))
+    assert "tracker of region n48e008 behind (dropping observations)" in judged().causes["d1"]
 
 
 def test_a_drone_on_the_ground_is_neither_protected_nor_avoided_with_and_a_lost_mission_is_flown_by_repositions() -> None:

@@ -158,3 +158,27 @@ def test_one_publish_per_period_even_after_a_late_cycle() -> None:
         scheduled = next_publish_after(scheduled, 0.2, t)
     gaps = [b - a for a, b in zip(slots, slots[1:], strict=False)]
     assert min(gaps) >= 0.2 - 1e-9, gaps
+
+
+def test_the_active_shard_says_what_it_tracks_each_cycle_and_a_standby_says_nothing() -> None:
+    """Its batches cannot say it of a region without twins; a standby speaking would keep a
+    frozen active's regions looking tracked."""
+    from services.common.config import Settings
+    from services.common.schemas import Tracking
+    from services.tracker.service import Tracker
+
+    tracker = Tracker(Settings(tracker={"shard": "1/2"}))
+    tracker.started = 0.0
+    key = Keys().tracking("shard-1-of-2")
+    puts = dict(tracker.cycle(100.0))
+    status = decode(puts[key], Tracking)
+    assert (status.group, status.shard, status.regions, status.shedding, status.twins) == (
+        "shard-1-of-2", "1/2", [], False, 0)
+    tracker.shed_t = 99.5  # it dropped observation batches half a second ago
+    assert decode(dict(tracker.cycle(100.0))[key], Tracking).shedding
+    tracker.election.join("0")  # an older member of the group: this one stands by
+    assert key not in dict(tracker.cycle(100.2))
+    named = Tracker(Settings(tracker={"regions": ["n47e009", "n47e008"]}))
+    named.started = 0.0
+    status = decode(dict(named.cycle(100.0))[Keys().tracking("n47e008+n47e009")], Tracking)
+    assert (status.regions, status.shard) == (["n47e008", "n47e009"], "")

@@ -48,7 +48,8 @@ def service_roles(keys: Keys) -> list[Role]:
     p = keys.prefix
     return [
         Role("ingest", (f"{p}/obs/**", keys.ingest_status(), keys.surveillance(), keys.alive("ingest"))),
-        Role("tracker", (f"{p}/twin/**", keys.handoff(), keys.sync(), f"{p}/shard/**", keys.alive("tracker"))),
+        Role("tracker", (f"{p}/twin/**", keys.handoff(), keys.sync(), f"{p}/shard/**", keys.tracking(),
+                          keys.alive("tracker"))),
         Role("deconflict", (keys.cmd(), keys.heartbeat(), f"{p}/zones/**", keys.bands(), keys.alert(), keys.protection(),
                             keys.conformance(), keys.unknown(), f"{p}/deconflict/**", keys.drone_state(), keys.alive("deconflict"))),
         # The api raises ``unprotected`` for drones that no deconflict judges any more, and answers

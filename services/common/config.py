@@ -201,7 +201,9 @@ class DeconflictConfig(Section):
     """A shard with named regions also hears the twins of the tiles within this distance of
     its own, each only within its own reach (services/deconflict/service.py ``halo_part``): the
     farthest a pair can be apart and matter (the lookahead at a 300 m/s closure, and the
-    advisory distance), so an encounter across a border is seen by both shards."""
+    advisory distance), so an encounter across a border is seen by both shards. A drone is
+    protected only while every tile within this distance of it is tracked (a tracker shard
+    owning it said so within ``tracker_max_age_s``: services/deconflict/protection.py)."""
     handoff_hold_s: float = Field(1.0, ge=0)
     """A drone changes shard once its twin has been this long in a region of the other: a drone
     flying along a border is not handed to and fro."""

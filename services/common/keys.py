@@ -75,6 +75,10 @@ class Keys:
         """A drone-class track with no flight (for the region's traffic operator)."""
         return f"{self.prefix}/unknown/{region}/{track}"
 
+    def tracking(self, group: str = "*") -> str:
+        """A tracker shard's status: alive, and which regions it tracks (every publish cycle)."""
+        return f"{self.prefix}/tracking/{group}"
+
     def protection(self, instance: str = "*") -> str:
         """Which drones a deconflict instance protects now (a status, at most 0.5 s apart)."""
         return f"{self.prefix}/protection/{instance}"

@@ -432,6 +432,24 @@ class StationStatus(msgspec.Struct, kw_only=True):
     range covers no drone."""
 
 
+class Tracking(Message, kw_only=True):
+    """A tracker shard's own word that it runs and which regions it tracks, every publish cycle
+    from its group's active member. A region's twin batches cannot say this: a shard publishes
+    none for a region without twins, so an empty region and a dead shard look the same without it
+    (deconflict judges every region within a drone's reach by these)."""
+
+    t: float
+    instance: str
+    group: str
+    regions: list[str]
+    """Owned by name (``*``: every region); empty for a hash shard."""
+    shard: str = ""
+    """``k/n`` for a hash shard (the regions whose name hashes to k modulo n)."""
+    shedding: bool = False
+    """As :attr:`TwinBatch.shedding`: dropping observation batches, so its twins miss reports."""
+    twins: int = 0
+
+
 class Surveillance(Message, kw_only=True):
     """Ingest's own word that it runs and which stations feed it, twice a second: the first
     links of every drone's protection chain."""

@@ -50,9 +50,14 @@ class Ownership:
 
     @classmethod
     def from_config(cls, cfg: ShardConfig) -> Ownership:
-        if cfg.shard:
-            return cls(frozenset(), parse_shard(cfg.shard))
-        return cls(frozenset(cfg.regions))
+        return cls.of(cfg.regions, cfg.shard)
+
+    @classmethod
+    def of(cls, regions: list[str], shard: str = "") -> Ownership:
+        """By name, or by hash when ``shard`` (``k/n``) is given (a config's or a status's)."""
+        if shard:
+            return cls(frozenset(), parse_shard(shard))
+        return cls(frozenset(regions))
 
     @property
     def everything(self) -> bool:
@@ -98,14 +103,27 @@ def halo_regions(regions: frozenset[str] | set[str], halo_m: float, tile_deg: fl
     out: set[str] = set()
     for region in regions:
         lat, lon = tile_corner(region)
-        dlat = math.degrees(halo_m / EARTH_RADIUS_M)
-        coslat = max(math.cos(math.radians(min(max(abs(lat), abs(lat + tile_deg)) + dlat, 89.9))), 1e-6)
-        dlon = min(math.degrees(halo_m / (EARTH_RADIUS_M * coslat)), 180.0)
-        # A point on the far edge lands in the next tile: shrink the box by a hair inside.
+        # A point on the far edge lands in the next tile: the box ends a hair inside.
         eps = 1e-9
-        out.update(regions_in_bbox(max(lat - dlat, -90.0), lon - dlon, min(lat + tile_deg + dlat - eps, 90.0),
-                                   lon + tile_deg + dlon - eps, tile_deg))
+        out.update(_tiles_around(lat, lon, lat + tile_deg - eps, lon + tile_deg - eps, halo_m, tile_deg))
     return out - set(regions)
+
+
+def regions_near(lat: float, lon: float, radius_m: float, tile_deg: float) -> list[str]:
+    """The tiles that come within ``radius_m`` of a point, its own among them (a box around
+    it, a superset): the regions whose traffic can reach a drone there."""
+    return _tiles_around(lat, lon, lat, lon, radius_m, tile_deg)
+
+
+def _tiles_around(lat_lo: float, lon_lo: float, lat_hi: float, lon_hi: float, radius_m: float,
+                  tile_deg: float) -> list[str]:
+    """The tiles a box grown by ``radius_m`` on every side touches (east-west by the cosine of
+    the latitude farthest from the equator, so the growth is never short)."""
+    dlat = math.degrees(radius_m / EARTH_RADIUS_M)
+    coslat = max(math.cos(math.radians(min(max(abs(lat_lo), abs(lat_hi)) + dlat, 89.9))), 1e-6)
+    dlon = min(math.degrees(radius_m / (EARTH_RADIUS_M * coslat)), 180.0)
+    return regions_in_bbox(max(lat_lo - dlat, -90.0), lon_lo - dlon, min(lat_hi + dlat, 90.0), lon_hi + dlon,
+                           tile_deg)
 
 
 def within_halo(lat: np.ndarray, lon: np.ndarray, regions: frozenset[str] | set[str],

@@ -9,7 +9,12 @@ is whole for the airspace around it, as seen by deconflict in this cycle:
    lists covers the drone's position (the station's position and range;
    a station configured without them is taken to hear everywhere);
 2. **tracker**: the tracker shard of the drone's region published its twins
-   within ``tracker_max_age_s``;
+   within ``tracker_max_age_s``, and every other region within ``halo_m`` of the
+   drone (whose traffic can reach it within the lookahead) is tracked: a
+   shard owning it said so (:class:`Tracking`) within ``tracker_max_age_s``. A
+   region's batches cannot tell this, since a shard publishes none for an empty
+   region; and no shard of the drone's own region or a neighbour's may say it is
+   dropping observations (its twins miss reports however fresh they are);
 3. **the drone's own position**: its twin was measured within
    ``protect_max_age_s``, and its link agent does not report the autopilot's
    position unusable (no fix, out of range, implausible: see the link agent);
@@ -35,10 +40,12 @@ before take-off) is listed unprotected in the status but not alerted on.
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
 from services.common.geodesy import haversine_scalar_m
-from services.common.schemas import LinkState, StationStatus, Surveillance, Twin
+from services.common.schemas import LinkState, StationStatus, Surveillance, Tracking, Twin
+from services.common.shards import Ownership
 
 BAD_RESULTS = frozenset({"timeout", "link_down", "replayed", "future", "bad_tag", "expired"})
 """Command results that say the command path does not work (the others are the autopilot's
@@ -158,16 +165,81 @@ def surveillance_break(now: float, lat: float, lon: float,
         f"{st.id} {st.reason}" for st in near[:4])
 
 
+class RegionWatch:
+    """Which regions are tracked now, from every tracker shard's last status (one per judgement:
+    each region is judged once however many drones reach it).
+
+    A region is tracked while a shard owning it said so within ``max_age_s`` and no shard
+    owning it that said so within ``max_age_s`` is dropping observations. When every region
+    is tracked (a live ``*`` shard, or live hash shards ``0/n`` .. ``n-1/n``, and none
+    shedding) :attr:`everywhere` says so, and nothing need be listed per drone."""
+
+    def __init__(self, now: float, tracking: Sequence[tuple[float, Tracking, Ownership]], max_age_s: float):
+        self.now = now
+        self.tracking = tracking
+        self.max_age_s = max_age_s
+        fresh = [(st, owner) for received, st, owner in tracking if now - received <= max_age_s]
+        whole = {owner.shard for _st, owner in fresh if owner.shard}
+        self.everywhere = not any(st.shedding for st, _o in fresh) and (
+            any(owner.everything for _st, owner in fresh)
+            or any(all((k, n) in whole for k in range(n)) for _k, n in whole))
+        self.gaps: dict[str, str] = {}
+
+    def gap(self, region: str) -> str:
+        """'' when tracked, else the cause with ``{}`` where the region is named."""
+        if self.everywhere:
+            return ""
+        cause = self.gaps.get(region)
+        if cause is None:
+            covering = [(received, st) for received, st, owner in self.tracking if owner.owns(region)]
+            fresh = [st for received, st in covering if self.now - received <= self.max_age_s]
+            if not covering:
+                cause = "no tracker for {}"
+            elif not fresh:
+                cause = f"tracker of {{}} silent for {self.now - max(r for r, _st in covering):.1f} s"
+            elif any(st.shedding for st in fresh):
+                cause = "tracker of {} behind (dropping observations)"
+            else:
+                cause = ""
+            self.gaps[region] = cause
+        return cause
+
+    def causes(self, regions: Iterable[str], most: int = 3) -> list[str]:
+        """The causes of the regions not tracked, each once, naming its regions (at most
+        ``most`` of them: a dead hash shard of small tiles leaves hundreds within reach)."""
+        if self.everywhere:
+            return []
+        by_cause: dict[str, list[str]] = {}
+        for region in regions:
+            cause = self.gap(region)
+            if cause:
+                by_cause.setdefault(cause, []).append(region)
+        out = []
+        for cause, names in by_cause.items():
+            if len(names) == 1:
+                out.append(cause.format(f"region {names[0]}"))
+            else:
+                more = f" and {len(names) - most} more" if len(names) > most else ""
+                out.append(cause.format(f"regions {', '.join(names[:most])}{more}"))
+        return out
+
+    def untracked(self, regions: Iterable[str]) -> set[str]:
+        return set() if self.everywhere else {r for r in regions if self.gap(r)}
+
+
 def chain_breaks(now: float, limits: ChainLimits, twin: Twin | None, tracker_rx: float | None,
                  surveillance: list[tuple[float, Surveillance]], link_token: bool,
                  link: tuple[float, LinkState] | None, path: CommandPath | None,
-                 tracker_shedding: bool = False) -> list[str]:
+                 tracker_shedding: bool = False, near: Iterable[str] = (),
+                 regions: RegionWatch | None = None) -> list[str]:
     """Every broken link of one flying drone's protection chain, as causes ('' none: protected).
 
     ``tracker_rx``: when the tracker's last batch of the drone's region arrived;
     ``link``: the link agent's last :class:`LinkState` with when it arrived;
     ``tracker_shedding``: that batch says its shard is dropping observations (behind: its
-    twins of the traffic around the drone miss reports, however fresh the batch is)."""
+    twins of the traffic around the drone miss reports, however fresh the batch is);
+    ``near``: the regions within reach of the drone (its own is judged by its batch), judged
+    by ``regions``."""
     causes: list[str] = []
     if twin is None:
         causes.append("no twin of the drone")
@@ -181,6 +253,8 @@ def chain_breaks(now: float, limits: ChainLimits, twin: Twin | None, tracker_rx:
             causes.append(f"tracker of region {twin.region} silent for {now - tracker_rx:.1f} s")
         elif tracker_shedding:
             causes.append(f"tracker of region {twin.region} behind (dropping observations)")
+        if regions is not None:
+            causes += regions.causes(r for r in near if r != twin.region)
         cause = surveillance_break(now, twin.lat, twin.lon, surveillance, limits.surveillance_max_age_s)
         if cause:
             causes.append(cause)

@@ -33,6 +33,7 @@ from services.common.schemas import (
     LinkState,
     Protection,
     Surveillance,
+    Tracking,
     Twin,
     TwinBatch,
     Zone,
@@ -40,7 +41,7 @@ from services.common.schemas import (
     encode,
 )
 from services.common.session import is_delete, open_session, to_queue
-from services.common.shards import Ownership, halo_regions
+from services.common.shards import Ownership, halo_regions, regions_near
 from services.deconflict.conformance import ConformanceMonitor
 from services.deconflict.cycle import CycleStats, cycle, fresh_twins, within_reach
 from services.deconflict.failover import (
@@ -64,6 +65,7 @@ from services.deconflict.protection import (
     CommandPath,
     ProtectionEvent,
     ProtectionWatch,
+    RegionWatch,
     chain_breaks,
 )
 from services.deconflict.resend import LastCommand, Resender
@@ -87,6 +89,8 @@ FAST = Counter("dacm_deconflict_fast_cycles_total", "Cycles started at once by f
 FAST_CYCLE = Histogram("dacm_deconflict_fast_cycle_seconds", "Time of one fast-lane cycle",
                        buckets=(0.001, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25))
 UNPROTECTED = Gauge("dacm_deconflict_unprotected_drones", "Flying registered drones not protected now")
+UNTRACKED = Gauge("dacm_deconflict_untracked_regions",
+                  "Regions within reach of a drone this instance judges that no live tracker shard tracks now")
 RESENT = Counter("dacm_deconflict_resent_commands_total",
                  "Commands sent again because their result said they were not carried out", ["result"])
 SUPPRESSED = Counter("dacm_deconflict_suppressed_commands_total",
@@ -176,6 +180,8 @@ class Deconflict:
         """Drones whose deconfliction raised in the last cycle: not protected, whatever else holds."""
         self.batch_rx: dict[str, float] = {}
         """When each region's last twin batch arrived (local clock)."""
+        self.tracking: dict[str, tuple[float, Tracking, Ownership]] = {}
+        """Each tracker group's last status, with when it arrived and the regions it owns."""
         self.regions: dict[str, str] = {}
         self.urgent: dict[str, Twin] = {}
         """Fast-lane twins newer than the batches' (by id)."""
@@ -443,6 +449,8 @@ class Deconflict:
                     batch = self.halo_part(batch)
                 self.batches[batch.region] = batch
                 self.batch_rx[batch.region] = time.time()
+            elif kind == "tracking":
+                self.hear_tracking(key, decode(payload, Tracking))
             elif kind == "surveillance":
                 status = decode(payload, Surveillance)
                 self.heard(status.t)
@@ -465,6 +473,20 @@ class Deconflict:
                     result=ack.result, detail=ack.detail)
         except DecodeError as err:
             log(logger, logging.WARNING, "malformed message", key=key, error=str(err)[:200])
+
+    def hear_tracking(self, key: str, status: Tracking) -> None:
+        """Keep a tracker shard's status under the group its key names (the one its sender
+        may publish); one naming another group, or an unreadable shard, is refused."""
+        if status.group != self.keys.last_chunk(key):
+            log(logger, logging.WARNING, "tracker status for another group refused", key=key, group=status.group)
+            return
+        try:
+            owner = Ownership.of(status.regions, status.shard)
+        except ValueError as err:
+            log(logger, logging.WARNING, "malformed tracker status", key=key, error=str(err)[:200])
+            return
+        self.heard(status.t)
+        self.tracking[status.group] = (time.time(), status, owner)
 
     def owned_near(self, region: str) -> frozenset[str]:
         """This shard's regions within ``halo_m`` of a region it does not own (kept per region):
@@ -636,17 +658,25 @@ class Deconflict:
         flying = active - on_ground
         mine = {d: tw for d, tw in newest_by_drone(twins).items() if d in active}
         surveillance = list(self.surveillance.values())
+        regions = RegionWatch(now, list(self.tracking.values()), self.limits.tracker_max_age_s)
         breaks = {}
+        reached: set[str] = set()
         for drone in active:
             tw = mine.get(drone)
+            near: list[str] = []
             if tw is not None:
                 self.regions[drone] = tw.region
+                if not regions.everywhere:  # else nothing to name, and small tiles are many
+                    near = regions_near(tw.lat, tw.lon, self.settings.deconflict.halo_m,
+                                        self.settings.grid.tile_deg)
+                    reached.update(near)
             if drone in self.paths:
                 self.paths[drone].prune(self.limits.ack_deadline_s)
             batch = self.batches.get(tw.region) if tw else None
             breaks[drone] = chain_breaks(now, self.limits, tw, self.batch_rx.get(tw.region) if tw else None,
                                          surveillance, drone in self.links, self.link_states.get(drone),
-                                         self.paths.get(drone), batch is not None and batch.shedding)
+                                         self.paths.get(drone), batch is not None and batch.shedding,
+                                         near, regions)
             if drone in self.failed:
                 breaks[drone].append(f"its deconfliction failed ({self.failed[drone]})")
         events = self.watch.update(now, {d: c for d, c in breaks.items() if d in flying})
@@ -658,6 +688,7 @@ class Deconflict:
         protected = sorted(self.watch.now_protected)
         unprotected = sorted(flying - self.watch.now_protected)
         UNPROTECTED.set(len(unprotected))
+        UNTRACKED.set(len(regions.untracked(reached)))
         if now + 1.0 / self.settings.deconflict.cycle_hz > self.next_status:  # the next cycle is too late
             self.next_status = now + STATUS_PERIOD_S
             puts.append((self.keys.protection(self.instance),
@@ -851,6 +882,7 @@ class Deconflict:
                     session.declare_subscriber(self.keys.cmd_ack(), to_queue(self.inbox)),
                     session.declare_subscriber(self.keys.link(), to_queue(self.inbox)),
                     session.declare_subscriber(self.keys.surveillance(), to_queue(self.inbox)),
+                    session.declare_subscriber(self.keys.tracking(), to_queue(self.inbox)),
                     session.liveliness().declare_subscriber(self.keys.alive("link"), self._on_link,
                                                             history=True),
                     session.declare_subscriber(self.keys.deconflict_claim(self.group), to_queue(self.inbox)),

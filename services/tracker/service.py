@@ -30,6 +30,7 @@ from services.common.schemas import (
     ObsBatch,
     Observation,
     Telemetry,
+    Tracking,
     TwinHandoff,
     decode,
     encode,
@@ -218,9 +219,17 @@ class Tracker:
         if active:
             for drone, offset in self.table.offsets.items():
                 puts.append((self.keys.sync(drone), encode(offset)))
+            puts.append((self.keys.tracking(self.group), encode(self.status(now))))
         self.table.offsets.clear()
         TWINS.set(len(self.table))
         return puts
+
+    def status(self, now: float) -> Tracking:
+        """What this shard tracks, said after its batches each cycle: a frozen or dead shard
+        goes silent, and an empty region it owns is still seen to be tracked."""
+        shard = f"{self.own.shard[0]}/{self.own.shard[1]}" if self.own.shard else ""
+        return Tracking(t=now, instance=self.instance, group=self.group, regions=sorted(self.own.regions),
+                        shard=shard, shedding=self.shedding(now), twins=len(self.table))
 
     def sync_registry(self, registry: RegistryView) -> None:
         for drone_id, drone in registry.drones.items():
