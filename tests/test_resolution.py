@@ -698,3 +698,74 @@ def test_a_drone_about_to_stop_at_its_route_end_is_no_straight_line() -> None:
     out = cycle({}, twins, drones, flights.get, EVERY_CYCLE, 0.0)
     moves = [(o.drone, tr.reason) for o in out for tr in o.transitions if tr.level == "manoeuvring"]
     assert moves and all("conflict with T-" in why for _d, why in moves), out
+
+
+def test_a_pair_said_not_possibly_urgent_is_never_urgent_and_most_far_pairs_are_said_so() -> None:
+    """The cycle assesses only the pairs of drones it may step; a pair :func:`may_be_urgent`
+    rules out must be neither an IcRz now or ``response_time_s`` ahead nor a conflict within
+    half the horizon, whatever the speeds, intents, uncertainties and ages."""
+    from services.deconflict.picture import assess_pairs, build_picture, may_be_urgent
+    from services.deconflict.zones import ICRZ
+
+    rng = np.random.default_rng(5)
+    twins = []
+    for k in range(600):
+        e, n = rng.uniform(-4_000, 4_000, 2)
+        speed, track = rng.uniform(0, 70), rng.uniform(0, 2 * math.pi)
+        tw = twin(f"X{k}", e, n, ve=speed * math.sin(track), vn=speed * math.cos(track),
+                  alt=float(rng.uniform(80, 140)), t=10.0)
+        twins.append(msgspec.structs.replace(tw, vu=float(rng.uniform(-3, 3)), sigma_h_m=float(rng.uniform(0, 30)),
+                                             t_meas=10.0 - float(rng.uniform(0, 3))))
+    pic = build_picture(twins, 10.0)
+    pic.intent[:] = pic.vel + rng.normal(0, 15, pic.vel.shape) * (rng.random((len(twins), 1)) < 0.5)
+    me = np.repeat(np.arange(60), len(twins))
+    other = np.tile(np.arange(len(twins)), 60)
+    me, other = me[me != other], other[me != other]
+    maybe = may_be_urgent(pic, me, other, CFG)
+    table = assess_pairs(pic, me, other, CFG)
+    urgent = (table.risk >= ICRZ) | (table.t_conflict_s <= CFG.resolve_horizon_s / 2)
+    assert urgent.sum() > 100  # the trial has urgent pairs to miss
+    assert not (urgent & ~maybe).any(), np.flatnonzero(urgent & ~maybe)[:5]
+    assert (~maybe).mean() > 0.5  # and it spares most of the others
+    # At the edge: the bound less a metre lets urgent pairs through, so it is no wider than it must be.
+    import services.deconflict.picture as picture
+    near_edge = picture.URGENT_BOUND_SLACK_M
+    try:
+        picture.URGENT_BOUND_SLACK_M = -200.0
+        assert (urgent & ~may_be_urgent(pic, me, other, CFG)).any()
+    finally:
+        picture.URGENT_BOUND_SLACK_M = near_edge
+
+
+def test_staggered_cycles_step_the_same_drones_as_assessing_every_pair(monkeypatch) -> None:
+    """Over twenty staggered cycles of 60 drones among 300 tracks, sparing the pairs of drones
+    not due changes no step: the same drones stepped, with the same transitions and responses."""
+    import services.deconflict.cycle as cycle_module
+
+    rng = np.random.default_rng(8)
+    tracks = []
+    for _k in range(300):
+        e, n = rng.uniform(-10_000, 10_000, 2)
+        speed, track = rng.uniform(3, 15), rng.uniform(0, 2 * math.pi)
+        tracks.append((e, n, speed * math.sin(track), speed * math.cos(track), float(rng.uniform(80, 130))))
+    drones = {f"d{k}": info(f"d{k}") for k in range(60)}
+
+    def run() -> tuple[list[tuple], int, int]:
+        states: dict[str, DroneState] = {}
+        seen, pairs, assessed = [], 0, 0
+        for c in range(20):
+            t = c / CFG.cycle_hz
+            twins = [twin(f"T-d{k}" if k < 60 else f"X{k}", e + ve * t, n + vn * t, ve=ve, vn=vn, alt=alt, t=t,
+                          drone=f"d{k}" if k < 60 else None) for k, (e, n, ve, vn, alt) in enumerate(tracks)]
+            stats = CycleStats()
+            for o in cycle(states, twins, drones, lambda _d: None, CFG, t, stats=stats):
+                seen.append((c, o.drone, o.state.level, [tr.level for tr in o.transitions],
+                             [(r.type, r.lat, r.lon) for r in o.responses]))
+            pairs, assessed = pairs + stats.pairs, assessed + stats.assessed
+        return seen, pairs, assessed
+
+    spared, pairs, assessed = run()
+    assert assessed < 0.6 * pairs, (assessed, pairs)
+    monkeypatch.setattr(cycle_module, "may_be_urgent", lambda pic, me, other, cfg: np.ones(len(me), bool))
+    every, _pairs, _assessed = run()
+    assert spared == every and len(spared) > 20 and any(s[3] for s in spared) and any(s[4] for s in spared), spared

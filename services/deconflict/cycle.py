@@ -18,6 +18,7 @@ what is measured in simulation and benchmarks is what runs.
 from __future__ import annotations
 
 import copy
+import functools
 import math
 import zlib
 from collections.abc import Callable
@@ -35,6 +36,7 @@ from services.deconflict.picture import (
     active_rows,
     assess_pairs,
     build_picture,
+    may_be_urgent,
     neighbours,
     reach_m,
     urgent_rows,
@@ -74,6 +76,9 @@ class CycleStats:
     twins: int = 0
     protected: int = 0
     pairs: int = 0
+    """Pairs within reach (a protected drone and a track)."""
+    assessed: int = 0
+    """Of those, the pairs assessed: the pairs of the drones looked at in the cycle."""
     active: int = 0
     waiting: int = 0
     """Drones that waited for another shard's drone to plan first (:mod:`services.deconflict.shards`)."""
@@ -211,6 +216,39 @@ def _intended_velocities(pic: Picture, rows: list[int], ids: list[str], states: 
     pic.straight_plan[r] = on & (dist >= speeds * plan_horizon_s(cfg))
 
 
+@functools.lru_cache(maxsize=65_536)
+def slot_of(drone: str, slots: int) -> int:
+    """The cycle (of ``slots``) on which a quiet drone is looked at: a stable hash of its id."""
+    return zlib.crc32(drone.encode()) % slots
+
+
+LOOKED_LEVELS = ("imminent", "returning")
+"""States looked at every cycle whatever their slot."""
+
+
+def _looked_at(pic: Picture, me: np.ndarray, other: np.ndarray, ids: list[str], rows: list[int],
+               states: dict[str, DroneState], foreign_rows: dict[int, str], waiting: dict | None,
+               slots: int, slot: int, cfg: DeconflictConfig) -> np.ndarray:
+    """Per track row: the protected drones this cycle may step, whose pairs are assessed.
+
+    A drone is stepped only when due: on its own slot, in an IcRz or a predicted conflict
+    within half the horizon (``urgent_rows``), imminent or returning, or in a pair across a
+    shard border. The others' pairs would be assessed for nothing; a pair that cannot be
+    urgent is known without assessing it (:func:`may_be_urgent`). Drones waiting for another
+    shard's drone and those with a neighbour of another shard are looked at, as before."""
+    looked = np.zeros(len(pic.twins), bool)
+    for drone, row in zip(ids, rows, strict=True):
+        state = states.get(drone)
+        if slot_of(drone, slots) == slot or (state is not None and state.level in LOOKED_LEVELS) or (
+                waiting and drone in waiting):
+            looked[row] = True
+    if len(me):
+        looked[me[may_be_urgent(pic, me, other, cfg)]] = True
+        if foreign_rows:
+            looked[me[np.isin(other, np.fromiter(foreign_rows, np.int64, len(foreign_rows)))]] = True
+    return looked
+
+
 def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, DroneInfo],
           flight_of: Callable[[str], FlightInfo | None], cfg: DeconflictConfig, now: float,
           on_error: Callable[[str, Exception], None] | None = None,
@@ -265,18 +303,27 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
     exclude = np.array([row_of_id.get(drones[d].transponder, -1) for d in ids], dtype=np.int64)
     top_speed = np.array([drones[d].max_speed_ms for d in ids], dtype=float)
     me, other = neighbours(pic, protected, exclude, cfg, top_speed=top_speed)
+    found = len(me)
+    slots = max(1, int(round(cfg.cycle_hz / cfg.resolve_hz))) if stagger else 1
+    slot = int(math.floor(now * cfg.cycle_hz + 1e-6)) % slots
+    looked = None
+    if slots > 1:
+        looked_rows = _looked_at(pic, me, other, ids, rows, states, foreign_rows, waiting, slots, slot, cfg)
+        keep = looked_rows[me]
+        me, other = me[keep], other[keep]
+        looked = looked_rows.tolist()
     table = assess_pairs(pic, me, other, cfg)
     order = np.argsort(table.me, kind="stable")
     starts = np.searchsorted(table.me[order], protected, side="left")
     ends = np.searchsorted(table.me[order], protected, side="right")
     hot = active_rows(table, len(twins))
     urgent = urgent_rows(table, cfg, len(twins))
-    slots = max(1, int(round(cfg.cycle_hz / cfg.resolve_hz))) if stagger else 1
-    slot = int(math.floor(now * cfg.cycle_hz + 1e-6)) % slots
     candidates = []
     for k, drone_id in enumerate(ids):
         row = rows[k]
         state = states.get(drone_id)
+        if looked is not None and not looked[row]:
+            continue  # not due, and cannot be urgent: it keeps what its last look saw
         has_pairs = ends[k] > starts[k]
         busy = state is not None and state.level != "clear"
         if hot[row] or busy or (has_pairs and pic.bends[row]):
@@ -286,7 +333,7 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
                 live = (table.risk[mine] > 0) | table.advisory[mine] | np.isfinite(table.t_conflict_s[mine])
                 partners = {foreign_rows[r] for r in table.other[mine][live].tolist() if r in foreign_rows}
             # Zones, IcRz and near conflicts every cycle; the rest on the drone's own slot.
-            due = (urgent[row] or slots == 1 or zlib.crc32(drone_id.encode()) % slots == slot
+            due = (urgent[row] or slots == 1 or slot_of(drone_id, slots) == slot
                    or (state is not None and state.level in ("imminent", "returning")) or bool(partners))
             if not due:
                 continue
@@ -299,7 +346,8 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
                 waiting.pop(drone_id, None)
     candidates.sort(key=lambda c: (c[0], c[1]))
     if stats is not None:
-        stats.twins, stats.protected, stats.pairs, stats.active = len(twins), len(ids), len(table), len(candidates)
+        stats.twins, stats.protected, stats.pairs, stats.active = len(twins), len(ids), found, len(candidates)
+        stats.assessed = len(table)
     out = []
     # The straight paths of every stepped drone's neighbours in one pass (plans replace
     # the registered ones' per drone, as the cycle makes them).

@@ -299,6 +299,36 @@ def assess_pairs(pic: Picture, me: np.ndarray, other: np.ndarray, cfg: Deconflic
                      range_rate, t_cpa, cpa_h, advisory, t_conflict, grow, h_min, v_min)
 
 
+def may_be_urgent(pic: Picture, me: np.ndarray, other: np.ndarray, cfg: DeconflictConfig) -> np.ndarray:
+    """Per pair: whether :func:`urgent_rows` could find it urgent (False: it cannot), for a few
+    operations a pair where :func:`assess_pairs` takes many, so that a cycle assesses only the
+    pairs of the drones it will look at.
+
+    Each track gets a radius ``rho``: its ICTD, its share of the growth (:func:`growth_m` is a
+    sum of one term per track), and the farthest it moves in the response time (state velocity)
+    or in half the resolution horizon (intent). A pair farther apart horizontally than
+    ``rho_me + rho_other`` plus the separation and its margin (:func:`separation_minima` is
+    never more) is neither within its ICTD sum now nor ``response_time_s`` ahead (no IcRz),
+    nor comes within its horizontal minimum, reduced or not, before half the horizon (no
+    conflict the cycle calls urgent): each distance changes by at most the relative speed
+    times the time, and the relative speed by at most the sum of the two speeds."""
+    vel, intent = pic.vel, pic.intent
+    speed_h = np.hypot(vel[:, 0], vel[:, 1])
+    ictd, _pctd = travel_distances(speed_h, zone_settings(cfg))
+    share = 2.0 * pic.sigma_h + 0.5 * cfg.manoeuvre_accel_ms2 * pic.age ** 2
+    moves = np.maximum(np.sqrt(speed_h * speed_h + vel[:, 2] * vel[:, 2]) * cfg.response_time_s,
+                       np.hypot(intent[:, 0], intent[:, 1]) * (cfg.resolve_horizon_s / 2))
+    rho = ictd + share + moves
+    rx = np.radians(pic.lon[other] - pic.lon[me]) * EARTH_RADIUS_M * pic.cos_lat[me]  # as assess_pairs
+    ry = np.radians(pic.lat[other] - pic.lat[me]) * EARTH_RADIUS_M
+    reach = rho[me] + rho[other] + (cfg.separation_h_m + cfg.resolve_margin_m + URGENT_BOUND_SLACK_M)
+    return rx * rx + ry * ry <= reach * reach
+
+
+URGENT_BOUND_SLACK_M = 1.0
+"""Metres added to :func:`may_be_urgent`'s reach: rounding never decides it."""
+
+
 def active_rows(table: PairTable, n: int) -> list[bool]:
     """Per track row (``n`` of them): whether it is a protected drone with any risk, advisory,
     or predicted conflict in the table (a mask: no sort of the whole table to find them)."""

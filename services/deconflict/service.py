@@ -79,7 +79,9 @@ CYCLE = Histogram("dacm_deconflict_cycle_seconds", "Time of one deconfliction cy
 ALERTS = Counter("dacm_deconflict_alerts_total", "Alerts published", ["level"])
 COMMANDS = Counter("dacm_deconflict_commands_total", "Commands published", ["type"])
 ERRORS = Counter("dacm_deconflict_errors_total", "Drone cycles that raised")
-PAIRS = Gauge("dacm_deconflict_pairs", "Pairs assessed in the last cycle (protected drone, track within reach)")
+PAIRS = Gauge("dacm_deconflict_pairs", "Pairs within reach in the last cycle (protected drone, track)")
+ASSESSED = Gauge("dacm_deconflict_assessed_pairs",
+                 "Of those, the pairs assessed: those of the drones the cycle looked at (due, or possibly urgent)")
 ACTIVE = Gauge("dacm_deconflict_active_drones", "Drones that needed the per-drone state machine last cycle")
 PROTECTED = Gauge("dacm_deconflict_protected_drones", "Registered drones with a twin in the last cycle")
 ACKS = Counter("dacm_deconflict_acks_total", "Command results received", ["result"])
@@ -619,6 +621,7 @@ class Deconflict:
                                           f":d{p.distance_m:.0f}" for p in o.state.pairs)}})
             return puts
         PAIRS.set(stats.pairs)
+        ASSESSED.set(stats.assessed)
         ACTIVE.set(stats.active)
         PROTECTED.set(stats.protected)
         return puts
