@@ -132,12 +132,26 @@ def near_any(lat: ArrayLike, lon: ArrayLike, lat_pts: ArrayLike, lon_pts: ArrayL
 def points_to_enu(points: np.ndarray, origin: tuple[float, float, float]) -> np.ndarray:
     """:func:`to_enu` of (lat, lon, alt) rows ``[..., 3]`` around one origin, without its
     broadcasting overhead."""
-    k = math.pi / 180.0 * EARTH_RADIUS_M
     out = np.empty_like(points, dtype=float)
-    out[..., 0] = (points[..., 1] - origin[1]) * (k * math.cos(math.radians(origin[0])))
-    out[..., 1] = (points[..., 0] - origin[0]) * k
+    out[..., 0] = (points[..., 1] - origin[1]) * _east_per_degree(origin[0])
+    out[..., 1] = (points[..., 0] - origin[0]) * _NORTH_PER_DEGREE
     out[..., 2] = points[..., 2] - origin[2]
     return out
+
+
+def point_to_enu(point: tuple[float, float, float], origin: tuple[float, float, float]
+                 ) -> tuple[float, float, float]:
+    """:func:`points_to_enu` of one (lat, lon, alt) in floats: the same operations (so the same
+    bits), a tenth of the cost (a per-plan hot path)."""
+    return ((point[1] - origin[1]) * _east_per_degree(origin[0]), (point[0] - origin[0]) * _NORTH_PER_DEGREE,
+            point[2] - origin[2])
+
+
+_NORTH_PER_DEGREE = math.pi / 180.0 * EARTH_RADIUS_M
+
+
+def _east_per_degree(lat0: float) -> float:
+    return _NORTH_PER_DEGREE * math.cos(math.radians(lat0))
 
 
 def from_enu(enu: ArrayLike, lat0: ArrayLike, lon0: ArrayLike, alt0: ArrayLike = 0.0,

@@ -16,7 +16,13 @@ from functools import cached_property
 
 import numpy as np
 
-from services.common.geodesy import from_enu, haversine_scalar_m, plane_offset_m, points_to_enu
+from services.common.geodesy import (
+    from_enu,
+    haversine_scalar_m,
+    plane_offset_m,
+    point_to_enu,
+    points_to_enu,
+)
 from services.common.schemas import FlightInfo, Waypoint
 
 STRAIGHT_S = 3600.0
@@ -36,7 +42,8 @@ class Intent:
     def _first_leg(self) -> tuple[np.ndarray, float]:
         """The first leg in the frame of its start, and its length (once per intent: the
         cycle asks both :meth:`velocity` and :meth:`bends_within` of every plan)."""
-        d = points_to_enu(self.points[1:2], tuple(self.points[0]))[0]
+        origin, point = self.points[:2].tolist()
+        d = np.array(point_to_enu(point, origin))
         return d, math.sqrt(float(d @ d))
 
     def velocity(self) -> np.ndarray:
