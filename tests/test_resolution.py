@@ -726,12 +726,12 @@ def test_a_pair_said_not_possibly_urgent_is_never_urgent_and_most_far_pairs_are_
     urgent = (table.risk >= ICRZ) | (table.t_conflict_s <= CFG.resolve_horizon_s / 2)
     assert urgent.sum() > 100  # the trial has urgent pairs to miss
     assert not (urgent & ~maybe).any(), np.flatnonzero(urgent & ~maybe)[:5]
-    assert (~maybe).mean() > 0.5  # and it spares most of the others
-    # At the edge: the bound less a metre lets urgent pairs through, so it is no wider than it must be.
+    assert (~maybe).mean() > 0.9  # and it spares nearly all the others
+    # 100 m tighter, the bound lets urgent pairs through: it is not much wider than it must be.
     import services.deconflict.picture as picture
     near_edge = picture.URGENT_BOUND_SLACK_M
     try:
-        picture.URGENT_BOUND_SLACK_M = -200.0
+        picture.URGENT_BOUND_SLACK_M = -100.0
         assert (urgent & ~may_be_urgent(pic, me, other, CFG)).any()
     finally:
         picture.URGENT_BOUND_SLACK_M = near_edge

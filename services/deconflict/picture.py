@@ -300,29 +300,33 @@ def assess_pairs(pic: Picture, me: np.ndarray, other: np.ndarray, cfg: Deconflic
 
 
 def may_be_urgent(pic: Picture, me: np.ndarray, other: np.ndarray, cfg: DeconflictConfig) -> np.ndarray:
-    """Per pair: whether :func:`urgent_rows` could find it urgent (False: it cannot), for a few
-    operations a pair where :func:`assess_pairs` takes many, so that a cycle assesses only the
-    pairs of the drones it will look at.
+    """Per pair: whether :func:`urgent_rows` could find it urgent (False: it cannot), for a
+    third of the operations :func:`assess_pairs` takes, so that a cycle assesses only the pairs
+    of the drones it will look at.
 
-    Each track gets a radius ``rho``: its ICTD, its share of the growth (:func:`growth_m` is a
-    sum of one term per track), and the farthest it moves in the response time (state velocity)
-    or in half the resolution horizon (intent). A pair farther apart horizontally than
-    ``rho_me + rho_other`` plus the separation and its margin (:func:`separation_minima` is
-    never more) is neither within its ICTD sum now nor ``response_time_s`` ahead (no IcRz),
-    nor comes within its horizontal minimum, reduced or not, before half the horizon (no
-    conflict the cycle calls urgent): each distance changes by at most the relative speed
-    times the time, and the relative speed by at most the sum of the two speeds."""
-    vel, intent = pic.vel, pic.intent
-    speed_h = np.hypot(vel[:, 0], vel[:, 1])
+    Both bounds use the pair's ICTD sum and growth (:func:`growth_m`: one term per track),
+    the most either minimum can be (:func:`separation_minima`: never more than the separation,
+    its margin, the ICTD sum and the growth):
+
+    - **no IcRz** now or ``response_time_s`` ahead: the horizontal distance now is beyond the
+      ICTD sum and growth plus how far the two tracks (their speeds added) move meanwhile;
+    - **no conflict within half the horizon**: the closest the pair's straight relative intent
+      brings it horizontally within half the horizon (the line :func:`assess_pairs` checks)
+      is beyond the largest horizontal minimum, reduced or not."""
+    speed_h = np.hypot(pic.vel[:, 0], pic.vel[:, 1])
     ictd, _pctd = travel_distances(speed_h, zone_settings(cfg))
-    share = 2.0 * pic.sigma_h + 0.5 * cfg.manoeuvre_accel_ms2 * pic.age ** 2
-    moves = np.maximum(np.sqrt(speed_h * speed_h + vel[:, 2] * vel[:, 2]) * cfg.response_time_s,
-                       np.hypot(intent[:, 0], intent[:, 1]) * (cfg.resolve_horizon_s / 2))
-    rho = ictd + share + moves
+    own = ictd + 2.0 * pic.sigma_h + 0.5 * cfg.manoeuvre_accel_ms2 * pic.age ** 2
+    moves = np.sqrt(speed_h * speed_h + pic.vel[:, 2] * pic.vel[:, 2]) * cfg.response_time_s
     rx = np.radians(pic.lon[other] - pic.lon[me]) * EARTH_RADIUS_M * pic.cos_lat[me]  # as assess_pairs
     ry = np.radians(pic.lat[other] - pic.lat[me]) * EARTH_RADIUS_M
-    reach = rho[me] + rho[other] + (cfg.separation_h_m + cfg.resolve_margin_m + URGENT_BOUND_SLACK_M)
-    return rx * rx + ry * ry <= reach * reach
+    ie, in_ = np.ascontiguousarray(pic.intent[:, 0]), np.ascontiguousarray(pic.intent[:, 1])
+    jx, jy = ie[other] - ie[me], in_[other] - in_[me]
+    t = np.clip(-(rx * jx + ry * jy) / np.maximum(jx * jx + jy * jy, 1e-9), 0.0, cfg.resolve_horizon_s / 2)
+    cx, cy = rx + jx * t, ry + jy * t
+    sums = own[me] + own[other] + URGENT_BOUND_SLACK_M
+    icrz = sums + moves[me] + moves[other]
+    conflict = sums + (cfg.separation_h_m + cfg.resolve_margin_m)
+    return (rx * rx + ry * ry <= icrz * icrz) | (cx * cx + cy * cy <= conflict * conflict)
 
 
 URGENT_BOUND_SLACK_M = 1.0
