@@ -222,6 +222,12 @@ def slot_of(drone: str, slots: int) -> int:
     return zlib.crc32(drone.encode()) % slots
 
 
+@functools.lru_cache(maxsize=4)
+def slots_of(ids: tuple[str, ...], slots: int) -> np.ndarray:
+    """:func:`slot_of` of each drone (kept while the protected drones stay the same)."""
+    return np.array([slot_of(d, slots) for d in ids], dtype=np.int64)
+
+
 LOOKED_LEVELS = ("imminent", "returning")
 """States looked at every cycle whatever their slot."""
 
@@ -237,11 +243,11 @@ def _looked_at(pic: Picture, me: np.ndarray, other: np.ndarray, ids: list[str], 
     urgent is known without assessing it (:func:`may_be_urgent`). Drones waiting for another
     shard's drone and those with a neighbour of another shard are looked at, as before."""
     looked = np.zeros(len(pic.twins), bool)
-    for drone, row in zip(ids, rows, strict=True):
-        state = states.get(drone)
-        if slot_of(drone, slots) == slot or (state is not None and state.level in LOOKED_LEVELS) or (
-                waiting and drone in waiting):
-            looked[row] = True
+    protected = np.asarray(rows, dtype=np.int64)
+    looked[protected[slots_of(tuple(ids), slots) == slot]] = True
+    get = states.get
+    looked[[row for drone, row in zip(ids, rows, strict=True)
+            if (st := get(drone)) is not None and st.level in LOOKED_LEVELS or (waiting and drone in waiting)]] = True
     if len(me):
         looked[me[may_be_urgent(pic, me, other, cfg)]] = True
         if foreign_rows:
@@ -308,10 +314,9 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
     slot = int(math.floor(now * cfg.cycle_hz + 1e-6)) % slots
     looked = None
     if slots > 1:
-        looked_rows = _looked_at(pic, me, other, ids, rows, states, foreign_rows, waiting, slots, slot, cfg)
-        keep = looked_rows[me]
+        looked = _looked_at(pic, me, other, ids, rows, states, foreign_rows, waiting, slots, slot, cfg)
+        keep = looked[me]
         me, other = me[keep], other[keep]
-        looked = looked_rows.tolist()
     table = assess_pairs(pic, me, other, cfg)
     order = np.argsort(table.me, kind="stable")
     starts = np.searchsorted(table.me[order], protected, side="left")
@@ -319,14 +324,14 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
     hot = active_rows(table, len(twins))
     urgent = urgent_rows(table, cfg, len(twins))
     candidates = []
-    for k, drone_id in enumerate(ids):
-        row = rows[k]
+    # The others are not due and cannot be urgent: each keeps what its last look saw.
+    looked_at = range(len(ids)) if looked is None else np.flatnonzero(looked[protected]).tolist()
+    has_pairs, bends = (ends > starts).tolist(), pic.bends.tolist()
+    for k in looked_at:
+        drone_id, row = ids[k], rows[k]
         state = states.get(drone_id)
-        if looked is not None and not looked[row]:
-            continue  # not due, and cannot be urgent: it keeps what its last look saw
-        has_pairs = ends[k] > starts[k]
         busy = state is not None and state.level != "clear"
-        if hot[row] or busy or (has_pairs and pic.bends[row]):
+        if hot[row] or busy or (has_pairs[k] and bends[row]):
             mine = order[starts[k]:ends[k]]
             partners: set[str] = set()
             if foreign_rows and len(mine):  # a pair across a shard border: every cycle, on both sides
