@@ -8,7 +8,11 @@ the array autopilots' gain over that, not over the tree before them), and, with
 ``--bluesky-python``, BlueSky 1.1.1 flying the same drones with MVP (:mod:`services.sim.study`),
 the issue's yardstick.
 
-    python bench/fasttime.py [--drones 1000] [--seconds 60] [--bluesky-python PATH]
+    python bench/fasttime.py [--drones 1000] [--seconds 60] [--bluesky-python PATH] [--repeat N]
+
+``--repeat N`` flies ours and BlueSky N times each, alternately, and takes each one's best
+(least CPU): on a shared machine another tenant's load only ever adds CPU time, so the best of
+a few runs is the cost of the code itself; every run is printed.
 
 Last line: ours in ms of CPU per simulated second and times real time, the per-vehicle form's
 ratio to it, and BlueSky's where it ran.
@@ -41,21 +45,30 @@ def main() -> int:
     ap.add_argument("--drones", type=int, choices=(100, 500, 1000), default=1000)
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--bluesky-python", default=None)
+    ap.add_argument("--repeat", type=int, default=1, help="runs of ours and of BlueSky; the best of each counts")
     args = ap.parse_args()
+    if args.repeat < 1:
+        ap.error("--repeat must be at least 1")
     sc = dataclasses.replace(load(ROOT / f"scenarios/scale/bluesky-{args.drones}.toml"), duration_s=args.seconds)
     print(f"{sc.name}: {len(sc.drones)} drones, {args.seconds:.0f} simulated s", flush=True)
-    ours, cmds = cpu_per_s(sc)
-    print(f"  fleet step:          {ours * 1000:7.0f} ms CPU per simulated s, {cmds} commands", flush=True)
-    base, cmds_b = cpu_per_s(sc, per_vehicle=True)
-    print(f"  per-vehicle ticks:   {base * 1000:7.0f} ms CPU per simulated s, {cmds_b} commands", flush=True)
     python = bluesky_python(args.bluesky_python)
-    blue = None
     if python is None:
         print("  BlueSky: not installed here (pip install bluesky-simulator, or --bluesky-python PATH); skipped")
-    else:
-        _run, _episodes, cpu = bluesky(sc, python, "MVP", 1.0)
-        blue = cpu / sc.duration_s
-        print(f"  BlueSky MVP:         {blue * 1000:7.0f} ms CPU per simulated s", flush=True)
+    runs, blues = [], []
+    for _k in range(args.repeat):
+        ours, cmds = cpu_per_s(sc)
+        runs.append(ours)
+        print(f"  fleet step:          {ours * 1000:7.0f} ms CPU per simulated s, {cmds} commands", flush=True)
+        if python is not None:
+            _run, _episodes, cpu = bluesky(sc, python, "MVP", 1.0)
+            blues.append(cpu / sc.duration_s)
+            print(f"  BlueSky MVP:         {blues[-1] * 1000:7.0f} ms CPU per simulated s", flush=True)
+    base, cmds_b = cpu_per_s(sc, per_vehicle=True)
+    print(f"  per-vehicle ticks:   {base * 1000:7.0f} ms CPU per simulated s, {cmds_b} commands", flush=True)
+    ours, blue = min(runs), (min(blues) if blues else None)
+    if args.repeat > 1:
+        print(f"  best of {args.repeat}: ours {ours * 1000:.0f} ms"
+              + (f", BlueSky MVP {blue * 1000:.0f} ms" if blue is not None else ""))
     tail = f", BlueSky MVP {blue * 1000:.0f} ms ({blue / ours:.2f}x ours)" if blue is not None else ""
     print(f"fast time {sc.name}: {ours * 1000:.0f} ms CPU per simulated s ({1 / ours:.1f}x real time); "
           f"per-vehicle ticks {base / ours:.2f}x that{tail}")

@@ -306,6 +306,34 @@ def test_deconflict_hears_which_regions_trackers_track_and_refuses_a_status_unde
     assert "tracker of region n48e008 behind (dropping observations)" in judged().causes["d1"]
 
 
+def test_a_drone_crossing_into_the_next_region_keeps_its_twin_between_the_two_regions_batches() -> None:
+    """The tracker publishes both regions' batches in one cycle, but a cycle of ours may run
+    between them: the twin the first batch dropped is held until the second has it (it had
+    no twin of the drone that cycle, and said it unprotected: the flaky alert of the sharded
+    test), and no longer than DEPARTED_HOLD_S once no batch has it."""
+    import time as clock
+
+    from services.common.schemas import TwinBatch, encode
+    from services.deconflict.service import DEPARTED_HOLD_S
+
+    d, _registry, keys = shell([(47.4, 8.5), (47.4, 8.51)])
+    now = clock.time()
+    west, east = twin(t_meas=now - 0.1), twin(t_meas=now + 0.1, lon=9.01)
+    d.handle(keys.twin("n47e008"), encode(TwinBatch(t=now, region="n47e008", twins=[west])))
+    d.handle(keys.twin("n47e009"), encode(TwinBatch(t=now, region="n47e009", twins=[])))
+    # The next tracker cycle: the west batch without it has come, the east one with it not yet.
+    d.handle(keys.twin("n47e008"), encode(TwinBatch(t=now + 0.2, region="n47e008", twins=[])))
+    assert [tw.id for tw in d.twins(now + 0.2)] == ["EC1"]
+    d.handle(keys.twin("n47e009"), encode(TwinBatch(t=now + 0.2, region="n47e009", twins=[east])))
+    assert [tw.lon for tw in d.twins(now + 0.2)] == [9.01] and d.departed == {}
+    # Gone from every batch: held DEPARTED_HOLD_S, then no more.
+    d.handle(keys.twin("n47e009"), encode(TwinBatch(t=now + 0.4, region="n47e009", twins=[])))
+    assert [tw.id for tw in d.twins(now + 0.4)] == ["EC1"]
+    left, tw = d.departed["EC1"]
+    d.departed["EC1"] = (left - DEPARTED_HOLD_S - 0.01, tw)
+    assert d.twins(now + 0.4) == [] and d.departed == {}
+
+
 def test_a_drone_on_the_ground_is_neither_protected_nor_avoided_with_and_a_lost_mission_is_flown_by_repositions() -> None:
     """Deconflict's shell, no fabric: a drone its link agent says is on the ground is listed
     ``on_ground`` (not protected, no alert) and still heartbeaten; a resume to a drone whose

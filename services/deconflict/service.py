@@ -91,6 +91,10 @@ FAST = Counter("dacm_deconflict_fast_cycles_total", "Cycles started at once by f
 FAST_CYCLE = Histogram("dacm_deconflict_fast_cycle_seconds", "Time of one fast-lane cycle",
                        buckets=(0.001, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25))
 UNPROTECTED = Gauge("dacm_deconflict_unprotected_drones", "Flying registered drones not protected now")
+DEPARTED_HOLD_S = 0.5
+"""How long a twin a region's batch dropped stays in the picture: past the next region's batch
+of the same tracker cycle (published together, delivered within milliseconds), well within a
+tracker period (0.2 s) and a half."""
 UNTRACKED = Gauge("dacm_deconflict_untracked_regions",
                   "Regions within reach of a drone this instance judges that no live tracker shard tracks now")
 RESENT = Counter("dacm_deconflict_resent_commands_total",
@@ -182,6 +186,8 @@ class Deconflict:
         """Drones whose deconfliction raised in the last cycle: not protected, whatever else holds."""
         self.batch_rx: dict[str, float] = {}
         """When each region's last twin batch arrived (local clock)."""
+        self.departed: dict[str, tuple[float, Twin]] = {}
+        """Twins a region's last batch dropped, with when (:meth:`keep_departed`)."""
         self.tracking: dict[str, tuple[float, Tracking, Ownership]] = {}
         """Each tracker group's last status, with when it arrived and the regions it owns."""
         self.regions: dict[str, str] = {}
@@ -449,6 +455,7 @@ class Deconflict:
                     return  # beyond its halo
                 if not self.own.owns(batch.region) and batch.twins:
                     batch = self.halo_part(batch)
+                self.keep_departed(self.batches.get(batch.region), batch)
                 self.batches[batch.region] = batch
                 self.batch_rx[batch.region] = time.time()
             elif kind == "tracking":
@@ -490,6 +497,19 @@ class Deconflict:
         self.heard(status.t)
         self.tracking[status.group] = (time.time(), status, owner)
 
+    def keep_departed(self, previous: TwinBatch | None, batch: TwinBatch) -> None:
+        """Hold the twins a region's new batch no longer has, ``DEPARTED_HOLD_S``: a twin that
+        crossed into the next region is in that region's batch of the same tracker cycle, which
+        may arrive after a cycle of ours has run; without them that cycle has no twin of a drone
+        on the border (and says it unprotected) nor of traffic crossing it."""
+        if previous is None or not previous.twins:
+            return
+        now = time.time()
+        ids = {tw.id for tw in batch.twins}
+        for tw in previous.twins:
+            if tw.id not in ids:
+                self.departed[tw.id] = (now, tw)
+
     def owned_near(self, region: str) -> frozenset[str]:
         """This shard's regions within ``halo_m`` of a region it does not own (kept per region):
         by name for named regions, by the hash for a hash shard's."""
@@ -522,6 +542,13 @@ class Deconflict:
                 have = merged.get(tw.id)
                 if have is None or tw.t_meas > have.t_meas:
                     merged[tw.id] = tw
+        hold = time.time() - DEPARTED_HOLD_S
+        for ident, (left, tw) in list(self.departed.items()):
+            have = merged.get(ident)
+            if left < hold or (have is not None and have.t_meas >= tw.t_meas):
+                del self.departed[ident]  # held long enough, or a batch has it again
+            else:
+                merged[ident] = tw
         for ident, tw in list(self.urgent.items()):
             have = merged.get(ident)
             if have is not None and have.t_meas >= tw.t_meas:
