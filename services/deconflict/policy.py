@@ -50,6 +50,7 @@ from services.deconflict.intent import (
     along,
     next_leg,
     route_intent,
+    route_points,
     sample,
     sample_many,
     straight,
@@ -405,8 +406,11 @@ def intent_of(state: DroneState, here: tuple[float, float, float], vel: np.ndarr
         points[0] = here
         return Intent(points, state.plan.speed_ms, state.plan.kind)
     if state.level == "returning" and state.return_target is not None:
-        tail = flight.route[max(state.resume_waypoint, 0):] if flight and flight.route else []
-        return along([state.return_target, *tail], here, cruise_speed(drone, flight), "return")
+        tgt = state.return_target
+        tail = route_points(flight.route)[max(state.resume_waypoint, 0):] if flight and flight.route else ()
+        points = np.empty((len(tail) + 1, 3))
+        points[0], points[1:] = (tgt.lat, tgt.lon, tgt.alt_m), tail
+        return along(points, here, cruise_speed(drone, flight), "return")
     speed = math.hypot(vel[0], vel[1])
     if state.level in ("clear", "advisory", "probable"):
         if speed < HOVER_MS:
