@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 from services.common.config import DeconflictConfig
 from services.common.schemas import LinkState, StationStatus, Surveillance, Tracking, Twin
 from services.common.shards import Ownership, regions_near, shard_of
@@ -139,6 +141,40 @@ def test_only_a_station_said_to_hear_everywhere_does_and_one_healthy_station_is_
         "no station covers the drone's position"]
     bad, good = ingest(healthy=False), ingest()
     assert breaks(surveillance=[bad, good]) == []
+
+
+def test_the_airspace_around_the_drone_must_be_heard_not_only_its_position() -> None:
+    """A drone 18 km east of a 20 km station: its position is heard, the airspace 2-5 km
+    beyond it is not. Traffic from there would be heard only when it is close, so it is not
+    protected unless another healthy station hears it; a dead one there is named."""
+    from services.common.geodesy import destination
+
+    margin = LIMITS.coverage_margin_m
+    assert margin == 5_000.0
+    lat, lon = (float(v) for v in destination(47.4, 8.5, 90.0, 18_000.0))
+    drone = twin(lat=lat, lon=lon)
+
+    def station(ident: str, s_lat: float, s_lon: float, healthy: bool = True) -> StationStatus:
+        return StationStatus(id=ident, healthy=healthy, reason="" if healthy else "silent for 9.0 s",
+                             lat=s_lat, lon=s_lon, range_m=20_000.0)
+
+    def at_edge(*stations: StationStatus) -> list[str]:
+        return breaks(twin=drone, surveillance=[(NOW - 0.3, Surveillance(t=NOW, instance="i1",
+                                                                           stations=list(stations)))])
+
+    west = station("s1", 47.4, 8.5)
+    assert at_edge(west) == ["no healthy station hears the airspace 5.0 km east of the drone "
+                             "(no station covers it)"]
+    e_lat, e_lon = (float(v) for v in destination(47.4, 8.5, 90.0, 36_000.0))
+    assert at_edge(west, station("s2", e_lat, e_lon)) == []  # the two discs together hear it all
+    assert at_edge(west, station("s2", e_lat, e_lon, healthy=False)) == [
+        "no healthy station hears the airspace 5.0 km east of the drone: s2 silent for 9.0 s"]
+    # Deep inside one station's range: the common case, heard all round.
+    assert breaks(twin=twin(), surveillance=[(NOW - 0.3, Surveillance(t=NOW, instance="i1", stations=[west]))]) == []
+    # A margin of 0 asks for the position only, as before.
+    assert chain_breaks(NOW, replace(LIMITS, coverage_margin_m=0.0), drone, NOW - 0.2,
+                        [(NOW - 0.3, Surveillance(t=NOW, instance="i1", stations=[west]))], True, link(),
+                        CommandPath()) == []
 
 
 def test_the_command_path_breaks_on_an_unanswered_or_refused_command() -> None:

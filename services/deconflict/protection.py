@@ -5,9 +5,11 @@ is whole for the airspace around it, as seen by deconflict in this cycle:
 
 1. **surveillance**: an ingest instance has said within ``surveillance_max_age_s``
    that it runs (its main loop publishes :class:`Surveillance` twice a second,
-   so a frozen or dead ingest goes silent), and one of the healthy stations it
-   lists covers the drone's position (the station's position and range;
-   a station configured without them is taken to hear everywhere);
+   so a frozen or dead ingest goes silent), and the healthy stations it lists
+   hear the drone's position and the airspace within ``coverage_margin_m`` of
+   it (each station's position and range; a station configured without them
+   hears nothing, unless configured to hear everywhere): a dead station beside
+   the drone's leaves traffic from that side unheard until it is close;
 2. **tracker**: the tracker shard of the drone's region published its twins
    within ``tracker_max_age_s``, and every other region within ``halo_m`` of the
    drone (whose traffic can reach it within the lookahead) is tracked: a
@@ -40,10 +42,13 @@ before take-off) is listed unprotected in the status but not alerted on.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
-from services.common.geodesy import haversine_scalar_m
+import numpy as np
+
+from services.common.geodesy import destination, haversine_scalar_m
 from services.common.schemas import LinkState, StationStatus, Surveillance, Tracking, Twin
 from services.common.shards import Ownership
 
@@ -61,12 +66,13 @@ class ChainLimits:
     protect_max_age_s: float
     link_state_max_age_s: float
     ack_deadline_s: float
+    coverage_margin_m: float = 0.0
 
     @classmethod
     def of(cls, cfg) -> ChainLimits:
         """From a :class:`services.common.config.DeconflictConfig`."""
         return cls(cfg.surveillance_max_age_s, cfg.tracker_max_age_s, cfg.protect_max_age_s,
-                   cfg.link_state_max_age_s, cfg.ack_deadline_s)
+                   cfg.link_state_max_age_s, cfg.ack_deadline_s, cfg.coverage_margin_m)
 
 
 @dataclass
@@ -137,28 +143,68 @@ class CommandPath:
         return ""
 
 
-def covers(station: StationStatus, lat: float, lon: float) -> bool:
-    """Whether the station hears the airspace at (lat, lon): within its range of its position,
-    or anywhere when configured so. One without position or range covers nothing (it was taken
-    to cover everything, and a drone far from every station was listed protected)."""
+def covers(station: StationStatus, lat: float, lon: float, margin_m: float = 0.0) -> bool:
+    """Whether the station hears the airspace at (lat, lon), and ``margin_m`` all around it:
+    within its range of its position, or anywhere when configured so. One without position or
+    range covers nothing (it was taken to cover everything, and a drone far from every station
+    was listed protected)."""
     if station.everywhere:
         return True
     if station.lat is None or station.lon is None or station.range_m <= 0:
         return False
-    return haversine_scalar_m(station.lat, station.lon, lat, lon) <= station.range_m
+    return haversine_scalar_m(station.lat, station.lon, lat, lon) + margin_m <= station.range_m
+
+
+COVERAGE_BEARINGS = 32
+"""Bearings at which the airspace around a drone that no one station wholly covers is checked,
+on the circle at the margin and at half of it (plus the drone's position): the stations'
+discs together must cover each point. A gap between discs narrower than the spacing (about
+1 km at a 5 km margin) can pass unseen."""
+_COMPASS = ("north", "north-east", "east", "south-east", "south", "south-west", "west", "north-west")
+
+
+def coverage_gap(lat: float, lon: float, stations: list[StationStatus], margin_m: float) -> str:
+    """'' when healthy ``stations`` hear every checked point within ``margin_m`` of (lat, lon)
+    (the position itself is the caller's), else the first point not heard, with the stations
+    that would hear it and why they do not."""
+    healthy = [st for st in stations if st.healthy]
+    if margin_m <= 0 or any(covers(st, lat, lon, margin_m) for st in healthy):
+        return ""  # the common case: one station hears all of it
+    bearings = np.arange(COVERAGE_BEARINGS) * (360.0 / COVERAGE_BEARINGS)
+    for fraction in (1.0, 0.5):
+        plat, plon = destination(lat, lon, bearings, margin_m * fraction)
+        unheard = [(_beyond(healthy, la, lo), bearing, la, lo)
+                   for bearing, la, lo in zip(bearings.tolist(), plat.tolist(), plon.tolist(), strict=True)
+                   if not any(covers(st, la, lo) for st in healthy)]
+        if not unheard:
+            continue
+        _far, bearing, la, lo = max(unheard)  # the point farthest beyond what is heard: the gap's middle
+        where = f"{margin_m * fraction / 1000:.1f} km {_COMPASS[int((bearing + 22.5) // 45) % 8]} of the drone"
+        down = [st for st in stations if not st.healthy and covers(st, la, lo)]
+        return (f"no healthy station hears the airspace {where}" + (
+            ": " + ", ".join(f"{st.id} {st.reason}" for st in down[:4]) if down else " (no station covers it)"))
+    return ""
+
+
+def _beyond(stations: list[StationStatus], lat: float, lon: float) -> float:
+    """How far (lat, lon) lies beyond the nearest edge of these stations' ranges."""
+    return min((haversine_scalar_m(st.lat, st.lon, lat, lon) - st.range_m for st in stations
+                if st.lat is not None and st.lon is not None and st.range_m > 0), default=math.inf)
 
 
 def surveillance_break(now: float, lat: float, lon: float,
-                       reports: list[tuple[float, Surveillance]], max_age_s: float) -> str:
-    """'' when a live ingest has a healthy station covering (lat, lon), else the cause."""
+                       reports: list[tuple[float, Surveillance]], max_age_s: float, margin_m: float = 0.0) -> str:
+    """'' when a live ingest has healthy stations hearing (lat, lon) and the airspace within
+    ``margin_m`` of it (:func:`coverage_gap`), else the cause."""
     live = [s for received, s in reports if now - received <= max_age_s]
     if not live:
         newest = max((received for received, _s in reports), default=None)
         return ("no ingest has ever reported" if newest is None
                 else f"ingest silent for {now - newest:.1f} s")
-    if any(st.healthy and covers(st, lat, lon) for s in live for st in s.stations):
-        return ""  # the common case, at the first covering healthy station
-    near = [st for s in live for st in s.stations if covers(st, lat, lon)]
+    stations = [st for s in live for st in s.stations]
+    if any(st.healthy and covers(st, lat, lon) for st in stations):
+        return coverage_gap(lat, lon, stations, margin_m)
+    near = [st for st in stations if covers(st, lat, lon)]
     if not near:
         return "no station covers the drone's position"
     return "no healthy station covers the drone: " + ", ".join(
@@ -255,7 +301,8 @@ def chain_breaks(now: float, limits: ChainLimits, twin: Twin | None, tracker_rx:
             causes.append(f"tracker of region {twin.region} behind (dropping observations)")
         if regions is not None:
             causes += regions.causes(r for r in near if r != twin.region)
-        cause = surveillance_break(now, twin.lat, twin.lon, surveillance, limits.surveillance_max_age_s)
+        cause = surveillance_break(now, twin.lat, twin.lon, surveillance, limits.surveillance_max_age_s,
+                                   limits.coverage_margin_m)
         if cause:
             causes.append(cause)
     if not link_token:
