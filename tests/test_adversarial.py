@@ -104,12 +104,15 @@ def held_and_unprotected(run: Run) -> bool:
 def fly(stack: Stack, fault: Callable[[Run], None], vehicle_feeds: bool = True,
         min_telemetry: int = 30, heal: tuple[float, Callable[[Run], None]] | None = None,
         done: Callable[[Run], bool] | None = None,
-        trackers: tuple[tuple[str, tuple[str, ...]], ...] = (("tracker", ()),)) -> Run:
+        trackers: tuple[tuple[str, tuple[str, ...]], ...] = (("tracker", ()),),
+        stations: list[dict] | None = None, side_feed: list[str] | None = None) -> Run:
     """A head-on encounter with ``fault`` injected FAULT_AT_S after take-off (and ``heal``'s
     action that many seconds after the fault), until past the closest approach or ``done``;
-    ``trackers``: each tracker process's name and arguments (one for every region by default)."""
+    ``trackers``: each tracker process's name and arguments (one for every region by default);
+    ``stations``: ingest's stations (default: the grid's and the rogue's, both around the drone);
+    ``side_feed``: the arguments of a second ``sim feed`` process, ``side-feed``."""
     keys = Keys()
-    stack.env["DACM_INGEST__STATIONS"] = json.dumps([
+    stack.env["DACM_INGEST__STATIONS"] = json.dumps(stations or [
         {"id": STATION, "key": KEYS[STATION], "lat": 47.4, "lon": 8.5, "range_m": 50_000},
         {"id": ROGUE, "key": KEYS[ROGUE], "lat": 47.41, "lon": 8.51, "range_m": 50_000}])
     stack.start("router", "router")
@@ -146,6 +149,8 @@ def fly(stack: Stack, fault: Callable[[Run], None], vehicle_feeds: bool = True,
     stack.start("link", "link", "--drone", DRONE, "--mavlink", f"udpout:127.0.0.1:{mav}")
     stack.start("feed", "sim", "feed", "--ingest", f"127.0.0.1:{stack.udp_port}",
                 "--intruder", sc.intruder.spec(), "--rate", "2", *seal_arg)
+    if side_feed:
+        stack.start("side-feed", "sim", "feed", "--ingest", f"127.0.0.1:{stack.udp_port}", *side_feed)
     run.fault_t = run.t0 + FAULT_AT_S
     faulted = False
     end = sc.t_cpa + 4.0
@@ -261,6 +266,29 @@ def test_a_frozen_tracker_of_a_neighbouring_region_is_said_though_the_drones_own
     assert run.losses_while_protected() == []
     assert_safe_state_carried_out(run)
     report("tracker of a neighbouring region frozen (SIGSTOP)", run, said)
+
+
+@pytest.mark.timeout(150)
+def test_a_dead_station_beside_the_drones_own_is_said_though_its_own_hears_it(stack: Stack, cont) -> None:
+    """The drone 18 km east of its 20 km station ``grid``; the airspace east of it is heard by
+    ``side``, 18 km beyond. ``side`` goes silent (its only sender frozen): traffic from the east
+    would be heard only 2 km out, so the drone is unprotected though ``grid`` hears it, the
+    cause names the direction and ``side``, and the safe state is carried out."""
+    from services.common.geodesy import destination
+
+    west = [float(v) for v in destination(47.4, 8.5, 270.0, 18_000.0)]
+    east = [float(v) for v in destination(47.4, 8.5, 90.0, 18_000.0)]
+    side_key = "7c" * 32
+    stations = [{"id": STATION, "key": KEYS[STATION], "lat": west[0], "lon": west[1], "range_m": 20_000},
+                {"id": "side", "key": side_key, "lat": east[0], "lon": east[1], "range_m": 20_000}]
+    far = f"4C0001,{east[0] + 0.05},{east[1]},1500.0,0.0,30.0,{time.time():.3f},FARAWAY,ADB"  # harmless, 20 km off
+    run = fly(stack, pause("side-feed"), done=held_and_unprotected, stations=stations,
+              side_feed=["--intruder", far, "--rate", "2", "--seal", f"side:{side_key}"])
+    said = said_in_time(run, "no healthy station hears the airspace")
+    assert "east of the drone" in said.reason and "side silent" in said.reason, said.reason
+    assert run.losses_while_protected() == []
+    assert_safe_state_carried_out(run)
+    report("the station beside the drone's goes silent (its sender frozen)", run, said)
 
 
 @pytest.mark.timeout(150)
