@@ -136,3 +136,25 @@ def test_not_heard_is_said_only_while_the_drones_tracker_publishes() -> None:
     assert never.update(T, [f], {}, {}, tracking=set()) == []
     assert never.update(T + 40, [f], {}, {}, tracking=set()) == []  # no tracker heard at all
     assert [v.state for v in never.update(T + 41, [f], {}, {}, tracking={"n47e008"})] == ["Contingent"]
+
+
+def test_an_empty_region_a_live_tracker_says_it_tracks_is_one_where_a_drone_can_be_not_heard() -> None:
+    """No batch comes from a region without twins, yet its shard's status says it is tracked:
+    a drone never heard there is said not heard; with that status stale, or its shard dropping
+    observations, it is not (our blindness, not its silence)."""
+    from services.common.schemas import Tracking
+    from services.common.shards import Ownership
+    from services.deconflict.protection import RegionWatch, TrackedRegions
+
+    def tracked(received: float, shedding: bool = False) -> TrackedRegions:
+        st = Tracking(t=received, instance="t1", group="all", regions=["*"], shedding=shedding)
+        return TrackedRegions(frozenset(), RegionWatch(T + 41, [(received, st, Ownership.of(st.regions))], 1.0))
+
+    f = flight()
+    for status, said in ((tracked(T + 40.5), ["Contingent"]), (tracked(T + 38.0), []),
+                         (tracked(T + 40.5, shedding=True), [])):
+        monitor = ConformanceMonitor(ConformanceConfig(unheard_after_s=30.0))
+        assert monitor.update(T, [f], {}, {}, tracking=status) == []
+        assert [v.state for v in monitor.update(T + 41, [f], {}, {"d1": "n47e008"}, tracking=status)] == said
+    assert "n47e008" in tracked(T + 40.5) and bool(tracked(T + 40.5))
+    assert "n47e008" not in tracked(T + 38.0) and not tracked(T + 38.0)

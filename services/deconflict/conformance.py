@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Protocol
 
 from services.common.config import ConformanceConfig
 from services.common.extents import outside_by
@@ -85,6 +86,14 @@ def placement(flight: FlightInfo, twin: Twin, now: float, cfg: ConformanceConfig
     return Placement(False, out_h, out_v, " and ".join(parts) + f" (tolerance {tol_h:.0f} m, {tol_v:.0f} m)")
 
 
+class Tracked(Protocol):
+    """Which regions are tracked now: a set of names, or :class:`TrackedRegions`."""
+
+    def __contains__(self, region: object) -> bool: ...
+
+    def __bool__(self) -> bool: ...
+
+
 @dataclass
 class ConformanceMonitor:
     cfg: ConformanceConfig
@@ -101,11 +110,11 @@ class ConformanceMonitor:
                 self.heard[tw.drone] = tw.t_meas
 
     def update(self, now: float, flights: list[FlightInfo], twins: dict[str, Twin],
-               regions: dict[str, str], tracking: set[str] | None = None) -> list[Conformance]:
+               regions: dict[str, str], tracking: Tracked | None = None) -> list[Conformance]:
         """The verdicts that change a flight's state. ``twins``: each drone's fresh twin;
         ``regions``: where each drone was last seen (for the key); ``tracking``: the regions
-        whose tracker is publishing now (None: all), the only ones where a drone can be said
-        not heard."""
+        whose tracker is publishing now (``in``; true when any is; None: all), the only ones
+        where a drone can be said not heard."""
         out: list[Conformance] = []
         live = {f.id for f in flights if f.state in FLYING_STATES}
         for ident in list(self.watches):

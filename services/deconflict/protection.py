@@ -273,6 +273,24 @@ class RegionWatch:
         return set() if self.everywhere else {r for r in regions if self.gap(r)}
 
 
+@dataclass(frozen=True)
+class TrackedRegions:
+    """The regions tracked now, for conformance's "not heard" (a drone is said not heard only
+    where a tracker would have heard it): those with a fresh batch, and those a live shard says
+    it tracks (:class:`RegionWatch`), empty ones included; true while any tracker is live."""
+
+    batches: frozenset[str]
+    """Regions whose batch arrived within the tracker age limit."""
+    regions: RegionWatch
+
+    def __contains__(self, region: object) -> bool:
+        return region in self.batches or (isinstance(region, str) and not self.regions.gap(region))
+
+    def __bool__(self) -> bool:
+        w = self.regions
+        return bool(self.batches) or any(w.now - received <= w.max_age_s for received, _st, _o in w.tracking)
+
+
 def chain_breaks(now: float, limits: ChainLimits, twin: Twin | None, tracker_rx: float | None,
                  surveillance: list[tuple[float, Surveillance]], link_token: bool,
                  link: tuple[float, LinkState] | None, path: CommandPath | None,

@@ -66,6 +66,7 @@ from services.deconflict.protection import (
     ProtectionEvent,
     ProtectionWatch,
     RegionWatch,
+    TrackedRegions,
     chain_breaks,
 )
 from services.deconflict.resend import LastCommand, Resender
@@ -745,7 +746,10 @@ class Deconflict:
         self.conform.hear(mine.values())
         # "Not heard" is said only of a drone whose region's tracker is publishing: a dead or
         # frozen tracker (or this instance cut off) is our blindness, not the drone's silence.
-        tracking = {r for r, t in self.batch_rx.items() if time.time() - t <= self.limits.tracker_max_age_s}
+        wall = time.time()
+        tracking = TrackedRegions(
+            frozenset(r for r, t in self.batch_rx.items() if wall - t <= self.limits.tracker_max_age_s),
+            RegionWatch(wall, list(self.tracking.values()), self.limits.tracker_max_age_s))
         everything = list(registry.flights.values())
         flights = [f for f in everything if f.drone in self.owner.mine]
         puts = []
