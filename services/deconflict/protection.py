@@ -42,13 +42,12 @@ before take-off) is listed unprotected in the status but not alerted on.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from services.common.geodesy import destination, haversine_scalar_m
+from services.common.geodesy import destination, haversine_m, haversine_scalar_m
 from services.common.schemas import LinkState, StationStatus, Surveillance, Tracking, Twin
 from services.common.shards import Ownership
 
@@ -143,16 +142,15 @@ class CommandPath:
         return ""
 
 
-def covers(station: StationStatus, lat: float, lon: float, margin_m: float = 0.0) -> bool:
-    """Whether the station hears the airspace at (lat, lon), and ``margin_m`` all around it:
-    within its range of its position, or anywhere when configured so. One without position or
-    range covers nothing (it was taken to cover everything, and a drone far from every station
-    was listed protected)."""
+def covers(station: StationStatus, lat: float, lon: float) -> bool:
+    """Whether the station hears the airspace at (lat, lon): within its range of its position,
+    or anywhere when configured so. One without position or range covers nothing (it was taken
+    to cover everything, and a drone far from every station was listed protected)."""
     if station.everywhere:
         return True
     if station.lat is None or station.lon is None or station.range_m <= 0:
         return False
-    return haversine_scalar_m(station.lat, station.lon, lat, lon) + margin_m <= station.range_m
+    return haversine_scalar_m(station.lat, station.lon, lat, lon) <= station.range_m
 
 
 COVERAGE_BEARINGS = 32
@@ -163,52 +161,55 @@ discs together must cover each point. A gap between discs narrower than the spac
 _COMPASS = ("north", "north-east", "east", "south-east", "south", "south-west", "west", "north-west")
 
 
-def coverage_gap(lat: float, lon: float, stations: list[StationStatus], margin_m: float) -> str:
-    """'' when healthy ``stations`` hear every checked point within ``margin_m`` of (lat, lon)
-    (the position itself is the caller's), else the first point not heard, with the stations
-    that would hear it and why they do not."""
-    healthy = [st for st in stations if st.healthy]
-    if margin_m <= 0 or any(covers(st, lat, lon, margin_m) for st in healthy):
-        return ""  # the common case: one station hears all of it
-    bearings = np.arange(COVERAGE_BEARINGS) * (360.0 / COVERAGE_BEARINGS)
-    for fraction in (1.0, 0.5):
-        plat, plon = destination(lat, lon, bearings, margin_m * fraction)
-        unheard = [(_beyond(healthy, la, lo), bearing, la, lo)
-                   for bearing, la, lo in zip(bearings.tolist(), plat.tolist(), plon.tolist(), strict=True)
-                   if not any(covers(st, la, lo) for st in healthy)]
-        if not unheard:
-            continue
-        _far, bearing, la, lo = max(unheard)  # the point farthest beyond what is heard: the gap's middle
-        where = f"{margin_m * fraction / 1000:.1f} km {_COMPASS[int((bearing + 22.5) // 45) % 8]} of the drone"
-        down = [st for st in stations if not st.healthy and covers(st, la, lo)]
-        return (f"no healthy station hears the airspace {where}" + (
-            ": " + ", ".join(f"{st.id} {st.reason}" for st in down[:4]) if down else " (no station covers it)"))
-    return ""
+class Coverage:
+    """What the live ingests' stations hear, built once per judgement (a grid has hundreds of
+    stations, a shard hundreds of drones): the healthy ones with a position and range as
+    arrays, so a drone costs one vectorised distance to them all."""
 
+    def __init__(self, now: float, reports: list[tuple[float, Surveillance]], max_age_s: float) -> None:
+        live = [s for received, s in reports if now - received <= max_age_s]
+        self.silent = ""
+        """Why no ingest counts ('' while one is live)."""
+        if not live:
+            newest = max((received for received, _s in reports), default=None)
+            self.silent = ("no ingest has ever reported" if newest is None
+                           else f"ingest silent for {now - newest:.1f} s")
+        self.stations = [st for s in live for st in s.stations]
+        placed = [st for st in self.stations if st.healthy and st.lat is not None and st.lon is not None
+                  and st.range_m > 0]
+        self.everywhere = any(st.healthy and st.everywhere for st in self.stations)
+        self.lat = np.array([st.lat for st in placed], dtype=float)
+        self.lon = np.array([st.lon for st in placed], dtype=float)
+        self.range_m = np.array([st.range_m for st in placed], dtype=float)
 
-def _beyond(stations: list[StationStatus], lat: float, lon: float) -> float:
-    """How far (lat, lon) lies beyond the nearest edge of these stations' ranges."""
-    return min((haversine_scalar_m(st.lat, st.lon, lat, lon) - st.range_m for st in stations
-                if st.lat is not None and st.lon is not None and st.range_m > 0), default=math.inf)
-
-
-def surveillance_break(now: float, lat: float, lon: float,
-                       reports: list[tuple[float, Surveillance]], max_age_s: float, margin_m: float = 0.0) -> str:
-    """'' when a live ingest has healthy stations hearing (lat, lon) and the airspace within
-    ``margin_m`` of it (:func:`coverage_gap`), else the cause."""
-    live = [s for received, s in reports if now - received <= max_age_s]
-    if not live:
-        newest = max((received for received, _s in reports), default=None)
-        return ("no ingest has ever reported" if newest is None
-                else f"ingest silent for {now - newest:.1f} s")
-    stations = [st for s in live for st in s.stations]
-    if any(st.healthy and covers(st, lat, lon) for st in stations):
-        return coverage_gap(lat, lon, stations, margin_m)
-    near = [st for st in stations if covers(st, lat, lon)]
-    if not near:
-        return "no station covers the drone's position"
-    return "no healthy station covers the drone: " + ", ".join(
-        f"{st.id} {st.reason}" for st in near[:4])
+    def cause(self, lat: float, lon: float, margin_m: float) -> str:
+        """'' when healthy stations hear (lat, lon) and the airspace within ``margin_m`` of it,
+        else why not (no ingest, no station there, none healthy, or the first gap around it)."""
+        if self.silent:
+            return self.silent
+        if self.everywhere:
+            return ""
+        beyond = haversine_m(lat, lon, self.lat, self.lon) - self.range_m  # < 0: inside a station's range
+        if not (beyond <= 0).any():
+            near = [st for st in self.stations if covers(st, lat, lon)]
+            if not near:
+                return "no station covers the drone's position"
+            return "no healthy station covers the drone: " + ", ".join(f"{st.id} {st.reason}" for st in near[:4])
+        if margin_m <= 0 or (beyond + margin_m <= 0).any():
+            return ""  # the common case: one station hears all of it
+        bearings = np.arange(COVERAGE_BEARINGS) * (360.0 / COVERAGE_BEARINGS)
+        for fraction in (1.0, 0.5):
+            plat, plon = destination(lat, lon, bearings, margin_m * fraction)
+            out = (haversine_m(plat[:, None], plon[:, None], self.lat[None, :], self.lon[None, :])
+                   - self.range_m[None, :]).min(axis=1)  # how far beyond the nearest healthy edge
+            if (out <= 0).all():
+                continue
+            k = int(np.argmax(out))  # the point farthest beyond what is heard: the gap's middle
+            where = f"{margin_m * fraction / 1000:.1f} km {_COMPASS[int((bearings[k] + 22.5) // 45) % 8]} of the drone"
+            down = [st for st in self.stations if not st.healthy and covers(st, float(plat[k]), float(plon[k]))]
+            return (f"no healthy station hears the airspace {where}" + (
+                ": " + ", ".join(f"{st.id} {st.reason}" for st in down[:4]) if down else " (no station covers it)"))
+        return ""
 
 
 class RegionWatch:
@@ -292,12 +293,14 @@ class TrackedRegions:
 
 
 def chain_breaks(now: float, limits: ChainLimits, twin: Twin | None, tracker_rx: float | None,
-                 surveillance: list[tuple[float, Surveillance]], link_token: bool,
+                 surveillance: list[tuple[float, Surveillance]] | Coverage, link_token: bool,
                  link: tuple[float, LinkState] | None, path: CommandPath | None,
                  tracker_shedding: bool = False, near: Iterable[str] = (),
                  regions: RegionWatch | None = None) -> list[str]:
     """Every broken link of one flying drone's protection chain, as causes ('' none: protected).
 
+    ``surveillance``: every ingest's last status with when it arrived, or their
+    :class:`Coverage` (built once for every drone judged now);
     ``tracker_rx``: when the tracker's last batch of the drone's region arrived;
     ``link``: the link agent's last :class:`LinkState` with when it arrived;
     ``tracker_shedding``: that batch says its shard is dropping observations (behind: its
@@ -319,8 +322,9 @@ def chain_breaks(now: float, limits: ChainLimits, twin: Twin | None, tracker_rx:
             causes.append(f"tracker of region {twin.region} behind (dropping observations)")
         if regions is not None:
             causes += regions.causes(r for r in near if r != twin.region)
-        cause = surveillance_break(now, twin.lat, twin.lon, surveillance, limits.surveillance_max_age_s,
-                                   limits.coverage_margin_m)
+        coverage = (surveillance if isinstance(surveillance, Coverage)
+                    else Coverage(now, surveillance, limits.surveillance_max_age_s))
+        cause = coverage.cause(twin.lat, twin.lon, limits.coverage_margin_m)
         if cause:
             causes.append(cause)
     if not link_token:

@@ -63,6 +63,7 @@ from services.deconflict.policy import (
 from services.deconflict.protection import (
     ChainLimits,
     CommandPath,
+    Coverage,
     ProtectionEvent,
     ProtectionWatch,
     RegionWatch,
@@ -688,7 +689,7 @@ class Deconflict:
         on_ground = active & grounded
         flying = active - on_ground
         mine = {d: tw for d, tw in newest_by_drone(twins).items() if d in active}
-        surveillance = list(self.surveillance.values())
+        surveillance = Coverage(now, list(self.surveillance.values()), self.limits.surveillance_max_age_s)
         regions = RegionWatch(now, list(self.tracking.values()), self.limits.tracker_max_age_s)
         breaks = {}
         reached: set[str] = set()
