@@ -339,7 +339,7 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
                 partners = {foreign_rows[r] for r in table.other[mine][live].tolist() if r in foreign_rows}
             # Zones, IcRz and near conflicts every cycle; the rest on the drone's own slot.
             due = (urgent[row] or slots == 1 or slot_of(drone_id, slots) == slot
-                   or (state is not None and state.level in ("imminent", "returning")) or bool(partners))
+                   or (state is not None and state.level in LOOKED_LEVELS) or bool(partners))
             if not due:
                 continue
             urgency = float(table.t_conflict_s[mine].min()) if len(mine) else math.inf
