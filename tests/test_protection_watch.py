@@ -368,6 +368,13 @@ def test_a_drone_crossing_into_the_next_region_keeps_its_twin_between_the_two_re
     left, tw = d.departed["EC1"]
     d.departed["EC1"] = (left - DEPARTED_HOLD_S - 0.01, tw)
     assert d.twins(now + 0.4) == [] and d.departed == {}
+    # An instance that runs no cycle (a standby) keeps no more than DEPARTED_KEPT of them.
+    from services.deconflict.service import DEPARTED_KEPT
+
+    d.departed = {f"X{k}": (left - 10.0, tw) for k in range(DEPARTED_KEPT + 1)}
+    d.handle(keys.twin("n47e009"), encode(TwinBatch(t=now + 0.6, region="n47e009", twins=[east])))
+    d.handle(keys.twin("n47e009"), encode(TwinBatch(t=now + 0.8, region="n47e009", twins=[])))
+    assert list(d.departed) == ["EC1"]
 
 
 def test_a_drone_on_the_ground_is_neither_protected_nor_avoided_with_and_a_lost_mission_is_flown_by_repositions() -> None:

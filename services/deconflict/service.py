@@ -97,6 +97,8 @@ DEPARTED_HOLD_S = 0.5
 """How long a twin a region's batch dropped stays in the picture: past the next region's batch
 of the same tracker cycle (published together, delivered within milliseconds), well within a
 tracker period (0.2 s) and a half."""
+DEPARTED_KEPT = 10_000
+"""Held twins past which they are pruned as they come, not only by the cycle."""
 UNTRACKED = Gauge("dacm_deconflict_untracked_regions",
                   "Regions within reach of a drone this instance judges that no live tracker shard tracks now")
 RESENT = Counter("dacm_deconflict_resent_commands_total",
@@ -507,6 +509,8 @@ class Deconflict:
         if previous is None or not previous.twins:
             return
         now = time.time()
+        if len(self.departed) > DEPARTED_KEPT:  # an instance that runs no cycle (a standby) prunes here
+            self.departed = {k: v for k, v in self.departed.items() if now - v[0] <= DEPARTED_HOLD_S}
         ids = {tw.id for tw in batch.twins}
         for tw in previous.twins:
             if tw.id not in ids:
