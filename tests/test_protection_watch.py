@@ -295,6 +295,15 @@ def test_deconflict_judges_the_chain_from_what_it_hears_and_heartbeats_say_so() 
     status = decode(dict(d.protection(registry, now, d.twins(now)))[keys.protection(d.instance)], Protection)
     assert status.protected == [] and "behind (dropping observations)" in status.causes["d1"], status
     hear(now)
+    # Its own last cycle overran the budget (a shard short of CPU): its answers come too late.
+    d.cycle_took_s = 0.8
+    d.next_status = 0.0
+    status = decode(dict(d.protection(registry, now, d.twins(now)))[keys.protection(d.instance)], Protection)
+    assert status.causes["d1"] == "deconfliction behind: its last cycle took 0.8 s (budget 0.5 s)", status
+    d.cycle_took_s = 0.05
+    d.next_status = 0.0
+    status = decode(dict(d.protection(registry, now, d.twins(now)))[keys.protection(d.instance)], Protection)
+    assert status.protected == ["d1"], status
     # The link agent goes: unprotected, said once with the cause, and the heartbeat says so.
     d.links.discard("d1")
     d.next_status = 0.0

@@ -243,6 +243,9 @@ class DeconflictConfig(Section):
     is named before the drone's twin it no longer publishes goes stale) ..."""
     link_state_max_age_s: float = Field(1.5, gt=0)
     """... its link agent's state (twice a second) arrived this recently ..."""
+    cycle_budget_s: float = Field(0.5, gt=0)
+    """... deconflict's own last cycle took no longer than this (its processing is part of
+    ``response_time_s``: a shard whose cycles overrun this answers too late to be relied on) ..."""
     ack_deadline_s: float = Field(2.0, gt=0)
     """... and no command to it has gone unanswered for longer than this."""
     unprotected_after_s: float = Field(0.0, ge=0)

@@ -29,9 +29,11 @@ is whole for the airspace around it, as seen by deconflict in this cycle:
    ``expired`` after the last good one, breaks it; a command still without
    an answer when heartbeats sent after its deadline come back was lost on
    the way, and is counted and let go);
-5. **deconflict's own cycle**: this runs in the cycle, so it cannot see its
-   own death; the api watches deconflict's protection status instead
-   (:func:`silent_deconflict`), and the link agent's dead-man's switch
+5. **deconflict's own cycle**: its last cycle took no longer than
+   ``cycle_budget_s`` (the service judges this beside the chain: its
+   processing is part of ``response_time_s``); this runs in the cycle, so it
+   cannot see its own death; the api watches deconflict's protection status
+   instead (:func:`silent_deconflict`), and the link agent's dead-man's switch
    watches deconflict's heartbeats.
 
 A broken link for longer than ``unprotected_after_s`` raises one

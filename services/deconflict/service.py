@@ -186,6 +186,9 @@ class Deconflict:
         self.resender = Resender()
         self.surveillance: dict[str, tuple[float, Surveillance]] = {}
         """Each ingest instance's last status, with when it arrived (local clock)."""
+        self.cycle_took_s = 0.0
+        """How long the last regular cycle took, publications included (its own processing is part
+        of the response time: over ``cycle_budget_s`` no drone is called protected)."""
         self.failed: dict[str, str] = {}
         """Drones whose deconfliction raised in the last cycle: not protected, whatever else holds."""
         self.batch_rx: dict[str, float] = {}
@@ -715,6 +718,9 @@ class Deconflict:
                                          near, regions)
             if drone in self.failed:
                 breaks[drone].append(f"its deconfliction failed ({self.failed[drone]})")
+            if self.cycle_took_s > self.settings.deconflict.cycle_budget_s:
+                breaks[drone].append(f"deconfliction behind: its last cycle took {self.cycle_took_s:.1f} s "
+                                     f"(budget {self.settings.deconflict.cycle_budget_s:.1f} s)")
         events = self.watch.update(now, {d: c for d, c in breaks.items() if d in flying})
         puts = [self._protection_alert(ev, registry, now) for ev in events]
         for ev in events:  # back from the safe state: on along the route
@@ -952,6 +958,7 @@ class Deconflict:
                 while not stop.is_set():
                     tick = time.monotonic()
                     if paused(tick - last_pass, lease_s) and self.failover.active:
+                        self.cycle_took_s = 0.0  # a freeze, not a slow cycle: held until it hears its group
                         self.rehear = Rehear(woke_t=time.time(), woke_mono=tick)
                         PAUSES.inc()
                         log(logger, logging.WARNING, "paused: acts again once it has heard its group",
@@ -983,7 +990,12 @@ class Deconflict:
                         puts += self.replicate(now)
                     for key, payload in puts:
                         session.put(key, payload)
-                    CYCLE.observe(time.perf_counter() - started)
+                    took = time.perf_counter() - started
+                    CYCLE.observe(took)
+                    self.cycle_took_s = took if role == "active" else 0.0
+                    if self.cycle_took_s > self.settings.deconflict.cycle_budget_s:
+                        log(logger, logging.WARNING, "cycle overran its budget: no drone protected",
+                            took_s=round(took, 3), budget_s=self.settings.deconflict.cycle_budget_s)
                     next_cycle = next_slot(next_cycle, period, time.time())
             finally:
                 token.undeclare()
