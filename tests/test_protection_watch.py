@@ -10,6 +10,7 @@ from services.common.shards import Ownership, regions_near, shard_of
 from services.deconflict.protection import (
     ChainLimits,
     CommandPath,
+    Coverage,
     ProtectionWatch,
     RegionWatch,
     chain_breaks,
@@ -43,6 +44,7 @@ def breaks(**kw) -> list[str]:
     args = dict(twin=twin(), tracker_rx=NOW - 0.2, surveillance=[ingest()], link_token=True,
                 link=link(), path=CommandPath())
     args.update(kw)
+    args["surveillance"] = Coverage(NOW, args["surveillance"], LIMITS.surveillance_max_age_s)
     return chain_breaks(NOW, LIMITS, **args)
 
 
@@ -172,8 +174,9 @@ def test_the_airspace_around_the_drone_must_be_heard_not_only_its_position() -> 
     # Deep inside one station's range: the common case, heard all round.
     assert breaks(twin=twin(), surveillance=[(NOW - 0.3, Surveillance(t=NOW, instance="i1", stations=[west]))]) == []
     # A margin of 0 asks for the position only, as before.
-    assert chain_breaks(NOW, replace(LIMITS, coverage_margin_m=0.0), drone, NOW - 0.2,
-                        [(NOW - 0.3, Surveillance(t=NOW, instance="i1", stations=[west]))], True, link(),
+    heard = Coverage(NOW, [(NOW - 0.3, Surveillance(t=NOW, instance="i1", stations=[west]))],
+                     LIMITS.surveillance_max_age_s)
+    assert chain_breaks(NOW, replace(LIMITS, coverage_margin_m=0.0), drone, NOW - 0.2, heard, True, link(),
                         CommandPath()) == []
 
 

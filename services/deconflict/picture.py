@@ -219,8 +219,13 @@ def growth_m(pic: Picture, me: np.ndarray, other: np.ndarray, cfg: DeconflictCon
     """How much every zone and minimum grows for a pair (section 7.2): two sigmas of each
     twin's position, and how far either could have strayed from its straight prediction
     since its last measurement (half the manoeuvre acceleration times the age squared)."""
-    stray = 0.5 * cfg.manoeuvre_accel_ms2 * (pic.age[me] ** 2 + pic.age[other] ** 2)
-    return 2.0 * (pic.sigma_h[me] + pic.sigma_h[other]) + stray
+    share = growth_share_m(pic, cfg)
+    return share[me] + share[other]
+
+
+def growth_share_m(pic: Picture, cfg: DeconflictConfig) -> np.ndarray:
+    """Each track's own term of :func:`growth_m` (a pair's growth is its two tracks' added)."""
+    return 2.0 * pic.sigma_h + 0.5 * cfg.manoeuvre_accel_ms2 * pic.age ** 2
 
 
 def separation_minima(cfg: DeconflictConfig, grow_m: np.ndarray | float, ictd_sum_m: np.ndarray | float
@@ -304,7 +309,7 @@ def may_be_urgent(pic: Picture, me: np.ndarray, other: np.ndarray, cfg: Deconfli
     third of the operations :func:`assess_pairs` takes, so that a cycle assesses only the pairs
     of the drones it will look at.
 
-    Both bounds use the pair's ICTD sum and growth (:func:`growth_m`: one term per track),
+    Both bounds use the pair's ICTD sum and growth (:func:`growth_share_m` per track),
     the most either minimum can be (:func:`separation_minima`: never more than the separation,
     its margin, the ICTD sum and the growth):
 
@@ -315,7 +320,7 @@ def may_be_urgent(pic: Picture, me: np.ndarray, other: np.ndarray, cfg: Deconfli
       is beyond the largest horizontal minimum, reduced or not."""
     speed_h = np.hypot(pic.vel[:, 0], pic.vel[:, 1])
     ictd, _pctd = travel_distances(speed_h, zone_settings(cfg))
-    own = ictd + 2.0 * pic.sigma_h + 0.5 * cfg.manoeuvre_accel_ms2 * pic.age ** 2
+    own = ictd + growth_share_m(pic, cfg)
     moves = np.sqrt(speed_h * speed_h + pic.vel[:, 2] * pic.vel[:, 2]) * cfg.response_time_s
     rx = np.radians(pic.lon[other] - pic.lon[me]) * EARTH_RADIUS_M * pic.cos_lat[me]  # as assess_pairs
     ry = np.radians(pic.lat[other] - pic.lat[me]) * EARTH_RADIUS_M

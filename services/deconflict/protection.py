@@ -67,7 +67,7 @@ class ChainLimits:
     protect_max_age_s: float
     link_state_max_age_s: float
     ack_deadline_s: float
-    coverage_margin_m: float = 0.0
+    coverage_margin_m: float
 
     @classmethod
     def of(cls, cfg) -> ChainLimits:
@@ -228,6 +228,8 @@ class RegionWatch:
         self.tracking = tracking
         self.max_age_s = max_age_s
         fresh = [(st, owner) for received, st, owner in tracking if now - received <= max_age_s]
+        self.live = bool(fresh)
+        """Whether any shard said within ``max_age_s`` that it tracks."""
         whole = {owner.shard for _st, owner in fresh if owner.shard}
         self.everywhere = not any(st.shedding for st, _o in fresh) and (
             any(owner.everything for _st, owner in fresh)
@@ -290,19 +292,18 @@ class TrackedRegions:
         return region in self.batches or (isinstance(region, str) and not self.regions.gap(region))
 
     def __bool__(self) -> bool:
-        w = self.regions
-        return bool(self.batches) or any(w.now - received <= w.max_age_s for received, _st, _o in w.tracking)
+        return bool(self.batches) or self.regions.live
 
 
 def chain_breaks(now: float, limits: ChainLimits, twin: Twin | None, tracker_rx: float | None,
-                 surveillance: list[tuple[float, Surveillance]] | Coverage, link_token: bool,
+                 surveillance: Coverage, link_token: bool,
                  link: tuple[float, LinkState] | None, path: CommandPath | None,
                  tracker_shedding: bool = False, near: Iterable[str] = (),
                  regions: RegionWatch | None = None) -> list[str]:
     """Every broken link of one flying drone's protection chain, as causes ('' none: protected).
 
-    ``surveillance``: every ingest's last status with when it arrived, or their
-    :class:`Coverage` (built once for every drone judged now);
+    ``surveillance``: what the live ingests' stations hear (:class:`Coverage`, built once for
+    every drone judged now);
     ``tracker_rx``: when the tracker's last batch of the drone's region arrived;
     ``link``: the link agent's last :class:`LinkState` with when it arrived;
     ``tracker_shedding``: that batch says its shard is dropping observations (behind: its
@@ -324,9 +325,7 @@ def chain_breaks(now: float, limits: ChainLimits, twin: Twin | None, tracker_rx:
             causes.append(f"tracker of region {twin.region} behind (dropping observations)")
         if regions is not None:
             causes += regions.causes(r for r in near if r != twin.region)
-        coverage = (surveillance if isinstance(surveillance, Coverage)
-                    else Coverage(now, surveillance, limits.surveillance_max_age_s))
-        cause = coverage.cause(twin.lat, twin.lon, limits.coverage_margin_m)
+        cause = surveillance.cause(twin.lat, twin.lon, limits.coverage_margin_m)
         if cause:
             causes.append(cause)
     if not link_token:
