@@ -164,11 +164,12 @@ class Hosts:
         self.procs[name] = proc
         return proc
 
-    def start_router(self, host: str) -> subprocess.Popen:
+    def start_router(self, host: str, acl: Path | None = None) -> subprocess.Popen:
+        """``acl``: access-control rules other than the fabric's (a bad rule pushed to it)."""
         peers = [f"tls/{self.address(o, host)}:{ROUTER_PORT}" for o in "abc" if o < host]
         env = {"DACM_ROUTER__LISTEN": json.dumps([f"tls/0.0.0.0:{ROUTER_PORT}"]),
                "DACM_ROUTER__CONNECT": json.dumps(peers),
-               "DACM_ROUTER__ACCESS_CONTROL": str(self.acl),
+               "DACM_ROUTER__ACCESS_CONTROL": str(acl or self.acl),
                "DACM_ROUTER__LEASE_MS": str(LEASE_MS),
                **self.tls_env("ROUTER", f"router-{host}")}
         return self.start(host, f"router-{host}", f"router-{host}", "router", env=env)

@@ -19,6 +19,7 @@ import httpx
 import pytest
 import zenoh
 
+from services.common.acl import access_control
 from services.common.auth import command_seq, drone_key, sign
 from services.common.config import TlsConfig
 from services.common.routes import route_arg
@@ -319,3 +320,40 @@ def test_forged_publications_from_another_host_are_refused(mesh) -> None:
     conf.insert_json5("connect/exit_on_failure", "true")
     with pytest.raises(zenoh.ZError):
         zenoh.open(conf).close()
+
+
+def test_an_access_rule_that_starves_the_trackers_of_observations_is_said(mesh) -> None:
+    """A bad access rule on host b's router denies the trackers the observations only (rules
+    cannot change at runtime, so the router restarts with it). The trackers still run and
+    publish fresh batches, the drone's twin stays fresh from its telemetry, but the traffic's
+    twins age out: the sky they show is empty. Before deconflict held the trackers' statuses to
+    what ingest said it had sent, the drone was listed protected again once the restart was
+    over; now it stays unprotected, naming the starved region, until the rule is put right."""
+    hosts = mesh["hosts"]
+    wait_protected(mesh)
+    rules = access_control(hosts.keys, [], hosts.drones, list("abc"))
+    rules["rules"].append({"id": "no observations", "permission": "deny", "flows": ["ingress", "egress"],
+                           "messages": ["declare_subscriber", "put"], "key_exprs": [f"{hosts.keys.prefix}/obs/**"]})
+    rules["subjects"].append({"id": "trackers", "cert_common_names": ["tracker"]})
+    rules["policies"].append({"id": "trackers starved", "rules": ["no observations"], "subjects": ["trackers"]})
+    starving = hosts.workdir / "acl-starving.json5"
+    starving.write_text(json.dumps(rules))
+    hosts.stop("router-b", signal.SIGKILL)
+    hosts.start_router("b", acl=starving)
+    hosts.wait_log("router-b", "router running")
+    cut = time.time()
+    time.sleep(12.0)  # reconnected (about 3 s), and past every twin's age of the traffic
+    recent = [r for r in rows(mesh) if r["kind"] == "protection" and r["rx"] > time.time() - 4.0]
+    assert recent and all(DRONE not in r["protected"] for r in recent), [r.get("causes") for r in recent]
+    causes = recent[-1]["causes"][DRONE]
+    assert causes.startswith("tracker of region n47e008 not fed: it "), causes
+    # Its lapse was alerted once, at the restart, with the causes of then; none says it is back.
+    assert not [a for a in drone_alerts(mesh, cut + 6.0) if a["level"] == "protected"], drone_alerts(mesh, cut)
+    first = min(r["rx"] for r in rows(mesh) if r["kind"] == "protection" and r["rx"] > cut
+                and "not fed" in r.get("causes", {}).get(DRONE, ""))
+    print(f"\ntrackers starved by an access rule: said {first - cut:.2f} s after router b was back: {causes!r}")
+    # The rule put right: fed, and protected again.
+    hosts.stop("router-b", signal.SIGKILL)
+    hosts.start_router("b")
+    hosts.wait_log("router-b", "router running")
+    wait_protected(mesh, 30.0)

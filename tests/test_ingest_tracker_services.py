@@ -13,7 +13,7 @@ import urllib.request
 import pytest
 
 from services.common.keys import Keys
-from services.common.schemas import ObsBatch, Surveillance, TwinBatch, decode
+from services.common.schemas import ObsBatch, Surveillance, Tracking, TwinBatch, decode
 from services.common.session import get_all
 from services.ingest.parse import format_record
 from tests.stack import Stack, free_port
@@ -146,12 +146,17 @@ def test_a_backlog_that_waited_past_the_bound_is_shed_and_the_next_report_goes_o
 
 
 def test_tracker_publishes_twins_and_answers_snapshots(stack: Stack) -> None:
+    """Also the feed's two ends (what deconflict's FeedWatch sets against each other): ingest
+    says which regions it sent to and when, the tracker what it took from that ingest, by the
+    ingest's clock, of the regions it owns only."""
     stack.start("router", "router")
     stack.start("ingest", "ingest")
     stack.start("tracker", "tracker", "--regions", "n47e008")
     keys = Keys()
     session = stack.session()
     twins_q, sub = stack.subscribe(session, keys.twin())
+    said_q, said_sub = stack.subscribe(session, keys.surveillance())
+    took_q, took_sub = stack.subscribe(session, keys.tracking())
     time.sleep(1.5)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     t0 = time.time()
@@ -177,5 +182,16 @@ def test_tracker_publishes_twins_and_answers_snapshots(stack: Stack) -> None:
     assert [k for k, _ in snap] == [keys.twin_snapshot("n47e008")]
     assert [t.id for t in decode(snap[0][1], TwinBatch).twins] == ["4B1A2F"]
     assert get_all(session, keys.twin_snapshot("n46e007"), 2.0) == []
+    said = [decode(said_q.get_nowait()[1], Surveillance) for _ in range(said_q.qsize())]
+    took = [decode(took_q.get_nowait()[1], Tracking) for _ in range(took_q.qsize())]
+    assert len(said) >= 4 and took, (len(said), len(took))
+    ingest_id = said[-1].instance
+    assert set(said[-1].published) == {"n47e008", "n46e007"}
+    assert t0 - 1.0 < said[-1].published["n47e008"] <= said[-1].t
+    heard = took[-1].heard
+    assert list(heard) == [ingest_id] and list(heard[ingest_id]) == ["n47e008"], heard  # not n46e007
+    assert heard[ingest_id]["n47e008"] >= max(s.published.get("n47e008", 0.0) for s in said[:-2]), (heard, said)
+    said_sub.undeclare()
+    took_sub.undeclare()
     sub.undeclare()
     sock.close()

@@ -11,6 +11,7 @@ from services.deconflict.protection import (
     ChainLimits,
     CommandPath,
     Coverage,
+    FeedWatch,
     ProtectionWatch,
     RegionWatch,
     chain_breaks,
@@ -135,6 +136,77 @@ def test_regions_are_tracked_everywhere_only_by_a_live_whole_set_of_shards_and_a
     (cause,) = w.causes(near)
     first = sorted(lost, key=near.index)[:3]
     assert cause == f"tracker of regions {', '.join(first)} and {len(lost) - 3} more silent for 2.5 s"
+
+
+def sent(received: float, published: dict[str, float], instance: str = "i1") -> tuple[float, Surveillance]:
+    """An ingest status received at ``received`` saying what it had sent, and when (its clock:
+    100 s behind ours, so a rule that mixed clocks would fail)."""
+    return received, Surveillance(t=received - 100, instance=instance, stations=[],
+                                  published={r: t - 100 for r, t in published.items()})
+
+
+def fed_status(received: float, heard: dict[str, float], regions: tuple[str, ...] = ("*",), shard: str = "",
+               group: str = "all", instance: str = "i1") -> tuple[float, Tracking, Ownership]:
+    """A tracker status received at ``received``, with the newest batch ``t`` it took per region."""
+    st = Tracking(t=received, instance="t1", group=group, regions=list(regions), shard=shard,
+                  heard={instance: {r: t - 100 for r, t in heard.items()}} if heard else {})
+    return received, st, Ownership.of(st.regions, st.shard)
+
+
+def test_a_tracker_that_runs_but_is_not_fed_is_said_and_one_fed_now_and_then_is_not() -> None:
+    """Ingest said at NOW - 1.6 (received) that it had sent to n47e008 at NOW - 1.7; a tracker
+    status received a second or more after that must hold it. The cut shard's twins of the
+    traffic age out, its batches stay fresh: only this says its sky is empty."""
+    history = {"i1": [sent(NOW - 2.1, {"n47e008": NOW - 2.2}), sent(NOW - 1.6, {"n47e008": NOW - 1.7}),
+                      sent(NOW - 0.1, {"n47e008": NOW - 0.2})]}
+
+    def feeds(*tracking, sent_by=history) -> FeedWatch:
+        return FeedWatch(NOW, sent_by, list(tracking), LIMITS.surveillance_max_age_s, LIMITS.tracker_max_age_s)
+
+    # Fed: it took the batch of NOW - 1.7 (the one received well before its status), even
+    # though ingest has sent a newer one since that it may not have had yet.
+    assert feeds(fed_status(NOW - 0.2, {"n47e008": NOW - 1.7})).starved == {}
+    assert breaks(feeds=feeds(fed_status(NOW - 0.2, {"n47e008": NOW - 1.7}))) == []
+    # Not fed: its newest is from NOW - 4.0, or it has taken nothing of this ingest's at all.
+    assert breaks(feeds=feeds(fed_status(NOW - 0.2, {"n47e008": NOW - 4.0}))) == [
+        "tracker of region n47e008 not fed: it lacks the last 2.3 s of ingest i1's observations"]
+    assert breaks(feeds=feeds(fed_status(NOW - 0.2, {}))) == [
+        "tracker of region n47e008 not fed: it has taken none of ingest i1's observations"]
+    # What another ingest instance sent there does not feed it with this one's.
+    assert feeds(fed_status(NOW - 0.2, {"n47e008": NOW - 0.2}, instance="i2")).starved == {
+        "n47e008": ("i1", None)}
+    # A status too soon after every ingest status to be held to one: not judged yet.
+    assert feeds(fed_status(NOW - 0.2, {}), sent_by={"i1": history["i1"][2:]}).starved == {}
+    # Traffic now and then: the region's last batch, 8 s ago, is what it must have taken.
+    sparse = {"i1": [sent(NOW - 1.5, {"n47e008": NOW - 8.0}), sent(NOW - 0.1, {"n47e008": NOW - 8.0})]}
+    assert feeds(fed_status(NOW - 0.2, {"n47e008": NOW - 8.0}), sent_by=sparse).starved == {}
+    # A dead ingest asks nothing (its silence is surveillance's cause); nor is a region judged
+    # that no live shard owns (that is RegionWatch's), or a stale shard's status.
+    dead = {"i1": [(rx - 2.0, s) for rx, s in history["i1"]]}
+    assert feeds(fed_status(NOW - 0.2, {}), sent_by=dead).starved == {}
+    assert feeds(fed_status(NOW - 0.2, {}, regions=("n46e008",), group="n46e008")).starved == {}
+    assert feeds(fed_status(NOW - 1.5, {})).starved == {}
+    # Two shards own it (their batches are merged): fed while either is.
+    assert feeds(fed_status(NOW - 0.2, {}), fed_status(NOW - 0.2, {"n47e008": NOW - 1.7}, group="b")).starved == {}
+    # By hash: the shard that owns the region is the one held to it.
+    k = shard_of("n47e008", 2)
+    assert feeds(fed_status(NOW - 0.2, {}, regions=(), shard=f"{1 - k}/2")).starved == {}
+    assert feeds(fed_status(NOW - 0.2, {}, regions=(), shard=f"{k}/2")).starved == {"n47e008": ("i1", None)}
+
+
+def test_a_starved_region_within_reach_is_a_cause_and_many_are_said_in_one() -> None:
+    """The drone's own region and those within its reach count; one far away does not. Small
+    tiles starved by one ingest are one cause naming a few."""
+    near = regions_near(47.4, 8.5, 20_000.0, 0.01)
+    far = "n40e001"
+    put = {r: NOW - 1.7 for r in [*near[:40], far]}
+    w = FeedWatch(NOW, {"i1": [sent(NOW - 1.3, put)]}, [fed_status(NOW - 0.2, {r: NOW - 3.0 for r in put})],
+                  LIMITS.surveillance_max_age_s, LIMITS.tracker_max_age_s)
+    assert set(w.starved) == set(put)
+    (cause,) = w.causes(near)
+    assert cause == (f"tracker of regions {', '.join(near[:3])} and 37 more not fed: it lacks the last "
+                     "1.3 s of ingest i1's observations")
+    assert w.causes(["n47e008"]) == [] and len(w.causes([far])) == 1
 
 
 def test_only_a_station_said_to_hear_everywhere_does_and_one_healthy_station_is_enough() -> None:
@@ -352,6 +424,47 @@ def test_deconflict_hears_which_regions_trackers_track_and_refuses_a_status_unde
     d.handle(keys.tracking("all"), encode(Tracking(t=now, instance="t9", group="all", regions=["*"],
                                                    shedding=True)))
     assert "tracker of region n48e008 behind (dropping observations)" in judged().causes["d1"]
+
+
+def test_deconflict_holds_each_tracker_status_to_what_ingest_had_said_well_before_it(caplog) -> None:
+    """The service's shell, no fabric: ingest said (its status received 1.2 s ago) that it had
+    sent to the drone's region; the tracker's status now has not taken it: unprotected, the
+    gauge counts the region, the log says it once; fed again, protected and said so."""
+    import logging
+    import time as clock
+
+    import msgspec
+
+    from services.common.schemas import Protection, TwinBatch, decode, encode
+    from services.deconflict.service import LINK_UP, UNFED
+
+    d, registry, keys = shell([(47.4, 8.5), (47.4, 8.51)])
+    now = clock.time()
+    d.handle(keys.twin("n47e008"), encode(TwinBatch(t=now, region="n47e008", twins=[twin(t_meas=now - 0.1)])))
+    d.handle(keys.link("d1"), encode(link(received=now)[1]))
+    d.handle(keys.alive("link", "d1"), LINK_UP)
+    d.shard_step(registry, d.twins(now), now)
+    _rx, status = ingest(received=now)
+    d.handle(keys.surveillance("i1"), encode(msgspec.structs.replace(status, published={"n47e008": now - 80.0})))
+    d.sent["i1"][-1] = (now - 1.2, d.sent["i1"][-1][1])  # it came 1.2 s ago (one of its status periods back)
+
+    def judged(took: float | None) -> Protection:
+        heard = {} if took is None else {"i1": {"n47e008": took}}
+        d.handle(keys.tracking("all"), encode(Tracking(t=now, instance="t1", group="all", regions=["*"],
+                                                       heard=heard)))
+        d.next_status = 0.0
+        return decode(dict(d.protection(registry, now, d.twins(now)))[keys.protection(d.instance)], Protection)
+
+    assert judged(now - 80.0).protected == ["d1"] and UNFED._value.get() == 0
+    with caplog.at_level(logging.INFO, logger="dacm.deconflict"):
+        status = judged(now - 83.0)
+        assert status.causes["d1"] == ("tracker of region n47e008 not fed: it lacks the last 3.0 s of "
+                                       "ingest i1's observations"), status
+        assert judged(None).causes["d1"] == "tracker of region n47e008 not fed: it has taken none of ingest i1's observations"
+        assert UNFED._value.get() == 1
+        assert judged(now - 79.0).protected == ["d1"] and UNFED._value.get() == 0
+    said = [r.getMessage() for r in caplog.records if "fed" in r.getMessage()]
+    assert len([m for m in said if "tracker not fed" in m]) == 1 and len([m for m in said if "fed again" in m]) == 1, said
 
 
 def test_a_drone_crossing_into_the_next_region_keeps_its_twin_between_the_two_regions_batches() -> None:

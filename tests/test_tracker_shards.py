@@ -182,3 +182,29 @@ def test_the_active_shard_says_what_it_tracks_each_cycle_and_a_standby_says_noth
     named.started = 0.0
     status = decode(dict(named.cycle(100.0))[Keys().tracking("n47e008+n47e009")], Tracking)
     assert (status.regions, status.shard) == (["n47e008", "n47e009"], "")
+
+
+def test_the_status_says_what_was_taken_from_each_ingest_by_its_clock_and_lets_old_entries_go() -> None:
+    """Deconflict holds this against what ingest says it sent (FeedWatch): only batches taken
+    count (not another shard's region, not a backlog shed undecoded), the newest per region."""
+    from services.common.config import Settings
+    from services.common.schemas import FEED_KEPT_S, ObsBatch, Observation, encode
+    from services.tracker.service import Tracker
+
+    keys = Keys()
+    tracker = Tracker(Settings(tracker={"regions": ["n47e008"]}))
+    ob = Observation(t=40.0, id="4B1A2F", source="adsb", lat=47.5, lon=8.5, alt_m=900, gs_ms=60,
+                     track_deg=0)
+
+    def put(t: float, region: str = "n47e008", instance: str = "i1", arrived: float | None = None) -> None:
+        tracker.handle(keys.obs(region), encode(ObsBatch(t=t, region=region, obs=[ob], instance=instance)),
+                       arrived)
+
+    put(50.0)
+    put(49.0)  # an older batch arriving late lowers nothing
+    put(51.0, region="n46e007")  # not this shard's
+    put(52.0, instance="i2")
+    put(60.0, arrived=time.time() - 5.0)  # waited past queue_wait_s: shed undecoded, not taken
+    now = time.time()
+    assert tracker.status(now).heard == {"i1": {"n47e008": 50.0}, "i2": {"n47e008": 52.0}}
+    assert tracker.heard_lately(now + FEED_KEPT_S + 1.0) == {}  # ingest instances silent that long

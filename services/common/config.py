@@ -232,7 +232,7 @@ class DeconflictConfig(Section):
     """A flying drone is protected only while its twin was measured this recently (and every other
     link of its chain is whole: services/deconflict/protection.py) ..."""
     surveillance_max_age_s: float = Field(1.5, gt=0)
-    """... an ingest instance reported (``surveillance``, twice a second) this recently, with
+    """... an ingest instance reported (``surveillance``, four times a second) this recently, with
     healthy stations hearing the airspace within ``coverage_margin_m`` of the drone ..."""
     coverage_margin_m: float = Field(5_000.0, ge=0)
     """How far around a drone healthy stations must hear: traffic from farther out is first
@@ -240,7 +240,8 @@ class DeconflictConfig(Section):
     closure (a light aircraft at 140 kt against a drone at 15 m/s). 0: the drone's position only."""
     tracker_max_age_s: float = Field(1.0, gt=0)
     """... the tracker of its region published this recently (five of its periods: a dead tracker
-    is named before the drone's twin it no longer publishes goes stale) ..."""
+    is named before the drone's twin it no longer publishes goes stale), and a tracker status
+    received this long after an ingest status holds what that ingest had sent (it is fed) ..."""
     link_state_max_age_s: float = Field(1.5, gt=0)
     """... its link agent's state (twice a second) arrived this recently ..."""
     cycle_budget_s: float = Field(0.5, gt=0)

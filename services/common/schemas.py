@@ -91,10 +91,19 @@ class Observation(Message, kw_only=True, gc=False):
     message): ``gs_ms``, ``track_deg`` and ``vs_ms`` mean nothing, the tracker measures position only."""
 
 
+FEED_KEPT_S = 10.0
+"""How long ingest lists a region it sent observations to (:attr:`Surveillance.published`), and
+a tracker one it heard them in (:attr:`Tracking.heard`): long past any lag either would be
+judged by, short enough that both lists stay the size of the airspace with traffic now."""
+
+
 class ObsBatch(Message, kw_only=True):
     t: float
+    """When the ingest instance sent it (its clock)."""
     region: str
     obs: list[Observation]
+    instance: str = ""
+    """The ingest instance that sent it (the tracker says back what it heard from whom)."""
 
 
 class Telemetry(Message, kw_only=True):
@@ -448,15 +457,25 @@ class Tracking(Message, kw_only=True):
     shedding: bool = False
     """As :attr:`TwinBatch.shedding`: dropping observation batches, so its twins miss reports."""
     twins: int = 0
+    heard: dict[str, dict[str, float]] = {}
+    """Ingest instance -> region -> ``t`` of the newest observation batch from it there that this
+    shard took (the ingest's own clock, so it compares with :attr:`Surveillance.published`
+    across hosts), for the regions heard within ``FEED_KEPT_S``. Running is not being fed: a
+    shard whose observations stop on the way (an access rule, a route, a schema it cannot read)
+    still publishes, its twins age out and the sky it shows is empty."""
 
 
 class Surveillance(Message, kw_only=True):
-    """Ingest's own word that it runs and which stations feed it, twice a second: the first
-    links of every drone's protection chain."""
+    """Ingest's own word that it runs and which stations feed it, four times a second (its
+    ``SURVEILLANCE_PERIOD_S``): the first links of every drone's protection chain."""
 
     t: float
     instance: str
     stations: list[StationStatus]
+    published: dict[str, float] = {}
+    """Region -> ``t`` of this instance's newest observation batch to it (its clock), for the
+    regions it sent to within ``FEED_KEPT_S``: what the trackers should have heard
+    (:attr:`Tracking.heard`)."""
 
 
 class Command(Message, kw_only=True):

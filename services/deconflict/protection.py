@@ -4,7 +4,7 @@ A drone is ``protected`` only while every link of the chain that protects it
 is whole for the airspace around it, as seen by deconflict in this cycle:
 
 1. **surveillance**: an ingest instance has said within ``surveillance_max_age_s``
-   that it runs (its main loop publishes :class:`Surveillance` twice a second,
+   that it runs (its main loop publishes :class:`Surveillance` four times a second,
    so a frozen or dead ingest goes silent), and the healthy stations it lists
    hear the drone's position and the airspace within ``coverage_margin_m`` of
    it (each station's position and range; a station configured without them
@@ -15,8 +15,11 @@ is whole for the airspace around it, as seen by deconflict in this cycle:
    drone (whose traffic can reach it within the lookahead) is tracked: a
    shard owning it said so (:class:`Tracking`) within ``tracker_max_age_s``. A
    region's batches cannot tell this, since a shard publishes none for an empty
-   region; and no shard of the drone's own region or a neighbour's may say it is
-   dropping observations (its twins miss reports however fresh they are);
+   region; no shard of the drone's own region or a neighbour's may say it is
+   dropping observations (its twins miss reports however fresh they are); and
+   each of those shards is fed: a status it sent ``tracker_max_age_s`` after a
+   live ingest said it had sent observations there holds them
+   (:class:`FeedWatch`: a shard that runs but hears nothing shows an empty sky);
 3. **the drone's own position**: its twin was measured within
    ``protect_max_age_s``, and its link agent does not report the autopilot's
    position unusable (no fix, out of range, implausible: see the link agent);
@@ -44,7 +47,7 @@ before take-off) is listed unprotected in the status but not alerted on.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -278,6 +281,78 @@ class RegionWatch:
         return set() if self.everywhere else {r for r in regions if self.gap(r)}
 
 
+class FeedWatch:
+    """Which regions' trackers are not fed: a live ingest said it had sent observations there
+    (:attr:`Surveillance.published`) that the shard owning the region, in a status it sent
+    well after, says it has not taken (:attr:`Tracking.heard`). One per judgement, over the
+    regions ingest sent to (the airspace with traffic): in the common case nothing is starved
+    and no drone pays anything.
+
+    A tracker that runs but is not fed (an access rule or a route that drops observations
+    only, a schema it cannot read) publishes fresh batches whose twins age out, and shows an
+    empty sky: without this the drone under it is called protected.
+
+    The rule. Ingest puts a batch before the status that lists it, so it has reached the
+    fabric by the time deconflict receives that status (at ``r_s``). A tracker status
+    received here ``slack_s`` or more after ``r_s`` must include it; one that does not is a
+    shard that did not take it (the slack is the tracker's age limit: a shard that far behind
+    is judged so elsewhere). So each shard's newest status is set against the newest ingest
+    status received ``slack_s`` before it, and the times compared are both the ingest's own
+    clock, so hosts' clocks never enter. A region traffic reaches now and then is not a false
+    alarm: its last batch is what must have been taken, not a steady rate. Two shards owning a
+    region (their batches are merged) feed it while either does; a region no live shard owns
+    is :class:`RegionWatch`'s to name."""
+
+    def __init__(self, now: float, sent: Mapping[str, Sequence[tuple[float, Surveillance]]],
+                 tracking: Sequence[tuple[float, Tracking, Ownership]], live_s: float, slack_s: float):
+        """``sent``: each ingest instance's statuses of the last seconds, oldest first, with when
+        each arrived; ``live_s``: an ingest whose newest is older is dead (:class:`Coverage`
+        says so) and asks nothing; ``slack_s``: as above, also the age of a live shard status."""
+        self.starved: dict[str, tuple[str, float | None]] = {}
+        """Region -> (the ingest instance whose observations its tracker lacks, the seconds of
+        them it lacks: None when it has taken none)."""
+        fed: set[str] = set()
+        shards = [(received, st, owner) for received, st, owner in tracking if now - received <= slack_s]
+        for instance, reports in sent.items():
+            if not reports or now - reports[-1][0] > live_s:
+                continue
+            for received, st, owner in shards:
+                base = next((r for rx, r in reversed(reports) if rx <= received - slack_s), None)
+                if base is None:
+                    continue  # not yet judged: no ingest status old enough to hold it to
+                took = st.heard.get(instance, {})
+                for region, put in base.published.items():
+                    if not owner.owns(region):
+                        continue
+                    newest = took.get(region)
+                    if newest is not None and newest >= put:
+                        fed.add(region)
+                    elif region not in self.starved:
+                        self.starved[region] = (instance, None if newest is None else put - newest)
+        for region in fed:
+            self.starved.pop(region, None)
+
+    def causes(self, regions: Iterable[str], most: int = 3) -> list[str]:
+        """The causes of the starved ones among ``regions``, one per ingest instance."""
+        if not self.starved:
+            return []
+        by_instance: dict[str, list[tuple[str, float | None]]] = {}
+        for region in regions:
+            if region in self.starved:
+                instance, lag = self.starved[region]
+                by_instance.setdefault(instance, []).append((region, lag))
+        out = []
+        for instance, named in by_instance.items():
+            names = [r for r, _lag in named]
+            more = f" and {len(names) - most} more" if len(names) > most else ""
+            which = f"region {names[0]}" if len(names) == 1 else f"regions {', '.join(names[:most])}{more}"
+            lags = [lag for _r, lag in named if lag is not None]
+            how = (f"it lacks the last {max(lags):.1f} s of ingest {instance}'s observations" if lags
+                   else f"it has taken none of ingest {instance}'s observations")
+            out.append(f"tracker of {which} not fed: {how}")
+        return out
+
+
 @dataclass(frozen=True)
 class TrackedRegions:
     """The regions tracked now, for conformance's "not heard" (a drone is said not heard only
@@ -299,7 +374,7 @@ def chain_breaks(now: float, limits: ChainLimits, twin: Twin | None, tracker_rx:
                  surveillance: Coverage, link_token: bool,
                  link: tuple[float, LinkState] | None, path: CommandPath | None,
                  tracker_shedding: bool = False, near: Iterable[str] = (),
-                 regions: RegionWatch | None = None) -> list[str]:
+                 regions: RegionWatch | None = None, feeds: FeedWatch | None = None) -> list[str]:
     """Every broken link of one flying drone's protection chain, as causes ('' none: protected).
 
     ``surveillance``: what the live ingests' stations hear (:class:`Coverage`, built once for
@@ -309,7 +384,7 @@ def chain_breaks(now: float, limits: ChainLimits, twin: Twin | None, tracker_rx:
     ``tracker_shedding``: that batch says its shard is dropping observations (behind: its
     twins of the traffic around the drone miss reports, however fresh the batch is);
     ``near``: the regions within reach of the drone (its own is judged by its batch), judged
-    by ``regions``."""
+    by ``regions``; ``feeds``: whether the trackers of its own and those are fed."""
     causes: list[str] = []
     if twin is None:
         causes.append("no twin of the drone")
@@ -325,6 +400,8 @@ def chain_breaks(now: float, limits: ChainLimits, twin: Twin | None, tracker_rx:
             causes.append(f"tracker of region {twin.region} behind (dropping observations)")
         if regions is not None:
             causes += regions.causes(r for r in near if r != twin.region)
+        if feeds is not None:
+            causes += feeds.causes([twin.region, *(r for r in near if r != twin.region)])
         cause = surveillance.cause(twin.lat, twin.lon, limits.coverage_margin_m)
         if cause:
             causes.append(cause)

@@ -8,6 +8,7 @@ import queue
 import threading
 import time
 import uuid
+from collections import deque
 from dataclasses import replace
 
 import msgspec
@@ -21,6 +22,7 @@ from services.common.logs import log
 from services.common.registry import RegistryView
 from services.common.runtime import handle_until, instance_id, next_slot, settle_gc
 from services.common.schemas import (
+    FEED_KEPT_S,
     FLYING_STATES,
     Alert,
     Claim,
@@ -64,6 +66,7 @@ from services.deconflict.protection import (
     ChainLimits,
     CommandPath,
     Coverage,
+    FeedWatch,
     ProtectionEvent,
     ProtectionWatch,
     RegionWatch,
@@ -101,6 +104,8 @@ DEPARTED_KEPT = 10_000
 """Held twins past which they are pruned as they come, not only by the cycle."""
 UNTRACKED = Gauge("dacm_deconflict_untracked_regions",
                   "Regions within reach of a drone this instance judges that no live tracker shard tracks now")
+UNFED = Gauge("dacm_deconflict_unfed_regions",
+              "Regions a live ingest sends observations to that the tracker shard owning them has not taken")
 RESENT = Counter("dacm_deconflict_resent_commands_total",
                  "Commands sent again because their result said they were not carried out", ["result"])
 SUPPRESSED = Counter("dacm_deconflict_suppressed_commands_total",
@@ -185,6 +190,11 @@ class Deconflict:
         self.paths: dict[str, CommandPath] = {}
         self.resender = Resender()
         self.surveillance: dict[str, tuple[float, Surveillance]] = {}
+        self.sent: dict[str, deque[tuple[float, Surveillance]]] = {}
+        """Each ingest instance's statuses of the last ``FEED_KEPT_S``, with when each arrived
+        (:class:`FeedWatch` holds a tracker's status to one received well before it)."""
+        self.unfed: set[str] = set()
+        """Regions whose tracker was not fed at the last judgement (logged as it changes)."""
         """Each ingest instance's last status, with when it arrived (local clock)."""
         self.cycle_took_s = 0.0
         """How long the last regular cycle took, publications included (its own processing is part
@@ -470,7 +480,7 @@ class Deconflict:
             elif kind == "surveillance":
                 status = decode(payload, Surveillance)
                 self.heard(status.t)
-                self.surveillance[status.instance] = (time.time(), status)
+                self.hear_surveillance(status)
             elif kind == "link":
                 state = decode(payload, LinkState)
                 self.heard(state.t)
@@ -489,6 +499,19 @@ class Deconflict:
                     result=ack.result, detail=ack.detail)
         except DecodeError as err:
             log(logger, logging.WARNING, "malformed message", key=key, error=str(err)[:200])
+
+    def hear_surveillance(self, status: Surveillance) -> None:
+        """Keep an ingest's newest status (its stations) and those of the last ``FEED_KEPT_S``
+        (what it had sent; an instance silent that long asks nothing of the trackers)."""
+        now = time.time()
+        self.surveillance[status.instance] = (now, status)
+        history = self.sent.setdefault(status.instance, deque())
+        history.append((now, status))
+        for instance, reports in list(self.sent.items()):
+            while reports and now - reports[0][0] > FEED_KEPT_S:
+                reports.popleft()
+            if not reports:
+                del self.sent[instance]
 
     def hear_tracking(self, key: str, status: Tracking) -> None:
         """Keep a tracker shard's status under the group its key names (the one its sender
@@ -698,6 +721,9 @@ class Deconflict:
         mine = {d: tw for d, tw in newest_by_drone(twins).items() if d in active}
         surveillance = Coverage(now, list(self.surveillance.values()), self.limits.surveillance_max_age_s)
         regions = RegionWatch(now, list(self.tracking.values()), self.limits.tracker_max_age_s)
+        feeds = FeedWatch(now, self.sent, list(self.tracking.values()),
+                          self.limits.surveillance_max_age_s, self.limits.tracker_max_age_s)
+        self._say_unfed(feeds)
         breaks = {}
         reached: set[str] = set()
         for drone in active:
@@ -705,7 +731,7 @@ class Deconflict:
             near: list[str] = []
             if tw is not None:
                 self.regions[drone] = tw.region
-                if not regions.everywhere:  # else nothing to name, and small tiles are many
+                if not regions.everywhere or feeds.starved:  # else nothing to name, and small tiles are many
                     near = regions_near(tw.lat, tw.lon, self.settings.deconflict.halo_m,
                                         self.settings.grid.tile_deg)
                     reached.update(near)
@@ -715,7 +741,7 @@ class Deconflict:
             breaks[drone] = chain_breaks(now, self.limits, tw, self.batch_rx.get(tw.region) if tw else None,
                                          surveillance, drone in self.links, self.link_states.get(drone),
                                          self.paths.get(drone), batch is not None and batch.shedding,
-                                         near, regions)
+                                         near, regions, feeds)
             if drone in self.failed:
                 breaks[drone].append(f"its deconfliction failed ({self.failed[drone]})")
             if self.cycle_took_s > self.settings.deconflict.cycle_budget_s:
@@ -743,6 +769,17 @@ class Deconflict:
         for drone in set(self.paths) - set(registry.drones):
             del self.paths[drone]
         return puts
+
+    def _say_unfed(self, feeds: FeedWatch) -> None:
+        """Log each region as its tracker stops (and starts again) being fed, and count them."""
+        UNFED.set(len(feeds.starved))
+        for region in sorted(set(feeds.starved) - self.unfed):
+            instance, lag = feeds.starved[region]
+            log(logger, logging.WARNING, "tracker not fed", region=region, ingest=instance,
+                behind_s=None if lag is None else round(lag, 2))
+        for region in sorted(self.unfed - set(feeds.starved)):
+            log(logger, logging.INFO, "tracker fed again", region=region)
+        self.unfed = set(feeds.starved)
 
     def monitor_conformance(self, registry: RegistryView, twins: list[Twin], now: float
                             ) -> list[tuple[str, bytes]]:

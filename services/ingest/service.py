@@ -29,7 +29,7 @@ from services.common.config import Settings, StationConfig
 from services.common.keys import Keys
 from services.common.logs import log
 from services.common.runtime import instance_id, settle_gc
-from services.common.schemas import ObsBatch, StationStatus, Surveillance, encode
+from services.common.schemas import FEED_KEPT_S, ObsBatch, StationStatus, Surveillance, encode
 from services.common.session import open_session
 from services.ingest.aircraft_json import parse_document
 from services.ingest.datagram_auth import AuthError, Verifier
@@ -115,6 +115,8 @@ class Ingest:
         self.tcp_port = 0
         self.verifier = Verifier()
         self.instance = instance_id()
+        self.published: dict[str, float] = {}
+        """Region -> when this instance last sent observations to it (said in ``surveillance``)."""
         for c in cfg.stations:
             if not c.everywhere and (c.lat is None or c.lon is None or c.range_m <= 0):
                 log(logger, logging.WARNING, "station has no position and range: it covers no "
@@ -328,9 +330,11 @@ class Ingest:
         for region, batch in self.merger.take_batches().items():
             for i in range(0, len(batch), 1000):
                 part = batch[i:i + 1000]
-                session.put(self.keys.obs(region), encode(ObsBatch(t=now, region=region, obs=part)))
+                session.put(self.keys.obs(region), encode(ObsBatch(t=now, region=region, obs=part,
+                                                                   instance=self.instance)))
                 PUBLISHED.inc(len(part))
                 HELD.observe(max(0.0, time.time() - min(o.rx_t or now for o in part)))
+            self.published[region] = now
         self.merger.expire(now)
         for st in self.stations.status(now):
             DELAY.labels(st["id"]).set(st["delay_s"])
@@ -347,7 +351,8 @@ class Ingest:
                 healthy, why = self.stations.judge_health(c.id, now, silent)
                 out.append(StationStatus(id=c.id, healthy=healthy, reason=why, lat=c.lat, lon=c.lon,
                                          range_m=c.range_m, everywhere=c.everywhere))
-        return encode(Surveillance(t=now, instance=self.instance, stations=out))
+        self.published = {r: t for r, t in self.published.items() if now - t <= FEED_KEPT_S}
+        return encode(Surveillance(t=now, instance=self.instance, stations=out, published=dict(self.published)))
 
     def status(self, now: float) -> bytes:
         with self.lock:

@@ -26,6 +26,7 @@ from services.common.logs import log
 from services.common.registry import RegistryView
 from services.common.runtime import handle_until, next_slot, settle_gc
 from services.common.schemas import (
+    FEED_KEPT_S,
     DecodeError,
     ObsBatch,
     Observation,
@@ -86,6 +87,8 @@ class Tracker:
         self.pending_obs = 0
         self.shed_t = -float("inf")
         """When observation batches were last dropped unfused (this host's clock)."""
+        self.heard: dict[str, tuple[float, dict[str, float]]] = {}
+        """Ingest instance -> (when last heard, this host's clock; region -> newest batch ``t``)."""
 
     def handle(self, key: str, payload: bytes, arrived: float | None = None) -> None:
         kind = self.keys.chunk(key, 0)
@@ -100,6 +103,7 @@ class Tracker:
                 if self.own.owns(obs_batch.region):
                     self.pending.append((received, obs_batch))
                     self.pending_obs += len(obs_batch.obs)
+                    self.took(obs_batch, received)
                 return
             self.fuse_pending()  # what came before this message is fused before it
             if kind == "telemetry":
@@ -224,12 +228,31 @@ class Tracker:
         TWINS.set(len(self.table))
         return puts
 
+    def took(self, batch: ObsBatch, received: float) -> None:
+        """Note the newest batch taken from its ingest instance in its region, for the status."""
+        _last, regions = self.heard.setdefault(batch.instance, (received, {}))
+        regions[batch.region] = max(batch.t, regions.get(batch.region, batch.t))
+        self.heard[batch.instance] = (received, regions)
+
+    def heard_lately(self, now: float) -> dict[str, dict[str, float]]:
+        """What :meth:`took` noted within ``FEED_KEPT_S`` (ingest instances gone that long, and
+        regions whose newest batch is that much older than the instance's newest, are let go)."""
+        for instance, (last, regions) in list(self.heard.items()):
+            if now - last > FEED_KEPT_S:
+                del self.heard[instance]
+                continue
+            newest = max(regions.values())
+            for region in [r for r, t in regions.items() if newest - t > FEED_KEPT_S]:
+                del regions[region]
+        return {instance: dict(regions) for instance, (_last, regions) in self.heard.items()}
+
     def status(self, now: float) -> Tracking:
         """What this shard tracks, said after its batches each cycle: a frozen or dead shard
         goes silent, and an empty region it owns is still seen to be tracked."""
         shard = f"{self.own.shard[0]}/{self.own.shard[1]}" if self.own.shard else ""
         return Tracking(t=now, instance=self.instance, group=self.group, regions=sorted(self.own.regions),
-                        shard=shard, shedding=self.shedding(now), twins=len(self.table))
+                        shard=shard, shedding=self.shedding(now), twins=len(self.table),
+                        heard=self.heard_lately(now))
 
     def sync_registry(self, registry: RegistryView) -> None:
         for drone_id, drone in registry.drones.items():
