@@ -105,12 +105,15 @@ def fly(stack: Stack, fault: Callable[[Run], None], vehicle_feeds: bool = True,
         min_telemetry: int = 30, heal: tuple[float, Callable[[Run], None]] | None = None,
         done: Callable[[Run], bool] | None = None,
         trackers: tuple[tuple[str, tuple[str, ...]], ...] = (("tracker", ()),),
-        stations: list[dict] | None = None, side_feed: list[str] | None = None) -> Run:
+        stations: list[dict] | None = None, side_feed: list[str] | None = None,
+        feed_until_s: float | None = None) -> Run:
     """A head-on encounter with ``fault`` injected FAULT_AT_S after take-off (and ``heal``'s
     action that many seconds after the fault), until past the closest approach or ``done``;
     ``trackers``: each tracker process's name and arguments (one for every region by default);
     ``stations``: ingest's stations (default: the grid's and the rogue's, both around the drone);
-    ``side_feed``: the arguments of a second ``sim feed`` process, ``side-feed``."""
+    ``side_feed``: the arguments of a second ``sim feed`` process, ``side-feed``;
+    ``feed_until_s``: the station's feed relays the intruder only until this long after
+    take-off, and keep-alives after (its receiver dies, its uplink lives)."""
     keys = Keys()
     stack.env["DACM_INGEST__STATIONS"] = json.dumps(stations or [
         {"id": STATION, "key": KEYS[STATION], "lat": 47.4, "lon": 8.5, "range_m": 50_000},
@@ -148,7 +151,8 @@ def fly(stack: Stack, fault: Callable[[Run], None], vehicle_feeds: bool = True,
                 *(["--feed", f"127.0.0.1:{stack.udp_port}", *seal_arg] if vehicle_feeds else []))
     stack.start("link", "link", "--drone", DRONE, "--mavlink", f"udpout:127.0.0.1:{mav}")
     stack.start("feed", "sim", "feed", "--ingest", f"127.0.0.1:{stack.udp_port}",
-                "--intruder", sc.intruder.spec(), "--rate", "2", *seal_arg)
+                "--intruder", sc.intruder.spec(), "--rate", "2", *seal_arg,
+                *(["--window", f"{run.t0 - 60},{run.t0 + feed_until_s}"] if feed_until_s is not None else []))
     if side_feed:
         stack.start("side-feed", "sim", "feed", "--ingest", f"127.0.0.1:{stack.udp_port}", *side_feed)
     run.fault_t = run.t0 + FAULT_AT_S
@@ -200,10 +204,11 @@ def report(case: str, run: Run, said: Alert | None) -> None:
           f"{f'{said.t - run.fault_t:.2f} s: {said.reason}' if said else 'protected throughout'} | {held} |")
 
 
-def assert_safe_state_carried_out(run: Run) -> None:
+def assert_safe_state_carried_out(run: Run, said_after_s: float = 2.0) -> None:
+    """``said_after_s``: the longest the fault may take to be said (the safe state follows)."""
     acks = run.safe_state_acks()
     assert acks, f"no safe state: acks {[(a.id, a.result, a.detail) for a in run.acks]}"
-    assert acks[0].t - run.fault_t <= SAFE_AFTER_S + 4.0, acks[0]
+    assert acks[0].t - run.fault_t <= said_after_s + SAFE_AFTER_S + 2.0, acks[0]
     after = [t for t in run.telemetry if t.t > acks[0].t + 2.0]
     assert after and all(t.mode == "GUIDED" and math.hypot(t.ve, t.vn) < 1.5 for t in after[-5:]), after[-3:]
 
@@ -289,6 +294,39 @@ def test_a_dead_station_beside_the_drones_own_is_said_though_its_own_hears_it(st
     assert run.losses_while_protected() == []
     assert_safe_state_carried_out(run)
     report("the station beside the drone's goes silent (its sender frozen)", run, said)
+
+
+@pytest.mark.timeout(150)
+def test_a_station_whose_receiver_dies_behind_a_live_uplink_is_said_deaf(stack: Stack, cont) -> None:
+    """``grid``, over the drone (20 km), relays the intruder until the fault and only its
+    keep-alives after: heard, but deaf. ``side``, 16 km east (9 km), hears three parked
+    aircraft 8-9 km east of the drone, well inside ``grid``'s range: the evidence. Before,
+    ``grid`` stayed healthy and the drone protected with nobody hearing its airspace; now,
+    once ``grid`` has relayed nothing for ``deaf_after_s`` (4 s here) while others heard three
+    aircraft within half its range, it is not healthy, and the drone is unprotected naming it."""
+    from services.common.geodesy import destination
+
+    stack.env["DACM_INGEST__DEAF_AFTER_S"] = "4"
+    sc = head_on(0.0, encounter_s=ENCOUNTER_S)
+    side = [float(v) for v in destination(sc.start[0], sc.start[1], 90.0, 16_000.0)]
+    side_key = "7c" * 32
+    stations = [{"id": STATION, "key": KEYS[STATION], "lat": sc.start[0], "lon": sc.start[1], "range_m": 20_000},
+                {"id": "side", "key": side_key, "lat": side[0], "lon": side[1], "range_m": 9_000}]
+    parked = []
+    for k, (bearing, dist) in enumerate(((85.0, 8_500.0), (90.0, 8_000.0), (95.0, 8_800.0))):
+        lat, lon = (float(v) for v in destination(sc.start[0], sc.start[1], bearing, dist))
+        parked += ["--intruder", f"4C000{k},{lat},{lon},1500.0,0.0,0.0,{time.time():.3f},PARK{k},ADB"]
+    run = fly(stack, lambda run: None, vehicle_feeds=False, done=held_and_unprotected, stations=stations,
+              side_feed=[*parked, "--rate", "2", "--seal", f"side:{side_key}"], feed_until_s=FAULT_AT_S)
+    said = [a for a in run.unprotected_after_fault() if "deaf" in a.reason]
+    assert said, [(a.level, a.reason) for a in run.alerts]
+    delay = said[0].t - run.fault_t
+    assert delay <= 4.0 + SAY_WITHIN_S, f"said after {delay:.2f} s: {said[0].reason}"
+    assert f"{STATION} deaf: relayed no aircraft for" in said[0].reason and "heard 3 within 10 km" in said[0].reason
+    assert run.losses_while_protected() == []
+    assert_safe_state_carried_out(run, said_after_s=4.0 + SAY_WITHIN_S)
+    report("the station over the drone goes deaf (its receiver dies, its keep-alives go on; deaf_after_s 4)",
+           run, said[0])
 
 
 @pytest.mark.timeout(150)

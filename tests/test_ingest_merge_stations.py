@@ -291,3 +291,45 @@ def test_a_faulty_fifth_station_does_not_move_the_twins() -> None:
     faulty, honest = st.health["st4"], [st.health[f"st{k}"] for k in range(4)]
     assert faulty.implausible > 50 and all(h.implausible * 10 < faulty.implausible for h in honest), (
         faulty.implausible, [h.implausible for h in honest])
+
+
+def test_a_station_that_keeps_sending_but_relays_no_aircraft_while_others_hear_them_is_deaf() -> None:
+    """Its keep-alives keep it 'heard', but its receiver is dead: three aircraft others heard
+    within half its range over 15 s, none from it, so it is not healthy and covers no drone.
+    One aircraft is not enough evidence (an empty-sky station is not deaf), nor is a quiet sky,
+    nor are aircraft far out at its range's edge; one record of its own and it is itself again."""
+    import numpy as np
+
+    from services.common.geodesy import destination
+
+    cfg = [StationConfig(id="deaf", source="10.0.0.1", insecure=True, lat=47.4, lon=8.5, range_m=40_000),
+           StationConfig(id="good", source="10.0.0.2", insecure=True, lat=47.5, lon=8.6, range_m=40_000)]
+    st = Stations(cfg, deaf_after_s=15.0, deaf_aircraft=3, deaf_radius_fraction=0.5)
+    near = [destination(47.4, 8.5, b, 10_000.0) for b in (0.0, 120.0, 240.0)]  # 10 km: well inside
+    edge = destination(47.4, 8.5, 90.0, 30_000.0)  # 30 km: beyond half its range
+
+    def tick(t: float, which: list[int], far: bool = False) -> None:
+        st.enqueue("good", ["r"], t)
+        st.heard("deaf", t)  # its keep-alive
+        ids = [f"AC{k}" for k in which] + (["EDGE"] if far else [])
+        pts = [near[k] for k in which] + ([edge] if far else [])
+        st.check_hearing(t, ids, np.array([float(p[0]) for p in pts]), np.array([float(p[1]) for p in pts]),
+                         [["good"]] * len(ids))
+
+    for t in range(100, 117):  # one aircraft only, and one at the edge, for 16 s
+        tick(float(t), [0], far=True)
+    assert st.judge_health("deaf", 116.0, 1.25) == (True, "")
+    for t in range(117, 121):  # the two others fly in
+        tick(float(t), [0, 1, 2])
+    # An aircraft whose last report was its own is no evidence against it.
+    st.check_hearing(121.0, ["OWN"], np.array([47.4]), np.array([8.5]), [["deaf", "good"]])
+    assert "OWN" not in st.health["deaf"].nearby
+    healthy, why = st.judge_health("deaf", 120.0, 1.25)
+    assert not healthy and why == "deaf: relayed no aircraft for 20 s while other stations heard 3 within 20 km of it"
+    assert st.judge_health("good", 120.0, 1.25) == (True, "")  # it relays: never looked at
+    st.enqueue("deaf", ["r"], 121.0)  # it relays an aircraft again
+    assert st.judge_health("deaf", 121.0, 1.25) == (True, "")
+    # With the check off (deaf_after_s 0), never judged so.
+    off = Stations(cfg)
+    off.check_hearing(200.0, ["A", "B", "C"], np.full(3, 47.4), np.full(3, 8.5), [["good"]] * 3)
+    assert off.deaf("deaf", 500.0) == ""

@@ -80,3 +80,32 @@ def test_simulated_stations_range_drop_latency_and_noise() -> None:
     assert 0 < moved < 60  # 10 m sigma noise
     st.close()
     rx.close()
+
+
+def test_a_sealed_station_sends_several_aircraft_of_one_tick_that_ingest_all_opens() -> None:
+    """Each sealed datagram's counter must rise: three aircraft reported in one tick went out
+    with one counter, and ingest refused all but the first as replays."""
+    import socket
+    import time
+
+    from services.ingest.datagram_auth import Verifier
+    from services.sim.station import SimulatedStations
+
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(2.0)
+    key = bytes.fromhex("7c" * 32)
+    st = SimulatedStations(rx.getsockname(), [], sealed_as=("side", key))
+    now = time.time()
+    for k in range(3):
+        st.report(47.0, 8.0, lambda la, lo, k=k: f"AC{k}".encode(), now)
+    verifier = Verifier()
+    bodies = []
+    while len(bodies) < 3:
+        data = rx.recv(2000)
+        opened = verifier.open(data, lambda s: key if s == "side" else None, time.time())
+        if not opened.body.startswith(b"!STATUS"):
+            bodies.append(opened.body)
+    assert bodies == [b"AC0", b"AC1", b"AC2"]
+    st.close()
+    rx.close()

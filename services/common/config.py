@@ -137,6 +137,15 @@ class IngestConfig(Section):
     quarantine_ratio: float = Field(0.2, gt=0, le=1)
     quarantine_min: int = Field(20, ge=1)
     quarantine_s: float = Field(300.0, gt=0)
+    deaf_after_s: float = Field(15.0, ge=0)
+    """A station that sends (keep-alives) but has relayed no aircraft for this long, while other
+    stations heard ``deaf_aircraft`` or more within ``deaf_radius_fraction`` of its range of it
+    in that time, is deaf (a dead receiver or antenna behind a live uplink), not healthy, and
+    covers no drone; 0: never judged so. Without it such a station's disc counted as heard."""
+    deaf_aircraft: int = Field(3, ge=1)
+    deaf_radius_fraction: float = Field(0.5, gt=0, le=1)
+    """Of the station's ``range_m``: well inside it, where a working receiver hears every
+    transponder the grid hears (at its edge, terrain and low altitude may hide one)."""
     station_queue: int = Field(20_000, ge=1)
     """Records queued per station; past it the station's oldest entries make room for its new
     ones (flow control: counted as ``flow_control``)."""

@@ -416,6 +416,22 @@ class Merger:
         if entry.raw:
             self.copies[entry.raw] = entry
 
+    def live(self, now: float, within_s: float) -> tuple[list[str], np.ndarray, np.ndarray, list[list[str]]]:
+        """The transponders whose last accepted report is within ``within_s`` of ``now``: ids,
+        where, and the stations that reported that time step (newest first, from the end of
+        :attr:`last`, which is in the order of acceptance: the cost is theirs only, and a late
+        report accepted lately ends the scan early, which leaves some out, never adds one)."""
+        ids, lat, lon, by = [], [], [], []
+        for ident in reversed(self.last):
+            o = self.last[ident].obs
+            if now - o.t > within_s:
+                break
+            ids.append(ident)
+            lat.append(o.lat)
+            lon.append(o.lon)
+            by.append(o.stations)
+        return ids, np.array(lat, dtype=float), np.array(lon, dtype=float), by
+
     def expire(self, now: float) -> int:
         """Forget transponders silent for longer than the stale age (bounded memory), oldest
         first. Entries are in the order they were accepted, and a report is accepted at most

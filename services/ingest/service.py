@@ -92,6 +92,8 @@ def kernel_time(ancillary: list[tuple[int, int, bytes]]) -> float:
 
 
 SURVEILLANCE_PERIOD_S = 0.25
+LIVE_S = 2.0
+"""Aircraft whose last accepted report is this recent are heard now (the deaf-station check)."""
 """Ingest says it runs, and how its stations are, this often (from its main loop: a frozen
 ingest goes silent)."""
 STATUS_LINE = "!STATUS"
@@ -104,7 +106,8 @@ class Ingest:
         cfg = settings.ingest
         self.keys = Keys(settings.zenoh.prefix)
         self.stations = Stations(cfg.stations, cfg.quarantine_ratio, cfg.quarantine_min,
-                                 cfg.quarantine_s, cfg.station_queue)
+                                 cfg.quarantine_s, cfg.station_queue, cfg.deaf_after_s, cfg.deaf_aircraft,
+                                 cfg.deaf_radius_fraction)
         self.merger = Merger(MergeSettings(cfg.duplicate_window_s, cfg.max_age_s,
                                            cfg.max_future_s, settings.grid.tile_deg))
         self.sbs = {c.id: SbsDecoder(c.id) for c in cfg.stations if c.format == "sbs"}
@@ -347,6 +350,7 @@ class Ingest:
         silent = self.settings.ingest.station_silent_s
         out = []
         with self.lock:
+            self.stations.check_hearing(now, *self.merger.live(now, LIVE_S))
             for c in self.settings.ingest.stations:
                 healthy, why = self.stations.judge_health(c.id, now, silent)
                 out.append(StationStatus(id=c.id, healthy=healthy, reason=why, lat=c.lat, lon=c.lon,

@@ -17,9 +17,15 @@ from collections import deque
 from dataclasses import dataclass, field
 from itertools import islice, repeat
 
+import numpy as np
+
 from services.common.config import StationConfig
+from services.common.geodesy import haversine_m
 
 RATE_SMOOTHING_S = 10.0
+QUIET_CHECKED_S = 1.0
+"""A station that has relayed no aircraft for this long has the aircraft heard around it noted
+(:meth:`Stations.check_hearing`); one relaying is not looked at."""
 AHEAD_TOLERANCE_S = 0.5
 """A report whose delay is this far below its station's measured floor is stamped ahead."""
 FLOOR_RISE_S = 600.0
@@ -50,6 +56,11 @@ class Health:
     (its reports did not reach the tracker, however well it sends)."""
     rate_hz: float = 0.0
     last_seen: float = 0.0
+    last_record_t: float = 0.0
+    """When it last relayed an aircraft record (``last_seen`` counts its keep-alives too)."""
+    nearby: dict[str, float] = field(default_factory=dict)
+    """While it relays nothing: the aircraft other stations heard well inside its range, with
+    when (:meth:`Stations.check_hearing`); the evidence that it is deaf, not the sky empty."""
     delay_s: float = 0.0
     delay_floor: float | None = None
     """The lower envelope of (arrival - stamp): the station's clock offset plus its least delay,
@@ -90,6 +101,9 @@ class Health:
         self.floor_t = now
 
     def seen(self, n: int, now: float) -> None:
+        if n > 0:
+            self.last_record_t = now
+            self.nearby.clear()
         if self.last_seen:
             dt = max(now - self.last_seen, 1e-3)
             a = min(1.0, dt / RATE_SMOOTHING_S)
@@ -116,6 +130,12 @@ class Stations:
     quarantine_min: int = 20
     quarantine_s: float = 300.0
     queue_limit: int = 20_000
+    deaf_after_s: float = 0.0
+    """As ``ingest.deaf_after_s`` (0 here: the service passes its configuration's)."""
+    deaf_aircraft: int = 3
+    deaf_radius_fraction: float = 0.5
+    started: float | None = None
+    """The first hearing check: a station silent since before it counts as quiet from then."""
     health: dict[str, Health] = field(default_factory=dict)
     queues: dict[str, deque] = field(default_factory=dict)
 
@@ -271,9 +291,48 @@ class Stations:
         if run:
             h.plain(run)
 
+    def check_hearing(self, now: float, ids: list[str], lat: np.ndarray, lon: np.ndarray,
+                      by: list[list[str]]) -> None:
+        """Note, for each placed station that has relayed no aircraft for a second or more, which
+        of the aircraft other stations hear now (``ids`` at ``lat``, ``lon``, reported by ``by``:
+        the merge's live reports) are within ``deaf_radius_fraction`` of its range: if they pile
+        up while it stays quiet, it is deaf (:meth:`deaf`). Stations that relay are not looked
+        at, so a healthy grid pays nothing; one station alone over its airspace cannot be checked."""
+        if self.deaf_after_s <= 0 or not ids:
+            return
+        if self.started is None:
+            self.started = now
+        for c in self.configs:
+            if c.everywhere or c.lat is None or c.lon is None or c.range_m <= 0:
+                continue
+            h = self.health[c.id]
+            if now - max(h.last_record_t, self.started) < QUIET_CHECKED_S:
+                continue
+            inside = haversine_m(c.lat, c.lon, lat, lon) <= self.deaf_radius_fraction * c.range_m
+            for k in np.flatnonzero(inside).tolist():
+                if c.id not in by[k]:  # its own last word on it is no evidence against it
+                    h.nearby[ids[k]] = now
+            if len(h.nearby) > 4 * self.deaf_aircraft:  # bounded: only the recent ones matter
+                h.nearby = {i: t for i, t in h.nearby.items() if now - t <= self.deaf_after_s}
+
+    def deaf(self, station: str, now: float) -> str:
+        """'' unless the station is deaf: nothing relayed for ``deaf_after_s`` while others heard
+        ``deaf_aircraft`` or more well inside its range meanwhile; else why."""
+        h, c = self.health[station], self.by_id.get(station)
+        if self.deaf_after_s <= 0 or self.started is None or c is None:
+            return ""
+        quiet = now - max(h.last_record_t, self.started)
+        if quiet < self.deaf_after_s:
+            return ""
+        heard = sum(1 for t in h.nearby.values() if now - t <= self.deaf_after_s)
+        if heard < self.deaf_aircraft:
+            return ""
+        return (f"deaf: relayed no aircraft for {quiet:.0f} s while other stations heard {heard} within "
+                f"{self.deaf_radius_fraction * c.range_m / 1000:.0f} km of it")
+
     def judge_health(self, station: str, now: float, silent_s: float) -> tuple[bool, str]:
-        """(healthy, why not): heard within ``silent_s``, not quarantined, and none of its reports
-        dropped for ingest's overload within ``silent_s``."""
+        """(healthy, why not): heard within ``silent_s``, not quarantined, not deaf (:meth:`deaf`),
+        and none of its reports dropped for ingest's overload within ``silent_s``."""
         h = self.health[station]
         if now < h.quarantined_until:
             return False, "quarantined"
@@ -285,6 +344,9 @@ class Stations:
             return False, f"silent for {now - h.last_seen:.1f} s"
         if h.shed_t and now - h.shed_t <= silent_s:
             return False, "overload: ingest is behind, its reports waited too long and were dropped"
+        deaf = self.deaf(station, now)
+        if deaf:
+            return False, deaf
         return True, ""
 
     def status(self, now: float) -> list[dict]:

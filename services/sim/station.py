@@ -62,11 +62,19 @@ class SimulatedStations:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sealed_as = sealed_as
         self.next_status = 0.0
+        self.stamp = 0.0
+        """The last sealed datagram's stamp (its counter)."""
 
     def send(self, body: bytes, now: float) -> None:
-        """One datagram of records to ingest, sealed when this station has a key."""
+        """One datagram of records to ingest, sealed when this station has a key.
+
+        Each sealed datagram's counter is its stamp in microseconds and must rise
+        (services/ingest/datagram_auth.py refuses a repeat as a replay): datagrams sent within
+        one microsecond, several aircraft of one tick, are stamped two microseconds apart (they were
+        all dropped but the first)."""
         if self.sealed_as is not None:
-            body = seal(self.sealed_as[0], self.sealed_as[1], body, now)
+            self.stamp = max(now, self.stamp + 2e-6)
+            body = seal(self.sealed_as[0], self.sealed_as[1], body, self.stamp)
         for target in self.targets:
             self.sock.sendto(body, target)
 
