@@ -316,6 +316,8 @@ def test_a_station_that_keeps_sending_but_relays_no_aircraft_while_others_hear_t
         st.check_hearing(t, ids, np.array([float(p[0]) for p in pts]), np.array([float(p[1]) for p in pts]),
                          [["good"]] * len(ids))
 
+    assert not st.quiet(99.0)  # (the first look starts its clock)
+    assert st.quiet(99.5) is False and st.quiet(100.0)  # quiet a second: worth a look
     for t in range(100, 117):  # one aircraft only, and one at the edge, for 16 s
         tick(float(t), [0], far=True)
     assert st.judge_health("deaf", 116.0, 1.25) == (True, "")
@@ -325,7 +327,7 @@ def test_a_station_that_keeps_sending_but_relays_no_aircraft_while_others_hear_t
     st.check_hearing(121.0, ["OWN"], np.array([47.4]), np.array([8.5]), [["deaf", "good"]])
     assert "OWN" not in st.health["deaf"].nearby
     healthy, why = st.judge_health("deaf", 120.0, 1.25)
-    assert not healthy and why == "deaf: relayed no aircraft for 20 s while other stations heard 3 within 20 km of it"
+    assert not healthy and why == "deaf: relayed no aircraft for 21 s while other stations heard 3 within 20 km of it"
     assert st.judge_health("good", 120.0, 1.25) == (True, "")  # it relays: never looked at
     st.enqueue("deaf", ["r"], 121.0)  # it relays an aircraft again
     assert st.judge_health("deaf", 121.0, 1.25) == (True, "")

@@ -350,7 +350,8 @@ class Ingest:
         silent = self.settings.ingest.station_silent_s
         out = []
         with self.lock:
-            self.stations.check_hearing(now, *self.merger.live(now, LIVE_S))
+            if self.stations.quiet(now):  # a healthy grid pays nothing
+                self.stations.check_hearing(now, *self.merger.live(now, LIVE_S))
             for c in self.settings.ingest.stations:
                 healthy, why = self.stations.judge_health(c.id, now, silent)
                 out.append(StationStatus(id=c.id, healthy=healthy, reason=why, lat=c.lat, lon=c.lon,

@@ -291,6 +291,17 @@ class Stations:
         if run:
             h.plain(run)
 
+    def quiet(self, now: float) -> bool:
+        """Whether any placed station has relayed no aircraft for ``QUIET_CHECKED_S`` (only then
+        is :meth:`check_hearing` worth its look at the live aircraft)."""
+        if self.deaf_after_s <= 0:
+            return False
+        if self.started is None:
+            self.started = now
+        return any(now - max(self.health[c.id].last_record_t, self.started) >= QUIET_CHECKED_S
+                   for c in self.configs
+                   if not c.everywhere and c.lat is not None and c.lon is not None and c.range_m > 0)
+
     def check_hearing(self, now: float, ids: list[str], lat: np.ndarray, lon: np.ndarray,
                       by: list[list[str]]) -> None:
         """Note, for each placed station that has relayed no aircraft for a second or more, which
