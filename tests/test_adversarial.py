@@ -106,14 +106,15 @@ def fly(stack: Stack, fault: Callable[[Run], None], vehicle_feeds: bool = True,
         done: Callable[[Run], bool] | None = None,
         trackers: tuple[tuple[str, tuple[str, ...]], ...] = (("tracker", ()),),
         stations: list[dict] | None = None, side_feed: list[str] | None = None,
-        feed_until_s: float | None = None) -> Run:
+        feed_until_s: float | None = None, link_env: dict[str, str] | None = None) -> Run:
     """A head-on encounter with ``fault`` injected FAULT_AT_S after take-off (and ``heal``'s
     action that many seconds after the fault), until past the closest approach or ``done``;
     ``trackers``: each tracker process's name and arguments (one for every region by default);
     ``stations``: ingest's stations (default: the grid's and the rogue's, both around the drone);
     ``side_feed``: the arguments of a second ``sim feed`` process, ``side-feed``;
     ``feed_until_s``: the station's feed relays the intruder only until this long after
-    take-off, and keep-alives after (its receiver dies, its uplink lives)."""
+    take-off, and keep-alives after (its receiver dies, its uplink lives); ``link_env``: more
+    environment for the link agent's process."""
     keys = Keys()
     stack.env["DACM_INGEST__STATIONS"] = json.dumps(stations or [
         {"id": STATION, "key": KEYS[STATION], "lat": 47.4, "lon": 8.5, "range_m": 50_000},
@@ -149,7 +150,7 @@ def fly(stack: Stack, fault: Callable[[Run], None], vehicle_feeds: bool = True,
                 "--lon", str(lon), "--alt", str(alt), "--route", route_arg(sc.route),
                 "--speed", str(sc.cruise_ms), "--transponder", "EC0A01", "--start-at", str(run.t0),
                 *(["--feed", f"127.0.0.1:{stack.udp_port}", *seal_arg] if vehicle_feeds else []))
-    stack.start("link", "link", "--drone", DRONE, "--mavlink", f"udpout:127.0.0.1:{mav}")
+    stack.start("link", "link", "--drone", DRONE, "--mavlink", f"udpout:127.0.0.1:{mav}", env=link_env)
     stack.start("feed", "sim", "feed", "--ingest", f"127.0.0.1:{stack.udp_port}",
                 "--intruder", sc.intruder.spec(), "--rate", "2", *seal_arg,
                 *(["--window", f"{run.t0 - 60},{run.t0 + feed_until_s}"] if feed_until_s is not None else []))
@@ -327,6 +328,33 @@ def test_a_station_whose_receiver_dies_behind_a_live_uplink_is_said_deaf(stack: 
     assert_safe_state_carried_out(run, said_after_s=4.0 + SAY_WITHIN_S)
     report("the station over the drone goes deaf (its receiver dies, its keep-alives go on; deaf_after_s 4)",
            run, said[0])
+
+
+@pytest.mark.timeout(150)
+def test_a_link_agent_whose_clock_jumps_ahead_is_said(stack: Stack, cont, tmp_path) -> None:
+    """The link agent's host clock steps 2 s ahead mid-flight (a real process: libfaketime
+    preloaded, its offset read from a file the test rewrites; monotonic time untouched, as an
+    NTP step leaves it). Its telemetry, stamped by that clock, would make a stale position look
+    fresh and put the drone 2 s behind itself on its track: unprotected, naming the clock."""
+    from pathlib import Path
+
+    import libfaketime
+
+    offset = tmp_path / "faketime"
+    offset.write_text("+0\n")
+    lib = Path(libfaketime.__file__).parent / "vendor" / "libfaketime" / "src" / "libfaketime.so.1"
+    assert lib.exists(), lib
+    env = {"LD_PRELOAD": str(lib), "FAKETIME_TIMESTAMP_FILE": str(offset), "FAKETIME_NO_CACHE": "1",
+           "FAKETIME_DONT_FAKE_MONOTONIC": "1"}
+    run = fly(stack, lambda run: offset.write_text("+2\n"), done=held_and_unprotected, link_env=env)
+    said = said_in_time(run, "link agent of adv-drone: its clock 2.0 s ahead of deconflict's")
+    # The agent's own timers run on the monotonic clock: the step neither loses the autopilot
+    # nor trips its dead-man's switch early (its wall clock did both, 2.5 s "heartbeat age").
+    assert not [a for a in run.alerts if a.level == "link_lost"], [(a.level, a.reason) for a in run.alerts]
+    assert run.safe_state_acks()[0].t >= said.t + SAFE_AFTER_S - 0.5, (said.t, run.safe_state_acks()[0].t)
+    assert run.losses_while_protected() == []
+    assert_safe_state_carried_out(run)
+    report("the link agent's clock steps 2 s ahead (libfaketime)", run, said)
 
 
 @pytest.mark.timeout(150)

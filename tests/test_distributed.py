@@ -224,8 +224,9 @@ def test_router_restart_services_reconnect_by_themselves(mesh) -> None:
     alerts = drone_alerts(mesh, start)
     assert_alerts_paired(alerts)
     # The router of the drone's site cut its command path: its token went, and until the
-    # agent's subscriptions are back its echo of deconflict's heartbeats lags (both are that path).
-    assert all("no command link" in a["reason"] or "command path" in a["reason"]
+    # agent's subscriptions are back its echo of deconflict's heartbeats lags, and its state
+    # may come late once (all three are that path; on a loaded machine the last was seen).
+    assert all("no command link" in a["reason"] or "command path" in a["reason"] or "link agent silent" in a["reason"]
                for a in alerts if a["level"] == "unprotected"), [a["reason"] for a in alerts]
     # The api on c is back on the fabric too: the registry still answers from b's side.
     assert mesh["http"].get(f"/v1/drones/{DRONE}").status_code == 200

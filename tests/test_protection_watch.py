@@ -9,6 +9,7 @@ from services.common.schemas import LinkState, StationStatus, Surveillance, Trac
 from services.common.shards import Ownership, regions_near, shard_of
 from services.deconflict.protection import (
     ChainLimits,
+    ClockWatch,
     CommandPath,
     Coverage,
     FeedWatch,
@@ -207,6 +208,31 @@ def test_a_starved_region_within_reach_is_a_cause_and_many_are_said_in_one() -> 
     assert cause == (f"tracker of regions {', '.join(near[:3])} and 37 more not fed: it lacks the last "
                      "1.3 s of ingest i1's observations")
     assert w.causes(["n47e008"]) == [] and len(w.causes([far])) == 1
+
+
+def test_a_senders_clock_is_its_least_lag_over_the_window_ahead_or_behind() -> None:
+    """Arrival minus stamp: the least over 10 s is the clock's offset plus the quickest
+    delivery, so one message held up says nothing, and one stamped ahead says a clock ahead."""
+    w = ClockWatch(0.25)
+    for k in range(20):  # 5 Hz, delivered in 5-400 ms: the least is 5 ms
+        w.heard("link agent of d1", NOW + k * 0.2, NOW + k * 0.2 + (0.4 if k % 3 else 0.005))
+    assert abs(w.lag("link agent of d1", NOW + 4.0) - 0.005) < 1e-9 and w.cause("link agent of d1", NOW + 4.0) == ""
+    # Its clock jumps 2 s ahead: every message after is stamped in our future.
+    w.heard("link agent of d1", NOW + 6.0, NOW + 4.01)
+    assert w.cause("link agent of d1", NOW + 4.1) == "link agent of d1: its clock 2.0 s ahead of deconflict's"
+    # Behind by 1.5 s, every message: its stamps cannot be trusted either.
+    for k in range(10):
+        w.heard("tracker of region n47e008", NOW + k * 0.2 - 1.5, NOW + k * 0.2 + 0.01)
+    assert w.cause("tracker of region n47e008", NOW + 2.0) == (
+        "tracker of region n47e008: its stamps 1.5 s behind deconflict's clock (its clock behind, or every "
+        "message that late)")
+    # Put right: once the window holds only agreeing messages, it agrees again; a sender
+    # silent for the window asks nothing.
+    for k in range(60):
+        w.heard("link agent of d1", NOW + 5 + k * 0.2, NOW + 5 + k * 0.2 + 0.01)
+    assert w.cause("link agent of d1", NOW + 16.8) == ""
+    assert w.lag("tracker of region n47e008", NOW + 30.0) is None
+    assert w.cause("never heard", NOW) == ""
 
 
 def test_only_a_station_said_to_hear_everywhere_does_and_one_healthy_station_is_enough() -> None:
@@ -467,6 +493,39 @@ def test_deconflict_holds_each_tracker_status_to_what_ingest_had_said_well_befor
     assert len([m for m in said if "tracker not fed" in m]) == 1 and len([m for m in said if "fed again" in m]) == 1, said
 
 
+def test_deconflict_judges_the_clocks_of_what_it_hears() -> None:
+    """The service's shell, no fabric: the link agent's state stamped 2 s in our future (its
+    clock ahead: the drone's telemetry carries it) leaves the drone unprotected, naming it;
+    likewise the region's tracker, and an ingest; agreeing clocks, protected."""
+    import time as clock
+
+    import msgspec
+
+    from services.common.schemas import Protection, TwinBatch, decode, encode
+    from services.deconflict.service import LINK_UP
+
+    d, registry, keys = shell([(47.4, 8.5), (47.4, 8.51)])
+    now = clock.time()
+
+    def judged(link_ahead: float = 0.0, tracker_ahead: float = 0.0, ingest_ahead: float = 0.0) -> Protection:
+        d.clocks.lags.clear()
+        t = clock.time()
+        d.handle(keys.twin("n47e008"), encode(TwinBatch(t=t + tracker_ahead, region="n47e008",
+                                                        twins=[twin(t_meas=t - 0.1)])))
+        d.handle(keys.surveillance("i1"), encode(msgspec.structs.replace(ingest(received=t)[1], t=t + ingest_ahead)))
+        d.handle(keys.link("d1"), encode(link(received=t + link_ahead)[1]))
+        d.next_status = 0.0
+        return decode(dict(d.protection(registry, now, d.twins(now)))[keys.protection(d.instance)], Protection)
+
+    d.handle(keys.alive("link", "d1"), LINK_UP)
+    d.shard_step(registry, d.twins(now), now)
+    assert judged().protected == ["d1"]
+    assert judged(link_ahead=2.0).causes["d1"] == "link agent of d1: its clock 2.0 s ahead of deconflict's"
+    assert judged(tracker_ahead=1.0).causes["d1"] == "tracker of region n47e008: its clock 1.0 s ahead of deconflict's"
+    assert judged(ingest_ahead=-3.0).causes["d1"].startswith("ingest i1: its stamps 3.0 s behind")
+    assert judged().protected == ["d1"]
+
+
 def test_a_drone_crossing_into_the_next_region_keeps_its_twin_between_the_two_regions_batches() -> None:
     """The tracker publishes both regions' batches in one cycle, but a cycle of ours may run
     between them: the twin the first batch dropped is held until the second has it (it had
@@ -516,6 +575,7 @@ def test_a_drone_on_the_ground_is_neither_protected_nor_avoided_with_and_a_lost_
     from services.deconflict.service import LINK_UP
 
     d, registry, keys = shell([(47.4, 8.5), (47.4, 8.51), (47.41, 8.51)], speed_ms=7.0)
+    d.clocks = ClockWatch(10.0)  # its time is simulated: stamps seconds apart, all handled at once
     now = clock.time()
 
     def hear(t: float, lat: float = 47.4, lon: float = 8.5, ve: float = 10.0, **state) -> None:

@@ -253,6 +253,11 @@ class DeconflictConfig(Section):
     received this long after an ingest status holds what that ingest had sent (it is fed) ..."""
     link_state_max_age_s: float = Field(1.5, gt=0)
     """... its link agent's state (twice a second) arrived this recently ..."""
+    clock_max_offset_s: float = Field(0.25, gt=0)
+    """... the clocks of its link agent, its region's tracker and every live ingest agree with
+    this host's to within this (the least lag of their messages over 10 s: services/deconflict/
+    protection.py ClockWatch): a drone's telemetry carries its link agent's clock, and a
+    second's error misplaces a 30 m/s drone by 30 m. Hosts kept by NTP agree to milliseconds ..."""
     cycle_budget_s: float = Field(0.5, gt=0)
     """... deconflict's own last cycle took no longer than this (its processing is part of
     ``response_time_s``: a shard whose cycles overrun this answers too late to be relied on) ..."""

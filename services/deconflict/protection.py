@@ -32,7 +32,11 @@ is whole for the airspace around it, as seen by deconflict in this cycle:
    ``expired`` after the last good one, breaks it; a command still without
    an answer when heartbeats sent after its deadline come back was lost on
    the way, and is counted and let go);
-5. **deconflict's own cycle**: its last cycle took no longer than
+5. **clocks**: the clocks of the link agent, of the tracker of the drone's region
+   and of every live ingest agree with deconflict's to ``clock_max_offset_s``
+   (:class:`ClockWatch`): a drone's telemetry is stamped by its link agent, and
+   a clock ahead makes a stale position look fresh and misplaces the drone;
+6. **deconflict's own cycle**: its last cycle took no longer than
    ``cycle_budget_s`` (the service judges this beside the chain: its
    processing is part of ``response_time_s``); this runs in the cycle, so it
    cannot see its own death; the api watches deconflict's protection status
@@ -47,6 +51,7 @@ before take-off) is listed unprotected in the status but not alerted on.
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -351,6 +356,58 @@ class FeedWatch:
                    else f"it has taken none of ingest {instance}'s observations")
             out.append(f"tracker of {which} not fed: {how}")
         return out
+
+
+CLOCK_WINDOW_S = 10.0
+"""The window over which each sender's least lag (arrival here minus its stamp) is kept."""
+
+
+class ClockWatch:
+    """How far each sender's clock is from this host's, from what it sends: the least of
+    (arrival here - its own stamp) over the last ``CLOCK_WINDOW_S`` is its clock's offset
+    behind ours plus the quickest delivery (milliseconds on a fabric; the least of many
+    messages, so one held up says nothing).
+
+    Why it matters. The chain's freshness is judged by arrival times here, but some stamps
+    are used as they are: a drone's telemetry carries its link agent's clock (its twin's
+    ``t_meas``, and the time the tracker fuses it at). A link agent whose clock has jumped 2 s
+    ahead makes a 2 s old position look fresh and puts the drone 2 s behind where it is on its
+    track (60 m at 30 m/s). Any message stamped ahead of our clock beyond a delivery is a clock
+    ahead (nothing arrives before it was sent); stamps behind by more than the limit are a
+    clock behind, or a path that slow every time, and either way the stamps cannot be trusted.
+    A sender silent for the window asks nothing (its silence is judged elsewhere). Each
+    sender's window is a monotonic queue of minima, so a message costs O(1)."""
+
+    def __init__(self, max_offset_s: float, window_s: float = CLOCK_WINDOW_S) -> None:
+        self.max_offset_s = max_offset_s
+        self.window_s = window_s
+        self.lags: dict[str, deque[tuple[float, float]]] = {}
+        """Sender -> (arrival, lag) with rising lags and arrivals: the front is the window's least."""
+
+    def heard(self, sender: str, stamp: float, received: float) -> None:
+        lag = received - stamp
+        q = self.lags.setdefault(sender, deque())
+        while q and q[-1][1] >= lag:
+            q.pop()
+        q.append((received, lag))
+        while received - q[0][0] > self.window_s:
+            q.popleft()
+
+    def lag(self, sender: str, now: float) -> float | None:
+        """The least lag of the sender's messages within the window (None: none)."""
+        q = self.lags.get(sender)
+        while q and now - q[0][0] > self.window_s:
+            q.popleft()
+        return q[0][1] if q else None
+
+    def cause(self, sender: str, now: float) -> str:
+        """'' while the sender's clock agrees with ours to ``max_offset_s``, else why not."""
+        lag = self.lag(sender, now)
+        if lag is None or abs(lag) <= self.max_offset_s:
+            return ""
+        if lag < 0:
+            return f"{sender}: its clock {-lag:.1f} s ahead of deconflict's"
+        return f"{sender}: its stamps {lag:.1f} s behind deconflict's clock (its clock behind, or every message that late)"
 
 
 @dataclass(frozen=True)

@@ -64,6 +64,7 @@ from services.deconflict.policy import (
 )
 from services.deconflict.protection import (
     ChainLimits,
+    ClockWatch,
     CommandPath,
     Coverage,
     FeedWatch,
@@ -193,6 +194,8 @@ class Deconflict:
         self.sent: dict[str, deque[tuple[float, Surveillance]]] = {}
         """Each ingest instance's statuses of the last ``FEED_KEPT_S``, with when each arrived
         (:class:`FeedWatch` holds a tracker's status to one received well before it)."""
+        self.clocks = ClockWatch(settings.deconflict.clock_max_offset_s)
+        """Each sender's clock against this host's (link agents, trackers by region, ingests)."""
         self.unfed: set[str] = set()
         """Regions whose tracker was not fed at the last judgement (logged as it changes)."""
         """Each ingest instance's last status, with when it arrived (local clock)."""
@@ -475,6 +478,7 @@ class Deconflict:
                 self.keep_departed(self.batches.get(batch.region), batch)
                 self.batches[batch.region] = batch
                 self.batch_rx[batch.region] = time.time()
+                self.clocks.heard(f"tracker of region {batch.region}", batch.t, self.batch_rx[batch.region])
             elif kind == "tracking":
                 self.hear_tracking(key, decode(payload, Tracking))
             elif kind == "surveillance":
@@ -486,6 +490,7 @@ class Deconflict:
                 self.heard(state.t)
                 if state.drone == self.keys.last_chunk(key):  # the sender the key proves
                     self.link_states[state.drone] = (time.time(), state)
+                    self.clocks.heard(f"link agent of {state.drone}", state.t, self.link_states[state.drone][0])
                     self.paths.setdefault(state.drone, CommandPath()).echoed(state.heartbeat_t)
             elif kind == "cmd_ack":
                 ack = decode(payload, CommandAck)
@@ -505,6 +510,7 @@ class Deconflict:
         (what it had sent; an instance silent that long asks nothing of the trackers)."""
         now = time.time()
         self.surveillance[status.instance] = (now, status)
+        self.clocks.heard(f"ingest {status.instance}", status.t, now)
         history = self.sent.setdefault(status.instance, deque())
         history.append((now, status))
         for instance, reports in list(self.sent.items()):
@@ -724,6 +730,7 @@ class Deconflict:
         feeds = FeedWatch(now, self.sent, list(self.tracking.values()),
                           self.limits.surveillance_max_age_s, self.limits.tracker_max_age_s)
         self._say_unfed(feeds)
+        skewed = [c for c in (self.clocks.cause(f"ingest {i}", now) for i in self.surveillance) if c]
         breaks = {}
         reached: set[str] = set()
         for drone in active:
@@ -742,6 +749,10 @@ class Deconflict:
                                          surveillance, drone in self.links, self.link_states.get(drone),
                                          self.paths.get(drone), batch is not None and batch.shedding,
                                          near, regions, feeds)
+            clocks = [self.clocks.cause(f"link agent of {drone}", now)]
+            if tw is not None:
+                clocks.append(self.clocks.cause(f"tracker of region {tw.region}", now))
+            breaks[drone] += [c for c in clocks if c] + skewed
             if drone in self.failed:
                 breaks[drone].append(f"its deconfliction failed ({self.failed[drone]})")
             if self.cycle_took_s > self.settings.deconflict.cycle_budget_s:

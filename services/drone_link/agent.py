@@ -164,7 +164,9 @@ class DeadMan:
     a second, saying whether it protects it; when none saying so comes for ``after_s`` while the
     drone flies, the agent puts it in ``safe_state`` itself. Armed by the first heartbeat (each carries the
     registration's safe state and time), so a drone flown with no deconflict at all is not
-    stopped by its agent (the api's watchdog reports it unprotected instead)."""
+    stopped by its agent (the api's watchdog reports it unprotected instead). Its ``now`` is
+    the monotonic clock (the agent passes ``time.monotonic()``): a wall-clock step must neither
+    trip it nor hold it off."""
 
     safe_state: str = "hold"
     after_s: float = 5.0
@@ -210,6 +212,14 @@ class LinkAgent:
         self.target_system = 0
         self.target_component = 0
         self.last_heartbeat = 0.0
+        self.heartbeat_mono = 0.0
+        """When it came on the monotonic clock. Durations here (the dead-man's switch, the
+        heartbeat's and the position's ages, the implied speed of a jump) are measured on
+        ``time.monotonic()``, which an NTP step or a clock set by hand leaves alone; the wall
+        clock only stamps what others compare (telemetry, link state, command expiry). With the
+        wall clock, a step 2 s ahead tripped the switch and said the autopilot lost, and a step
+        back would have held the switch off for as long as the step."""
+        self.here_mono = 0.0
         self.mode = ""
         self.armed = False
         self.mission_item = -1
@@ -255,6 +265,7 @@ class LinkAgent:
             # pymavlink leaves target_component at 0; set it from the heartbeat.
             self.target_component = msg.get_srcComponent()
             self.last_heartbeat = now
+            self.heartbeat_mono = time.monotonic()
             self.family = from_heartbeat(msg.autopilot, msg.type)
             previous = self.mode
             self.mode = self.family.mode_name(msg.custom_mode)
@@ -296,7 +307,7 @@ class LinkAgent:
         elif kind == "GLOBAL_POSITION_INT":
             self.position_t = now
             self.check_boot(conn, session, int(msg.time_boot_ms), now)
-            if not self.position.check(now, msg.lat, msg.lon, msg.alt, msg.vx, msg.vy, msg.vz):
+            if not self.position.check(time.monotonic(), msg.lat, msg.lon, msg.alt, msg.vx, msg.vy, msg.vz):
                 REFUSED.labels(self.position.problem.split(":")[0][:40]).inc()
                 if self.position.problem != self.position_said:
                     self.position_said = self.position.problem
@@ -314,6 +325,7 @@ class LinkAgent:
                             armed=self.armed, battery_v=self.battery_v,
                             battery_pct=self.battery_pct, mission_item=self.mission_item)
             self.here = tel
+            self.here_mono = time.monotonic()
             session.put(self.keys.telemetry(self.drone), encode(tel))
             TELEMETRY.inc()
         elif kind == "SYS_STATUS":
@@ -586,7 +598,7 @@ class LinkAgent:
 
     def link_alert(self, session, level: str, previous: str, now: float, reason: str = "") -> None:
         region = region_of(self.here.lat, self.here.lon, self.settings.grid.tile_deg) if self.here else "unknown"
-        age = now - self.last_heartbeat if self.last_heartbeat else -1.0
+        age = self.heartbeat_age()
         alert = Alert(t=now, id=uuid.uuid4().hex, drone=self.drone, region=region, level=level,
                       previous=previous, reason=reason or f"MAVLink heartbeat age {age:.1f} s")
         session.put(self.keys.alert(region, self.drone), encode(alert))
@@ -611,7 +623,7 @@ class LinkAgent:
             if not cmd.protected:  # deconflict is there but cannot protect: the switch runs on
                 self.deadman.safe_state, self.deadman.after_s = cmd.safe_state, cmd.safe_after_s
                 return
-            tripped = self.deadman.beat(now, cmd.safe_state, cmd.safe_after_s)
+            tripped = self.deadman.beat(time.monotonic(), cmd.safe_state, cmd.safe_after_s)
             if tripped:
                 log(logger, logging.INFO, "deconflict protects again", drone=self.drone,
                     after_s=round(tripped, 1), safe_state=self.active_safe_state)
@@ -664,9 +676,10 @@ class LinkAgent:
     def check_deadman(self, session, now: float) -> None:
         """No deconflict heartbeat for too long while flying: the safe state, by the agent itself."""
         flying = self.flying()
-        if not self.deadman.due(now, flying):
+        mono = time.monotonic()
+        if not self.deadman.due(mono, flying):
             return
-        state, silent = self.deadman.safe_state, now - self.deadman.last_beat
+        state, silent = self.deadman.safe_state, mono - self.deadman.last_beat
         said = f"no deconflict heartbeat for {silent:.1f} s"
         if state == "continue":
             self.link_alert(session, "safe_state", "unprotected", now,
@@ -684,7 +697,7 @@ class LinkAgent:
         """Start the next command, retransmit or time out the one in flight, link state."""
         self.check_deadman(session, now)
         was = self.connected
-        self.connected = self.connected and now - self.last_heartbeat <= self.cfg.link_timeout_s
+        self.connected = self.connected and time.monotonic() - self.heartbeat_mono <= self.cfg.link_timeout_s
         if was and not self.connected:
             log(logger, logging.WARNING, "link lost", drone=self.drone)
             self.link_alert(session, "link_lost", "link_restored", now)
@@ -832,10 +845,14 @@ class LinkAgent:
             log(logger, logging.INFO, "command key follows the registration", drone=self.drone,
                 registration=registration[:8])
 
+    def heartbeat_age(self) -> float:
+        """Seconds since the autopilot's last heartbeat (-1: none yet), on the monotonic clock."""
+        return time.monotonic() - self.heartbeat_mono if self.last_heartbeat else -1.0
+
     def publish_state(self, session, now: float) -> None:
-        fresh = self.here is not None and now - self.here.t <= POSITION_STALE_S
+        fresh = self.here is not None and time.monotonic() - self.here_mono <= POSITION_STALE_S
         state = LinkState(t=now, drone=self.drone, connected=self.connected,
-                          heartbeat_age_s=now - self.last_heartbeat if self.last_heartbeat else -1.0,
+                          heartbeat_age_s=self.heartbeat_age(),
                           mode=self.mode, armed=self.armed,
                           autopilot=self.family.name if self.ever_connected else "",
                           position_ok=fresh and not self.position.problem,
