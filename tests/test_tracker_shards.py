@@ -188,7 +188,7 @@ def test_the_status_says_what_was_taken_from_each_ingest_by_its_clock_and_lets_o
     """Deconflict holds this against what ingest says it sent (FeedWatch): only batches taken
     count (not another shard's region, not a backlog shed undecoded), the newest per region."""
     from services.common.config import Settings
-    from services.common.schemas import FEED_KEPT_S, ObsBatch, Observation, encode
+    from services.common.schemas import HEARD_KEPT_S, ObsBatch, Observation, encode
     from services.tracker.service import Tracker
 
     keys = Keys()
@@ -207,4 +207,41 @@ def test_the_status_says_what_was_taken_from_each_ingest_by_its_clock_and_lets_o
     put(60.0, arrived=time.time() - 5.0)  # waited past queue_wait_s: shed undecoded, not taken
     now = time.time()
     assert tracker.status(now).heard == {"i1": {"n47e008": 50.0}, "i2": {"n47e008": 52.0}}
-    assert tracker.heard_lately(now + FEED_KEPT_S + 1.0) == {}  # ingest instances silent that long
+    assert tracker.heard_lately(now + HEARD_KEPT_S + 1.0) == {}  # ingest instances silent that long
+
+
+def test_a_region_traffic_has_left_is_never_read_not_fed() -> None:
+    """Ingest's last batch to a region stays in its statuses for FEED_KEPT_S; deconflict holds a
+    tracker status to an ingest status received a second or more before it. So the tracker must
+    list that batch longer: with equal spans, every region traffic left read "not fed" for about a
+    second, ten seconds after (seen in a suite run). Walked over 15 s at the statuses' rates."""
+    from services.common.config import DeconflictConfig, Settings
+    from services.common.schemas import (
+        FEED_KEPT_S,
+        HEARD_KEPT_S,
+        ObsBatch,
+        Observation,
+        Surveillance,
+        encode,
+    )
+    from services.common.shards import Ownership
+    from services.deconflict.protection import FeedWatch
+    from services.tracker.service import Tracker
+
+    assert FEED_KEPT_S + 2 * DeconflictConfig().tracker_max_age_s < HEARD_KEPT_S
+    keys = Keys()
+    tracker = Tracker(Settings())
+    ob = Observation(t=40.0, id="4B1A2F", source="adsb", lat=47.5, lon=8.5, alt_m=900, gs_ms=60, track_deg=0)
+    sent = time.time()  # ingest's last batch there: the aircraft left the region
+    tracker.handle(keys.obs("n47e008"), encode(ObsBatch(t=sent, region="n47e008", obs=[ob], instance="i1")))
+    reports, starved = [], []
+    for k in range(int(15 / 0.05)):
+        t = sent + k * 0.05
+        if k % 5 == 0:  # ingest, four times a second: the region listed while within FEED_KEPT_S
+            reports.append((t, Surveillance(t=t, instance="i1", stations=[],
+                                            published={"n47e008": sent} if t - sent <= FEED_KEPT_S else {})))
+        status = (t, tracker.status(t), Ownership.of(["*"], ""))
+        watch = FeedWatch(t, {"i1": reports}, [status], 1.5, DeconflictConfig().tracker_max_age_s)
+        if watch.starved:
+            starved.append(round(t - sent, 2))
+    assert starved == [], starved

@@ -92,9 +92,14 @@ class Observation(Message, kw_only=True, gc=False):
 
 
 FEED_KEPT_S = 10.0
-"""How long ingest lists a region it sent observations to (:attr:`Surveillance.published`), and
-a tracker one it heard them in (:attr:`Tracking.heard`): long past any lag either would be
-judged by, short enough that both lists stay the size of the airspace with traffic now."""
+"""How long ingest lists a region it sent observations to (:attr:`Surveillance.published`):
+long past any lag it is judged by, short enough that the list stays the size of the airspace
+with traffic now."""
+HEARD_KEPT_S = 2 * FEED_KEPT_S
+"""How long a tracker lists what it took (:attr:`Tracking.heard`): longer than ingest lists
+what it sent, so that a region traffic has left (ingest's last word on it still listed) is
+never judged against a status that has already let it go (with equal spans, each region
+traffic left read "not fed" for about a second, ten seconds after)."""
 
 
 class ObsBatch(Message, kw_only=True):
@@ -460,7 +465,7 @@ class Tracking(Message, kw_only=True):
     heard: dict[str, dict[str, float]] = {}
     """Ingest instance -> region -> ``t`` of the newest observation batch from it there that this
     shard took (the ingest's own clock, so it compares with :attr:`Surveillance.published`
-    across hosts), for the regions heard within ``FEED_KEPT_S``. Running is not being fed: a
+    across hosts), for the regions heard within ``HEARD_KEPT_S``. Running is not being fed: a
     shard whose observations stop on the way (an access rule, a route, a schema it cannot read)
     still publishes, its twins age out and the sky it shows is empty."""
 

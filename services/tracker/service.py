@@ -26,7 +26,7 @@ from services.common.logs import log
 from services.common.registry import RegistryView
 from services.common.runtime import handle_until, next_slot, settle_gc
 from services.common.schemas import (
-    FEED_KEPT_S,
+    HEARD_KEPT_S,
     DecodeError,
     ObsBatch,
     Observation,
@@ -235,14 +235,14 @@ class Tracker:
         self.heard[batch.instance] = (received, regions)
 
     def heard_lately(self, now: float) -> dict[str, dict[str, float]]:
-        """What :meth:`took` noted within ``FEED_KEPT_S`` (ingest instances gone that long, and
+        """What :meth:`took` noted within ``HEARD_KEPT_S`` (ingest instances gone that long, and
         regions whose newest batch is that much older than the instance's newest, are let go)."""
         for instance, (last, regions) in list(self.heard.items()):
-            if now - last > FEED_KEPT_S:
+            if now - last > HEARD_KEPT_S:
                 del self.heard[instance]
                 continue
             newest = max(regions.values())
-            for region in [r for r, t in regions.items() if newest - t > FEED_KEPT_S]:
+            for region in [r for r, t in regions.items() if newest - t > HEARD_KEPT_S]:
                 del regions[region]
         return {instance: dict(regions) for instance, (_last, regions) in self.heard.items()}
 
