@@ -191,6 +191,7 @@ class Deconflict:
         self.paths: dict[str, CommandPath] = {}
         self.resender = Resender()
         self.surveillance: dict[str, tuple[float, Surveillance]] = {}
+        """Each ingest instance's last status, with when it arrived (local clock)."""
         self.sent: dict[str, deque[tuple[float, Surveillance]]] = {}
         """Each ingest instance's statuses of the last ``FEED_KEPT_S``, with when each arrived
         (:class:`FeedWatch` holds a tracker's status to one received well before it)."""
@@ -198,7 +199,6 @@ class Deconflict:
         """Each sender's clock against this host's (link agents, trackers by region, ingests)."""
         self.unfed: set[str] = set()
         """Regions whose tracker was not fed at the last judgement (logged as it changes)."""
-        """Each ingest instance's last status, with when it arrived (local clock)."""
         self.cycle_took_s = 0.0
         """How long the last regular cycle took, publications included (its own processing is part
         of the response time: over ``cycle_budget_s`` no drone is called protected)."""
