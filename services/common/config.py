@@ -99,6 +99,11 @@ class StationConfig(Section):
     """Take this station to hear all the airspace (a local test set-up with no position). A
     station's coverage is what ``protected`` rests on: only say so where it is true."""
 
+    @property
+    def placed(self) -> bool:
+        """Has a position and range (so it hears a disc of airspace: coverage, the deaf check)."""
+        return self.lat is not None and self.lon is not None and self.range_m > 0
+
 
 class IngestConfig(Section):
     udp_host: str = "127.0.0.1"

@@ -34,8 +34,9 @@ is whole for the airspace around it, as seen by deconflict in this cycle:
    the way, and is counted and let go);
 5. **clocks**: the clocks of the link agent, of the tracker of the drone's region
    and of every live ingest agree with deconflict's to ``clock_max_offset_s``
-   (:class:`ClockWatch`): a drone's telemetry is stamped by its link agent, and
-   a clock ahead makes a stale position look fresh and misplaces the drone;
+   (:class:`ClockWatch`, judged by the service beside the chain, which knows the
+   senders): a drone's telemetry is stamped by its link agent, and a clock ahead
+   makes a stale position look fresh and misplaces the drone;
 6. **deconflict's own cycle**: its last cycle took no longer than
    ``cycle_budget_s`` (the service judges this beside the chain: its
    processing is part of ``response_time_s``); this runs in the cycle, so it
@@ -222,6 +223,15 @@ class Coverage:
         return ""
 
 
+def name_regions(names: Sequence[str], most: int = 3) -> str:
+    """'region a', or 'regions a, b, c and N more' (at most ``most`` named: a dead hash shard
+    of small tiles leaves hundreds within a drone's reach)."""
+    if len(names) == 1:
+        return f"region {names[0]}"
+    more = f" and {len(names) - most} more" if len(names) > most else ""
+    return f"regions {', '.join(names[:most])}{more}"
+
+
 class RegionWatch:
     """Which regions are tracked now, from every tracker shard's last status (one per judgement:
     each region is judged once however many drones reach it).
@@ -273,14 +283,7 @@ class RegionWatch:
             cause = self.gap(region)
             if cause:
                 by_cause.setdefault(cause, []).append(region)
-        out = []
-        for cause, names in by_cause.items():
-            if len(names) == 1:
-                out.append(cause.format(f"region {names[0]}"))
-            else:
-                more = f" and {len(names) - most} more" if len(names) > most else ""
-                out.append(cause.format(f"regions {', '.join(names[:most])}{more}"))
-        return out
+        return [cause.format(name_regions(names, most)) for cause, names in by_cause.items()]
 
     def untracked(self, regions: Iterable[str]) -> set[str]:
         return set() if self.everywhere else {r for r in regions if self.gap(r)}
@@ -348,9 +351,7 @@ class FeedWatch:
                 by_instance.setdefault(instance, []).append((region, lag))
         out = []
         for instance, named in by_instance.items():
-            names = [r for r, _lag in named]
-            more = f" and {len(names) - most} more" if len(names) > most else ""
-            which = f"region {names[0]}" if len(names) == 1 else f"regions {', '.join(names[:most])}{more}"
+            which = name_regions([r for r, _lag in named], most)
             lags = [lag for _r, lag in named if lag is not None]
             how = (f"it lacks the last {max(lags):.1f} s of ingest {instance}'s observations" if lags
                    else f"it has taken none of ingest {instance}'s observations")

@@ -92,10 +92,10 @@ def kernel_time(ancillary: list[tuple[int, int, bytes]]) -> float:
 
 
 SURVEILLANCE_PERIOD_S = 0.25
-LIVE_S = 2.0
-"""Aircraft whose last accepted report is this recent are heard now (the deaf-station check)."""
 """Ingest says it runs, and how its stations are, this often (from its main loop: a frozen
 ingest goes silent)."""
+LIVE_S = 2.0
+"""Aircraft whose last accepted report is this recent are heard now (the deaf-station check)."""
 STATUS_LINE = "!STATUS"
 """``!STATUS <epoch>``: a station's keep-alive line, sent while it hears no aircraft."""
 
@@ -121,7 +121,7 @@ class Ingest:
         self.published: dict[str, float] = {}
         """Region -> when this instance last sent observations to it (said in ``surveillance``)."""
         for c in cfg.stations:
-            if not c.everywhere and (c.lat is None or c.lon is None or c.range_m <= 0):
+            if not c.everywhere and not c.placed:
                 log(logger, logging.WARNING, "station has no position and range: it covers no "
                     "drone's protection (give it lat, lon and range_m)", station=c.id)
             if c.format == "atom" and c.insecure:
@@ -357,7 +357,7 @@ class Ingest:
                 out.append(StationStatus(id=c.id, healthy=healthy, reason=why, lat=c.lat, lon=c.lon,
                                          range_m=c.range_m, everywhere=c.everywhere))
         self.published = {r: t for r, t in self.published.items() if now - t <= FEED_KEPT_S}
-        return encode(Surveillance(t=now, instance=self.instance, stations=out, published=dict(self.published)))
+        return encode(Surveillance(t=now, instance=self.instance, stations=out, published=self.published))
 
     def status(self, now: float) -> bytes:
         with self.lock:

@@ -141,6 +141,8 @@ class Stations:
 
     def __post_init__(self) -> None:
         self.by_id = {c.id: c for c in self.configs}
+        self.checked = [c for c in self.configs if c.placed and not c.everywhere]
+        """The stations the deaf check can judge: those that hear a disc of airspace."""
         self.by_source = {c.source: c for c in self.configs if c.source}
         self.queued: dict[str, int] = {}
         for c in self.configs:
@@ -291,16 +293,17 @@ class Stations:
         if run:
             h.plain(run)
 
+    def quiet_s(self, station: str, now: float) -> float:
+        """How long the station has relayed no aircraft (since the first hearing check at most:
+        ``started``, which this sets)."""
+        if self.started is None:
+            self.started = now
+        return now - max(self.health[station].last_record_t, self.started)
+
     def quiet(self, now: float) -> bool:
         """Whether any placed station has relayed no aircraft for ``QUIET_CHECKED_S`` (only then
         is :meth:`check_hearing` worth its look at the live aircraft)."""
-        if self.deaf_after_s <= 0:
-            return False
-        if self.started is None:
-            self.started = now
-        return any(now - max(self.health[c.id].last_record_t, self.started) >= QUIET_CHECKED_S
-                   for c in self.configs
-                   if not c.everywhere and c.lat is not None and c.lon is not None and c.range_m > 0)
+        return self.deaf_after_s > 0 and any(self.quiet_s(c.id, now) >= QUIET_CHECKED_S for c in self.checked)
 
     def check_hearing(self, now: float, ids: list[str], lat: np.ndarray, lon: np.ndarray,
                       by: list[list[str]]) -> None:
@@ -311,14 +314,10 @@ class Stations:
         at, so a healthy grid pays nothing; one station alone over its airspace cannot be checked."""
         if self.deaf_after_s <= 0 or not ids:
             return
-        if self.started is None:
-            self.started = now
-        for c in self.configs:
-            if c.everywhere or c.lat is None or c.lon is None or c.range_m <= 0:
+        for c in self.checked:
+            if self.quiet_s(c.id, now) < QUIET_CHECKED_S:
                 continue
             h = self.health[c.id]
-            if now - max(h.last_record_t, self.started) < QUIET_CHECKED_S:
-                continue
             inside = haversine_m(c.lat, c.lon, lat, lon) <= self.deaf_radius_fraction * c.range_m
             for k in np.flatnonzero(inside).tolist():
                 if c.id not in by[k]:  # its own last word on it is no evidence against it
@@ -332,7 +331,7 @@ class Stations:
         h, c = self.health[station], self.by_id.get(station)
         if self.deaf_after_s <= 0 or self.started is None or c is None:
             return ""
-        quiet = now - max(h.last_record_t, self.started)
+        quiet = self.quiet_s(station, now)
         if quiet < self.deaf_after_s:
             return ""
         heard = sum(1 for t in h.nearby.values() if now - t <= self.deaf_after_s)
