@@ -296,6 +296,8 @@ def test_a_faulty_fifth_station_does_not_move_the_twins() -> None:
 def test_a_station_that_keeps_sending_but_relays_no_aircraft_while_others_hear_them_is_deaf() -> None:
     """Its keep-alives keep it 'heard', but its receiver is dead: three aircraft others heard
     within half its range over 15 s, none from it, so it is not healthy and covers no drone.
+    What it sends but the merge does not take (junk, stale reports) is no hearing (late ones
+    are held against it and quarantine it soon enough).
     One aircraft is not enough evidence (an empty-sky station is not deaf), nor is a quiet sky,
     nor are aircraft far out at its range's edge; one record of its own and it is itself again."""
     import numpy as np
@@ -310,7 +312,10 @@ def test_a_station_that_keeps_sending_but_relays_no_aircraft_while_others_hear_t
 
     def tick(t: float, which: list[int], far: bool = False) -> None:
         st.enqueue("good", ["r"], t)
+        st.judged("good", "accepted", 0.1, t)
         st.heard("deaf", t)  # its keep-alive
+        st.enqueue("deaf", ["junk"], t)  # and what its dead receiver emits: received, never taken
+        st.judged("deaf", "stale", 40.0, t)  # or a report of long ago
         ids = [f"AC{k}" for k in which] + (["EDGE"] if far else [])
         pts = [near[k] for k in which] + ([edge] if far else [])
         st.check_hearing(t, ids, np.array([float(p[0]) for p in pts]), np.array([float(p[1]) for p in pts]),
@@ -329,7 +334,7 @@ def test_a_station_that_keeps_sending_but_relays_no_aircraft_while_others_hear_t
     healthy, why = st.judge_health("deaf", 120.0, 1.25)
     assert not healthy and why == "deaf: relayed no aircraft for 21 s while other stations heard 3 within 20 km of it"
     assert st.judge_health("good", 120.0, 1.25) == (True, "")  # it relays: never looked at
-    st.enqueue("deaf", ["r"], 121.0)  # it relays an aircraft again
+    st.judged_many("deaf", [], [], 121.0, copies=1)  # a copy of a report the merge took: it hears
     assert st.judge_health("deaf", 121.0, 1.25) == (True, "")
     # With the check off (deaf_after_s 0), never judged so.
     off = Stations(cfg)

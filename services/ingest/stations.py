@@ -42,6 +42,12 @@ def counts_against(outcome: str) -> bool:
     return outcome.startswith("implausible") or outcome in COUNTED
 
 
+def relays(outcome: str) -> bool:
+    """Whether a verdict says the station heard a live aircraft: any not held against it but a
+    stale report (an old one proves nothing of its receiver now)."""
+    return outcome != "stale" and not counts_against(outcome)
+
+
 @dataclass
 class Health:
     id: str
@@ -57,7 +63,10 @@ class Health:
     rate_hz: float = 0.0
     last_seen: float = 0.0
     last_record_t: float = 0.0
-    """When it last relayed an aircraft record (``last_seen`` counts its keep-alives too)."""
+    """When it last relayed an aircraft: a report the merge took (accepted, a copy of the one
+    accepted, or one it had no use for but did not hold against it). Records merely received do
+    not count: a dead receiver whose station sends junk, or stale or refused reports, is deaf
+    too (``last_seen`` counts all it sends, keep-alives included)."""
     nearby: dict[str, float] = field(default_factory=dict)
     """While it relays nothing: the aircraft other stations heard well inside its range, with
     when (:meth:`Stations.check_hearing`); the evidence that it is deaf, not the sky empty."""
@@ -100,10 +109,12 @@ class Health:
             self.delay_floor += min(1.0, now - self.floor_t) / FLOOR_RISE_S * (delay_s - self.delay_floor)
         self.floor_t = now
 
+    def relayed(self, now: float) -> None:
+        """The merge took one of its reports of an aircraft: it hears (not deaf)."""
+        self.last_record_t = now
+        self.nearby.clear()
+
     def seen(self, n: int, now: float) -> None:
-        if n > 0:
-            self.last_record_t = now
-            self.nearby.clear()
         if self.last_seen:
             dt = max(now - self.last_seen, 1e-3)
             a = min(1.0, dt / RATE_SMOOTHING_S)
@@ -255,6 +266,8 @@ class Stations:
             h.plain(1)
             if outcome == "accepted":
                 h.took(delay_s, now)
+            if relays(outcome):
+                h.relayed(now)
             return
         if len(h.recent) == h.recent.maxlen:
             h.recent_bad -= h.recent[0]
@@ -279,6 +292,8 @@ class Stations:
         """:meth:`judged` of many verdicts, in their order, after ``copies`` duplicates: the
         plain ones in runs (a datagram's worth costs about one), the bad ones each in full."""
         h = self.health[station]
+        if copies or any(relays(o) for o in outcomes):
+            h.relayed(now)
         run = copies
         for outcome, delay in zip(outcomes, delays, strict=True):
             if outcome == "accepted":
