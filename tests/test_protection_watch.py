@@ -524,6 +524,12 @@ def test_deconflict_judges_the_clocks_of_what_it_hears() -> None:
     assert judged(tracker_ahead=1.0).causes["d1"] == "tracker of region n47e008: its clock 1.0 s ahead of deconflict's"
     assert judged(ingest_ahead=-3.0).causes["d1"].startswith("ingest i1: its stamps 3.0 s behind")
     assert judged().protected == ["d1"]
+    # A dead ingest's clock stamps nothing: only the live ones are held to it.
+    d.clocks.heard("ingest i0", now - 5.0, now - 2.0)
+    d.surveillance["i0"] = (now - 2.0, d.surveillance["i1"][1])
+    d.next_status = 0.0
+    status = decode(dict(d.protection(registry, now, d.twins(now)))[keys.protection(d.instance)], Protection)
+    assert not any("ingest i0" in c for c in status.causes.values()), status
 
 
 def test_a_drone_crossing_into_the_next_region_keeps_its_twin_between_the_two_regions_batches() -> None:

@@ -730,7 +730,9 @@ class Deconflict:
         feeds = FeedWatch(now, self.sent, list(self.tracking.values()),
                           self.limits.surveillance_max_age_s, self.limits.tracker_max_age_s)
         self._say_unfed(feeds)
-        skewed = [c for c in (self.clocks.cause(f"ingest {i}", now) for i in self.surveillance) if c]
+        live = [i for i, (received, _s) in self.surveillance.items()
+                if now - received <= self.limits.surveillance_max_age_s]  # a dead one's clock stamps nothing
+        skewed = [c for c in (self.clocks.cause(f"ingest {i}", now) for i in live) if c]
         breaks = {}
         reached: set[str] = set()
         for drone in active:
