@@ -245,3 +245,23 @@ def test_a_region_traffic_has_left_is_never_read_not_fed() -> None:
         if watch.starved:
             starved.append(round(t - sent, 2))
     assert starved == [], starved
+
+
+def test_telemetry_stamped_ahead_of_the_trackers_clock_is_refused_and_counted() -> None:
+    """A link agent whose clock is ahead: its telemetry would look fresh when old and put the
+    drone behind itself on its track; refused (``future``), as ingest refuses a station's."""
+    from services.common.config import Settings
+    from services.common.schemas import Telemetry, encode
+    from services.tracker.service import REJECTED, Tracker
+
+    keys = Keys()
+    tracker = Tracker(Settings())
+    before = REJECTED.labels("future")._value.get()
+
+    def tel(t: float) -> bytes:
+        return encode(Telemetry(t=t, drone="d1", lat=47.4, lon=8.5, alt_m=600, ve=10, vn=0, vu=0))
+
+    tracker.handle(keys.telemetry("d1"), tel(time.time() + 2.0))
+    assert "drone:d1" not in tracker.table.index and REJECTED.labels("future")._value.get() == before + 1
+    tracker.handle(keys.telemetry("d1"), tel(time.time() + 0.2))  # within the tolerance
+    assert "drone:d1" in tracker.table.index

@@ -183,6 +183,11 @@ class TrackerConfig(Section):
     arrival here) is dropped undecoded and counted (``dacm_tracker_shed_batches_total``): the
     shard is behind, and the next reports (every second or faster) bring it back to now sooner
     than fusing a backlog would (as ingest's ``queue_wait_s``)."""
+    telemetry_max_future_s: float = Field(0.5, ge=0)
+    """A drone's telemetry stamped further ahead of this shard's clock than this is refused and
+    counted (``future``), as ingest refuses a station's: its link agent's clock is ahead, and
+    fused it would look fresh when old and put the drone behind itself on its track (for every
+    drone deconflicting against it too). The drone's twin then goes stale: unprotected."""
     telemetry_fresh_s: float = Field(2.0, gt=0)
     """While a drone's own telemetry is this fresh, grid reports of it only measure the offset."""
     accel_noise: dict[str, float] = {

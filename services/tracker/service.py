@@ -108,6 +108,12 @@ class Tracker:
             self.fuse_pending()  # what came before this message is fused before it
             if kind == "telemetry":
                 tel = decode(payload, Telemetry)
+                ahead = tel.t - time.time()
+                if ahead > self.settings.tracker.telemetry_max_future_s:
+                    REJECTED.labels("future").inc()
+                    log(logger, logging.WARNING, "telemetry stamped ahead of this clock refused",
+                        drone=tel.drone, ahead_s=round(ahead, 2))
+                    return
                 ident = self.table.transponder_of_drone.get(tel.drone, f"drone:{tel.drone}")
                 if ident not in self.table.index and not self.own.owns(
                         region_of(tel.lat, tel.lon, self.settings.grid.tile_deg)):
