@@ -112,13 +112,36 @@ def fly_across(stack: Stack, fault=None) -> dict:
              "beat": Command, "link": LinkState, "prot": Protection}
     events: dict[str, list] = {name: [] for name in kinds}
     run = {"events": events, "stack": stack, "names": names, "gone": set()}
-    gather(subs, kinds, events, t0 + 2 * HALF_M / SPEED + 25.0, 0.5, (lambda: fault(run)) if fault else None)
+    gather(subs, kinds, events, t0 + 2 * HALF_M / SPEED + 25.0, 0.5, (lambda: fault(run)) if fault else None,
+           lambda: crossed_over(run))
     for name, proc in stack.procs.items():
         if name not in run["gone"]:
             assert proc.poll() is None, f"{name} died:\n{stack.log(name)}"
     tel = {d: [t for t in events["tel"] if t.drone == d and t.t > t0] for d in plans}
     assert all(len(v) > 100 for v in tel.values()), {d: len(v) for d, v in tel.items()}
     return {**events, "telemetry": tel, "run": run, "t0": t0}
+
+
+SETTLED_S = 6.0
+"""How long a run goes on once both drones are handed over and d1, the one that avoided, has
+resumed its mission: the new owners' heartbeats, their echoes and AUTO telemetry are all
+seen within it."""
+
+
+def crossed_over(run: dict) -> bool:
+    """Whether the encounter has shown all it will: each drone taken by the other shard, and d1's
+    resume accepted, ``SETTLED_S`` ago (the rest of the routes add nothing the tests read)."""
+    ev, stack, names = run["events"], run["stack"], run["names"]
+    accepted = {a.id for a in ev["ack"] if a.result == "accepted"}
+    resumed = [c.t for c in ev["cmd"] if c.drone == "d1" and c.type == "resume" and c.id in accepted]
+    if not resumed:
+        return False
+    taken = {side: "".join(stack.log(n) for n in names[side]) for side in names}
+    if not (re.search(r'msg="drone taken" drone=d1\b', taken["east"])
+            and re.search(r'msg="drone taken" drone=d2\b', taken["west"])):
+        return False
+    run.setdefault("handed_over_t", time.time())
+    return time.time() > max(resumed[-1], run["handed_over_t"]) + SETTLED_S
 
 
 def closest(tel: dict[str, list[Telemetry]]) -> float:

@@ -101,6 +101,22 @@ def closest(a: list, b: list) -> float:
     return best
 
 
+SETTLED_S = 6.0
+"""How long the run goes on once d1 has resumed its mission after the cold restart (and d2 is
+handed to the west shard): its statuses, alerts and acknowledgements are all seen within it."""
+
+
+def resumed_after_cold(got: list[dict], hosts: Hosts, cold_t: float) -> bool:
+    """Whether d1's resume, sent after the cold restart, was accepted ``SETTLED_S`` ago and d2
+    has been taken by the west shard."""
+    accepted = {r["id"] for r in got if r["kind"] == "cmd_ack" and r["result"] == "accepted"}
+    resumed = [c["rx"] for c in got if c["kind"] == "cmd" and c["drone"] == DRONES[0] and c["type"] == "resume"
+               and c["rx"] > cold_t and c["id"] in accepted]
+    west_log = "".join(hosts.log(n) for n in ("deconflict-west-1", "deconflict-west-2"))
+    return bool(resumed) and time.time() > resumed[-1] + SETTLED_S \
+        and re.search(rf'msg="drone taken" drone={DRONES[1]}\b', west_log) is not None
+
+
 def test_two_shards_on_two_hosts_decide_once_fail_over_and_hand_over(tmp_path) -> None:
     if reason is not None:
         pytest.fail(f"the multi-host harness cannot run: {reason} (DACM_NETNS_OPTIONAL=1 skips it)")
@@ -210,6 +226,9 @@ def test_two_shards_on_two_hosts_decide_once_fail_over_and_hand_over(tmp_path) -
                 for name in COLD_GROUP:
                     hosts.start("c", name, "deconflict", "deconflict", "--regions", EAST, env=grid)
                     time.sleep(0.5)
+            elif "cold" in done and resumed_after_cold(rows(), hosts, done["cold"]):
+                break  # all the test reads has happened: the rest of the routes adds nothing
+        end = min(end, time.time())
         got = rows()
     finally:
         hosts.close()

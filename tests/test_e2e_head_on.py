@@ -46,16 +46,20 @@ def drain(q: queue.Queue) -> list[tuple[str, bytes]]:
         out.append((key, payload))
 
 
-def gather(subs: dict, kinds: dict, events: dict[str, list], until: float, period: float, tick=None) -> None:
-    """Until ``until``: every ``period`` the messages of each subscription (``subs[name]``: a
-    queue and its subscriber) decoded as ``kinds[name]`` onto ``events[name]``, then ``tick()``;
-    the subscribers undeclared at the end."""
+def gather(subs: dict, kinds: dict, events: dict[str, list], until: float, period: float, tick=None,
+           finished=None) -> None:
+    """Until ``until``, or until ``finished()`` says all a test waits for has been seen: every
+    ``period`` the messages of each subscription (``subs[name]``: a queue and its subscriber)
+    decoded as ``kinds[name]`` onto ``events[name]``, then ``tick()``; the subscribers
+    undeclared at the end."""
     while time.time() < until:
         time.sleep(period)
         for name, kind in kinds.items():
             events[name] += [decode(p, kind) for _k, p in drain(subs[name][0])]
         if tick is not None:
             tick()
+        if finished is not None and finished():
+            break
     for _q, sub in subs.values():
         sub.undeclare()
 
@@ -125,7 +129,8 @@ def fly_encounter(stack: Stack, with_deconflict: bool, deconflicts: int = 1,
            "command_key": command_key, "http": http, "drone": drone}
     kinds["tel"] = Telemetry
     events["tel"] = telemetry
-    gather(subs, kinds, events, sc.t_cpa + 30.0, 0.2, (lambda: fault(run)) if fault else None)
+    gather(subs, kinds, events, sc.t_cpa + 30.0, 0.2, (lambda: fault(run)) if fault else None,
+           lambda: encounter_over(run, sc.t_cpa, with_deconflict))
     del events["tel"]
     for name in list(stack.procs):
         if name not in run["gone"]:
@@ -139,6 +144,25 @@ def fly_encounter(stack: Stack, with_deconflict: bool, deconflicts: int = 1,
     assert len(flying) > 100, f"too little telemetry: {len(flying)}"
     return {"scenario": sc, "telemetry": flying, "min_sep": min(separation(t) for t in flying),
             "run": run, **events}
+
+
+SETTLED_S = 8.0
+"""How long a run goes on once the drone is back on its mission (an accepted resume): its
+telemetry in AUTO, its alert state clear, its bands withdrawn and its flight conforming again
+are all said within it."""
+
+
+def encounter_over(run: dict, t_cpa: float, with_deconflict: bool) -> bool:
+    """Whether the encounter has shown all it will: without deconflict, the closest approach is
+    past; with it, the drone resumed its mission ``SETTLED_S`` ago (the rest of the flight
+    along its route adds nothing the tests read)."""
+    now = time.time()
+    if not with_deconflict:
+        return now > t_cpa + 3.0
+    ev = run["events"]
+    accepted = {a.id for a in ev["ack"] if a.result == "accepted"}
+    resumed = [c.t for c in ev["cmd"] if c.type == "resume" and c.id in accepted]
+    return bool(resumed) and now > t_cpa and now > resumed[-1] + SETTLED_S
 
 
 def turned(cmd, telemetry, threshold_deg: float = 20.0) -> bool:
