@@ -22,7 +22,7 @@ from services.common.schemas import (
     Waypoint,
 )
 from services.deconflict.conflicts import conflict_times, first_conflict, straight_conflict
-from services.deconflict.cycle import CycleStats, cycle
+from services.deconflict.cycle import CycleStats, cycle, slot_of
 from services.deconflict.failover import decode_state, encode_state
 from services.deconflict.index import GridIndex
 from services.deconflict.intent import (
@@ -415,6 +415,29 @@ def test_staggering_looks_at_each_quiet_drone_once_per_resolve_period() -> None:
             seen[o.drone] = seen.get(o.drone, 0) + 1
     assert seen.pop("d19") == 5
     assert set(seen.values()) == {1} and len(seen) == 19
+
+
+def test_a_returning_drone_is_stepped_every_cycle_but_its_way_back_sampled_on_its_slot() -> None:
+    """A drone returning to its route (to the bend at (100, 0), then north) with a hovering track
+    on the route 150 m past the bend: the loss of separation lies beyond the bend, 25 s ahead,
+    so the cycle's straight check along its intent (due east) does not see it and it is not
+    urgent. The drone is stepped in every cycle (to see it arrive), its sampled way back only on
+    its own slot: there, and not before, it is found blocked and resolved."""
+    ident = next(f"d{k}" for k in range(100) if slot_of(f"d{k}", 5) == 3)
+    route = flight(ident, (-500, 0), (100, 0), (100, 1000))
+    drones = {ident: info(ident)}
+    back = route.route[1]
+    twins = [twin(f"T-{ident}", 0, 0, ve=10.0, drone=ident), twin("X", 100, 150)]
+    states = {ident: DroneState(level="returning", return_target=back, resume_waypoint=2, leg=1,
+                                manoeuvre_start=route.route[0])}
+    assert CFG.cycle_hz / CFG.resolve_hz == 5
+    seen = []
+    for k in range(4):
+        out = cycle(states, twins, drones, lambda _d: route, CFG, k / CFG.cycle_hz)
+        [o] = [o for o in out if o.drone == ident]  # stepped in every cycle while returning
+        seen.append((o.state.level, [tr.reason for tr in o.transitions], [r.type for r in o.responses]))
+    assert seen[:3] == [("returning", [], [])] * 3, seen
+    assert seen[3] == ("manoeuvring", ["the way back is not clear"], ["reposition"]), seen
 
 
 def test_cycle_only_steps_drones_with_something_near_and_matches_single_drone_assessment() -> None:

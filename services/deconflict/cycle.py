@@ -229,7 +229,9 @@ def slots_of(ids: tuple[str, ...], slots: int) -> np.ndarray:
 
 
 LOOKED_LEVELS = ("imminent", "returning")
-"""States looked at every cycle whatever their slot."""
+"""States looked at every cycle whatever their slot: an IcRz is answered at once, and a return
+ends (the mission resumed) as the drone arrives. A returning drone's sampled check of its way
+back waits for its slot like every other drone's sampled check (``Situation.on_slot``)."""
 
 
 def _looked_at(pic: Picture, me: np.ndarray, other: np.ndarray, ids: list[str], rows: list[int],
@@ -338,12 +340,11 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
                 live = (table.risk[mine] > 0) | table.advisory[mine] | np.isfinite(table.t_conflict_s[mine])
                 partners = {foreign_rows[r] for r in table.other[mine][live].tolist() if r in foreign_rows}
             # Zones, IcRz and near conflicts every cycle; the rest on the drone's own slot.
-            due = (urgent[row] or slots == 1 or slot_of(drone_id, slots) == slot
-                   or (state is not None and state.level in LOOKED_LEVELS) or bool(partners))
-            if not due:
+            on_slot = urgent[row] or slots == 1 or slot_of(drone_id, slots) == slot or bool(partners)
+            if not (on_slot or (state is not None and state.level in LOOKED_LEVELS)):
                 continue
             urgency = float(table.t_conflict_s[mine].min()) if len(mine) else math.inf
-            candidates.append((urgency, drone_id, k, mine, partners))
+            candidates.append((urgency, drone_id, k, mine, partners, on_slot))
         else:
             if state is not None and state.pairs:
                 state.pairs = []
@@ -363,11 +364,11 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
         paths, keep = straight_paths(pic, table.me[every], table.other[every], table.h_min_m[every], top,
                                      sample_times(cfg))
         cuts = np.cumsum([0, *(len(b) for b in batch)])
-    for n, (_urgency, drone_id, k, mine, partners) in enumerate(candidates):
+    for n, (_urgency, drone_id, k, mine, partners, on_slot) in enumerate(candidates):
         state = states.get(drone_id, DroneState(since=now))
         before = copy.deepcopy(state) if partners else None
         sit = Situation(now, pic, rows[k], table, mine, drones[drone_id], flights[k], cfg, plans, fences or [],
-                        (paths[cuts[n]:cuts[n + 1]], keep[cuts[n]:cuts[n + 1]]))
+                        (paths[cuts[n]:cuts[n + 1]], keep[cuts[n]:cuts[n + 1]]), on_slot=on_slot)
         try:
             state, transitions, responses = step_situation(state, sit)
         except Exception as exc:  # noqa: BLE001 - isolation is the point

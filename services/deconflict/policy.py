@@ -215,6 +215,12 @@ class Situation:
     fences: list[GeofenceInfo] = field(default_factory=list)
     straight: tuple[np.ndarray, np.ndarray] | None = None
     """This drone's rows of the cycle's batched straight paths and their prefilter."""
+    on_slot: bool = True
+    """Whether the drone's sampled path checks are due in this cycle: its own slot, a near
+    conflict or IcRz (``cycle.urgent_rows``), or a pair across a shard border. A returning drone
+    is stepped every cycle to see it arrive, but its way back is sampled only when due, as every
+    other drone's path is: between slots the cycle's straight check along its intent still
+    runs, and any conflict it finds within half the horizon makes the drone due at once."""
     _paths: tuple | None = None
     _bands: GuidanceBands | None = None
 
@@ -486,7 +492,7 @@ def step_situation(state: DroneState, sit: Situation) -> tuple[DroneState, list[
     elif state.level == "manoeuvring":
         _resolving(state, sit, kin, responses, go)
     elif state.level == "returning":
-        if lookahead and sit.may_conflict and _blocked(state, sit, among=sit.changed_neighbours()):
+        if lookahead and sit.on_slot and sit.may_conflict and _blocked(state, sit, among=sit.changed_neighbours()):
             _resolve(state, sit, kin, responses, go, "the way back is not clear")
             return state, transitions, responses
         tgt = state.return_target
