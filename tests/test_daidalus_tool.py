@@ -6,12 +6,13 @@ from __future__ import annotations
 import pytest
 
 from services.common.config import DeconflictConfig
-from services.sim.daidalus import configuration, onsets
+from services.sim.daidalus import SUM_Z_SCORES, configuration, onsets
 
 # The shape of ``DaidalusAlerting --echo --conf cd3d`` (v2.0.4), shortened.
 BASE = """# Daidalus Object
 # V-2.0.4
 lookahead_time = 180.0 [s]
+h_pos_z_score = 0.0
 left_hdir = 180.0 [deg]
 hysteresis_time = 5.0 [s]
 persistence_time = 2.0 [s]
@@ -46,3 +47,17 @@ def test_onsets_are_the_first_sample_at_or_above_each_level() -> None:
     assert onsets([["0.0", "g0", "g1", "1", "0"]]) == {}
     with pytest.raises(ValueError, match="not a DaidalusAlerting row"):
         onsets([["0.0", "g0", "g1"]])
+
+
+def test_with_sum_each_level_is_the_same_cylinder_as_wcv_taumod_sum_and_do_365a_z_scores() -> None:
+    cfg = DeconflictConfig(lookahead_s=60.0, resolve_horizon_s=30.0, separation_h_m=50.0, separation_v_m=15.0)
+    lines = configuration(BASE, cfg, sum_=True).splitlines()
+    assert "h_pos_z_score = 1.5" in lines and "h_pos_z_score = 0.0" not in lines  # replaced where it was
+    assert {f"{k} = {v}" for k, v in SUM_Z_SCORES.items()} <= set(lines)  # and added where it was not
+    assert sum(ln.startswith("h_pos_z_score") for ln in lines) == 1
+    for level in (1, 2):  # the separation cylinder, no time threshold
+        assert {f"DACM_det_{level}_WCV_DTHR = 50.0 [m]", f"DACM_det_{level}_WCV_ZTHR = 15.0 [m]",
+                f"DACM_det_{level}_WCV_TTHR = 0.0 [s]", f"DACM_det_{level}_WCV_TCOA = 0.0 [s]",
+                f"DACM_load_core_detection_det_{level} = gov.nasa.larcfm.ACCoRD.WCV_TAUMOD_SUM"} <= set(lines)
+    assert not any("CDCylinder" in ln or ln.startswith("DACM_det_1_D ") for ln in lines)
+    assert "h_pos_z_score = 0.0" in configuration(BASE, cfg).splitlines()  # without SUM left alone

@@ -135,6 +135,21 @@ def test_fast_time_is_deterministic_to_the_metre() -> None:
     assert not np.array_equal(first.enu, other.enu, equal_nan=True)
 
 
+def test_recording_the_twins_sigmas_changes_nothing_flown_and_gives_each_aircraft_its_own() -> None:
+    sc = dataclasses.replace(load("scenarios/paper-fa-noncooperative.toml"), duration_s=60.0)
+    plain, kept = run(sc), run(sc, record_sigma=True)
+    assert plain.sigma is None and kept.sigma.shape == (len(kept.ids), len(kept.times), 2)
+    assert np.array_equal(plain.enu, kept.enu, equal_nan=True) and plain.commands == kept.commands
+    late = kept.sigma[:, -1]
+    assert np.isfinite(late).all() and (late > 0).all(), late
+    drone = kept.kinds.index("drone")
+    noncoop = kept.kinds.index("noncoop")
+    # The drone's twin carries its telemetry; the non-cooperative intruder is seen by the
+    # stations alone, with their 25 m noise: far less certain.
+    assert late[noncoop, 0] > 3 * late[drone, 0], late
+    assert np.isnan(kept.sigma[:, 0]).all()  # before the first cycle no twin has been seen
+
+
 def test_scenario_errors_name_the_field(tmp_path) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text('name = "x"\nduration_s = 10\n[[drones]]\nid = "a"\nroute = [[0, 0, 0]]\ncruise_ms = -1\n')
@@ -165,11 +180,25 @@ def test_daa_export() -> None:
     assert float(lines[4].split(",")[-1]) == pytest.approx(1.0)
 
 
+def test_daa_export_carries_each_twins_position_sigma_for_daidalus_sum() -> None:
+    r = _run(np.stack([straight(-500, 0, 10, 0), straight(30, -300, 0, 6)]), False)
+    r.sigma = np.full((2, len(T), 2), np.nan)
+    r.sigma[1, 2:] = (12.5, 3.0)  # B's twin from its third sample on; A never had one
+    lines = to_daa(r, "A", ["B"], step_s=1.0).splitlines()
+    assert lines[0].split(", ")[-4:] == ["s_EW_std", "s_NS_std", "s_EN_std", "sz_std"]
+    assert lines[1].split(", ")[-5:] == ["[s]", "[m]", "[m]", "[m]", "[m]"]
+    blocks = _daa_blocks("\n".join(lines))
+    first, later = blocks[min(blocks)], blocks[sorted(blocks)[-1]]
+    assert [f[-4:] for f in first] == [["0.00"] * 4] * 2  # no twin yet: no uncertainty
+    assert later[0][-4:] == ["0.00"] * 4 and later[1][-4:] == ["12.50", "12.50", "0.00", "3.00"]
+    assert len(blocks[0.0][0]) == 12 and float(blocks[0.0][0][7]) == 0.0  # time is still the 8th column
+
+
 def _daa_blocks(text: str) -> dict[float, list[list[str]]]:
     blocks: dict[float, list[list[str]]] = {}
     for ln in text.splitlines()[2:]:
         f = [v.strip() for v in ln.split(",")]
-        blocks.setdefault(float(f[-1]), []).append(f)
+        blocks.setdefault(float(f[7]), []).append(f)
     return blocks
 
 

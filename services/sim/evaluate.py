@@ -33,11 +33,12 @@ class Evaluation:
     seconds: float
 
 
-def evaluate(sc: Resolved, seed: int | None = None) -> Evaluation:
-    """The same traffic and seed flown with and without resolution, compared."""
+def evaluate(sc: Resolved, seed: int | None = None, sigma: bool = False) -> Evaluation:
+    """The same traffic and seed flown with and without resolution, compared (``sigma``: the
+    twins' position sigmas recorded too, :attr:`Run.sigma`)."""
     start = time.perf_counter()
-    resolved = run(sc, resolution=True, seed=seed)
-    unresolved = run(sc, resolution=False, seed=seed)
+    resolved = run(sc, resolution=True, seed=seed, record_sigma=sigma)
+    unresolved = run(sc, resolution=False, seed=seed, record_sigma=sigma)
     c = compare(resolved, unresolved, sc.metrics, resolved.twin_ids)
     return Evaluation(sc, c, resolved, unresolved, time.perf_counter() - start)
 

@@ -64,6 +64,10 @@ class Run:
     """Zones at the key moments (each first IcRz of a pair): for the map plots."""
     twin_ids: dict[str, str] = field(default_factory=dict)
     """A twin's id (a drone's transponder) -> the aircraft id."""
+    sigma: np.ndarray | None = None
+    """With ``run(record_sigma=True)``: [aircraft, time, 2], the horizontal and vertical position
+    sigma (m) of each aircraft's twin as deconflict's last cycle saw it (NaN before its first),
+    what a ``.daa`` gives DAIDALUS's sensor uncertainty mitigation (:func:`report.to_daa`)."""
 
 
 # -- truth ---------------------------------------------------------------------------------
@@ -134,10 +138,12 @@ def aircraft(sc: Resolved) -> tuple[list[Recorded], list[tuple[int, str]], list[
 
 # -- the run -------------------------------------------------------------------------------
 def run(sc: Resolved, resolution: bool = True, seed: int | None = None, record_every: int = 1,
-        per_vehicle: bool = False) -> Run:
+        per_vehicle: bool = False, record_sigma: bool = False) -> Run:
     """Fly a scenario in fast time; ``resolution=False`` alerts but never commands.
     ``per_vehicle``: each autopilot ticks on its own (:meth:`FlightLogic.tick`), as before the
-    fleet step: the same flight, the baseline of ``bench/fasttime.py``."""
+    fleet step: the same flight, the baseline of ``bench/fasttime.py``. ``record_sigma``: keep
+    each twin's position sigma too (:attr:`Run.sigma`; off by default: a loop over the twins
+    every cycle)."""
     seed = sc.seed if seed is None else seed
     rng = np.random.default_rng(seed)
     dt = sc.dt_s
@@ -174,6 +180,10 @@ def run(sc: Resolved, resolution: bool = True, seed: int | None = None, record_e
     out = Run(sc.name, resolution, seed, sc.origin, times, ids, kinds, enu,
               {d.id: _enu(np.array(d.route), sc.origin) for d in sc.drones},
               twin_ids={d.transponder: d.id for d in sc.drones})
+    if record_sigma:
+        out.sigma = np.full((len(ids), n_rec, 2), np.nan)
+        seen_sigma = np.full((len(ids), 2), np.nan)
+        aircraft_of_twin = {tid: j for j, tid in enumerate(sender_ids)}
     cycle_every = max(1, int(round(1.0 / (cfg.cycle_hz * dt))))
     sens = sc.sensors
     imminent_seen: set[tuple[str, str]] = set()
@@ -207,6 +217,8 @@ def run(sc: Resolved, resolution: bool = True, seed: int | None = None, record_e
                                         dtype=float).reshape(-1, 6)])
         if k % record_every == 0 and alive.any():
             enu[alive, k // record_every] = _enu(cols[alive, :3], sc.origin)
+        if record_sigma and k % record_every == 0:
+            out.sigma[:, k // record_every] = seen_sigma  # the last cycle's (this step's comes below)
         # 2. Sensors: station samples and telemetry, delivered after their latency (each
         # station's sample of a step, and a step's telemetry, one event: they arrive together).
         for si, stn in enumerate(sc.stations):
@@ -242,6 +254,10 @@ def run(sc: Resolved, resolution: bool = True, seed: int | None = None, record_e
             if k % int(round(1.0 / dt)) == 0:
                 table.expire(t)
             twins = fresh_twins([tw for ts in table.snapshot(t).values() for tw in ts], cfg, t)
+            if record_sigma:
+                for tw in twins:
+                    if (j := aircraft_of_twin.get(tw.id)) is not None:
+                        seen_sigma[j] = (tw.sigma_h_m, tw.sigma_v_m)
             for o in cycle(states, twins, infos, flights.get, cfg, t):
                 for tr in o.transitions:
                     out.alerts.append({"t": t, "drone": o.drone, "level": tr.level, "previous": tr.previous,

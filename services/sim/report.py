@@ -165,9 +165,15 @@ def to_daa(run: Run, ownship: str, others: list[str], step_s: float = 1.0) -> st
     at the ownship's first valid sample and every block opens with it (a block where it is
     not in the air is not written). Positions are on DAIDALUS's own sphere
     (:data:`DAIDALUS_EARTH_RADIUS_M`) so that the distances it computes are the simulated ones.
+    With the run's twin sigmas (:attr:`Run.sigma`) each row carries its aircraft's position
+    uncertainty as DAIDALUS's ``DaidalusFileWalker`` reads it (``s_EW_std``, ``s_NS_std``,
+    ``s_EN_std``, ``sz_std``: standard deviations east, north, their covariance's, and up; ours
+    are round, so east and north are the twin's horizontal sigma and the covariance 0), for its
+    sensor uncertainty mitigation (SUM).
     """
-    lines = ["NAME, lat, lon, alt, vx, vy, vz, time",
-             "unitless, [deg], [deg], [ft], [knot], [knot], [fpm], [s]"]
+    sigma = run.sigma
+    lines = ["NAME, lat, lon, alt, vx, vy, vz, time" + (", s_EW_std, s_NS_std, s_EN_std, sz_std" if sigma is not None else ""),
+             "unitless, [deg], [deg], [ft], [knot], [knot], [fpm], [s]" + (", [m], [m], [m], [m]" if sigma is not None else "")]
     dt = float(run.times[1] - run.times[0])
     every = max(1, int(round(step_s / dt)))
     own = run.ids.index(ownship)
@@ -186,6 +192,10 @@ def to_daa(run: Run, ownship: str, others: list[str], step_s: float = 1.0) -> st
                 continue
             v = (q - p) / dt
             lat, lon, alt = from_enu(p, *run.origin, radius_m=DAIDALUS_EARTH_RADIUS_M)
-            lines.append(f"{run.ids[i]}, {float(lat):.9f}, {float(lon):.9f}, {float(alt) / FT:.3f}, "
-                         f"{v[0] / KT:.4f}, {v[1] / KT:.4f}, {v[2] / FPM:.2f}, {run.times[k]:.2f}")
+            row = (f"{run.ids[i]}, {float(lat):.9f}, {float(lon):.9f}, {float(alt) / FT:.3f}, "
+                   f"{v[0] / KT:.4f}, {v[1] / KT:.4f}, {v[2] / FPM:.2f}, {run.times[k]:.2f}")
+            if sigma is not None:
+                h, z = np.nan_to_num(sigma[i, k], nan=0.0)
+                row += f", {h:.2f}, {h:.2f}, 0.00, {z:.2f}"
+            lines.append(row)
     return "\n".join(lines) + "\n"
