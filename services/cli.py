@@ -77,6 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--feed", help="HOST:PORT[,HOST:PORT...] of ingest to report into, as an EC device "
                                   "(several: dual-homed to each ingest instance)")
     v.add_argument("--transponder", default="", help="EC transponder id reported to the grid")
+    v.add_argument("--feed-until", type=float, help="epoch after which its EC reports stop (a deaf station over it)")
     v.add_argument("--start-at", type=float, help="epoch at which to arm and fly the mission")
     v.add_argument("--start-in", type=float, help="seconds from now to arm and fly the mission")
     v.add_argument("--autopilot", choices=["ardupilot", "px4"], default="ardupilot",
@@ -431,7 +432,8 @@ def _vehicle(args: argparse.Namespace, stop: threading.Event) -> int:
     key = bytes.fromhex(args.signing_key) if args.signing_key else None
     VehicleSim(args.mavlink, logic, args.system_id, feed, args.transponder, start_at,
                signing_key=key, stations=[StationModel.parse(x) for x in args.station],
-               truth_log=args.truth_log, airborne=args.airborne, sealed_as=args.seal).run(stop)
+               truth_log=args.truth_log, airborne=args.airborne, sealed_as=args.seal,
+               feed_until=args.feed_until).run(stop)
     return 0
 
 

@@ -106,7 +106,8 @@ def fly(stack: Stack, fault: Callable[[Run], None], vehicle_feeds: bool = True,
         done: Callable[[Run], bool] | None = None,
         trackers: tuple[tuple[str, tuple[str, ...]], ...] = (("tracker", ()),),
         stations: list[dict] | None = None, side_feed: list[str] | None = None,
-        feed_until_s: float | None = None, link_env: dict[str, str] | None = None) -> Run:
+        feed_until_s: float | None = None, link_env: dict[str, str] | None = None,
+        vehicle_feed_until_s: float | None = None) -> Run:
     """A head-on encounter with ``fault`` injected FAULT_AT_S after take-off (and ``heal``'s
     action that many seconds after the fault), until past the closest approach or ``done``;
     ``trackers``: each tracker process's name and arguments (one for every region by default);
@@ -114,7 +115,8 @@ def fly(stack: Stack, fault: Callable[[Run], None], vehicle_feeds: bool = True,
     ``side_feed``: the arguments of a second ``sim feed`` process, ``side-feed``;
     ``feed_until_s``: the station's feed relays the intruder only until this long after
     take-off, and keep-alives after (its receiver dies, its uplink lives); ``link_env``: more
-    environment for the link agent's process."""
+    environment for the link agent's process; ``vehicle_feed_until_s``: the drone's own EC
+    reports reach the grid only until this long after take-off."""
     keys = Keys()
     stack.env["DACM_INGEST__STATIONS"] = json.dumps(stations or [
         {"id": STATION, "key": KEYS[STATION], "lat": 47.4, "lon": 8.5, "range_m": 50_000},
@@ -149,7 +151,8 @@ def fly(stack: Stack, fault: Callable[[Run], None], vehicle_feeds: bool = True,
     stack.start("vehicle", "sim", "vehicle", "--mavlink", f"udpin:127.0.0.1:{mav}", "--lat", str(lat),
                 "--lon", str(lon), "--alt", str(alt), "--route", route_arg(sc.route),
                 "--speed", str(sc.cruise_ms), "--transponder", "EC0A01", "--start-at", str(run.t0),
-                *(["--feed", f"127.0.0.1:{stack.udp_port}", *seal_arg] if vehicle_feeds else []))
+                *(["--feed", f"127.0.0.1:{stack.udp_port}", *seal_arg] if vehicle_feeds else []),
+                *(["--feed-until", str(run.t0 + vehicle_feed_until_s)] if vehicle_feed_until_s is not None else []))
     stack.start("link", "link", "--drone", DRONE, "--mavlink", f"udpout:127.0.0.1:{mav}", env=link_env)
     stack.start("feed", "sim", "feed", "--ingest", f"127.0.0.1:{stack.udp_port}",
                 "--intruder", sc.intruder.spec(), "--rate", "2", *seal_arg,
@@ -328,6 +331,31 @@ def test_a_station_whose_receiver_dies_behind_a_live_uplink_is_said_deaf(stack: 
     assert_safe_state_carried_out(run, said_after_s=4.0 + SAY_WITHIN_S)
     report("the station over the drone goes deaf (its receiver dies, its keep-alives go on; deaf_after_s 4)",
            run, said[0])
+
+
+@pytest.mark.timeout(150)
+def test_a_lone_station_whose_receiver_dies_is_said_by_the_drone_it_no_longer_hears(stack: Stack, cont) -> None:
+    """``grid`` is the only station: nobody can hold its hearing against another's. At the fault
+    its receiver dies behind a live uplink: neither the intruder nor the drone's own EC
+    transponder is relayed any more, its keep-alives go on. Before, the drone stayed protected
+    with nobody hearing its airspace; now, once the grid has not heard the drone itself for
+    ``deconflict.transponder_silent_s`` (4 s here), it is unprotected, naming its transponder."""
+    stack.env["DACM_DECONFLICT__TRANSPONDER_SILENT_S"] = "4"
+    sc = head_on(0.0, encounter_s=ENCOUNTER_S)
+    stations = [{"id": STATION, "key": KEYS[STATION], "lat": sc.start[0], "lon": sc.start[1], "range_m": 20_000}]
+    run = fly(stack, lambda run: None, done=held_and_unprotected, stations=stations,
+              feed_until_s=FAULT_AT_S, vehicle_feed_until_s=FAULT_AT_S)
+    said = [a for a in run.unprotected_after_fault() if "transponder" in a.reason]
+    assert said, [(a.level, a.reason) for a in run.alerts]
+    delay = said[0].t - run.fault_t
+    assert 3.0 <= delay <= 4.0 + SAY_WITHIN_S, f"said after {delay:.2f} s: {said[0].reason}"
+    assert "the grid has not heard the drone's own transponder EC0A01 for" in said[0].reason, said[0].reason
+    before = [a for a in run.alerts if a.level == "unprotected" and a.t < run.fault_t]
+    assert not before, [(a.t - run.fault_t, a.reason) for a in before]  # heard, it was protected
+    assert run.losses_while_protected() == []
+    assert_safe_state_carried_out(run, said_after_s=4.0 + SAY_WITHIN_S)
+    report("the only station over the drone goes deaf (the drone's own transponder unheard; "
+           "transponder_silent_s 4)", run, said[0])
 
 
 @pytest.mark.timeout(150)

@@ -17,6 +17,7 @@ from services.deconflict.protection import (
     RegionWatch,
     chain_breaks,
     silent_deconflict,
+    unheard_transponder,
 )
 
 NOW = 1000.0
@@ -653,3 +654,53 @@ def test_the_api_drops_a_drones_guidance_bands_once_it_is_said_not_protected(tmp
     bridge._put_alert = lambda alert: None  # what the alert goes on to (zenoh, the store) is not under test
     bridge._watchdog_alert("d1", {"route": []}, "unprotected", "protected", "no deconflict has judged it")
     assert bridge.bands == {}
+
+
+def test_a_drone_whose_own_transponder_the_grid_stopped_hearing_is_said() -> None:
+    assert unheard_transponder(NOW, "EC1", None, 15.0) == ""  # never heard: it may carry no EC device
+    assert unheard_transponder(NOW, "EC1", NOW - 14.9, 15.0) == ""
+    assert unheard_transponder(NOW, "EC1", NOW - 16.0, 15.0) == (
+        "the grid has not heard the drone's own transponder EC1 for 16.0 s "
+        "(the stations over it deaf, or its transponder off)")
+    assert unheard_transponder(NOW, "", NOW - 60.0, 15.0) == ""  # registered without one
+    assert unheard_transponder(NOW, "EC1", NOW - 60.0, 0.0) == ""  # not judged
+
+
+def test_deconflict_holds_a_flying_drone_to_the_grid_hearing_its_own_transponder() -> None:
+    """The service's shell, no fabric: the tracker's synchronisation reports of d1's transponder
+    arrive, then stop: unprotected once ``transponder_silent_s`` has passed, naming it; a report
+    under another drone's key, or of another transponder than the registered one, does not count;
+    heard again, protected."""
+    import time as clock
+
+    from services.common.schemas import Protection, SyncOffset, TwinBatch, decode, encode
+    from services.deconflict.service import LINK_UP
+
+    d, registry, keys = shell([(47.4, 8.5), (47.4, 8.51)])
+    now = clock.time()
+    silent = d.settings.deconflict.transponder_silent_s
+
+    def offset(drone: str = "d1", transponder: str = "EC1") -> bytes:
+        return encode(SyncOffset(t=now, drone=drone, transponder=transponder, east_m=1.0, north_m=0.0, up_m=0.0,
+                                 horizontal_m=1.0, smoothed_east_m=1.0, smoothed_north_m=0.0, smoothed_up_m=0.0,
+                                 grid_delay_s=0.5, samples=3))
+
+    def judged(at: float) -> Protection:
+        d.handle(keys.twin("n47e008"), encode(TwinBatch(t=at, region="n47e008", twins=[twin(t_meas=at - 0.1)])))
+        d.handle(keys.surveillance("i1"), encode(ingest(received=at)[1]))
+        d.handle(keys.link("d1"), encode(link(received=at)[1]))
+        d.next_status = 0.0
+        return decode(dict(d.protection(registry, at, d.twins(at)))[keys.protection(d.instance)], Protection)
+
+    d.handle(keys.alive("link", "d1"), LINK_UP)
+    d.shard_step(registry, d.twins(now), now)
+    assert judged(now).protected == ["d1"]  # never heard: nothing to say
+    d.handle(keys.sync("d1"), offset())
+    d.transponder_heard["d1"]["EC1"] -= silent + 1.0
+    cause = judged(clock.time()).causes["d1"]
+    assert cause.startswith("the grid has not heard the drone's own transponder EC1 for 16."), cause
+    d.handle(keys.sync("d1"), offset(drone="d2"))  # under d1's key but of d2: not believed
+    d.handle(keys.sync("d1"), offset(transponder="EC9"))  # another device than d1's own
+    assert "transponder" in judged(clock.time()).causes["d1"]
+    d.handle(keys.sync("d1"), offset())
+    assert judged(clock.time()).protected == ["d1"]

@@ -428,6 +428,18 @@ class TrackedRegions:
         return bool(self.batches) or self.regions.live
 
 
+def unheard_transponder(now: float, transponder: str, heard: float | None, silent_s: float) -> str:
+    """Whether the grid has stopped hearing a flying drone's own EC transponder ('' if not):
+    ``heard`` is when the last synchronisation report of it arrived (by this host's clock), None
+    if none has. A drone never heard says nothing (it may carry no EC device the grid can hear);
+    one heard before and not for ``silent_s`` is flying where its stations hear nothing of it,
+    the one aircraft whose presence is certain (``deconflict.transponder_silent_s``)."""
+    if not transponder or heard is None or silent_s <= 0 or now - heard <= silent_s:
+        return ""
+    return (f"the grid has not heard the drone's own transponder {transponder} for {now - heard:.1f} s "
+            "(the stations over it deaf, or its transponder off)")
+
+
 def chain_breaks(now: float, limits: ChainLimits, twin: Twin | None, tracker_rx: float | None,
                  surveillance: Coverage, link_token: bool,
                  link: tuple[float, LinkState] | None, path: CommandPath | None,

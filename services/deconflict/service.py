@@ -35,6 +35,7 @@ from services.common.schemas import (
     LinkState,
     Protection,
     Surveillance,
+    SyncOffset,
     Tracking,
     Twin,
     TwinBatch,
@@ -73,6 +74,7 @@ from services.deconflict.protection import (
     RegionWatch,
     TrackedRegions,
     chain_breaks,
+    unheard_transponder,
 )
 from services.deconflict.resend import LastCommand, Resender
 from services.deconflict.route_follow import Following, mission_missing, next_point
@@ -188,6 +190,9 @@ class Deconflict:
         self.links: set[str] = set()
         """Drones whose link agent's liveliness token is up (their command path)."""
         self.link_states: dict[str, tuple[float, LinkState]] = {}
+        self.transponder_heard: dict[str, dict[str, float]] = {}
+        """Per drone and transponder: when the tracker's last synchronisation report of it arrived
+        here (what the grid hears of the drone itself; only its registered one counts)."""
         self.paths: dict[str, CommandPath] = {}
         self.resender = Resender()
         self.surveillance: dict[str, tuple[float, Surveillance]] = {}
@@ -492,6 +497,10 @@ class Deconflict:
                     self.link_states[state.drone] = (time.time(), state)
                     self.clocks.heard(f"link agent of {state.drone}", state.t, self.link_states[state.drone][0])
                     self.paths.setdefault(state.drone, CommandPath()).echoed(state.heartbeat_t)
+            elif kind == "sync":
+                offset = decode(payload, SyncOffset)
+                if offset.drone == self.keys.last_chunk(key):
+                    self.transponder_heard.setdefault(offset.drone, {})[offset.transponder] = time.time()
             elif kind == "cmd_ack":
                 ack = decode(payload, CommandAck)
                 if ack.drone != self.keys.last_chunk(key):
@@ -755,6 +764,12 @@ class Deconflict:
             if tw is not None:
                 clocks.append(self.clocks.cause(f"tracker of region {tw.region}", now))
             breaks[drone] += [c for c in clocks if c] + skewed
+            if drone in flying:  # on the ground a station may well not hear it
+                transponder = registry.drones[drone].transponder
+                unheard = unheard_transponder(now, transponder, self.transponder_heard.get(drone, {}).get(transponder),
+                                              self.settings.deconflict.transponder_silent_s)
+                if unheard:
+                    breaks[drone].append(unheard)
             if drone in self.failed:
                 breaks[drone].append(f"its deconfliction failed ({self.failed[drone]})")
             if self.cycle_took_s > self.settings.deconflict.cycle_budget_s:
@@ -978,6 +993,7 @@ class Deconflict:
                     session.declare_subscriber(self.keys.link(), to_queue(self.inbox)),
                     session.declare_subscriber(self.keys.surveillance(), to_queue(self.inbox)),
                     session.declare_subscriber(self.keys.tracking(), to_queue(self.inbox)),
+                    session.declare_subscriber(self.keys.sync(), to_queue(self.inbox)),
                     session.liveliness().declare_subscriber(self.keys.alive("link"), self._on_link,
                                                             history=True),
                     session.declare_subscriber(self.keys.deconflict_claim(self.group), to_queue(self.inbox)),

@@ -65,9 +65,12 @@ class VehicleSim:
                  start_at: float | None = None, rate_hz: float = 20.0,
                  signing_key: bytes | None = None, stations: list[StationModel] | None = None,
                  truth_log: str | None = None, airborne: bool = False,
-                 sealed_as: tuple[str, bytes] | None = None) -> None:
+                 sealed_as: tuple[str, bytes] | None = None, feed_until: float | None = None) -> None:
         self.uri = uri
         self.sealed_as = sealed_as
+        self.feed_until = feed_until
+        """Epoch after which its EC reports no longer reach the grid (a station over it gone deaf,
+        or its transponder off): the feed's station keeps its keep-alives."""
         self.no_fix_until = 0.0
         """SIGUSR1: report lat 0, lon 0 for NO_FIX_S (a position lost)."""
         self.reboot_requested = False
@@ -308,7 +311,8 @@ class VehicleSim:
                             self.stream(conn, msg_id)
                 if station is not None:
                     if now >= next_feed:
-                        self.report_to_grid(station, now)
+                        if self.feed_until is None or now <= self.feed_until:
+                            self.report_to_grid(station, now)
                         next_feed = now + 1.0
                     station.flush(now)
                 if truth is not None and now >= next_truth:
