@@ -704,3 +704,50 @@ def test_deconflict_holds_a_flying_drone_to_the_grid_hearing_its_own_transponder
     assert "transponder" in judged(clock.time()).causes["d1"]
     d.handle(keys.sync("d1"), offset())
     assert judged(clock.time()).protected == ["d1"]
+
+
+def test_a_new_instance_takes_the_heard_transponder_from_the_published_state_and_times_its_silence() -> None:
+    """A cold restart (or a standby, or another shard) learns from a drone's published state that
+    the grid had heard its transponder: with no report of it since, it is unprotected once
+    ``transponder_silent_s`` has passed from the record's arrival at the latest, not taken for a
+    drone never heard; a record listing none leaves it unjudged; the active publishes what it heard."""
+    import time as clock
+
+    from services.common.schemas import DroneStateRecord, Protection, TwinBatch, decode, encode
+    from services.deconflict.failover import encode_state
+    from services.deconflict.policy import DroneState
+    from services.deconflict.service import LINK_UP
+
+    d, registry, keys = shell([(47.4, 8.5), (47.4, 8.51)])
+    now = clock.time()
+    silent = d.settings.deconflict.transponder_silent_s
+
+    def judged(at: float) -> Protection:
+        d.handle(keys.twin("n47e008"), encode(TwinBatch(t=at, region="n47e008", twins=[twin(t_meas=at - 0.1)])))
+        d.handle(keys.surveillance("i1"), encode(ingest(received=at)[1]))
+        d.handle(keys.link("d1"), encode(link(received=at)[1]))
+        d.next_status = 0.0
+        return decode(dict(d.protection(registry, at, d.twins(at)))[keys.protection(d.instance)], Protection)
+
+    def record(heard: list[str]) -> bytes:
+        return encode(DroneStateRecord(t=now, drone="d1", instance="old", epoch=1,
+                                       state=encode_state(DroneState()), heard=heard))
+
+    d.handle(keys.alive("link", "d1"), LINK_UP)
+    d.handle(keys.drone_state("d1"), record([]))
+    d.shard_step(registry, d.twins(now), now)
+    assert "d1" not in d.transponder_heard and judged(clock.time()).protected == ["d1"]  # never heard: unjudged
+    d.handle(keys.drone_state("d1"), record(["EC1"]))
+    learnt = d.transponder_heard["d1"]["EC1"]
+    assert now <= learnt <= clock.time()  # timed from the record's arrival
+    d.transponder_heard["d1"]["EC1"] = clock.time() - silent + 0.5
+    assert judged(clock.time()).protected == ["d1"]
+    d.transponder_heard["d1"]["EC1"] = clock.time() - silent - 1.0
+    cause = judged(clock.time()).causes["d1"]
+    assert cause.startswith("the grid has not heard the drone's own transponder EC1 for 16."), cause
+    d.handle(keys.drone_state("d1"), record(["EC1"]))  # known here already: its time stands
+    assert "transponder" in judged(clock.time()).causes["d1"]
+    d.states["d1"] = DroneState()
+    d.next_full = 0.0
+    [(_key, rec)] = [(k, v) for k, v in d.replicate(now) if k == keys.drone_state("d1")]
+    assert decode(rec, DroneStateRecord).heard == ["EC1"]

@@ -428,6 +428,10 @@ class DroneStateRecord(Message, kw_only=True):
     epoch: int
     state: bytes
     """:func:`services.deconflict.failover.encode_state` (msgpack; base64 in JSON)."""
+    heard: list[str] = []
+    """The drone's transponders the grid has heard (``deconflict.transponder_silent_s`` judges
+    only a drone heard before): a restarted or new instance must not take a drone whose
+    stations went deaf before it started for one never heard."""
 
 
 class StationStatus(msgspec.Struct, kw_only=True):

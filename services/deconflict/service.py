@@ -262,6 +262,8 @@ class Deconflict:
             log(logger, logging.WARNING, "drone state with an epoch ahead of the clock refused",
                 drone=rec.drone, instance=rec.instance, epoch=rec.epoch)
             return
+        for transponder in rec.heard:  # heard before: its silence is timed from now at the latest
+            self.transponder_heard.setdefault(rec.drone, {}).setdefault(transponder, time.time())
         have = self.mirror.get(rec.drone)
         if have is None or (rec.epoch, rec.t) > (have.epoch, have.t):
             self.mirror[rec.drone] = rec
@@ -409,7 +411,8 @@ class Deconflict:
             if full or self.published.get(drone) != data:
                 self.published[drone] = data
                 rec = DroneStateRecord(t=now, drone=drone, instance=self.instance,
-                                       epoch=self.drone_epoch.get(drone, self.failover.epoch), state=data)
+                                       epoch=self.drone_epoch.get(drone, self.failover.epoch), state=data,
+                                       heard=sorted(self.transponder_heard.get(drone, ())))
                 self.mirror[drone] = rec
                 puts.append((self.keys.drone_state(drone), encode(rec)))
         return puts
