@@ -265,3 +265,35 @@ def test_telemetry_stamped_ahead_of_the_trackers_clock_is_refused_and_counted() 
     assert "drone:d1" not in tracker.table.index and REJECTED.labels("future")._value.get() == before + 1
     tracker.handle(keys.telemetry("d1"), tel(time.time() + 0.2))  # within the tolerance
     assert "drone:d1" in tracker.table.index
+
+
+def test_telemetry_under_another_drones_key_is_refused_and_each_refusal_said_once(caplog) -> None:
+    """A link agent's certificate lets it publish under its own drone's key only; the payload
+    could still name another drone (a stolen certificate, a bug) and move that drone's twin:
+    refused (``wrong_key``), as deconflict refuses a link state so. Five a second of either
+    refusal are counted each and logged once, and once more when telemetry is taken again."""
+    import logging
+
+    from services.common.config import Settings
+    from services.common.schemas import Telemetry, encode
+    from services.tracker.service import REJECTED, Tracker
+
+    keys = Keys()
+    tracker = Tracker(Settings())
+    before = REJECTED.labels("wrong_key")._value.get()
+
+    def tel(drone: str, ahead: float = 0.0) -> bytes:
+        return encode(Telemetry(t=time.time() + ahead, drone=drone, lat=47.4, lon=8.5, alt_m=600, ve=10, vn=0, vu=0))
+
+    with caplog.at_level(logging.INFO, logger="dacm.tracker"):
+        for _ in range(5):
+            tracker.handle(keys.telemetry("d1"), tel("d2"))
+        assert "drone:d2" not in tracker.table.index and "drone:d1" not in tracker.table.index
+        assert REJECTED.labels("wrong_key")._value.get() == before + 5
+        for _ in range(3):
+            tracker.handle(keys.telemetry("d1"), tel("d1", ahead=2.0))
+        tracker.handle(keys.telemetry("d1"), tel("d1"))
+        assert "drone:d1" in tracker.table.index
+    said = [r.getMessage() for r in caplog.records if "telemetry" in r.getMessage()]
+    assert len([m for m in said if "telemetry refused" in m]) == 2, said  # wrong key once, ahead once
+    assert len([m for m in said if "telemetry taken again" in m]) == 1, said

@@ -89,6 +89,9 @@ class Tracker:
         """When observation batches were last dropped unfused (this host's clock)."""
         self.heard: dict[str, tuple[float, dict[str, float]]] = {}
         """Ingest instance -> (when last heard, this host's clock; region -> newest batch ``t``)."""
+        self.refusing: dict[str, str] = {}
+        """Drone -> why its telemetry is being refused now (said once as it starts and as it ends:
+        a link agent sends five a second)."""
 
     def handle(self, key: str, payload: bytes, arrived: float | None = None) -> None:
         kind = self.keys.chunk(key, 0)
@@ -108,12 +111,16 @@ class Tracker:
             self.fuse_pending()  # what came before this message is fused before it
             if kind == "telemetry":
                 tel = decode(payload, Telemetry)
+                sender = self.keys.last_chunk(key)
                 ahead = tel.t - time.time()
-                if ahead > self.settings.tracker.telemetry_max_future_s:
-                    REJECTED.labels("future").inc()
-                    log(logger, logging.WARNING, "telemetry stamped ahead of this clock refused",
-                        drone=tel.drone, ahead_s=round(ahead, 2))
+                if tel.drone != sender:  # the key is what the fabric's rules prove of the sender
+                    self.refuse(sender, "wrong_key", f"telemetry of drone {tel.drone} under this drone's key")
                     return
+                if ahead > self.settings.tracker.telemetry_max_future_s:
+                    self.refuse(sender, "future", f"telemetry stamped {ahead:.1f} s ahead of this clock")
+                    return
+                if self.refusing.pop(sender, None) is not None:
+                    log(logger, logging.INFO, "telemetry taken again", drone=sender)
                 ident = self.table.transponder_of_drone.get(tel.drone, f"drone:{tel.drone}")
                 if ident not in self.table.index and not self.own.owns(
                         region_of(tel.lat, tel.lon, self.settings.grid.tile_deg)):
@@ -129,6 +136,13 @@ class Tracker:
         except (DecodeError, ValueError) as err:
             REJECTED.labels("malformed").inc()
             log(logger, logging.WARNING, "malformed message", key=key, error=str(err)[:200])
+
+    def refuse(self, drone: str, counted: str, why: str) -> None:
+        """Count a refused telemetry message; log it once while the same refusal goes on."""
+        REJECTED.labels(counted).inc()
+        if self.refusing.get(drone) != counted:
+            self.refusing[drone] = counted
+            log(logger, logging.WARNING, "telemetry refused", drone=drone, why=why)
 
     def pending_due(self) -> bool:
         """Fuse what is held once the inbox is empty, or once enough is held."""
