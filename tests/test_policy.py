@@ -169,3 +169,44 @@ def test_lookahead_advisory_comes_long_before_the_zones() -> None:
     passed = twin("X", *at(-500), ve=-15.0, t=2.0)
     state, tr, _ = step(state, twin("EC1", *at(0), ve=15.0, t=2.0, drone="d1"), [passed], info, FLIGHT, CFG, 2.0)
     assert [t.level for t in tr] == ["clear"] and "lookahead" in tr[0].reason
+
+
+def abeam(distance_east: float, north: float, ve: float, sigma: float, t: float = 0.0) -> Twin:
+    """A twin ``north`` m to the side of the own drone's line, ``distance_east`` m ahead."""
+    lat, lon = destination(*at(distance_east), 0.0, north)
+    return Twin(t=t, id="X", lat=float(lat), lon=float(lon), alt_m=600.0, ve=ve, vn=0.0, vu=0.0,
+                sigma_h_m=sigma, sigma_v_m=sigma, t_meas=t, source="other", region="n47e008")
+
+
+def test_the_advisory_distance_covers_the_growth_up_to_its_width_and_grows_beyond_it() -> None:
+    """Advised under max(advisory 100 m, separation 50 m + margin 15 m + growth): a 20 m growth
+    (sigma 10 m) is inside the 100 m buffer, a 60 m one (sigma 30 m) widens it to 125 m. The
+    old rule (100 m plus the growth) advised the 110 m miss at sigma 10 m too: a noisy
+    non-cooperative crossing was advised 5.5 s before DAIDALUS's own uncertainty-grown alert."""
+    me = twin("EC1", *at(0), ve=10.0, drone="d1")
+    for north, sigma, advised in ((90.0, 10.0, True), (110.0, 10.0, False), (110.0, 30.0, True),
+                                  (130.0, 30.0, False), (90.0, 0.0, True), (105.0, 0.0, False)):
+        pairs = assess(me, [abeam(1500.0, north, -20.0, sigma)], CFG, 0.0)  # only pairs with something to say
+        assert [(p.risk, p.advisory) for p in pairs] == ([(0, True)] if advised else []), (north, sigma, pairs)
+
+
+def test_an_advisory_raised_is_kept_while_the_miss_stays_within_the_grown_advisory_distance() -> None:
+    """Hysteresis: a noisy track's predicted miss wanders; an advisory raised at 90 m stays while
+    the miss is within 100 m plus the growth (110 m at sigma 10 m), and ends, after the hold, once
+    it is beyond that; a drone not yet advised at 110 m is not advised."""
+    info = drone(mission="air", control="FA")
+    state = DroneState()
+    seen = []
+    for k in range(40):
+        t = k * 0.2
+        north = 90.0 if t < 1.0 else 110.0 if t < 5.0 else 160.0
+        me = twin("EC1", *at(10.0 * t), ve=10.0, t=t, drone="d1")
+        state, transitions, _responses = step(state, me, [abeam(1500.0 - 20.0 * t, north, -20.0, 10.0, t)],
+                                              info, FLIGHT, CFG, t)
+        seen += [(round(t, 1), tr.level) for tr in transitions]
+    assert [level for _t, level in seen] == ["advisory", "clear"], seen
+    assert seen[1][0] >= 5.0 + CFG.clear_hold_s - 0.2, seen  # kept at 110 m, ended only past 5 s
+    fresh = DroneState()
+    fresh, transitions, _r = step(fresh, twin("EC1", *at(0), ve=10.0, drone="d1"),
+                                  [abeam(1500.0, 110.0, -20.0, 10.0)], info, FLIGHT, CFG, 0.0)
+    assert fresh.level == "clear" and not transitions

@@ -760,9 +760,46 @@ def test_a_pair_said_not_possibly_urgent_is_never_urgent_and_most_far_pairs_are_
         picture.URGENT_BOUND_SLACK_M = near_edge
 
 
+def test_the_urgent_reach_search_finds_every_pair_the_full_search_may_find_urgent() -> None:
+    """``neighbours(urgent_only=True)`` searches within :func:`urgent_reach_m`, a fraction of the
+    full reach: of the pairs the full search finds, it must keep every one :func:`may_be_urgent`
+    keeps (a drone not due is looked at only through them), and nothing the full search does not
+    find; over random speeds (drones to airliners), intents, sigmas, ages and heights."""
+    from services.deconflict.picture import build_picture, may_be_urgent, neighbours
+
+    rng = np.random.default_rng(11)
+    for trial in range(4):
+        twins = []
+        for k in range(800):
+            e, n = rng.uniform(-6_000, 6_000, 2)
+            speed = rng.uniform(0, 20) if k % 5 else rng.uniform(0, 120)
+            track = rng.uniform(0, 2 * math.pi)
+            tw = twin(f"X{k}", e, n, ve=speed * math.sin(track), vn=speed * math.cos(track),
+                      alt=float(rng.uniform(60, 600)), t=10.0, drone=f"d{k}" if k < 200 else None)
+            twins.append(msgspec.structs.replace(tw, vu=float(rng.uniform(-4, 4)), sigma_h_m=float(rng.uniform(0, 40)),
+                                                 t_meas=10.0 - float(rng.uniform(0, 4))))
+        pic = build_picture(twins, 10.0)
+        pic.intent[:] = pic.vel + rng.normal(0, 15, pic.vel.shape) * (rng.random((len(twins), 1)) < 0.5)
+        protected = np.arange(200)
+        exclude = np.full(200, -1)
+        top = rng.uniform(10, 30, 200)
+        ask = rng.random(200) < 0.8
+        me, other = neighbours(pic, protected, exclude, CFG, top_speed=top, ask=ask)
+        near_me, near_other = neighbours(pic, protected, exclude, CFG, top_speed=top, ask=ask, urgent_only=True)
+        full = set(zip(me.tolist(), other.tolist(), strict=True))
+        near = set(zip(near_me.tolist(), near_other.tolist(), strict=True))
+        urgent = {p for p, u in zip(zip(me.tolist(), other.tolist(), strict=True),
+                                    may_be_urgent(pic, me, other, CFG).tolist(), strict=True) if u}
+        assert near <= full and urgent <= near, (trial, len(urgent - near), len(near - full))
+        assert len(urgent) > 20 and len(near) < 0.3 * len(full), (len(urgent), len(near), len(full))
+        assert not (set(near_me.tolist()) - set(protected[ask].tolist()))  # only those asked for
+
+
 def test_staggered_cycles_step_the_same_drones_as_assessing_every_pair(monkeypatch) -> None:
     """Over twenty staggered cycles of 60 drones among 300 tracks, sparing the pairs of drones
-    not due changes no step: the same drones stepped, with the same transitions and responses."""
+    not due changes no step: the same drones stepped, with the same transitions and responses.
+    Searching the drones not due only within their urgent reach (``cycle.SPLIT_SEARCH``) finds
+    the same drones to look at, so assesses exactly the same pairs, from fewer pairs searched."""
     import services.deconflict.cycle as cycle_module
 
     rng = np.random.default_rng(8)
@@ -787,8 +824,11 @@ def test_staggered_cycles_step_the_same_drones_as_assessing_every_pair(monkeypat
             pairs, assessed = pairs + stats.pairs, assessed + stats.assessed
         return seen, pairs, assessed
 
+    split, searched, split_assessed = run()
+    monkeypatch.setattr(cycle_module, "SPLIT_SEARCH", False)
     spared, pairs, assessed = run()
     assert assessed < 0.6 * pairs, (assessed, pairs)
+    assert split == spared and split_assessed == assessed and searched < 0.8 * pairs, (searched, pairs)
     monkeypatch.setattr(cycle_module, "may_be_urgent", lambda pic, me, other, cfg: np.ones(len(me), bool))
     every, _pairs, _assessed = run()
     assert spared == every and len(spared) > 20 and any(s[3] for s in spared) and any(s[4] for s in spared), spared

@@ -254,3 +254,13 @@ def test_library_encounters_start_at_least_120_s_before_their_closest_approach(n
     assert conflicts or name == "paper-three-heterogeneous", name  # that one converges without a loss
     for p in conflicts:
         assert p.first_los_t is not None and p.t_cpa >= 120.0 - 1.0, (name, p.a, p.b, p.t_cpa)
+
+
+@pytest.mark.parametrize("seed", [13, 1, 2])
+def test_a_noisy_non_cooperative_crossing_is_advised_once_before_the_manoeuvre(seed: int) -> None:
+    """The stations' 25 m noise on the intruder moves its predicted miss by tens of metres from
+    one second to the next: the advisory, once raised, must hold until the manoeuvre
+    (``advisory_distance_m``'s hysteresis), not go clear and come back."""
+    sc = dataclasses.replace(load("scenarios/paper-fa-noncooperative.toml"), duration_s=100.0)
+    levels = [a["level"] for a in run(sc, seed=seed).alerts if a["drone"] == "delivery"]
+    assert levels[:2] == ["advisory", "manoeuvring"], levels

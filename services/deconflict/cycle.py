@@ -234,6 +234,22 @@ ends (the mission resumed) as the drone arrives. A returning drone's sampled che
 back waits for its slot like every other drone's sampled check (``Situation.on_slot``)."""
 
 
+SPLIT_SEARCH = True
+"""Search the drones not due only within their urgent reach (``neighbours(urgent_only=True)``);
+off only to check that it steps the same drones the same way as the full search."""
+
+
+def _due(ids: list[str], rows: list[int], states: dict[str, DroneState], waiting: dict | None,
+         slots: int, slot: int) -> np.ndarray:
+    """Per protected drone: due this cycle whatever its pairs (its slot, imminent or returning,
+    or waiting for another shard's drone)."""
+    due = slots_of(tuple(ids), slots) == slot
+    get = states.get
+    due[[k for k, drone in enumerate(ids)
+         if (st := get(drone)) is not None and st.level in LOOKED_LEVELS or (waiting and drone in waiting)]] = True
+    return due
+
+
 def _looked_at(pic: Picture, me: np.ndarray, other: np.ndarray, ids: list[str], rows: list[int],
                states: dict[str, DroneState], foreign_rows: dict[int, str], waiting: dict | None,
                slots: int, slot: int, cfg: DeconflictConfig) -> np.ndarray:
@@ -246,10 +262,7 @@ def _looked_at(pic: Picture, me: np.ndarray, other: np.ndarray, ids: list[str], 
     shard's drone and those with a neighbour of another shard are looked at, as before."""
     looked = np.zeros(len(pic.twins), bool)
     protected = np.asarray(rows, dtype=np.int64)
-    looked[protected[slots_of(tuple(ids), slots) == slot]] = True
-    get = states.get
-    looked[[row for drone, row in zip(ids, rows, strict=True)
-            if (st := get(drone)) is not None and st.level in LOOKED_LEVELS or (waiting and drone in waiting)]] = True
+    looked[protected[_due(ids, rows, states, waiting, slots, slot)]] = True
     if len(me):
         looked[me[may_be_urgent(pic, me, other, cfg)]] = True
         if foreign_rows:
@@ -310,15 +323,27 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
     row_of_id = {tw.id: i for i, tw in enumerate(twins) if tw.id in apart} if apart else {}
     exclude = np.array([row_of_id.get(drones[d].transponder, -1) for d in ids], dtype=np.int64)
     top_speed = np.array([drones[d].max_speed_ms for d in ids], dtype=float)
-    me, other = neighbours(pic, protected, exclude, cfg, top_speed=top_speed)
-    found = len(me)
     slots = max(1, int(round(cfg.cycle_hz / cfg.resolve_hz))) if stagger else 1
     slot = int(math.floor(now * cfg.cycle_hz + 1e-6)) % slots
     looked = None
-    if slots > 1:
-        looked = _looked_at(pic, me, other, ids, rows, states, foreign_rows, waiting, slots, slot, cfg)
-        keep = looked[me]
-        me, other = me[keep], other[keep]
+    if slots > 1 and not foreign_rows and SPLIT_SEARCH:
+        # The drones due are searched at their full reach; the rest only near enough to be
+        # urgent (a fraction of the pairs), and those found so are searched in full as well.
+        due = _due(ids, rows, states, waiting, slots, slot)
+        me, other = neighbours(pic, protected, exclude, cfg, top_speed=top_speed, ask=~due, urgent_only=True)
+        found = len(me)
+        looked = np.zeros(len(pic.twins), bool)
+        looked[protected[due]] = True
+        looked[me[may_be_urgent(pic, me, other, cfg)]] = True
+        me, other = neighbours(pic, protected, exclude, cfg, top_speed=top_speed, ask=looked[protected])
+        found += len(me)
+    else:
+        me, other = neighbours(pic, protected, exclude, cfg, top_speed=top_speed)
+        found = len(me)
+        if slots > 1:
+            looked = _looked_at(pic, me, other, ids, rows, states, foreign_rows, waiting, slots, slot, cfg)
+            keep = looked[me]
+            me, other = me[keep], other[keep]
     table = assess_pairs(pic, me, other, cfg)
     order = np.argsort(table.me, kind="stable")
     starts = np.searchsorted(table.me[order], protected, side="left")

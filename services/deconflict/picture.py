@@ -124,7 +124,8 @@ def _groups(speed: np.ndarray, alt: np.ndarray) -> list[np.ndarray]:
 
 
 def neighbours(pic: Picture, protected: np.ndarray, exclude: np.ndarray, cfg: DeconflictConfig,
-               index: type = GridIndex, top_speed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+               index: type = GridIndex, top_speed: np.ndarray | None = None, ask: np.ndarray | None = None,
+               urgent_only: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """(me, other) rows of every pair that can matter: within reach horizontally and vertically.
 
     ``protected``: rows of the protected drones; ``exclude``: per protected
@@ -137,6 +138,13 @@ def neighbours(pic: Picture, protected: np.ndarray, exclude: np.ndarray, cfg: De
     protected drone the fastest it may be sent (its registered top speed): its reach is searched
     at that speed, since a resolution, a return or a pilot reading its speed bands may fly it so
     (the picture's own speeds only say how fast it goes now).
+
+    ``ask``: per protected drone, whether to search for it at all (None: all). The others still
+    count as protected (their top speed widens the reach of the drones searched for), so the
+    pairs found for a drone are the same whoever else is searched for. ``urgent_only``: only the
+    pairs :func:`may_be_urgent` could find urgent, within :func:`urgent_reach_m` (a few hundred
+    metres where the full reach is kilometres): every pair of the full search within it, with
+    the same checks, and no other.
     """
     if len(protected) == 0 or len(pic.twins) < 2:
         return np.empty(0, np.int64), np.empty(0, np.int64)
@@ -148,6 +156,7 @@ def neighbours(pic: Picture, protected: np.ndarray, exclude: np.ndarray, cfg: De
     v_floor = max(cfg.advisory_v_m, cfg.separation_v_m)
     mine = speed[protected]
     my_vz = np.abs(pic.vel[protected, 2])
+    terms = _urgent_terms(pic, cfg) if urgent_only else None
     mes, others, dists = [], [], []
     for rows in _groups(speed, pic.alt):
         vmax = float(speed[rows].max())
@@ -155,12 +164,18 @@ def neighbours(pic: Picture, protected: np.ndarray, exclude: np.ndarray, cfg: De
         vz = float(np.abs(pic.vel[rows, 2]).max())
         gap = np.maximum(lo - pic.alt[protected], 0.0) + np.maximum(pic.alt[protected] - hi, 0.0)
         can = gap <= v_floor + (my_vz + vz + 2 * VERTICAL_RATE_MARGIN_MS) * horizon
+        if ask is not None:
+            can &= ask
         if not can.any():
             continue
         q = np.flatnonzero(can)
-        cell = float(max(300.0, min(reach_m(np.array([0.0]), vmax, cfg)[0] / 2, 20_000.0)))
-        qi, ti, d = index.build(pic.xy[rows], cell).query_distances(pic.xy[protected[q]],
-                                                                         reach_m(mine[q], vmax, cfg))
+        radius = reach_m(mine[q], vmax, cfg)
+        if terms is None:
+            cell = float(max(300.0, min(reach_m(np.array([0.0]), vmax, cfg)[0] / 2, 20_000.0)))
+        else:
+            radius = np.minimum(radius, urgent_reach_m(terms, protected[q], rows, cfg))
+            cell = float(max(100.0, min(float(radius.max()) / 2, 20_000.0)))
+        qi, ti, d = index.build(pic.xy[rows], cell).query_distances(pic.xy[protected[q]], radius)
         me_rows, other_rows = protected[q[qi]], rows[ti]
         keep = (other_rows != me_rows) & (other_rows != exclude[q[qi]])
         mes.append(me_rows[keep])
@@ -210,6 +225,9 @@ class PairTable:
     grow_m: np.ndarray
     h_min_m: np.ndarray
     v_min_m: np.ndarray
+    advisory_held: np.ndarray
+    """The wider condition that keeps an advisory already raised: the closest approach within
+    the advisory distance plus the whole growth (:func:`advisory_distance_m`'s hysteresis)."""
 
     def __len__(self) -> int:
         return len(self.me)
@@ -226,6 +244,25 @@ def growth_m(pic: Picture, me: np.ndarray, other: np.ndarray, cfg: DeconflictCon
 def growth_share_m(pic: Picture, cfg: DeconflictConfig) -> np.ndarray:
     """Each track's own term of :func:`growth_m` (a pair's growth is its two tracks' added)."""
     return 2.0 * pic.sigma_h + 0.5 * cfg.manoeuvre_accel_ms2 * pic.age ** 2
+
+
+def advisory_distance_m(cfg: DeconflictConfig, grow_m: np.ndarray) -> np.ndarray:
+    """The predicted miss distance under which a pair is advised, per pair: the advisory
+    distance, or the grown separation with its margin where that is wider.
+
+    The advisory distance (100 m) is already a buffer of 50 m over the separation: it covers
+    the growth (two sigmas of each twin and their age) up to its width, and grows only beyond
+    it, so the advisory volume always holds the grown minimum a resolution keeps. Once raised,
+    an advisory is kept while the closest approach stays within the advisory distance plus the
+    whole growth (``PairTable.advisory_held``): a noisy track's predicted miss wanders by tens
+    of metres from one second to the next, and without that hysteresis the advisory flickered
+    off and on (the same threshold for raising and keeping it did, 4 s after it was raised). It also
+    always holds DAIDALUS's sensor-uncertainty-mitigated volume (DO-365A: the separation plus
+    1.5 sigmas of the relative position; 2 (s1 + s2) >= 1.5 sqrt(s1^2 + s2^2), and 100 m holds
+    50 m plus up to 33 m of sigma). Adding the growth on top of the 100 m, as until
+    2026-12-24, advised a noisy non-cooperative drone's crossing 5.5 s before DAIDALUS's own
+    uncertainty-grown alert (``docs/deconfliction.md``, "DAIDALUS"). Growth: :func:`growth_m`."""
+    return np.maximum(cfg.advisory_h_m, cfg.separation_h_m + cfg.resolve_margin_m + grow_m)
 
 
 def separation_minima(cfg: DeconflictConfig, grow_m: np.ndarray | float, ictd_sum_m: np.ndarray | float
@@ -279,8 +316,9 @@ def assess_pairs(pic: Picture, me: np.ndarray, other: np.ndarray, cfg: Deconflic
     t_cpa = np.clip(-(rx * jx + ry * jy + rz * jz) / np.maximum(j_h2 + jz * jz, 1e-9), 0.0, cfg.lookahead_s)
     cx, cy = rx + jx * t_cpa, ry + jy * t_cpa
     cpa_h = np.sqrt(cx * cx + cy * cy)
-    advisory = ((t_cpa > 0) & (cpa_h < cfg.advisory_h_m + grow) & (np.abs(rz + jz * t_cpa) < cfg.advisory_v_m)
-                & (cfg.lookahead_s > 0))
+    closing = (t_cpa > 0) & (np.abs(rz + jz * t_cpa) < cfg.advisory_v_m) & (cfg.lookahead_s > 0)
+    advisory = closing & (cpa_h < advisory_distance_m(cfg, grow))
+    advisory_held = closing & (cpa_h < cfg.advisory_h_m + grow)
     h_min, v_min = separation_minima(cfg, grow, me_ictd + o_ictd)
     # A pair already closer than its minimum (it passed just outside the separation, or came
     # into the picture close) keeps at least the distance it has now, never less than the
@@ -301,7 +339,8 @@ def assess_pairs(pic: Picture, me: np.ndarray, other: np.ndarray, cfg: Deconflic
         vint = np.column_stack([jx[near], jy[near], jz[near]])
         t_conflict[near] = straight_conflict(rel, vint, cfg.resolve_horizon_s, h_min[near], v_min[near])[0]
     return PairTable(me, other, risk.astype(np.int8), p_c, d_now, me_ictd, me_pctd, o_ictd, o_pctd,
-                     range_rate, t_cpa, cpa_h, advisory, t_conflict, grow, h_min, v_min)
+                     range_rate, t_cpa, cpa_h, advisory, t_conflict, grow, h_min, v_min,
+                     advisory_held)
 
 
 def may_be_urgent(pic: Picture, me: np.ndarray, other: np.ndarray, cfg: DeconflictConfig) -> np.ndarray:
@@ -318,10 +357,7 @@ def may_be_urgent(pic: Picture, me: np.ndarray, other: np.ndarray, cfg: Deconfli
     - **no conflict within half the horizon**: the closest the pair's straight relative intent
       brings it horizontally within half the horizon (the line :func:`assess_pairs` checks)
       is beyond the largest horizontal minimum, reduced or not."""
-    speed_h = np.hypot(pic.vel[:, 0], pic.vel[:, 1])
-    ictd, _pctd = travel_distances(speed_h, zone_settings(cfg))
-    own = ictd + growth_share_m(pic, cfg)
-    moves = np.sqrt(speed_h * speed_h + pic.vel[:, 2] * pic.vel[:, 2]) * cfg.response_time_s
+    own, moves, _intent_h = _urgent_terms(pic, cfg)
     rx = np.radians(pic.lon[other] - pic.lon[me]) * EARTH_RADIUS_M * pic.cos_lat[me]  # as assess_pairs
     ry = np.radians(pic.lat[other] - pic.lat[me]) * EARTH_RADIUS_M
     ie, in_ = np.ascontiguousarray(pic.intent[:, 0]), np.ascontiguousarray(pic.intent[:, 1])
@@ -336,6 +372,37 @@ def may_be_urgent(pic: Picture, me: np.ndarray, other: np.ndarray, cfg: Deconfli
 
 URGENT_BOUND_SLACK_M = 1.0
 """Metres added to :func:`may_be_urgent`'s reach: rounding never decides it."""
+URGENT_SEARCH_SLACK = (1.01, 5.0)
+""":func:`urgent_reach_m` times this plus these metres: the search measures in the picture's
+plane (``Picture.xy``), :func:`may_be_urgent` on each pair's own east-north offsets, which differ
+by well under a metre per kilometre within a region."""
+
+
+def _urgent_terms(pic: Picture, cfg: DeconflictConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per track, the terms of :func:`may_be_urgent`'s bounds: its ICTD and growth, how far it
+    moves in ``response_time_s``, and its horizontal intended speed."""
+    speed_h = np.hypot(pic.vel[:, 0], pic.vel[:, 1])
+    ictd, _pctd = travel_distances(speed_h, zone_settings(cfg))
+    own = ictd + growth_share_m(pic, cfg)
+    moves = np.sqrt(speed_h * speed_h + pic.vel[:, 2] * pic.vel[:, 2]) * cfg.response_time_s
+    return own, moves, np.hypot(pic.intent[:, 0], pic.intent[:, 1])
+
+
+def urgent_reach_m(terms: tuple[np.ndarray, np.ndarray, np.ndarray], me: np.ndarray, rows: np.ndarray,
+                   cfg: DeconflictConfig) -> np.ndarray:
+    """Per drone ``me``: the farthest any of the tracks ``rows`` can be now and still make a pair
+    :func:`may_be_urgent` keeps, from the largest of their terms. An IcRz bound holds the
+    distance now within both tracks' ICTD and growth plus their moves; a conflict within half
+    the horizon holds the closest approach on the relative intent within both plus the
+    separation and margin, and the distance now is at most that plus both intended speeds times
+    half the horizon (the relative intended speed is never more than the two added)."""
+    own, moves, intent_h = terms
+    sums = own[me] + float(own[rows].max()) + URGENT_BOUND_SLACK_M
+    icrz = moves[me] + float(moves[rows].max())
+    conflict = cfg.separation_h_m + cfg.resolve_margin_m + (intent_h[me] + float(intent_h[rows].max())) \
+        * cfg.resolve_horizon_s / 2
+    factor, metres = URGENT_SEARCH_SLACK
+    return (sums + np.maximum(icrz, conflict)) * factor + metres
 
 
 def active_rows(table: PairTable, n: int) -> list[bool]:

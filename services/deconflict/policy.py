@@ -252,6 +252,12 @@ class Situation:
         t, r = self.table, self.rows
         return r[(t.risk[r] > 0) | t.advisory[r] | np.isfinite(t.t_conflict_s[r])]
 
+    def advisory_held(self) -> bool:
+        """Whether a pair without a risk still meets the wider condition that keeps an advisory
+        raised (:func:`services.deconflict.picture.advisory_distance_m`)."""
+        t, r = self.table, self.rows
+        return bool((t.advisory_held[r] & (t.risk[r] == 0)).any())
+
     def pairs(self) -> list[Pair]:
         t, r = self.table, self.pair_rows
         return [Pair(self.pic.twins[int(t.other[i])].id, int(t.risk[i]), float(t.p_c[i]),
@@ -458,7 +464,7 @@ def step_situation(state: DroneState, sit: Situation) -> tuple[DroneState, list[
                 and (state.manoeuvre_start is None or abs(p.range_rate_ms) >= STALLED_RANGE_RATE_MS)]
     worst = max(pairs, key=lambda p: (p.risk, p.p_c), default=None)
     advisories = [p for p in pairs if p.advisory and p.risk == 0]
-    if advisories:
+    if advisories or (state.level == "advisory" and sit.advisory_held()):
         state.last_advisory_t = now
     if imminent or probable:
         state.last_risk_t = now
