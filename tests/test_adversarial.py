@@ -49,6 +49,8 @@ TAKEOFF_DELAY_S = 6.0
 FAULT_AT_S = 3.0
 """The fault comes this long after take-off, before the resolution has moved the drone far."""
 SAY_WITHIN_S = 2.0
+TAKEOFF_SEEN_S = 2.0
+"""Deconflict sees a drone flying (off the ground, by its link state) within this of its take-off."""
 SAFE_AFTER_S = 2.0
 """The registration's safe state (hold) comes after this long unprotected."""
 STATION, ROGUE = "grid", "rogue"
@@ -356,6 +358,25 @@ def test_a_lone_station_whose_receiver_dies_is_said_by_the_drone_it_no_longer_he
     assert_safe_state_carried_out(run, said_after_s=4.0 + SAY_WITHIN_S)
     report("the only station over the drone goes deaf (the drone's own transponder unheard; "
            "transponder_silent_s 4)", run, said[0])
+
+
+@pytest.mark.timeout(150)
+def test_a_drone_the_grid_never_hears_is_said_once_it_has_flown_transponder_silent_s(stack: Stack, cont) -> None:
+    """The drone's own EC transponder is registered but never relayed (its stations deaf since
+    before take-off, out of their range, or its transponder off): the silence check above had
+    nothing to time from and left it protected for the whole flight. Now, once it has flown
+    ``deconflict.transponder_silent_s`` (4 s here) without the grid hearing it, it is
+    unprotected, naming its transponder, and the safe state is carried out."""
+    stack.env["DACM_DECONFLICT__TRANSPONDER_SILENT_S"] = "4"
+    run = fly(stack, lambda run: None, vehicle_feeds=False, done=held_and_unprotected)
+    said = [a for a in run.alerts if a.level == "unprotected" and "never heard" in a.reason]
+    assert said, [(a.level, a.reason) for a in run.alerts]
+    after = said[0].t - run.t0  # from take-off: seen flying, 4 s, then said
+    assert 4.0 <= after <= 4.0 + TAKEOFF_SEEN_S + SAY_WITHIN_S, f"said {after:.2f} s after take-off: {said[0].reason}"
+    assert "the grid has never heard the drone's own transponder EC0A01 in" in said[0].reason, said[0].reason
+    assert run.losses_while_protected() == []
+    assert_safe_state_carried_out(run, said_after_s=max(after - FAULT_AT_S, 0.0))  # (timed from the fault)
+    report("the drone's own transponder never heard by the grid (transponder_silent_s 4)", run, said[0])
 
 
 @pytest.mark.timeout(150)

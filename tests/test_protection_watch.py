@@ -657,7 +657,13 @@ def test_the_api_drops_a_drones_guidance_bands_once_it_is_said_not_protected(tmp
 
 
 def test_a_drone_whose_own_transponder_the_grid_stopped_hearing_is_said() -> None:
-    assert unheard_transponder(NOW, "EC1", None, 15.0) == ""  # never heard: it may carry no EC device
+    assert unheard_transponder(NOW, "EC1", None, 15.0) == ""  # never heard, and no time flying known
+    assert unheard_transponder(NOW, "EC1", None, 15.0, NOW - 14.9) == ""  # never heard yet: just took off
+    assert unheard_transponder(NOW, "EC1", None, 15.0, NOW - 20.0) == (
+        "the grid has never heard the drone's own transponder EC1 in 20.0 s of flight "
+        "(no station over it hears it, or its transponder is off)")
+    assert unheard_transponder(NOW, "", None, 15.0, NOW - 60.0) == ""  # registered without one
+    assert unheard_transponder(NOW, "EC1", None, 0.0, NOW - 60.0) == ""  # not judged
     assert unheard_transponder(NOW, "EC1", NOW - 14.9, 15.0) == ""
     assert unheard_transponder(NOW, "EC1", NOW - 16.0, 15.0) == (
         "the grid has not heard the drone's own transponder EC1 for 16.0 s "
@@ -694,8 +700,12 @@ def test_deconflict_holds_a_flying_drone_to_the_grid_hearing_its_own_transponder
 
     d.handle(keys.alive("link", "d1"), LINK_UP)
     d.shard_step(registry, d.twins(now), now)
-    assert judged(now).protected == ["d1"]  # never heard: nothing to say
+    assert judged(now).protected == ["d1"]  # never heard, just seen flying: nothing to say yet
+    d.flying_since["d1"] -= silent + 1.0  # flying that long and never heard
+    cause = judged(clock.time()).causes["d1"]
+    assert cause.startswith("the grid has never heard the drone's own transponder EC1 in 16."), cause
     d.handle(keys.sync("d1"), offset())
+    assert judged(clock.time()).protected == ["d1"]
     d.transponder_heard["d1"]["EC1"] -= silent + 1.0
     cause = judged(clock.time()).causes["d1"]
     assert cause.startswith("the grid has not heard the drone's own transponder EC1 for 16."), cause
@@ -710,7 +720,8 @@ def test_a_new_instance_takes_the_heard_transponder_from_the_published_state_and
     """A cold restart (or a standby, or another shard) learns from a drone's published state that
     the grid had heard its transponder: with no report of it since, it is unprotected once
     ``transponder_silent_s`` has passed from the record's arrival at the latest, not taken for a
-    drone never heard; a record listing none leaves it unjudged; the active publishes what it heard."""
+    drone never heard; a record listing none leaves it to the never-heard rule, timed from when
+    this instance first saw it flying; the active publishes what it heard."""
     import time as clock
 
     from services.common.schemas import DroneStateRecord, Protection, TwinBatch, decode, encode
@@ -736,7 +747,7 @@ def test_a_new_instance_takes_the_heard_transponder_from_the_published_state_and
     d.handle(keys.alive("link", "d1"), LINK_UP)
     d.handle(keys.drone_state("d1"), record([]))
     d.shard_step(registry, d.twins(now), now)
-    assert "d1" not in d.transponder_heard and judged(clock.time()).protected == ["d1"]  # never heard: unjudged
+    assert "d1" not in d.transponder_heard and judged(clock.time()).protected == ["d1"]  # never heard, just seen
     d.handle(keys.drone_state("d1"), record(["EC1"]))
     learnt = d.transponder_heard["d1"]["EC1"]
     assert now <= learnt <= clock.time()  # timed from the record's arrival

@@ -269,8 +269,9 @@ class DeconflictConfig(Section):
     protection.py ClockWatch): a drone's telemetry carries its link agent's clock, and a
     second's error misplaces a 30 m/s drone by 30 m. Hosts kept by NTP agree to milliseconds ..."""
     transponder_silent_s: float = Field(15.0, ge=0)
-    """... and the grid has heard the drone's own EC transponder within this, once it has heard
-    it at all (the tracker's synchronisation reports, ``dacm/sync/{drone}``): the stations over a
+    """... and the grid has heard the drone's own EC transponder within this (never heard: within
+    this of flight; a drone registered without a transponder is not judged) (the tracker's
+    synchronisation reports, ``dacm/sync/{drone}``): the stations over a
     drone must hear the drone itself. A station alone over its airspace whose receiver dies
     behind a live uplink has nobody to be checked against (``ingest.deaf_after_s``), but the
     drone under it is: unheard this long, its stations are deaf there (or its transponder is

@@ -428,13 +428,25 @@ class TrackedRegions:
         return bool(self.batches) or self.regions.live
 
 
-def unheard_transponder(now: float, transponder: str, heard: float | None, silent_s: float) -> str:
-    """Whether the grid has stopped hearing a flying drone's own EC transponder ('' if not):
+def unheard_transponder(now: float, transponder: str, heard: float | None, silent_s: float,
+                        flying_since: float | None = None) -> str:
+    """Whether the grid does not hear a flying drone's own EC transponder ('' if it does):
     ``heard`` is when the last synchronisation report of it arrived (by this host's clock), None
-    if none has. A drone never heard says nothing (it may carry no EC device the grid can hear);
-    one heard before and not for ``silent_s`` is flying where its stations hear nothing of it,
-    the one aircraft whose presence is certain (``deconflict.transponder_silent_s``)."""
-    if not transponder or heard is None or silent_s <= 0 or now - heard <= silent_s:
+    if none has; ``flying_since`` when this instance first saw the drone flying.
+
+    The drone's transponder is the one aircraft whose presence over its stations is certain
+    (``deconflict.transponder_silent_s``). One heard before and not for ``silent_s`` is flying
+    where its stations hear nothing of it; one registered with a transponder and never heard in
+    ``silent_s`` of flight is too (stations deaf since before it took off, out of their range,
+    or its transponder off). A drone registered without a transponder is not judged."""
+    if not transponder or silent_s <= 0:
+        return ""
+    if heard is None:
+        if flying_since is None or now - flying_since <= silent_s:
+            return ""
+        return (f"the grid has never heard the drone's own transponder {transponder} in {now - flying_since:.1f} s "
+                "of flight (no station over it hears it, or its transponder is off)")
+    if now - heard <= silent_s:
         return ""
     return (f"the grid has not heard the drone's own transponder {transponder} for {now - heard:.1f} s "
             "(the stations over it deaf, or its transponder off)")

@@ -191,6 +191,8 @@ class Deconflict:
         """Drones whose link agent's liveliness token is up (their command path)."""
         self.link_states: dict[str, tuple[float, LinkState]] = {}
         self.transponder_heard: dict[str, dict[str, float]] = {}
+        self.flying_since: dict[str, float] = {}
+        """When this instance first saw each drone flying (its never-heard transponder is timed from it)."""
         """Per drone and transponder: when the tracker's last synchronisation report of it arrived
         here (what the grid hears of the drone itself; only its registered one counts)."""
         self.paths: dict[str, CommandPath] = {}
@@ -736,6 +738,10 @@ class Deconflict:
         active = {d for d in registry.drones if d in self.owner.mine and registry.active_flight(d) is not None}
         on_ground = active & grounded
         flying = active - on_ground
+        for drone in set(self.flying_since) - flying:
+            del self.flying_since[drone]
+        for drone in flying:
+            self.flying_since.setdefault(drone, now)
         mine = {d: tw for d, tw in newest_by_drone(twins).items() if d in active}
         surveillance = Coverage(now, list(self.surveillance.values()), self.limits.surveillance_max_age_s)
         regions = RegionWatch(now, list(self.tracking.values()), self.limits.tracker_max_age_s)
@@ -770,7 +776,8 @@ class Deconflict:
             if drone in flying:  # on the ground a station may well not hear it
                 transponder = registry.drones[drone].transponder
                 unheard = unheard_transponder(now, transponder, self.transponder_heard.get(drone, {}).get(transponder),
-                                              self.settings.deconflict.transponder_silent_s)
+                                              self.settings.deconflict.transponder_silent_s,
+                                              self.flying_since.get(drone))
                 if unheard:
                     breaks[drone].append(unheard)
             if drone in self.failed:
