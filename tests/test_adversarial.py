@@ -22,6 +22,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import httpx
+import numpy as np
 import pytest
 
 from services.common.auth import command_seq, drone_key, sign
@@ -32,6 +33,7 @@ from services.common.schemas import (
     Alert,
     Command,
     CommandAck,
+    LinkState,
     Protection,
     Telemetry,
     decode,
@@ -69,6 +71,8 @@ class Run:
     alerts: list[Alert] = field(default_factory=list)
     acks: list[CommandAck] = field(default_factory=list)
     statuses: list[tuple[float, Protection]] = field(default_factory=list)
+    links: list[tuple[float, LinkState]] = field(default_factory=list)
+    """The link agent's states, each with when it arrived here."""
     healed_t: float = 0.0
 
     def separation(self, tel: Telemetry) -> float:
@@ -145,7 +149,7 @@ def fly(stack: Stack, fault: Callable[[Run], None], vehicle_feeds: bool = True,
     session = stack.session()
     queues = {}
     for name, key in {"alert": keys.alert("*", DRONE), "ack": keys.cmd_ack(DRONE),
-                      "tel": keys.telemetry(DRONE), "protection": keys.protection()}.items():
+                      "tel": keys.telemetry(DRONE), "protection": keys.protection(), "link": keys.link(DRONE)}.items():
         queues[name] = stack.subscribe(session, key)
     mav = free_port(socket.SOCK_DGRAM)
     lat, lon, alt = sc.start
@@ -186,6 +190,8 @@ def fly(stack: Stack, fault: Callable[[Run], None], vehicle_feeds: bool = True,
                     run.alerts.append(decode(payload, Alert))
                 elif name == "ack":
                     run.acks.append(decode(payload, CommandAck))
+                elif name == "link":
+                    run.links.append((time.time(), decode(payload, LinkState)))
                 else:
                     run.statuses.append((time.time(), decode(payload, Protection)))
     for _q, sub in queues.values():
@@ -404,6 +410,47 @@ def test_a_link_agent_whose_clock_jumps_ahead_is_said(stack: Stack, cont, tmp_pa
     assert run.losses_while_protected() == []
     assert_safe_state_carried_out(run)
     report("the link agent's clock steps 2 s ahead (libfaketime)", run, said)
+
+
+@pytest.mark.timeout(150)
+def test_a_link_agent_whose_clock_steps_back_keeps_its_heartbeats_link_states_and_retries(stack: Stack, cont,
+                                                                                          tmp_path) -> None:
+    """The link agent's host clock steps 30 s back mid-flight (libfaketime as above). Its loop
+    timed the heartbeats to the autopilot and its link states on the wall clock: both stopped
+    for as long as the step (30 s here; an hour's step, an hour), and with them every command
+    retry. Now they are timed on the monotonic clock: the link states go on twice a second,
+    deconflict says the agent's stamps 30 s behind, and the safe state (the agent's own, since
+    deconflict's commands now look 30 s ahead of its clock and are refused) is carried out."""
+    from pathlib import Path
+
+    import libfaketime
+
+    offset = tmp_path / "faketime"
+    offset.write_text("+0\n")
+    lib = Path(libfaketime.__file__).parent / "vendor" / "libfaketime" / "src" / "libfaketime.so.1"
+    env = {"LD_PRELOAD": str(lib), "FAKETIME_TIMESTAMP_FILE": str(offset), "FAKETIME_NO_CACHE": "1",
+           "FAKETIME_DONT_FAKE_MONOTONIC": "1"}
+    # (its telemetry is stamped 30 s back from the step on: little of it is later than take-off)
+    behind = "link agent of adv-drone: its stamps 30."
+
+    def clock_said(run: Run) -> list[float]:
+        return [rx - run.fault_t for rx, p in run.statuses if rx > run.fault_t and behind in p.causes.get(DRONE, "")]
+
+    run = fly(stack, lambda run: offset.write_text("-30\n"), link_env=env, min_telemetry=5,
+              done=lambda run: held_and_unprotected(run) and bool(clock_said(run)))
+    # First said: deconflict's heartbeats, 30 s ahead of the agent's clock now, are refused and
+    # not echoed; the clock itself once its least lag over 10 s shows it.
+    echo = [a for a in run.unprotected_after_fault() if "the link agent echoed no heartbeat" in a.reason]
+    assert echo and echo[0].t - run.fault_t <= 2.0 + SAY_WITHIN_S, [(a.level, a.reason) for a in run.alerts]
+    said = echo[0]
+    assert clock_said(run) and clock_said(run)[0] <= 10.0 + SAY_WITHIN_S, [p.causes for _rx, p in run.statuses[-2:]]
+    arrived = [rx for rx, st in run.links if rx > run.fault_t and st.t < rx - 25.0]  # stamped by the stepped clock
+    assert arrived and arrived[-1] > run.fault_t + 8.0, (len(run.links), arrived[-3:])
+    gaps = np.diff([run.fault_t, *arrived])
+    assert gaps.max() < 1.5, f"link states stopped for {gaps.max():.1f} s after the step"
+    assert run.losses_while_protected() == []
+    assert_safe_state_carried_out(run, said_after_s=SAFE_AFTER_S + SAY_WITHIN_S)
+    report("the link agent's clock steps 30 s back (libfaketime)", run, said)
 
 
 @pytest.mark.timeout(150)

@@ -108,10 +108,19 @@ class InFlight:
     sends: int = 0
     """Sends of all steps, reported with the result."""
     sent_at: float = 0.0
+    """When the current step was last sent, on the monotonic clock (its retry timer)."""
     first_sent: float = 0.0
+    """When the first step was first sent, by the wall clock (reported in the ack)."""
+    first_sent_mono: float = 0.0
     acked_at: float = 0.0
+    """When the autopilot acked the last step, by the wall clock: what came after it (a target,
+    a position, a mission item, each stamped so on arrival) is its effect."""
+    acked_mono: float = 0.0
+    """The same on the monotonic clock: the effect's deadline. A wall clock stepped back after the
+    ack makes its effects look older than it, so the check fails at that deadline and says so,
+    rather than waiting for as long as the step."""
     wait_until: float = 0.0
-    """A wait step's deadline (0: the current step is a command)."""
+    """A wait step's deadline on the monotonic clock (0: the current step is a command)."""
 
 
 class CommandGate:
@@ -216,7 +225,9 @@ class LinkAgent:
         """When it came on the monotonic clock. Durations here (the dead-man's switch, the
         heartbeat's and the position's ages, the implied speed of a jump) are measured on
         ``time.monotonic()``, which an NTP step or a clock set by hand leaves alone; the wall
-        clock only stamps what others compare (telemetry, link state, command expiry). With the
+        clock only stamps what others compare (telemetry, link state, command expiry); the
+        loop's heartbeats and link states, command retries and waits, stream requests and route
+        upload retries are timed on the monotonic clock too. With the
         wall clock, a step 2 s ahead tripped the switch and said the autopilot lost, and a step
         back would have held the switch off for as long as the step."""
         self.here_mono = 0.0
@@ -242,9 +253,11 @@ class LinkAgent:
         self.snapshots: deque[tuple[float, str, int, tuple[float, float, float] | None, bool]] = deque(maxlen=120)
         """(t, mode, mission item, our target, flying) at each heartbeat: what the drone did
         before a reboot, which the first heartbeats after it no longer show."""
-        self.position_t = 0.0
+        self.position_mono = 0.0
+        """When the autopilot's last position came, on the monotonic clock."""
         self.position_said = ""
         self.streams_asked = 0.0
+        """When the streams were last asked for, on the monotonic clock."""
         self.target_seen: tuple[float, float, float, float] | None = None
         """(t, lat, lon, alt) of the autopilot's last POSITION_TARGET_GLOBAL_INT."""
         self.last_target: tuple[float, float, float] | None = None
@@ -277,21 +290,23 @@ class LinkAgent:
                 if self.ever_connected:
                     self.link_alert(session, "link_restored", "link_lost", now)
                 self.ever_connected = True
-                self.request_streams(conn, now)
+                self.request_streams(conn)
                 if self.mission is not None:
                     self.mission.family = self.family
-                    self.mission.restart(now)
+                    self.mission.restart(time.monotonic())
             elif previous and previous != self.mode:
                 self.keep_speed(session, now)
             self.snapshots.append((now, self.mode, self.mission_item, self.last_target, self.flying()))
-            if now - self.position_t > STREAMS_STALE_S and now - self.streams_asked > STREAMS_STALE_S:
-                self.request_streams(conn, now)
+            mono = time.monotonic()
+            if mono - self.position_mono > STREAMS_STALE_S and mono - self.streams_asked > STREAMS_STALE_S:
+                self.request_streams(conn)
             self.check_effects(session, now)
         elif msg.get_srcSystem() != self.target_system:
             return
         elif kind in ("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"):
             if self.mission is not None:
-                ended = self.mission.on_message(conn, msg, self.target_system, self.target_component, now)
+                ended = self.mission.on_message(conn, msg, self.target_system, self.target_component,
+                                                time.monotonic())
                 self.mission_ended(session, ended, now)
         elif kind == "SYSTEM_TIME":
             self.check_boot(conn, session, int(msg.time_boot_ms), now)
@@ -305,7 +320,7 @@ class LinkAgent:
         elif kind == "EKF_STATUS_REPORT":
             self.position.ekf_flags = int(msg.flags)
         elif kind == "GLOBAL_POSITION_INT":
-            self.position_t = now
+            self.position_mono = time.monotonic()
             self.check_boot(conn, session, int(msg.time_boot_ms), now)
             if not self.position.check(time.monotonic(), msg.lat, msg.lon, msg.alt, msg.vx, msg.vy, msg.vz):
                 REFUSED.labels(self.position.problem.split(":")[0][:40]).inc()
@@ -344,15 +359,15 @@ class LinkAgent:
         if msg.command != step.command or fl.wait_until:
             return
         if msg.result == mavlink.MAV_RESULT_IN_PROGRESS:
-            fl.sent_at = now
+            fl.sent_at = time.monotonic()
             return
         if msg.result == mavlink.MAV_RESULT_ACCEPTED:
             self.advance(conn, session, now)
             return
         name = RESULT_NAMES.get(msg.result, str(msg.result))
         if step.retry_rejected and name in ("temporarily_rejected", "failed") and \
-                now - fl.first_sent < self.cfg.arm_window_s:
-            fl.sent_at = now - self.cfg.ack_timeout_s + self.cfg.arm_retry_s  # resend after a pause
+                time.monotonic() - fl.first_sent_mono < self.cfg.arm_window_s:
+            fl.sent_at = time.monotonic() - self.cfg.ack_timeout_s + self.cfg.arm_retry_s  # resend after a pause
             fl.attempts = 0
             return
         result = "unsupported" if name == "unsupported" else (
@@ -369,7 +384,7 @@ class LinkAgent:
         if fl.index < len(fl.plan.steps):
             self.send_step(conn, now)
             return
-        fl.acked_at = now
+        fl.acked_at, fl.acked_mono = now, time.monotonic()
         self.inflight = None
         plan = fl.plan
         if plan.speed_ms is not None:
@@ -395,7 +410,7 @@ class LinkAgent:
             off = haversine_scalar_m(seen[1], seen[2], lat, lon)
             if off > TARGET_MATCH_M:
                 return f"the autopilot's target is {off:.0f} m from the commanded one"
-            return "" if now - fl.acked_at >= TARGET_SETTLE_S else None
+            return "" if time.monotonic() - fl.acked_mono >= TARGET_SETTLE_S else None
         here = self.here
         if seen is not None or here is None or here.t <= fl.acked_at + TARGET_SETTLE_S:
             return None
@@ -440,7 +455,7 @@ class LinkAgent:
                                  now)
             elif seen and mode_ok and armed_ok and item_ok and all(p == "" for p in problems):
                 self.publish_ack(session, fl, "accepted", "", now)
-            elif now - fl.acked_at > self.cfg.effect_timeout_s:
+            elif time.monotonic() - fl.acked_mono > self.cfg.effect_timeout_s:
                 wanted = ", ".join(f"{k}={v}" for k, v in (("mode", plan.expect_mode),
                                                            ("mission_item", plan.expect_item),
                                                            ("armed", plan.expect_armed)) if v is not None)
@@ -455,9 +470,9 @@ class LinkAgent:
                 still.append(fl)
         self.verifying = still
 
-    def request_streams(self, conn, now: float = 0.0) -> None:
+    def request_streams(self, conn) -> None:
         """ArduPilot streams nothing on a new link, nor after a reboot, until asked."""
-        self.streams_asked = now
+        self.streams_asked = time.monotonic()
         fast = 1e6 / self.cfg.telemetry_hz
         for msg_id, interval in ((mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, fast),
                                  (mavlink.MAVLINK_MSG_ID_MISSION_CURRENT, fast),
@@ -480,9 +495,9 @@ class LinkAgent:
             return
         self.reboots += 1
         self.restore = self.what_it_was_doing(now, now - boot_ms / 1000.0)
-        self.request_streams(conn, now)
+        self.request_streams(conn)
         if self.mission is not None:
-            self.mission.restart(now)  # what it did is restored once the mission is back
+            self.mission.restart(time.monotonic())  # what it did is restored once the mission is back
         elif self.restore is not None:
             cmd, self.restore = self.restore, None
             self.enqueue_motion(session, cmd, now)
@@ -563,9 +578,10 @@ class LinkAgent:
     def send_step(self, conn, now: float) -> None:
         fl = self.inflight
         step = fl.plan.steps[fl.index]
+        mono = time.monotonic()
         if step.wait_alt_m is not None:  # nothing to send: tick() waits for the altitude
-            fl.wait_until = now + WAIT_LIMIT_S
-            fl.sent_at = now
+            fl.wait_until = mono + WAIT_LIMIT_S
+            fl.sent_at = mono
             return
         p = step.params
         confirmation = min(fl.attempts, 255)
@@ -577,10 +593,10 @@ class LinkAgent:
             conn.mav.command_long_send(self.target_system, self.target_component, step.command,
                                        confirmation, *p)
         if not fl.sends:
-            fl.first_sent = now
+            fl.first_sent, fl.first_sent_mono = now, mono
         fl.attempts += 1
         fl.sends += 1
-        fl.sent_at = now
+        fl.sent_at = mono
 
     def publish_ack(self, session, fl: InFlight | Command, result: str, detail: str, now: float,
                     final: bool = True) -> None:
@@ -702,22 +718,23 @@ class LinkAgent:
             log(logger, logging.WARNING, "link lost", drone=self.drone)
             self.link_alert(session, "link_lost", "link_restored", now)
         self.check_effects(session, now)
+        mono = time.monotonic()
         if self.mission is not None and conn is not None and self.connected:
-            self.mission_ended(session, self.mission.tick(now), now)
-            if self.mission.due(now):
+            self.mission_ended(session, self.mission.tick(mono), now)
+            if self.mission.due(mono):
                 self.mission.family = self.family
-                self.mission.start(conn, self.target_system, self.target_component, now)
+                self.mission.start(conn, self.target_system, self.target_component, mono)
         fl = self.inflight
         if fl is not None and fl.wait_until:
             target = fl.plan.steps[fl.index].wait_alt_m
             if self.here is not None and self.here.alt_m >= target:
                 self.advance(conn, session, now)
-            elif now > fl.wait_until or (not self.armed and self.last_heartbeat > fl.sent_at):
+            elif mono > fl.wait_until or (not self.armed and self.heartbeat_mono > fl.sent_at):
                 self.inflight = None
                 self.publish_ack(session, fl, "failed",
                                  f"climbing to {target:.1f} m: at {self.here.alt_m if self.here else float('nan'):.1f} m "
                                  f"{'disarmed' if not self.armed else f'after {WAIT_LIMIT_S:.0f} s'}", now)
-        elif fl is not None and now - fl.sent_at >= self.cfg.ack_timeout_s:
+        elif fl is not None and mono - fl.sent_at >= self.cfg.ack_timeout_s:
             if not self.connected or conn is None:
                 self.inflight = None
                 self.publish_ack(session, fl, "link_down", "no heartbeat from the autopilot", now)
@@ -780,25 +797,29 @@ class LinkAgent:
             next_hb = next_state = 0.0
             try:
                 while not stop.is_set():
-                    now = time.time()
-                    if conn is None and now >= next_connect:
+                    # Stamps by the wall clock, timers on the monotonic one (``heartbeat_mono``):
+                    # with the wall clock, a clock stepped back an hour (NTP, or set by hand)
+                    # stopped the heartbeats to the autopilot and the link states for that hour,
+                    # and froze every command retry, stream request and route upload retry.
+                    now, mono = time.time(), time.monotonic()
+                    if conn is None and mono >= next_connect:
                         try:
                             conn = self.open_mavlink()
                         except OSError as err:
-                            next_connect = now + RECONNECT_S
+                            next_connect = mono + RECONNECT_S
                             log(logger, logging.WARNING, "MAVLink connection failed; retrying",
                                 drone=self.drone, error=str(err))
                     if registry is not None and registry.poll():
                         self.follow_registration(registry)
                     try:
-                        if now >= next_hb:
+                        if mono >= next_hb:
                             if conn is not None:
                                 conn.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID,
                                                         0, 0, mavlink.MAV_STATE_ACTIVE)
-                            next_hb = now + 1.0 / self.cfg.heartbeat_hz
-                        if now >= next_state:
+                            next_hb = mono + 1.0 / self.cfg.heartbeat_hz
+                        if mono >= next_state:
                             self.publish_state(session, now)
-                            next_state = now + 1.0 / self.cfg.state_hz
+                            next_state = mono + 1.0 / self.cfg.state_hz
                         fds = [wake_r] + ([conn.fd] if conn is not None and conn.fd is not None
                                           and conn.fd >= 0 else [])
                         select.select(fds, [], [], LOOP_S)
@@ -823,7 +844,7 @@ class LinkAgent:
                         if conn is not None:
                             close_quietly(conn)
                         conn = None
-                        next_connect = time.time() + RECONNECT_S
+                        next_connect = time.monotonic() + RECONNECT_S
             finally:
                 token.undeclare()
                 sub.undeclare()
