@@ -76,7 +76,9 @@ class CycleStats:
     twins: int = 0
     protected: int = 0
     pairs: int = 0
-    """Pairs within reach (a protected drone and a track)."""
+    """Pairs the neighbour search found (a protected drone and a track): every pair within reach,
+    or, where the cycle staggers, those of the drones due within their full reach and those of
+    the rest within their urgent reach (``SPLIT_SEARCH``)."""
     assessed: int = 0
     """Of those, the pairs assessed: the pairs of the drones looked at in the cycle."""
     active: int = 0

@@ -87,7 +87,8 @@ CYCLE = Histogram("dacm_deconflict_cycle_seconds", "Time of one deconfliction cy
 ALERTS = Counter("dacm_deconflict_alerts_total", "Alerts published", ["level"])
 COMMANDS = Counter("dacm_deconflict_commands_total", "Commands published", ["type"])
 ERRORS = Counter("dacm_deconflict_errors_total", "Drone cycles that raised")
-PAIRS = Gauge("dacm_deconflict_pairs", "Pairs within reach in the last cycle (protected drone, track)")
+PAIRS = Gauge("dacm_deconflict_pairs", "Pairs the last cycle's neighbour search found (protected drone, track): "
+              "the drones due within their reach, the rest within their urgent reach")
 ASSESSED = Gauge("dacm_deconflict_assessed_pairs",
                  "Of those, the pairs assessed: those of the drones the cycle looked at (due, or possibly urgent)")
 ACTIVE = Gauge("dacm_deconflict_active_drones", "Drones that needed the per-drone state machine last cycle")
