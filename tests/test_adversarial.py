@@ -408,7 +408,9 @@ def test_a_link_agent_whose_clock_jumps_ahead_is_said(stack: Stack, cont, tmp_pa
     assert not [a for a in run.alerts if a.level == "link_lost"], [(a.level, a.reason) for a in run.alerts]
     assert run.safe_state_acks()[0].t >= said.t + SAFE_AFTER_S - 0.5, (said.t, run.safe_state_acks()[0].t)
     assert run.losses_while_protected() == []
-    assert_safe_state_carried_out(run)
+    # The agent stamps its acks by its own clock, 2 s ahead of the test's: 2 s more allowed (a
+    # fresh-clone run under load once took 4.1 s, stamped 6.1 s, against the 6 s allowed).
+    assert_safe_state_carried_out(run, said_after_s=2.0 + 2.0)
     report("the link agent's clock steps 2 s ahead (libfaketime)", run, said)
 
 
