@@ -203,6 +203,44 @@ def test_inside_the_minimum_the_way_out_does_not_cross_the_front_of_the_drone_be
     assert gap.min() >= now_m - 5.0, f"the way out came to {gap.min():.0f} m (now {now_m:.0f} m)"
 
 
+def test_where_nothing_keeps_separation_the_way_out_does_not_give_away_the_height_it_has(monkeypatch) -> None:
+    """A drone 30 m above another and 10 m beside it, inside their grown minima (76 m, 51 m: the
+    ICTD spheres of two drones at 10 m/s), a third flight 200 m ahead and 50 m up: every
+    candidate is "in conflict at 0 s". The way out must not descend through the one below
+    (ring-16, seed 1: a drone sent 57 m down onto another 30 m below it, a loss of separation);
+    judged by how far apart the paths end alone, it did. Where only height-giving candidates
+    are left it still flies one of them."""
+    import services.deconflict.resolve as resolve
+    from services.deconflict.resolve import gives_height
+
+    times = sample_times(CFG)
+
+    def still(east: float, north: float, up: float) -> np.ndarray:
+        return np.stack([east + 0 * times, north + 0 * times, up + 0 * times], axis=-1)
+
+    below, above = still(0.0, 10.0, -30.0), still(-200.0, 0.0, 50.0)  # around the own drone
+    step = np.minimum(times * 4.0, 57.0)
+    level = np.stack([-10.0 * times, 0 * times, 0 * times], axis=-1)
+    down, up = level.copy(), level.copy()
+    down[:, 2], up[:, 2] = -step, step
+    h_min, v_min = np.array([76.0]), np.array([51.0])
+    assert gives_height(np.stack([level, down, up]), below[None], h_min, v_min, CFG).tolist() == [False, True, False]
+    far = below[None].copy()
+    far[..., 0] += 500.0  # beyond its horizontal minimum all the way: nothing to give away
+    assert not gives_height(np.stack([level, down, up]), far, h_min, v_min, CFG).any()
+
+    def way_out():
+        return sweep(np.array([-10.0, 0.0, 0.0]), 270.0, 10.0, info("d1"), np.stack([below, above]),
+                     np.full(2, 76.0), np.full(2, 51.0), CFG, (LAT0, LON0, 100.0), 0.0, [])
+
+    res = way_out()
+    assert res is not None and not res.conflict_free and res.climb_m >= 0.0, res
+    monkeypatch.setattr(resolve, "gives_height", lambda paths, *_a: np.zeros(len(paths), bool))
+    assert way_out().climb_m < -50.0  # the way out by its end alone: down through the one below
+    monkeypatch.setattr(resolve, "gives_height", lambda paths, *_a: np.ones(len(paths), bool))
+    assert way_out() is not None  # all of them give height: one is still flown
+
+
 def _fence(name: str, corners: list[tuple[float, float]]) -> GeofenceInfo:
     return GeofenceInfo(id=name, name=name, extents=[Extent(t0=-1e9, t1=1e9, alt_lo=0.0, alt_hi=500.0,
                                                             polygon=tuple(at(e, n) for e, n in corners))])

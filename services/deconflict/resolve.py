@@ -236,7 +236,9 @@ def sweep(vel_now: np.ndarray, pref_heading: float, pref_speed: float, drone: Dr
     if free.any():
         pick = int(np.argmin(np.where(free, c["cost"] + keep, np.inf)))
     elif (~blocked).any():
-        pick = _way_out(earliest, j, blocked, c["side"], keep_side, cfg.separation_h_m)
+        gives = gives_height(paths, others, h_min, v_min, cfg) & ~blocked
+        pick = _way_out(earliest, j, blocked | gives if (~blocked & ~gives).any() else blocked, c["side"],
+                        keep_side, cfg.separation_h_m)
     else:
         return None
     return Resolution(float(c["heading"][pick]), float(c["speed"][pick]), float(c["climb"][pick]),
@@ -271,6 +273,35 @@ def way_out(later: np.ndarray, j: Judgement, floor_m: float) -> np.ndarray:
     late &= least >= min(floor_m, least[late].max() - WAY_OUT_TIE_M)
     end = np.minimum(j.exit_m, 900.0)
     return late & (end >= end[late].max() - WAY_OUT_TIE_M)
+
+
+HEIGHT_GIVEN_M = 2.0
+"""Metres of an existing vertical separation a way out may lose before it counts as given away
+(a twin's height jitters by a metre or so)."""
+
+
+def gives_height(paths: np.ndarray, others: np.ndarray, h_min: np.ndarray, v_min: np.ndarray,
+                 cfg: DeconflictConfig) -> np.ndarray:
+    """Per candidate path: whether it gives away height it has over (or under) a flight that is
+    vertically separated now: at some sample within that flight's horizontal minimum, the height
+    between them is less than it is now (by ``HEIGHT_GIVEN_M``) and inside its vertical minimum.
+
+    Where nothing keeps separation every candidate is "in conflict at 0 s" against a pair inside
+    its grown minimum, and the way out (:func:`way_out`) judged only how far apart the paths end:
+    a drone 30 m above another, 40 m beside it, was sent 57 m down through its level, a loss of
+    separation (ring-16, seed 1). The way out is chosen among the others while any is left."""
+    if not len(others):
+        return np.zeros(len(paths), bool)
+    rel = others[None, :, :, :] - paths[:, None, :, :]  # [C, N, K, 3]
+    dz0 = np.abs(others[:, 0, 2])  # the paths all start where the drone is
+    separated = dz0 >= cfg.separation_v_m
+    if not separated.any():
+        return np.zeros(len(paths), bool)
+    rel = rel[:, separated]
+    h = np.hypot(rel[..., 0], rel[..., 1])
+    dz = np.abs(rel[..., 2])
+    hm, vm, d0 = (np.asarray(x, dtype=float)[separated][None, :, None] for x in (h_min, v_min, dz0))
+    return ((h < hm) & (dz < d0 - HEIGHT_GIVEN_M) & (dz < vm)).any(axis=(1, 2))
 
 
 def _way_out(earliest: np.ndarray, j: Judgement, blocked: np.ndarray, side: np.ndarray, keep_side: int,
