@@ -122,6 +122,9 @@ def fly_across(stack: Stack, fault=None) -> dict:
     return {**events, "telemetry": tel, "run": run, "t0": t0}
 
 
+STARVED_S = 5.0
+"""How near a cycle said over its budget a late status of the api's watchdog counts as the same
+starvation (the watchdog says it after 1 s; the cycle's overrun is said after its own)."""
 SETTLED_S = 6.0
 """How long a run goes on once both drones are handed over and d1, the one that avoided, has
 resumed its mission: the new owners' heartbeats, their echoes and AUTO telemetry are all
@@ -130,8 +133,15 @@ seen within it."""
 
 def crossed_over(run: dict) -> bool:
     """Whether the encounter has shown all it will: each drone taken by the other shard, and d1's
-    resume accepted, ``SETTLED_S`` ago (the rest of the routes add nothing the tests read)."""
+    resume accepted, ``SETTLED_S`` ago (the rest of the routes add nothing the tests read), and
+    both drones on their missions (AUTO) now: a drone held in its safe state after a lapse that a
+    starved machine caused (:func:`assert_handed_over`) is waited for until it resumes."""
     ev, stack, names = run["events"], run["stack"], run["names"]
+    latest = {}
+    for t in ev["tel"]:
+        latest[t.drone] = t.mode
+    if any(latest.get(d) != "AUTO" for d in ("d1", "d2")):
+        return False
     accepted = {a.id for a in ev["ack"] if a.result == "accepted"}
     resumed = [c.t for c in ev["cmd"] if c.drone == "d1" and c.type == "resume" and c.id in accepted]
     if not resumed:
@@ -202,9 +212,16 @@ def assert_handed_over(out: dict, stack: Stack) -> None:
     # with three such tests side by side): that is the machine, not a hand-over, and is printed.
     unprotected = [a for a in out["alert"] if a.level == "unprotected"]
     behind = [a for a in unprotected if a.reason.startswith("deconfliction behind: its last cycle took")]
+    # Starved that way, deconflict's statuses come late too, and the api's watchdog says so
+    # (a fresh-clone run under another tenant's load: "no deconflict has judged it for 1.3 s"
+    # beside a 0.7 s cycle): tolerated only within STARVED_S of a cycle said over its budget.
+    late = [a for a in unprotected if a.reason.startswith("no deconflict has judged it")
+            and any(abs(a.t - b.t) <= STARVED_S for b in behind)]
     if behind:
-        print(f"unprotected while deconflict's cycle was over its budget: {[(a.drone, a.reason) for a in behind]}")
-    assert not [a for a in unprotected if a not in behind], [(a.drone, a.reason) for a in unprotected]
+        print(f"unprotected while deconflict's cycle was over its budget: "
+              f"{[(a.drone, a.reason) for a in behind + late]}")
+    assert not [a for a in unprotected if a not in behind and a not in late], \
+        [(a.drone, a.reason) for a in unprotected]
     for drone in ("d1", "d2"):  # both on their routes again, on to their ends
         assert all(t.mode == "AUTO" for t in out["telemetry"][drone][-10:]), drone
 
