@@ -385,12 +385,10 @@ def test_a_drone_the_grid_never_hears_is_said_once_it_has_flown_transponder_sile
     report("the drone's own transponder never heard by the grid (transponder_silent_s 4)", run, said[0])
 
 
-@pytest.mark.timeout(150)
-def test_a_link_agent_whose_clock_jumps_ahead_is_said(stack: Stack, cont, tmp_path) -> None:
-    """The link agent's host clock steps 2 s ahead mid-flight (a real process: libfaketime
-    preloaded, its offset read from a file the test rewrites; monotonic time untouched, as an
-    NTP step leaves it). Its telemetry, stamped by that clock, would make a stale position look
-    fresh and put the drone 2 s behind itself on its track: unprotected, naming the clock."""
+def faketime(tmp_path) -> tuple:
+    """(the offset file, the environment) for a process whose wall clock the test steps by
+    rewriting the file ("+2", "-30"): libfaketime preloaded, monotonic time left alone, as an
+    NTP step leaves it."""
     from pathlib import Path
 
     import libfaketime
@@ -399,8 +397,17 @@ def test_a_link_agent_whose_clock_jumps_ahead_is_said(stack: Stack, cont, tmp_pa
     offset.write_text("+0\n")
     lib = Path(libfaketime.__file__).parent / "vendor" / "libfaketime" / "src" / "libfaketime.so.1"
     assert lib.exists(), lib
-    env = {"LD_PRELOAD": str(lib), "FAKETIME_TIMESTAMP_FILE": str(offset), "FAKETIME_NO_CACHE": "1",
-           "FAKETIME_DONT_FAKE_MONOTONIC": "1"}
+    return offset, {"LD_PRELOAD": str(lib), "FAKETIME_TIMESTAMP_FILE": str(offset), "FAKETIME_NO_CACHE": "1",
+                    "FAKETIME_DONT_FAKE_MONOTONIC": "1"}
+
+
+@pytest.mark.timeout(150)
+def test_a_link_agent_whose_clock_jumps_ahead_is_said(stack: Stack, cont, tmp_path) -> None:
+    """The link agent's host clock steps 2 s ahead mid-flight (a real process: libfaketime
+    preloaded, its offset read from a file the test rewrites; monotonic time untouched, as an
+    NTP step leaves it). Its telemetry, stamped by that clock, would make a stale position look
+    fresh and put the drone 2 s behind itself on its track: unprotected, naming the clock."""
+    offset, env = faketime(tmp_path)
     run = fly(stack, lambda run: offset.write_text("+2\n"), done=held_and_unprotected, link_env=env)
     said = said_in_time(run, "link agent of adv-drone: its clock 2.0 s ahead of deconflict's")
     # The agent's own timers run on the monotonic clock: the step neither loses the autopilot
@@ -423,15 +430,7 @@ def test_a_link_agent_whose_clock_steps_back_keeps_its_heartbeats_link_states_an
     retry. Now they are timed on the monotonic clock: the link states go on twice a second,
     deconflict says the agent's stamps 30 s behind, and the safe state (the agent's own, since
     deconflict's commands now look 30 s ahead of its clock and are refused) is carried out."""
-    from pathlib import Path
-
-    import libfaketime
-
-    offset = tmp_path / "faketime"
-    offset.write_text("+0\n")
-    lib = Path(libfaketime.__file__).parent / "vendor" / "libfaketime" / "src" / "libfaketime.so.1"
-    env = {"LD_PRELOAD": str(lib), "FAKETIME_TIMESTAMP_FILE": str(offset), "FAKETIME_NO_CACHE": "1",
-           "FAKETIME_DONT_FAKE_MONOTONIC": "1"}
+    offset, env = faketime(tmp_path)
     # (its telemetry is stamped 30 s back from the step on: little of it is later than take-off)
     behind = "link agent of adv-drone: its stamps 30."
 

@@ -656,6 +656,18 @@ def test_the_api_drops_a_drones_guidance_bands_once_it_is_said_not_protected(tmp
     assert bridge.bands == {}
 
 
+def judged_whole(d, registry, keys, at: float):
+    """The shell's protection status at ``at`` for d1 with every other link of its chain whole
+    (its region's twins, a live ingest, a fresh link state): what is left to judge is the rest."""
+    from services.common.schemas import Protection, TwinBatch, decode, encode
+
+    d.handle(keys.twin("n47e008"), encode(TwinBatch(t=at, region="n47e008", twins=[twin(t_meas=at - 0.1)])))
+    d.handle(keys.surveillance("i1"), encode(ingest(received=at)[1]))
+    d.handle(keys.link("d1"), encode(link(received=at)[1]))
+    d.next_status = 0.0
+    return decode(dict(d.protection(registry, at, d.twins(at)))[keys.protection(d.instance)], Protection)
+
+
 def test_a_drone_whose_own_transponder_the_grid_stopped_hearing_is_said() -> None:
     assert unheard_transponder(NOW, "EC1", None, 15.0) == ""  # never heard, and no time flying known
     assert unheard_transponder(NOW, "EC1", None, 15.0, NOW - 14.9) == ""  # never heard yet: just took off
@@ -679,7 +691,7 @@ def test_deconflict_holds_a_flying_drone_to_the_grid_hearing_its_own_transponder
     heard again, protected."""
     import time as clock
 
-    from services.common.schemas import Protection, SyncOffset, TwinBatch, decode, encode
+    from services.common.schemas import SyncOffset, encode
     from services.deconflict.service import LINK_UP
 
     d, registry, keys = shell([(47.4, 8.5), (47.4, 8.51)])
@@ -691,12 +703,8 @@ def test_deconflict_holds_a_flying_drone_to_the_grid_hearing_its_own_transponder
                                  horizontal_m=1.0, smoothed_east_m=1.0, smoothed_north_m=0.0, smoothed_up_m=0.0,
                                  grid_delay_s=0.5, samples=3))
 
-    def judged(at: float) -> Protection:
-        d.handle(keys.twin("n47e008"), encode(TwinBatch(t=at, region="n47e008", twins=[twin(t_meas=at - 0.1)])))
-        d.handle(keys.surveillance("i1"), encode(ingest(received=at)[1]))
-        d.handle(keys.link("d1"), encode(link(received=at)[1]))
-        d.next_status = 0.0
-        return decode(dict(d.protection(registry, at, d.twins(at)))[keys.protection(d.instance)], Protection)
+    def judged(at: float):
+        return judged_whole(d, registry, keys, at)
 
     d.handle(keys.alive("link", "d1"), LINK_UP)
     d.shard_step(registry, d.twins(now), now)
@@ -724,7 +732,7 @@ def test_a_new_instance_takes_the_heard_transponder_from_the_published_state_and
     this instance first saw it flying; the active publishes what it heard."""
     import time as clock
 
-    from services.common.schemas import DroneStateRecord, Protection, TwinBatch, decode, encode
+    from services.common.schemas import DroneStateRecord, decode, encode
     from services.deconflict.failover import encode_state
     from services.deconflict.policy import DroneState
     from services.deconflict.service import LINK_UP
@@ -733,12 +741,8 @@ def test_a_new_instance_takes_the_heard_transponder_from_the_published_state_and
     now = clock.time()
     silent = d.settings.deconflict.transponder_silent_s
 
-    def judged(at: float) -> Protection:
-        d.handle(keys.twin("n47e008"), encode(TwinBatch(t=at, region="n47e008", twins=[twin(t_meas=at - 0.1)])))
-        d.handle(keys.surveillance("i1"), encode(ingest(received=at)[1]))
-        d.handle(keys.link("d1"), encode(link(received=at)[1]))
-        d.next_status = 0.0
-        return decode(dict(d.protection(registry, at, d.twins(at)))[keys.protection(d.instance)], Protection)
+    def judged(at: float):
+        return judged_whole(d, registry, keys, at)
 
     def record(heard: list[str]) -> bytes:
         return encode(DroneStateRecord(t=now, drone="d1", instance="old", epoch=1,

@@ -799,11 +799,11 @@ def test_a_pair_said_not_possibly_urgent_is_never_urgent_and_most_far_pairs_are_
 
 
 def test_the_urgent_reach_search_finds_every_pair_the_full_search_may_find_urgent() -> None:
-    """``neighbours(urgent_only=True)`` searches within :func:`urgent_reach_m`, a fraction of the
+    """``neighbours(urgent=urgent_terms(...))`` searches within :func:`urgent_reach_m`, a fraction of the
     full reach: of the pairs the full search finds, it must keep every one :func:`may_be_urgent`
     keeps (a drone not due is looked at only through them), and nothing the full search does not
     find; over random speeds (drones to airliners), intents, sigmas, ages and heights."""
-    from services.deconflict.picture import build_picture, may_be_urgent, neighbours
+    from services.deconflict.picture import build_picture, may_be_urgent, neighbours, urgent_terms
 
     rng = np.random.default_rng(11)
     for trial in range(4):
@@ -823,7 +823,8 @@ def test_the_urgent_reach_search_finds_every_pair_the_full_search_may_find_urgen
         top = rng.uniform(10, 30, 200)
         ask = rng.random(200) < 0.8
         me, other = neighbours(pic, protected, exclude, CFG, top_speed=top, ask=ask)
-        near_me, near_other = neighbours(pic, protected, exclude, CFG, top_speed=top, ask=ask, urgent_only=True)
+        near_me, near_other = neighbours(pic, protected, exclude, CFG, top_speed=top, ask=ask,
+                                         urgent=urgent_terms(pic, CFG))
         full = set(zip(me.tolist(), other.tolist(), strict=True))
         near = set(zip(near_me.tolist(), near_other.tolist(), strict=True))
         urgent = {p for p, u in zip(zip(me.tolist(), other.tolist(), strict=True),

@@ -40,6 +40,7 @@ from services.deconflict.picture import (
     neighbours,
     reach_m,
     urgent_rows,
+    urgent_terms,
 )
 from services.deconflict.policy import (
     HOVER_MS,
@@ -237,12 +238,11 @@ back waits for its slot like every other drone's sampled check (``Situation.on_s
 
 
 SPLIT_SEARCH = True
-"""Search the drones not due only within their urgent reach (``neighbours(urgent_only=True)``);
+"""Search the drones not due only within their urgent reach (``neighbours(urgent=...)``);
 off only to check that it steps the same drones the same way as the full search."""
 
 
-def _due(ids: list[str], rows: list[int], states: dict[str, DroneState], waiting: dict | None,
-         slots: int, slot: int) -> np.ndarray:
+def _due(ids: list[str], states: dict[str, DroneState], waiting: dict | None, slots: int, slot: int) -> np.ndarray:
     """Per protected drone: due this cycle whatever its pairs (its slot, imminent or returning,
     or waiting for another shard's drone)."""
     due = slots_of(tuple(ids), slots) == slot
@@ -264,7 +264,7 @@ def _looked_at(pic: Picture, me: np.ndarray, other: np.ndarray, ids: list[str], 
     shard's drone and those with a neighbour of another shard are looked at, as before."""
     looked = np.zeros(len(pic.twins), bool)
     protected = np.asarray(rows, dtype=np.int64)
-    looked[protected[_due(ids, rows, states, waiting, slots, slot)]] = True
+    looked[protected[_due(ids, states, waiting, slots, slot)]] = True
     if len(me):
         looked[me[may_be_urgent(pic, me, other, cfg)]] = True
         if foreign_rows:
@@ -331,12 +331,13 @@ def cycle(states: dict[str, DroneState], twins: list[Twin], drones: dict[str, Dr
     if slots > 1 and not foreign_rows and SPLIT_SEARCH:
         # The drones due are searched at their full reach; the rest only near enough to be
         # urgent (a fraction of the pairs), and those found so are searched in full as well.
-        due = _due(ids, rows, states, waiting, slots, slot)
-        me, other = neighbours(pic, protected, exclude, cfg, top_speed=top_speed, ask=~due, urgent_only=True)
+        due = _due(ids, states, waiting, slots, slot)
+        terms = urgent_terms(pic, cfg)
+        me, other = neighbours(pic, protected, exclude, cfg, top_speed=top_speed, ask=~due, urgent=terms)
         found = len(me)
         looked = np.zeros(len(pic.twins), bool)
         looked[protected[due]] = True
-        looked[me[may_be_urgent(pic, me, other, cfg)]] = True
+        looked[me[may_be_urgent(pic, me, other, cfg, terms)]] = True
         me, other = neighbours(pic, protected, exclude, cfg, top_speed=top_speed, ask=looked[protected])
         found += len(me)
     else:

@@ -125,7 +125,7 @@ def _groups(speed: np.ndarray, alt: np.ndarray) -> list[np.ndarray]:
 
 def neighbours(pic: Picture, protected: np.ndarray, exclude: np.ndarray, cfg: DeconflictConfig,
                index: type = GridIndex, top_speed: np.ndarray | None = None, ask: np.ndarray | None = None,
-               urgent_only: bool = False) -> tuple[np.ndarray, np.ndarray]:
+               urgent: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(me, other) rows of every pair that can matter: within reach horizontally and vertically.
 
     ``protected``: rows of the protected drones; ``exclude``: per protected
@@ -141,10 +141,10 @@ def neighbours(pic: Picture, protected: np.ndarray, exclude: np.ndarray, cfg: De
 
     ``ask``: per protected drone, whether to search for it at all (None: all). The others still
     count as protected (their top speed widens the reach of the drones searched for), so the
-    pairs found for a drone are the same whoever else is searched for. ``urgent_only``: only the
-    pairs :func:`may_be_urgent` could find urgent, within :func:`urgent_reach_m` (a few hundred
-    metres where the full reach is kilometres): every pair of the full search within it, with
-    the same checks, and no other.
+    pairs found for a drone are the same whoever else is searched for. ``urgent`` (the picture's
+    :func:`urgent_terms`): only the pairs :func:`may_be_urgent` could find urgent, within
+    :func:`urgent_reach_m` (a few hundred metres where the full reach is kilometres): every pair
+    of the full search within it, with the same checks, and no other.
     """
     if len(protected) == 0 or len(pic.twins) < 2:
         return np.empty(0, np.int64), np.empty(0, np.int64)
@@ -156,7 +156,6 @@ def neighbours(pic: Picture, protected: np.ndarray, exclude: np.ndarray, cfg: De
     v_floor = max(cfg.advisory_v_m, cfg.separation_v_m)
     mine = speed[protected]
     my_vz = np.abs(pic.vel[protected, 2])
-    terms = _urgent_terms(pic, cfg) if urgent_only else None
     mes, others, dists = [], [], []
     for rows in _groups(speed, pic.alt):
         vmax = float(speed[rows].max())
@@ -170,10 +169,10 @@ def neighbours(pic: Picture, protected: np.ndarray, exclude: np.ndarray, cfg: De
             continue
         q = np.flatnonzero(can)
         radius = reach_m(mine[q], vmax, cfg)
-        if terms is None:
+        if urgent is None:
             cell = float(max(300.0, min(reach_m(np.array([0.0]), vmax, cfg)[0] / 2, 20_000.0)))
         else:
-            radius = np.minimum(radius, urgent_reach_m(terms, protected[q], rows, cfg))
+            radius = np.minimum(radius, urgent_reach_m(urgent, protected[q], rows, cfg))
             cell = float(max(100.0, min(float(radius.max()) / 2, 20_000.0)))
         qi, ti, d = index.build(pic.xy[rows], cell).query_distances(pic.xy[protected[q]], radius)
         me_rows, other_rows = protected[q[qi]], rows[ti]
@@ -343,7 +342,8 @@ def assess_pairs(pic: Picture, me: np.ndarray, other: np.ndarray, cfg: Deconflic
                      advisory_held)
 
 
-def may_be_urgent(pic: Picture, me: np.ndarray, other: np.ndarray, cfg: DeconflictConfig) -> np.ndarray:
+def may_be_urgent(pic: Picture, me: np.ndarray, other: np.ndarray, cfg: DeconflictConfig,
+                  terms: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Per pair: whether :func:`urgent_rows` could find it urgent (False: it cannot), for a
     third of the operations :func:`assess_pairs` takes, so that a cycle assesses only the pairs
     of the drones it will look at.
@@ -357,7 +357,7 @@ def may_be_urgent(pic: Picture, me: np.ndarray, other: np.ndarray, cfg: Deconfli
     - **no conflict within half the horizon**: the closest the pair's straight relative intent
       brings it horizontally within half the horizon (the line :func:`assess_pairs` checks)
       is beyond the largest horizontal minimum, reduced or not."""
-    own, moves, _intent_h = _urgent_terms(pic, cfg)
+    own, moves, _intent_h = urgent_terms(pic, cfg) if terms is None else terms
     rx = np.radians(pic.lon[other] - pic.lon[me]) * EARTH_RADIUS_M * pic.cos_lat[me]  # as assess_pairs
     ry = np.radians(pic.lat[other] - pic.lat[me]) * EARTH_RADIUS_M
     ie, in_ = np.ascontiguousarray(pic.intent[:, 0]), np.ascontiguousarray(pic.intent[:, 1])
@@ -378,9 +378,10 @@ plane (``Picture.xy``), :func:`may_be_urgent` on each pair's own east-north offs
 by well under a metre per kilometre within a region."""
 
 
-def _urgent_terms(pic: Picture, cfg: DeconflictConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def urgent_terms(pic: Picture, cfg: DeconflictConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per track, the terms of :func:`may_be_urgent`'s bounds: its ICTD and growth, how far it
-    moves in ``response_time_s``, and its horizontal intended speed."""
+    moves in ``response_time_s``, and its horizontal intended speed (computed once a cycle, for
+    the urgent-reach search and the bound alike)."""
     speed_h = np.hypot(pic.vel[:, 0], pic.vel[:, 1])
     ictd, _pctd = travel_distances(speed_h, zone_settings(cfg))
     own = ictd + growth_share_m(pic, cfg)

@@ -292,12 +292,11 @@ def gives_height(paths: np.ndarray, others: np.ndarray, h_min: np.ndarray, v_min
     separation (ring-16, seed 1). The way out is chosen among the others while any is left."""
     if not len(others):
         return np.zeros(len(paths), bool)
-    rel = others[None, :, :, :] - paths[:, None, :, :]  # [C, N, K, 3]
     dz0 = np.abs(others[:, 0, 2])  # the paths all start where the drone is
     separated = dz0 >= cfg.separation_v_m
     if not separated.any():
         return np.zeros(len(paths), bool)
-    rel = rel[:, separated]
+    rel = others[None, separated] - paths[:, None, :, :]  # [C, N separated, K, 3]
     h = np.hypot(rel[..., 0], rel[..., 1])
     dz = np.abs(rel[..., 2])
     hm, vm, d0 = (np.asarray(x, dtype=float)[separated][None, :, None] for x in (h_min, v_min, dz0))

@@ -192,10 +192,10 @@ class Deconflict:
         """Drones whose link agent's liveliness token is up (their command path)."""
         self.link_states: dict[str, tuple[float, LinkState]] = {}
         self.transponder_heard: dict[str, dict[str, float]] = {}
-        self.flying_since: dict[str, float] = {}
-        """When this instance first saw each drone flying (its never-heard transponder is timed from it)."""
         """Per drone and transponder: when the tracker's last synchronisation report of it arrived
         here (what the grid hears of the drone itself; only its registered one counts)."""
+        self.flying_since: dict[str, float] = {}
+        """When this instance first saw each drone flying (its never-heard transponder is timed from it)."""
         self.paths: dict[str, CommandPath] = {}
         self.resender = Resender()
         self.surveillance: dict[str, tuple[float, Surveillance]] = {}
